@@ -1,0 +1,3 @@
+from zenith_astrometry.cli import main
+
+raise SystemExit(main())

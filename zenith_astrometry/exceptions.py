@@ -1,0 +1,21 @@
+"""Exceptions raised by zenith_astrometry.
+
+Every error a user can cause (bad input, unreadable file, unsolvable frame) is a
+:class:`ZenithError`; the command line turns it into one line on stderr and a non-zero exit.
+"""
+
+
+class ZenithError(Exception):
+    """A user-facing error: the message is one clear sentence saying what is wrong."""
+
+
+class InputError(ZenithError):
+    """Bad input: an unreadable file, a missing column or keyword, an invalid option."""
+
+
+class SolveError(ZenithError):
+    """A frame or a cycle could not be identified or fitted."""
+
+
+class CatalogError(ZenithError):
+    """The catalogue store is missing, corrupted or cannot answer the query."""
