@@ -9,4 +9,26 @@ from astropy.utils import iers  # noqa: E402
 iers.conf.auto_download = False
 iers.conf.auto_max_age = None
 
-SHARED_REAL = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "real")
+import pytest  # noqa: E402
+
+
+def _real_data_dir():
+    """The real camera frames: $ZENITH_REAL_DATA, <repo>/../shared/data/real, /work/shared."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    for cand in (os.environ.get("ZENITH_REAL_DATA"),
+                 os.path.join(here, "..", "..", "shared", "data", "real"),
+                 "/work/shared/data/real"):
+        if cand and os.path.isdir(cand):
+            return os.path.abspath(cand)
+    return None
+
+
+SHARED_REAL = _real_data_dir()
+
+
+@pytest.fixture
+def real_data():
+    """Folder of the real frames; skips the test with a reason where it is absent."""
+    if SHARED_REAL is None:
+        pytest.skip("real frames (../shared/data/real) are not available on this machine")
+    return SHARED_REAL
