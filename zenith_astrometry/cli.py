@@ -21,6 +21,7 @@ from zenith_astrometry.exceptions import ZenithError
 #: sub-command name -> (module in zenith_astrometry.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "errors": ("errors", "the paper's error analysis: image-coordinate changes per error factor"),
+    "simulate": ("simulate", "simulated DZC cycles with a known truth (FITS frames + truth.json)"),
 }
 
 
