@@ -4,7 +4,7 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from astropy.utils import iers  # noqa: E402
+from astropy.utils import iers
 
 iers.conf.auto_download = False
 iers.conf.auto_max_age = None

@@ -1,0 +1,110 @@
+"""The camera model through astropy's shared WCS API and its TAN-SIP approximation."""
+
+import numpy as np
+import pytest
+from astropy import units as u
+from astropy.coordinates import SkyCoord
+from astropy.wcs.wcsapi import HighLevelWCSWrapper
+
+from zenith_astrometry.camera import CameraModel, FrameState
+from zenith_astrometry.exceptions import InputError
+from zenith_astrometry.wcs import CameraWCS, tan_sip_header
+
+MODEL = CameraModel(lon_deg=108.0, lat_deg=33.0, axis_x_arcsec=60.0, axis_y_arcsec=-30.0,
+                    parity=-1, theta0_deg=30.0, width=2048, height=1536, focal_mm=300.0)
+DISTORTED = MODEL.replace(k1=0.5, k2=10.0, ppx=1000.0, ppy=780.0)
+FRAME = FrameState(rotation_deg=45.0, tilt_x_arcsec=2.0)
+
+
+def grid(model, n=15):
+    x, y = np.meshgrid(np.linspace(0, model.width - 1, n), np.linspace(0, model.height - 1, n))
+    return x.ravel(), y.ravel()
+
+
+def test_ape14_round_trip_earth_fixed():
+    w = CameraWCS(MODEL, FRAME)
+    x, y = grid(MODEL)
+    c = w.pixel_to_world(x, y)
+    assert isinstance(c, SkyCoord)
+    lon, lat = MODEL.unproject(x, y, FRAME)
+    np.testing.assert_allclose(c.spherical.lon.wrap_at(180 * u.deg).deg, lon, atol=1e-10)
+    np.testing.assert_allclose(c.spherical.lat.deg, lat, atol=1e-10)
+    x2, y2 = w.world_to_pixel(c)
+    assert np.max(np.hypot(x2 - x, y2 - y)) < 1e-8
+    assert w.world_axis_physical_types == ["pos.earth.lon", "pos.earth.lat"]
+    assert w.pixel_shape == (2048, 1536)
+    # The wrapper astropy uses for low-level objects agrees with our mixin.
+    hl = HighLevelWCSWrapper(w)
+    x3, y3 = hl.world_to_pixel(hl.pixel_to_world(x, y))
+    assert np.max(np.hypot(x3 - x, y3 - y)) < 1e-8
+
+
+def test_wcsaxes_plots(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    w = CameraWCS(MODEL, FRAME)
+    fig = plt.figure()
+    ax = fig.add_subplot(projection=w)
+    ax.imshow(np.zeros((MODEL.height, MODEL.width)), origin="lower")
+    ax.coords.grid(True)
+    out = tmp_path / "wcsaxes.png"
+    fig.savefig(out)
+    plt.close(fig)
+    assert out.stat().st_size > 1000
+
+
+def test_photutils_sky_aperture_round_trip():
+    from photutils.aperture import CircularAperture, SkyCircularAperture
+
+    w = CameraWCS(MODEL, FRAME)
+    pix = CircularAperture([(300.0, 400.0), (1500.0, 1000.0)], r=5.0)
+    sky = pix.to_sky(w)
+    assert isinstance(sky, SkyCircularAperture)
+    back = sky.to_pixel(w)
+    np.testing.assert_allclose(back.positions, pix.positions, atol=1e-6)
+    np.testing.assert_allclose(back.r, 5.0, rtol=1e-3)
+
+
+@pytest.mark.parametrize("model", [MODEL, DISTORTED])
+def test_tan_sip_reproduces_model_within_reported_error(model):
+    approx = tan_sip_header(model, FRAME, order=3)
+    wcs = approx.wcs
+    assert wcs.wcs.ctype[0] == "TLON-TAN-SIP"
+    # Tangent point: the model's optical axis, at CRPIX.
+    xo, yo = model.optical_axis_pixel()
+    lon_t, lat_t = model.tangent_point(FRAME)
+    assert abs(wcs.wcs.crval[1] - lat_t) < 1e-9
+    assert abs((wcs.wcs.crval[0] - lon_t + 180) % 360 - 180) < 1e-9
+    assert abs(wcs.wcs.crpix[0] - 1 - xo) < 1e-6 and abs(wcs.wcs.crpix[1] - 1 - yo) < 1e-6
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-0.5, model.width - 0.5, 500)
+    y = rng.uniform(-0.5, model.height - 0.5, 500)
+    a, b = wcs.all_pix2world(x, y, 0)
+    lon, lat = model.unproject(x, y, FRAME)
+    dlon = (a - lon + 180) % 360 - 180
+    sep_px = np.hypot(dlon * np.cos(np.radians(lat)), b - lat) * 3600 / model.scale_arcsec
+    assert sep_px.max() <= approx.max_error_px * 1.05 + 1e-9
+    # And back: astropy's all_world2pix (iterative) within the reported error.
+    xb, yb = wcs.all_world2pix(lon, lat, 0)
+    assert np.max(np.hypot(xb - x, yb - y)) <= 2 * approx.max_error_px + 1e-6
+    assert approx.header["ZA_SIPER"] == approx.max_error_px
+
+
+def test_tan_sip_is_exact_without_distortion():
+    approx = tan_sip_header(MODEL, FRAME, order=2)
+    assert approx.max_error_px < 1e-6
+    assert approx.max_error_inverse_px < 1e-6
+
+
+def test_higher_order_takes_up_distortion():
+    e2 = tan_sip_header(DISTORTED, FRAME, order=2).max_error_px
+    e3 = tan_sip_header(DISTORTED, FRAME, order=3).max_error_px
+    assert e3 < 0.1 * e2
+
+
+def test_bad_order():
+    with pytest.raises(InputError):
+        tan_sip_header(MODEL, FRAME, order=1)
