@@ -300,7 +300,7 @@ class CameraModel:
     def optical_axis_pixel(self):
         """Pixel where the optical axis (the tangent point) is imaged."""
         xa, ya = self._axis_offset()
-        return self.xc - self.focal_px * xa, self.yc - self.focal_px * ya
+        return self._distort(self.xc - self.focal_px * xa, self.yc - self.focal_px * ya)
 
     def zenith_pixel(self, frame: FrameState | None = None):
         """Pixel where the plumb line (the zenith) is imaged in a frame."""
