@@ -10,7 +10,11 @@ if [ ! -x .venv/bin/python ]; then
 fi
 . .venv/bin/activate
 python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-python -m pip install -q -e '.[test,dask]' 2>&1 | grep -v '^WARNING: Location' || true
+# BANZAI adapter (docs/plugins.md): lco-banzai without its dependencies (they pull torch),
+# then the short list its stage and frame classes import (the `banzai` extra).
+python -m pip install -q --no-deps 'lco-banzai==1.40.*' 2>&1 | grep -v '^WARNING: Location' || true
+python -m pip install -q -e '.[test,dask,banzai]' 2>&1 | grep -v '^WARNING: Location' \
+  | grep -v -e "lco-banzai .* requires" -e "dependency resolver" || true
 python -c 'import zenith_astrometry' >/dev/null
 if python -c 'import zenith_astrometry.catalog' >/dev/null 2>&1; then
   zenith-astrometry catalog build --default
