@@ -108,3 +108,21 @@ def test_higher_order_takes_up_distortion():
 def test_bad_order():
     with pytest.raises(InputError):
         tan_sip_header(MODEL, FRAME, order=1)
+
+
+def test_reproject_accepts_camera_wcs():
+    """reproject resamples an image from one turntable position to another via the model."""
+    reproject = pytest.importorskip("reproject")
+    small = MODEL.replace(width=64, height=48, focal_mm=20.0)
+    w0 = CameraWCS(small, FrameState(rotation_deg=0.0))
+    w1 = CameraWCS(small, FrameState(rotation_deg=10.0))
+    yy, xx = np.mgrid[0:48, 0:64]
+    image = np.exp(-((xx - 30.0) ** 2 + (yy - 20.0) ** 2) / (2 * 2.0**2))
+    out, footprint = reproject.reproject_interp((image, w0), w1, shape_out=(48, 64))
+    # The star moves where the model says it does.
+    lon, lat = small.unproject(30.0, 20.0, FrameState(rotation_deg=0.0))
+    xe, ye = small.project(lon, lat, FrameState(rotation_deg=10.0))
+    good = np.nan_to_num(out)
+    yc, xc = np.unravel_index(np.argmax(good), good.shape)
+    assert abs(xc - xe) <= 1 and abs(yc - ye) <= 1
+    assert footprint.sum() > 0.5 * footprint.size

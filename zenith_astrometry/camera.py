@@ -260,9 +260,20 @@ class CameraModel:
         return 1.0 / self.focal_px / ARCSEC
 
     def replace(self, **changes) -> CameraModel:
-        """A copy with some attributes changed (``focal_px=`` is accepted too)."""
+        """A copy with some attributes changed (``focal_px=`` is accepted too).
+
+        A pivot or principal point that sits at the default sensor centre follows a change of
+        ``width``/``height`` unless it is given explicitly.
+        """
         if "focal_px" in changes:
             changes["focal_mm"] = changes.pop("focal_px") * self.pixel_um / 1000.0
+        cx, cy = (self.width - 1) / 2.0, (self.height - 1) / 2.0
+        if "width" in changes or "height" in changes:
+            for nx, ny in (("xc", "yc"), ("ppx", "ppy")):
+                if nx not in changes and getattr(self, nx) == cx:
+                    changes[nx] = None
+                if ny not in changes and getattr(self, ny) == cy:
+                    changes[ny] = None
         return dataclasses.replace(self, **changes)
 
     def theta_deg(self, frame: FrameState | None = None):
