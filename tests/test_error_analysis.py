@@ -228,3 +228,34 @@ def test_cli_bad_input(capsys):
 
     assert main(["errors", "--stars", "synthetic", "--rows", "-1"]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_catalog_field_with_a_given_star_table():
+    """Real-catalogue path: apparent places of a star table around the zenith (offline)."""
+    pytest.importorskip("zenith_astrometry.apparent")
+    from astropy import units as u
+    from astropy.coordinates import AltAz, EarthLocation, SkyCoord
+    from astropy.table import Table
+    from astropy.time import Time
+
+    model = ea.paper_model()
+    t = Time("2017-07-15T15:00:00", scale="utc")
+    site = EarthLocation.from_geodetic(108 * u.deg, 33 * u.deg, 0 * u.m)
+    zen = SkyCoord(alt=90 * u.deg, az=0 * u.deg,
+                   frame=AltAz(obstime=t, location=site, pressure=0 * u.hPa)).icrs
+    rng = np.random.default_rng(5)
+    n = 200
+    stars = Table({"id": [str(1000 + i) for i in range(n)],
+                   "ra": zen.ra.deg + rng.uniform(-2.5, 2.5, n) / np.cos(zen.dec.rad),
+                   "dec": zen.dec.deg + rng.uniform(-2.5, 2.5, n),
+                   "pmra": np.zeros(n), "pmdec": np.zeros(n), "parallax": np.zeros(n),
+                   "rv": np.zeros(n), "mag": rng.uniform(5, 10, n)},
+                  meta={"epoch": 2016.0, "source": "test", "release": "test"})
+    field = ea.catalog_field(model, time=t, stars=stars)
+    assert field.source == "catalog" and field.ids[0] == "1000"
+    # The apparent places of the stars lie around the station's zenith (within the field).
+    x, y = model.project(field.lon, field.lat)
+    assert np.sum((np.abs(x - model.xc) < 2048) & (np.abs(y - model.yc) < 2048)) > 50
+    res = ea.analyse(model, field, [c for c in ea.paper_cases() if c.name == "focal_1mm"])
+    st = res[0].stats()
+    assert st["max_abs_dx"] <= 3.4134 and st["n_stars"] > 8 * 50

@@ -52,7 +52,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from zenith_astrometry.camera import ARCSEC, CameraModel, FrameState, unit_vector, vector_to_lonlat
+from zenith_astrometry.camera import (
+    ARCSEC,
+    CameraModel,
+    FrameState,
+    enu_matrix,
+    vector_to_lonlat,
+)
 from zenith_astrometry.exceptions import InputError
 
 __all__ = [
@@ -354,8 +360,6 @@ def synthetic_field(model: CameraModel, n: int = 267, seed: int = 2017) -> StarF
     r = r_max * np.sqrt(rng.uniform(0.0, 1.0, n))
     a = rng.uniform(0.0, 2.0 * np.pi, n)
     xi, eta = r * np.cos(a), r * np.sin(a)
-    from zenith_astrometry.camera import enu_matrix
-
     m = enu_matrix(model.lon_deg, model.lat_deg)
     v = m[2] + xi[:, None] * m[0] + eta[:, None] * m[1]
     lon, lat = vector_to_lonlat(v)
@@ -365,34 +369,47 @@ def synthetic_field(model: CameraModel, n: int = 267, seed: int = 2017) -> StarF
                       "distribution": "uniform in the tangent plane about the zenith"})
 
 
-def catalog_field(model: CameraModel, time=None, mag_limit: float | None = None) -> StarField:
+def catalog_field(model: CameraModel, time=None, mag_limit: float | None = None,
+                  stars=None) -> StarField:
     """Real catalogue stars around the zenith of ``model`` at the instant ``time``.
 
-    Uses :func:`zenith_astrometry.catalog.cone` and
-    :func:`zenith_astrometry.apparent.apparent_places` (apparent topocentric Earth-fixed
-    directions at the instant). ``time`` defaults to 2017-07-15 15:00 UTC (23:00 Beijing
-    time, a night of the paper's July 2017 observations); the cone's radius is the
-    sensor's half-diagonal plus 0.1°. Raises :class:`~zenith_astrometry.exceptions.CatalogError`
-    where the catalogue store is absent.
+    Uses :func:`zenith_astrometry.catalog.cone` (unless a catalogue-star Table ``stars``
+    is given) and :func:`zenith_astrometry.apparent.apparent_places` (apparent topocentric
+    Earth-fixed directions, ITRS, at the instant). ``time`` (anything
+    :class:`astropy.time.Time` takes; default 2017-07-15T15:00:00 UTC, 23:00 Beijing time on
+    a night of the paper's July 2017 observations). The cone is centred on the ICRS
+    direction of the station's zenith at ``time`` with the sensor's half-diagonal plus 0.1°
+    as radius; the site is the station (Λ, Φ) taken as geodetic coordinates at height 0.
+    Raises :class:`~zenith_astrometry.exceptions.CatalogError` where the store is absent.
     """
     from astropy import units as u
-    from astropy.coordinates import ITRS, EarthLocation, SkyCoord
+    from astropy.coordinates import AltAz, EarthLocation, SkyCoord
     from astropy.time import Time
 
-    from zenith_astrometry import apparent, catalog
+    from zenith_astrometry import apparent
 
-    t = Time("2017-07-15T15:00:00", scale="utc") if time is None else Time(time)
+    try:
+        t = Time("2017-07-15T15:00:00", scale="utc") if time is None else Time(time)
+    except ValueError as exc:
+        raise InputError(f"cannot read the instant {time!r}: {exc}") from exc
     site = EarthLocation.from_geodetic(model.lon_deg * u.deg, model.lat_deg * u.deg, 0 * u.m)
-    # ICRS direction of the zenith (only to centre the cone; the places come from apparent).
-    itrs = SkyCoord(ITRS(unit_vector(model.lon_deg, model.lat_deg).T * u.one,
-                         representation_type="cartesian", obstime=t))
-    icrs = itrs.icrs
     radius = float(np.degrees(np.arctan(np.hypot(model.width, model.height) / 2.0
                                         / model.focal_px))) + 0.1
-    stars = catalog.cone(float(icrs.ra.deg), float(icrs.dec.deg), radius, mag_limit=mag_limit)
+    if stars is None:
+        from zenith_astrometry import catalog
+
+        zen = SkyCoord(alt=90 * u.deg, az=0 * u.deg,
+                       frame=AltAz(obstime=t, location=site, pressure=0 * u.hPa)).icrs
+        stars = catalog.cone(float(zen.ra.deg), float(zen.dec.deg), radius,
+                             mag_limit=mag_limit)
+    elif mag_limit is not None:
+        stars = stars[np.asarray(stars["mag"]) <= mag_limit]
+    if len(stars) == 0:
+        raise InputError("the catalogue has no star around the zenith at that instant")
     places = apparent.apparent_places(stars, site, t)
-    return StarField(np.array([str(i) for i in stars["id"]]), np.asarray(places["lon"]),
-                     np.asarray(places["lat"]), "catalog",
+    return StarField(np.array([str(i) for i in stars["id"]]),
+                     np.asarray(places["lon"], dtype=float),
+                     np.asarray(places["lat"], dtype=float), "catalog",
                      {"time_utc": t.utc.isot, "cone_radius_deg": radius,
                       "mag_limit": mag_limit, "n_cone": len(stars),
                       "catalog_source": stars.meta.get("source"),
