@@ -1,0 +1,147 @@
+"""Star extraction: completeness, centroid accuracy against the stated uncertainties, flags,
+thresholds from the frame's own noise, sep vs photutils, the Cramér–Rao bound."""
+
+import math
+
+import numpy as np
+import pytest
+from starfield import random_field, render
+
+from zenith_astrometry.exceptions import InputError
+from zenith_astrometry.extraction import FLAGS, centroid_crb, extract, flag_names
+
+SHAPE = (256, 256)
+
+
+def _match(t, x, y, tol=1.5):
+    """Index into t of the detection nearest each true star (−1 if none within tol)."""
+    idx = []
+    for xi, yi in zip(x, y):
+        d = np.hypot(t["x"] - xi, t["y"] - yi)
+        k = int(np.argmin(d)) if len(d) else -1
+        idx.append(k if k >= 0 and d[k] < tol else -1)
+    return np.array(idx)
+
+
+def test_columns_and_conventions():
+    """A star at the centre of pixel (40, 25) is at x = 40, y = 25 (0-based, x column)."""
+    img = render((64, 96), [40.0], [25.0], [20000.0], rng=np.random.default_rng(1))
+    t = extract(img)
+    for c in ("x", "y", "sigma_x", "sigma_y", "flux", "snr", "fwhm", "flags"):
+        assert c in t.colnames
+    k = int(np.argmax(t["flux"]))
+    assert abs(t["x"][k] - 40.0) < 0.05 and abs(t["y"][k] - 25.0) < 0.05
+    assert abs(t["fwhm"][k] - 1.3 * 2.3548) < 0.4
+    assert abs(t["flux"][k] / 20000.0 - 1) < 0.05
+
+
+@pytest.mark.parametrize("method", ["sep", "photutils"])
+def test_completeness_and_pulls(method):
+    """All isolated stars are found; (measured − true)/sigma has unit scatter."""
+    pulls = []
+    for seed in (11, 12, 13):
+        rng = np.random.default_rng(seed)
+        x, y, f = random_field(SHAPE, 80, rng, flux_range=(1500.0, 30000.0))
+        img = render(SHAPE, x, y, f, sky=200.0, read_noise=8.0, gain=2.0, rng=rng)
+        t = extract(img, method=method, gain=2.0)
+        idx = _match(t, x, y)
+        assert (idx >= 0).mean() == 1.0
+        m = t[idx]
+        pulls.append((m["x"] - x) / m["sigma_x"])
+        pulls.append((m["y"] - y) / m["sigma_y"])
+    p = np.concatenate(pulls)
+    n = len(p)
+    se = 1.0 / math.sqrt(2 * n)  # standard error of a sample std
+    assert abs(np.mean(p)) < 3.0 / math.sqrt(n) + 0.05
+    assert abs(np.std(p) - 1.0) < 3 * se + 0.1, np.std(p)
+
+
+def test_sep_and_photutils_agree_on_clean_stars():
+    rng = np.random.default_rng(5)
+    x, y, f = random_field(SHAPE, 60, rng, flux_range=(5000.0, 40000.0))
+    img = render(SHAPE, x, y, f, sky=150.0, read_noise=6.0, rng=rng)
+    a = extract(img, method="sep")
+    b = extract(img, method="photutils")
+    ia, ib = _match(a, x, y), _match(b, x, y)
+    ok = (ia >= 0) & (ib >= 0)
+    assert ok.sum() >= 0.95 * len(x)
+    dx = a["x"][ia[ok]] - b["x"][ib[ok]]
+    dy = a["y"][ia[ok]] - b["y"][ib[ok]]
+    sig = np.hypot(a["sigma_x"][ia[ok]], b["sigma_x"][ib[ok]])
+    assert np.median(np.abs(dx)) < 0.02 and np.median(np.abs(dy)) < 0.02
+    assert np.all(np.abs(dx) < 4 * sig + 0.01)
+
+
+def test_threshold_from_the_frames_own_noise():
+    """Scaling the frame does not change the detections; pure noise gives (almost) none."""
+    rng = np.random.default_rng(7)
+    x, y, f = random_field(SHAPE, 40, rng, flux_range=(300.0, 5000.0))
+    img = render(SHAPE, x, y, f, sky=100.0, read_noise=5.0, rng=rng)
+    a = extract(img)
+    b = extract(img * 1000.0 + 12345.0)
+    assert len(a) == len(b)
+    np.testing.assert_allclose(np.sort(a["x"]), np.sort(b["x"]), atol=1e-6)
+    noise = render((512, 512), [], [], [], sky=100.0, read_noise=5.0,
+                   rng=np.random.default_rng(8))
+    assert len(extract(noise)) <= 2
+
+
+def test_flags_saturated_edge_elongated():
+    rng = np.random.default_rng(9)
+    shape = (128, 160)
+    img = render(shape, [40.0, 2.0], [60.0, 70.0], [2e6, 20000.0], rng=rng)
+    img += render(shape, [100.0], [60.0], [40000.0], trail=8.0, trail_angle_deg=30.0,
+                  noise=False, sky=0.0)
+    img = np.minimum(img, 30000.0)
+    t = extract(img, saturation=30000.0)
+    idx = _match(t, [40.0, 2.0, 100.0], [60.0, 70.0, 60.0], tol=2.0)
+    assert np.all(idx >= 0)
+    assert t["flags"][idx[0]] & FLAGS["saturated"]
+    assert t["flags"][idx[1]] & FLAGS["edge"]
+    tr = t[idx[2]]
+    assert tr["flags"] & FLAGS["elongated"] and "elongated" in flag_names(tr["flags"])
+    # the trailed star keeps an accurate mid-exposure centroid (symmetric trail)
+    assert abs(tr["x"] - 100.0) < 0.1 and abs(tr["y"] - 60.0) < 0.1
+    # second-moment axis ratio of the trail ≈ 2.0 (the window correction assumes a Gaussian)
+    assert 1.6 < tr["elongation"] < 3.0
+
+
+def test_bad_input():
+    with pytest.raises(InputError):
+        extract(np.zeros((5, 5)))
+    with pytest.raises(InputError):
+        extract(np.zeros((64, 64)), method="daofind")
+    with pytest.raises(InputError, match="noise"):
+        extract(np.zeros((64, 64)))
+
+
+def test_crb_limits():
+    """Photon-limited: σ² → (s² + 1/12)/N; background-limited: σ² → 8π s⁴ b / N² (s ≫ 1)."""
+    s = 3.0
+    cx, _cy = centroid_crb(1e6, 0.0, s, read_noise=0.0)
+    assert cx == pytest.approx(math.sqrt((s * s + 1 / 12) / 1e6), rel=0.02)
+    cx, _ = centroid_crb(1000.0, 1e4, s)
+    assert cx == pytest.approx(math.sqrt(8 * math.pi * s**4 * 1e4) / 1000.0, rel=0.03)
+    # rotated elongated PSF: rotating by 90° swaps the axes
+    a = centroid_crb(5000.0, 100.0, 3.0, 1.5, 0.0)
+    b = centroid_crb(5000.0, 100.0, 3.0, 1.5, 90.0 + 1e-9)
+    assert a[0] == pytest.approx(b[1], rel=0.01) and a[1] == pytest.approx(b[0], rel=0.01)
+
+
+def test_real_frames_sep_vs_photutils(real_data):
+    """Both engines agree on the clean, bright stars of a real 16-bit frame."""
+    from zenith_astrometry.frames import read_frame
+
+    fr = read_frame(f"{real_data}/tetra3/2019-07-29T204726_Alt40_Azi45_Try1.tiff")
+    a = extract(fr)
+    b = extract(fr, method="photutils", fwhm=a.meta["fwhm_filter"])
+    assert 50 < len(a) < 1000
+    clean = a[((a["flags"] & (FLAGS["saturated"] | FLAGS["edge"] | FLAGS["blended"])) == 0)
+              & (a["snr"] > 30)]
+    assert len(clean) >= 8
+    d = []
+    for r in clean:
+        dist = np.hypot(b["x"] - r["x"], b["y"] - r["y"])
+        assert dist.min() < 0.5
+        d.append(dist.min())
+    assert np.median(d) < 0.05

@@ -1,0 +1,577 @@
+"""Star extraction with per-star centroid uncertainties (sep by default, photutils as an option).
+
+The result is the *detections* table of ``docs/architecture.md``: ``x``, ``y`` (0-based pixels,
+x the column, the centre of the first pixel at (0, 0)), ``sigma_x``, ``sigma_y`` (px),
+``flux`` (data units, background subtracted), ``snr``, ``fwhm`` (px) and ``flags`` (bit mask,
+:data:`FLAGS`); extra columns ``a``, ``b`` (px, PSF second-moment semi-axes), ``theta`` (deg,
+from +x toward +y), ``elongation`` (a/b), ``peak`` and ``npix``. Rows are sorted by flux,
+brightest first.
+
+Detection threshold
+    The background-subtracted frame is smoothed with a Gaussian of the PSF's FWHM (matched
+    filter). The noise of the *smoothed* frame is measured on the frame itself (a robust
+    MAD of the smoothed, background-normalised frame, so correlated noise of debayered or
+    compressed images is included), and pixels ``threshold`` (default 5) of those σ above
+    the background are detected. Nothing is tuned to a particular camera: a frame's own
+    noise sets the threshold, and the PSF width is estimated from the frame when not given.
+
+Centroids (sep)
+    Windowed centroids (``sep.winpos``, SExtractor's XWIN/YWIN) with a Gaussian window of
+    σ_w = 2·r50/2.3548 (r50 the half-flux radius; the frame's median for faint stars). For a
+    Gaussian PSF and background-limited noise this window makes the windowed centroid the
+    maximum-likelihood estimate.
+
+Centroid uncertainty (sep)
+    Linear error propagation of the windowed-centroid equation
+    ``Σ w_i I_i (x_i − x) = 0`` (w_i the window at the solution):
+    ``σ_x² = Σ w_i² (x_i − x)² σ_i² / D_x²`` with
+    ``D_x = Σ w_i I_i − Σ w_i I_i (x_i − x)²/σ_w²`` and the per-pixel variance
+    σ_i² = background rms² + max(I_i, 0)/gain (the photon term only where the gain is known).
+    For a Gaussian star with σ_w = σ_PSF it reduces to the Cramér–Rao bound
+    ``8π σ⁴ b / F²`` in the background-limited regime. Validated against simulations in
+    ``tests/test_extraction.py`` and ``benchmarks/bench_extraction.py``.
+
+Trailed stars
+    A zenith camera does not track; every star is trailed along the diurnal motion. The
+    ``elongated`` flag (a/b > :data:`ELONGATED_RATIO`) is informative only and never a reason
+    to reject a star.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from astropy.table import Table
+from scipy import ndimage
+from scipy.special import erf
+
+from zenith_astrometry.exceptions import InputError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ELONGATED_RATIO", "FLAGS", "centroid_crb", "extract", "flag_names"]
+
+#: detection flag bits (the ``flags`` column)
+FLAGS: dict[str, int] = {
+    "saturated": 1,    # a pixel of the star reaches the saturation level
+    "edge": 2,         # the centroid window (4 σ_w) or the isophote touches the frame edge
+    "blended": 4,      # deblended from, or overlapping with, a neighbour
+    "elongated": 8,    # a/b > ELONGATED_RATIO: normal for a trailed zenith-camera star
+    "centroid": 16,    # the windowed centroid failed or ran away; isophotal position kept
+}
+
+#: a/b above which a star is flagged ``elongated`` (informative only)
+ELONGATED_RATIO = 1.5
+
+_COLUMNS = ("x", "y", "sigma_x", "sigma_y", "flux", "snr", "fwhm", "flags")
+FWHM_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
+
+
+def flag_names(value: int) -> list[str]:
+    """Names of the :data:`FLAGS` bits set in ``value``."""
+    return [k for k, bit in FLAGS.items() if int(value) & bit]
+
+
+def _empty_table():
+    t = Table(names=(*_COLUMNS, "a", "b", "theta", "elongation", "peak", "npix"),
+              dtype=(float,) * 7 + (np.int32,) + (float,) * 5 + (np.int32,))
+    return t
+
+
+def _background(data, mask, box):
+    import sep
+
+    h, w = data.shape
+    box = int(min(box, max(16, min(h, w) // 4)))
+    return sep.Background(data, mask=mask, bw=box, bh=box, fw=3, fh=3)
+
+
+def _detection_image(sub, fwhm, mask, box, engine="sep"):
+    """Matched-filtered frame in units of its own local noise.
+
+    The noise is measured on the filtered frame itself (sigma-clipped rms in a background
+    mesh), so spatially correlated noise (debayered colour, compression, banding) and its
+    variation over the frame set the threshold, not a white-noise assumption.
+    """
+    sig = max(fwhm / FWHM_SIGMA, 0.5)
+    filt = np.ascontiguousarray(ndimage.gaussian_filter(sub, sig, truncate=3.0,
+                                                        mode="nearest"))
+    if engine == "sep":
+        b = _background(filt, mask, box)
+        back, rms = b.back(), b.rms()
+    else:
+        from astropy.stats import SigmaClip
+        from photutils.background import Background2D, MedianBackground, StdBackgroundRMS
+
+        h, w = filt.shape
+        bx = int(min(box, max(16, min(h, w) // 4)))
+        b = Background2D(filt, bx, filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
+                         bkg_estimator=MedianBackground(),
+                         bkg_rms_estimator=StdBackgroundRMS())
+        back, rms = b.background, b.background_rms
+    good = rms > 0
+    if not good.any():
+        raise InputError("the frame has no measurable noise (constant or empty image)")
+    rms = np.where(good, rms, np.median(rms[good]))
+    return np.ascontiguousarray((filt - back) / rms), rms
+
+
+def _noise_correlation(rms_raw, rms_filt, fwhm):
+    """Ratio of the measured filtered-frame noise to its white-noise prediction (≥ 1).
+
+    For independent pixels the matched filter k reduces the rms by sqrt(Σ k²). A larger
+    measured ratio means spatially correlated noise (debayering, compression, banding); the
+    centroid variances, which assume independent pixels, are inflated by its square.
+    """
+    sig = max(fwhm / FWHM_SIGMA, 0.5)
+    n = math.ceil(3 * sig) * 2 + 1
+    delta = np.zeros((n, n))
+    delta[n // 2, n // 2] = 1.0
+    k = ndimage.gaussian_filter(delta, sig, truncate=3.0, mode="constant")
+    pred = np.median(rms_raw) * math.sqrt((k * k).sum())
+    return max(1.0, float(np.median(rms_filt)) / pred)
+
+
+def _window_sigma_and_moments(sub, var, x, y, sw):
+    """Error propagation of the windowed centroid and windowed second moments.
+
+    Returns sigma_x, sigma_y, and the PSF second moments (cxx, cyy, cxy) corrected for the
+    window (Gaussian approximation), all per star.
+    """
+    h, w = sub.shape
+    n = len(x)
+    sx = np.full(n, np.nan)
+    sy = np.full(n, np.nan)
+    mom = np.full((n, 3), np.nan)
+    for i in range(n):
+        r = math.ceil(4.0 * sw[i])
+        xi, yi = round(x[i]), round(y[i])
+        x0, x1 = max(xi - r, 0), min(xi + r + 1, w)
+        y0, y1 = max(yi - r, 0), min(yi + r + 1, h)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        img = sub[y0:y1, x0:x1]
+        v = var[y0:y1, x0:x1]
+        dx = np.arange(x0, x1)[None, :] - x[i]
+        dy = np.arange(y0, y1)[:, None] - y[i]
+        r2 = dx * dx + dy * dy
+        wgt = np.exp(-0.5 * r2 / sw[i] ** 2) * (r2 <= (4.0 * sw[i]) ** 2)
+        wi = wgt * img
+        swi = wi.sum()
+        if not swi > 0:
+            continue
+        s2 = sw[i] ** 2
+        dxx = swi - (wi * dx * dx).sum() / s2
+        dyy = swi - (wi * dy * dy).sum() / s2
+        if dxx > 0:
+            sx[i] = math.sqrt((wgt * wgt * dx * dx * v).sum()) / dxx
+        if dyy > 0:
+            sy[i] = math.sqrt((wgt * wgt * dy * dy * v).sum()) / dyy
+        # windowed moments m of a Gaussian source of covariance C under a window s²·I:
+        # m = C s² (C + s² I)⁻¹  =>  C = m s² (s² I − m)⁻¹
+        m = np.array([[(wi * dx * dx).sum(), (wi * dx * dy).sum()],
+                      [(wi * dx * dy).sum(), (wi * dy * dy).sum()]]) / swi
+        try:
+            c = m @ np.linalg.inv(s2 * np.eye(2) - m) * s2
+        except np.linalg.LinAlgError:
+            continue
+        mom[i] = c[0, 0], c[1, 1], c[0, 1]
+    return sx, sy, mom
+
+
+def _shape_from_moments(mom):
+    cxx, cyy, cxy = mom[:, 0], mom[:, 1], mom[:, 2]
+    tr = 0.5 * (cxx + cyy)
+    d = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy**2, 0.0))
+    l1, l2 = tr + d, tr - d
+    with np.errstate(invalid="ignore"):
+        a = np.sqrt(np.where(l1 > 0, l1, np.nan))
+        b = np.sqrt(np.where(l2 > 0, l2, np.nan))
+    theta = 0.5 * np.degrees(np.arctan2(2 * cxy, cxx - cyy))
+    return a, b, theta
+
+
+def centroid_crb(flux, background, sigma_x, sigma_y=None, theta_deg=0.0, *, read_noise=0.0,
+                 gain=1.0, x0=0.0, y0=0.0, half=None):
+    """Cramér–Rao bound of the centroid of a pixelised elliptical Gaussian star.
+
+    The expected counts in pixel i are ``μ_i = B + F·∫_pixel PSF`` (electrons); the noise is
+    Poisson plus Gaussian read noise, so ``Var_i = μ_i + RN²``. The Fisher information of
+    (x0, y0) (flux and background treated as known; freeing them changes little for a
+    symmetric PSF) is ``I = Σ ∇μ_i ∇μ_iᵀ / Var_i``; the bound is ``sqrt(diag(I⁻¹))``.
+
+    Parameters
+    ----------
+    flux : total star flux F (data units; multiplied by ``gain`` to electrons).
+    background : sky level per pixel B (data units).
+    sigma_x, sigma_y : PSF Gaussian σ along its axes (px) before pixelisation.
+    theta_deg : orientation of the σ_x axis from +x toward +y (deg).
+    read_noise : read noise (electrons).
+    gain : electrons per data unit.
+    x0, y0 : sub-pixel position of the star relative to a pixel centre.
+
+    Returns
+    -------
+    (sigma_x_crb, sigma_y_crb) in pixels.
+    """
+    sigma_y = sigma_x if sigma_y is None else sigma_y
+    fe, be = flux * gain, background * gain
+    if half is None:
+        half = math.ceil(6 * max(sigma_x, sigma_y)) + 2
+    # Oversample each pixel to integrate a rotated Gaussian: 5×5 sub-pixels per pixel,
+    # exact erf integration when the PSF is axis-aligned.
+    t = math.radians(theta_deg)
+    pix = np.arange(-half, half + 1, dtype=float)
+    if abs(math.sin(2 * t)) < 1e-12:
+        sx, sy = (sigma_x, sigma_y) if abs(math.cos(t)) > 0.5 else (sigma_y, sigma_x)
+
+        def prof(c, s):
+            e0 = erf((pix - 0.5 - c) / (math.sqrt(2) * s))
+            e1 = erf((pix + 0.5 - c) / (math.sqrt(2) * s))
+            g0 = np.exp(-0.5 * ((pix - 0.5 - c) / s) ** 2)
+            g1 = np.exp(-0.5 * ((pix + 0.5 - c) / s) ** 2)
+            p = 0.5 * (e1 - e0)
+            dp = -(g1 - g0) / (math.sqrt(2 * math.pi) * s)  # d p / d c
+            return p, dp
+
+        px, dpx = prof(x0, sx)
+        py, dpy = prof(y0, sy)
+        mu = be + fe * py[:, None] * px[None, :]
+        gx = fe * py[:, None] * dpx[None, :]
+        gy = fe * dpy[:, None] * px[None, :]
+    else:
+        k = 7
+        sub = (np.arange(k) + 0.5) / k - 0.5
+        xx = (pix[None, :, None, None] + sub[None, None, None, :]) - x0
+        yy = (pix[:, None, None, None] + sub[None, None, :, None]) - y0
+        c, s = math.cos(t), math.sin(t)
+        u = c * xx + s * yy
+        v = -s * xx + c * yy
+        g = np.exp(-0.5 * (u**2 / sigma_x**2 + v**2 / sigma_y**2)) / (
+            2 * math.pi * sigma_x * sigma_y * k * k)
+        # u = c·(X − x0) + s·(Y − y0), v = −s·(X − x0) + c·(Y − y0)
+        dgx = g * (u * c / sigma_x**2 - v * s / sigma_y**2)
+        dgy = g * (u * s / sigma_x**2 + v * c / sigma_y**2)
+        mu = be + fe * g.sum(axis=(2, 3))
+        gx = fe * dgx.sum(axis=(2, 3))
+        gy = fe * dgy.sum(axis=(2, 3))
+    var = mu + read_noise**2
+    fisher = np.array([[(gx * gx / var).sum(), (gx * gy / var).sum()],
+                       [(gx * gy / var).sum(), (gy * gy / var).sum()]])
+    cov = np.linalg.inv(fisher)
+    return float(math.sqrt(cov[0, 0])), float(math.sqrt(cov[1, 1]))
+
+
+def _flags_common(n, x, y, sw, shape, seg, sat_mask, nlabels_idx, elong, blended):
+    h, w = shape
+    flags = np.zeros(n, dtype=np.int32)
+    r = 4.0 * sw
+    edge = (x - r < -0.5) | (y - r < -0.5) | (x + r > w - 0.5) | (y + r > h - 0.5)
+    flags[edge] |= FLAGS["edge"]
+    if sat_mask is not None and seg is not None:
+        counts = np.bincount(seg[sat_mask].ravel(), minlength=seg.max() + 1)
+        flags[counts[nlabels_idx] > 0] |= FLAGS["saturated"]
+    flags[np.nan_to_num(elong, nan=1.0) > ELONGATED_RATIO] |= FLAGS["elongated"]
+    flags[blended] |= FLAGS["blended"]
+    return flags
+
+
+def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=None,
+            saturation=None, saturated=None, gain=None, background_box=64,
+            deblend=True, max_sources=None) -> Table:
+    """Detect stars and measure centroids, fluxes and centroid uncertainties.
+
+    Parameters
+    ----------
+    data : 2-D array or :class:`~zenith_astrometry.frames.FrameData`
+        The frame, ``data[y, x]``. A FrameData supplies ``saturated``/``saturation`` and
+        ``gain`` unless they are given here.
+    method : {'sep', 'photutils'}
+        Extraction engine (see the module docstring).
+    threshold : float
+        Detection threshold in σ of the matched-filtered frame's own noise.
+    fwhm : float, optional
+        PSF FWHM (px) for the matched filter; estimated from the frame when omitted.
+    minarea : int
+        Minimum number of connected pixels above threshold in the filtered frame.
+    mask : bool array, optional
+        True where pixels are bad (ignored by background and detection).
+    saturation : float, optional
+        Saturation level (data units); pixels at or above it flag their star.
+    saturated : bool array, optional
+        Saturated-pixel mask (instead of ``saturation``).
+    gain : float, optional
+        Electrons per data unit for the photon noise of the stars; unknown → background
+        noise only.
+    background_box : int
+        Background mesh size (px).
+    deblend : bool
+        Deblend touching sources.
+    max_sources : int, optional
+        Keep only the brightest ``max_sources``.
+
+    Returns
+    -------
+    astropy.table.Table
+        Detections (0-based pixels, x the column), brightest first; ``meta`` holds
+        ``method``, ``threshold``, ``fwhm_filter``, ``background``, ``background_rms``.
+    """
+    frame = None
+    if hasattr(data, "data") and hasattr(data, "header"):
+        frame = data
+        data = frame.data
+        if saturated is None and saturation is None:
+            saturated = frame.saturated
+            saturation = frame.saturation
+        if gain is None:
+            gain = frame.gain
+    data = np.ascontiguousarray(np.asarray(data, dtype=np.float64))
+    if data.ndim != 2:
+        raise InputError(f"extract needs a 2-D image, got shape {data.shape}")
+    if min(data.shape) < 16:
+        raise InputError(f"image {data.shape} is too small for star extraction")
+    if method not in ("sep", "photutils"):
+        raise InputError(f"extraction method must be 'sep' or 'photutils', not {method!r}")
+    if saturated is None and saturation is not None:
+        saturated = data >= saturation
+    if mask is not None:
+        mask = np.ascontiguousarray(np.asarray(mask, dtype=bool))
+
+    est = fwhm is None
+    fwhm_f = 3.0 if fwhm is None else float(fwhm)
+    for _attempt in range(2):
+        if method == "sep":
+            table = _extract_sep(data, threshold, fwhm_f, minarea, mask, saturated, gain,
+                                 background_box, deblend)
+        else:
+            table = _extract_photutils(data, threshold, fwhm_f, minarea, mask, saturated,
+                                       gain, background_box, deblend)
+        if not est or len(table) < 5:
+            break
+        good = (table["flags"] & (FLAGS["saturated"] | FLAGS["edge"] | FLAGS["blended"]) == 0)
+        good &= table["snr"] > 20
+        if good.sum() < 5:
+            break
+        width = float(np.nanmedian(table["fwhm"][good]))
+        if not np.isfinite(width) or 0.75 < width / fwhm_f < 1.33:
+            break
+        fwhm_f = float(np.clip(width, 1.0, 30.0))
+        est = False  # one re-run at most
+    if max_sources is not None:
+        table = table[:max_sources]
+    table.meta["method"] = method
+    table.meta["threshold"] = float(threshold)
+    table.meta["fwhm_filter"] = fwhm_f
+    return table
+
+
+def _finish(table, order_by="flux"):
+    table.sort(order_by, reverse=True)
+    return table
+
+
+def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend):
+    import sep
+
+    bkg = _background(data, mask, box)
+    sub = data - bkg.back()
+    rms = bkg.rms()
+    if not np.all(rms > 0):
+        rms = np.where(rms > 0, rms, np.nanmax(rms) if np.nanmax(rms) > 0 else 1.0)
+    z, rms_f = _detection_image(sub, fwhm, mask, box, "sep")
+    corr = _noise_correlation(rms, rms_f, fwhm)
+    sep.set_extract_pixstack(max(300000, data.size // 10))
+    sep.set_sub_object_limit(4096)
+    try:
+        obj, seg = sep.extract(z, threshold, mask=mask, minarea=minarea, filter_kernel=None,
+                               deblend_cont=0.005 if deblend else 1.0,
+                               segmentation_map=True, clean=True)
+    except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
+        raise InputError(f"source extraction failed: {exc}") from None
+    t = _empty_table()
+    t.meta.update(background=float(bkg.globalback), background_rms=float(bkg.globalrms),
+                  noise_correlation=corr)
+    if len(obj) == 0:
+        return t
+    x0, y0 = obj["x"].astype(float), obj["y"].astype(float)
+    # half-flux radius on the unfiltered frame, for the window width
+    rmax = np.clip(6.0 * np.sqrt(obj["a"] * obj["b"]) + 2.0, 4.0, 60.0)
+    r50, _rflag = sep.flux_radius(sub, x0, y0, rmax, 0.5, normflux=None, subpix=5)
+    r50 = np.asarray(r50, dtype=float)
+    peak_snr = obj["peak"]  # z is in σ of the filtered noise
+    ok = np.isfinite(r50) & (r50 > 0)
+    bright = ok & (peak_snr > 20)
+    ref = np.median(r50[bright]) if bright.sum() >= 3 else (
+        np.median(r50[ok]) if ok.any() else fwhm / 2.0)
+    # one PSF for the frame: per-star radii only within [0.7, 1.5] × the frame's median
+    # (a neighbour inside rmax must not inflate a window and drag the centroid)
+    r50 = np.where(bright, np.clip(r50, 0.7 * ref, 1.5 * ref), ref)
+    sw = np.clip(2.0 * r50 / FWHM_SIGMA, 2.0 / FWHM_SIGMA * 0.5, 20.0)
+    xw, yw, wflag = sep.winpos(sub, x0, y0, sw, mask=mask)
+    bad = (wflag != 0) | ~np.isfinite(xw) | ~np.isfinite(yw) | (
+        np.hypot(xw - x0, yw - y0) > np.maximum(sw, 1.0))
+    cflag = np.zeros(len(obj), dtype=np.int32)
+    cflag[bad] = FLAGS["centroid"]
+    xw = np.where(bad, x0, xw)
+    yw = np.where(bad, y0, yw)
+    var = (corr * rms) ** 2
+    if gain:
+        var = var + np.maximum(sub, 0.0) / gain
+    sx, sy, mom = _window_sigma_and_moments(sub, var, xw, yw, sw)
+    a, b, theta = _shape_from_moments(mom)
+    # isophotal shape as a fall-back (deconvolved from the matched filter)
+    sk2 = (fwhm / FWHM_SIGMA) ** 2
+    a_iso = np.sqrt(np.maximum(obj["a"] ** 2 - sk2, 0.25))
+    b_iso = np.sqrt(np.maximum(obj["b"] ** 2 - sk2, 0.25))
+    a = np.where(np.isfinite(a), a, a_iso)
+    b = np.where(np.isfinite(b), b, b_iso)
+    theta = np.where(np.isfinite(theta), theta, np.degrees(obj["theta"]))
+    # photometry: circular aperture of 3·r50 (≥ 3 px) on the unfiltered frame
+    rap = np.clip(3.0 * r50, 3.0, 50.0)
+    flux, ferr, _pflag = sep.sum_circle(sub, xw, yw, rap, err=rms, gain=gain, mask=mask,
+                                       subpix=5)
+    ferr = ferr * corr  # correlated noise (see _noise_correlation)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        snr = np.where(ferr > 0, flux / ferr, 0.0)
+    # fall-back where the propagation failed: the background-limited Gaussian bound
+    # σ = √2·σ_PSF / SNR (conservative with an aperture SNR)
+    s_fallback = math.sqrt(2.0) * np.sqrt(a * b) / np.maximum(snr, 1.0)
+    sx = np.where(np.isfinite(sx), sx, s_fallback)
+    sy = np.where(np.isfinite(sy), sy, s_fallback)
+    elong = a / b
+    blended = (obj["flag"] & sep.OBJ_MERGED) != 0
+    labels = np.arange(1, len(obj) + 1)
+    flags = _flags_common(len(obj), xw, yw, sw, data.shape, seg, saturated, labels, elong,
+                          blended)
+    flags[(obj["flag"] & sep.OBJ_TRUNC) != 0] |= FLAGS["edge"]
+    flags |= cflag
+    t = Table({"x": xw, "y": yw, "sigma_x": sx, "sigma_y": sy, "flux": flux, "snr": snr,
+               "fwhm": 2.0 * r50, "flags": flags, "a": a, "b": b, "theta": theta,
+               "elongation": elong, "peak": _peaks(sub, xw, yw),
+               "npix": obj["npix"].astype(np.int32)}, meta=t.meta)
+    keep = np.isfinite(t["x"]) & np.isfinite(t["y"]) & (t["flux"] > 0)
+    return _finish(t[keep])
+
+
+def _peaks(sub, x, y):
+    h, w = sub.shape
+    xi = np.clip(np.rint(x).astype(int), 0, w - 1)
+    yi = np.clip(np.rint(y).astype(int), 0, h - 1)
+    return sub[yi, xi]
+
+
+def _cat(obj, new, old):
+    """Attribute under its photutils ≥ 3 name, or its older name."""
+    return getattr(obj, new) if hasattr(type(obj), new) else getattr(obj, old)
+
+
+def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend):
+    from astropy.stats import SigmaClip
+    from photutils.background import Background2D, MedianBackground
+    from photutils.centroids import centroid_2dg
+    from photutils.segmentation import SourceCatalog, deblend_sources, detect_sources
+
+    h, w = data.shape
+    box = int(min(box, max(16, min(h, w) // 4)))
+    bkg = Background2D(data, box, filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
+                       bkg_estimator=MedianBackground())
+    sub = data - bkg.background
+    rms = np.where(bkg.background_rms > 0, bkg.background_rms,
+                   np.nanmax(bkg.background_rms) or 1.0)
+    z, rms_f = _detection_image(sub, fwhm, mask, box, "photutils")
+    corr = _noise_correlation(rms, rms_f, fwhm)
+    filt = ndimage.gaussian_filter(sub, max(fwhm / FWHM_SIGMA, 0.5), truncate=3.0)
+    if mask is not None:
+        z = np.where(mask, 0.0, z)
+    segm = detect_sources(z, threshold, n_pixels=minarea)
+    t = _empty_table()
+    t.meta.update(background=float(bkg.background_median),
+                  background_rms=float(bkg.background_rms_median), noise_correlation=corr)
+    if segm is None:
+        return t
+    nlab0 = _cat(segm, "n_labels", "nlabels")
+    if deblend and nlab0 > 0:
+        import inspect
+
+        params = inspect.signature(deblend_sources).parameters
+        levels = "n_levels" if "n_levels" in params else "nlevels"  # photutils 3 renamed it
+        segm_d = deblend_sources(z, segm, n_pixels=max(minarea, 5), contrast=0.005,
+                                 progress_bar=False, **{levels: 32})
+    else:
+        segm_d = segm
+    cat = SourceCatalog(sub, segm_d, convolved_data=filt, error=rms)
+    xc = np.asarray(_cat(cat, "x_centroid", "xcentroid"), dtype=float)
+    yc = np.asarray(_cat(cat, "y_centroid", "ycentroid"), dtype=float)
+    # refine with a 2-D Gaussian fit in a box of ≈ 2.5 FWHM
+    sig_ax = np.asarray(_cat(cat, "semimajor_axis", "semimajor_sigma").value,
+                        dtype=float)
+    sig_bx = np.asarray(_cat(cat, "semiminor_axis", "semiminor_sigma").value,
+                        dtype=float)
+    half = np.clip(np.ceil(1.5 * fwhm + 2.0 * sig_ax), 3, 25).astype(int)
+    n = len(xc)
+    xf, yf = xc.copy(), yc.copy()
+    cflag = np.zeros(n, dtype=np.int32)
+    sxa = np.full(n, np.nan)
+    sya = np.full(n, np.nan)
+    var = (corr * rms) ** 2 + (np.maximum(sub, 0.0) / gain if gain else 0.0)
+    for i in range(n):
+        if not (np.isfinite(xc[i]) and np.isfinite(yc[i])):
+            cflag[i] = FLAGS["centroid"]
+            continue
+        hb = half[i]
+        xi, yi = round(xc[i]), round(yc[i])
+        x0, x1 = max(xi - hb, 0), min(xi + hb + 1, w)
+        y0, y1 = max(yi - hb, 0), min(yi + hb + 1, h)
+        stamp = sub[y0:y1, x0:x1]
+        if stamp.shape[0] < 5 or stamp.shape[1] < 5:
+            cflag[i] = FLAGS["centroid"]
+            continue
+        try:
+            fx, fy = centroid_2dg(stamp)
+        except Exception:
+            fx = fy = np.nan
+        if np.isfinite(fx) and np.isfinite(fy) and math.hypot(
+                fx + x0 - xc[i], fy + y0 - yc[i]) < max(2.0, fwhm):
+            xf[i], yf[i] = fx + x0, fy + y0
+        else:
+            cflag[i] = FLAGS["centroid"]
+        # uncertainty of the (uniformly weighted) Gaussian fit: Fisher information of a
+        # Gaussian of the measured width at the measured flux, with the measured variances
+        dx = np.arange(x0, x1)[None, :] - xf[i]
+        dy = np.arange(y0, y1)[:, None] - yf[i]
+        s2 = max(float(np.sqrt(sig_ax[i] * sig_bx[i])), 0.5) ** 2
+        fl = max(float(np.sum(stamp)), 1e-9)
+        g = fl * np.exp(-0.5 * (dx * dx + dy * dy) / s2) / (2 * math.pi * s2)
+        v = var[y0:y1, x0:x1]
+        sxa[i] = 1.0 / math.sqrt(max(((g * dx / s2) ** 2 / v).sum(), 1e-30))
+        sya[i] = 1.0 / math.sqrt(max(((g * dy / s2) ** 2 / v).sum(), 1e-30))
+    flux = np.asarray(cat.segment_flux, dtype=float)
+    ferr = np.asarray(cat.segment_flux_err, dtype=float) * corr
+    with np.errstate(divide="ignore", invalid="ignore"):
+        snr = np.where(ferr > 0, flux / ferr, 0.0)
+    fwhm_s = np.asarray(cat.fwhm.value, dtype=float)
+    # shapes from the catalogue's second moments of the unfiltered segment
+    a = sig_ax
+    b = sig_bx
+    theta = np.asarray(cat.orientation.value, dtype=float)
+    elong = a / b
+    labels = np.asarray(cat.labels)
+    # blended: the parent segment was split by deblending
+    blended = np.zeros(n, dtype=bool)
+    if segm_d is not segm:
+        parent = segm.data[np.clip(np.rint(yf).astype(int), 0, h - 1),
+                           np.clip(np.rint(xf).astype(int), 0, w - 1)]
+        counts = np.bincount(parent, minlength=segm.max_label + 1)
+        blended = (parent > 0) & (counts[parent] > 1)
+    sw = np.sqrt(a * b)
+    flags = _flags_common(n, xf, yf, np.maximum(sw, 0.5), data.shape, segm_d.data,
+                          saturated, labels, elong, blended)
+    flags |= cflag
+    tt = Table({"x": xf, "y": yf, "sigma_x": sxa, "sigma_y": sya, "flux": flux, "snr": snr,
+                "fwhm": fwhm_s, "flags": flags, "a": a, "b": b, "theta": theta,
+                "elongation": elong, "peak": _peaks(sub, xf, yf),
+                "npix": np.asarray(cat.area.value, dtype=np.int32)}, meta=t.meta)
+    keep = np.isfinite(tt["x"]) & np.isfinite(tt["y"]) & (tt["flux"] > 0)
+    return _finish(tt[keep])

@@ -1,0 +1,530 @@
+"""Reading camera frames (FITS, PNG, TIFF) and their metadata into :class:`FrameData`.
+
+Conventions (full list in ``docs/frames.md``):
+
+* Pixel arrays are ``float64``, indexed ``data[y, x]``; pixel coordinates are 0-based with x
+  the column and the centre of the first pixel at (0, 0).
+* FITS: the first HDU holding an image (primary, image extension or tile-compressed), or
+  the one named by ``hdu=``. BITPIX 8/16/32/64/−32/−64 with BZERO/BSCALE are applied by
+  astropy (unsigned 16-bit images come out as their true values).
+* Time: ``DATE-AVG`` (mid-exposure) if present, otherwise ``DATE-OBS`` (start) + ``EXPTIME``/2
+  (``TIME-OBS`` is appended to a date-only ``DATE-OBS``; ``MJD-AVG``/``MJD-OBS`` are
+  fall-backs). ``TIMESYS`` UTC (default), TAI, GPS (= TAI − 19 s) or TT; the result is
+  always an astropy ``Time`` in the UTC scale. An instrument ``time_offset_s`` is added.
+* Site: ``OBSGEO-B``/``OBSGEO-L``/``OBSGEO-H`` (geodetic deg, deg east, m above the
+  ellipsoid), or ``OBSGEO-X/Y/Z`` (geocentric m), or ``SITELAT``/``SITELONG``/``SITEELEV``
+  (degrees or sexagesimal strings; longitude east positive unless the instrument file says
+  ``site_lon_sign = -1``).
+* Optics: ``FOCALLEN`` (mm), ``XPIXSZ``/``YPIXSZ`` (µm, binning already included as the
+  keywords are written by common capture software), ``ROTANGLE`` (nominal turntable angle,
+  deg).
+* Tiltmeter: ``TILTX``/``TILTY`` (arcsec, along the sensor's +x/+y, positive when the rotation
+  axis leans toward +x/+y; design note section 4). The instrument file may flip each sign,
+  rotate the tiltmeter axes into the sensor axes and remove zero offsets. Missing keywords
+  mean *no tiltmeter*: ``tilt_x_arcsec``/``tilt_y_arcsec`` are ``None`` (use zero tilt and
+  say so).
+* Meteorology: ``PRESSURE`` (hPa; 0 switches refraction off), ``AMBTEMP`` (°C), ``RELHUM``
+  (%, stored as a fraction 0–1 in ``humidity``).
+
+An instrument file (TOML) has the tables ``[keywords]`` (our field name → the header keyword
+that holds it), ``[defaults]`` (values used where the header lacks one), ``[tiltmeter]``
+(``sign_x``, ``sign_y``, ``rotation_deg``, ``zero_x_arcsec``, ``zero_y_arcsec``) and
+``[image]`` (``hdu``, ``channel``, ``saturation``, ``gain``); see ``docs/frames.md``.
+Keyword arguments of :func:`read_frame` override everything.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tomllib
+from dataclasses import dataclass, field
+
+import numpy as np
+from astropy import units as u
+from astropy.coordinates import Angle, EarthLocation
+from astropy.io import fits
+from astropy.time import Time, TimeDelta
+
+from zenith_astrometry.exceptions import InputError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FIELDS", "FrameData", "load_instrument", "read_frame"]
+
+#: GPS time runs behind TAI by a constant 19 s.
+GPS_MINUS_TAI_S = -19.0
+
+#: our field name -> default FITS keyword(s), in order of preference
+FIELDS: dict[str, tuple[str, ...]] = {
+    "date_avg": ("DATE-AVG",),
+    "date_obs": ("DATE-OBS",),
+    "time_obs": ("TIME-OBS",),
+    "mjd_avg": ("MJD-AVG",),
+    "mjd_obs": ("MJD-OBS",),
+    "exptime": ("EXPTIME", "EXPOSURE"),
+    "timesys": ("TIMESYS",),
+    "site_lat": ("OBSGEO-B", "SITELAT"),
+    "site_lon": ("OBSGEO-L", "SITELONG"),
+    "site_height": ("OBSGEO-H", "SITEELEV"),
+    "site_x": ("OBSGEO-X",),
+    "site_y": ("OBSGEO-Y",),
+    "site_z": ("OBSGEO-Z",),
+    "focal_mm": ("FOCALLEN",),
+    "pixel_x_um": ("XPIXSZ",),
+    "pixel_y_um": ("YPIXSZ",),
+    "rotation_deg": ("ROTANGLE",),
+    "tilt_x_arcsec": ("TILTX",),
+    "tilt_y_arcsec": ("TILTY",),
+    "pressure_hpa": ("PRESSURE",),
+    "temperature_c": ("AMBTEMP",),
+    "humidity_pct": ("RELHUM",),
+    "saturation": ("SATURATE",),
+    "gain": ("GAIN", "EGAIN"),
+}
+
+_INSTRUMENT_TABLES = {"keywords", "defaults", "tiltmeter", "image"}
+_TILT_KEYS = {"sign_x", "sign_y", "rotation_deg", "zero_x_arcsec", "zero_y_arcsec"}
+_IMAGE_KEYS = {"hdu", "channel", "saturation", "gain"}
+_DEFAULT_KEYS = set(FIELDS) | {"time_offset_s", "site_lon_sign"}
+
+
+@dataclass
+class FrameData:
+    """One camera frame and the metadata the reduction needs.
+
+    Attributes
+    ----------
+    data : (H, W) float64 array, ``data[y, x]``; 0-based pixels, x the column.
+    header : the FITS header (a synthetic one for PNG/TIFF).
+    path : the file read.
+    time : mid-exposure instant, astropy ``Time`` in the UTC scale, or ``None``.
+    exptime : exposure time (s) or ``None``.
+    site : station ``EarthLocation`` or ``None``.
+    focal_mm : nominal focal length (mm) or ``None``.
+    pixel_um : (x, y) pixel size (µm) or ``None``.
+    rotation_deg : nominal turntable angle β (deg), 0 when absent.
+    tilt_x_arcsec, tilt_y_arcsec : tiltmeter readings along the sensor +x/+y (arcsec) after
+        the instrument's sign/rotation/zero corrections; ``None`` when there is no tiltmeter.
+    pressure_hpa, temperature_c : meteorology; ``pressure_hpa == 0`` switches refraction off,
+        ``None`` means unknown.
+    humidity : relative humidity as a fraction 0–1 (``None`` unknown).
+    saturation : saturation level in data units, or ``None``.
+    saturated : boolean mask of saturated pixels (any channel at its limit), or ``None``.
+    gain : electrons per data unit, or ``None`` (unknown: noise from the background only).
+    timesys : the time scale the header's times were written in.
+    notes : human-readable remarks (e.g. "no tiltmeter keywords: zero tilt assumed").
+    """
+
+    data: np.ndarray
+    header: fits.Header
+    path: str
+    time: Time | None = None
+    exptime: float | None = None
+    site: EarthLocation | None = None
+    focal_mm: float | None = None
+    pixel_um: tuple[float, float] | None = None
+    rotation_deg: float = 0.0
+    tilt_x_arcsec: float | None = None
+    tilt_y_arcsec: float | None = None
+    pressure_hpa: float | None = None
+    temperature_c: float | None = None
+    humidity: float | None = None
+    saturation: float | None = None
+    saturated: np.ndarray | None = field(default=None, repr=False)
+    gain: float | None = None
+    timesys: str = "UTC"
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(height, width) in pixels."""
+        return self.data.shape
+
+    @property
+    def has_tiltmeter(self) -> bool:
+        """True when the frame carries tiltmeter readings."""
+        return self.tilt_x_arcsec is not None and self.tilt_y_arcsec is not None
+
+    @property
+    def refraction_on(self) -> bool:
+        """False when ``PRESSURE`` = 0 switched refraction off."""
+        return self.pressure_hpa is None or self.pressure_hpa > 0
+
+    @property
+    def scale_arcsec(self) -> float | None:
+        """Nominal plate scale (arcsec/px, mean of x and y) from focal length and pixel size."""
+        if self.focal_mm is None or self.pixel_um is None:
+            return None
+        pix = 0.5 * (self.pixel_um[0] + self.pixel_um[1])
+        return float(np.degrees(pix * 1e-3 / self.focal_mm) * 3600.0)
+
+
+def load_instrument(path) -> dict:
+    """Read and check an instrument TOML file (see ``docs/frames.md``)."""
+    if path is None:
+        return {}
+    if isinstance(path, dict):
+        cfg = path
+    else:
+        try:
+            with open(path, "rb") as fh:
+                cfg = tomllib.load(fh)
+        except FileNotFoundError:
+            raise InputError(f"instrument file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"instrument file {path} is not valid TOML: {exc}") from None
+    unknown = set(cfg) - _INSTRUMENT_TABLES - {"name", "camera", "extraction", "identify"}
+    if unknown:
+        raise InputError(f"instrument file {path}: unknown table(s) {sorted(unknown)}; "
+                         f"expected {sorted(_INSTRUMENT_TABLES)}")
+    for table, allowed in (("keywords", set(FIELDS)), ("defaults", _DEFAULT_KEYS),
+                           ("tiltmeter", _TILT_KEYS), ("image", _IMAGE_KEYS)):
+        bad = set(cfg.get(table, {})) - allowed
+        if bad:
+            raise InputError(f"instrument file {path}: unknown key(s) {sorted(bad)} in "
+                             f"[{table}]")
+    return cfg
+
+
+# --- pixel data ------------------------------------------------------------------------
+
+def _combine_channels(arr, channel, path):
+    """(H, W, C) colour image → (H, W) float; alpha dropped. channel: 'sum', 'mean' or int."""
+    if arr.ndim == 2:
+        return arr.astype(np.float64)
+    if arr.ndim != 3:
+        raise InputError(f"{path}: image has {arr.ndim} dimensions, expected 2 or 3")
+    nch = arr.shape[2]
+    colour = {2: arr[..., :1], 4: arr[..., :3]}.get(nch, arr)  # drop an alpha channel
+    if isinstance(channel, int) and not isinstance(channel, bool):
+        if not 0 <= channel < colour.shape[2]:
+            raise InputError(f"{path}: channel {channel} does not exist "
+                             f"({colour.shape[2]} colour channels)")
+        return colour[..., channel].astype(np.float64)
+    if channel in (None, "sum"):
+        return colour.astype(np.float64).sum(axis=2)
+    if channel == "mean":
+        return colour.astype(np.float64).mean(axis=2)
+    raise InputError(f"channel must be 'sum', 'mean' or a channel index, not {channel!r}")
+
+
+def _saturated_mask(arr, level):
+    """Pixels where any channel reaches ``level``."""
+    if level is None:
+        return None
+    m = arr >= level
+    return m.any(axis=2) if m.ndim == 3 else m
+
+
+def _read_raster(path, channel):
+    """PNG/TIFF/JPEG via Pillow (tifffile as a fall-back for what Pillow cannot decode)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            mode = im.mode
+            if mode == "P":
+                im = im.convert("RGBA" if "transparency" in im.info else "RGB")
+            elif mode in ("1",):
+                im = im.convert("L")
+            arr = np.asarray(im)
+    except FileNotFoundError:
+        raise InputError(f"frame {path} does not exist") from None
+    except Exception as exc:  # Pillow cannot decode e.g. some 16-bit colour TIFFs
+        if str(path).lower().endswith((".tif", ".tiff")):
+            try:
+                import tifffile
+            except ImportError:
+                raise InputError(f"{path}: Pillow cannot read this TIFF ({exc}); install "
+                                 "tifffile (pip install zenith-astrometry[tiff])") from None
+            arr = np.asarray(tifffile.imread(path))
+        else:
+            raise InputError(f"{path}: not a readable image ({exc})") from None
+    if arr.dtype.kind in "ui":
+        level = float(np.iinfo(arr.dtype).max)
+    else:
+        level = None
+    sat = _saturated_mask(arr if arr.ndim == 2 else arr[..., :3], level)
+    data = _combine_channels(arr, channel, path)
+    hdr = fits.Header()
+    hdr["NAXIS1"], hdr["NAXIS2"] = data.shape[1], data.shape[0]
+    return data, hdr, level, sat
+
+
+def _find_image_hdu(hdul, hdu, path):
+    if hdu is not None:
+        try:
+            h = hdul[hdu]
+        except (KeyError, IndexError):
+            raise InputError(f"{path}: no HDU {hdu!r}") from None
+        if h.data is None or not getattr(h, "is_image", False) or h.data.ndim < 2:
+            raise InputError(f"{path}: HDU {hdu!r} holds no image")
+        return h
+    for h in hdul:
+        if getattr(h, "is_image", False) and h.header.get("NAXIS", 0) >= 2 and \
+                h.data is not None:
+            return h
+    raise InputError(f"{path}: no image HDU found")
+
+
+def _read_fits(path, hdu, channel):
+    try:
+        hdul = fits.open(path, memmap=False)
+    except FileNotFoundError:
+        raise InputError(f"frame {path} does not exist") from None
+    except OSError as exc:
+        raise InputError(f"{path}: not a readable FITS file ({exc})") from None
+    with hdul:
+        h = _find_image_hdu(hdul, hdu, path)
+        raw = h.data
+        hdr = h.header.copy()
+        if h is not hdul[0]:
+            # Inherit primary keywords (INHERIT convention) that the extension lacks.
+            for card in hdul[0].header.cards:
+                if card.keyword and card.keyword not in hdr and card.keyword not in (
+                        "SIMPLE", "BITPIX", "NAXIS", "EXTEND", "COMMENT", "HISTORY", ""):
+                    hdr[card.keyword] = (card.value, card.comment)
+        arr = np.squeeze(np.asarray(raw))
+        bitpix = h.header.get("BITPIX", hdr.get("ZBITPIX"))
+    if arr.ndim == 3:
+        if channel in (None, "sum") and arr.shape[0] not in (3, 4):
+            raise InputError(f"{path}: image cube with {arr.shape[0]} planes; choose one with "
+                             "the instrument file's [image] channel")
+        arr = np.moveaxis(arr, 0, -1)
+    # Saturation of integer data: the largest value the stored type can hold (after BZERO).
+    level = None
+    if bitpix in (8, 16, 32, 64):
+        bzero = h.header.get("BZERO", 0)
+        bscale = h.header.get("BSCALE", 1)
+        if bitpix == 8:
+            level = 255.0 * bscale + bzero
+        else:
+            level = float(2 ** (bitpix - 1) - 1) * bscale + bzero
+    data = _combine_channels(arr, channel, path)
+    sat = _saturated_mask(arr, level) if level is not None else None
+    return data, hdr, level, sat
+
+
+# --- header conventions ----------------------------------------------------------------
+
+def _lookup(hdr, cfg, name):
+    """Value of our field ``name``: mapped keyword, default keywords, instrument default."""
+    keys = []
+    mapped = cfg.get("keywords", {}).get(name)
+    if mapped:
+        keys.append(mapped)
+    keys.extend(FIELDS.get(name, ()))
+    for k in keys:
+        if k in hdr and hdr[k] is not None and not (isinstance(hdr[k], str) and
+                                                    not hdr[k].strip()):
+            return hdr[k], k
+    if name in cfg.get("defaults", {}):
+        return cfg["defaults"][name], "instrument file"
+    return None, None
+
+
+def _float(value, key, path):
+    if value is None:
+        return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: {key} = {value!r} is not a number") from None
+
+
+def _angle_deg(value, key, path):
+    if value is None:
+        return None
+    if isinstance(value, int | float):
+        return float(value)
+    try:
+        return float(value)
+    except ValueError:
+        pass
+    try:
+        return float(Angle(str(value).strip(), unit=u.deg).deg)
+    except Exception:
+        raise InputError(f"{path}: {key} = {value!r} is not an angle") from None
+
+
+def _time_from_header(hdr, cfg, path, exptime, notes):
+    timesys_v, _ = _lookup(hdr, cfg, "timesys")
+    timesys = str(timesys_v or "UTC").strip().upper()
+    if timesys not in ("UTC", "TAI", "GPS", "TT"):
+        raise InputError(f"{path}: TIMESYS = {timesys!r} is not supported "
+                         "(UTC, TAI, GPS or TT)")
+    scale = {"UTC": "utc", "TAI": "tai", "GPS": "tai", "TT": "tt"}[timesys]
+
+    def parse(value, key, fmt=None):
+        try:
+            if fmt == "mjd":
+                return Time(float(value), format="mjd", scale=scale)
+            return Time(str(value).strip(), format="isot" if "T" in str(value) else None,
+                        scale=scale)
+        except Exception:
+            raise InputError(f"{path}: {key} = {value!r} is not a valid time") from None
+
+    t = None
+    avg, k_avg = _lookup(hdr, cfg, "date_avg")
+    if avg is not None:
+        t = parse(avg, k_avg)
+    else:
+        mavg, k = _lookup(hdr, cfg, "mjd_avg")
+        if mavg is not None:
+            t = parse(mavg, k, "mjd")
+    if t is None:
+        start, k_start = _lookup(hdr, cfg, "date_obs")
+        if start is not None:
+            s = str(start).strip()
+            if "T" not in s:
+                tobs, _ = _lookup(hdr, cfg, "time_obs")
+                if tobs is not None:
+                    s = f"{s}T{str(tobs).strip()}"
+            t = parse(s, k_start)
+        else:
+            mobs, k_start = _lookup(hdr, cfg, "mjd_obs")
+            if mobs is not None:
+                t = parse(mobs, k_start, "mjd")
+        if t is not None:
+            if exptime is None:
+                notes.append(f"{k_start} is the exposure start but EXPTIME is missing: "
+                             "the start is used as the epoch")
+            else:
+                t = t + TimeDelta(exptime / 2.0, format="sec")
+    if t is None:
+        return None, timesys
+    if timesys == "GPS":
+        t = Time(t.tai + TimeDelta(-GPS_MINUS_TAI_S, format="sec"), scale="tai")
+        # the value written was GPS time: TAI = GPS + 19 s
+    off = cfg.get("defaults", {}).get("time_offset_s", 0.0)
+    if off:
+        t = t + TimeDelta(float(off), format="sec")
+    return t.utc, timesys
+
+
+def _site_from_header(hdr, cfg, path):
+    lat, k_lat = _lookup(hdr, cfg, "site_lat")
+    lon, k_lon = _lookup(hdr, cfg, "site_lon")
+    if lat is not None and lon is not None:
+        h, k_h = _lookup(hdr, cfg, "site_height")
+        lat_d = _angle_deg(lat, k_lat, path)
+        lon_d = _angle_deg(lon, k_lon, path)
+        if k_lon == "SITELONG" or (k_lon == "instrument file"):
+            lon_d *= float(cfg.get("defaults", {}).get("site_lon_sign", 1))
+        if not -90.0 <= lat_d <= 90.0:
+            raise InputError(f"{path}: {k_lat} = {lat!r} is not a latitude")
+        return EarthLocation.from_geodetic(lon_d * u.deg, lat_d * u.deg,
+                                           (_float(h, k_h, path) or 0.0) * u.m)
+    xyz = [_lookup(hdr, cfg, n) for n in ("site_x", "site_y", "site_z")]
+    if all(v is not None for v, _ in xyz):
+        return EarthLocation.from_geocentric(*[_float(v, k, path) for v, k in xyz], unit=u.m)
+    return None
+
+
+def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) -> FrameData:
+    """Read a frame and its metadata.
+
+    Parameters
+    ----------
+    path : str or path-like
+        FITS (``.fits``, ``.fit``, ``.fts``, optionally ``.gz``/``.fz``), PNG or TIFF file.
+    instrument : str, path-like or dict, optional
+        Instrument TOML file (or its parsed content) mapping keywords and supplying
+        constants.
+    hdu : int or str, optional
+        FITS HDU index or EXTNAME (default: the first HDU with an image).
+    channel : 'sum', 'mean' or int, optional
+        How colour images are reduced to one plane (default 'sum' of R, G, B; alpha
+        dropped).
+    **overrides
+        FrameData fields given directly (e.g. ``time=``, ``site=``, ``focal_mm=``,
+        ``pixel_um=``, ``rotation_deg=``); they win over header and instrument file.
+
+    Returns
+    -------
+    FrameData
+    """
+    path = os.fspath(path)
+    cfg = load_instrument(instrument)
+    img_cfg = cfg.get("image", {})
+    hdu = hdu if hdu is not None else img_cfg.get("hdu")
+    channel = channel if channel is not None else img_cfg.get("channel")
+    if not os.path.exists(path):
+        raise InputError(f"frame {path} does not exist")
+    low = path.lower()
+    is_fits = low.endswith((".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fits.fz",
+                            ".fz", ".new"))
+    if not is_fits:
+        with open(path, "rb") as fh:
+            is_fits = fh.read(9) == b"SIMPLE  ="
+    if is_fits:
+        data, hdr, level, sat = _read_fits(path, hdu, channel)
+    else:
+        data, hdr, level, sat = _read_raster(path, channel)
+    if not np.all(np.isfinite(data)):
+        nbad = int((~np.isfinite(data)).sum())
+        log.warning("%s: %d non-finite pixels set to the median", path, nbad)
+        data = np.where(np.isfinite(data), data, np.nanmedian(data))
+    notes: list[str] = []
+
+    exptime = _float(*_lookup(hdr, cfg, "exptime"), path)
+    time, timesys = _time_from_header(hdr, cfg, path, exptime, notes)
+    site = _site_from_header(hdr, cfg, path)
+    focal = _float(*_lookup(hdr, cfg, "focal_mm"), path)
+    px = _float(*_lookup(hdr, cfg, "pixel_x_um"), path)
+    py = _float(*_lookup(hdr, cfg, "pixel_y_um"), path)
+    if px is not None and py is None:
+        py = px
+    if py is not None and px is None:
+        px = py
+    pixel = (px, py) if px is not None else None
+    rot = _float(*_lookup(hdr, cfg, "rotation_deg"), path)
+    tx = _float(*_lookup(hdr, cfg, "tilt_x_arcsec"), path)
+    ty = _float(*_lookup(hdr, cfg, "tilt_y_arcsec"), path)
+    if tx is not None and ty is not None:
+        tcfg = cfg.get("tiltmeter", {})
+        tx = float(tcfg.get("sign_x", 1)) * (tx - float(tcfg.get("zero_x_arcsec", 0.0)))
+        ty = float(tcfg.get("sign_y", 1)) * (ty - float(tcfg.get("zero_y_arcsec", 0.0)))
+        rot_t = np.radians(float(tcfg.get("rotation_deg", 0.0)))
+        tx, ty = (np.cos(rot_t) * tx - np.sin(rot_t) * ty,
+                  np.sin(rot_t) * tx + np.cos(rot_t) * ty)
+        tx, ty = float(tx), float(ty)
+    else:
+        if (tx is None) != (ty is None):
+            notes.append("only one tiltmeter keyword present: tiltmeter ignored")
+        tx = ty = None
+        notes.append("no tiltmeter keywords (TILTX/TILTY): zero tilt assumed")
+    pres = _float(*_lookup(hdr, cfg, "pressure_hpa"), path)
+    temp = _float(*_lookup(hdr, cfg, "temperature_c"), path)
+    hum = _float(*_lookup(hdr, cfg, "humidity_pct"), path)
+    if pres == 0:
+        notes.append("PRESSURE = 0: refraction switched off")
+    sat_kw = _float(*_lookup(hdr, cfg, "saturation"), path)
+    if img_cfg.get("saturation") is not None:
+        sat_kw = float(img_cfg["saturation"])
+    if sat_kw is not None and sat_kw != level:
+        level = sat_kw
+        sat = data >= level
+    gain = _float(*_lookup(hdr, cfg, "gain"), path)
+    if img_cfg.get("gain") is not None:
+        gain = float(img_cfg["gain"])
+    if gain is not None and gain <= 0:
+        gain = None
+
+    frame = FrameData(
+        data=np.ascontiguousarray(data, dtype=np.float64), header=hdr, path=path, time=time,
+        exptime=exptime, site=site, focal_mm=focal, pixel_um=pixel,
+        rotation_deg=rot if rot is not None else 0.0, tilt_x_arcsec=tx, tilt_y_arcsec=ty,
+        pressure_hpa=pres, temperature_c=temp,
+        humidity=None if hum is None else hum / 100.0, saturation=level, saturated=sat,
+        gain=gain, timesys=timesys, notes=notes,
+    )
+    for key, value in overrides.items():
+        if not hasattr(frame, key):
+            raise InputError(f"read_frame: unknown field {key!r}")
+        if value is not None:
+            if key == "time" and not isinstance(value, Time):
+                value = Time(value, scale="utc")
+            setattr(frame, key, value)
+    return frame

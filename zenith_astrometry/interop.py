@@ -1,0 +1,220 @@
+"""Source lists from other tools → our detections table (``docs/architecture.md``).
+
+Supported inputs:
+
+* SExtractor catalogues, ``FITS_LDAC`` (the ``LDAC_OBJECTS`` table) and ``ASCII_HEAD``
+  (``# n NAME description [unit]`` header lines). Positions ``XWIN_IMAGE``/``YWIN_IMAGE``
+  when present, else ``X_IMAGE``/``Y_IMAGE`` (or ``XPEAK_IMAGE``/``YPEAK_IMAGE``);
+  uncertainties ``ERRX2WIN_IMAGE``/``ERRY2WIN_IMAGE`` (variances, px²) or ``ERRX2_IMAGE``/
+  ``ERRY2_IMAGE``; flux ``FLUX_AUTO``, ``FLUX_ISO``, ``FLUX_APER`` (first) or ``FLUX_BEST``
+  with their ``FLUXERR_*``; ``FWHM_IMAGE``; ``FLAGS`` mapped to :data:`~zenith_astrometry.
+  extraction.FLAGS` (1, 2 → blended; 4 → saturated; 8, 16 → edge); ``A_IMAGE``/``B_IMAGE``
+  for the elongated flag.
+* astrometry.net ``.axy`` and ``.xyls`` (``X``, ``Y``, optional ``FLUX``, ``BACKGROUND``) and
+  ``.corr`` (``field_x``, ``field_y``; the matched reference star ``index_ra``,
+  ``index_dec`` are kept as ``ra``, ``dec``, and ``index_id``/``field_id`` too).
+
+Both tools write **1-based FITS pixels** (the centre of the first pixel is (1, 1)); they are
+converted to our 0-based convention (the centre of the first pixel at (0, 0)) by
+``x = X − 1``, ``y = Y − 1``. Columns a tool does not provide are NaN (``sigma_x``,
+``sigma_y``, ``snr``, ``fwhm``); ``meta["sigma_known"]`` says whether uncertainties came
+with the file.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from astropy.io import fits
+from astropy.table import Table
+
+from zenith_astrometry.exceptions import InputError
+from zenith_astrometry.extraction import ELONGATED_RATIO, FLAGS
+
+__all__ = ["read_astrometry_net", "read_sextractor", "read_sources"]
+
+#: offset from 1-based FITS pixel coordinates to ours
+FITS_TO_ZERO_BASED = -1.0
+
+
+def _col(t, *names):
+    low = {c.lower(): c for c in t.colnames}
+    for n in names:
+        if n.lower() in low:
+            return low[n.lower()]
+    return None
+
+
+def _arr(t, name, n):
+    if name is None:
+        return np.full(n, np.nan)
+    v = np.asarray(t[name], dtype=float)
+    if v.ndim > 1:  # vector column (e.g. FLUX_APER): first element
+        v = v[:, 0]
+    return v
+
+
+def _finish(x, y, sx, sy, flux, snr, fwhm, flags, meta, extra=None):
+    t = Table({"x": x + FITS_TO_ZERO_BASED, "y": y + FITS_TO_ZERO_BASED, "sigma_x": sx,
+               "sigma_y": sy, "flux": flux, "snr": snr, "fwhm": fwhm,
+               "flags": np.asarray(flags, dtype=np.int32)}, meta=meta)
+    for k, v in (extra or {}).items():
+        t[k] = v
+    if np.all(np.isfinite(t["flux"])):
+        order = np.argsort(-t["flux"], kind="stable")
+        t = t[order]
+    return t
+
+
+def _sextractor_table(t, path):
+    n = len(t)
+    cx = _col(t, "XWIN_IMAGE", "X_IMAGE", "XPEAK_IMAGE")
+    cy = _col(t, "YWIN_IMAGE", "Y_IMAGE", "YPEAK_IMAGE")
+    if cx is None or cy is None:
+        raise InputError(f"{path}: SExtractor catalogue without X_IMAGE/Y_IMAGE "
+                         "(or XWIN_IMAGE/YWIN_IMAGE) columns")
+    win = cx.upper().startswith("XWIN")
+    ex2 = _col(t, "ERRX2WIN_IMAGE" if win else "ERRX2_IMAGE", "ERRX2WIN_IMAGE", "ERRX2_IMAGE")
+    ey2 = _col(t, "ERRY2WIN_IMAGE" if win else "ERRY2_IMAGE", "ERRY2WIN_IMAGE", "ERRY2_IMAGE")
+    sx = np.sqrt(_arr(t, ex2, n))
+    sy = np.sqrt(_arr(t, ey2, n))
+    fname = None
+    for cand in ("FLUX_AUTO", "FLUX_ISO", "FLUX_APER", "FLUX_BEST", "FLUX_PSF"):
+        if _col(t, cand):
+            fname = cand
+            break
+    flux = _arr(t, _col(t, fname) if fname else None, n)
+    ferr = _arr(t, _col(t, fname.replace("FLUX_", "FLUXERR_")) if fname else None, n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        snr = flux / ferr
+    fwhm = _arr(t, _col(t, "FWHM_IMAGE"), n)
+    sflags = np.asarray(t[_col(t, "FLAGS")], dtype=np.int64) if _col(t, "FLAGS") else \
+        np.zeros(n, dtype=np.int64)
+    flags = np.zeros(n, dtype=np.int32)
+    flags[(sflags & 3) != 0] |= FLAGS["blended"]
+    flags[(sflags & 4) != 0] |= FLAGS["saturated"]
+    flags[(sflags & 24) != 0] |= FLAGS["edge"]
+    ca, cb = _col(t, "A_IMAGE"), _col(t, "B_IMAGE")
+    if ca and cb:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            el = _arr(t, ca, n) / _arr(t, cb, n)
+        flags[np.nan_to_num(el, nan=1.0) > ELONGATED_RATIO] |= FLAGS["elongated"]
+    meta = {"source": "sextractor", "path": os.fspath(path), "position_columns": [cx, cy],
+            "sigma_known": bool(ex2 and ey2)}
+    extra = {}
+    if _col(t, "NUMBER"):
+        extra["number"] = np.asarray(t[_col(t, "NUMBER")])
+    return _finish(_arr(t, cx, n), _arr(t, cy, n), sx, sy, flux, snr, fwhm, flags, meta,
+                   extra)
+
+
+def read_sextractor(path) -> Table:
+    """Read a SExtractor FITS_LDAC or ASCII_HEAD catalogue (1-based → 0-based pixels)."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise InputError(f"source file {path} does not exist")
+    with open(path, "rb") as fh:
+        head = fh.read(80)
+    if head.startswith(b"SIMPLE"):
+        with fits.open(path) as hdul:
+            hdu = None
+            for h in hdul:
+                if h.name == "LDAC_OBJECTS":
+                    hdu = h
+            if hdu is None:
+                tables = [h for h in hdul if isinstance(h, fits.BinTableHDU)]
+                if not tables:
+                    raise InputError(f"{path}: no LDAC_OBJECTS (or any) table")
+                hdu = tables[-1]
+            t = Table(hdu.data)
+    else:
+        try:
+            t = Table.read(path, format="ascii.sextractor")
+        except Exception as exc:
+            raise InputError(f"{path}: not a SExtractor ASCII_HEAD catalogue ({exc})") from None
+    return _sextractor_table(t, path)
+
+
+def read_astrometry_net(path) -> Table:
+    """Read an astrometry.net ``.axy``/``.xyls`` or ``.corr`` file (1-based → 0-based)."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise InputError(f"source file {path} does not exist")
+    import warnings
+
+    from astropy.units import UnitsWarning
+
+    try:
+        with warnings.catch_warnings():
+            # astrometry.net writes units such as 'pixels' and 'degrees'
+            warnings.simplefilter("ignore", UnitsWarning)
+            with fits.open(path) as hdul:
+                tabs = [h for h in hdul if isinstance(h, fits.BinTableHDU)]
+                if not tabs:
+                    raise InputError(f"{path}: no table extension")
+                t = Table(tabs[0].data)
+    except OSError as exc:
+        raise InputError(f"{path}: not a FITS file ({exc})") from None
+    n = len(t)
+    cx = _col(t, "field_x", "X")
+    cy = _col(t, "field_y", "Y")
+    if cx is None or cy is None:
+        raise InputError(f"{path}: no X/Y (or field_x/field_y) columns")
+    flux = _arr(t, _col(t, "FLUX"), n)
+    extra = {}
+    corr = cx.lower() == "field_x"
+    if corr:
+        for ours, theirs in (("ra", "index_ra"), ("dec", "index_dec"),
+                             ("index_id", "index_id"), ("field_id", "field_id"),
+                             ("match_weight", "match_weight")):
+            c = _col(t, theirs)
+            if c:
+                extra[ours] = np.asarray(t[c])
+    meta = {"source": "astrometry.net " + ("corr" if corr else "xylist"),
+            "path": path, "position_columns": [cx, cy], "sigma_known": False}
+    nan = np.full(n, np.nan)
+    return _finish(_arr(t, cx, n), _arr(t, cy, n), nan, nan.copy(), flux, nan.copy(),
+                   nan.copy(), np.zeros(n), meta, extra)
+
+
+def read_sources(path, format=None) -> Table:
+    """Read a source list, detecting its kind from the extension and content.
+
+    Parameters
+    ----------
+    path : str or path-like
+    format : {'sextractor', 'astrometry.net'}, optional
+        Force the reader.
+
+    Returns
+    -------
+    astropy.table.Table
+        Detections with 0-based pixel coordinates (x = column).
+    """
+    path = os.fspath(path)
+    if format == "sextractor":
+        return read_sextractor(path)
+    if format in ("astrometry.net", "astrometry_net", "axy", "xyls", "corr"):
+        return read_astrometry_net(path)
+    if format is not None:
+        raise InputError(f"unknown source-list format {format!r}")
+    if not os.path.exists(path):
+        raise InputError(f"source file {path} does not exist")
+    low = path.lower()
+    if low.endswith((".axy", ".xyls", ".xy", ".corr", ".rdls")):
+        return read_astrometry_net(path)
+    with open(path, "rb") as fh:
+        head = fh.read(80)
+    if not head.startswith(b"SIMPLE"):
+        return read_sextractor(path)
+    with fits.open(path) as hdul:
+        names = [h.name for h in hdul]
+        cols = []
+        for h in hdul:
+            if isinstance(h, fits.BinTableHDU):
+                cols = [c.lower() for c in h.columns.names]
+                break
+    if "LDAC_OBJECTS" in names or any(c.endswith("_image") for c in cols):
+        return read_sextractor(path)
+    return read_astrometry_net(path)
