@@ -19,3 +19,12 @@ class SolveError(ZenithError):
 
 class CatalogError(ZenithError):
     """The catalogue store is missing, corrupted or cannot answer the query."""
+
+
+class ZenithWarning(UserWarning):
+    """A warning of zenith_astrometry: the result is usable but less certain than usual."""
+
+
+class IERSRangeWarning(ZenithWarning):
+    """The instant lies outside the Earth-orientation (IERS) tables available offline:
+    UT1−UTC and polar motion are held at the tables' edge values, not extrapolated."""

@@ -1,0 +1,501 @@
+"""Apparent topocentric Earth-fixed directions (L, B) of catalogue stars at an instant.
+
+The chain (erfa, IAU 2006/2000A, CIO based; see docs/apparent-places.md):
+
+1. space motion from the catalogue epoch to the instant (``erfa.pmsafe``: proper motion,
+   parallax and radial velocity, rigorous; the result is the ICRS/BCRS direction at the
+   instant, reported as ``ra``, ``dec``);
+2. parallax for the observer's barycentric position (``erfa.pmpx``);
+3. light deflection by the Sun (``erfa.ldsun``);
+4. aberration for the observer's barycentric velocity: Earth's orbital velocity (annual)
+   plus the station's rotation velocity (diurnal) (``erfa.ab``);
+5. bias-precession-nutation to the CIRS (the matrix of ``erfa.apco13``);
+6. Earth rotation angle from UT1 (UT1−UTC from the IERS table) and polar motion (xp, yp,
+   s′) to the ITRS (``erfa.c2tcio``);
+7. optionally normal refraction about the geodetic zenith (``erfa.refco`` constants,
+   A·tan z + B·tan³ z).
+
+L = atan2(y, x) (east positive, wrapped into (−180°, 180°]) and B = asin(z) of the unit
+vector in the ITRS: the topocentric direction as the station sees it, the frame of
+astropy's ``ITRS(location=site, obstime=t)``.
+
+Each effect can be switched off through ``effects={"name": False}`` (names in
+:data:`EFFECTS`); how each switch works is documented in :data:`EFFECTS` and
+docs/apparent-places.md.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import erfa
+import numpy as np
+from astropy.table import Table
+from astropy.time import Time
+
+from zenith_astrometry.exceptions import IERSRangeWarning, InputError
+
+AS2R = np.pi / (180.0 * 3600.0)
+MAS2R = AS2R / 1000.0
+
+#: switchable effects and how switching each off is implemented
+EFFECTS = {
+    "space_motion": "pmsafe skipped: the catalogue-epoch position is used at the instant",
+    "parallax": "parallax set to 0 in the observer-parallax step (pmpx)",
+    "deflection": "the Sun's light deflection (ldsun) skipped",
+    "annual_aberration": "the Earth's barycentric velocity removed from the aberration "
+                         "velocity (diurnal part kept)",
+    "diurnal_aberration": "the station's rotation velocity removed from the aberration "
+                          "velocity (Earth's barycentric velocity kept)",
+    "precession_nutation": "the bias-precession-nutation matrix replaced by the identity "
+                           "(GCRS axes taken as CIRS)",
+    "ut1_utc": "UT1−UTC taken as 0 (Earth rotation angle from UTC)",
+    "polar_motion": "xp = yp = s′ = 0 (TIRS taken as ITRS)",
+}
+
+#: refraction defaults (used for keys a caller leaves out)
+REFRACTION_DEFAULTS = {"pressure": 1013.25, "temperature": 10.0, "humidity": 0.5,
+                       "wavelength": 0.55}
+
+
+# --------------------------------------------------------------------------- IERS
+def _iers_table():
+    from astropy.utils import iers
+
+    return iers.earth_orientation_table.get()
+
+
+def iers_version(table=None) -> dict:
+    """Name, version and range of the Earth-orientation table in use (astropy's
+    ``iers.earth_orientation_table``; offline: the IERS-A ``finals2000A.all`` of
+    astropy-iers-data, with Bulletin B values where available)."""
+    table = _iers_table() if table is None else table
+    try:
+        import astropy_iers_data
+
+        pkg = f"astropy-iers-data {astropy_iers_data.__version__}"
+    except ImportError:  # pragma: no cover
+        pkg = "astropy-iers-data (not installed)"
+    mjd = np.asarray(table["MJD"].value if hasattr(table["MJD"], "value") else table["MJD"])
+    meta_name = getattr(table, "meta", {}).get("data_url") or type(table).__name__
+    first = Time(mjd[0], format="mjd", scale="utc").iso[:10]
+    last = Time(mjd[-1], format="mjd", scale="utc").iso[:10]
+    out = {"table": f"{type(table).__name__} ({meta_name})", "package": pkg,
+           "first": first, "last": last}
+    try:
+        from astropy.utils import iers
+
+        if isinstance(table, iers.IERS_A):
+            pred = np.asarray(table["UT1Flag"]) == "P"
+            if pred.any():
+                out["predictions_from"] = Time(mjd[np.argmax(pred)], format="mjd",
+                                               scale="utc").iso[:10]
+    except (KeyError, ImportError):  # pragma: no cover
+        pass
+    return out
+
+
+def earth_orientation(time, table=None) -> dict:
+    """UT1−UTC (s) and polar motion xp, yp (arcsec) at ``time`` from the IERS table.
+
+    Returns a dict with ``ut1_utc``, ``xp``, ``yp``, ``status`` (``"final"``,
+    ``"bulletin A"``, ``"prediction"`` or ``"beyond tables"``), ``warning`` (None or a
+    sentence) and the table's description (:func:`iers_version`). Beyond the tables the
+    values are held at the tables' edge (astropy's behaviour) and an
+    :class:`~zenith_astrometry.exceptions.IERSRangeWarning` is raised as a warning.
+    """
+    from astropy.utils import iers
+
+    table = _iers_table() if table is None else table
+    t = Time(time)
+    dut, st1 = table.ut1_utc(t, return_status=True)
+    xp, yp, st2 = table.pm_xy(t, return_status=True)
+    st = int(np.min([st1, st2]) if (st1 < 0 or st2 < 0) else np.max([st1, st2]))
+    status = {
+        iers.FROM_IERS_B: "final (Bulletin B)",
+        iers.FROM_IERS_A: "Bulletin A",
+        iers.FROM_IERS_A_PREDICTION: "prediction (Bulletin A)",
+        iers.TIME_BEFORE_IERS_RANGE: "before tables",
+        iers.TIME_BEYOND_IERS_RANGE: "beyond tables",
+    }.get(st, f"status {st}")
+    info = {"ut1_utc": float(dut.to_value("s")), "xp": float(xp.to_value("arcsec")),
+            "yp": float(yp.to_value("arcsec")), "status": status, "warning": None,
+            **iers_version(table)}
+    if st < 0:
+        msg = (
+            f"{t.utc.isot} is {status.split()[0]} the IERS tables available offline "
+            f"({info['first']} to {info['last']}, {info['package']}): UT1−UTC and polar "
+            "motion are held at the tables' edge values, not extrapolated; longitudes may "
+            "be wrong by up to 15″ per second of UT1 drift. Update astropy-iers-data."
+        )
+        info["warning"] = msg
+        warnings.warn(msg, IERSRangeWarning, stacklevel=3)
+    return info
+
+
+# --------------------------------------------------------------------------- helpers
+def wrap_lon(lon_deg):
+    """Longitudes wrapped into (−180, 180] degrees."""
+    lon = np.mod(np.asarray(lon_deg, dtype=float) + 180.0, 360.0) - 180.0
+    return np.where(lon == -180.0, 180.0, lon)
+
+
+def _site_geodetic(site):
+    from astropy.coordinates import EarthLocation
+
+    if not isinstance(site, EarthLocation):
+        raise InputError("site must be an astropy EarthLocation.")
+    g = site.to_geodetic("WGS84")
+    return (float(g.lon.to_value("rad")), float(g.lat.to_value("rad")),
+            float(g.height.to_value("m")))
+
+
+def _check_time(time) -> Time:
+    if not isinstance(time, Time):
+        try:
+            time = Time(time, scale="utc")
+        except ValueError as exc:
+            raise InputError(f"cannot read the time {time!r}: {exc}") from exc
+    if not time.isscalar:
+        raise InputError("apparent places take one instant (a scalar Time).")
+    return time
+
+
+def geodetic_zenith(site) -> tuple[float, float]:
+    """Earth-fixed (ITRS) direction of the site's geodetic zenith, the ellipsoid normal.
+
+    Returns
+    -------
+    lon_deg, lat_deg : float
+        The direction as (L, B) in degrees: the geodetic longitude (east positive, in
+        (−180, 180]) and geodetic latitude of the site (WGS84).
+    """
+    lon, lat, _ = _site_geodetic(site)
+    return float(wrap_lon(np.degrees(lon))), float(np.degrees(lat))
+
+
+def _unit(lon, lat):
+    cl = np.cos(lat)
+    return np.stack([cl * np.cos(lon), cl * np.sin(lon), np.sin(lat)], axis=-1)
+
+
+def _lonlat(v):
+    lon = np.arctan2(v[..., 1], v[..., 0])
+    lat = np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))
+    return lon, lat
+
+
+class _Instant:
+    """Star-independent quantities at one instant for one site (erfa ASTROM etc.)."""
+
+    def __init__(self, site, time, eff, refraction, iers_table=None, eop=None):
+        self.elong, self.phi, self.hm = _site_geodetic(site)
+        self.time = time
+        self.eop = earth_orientation(time, iers_table)
+        if eop:
+            bad = set(eop) - {"ut1_utc", "xp", "yp"}
+            if bad:
+                raise InputError(f"unknown Earth-orientation keys {sorted(bad)}.")
+            self.eop.update({k: float(v) for k, v in eop.items()})
+            self.eop["status"] = "given by the caller"
+            self.eop["warning"] = None
+        dut1 = self.eop["ut1_utc"] if eff["ut1_utc"] else 0.0
+        xp = self.eop["xp"] * AS2R if eff["polar_motion"] else 0.0
+        yp = self.eop["yp"] * AS2R if eff["polar_motion"] else 0.0
+        utc = time.utc
+        self.astrom, self.eo = erfa.apco13(utc.jd1, utc.jd2, dut1, self.elong, self.phi,
+                                           self.hm, xp, yp, 0.0, 0.0, 0.0, 0.0)
+        tdb = time.tdb
+        self.tdb = (tdb.jd1, tdb.jd2)
+        tt = time.tt
+        self.astrom_geo, self.eo_geo = erfa.apci13(tdb.jd1, tdb.jd2)
+        ut1a, ut1b = erfa.utcut1(utc.jd1, utc.jd2, dut1)
+        self.ut1 = (ut1a, ut1b)
+        self.era = erfa.era00(ut1a, ut1b)
+        sp = erfa.sp00(tt.jd1, tt.jd2) if eff["polar_motion"] else 0.0
+        self.rpom = erfa.pom00(xp, yp, sp)
+        self.bpn = self.astrom["bpn"] if eff["precession_nutation"] else np.eye(3)
+        self.rc2t = erfa.c2tcio(self.bpn, self.era, self.rpom)  # GCRS-ish -> ITRS
+        self.rc2ti = erfa.c2tcio(np.eye(3), self.era, self.rpom)  # CIRS -> ITRS
+        # aberration velocity (units of c)
+        v_all = self.astrom["v"]
+        v_geo = self.astrom_geo["v"]
+        if eff["annual_aberration"] and eff["diurnal_aberration"]:
+            v = v_all
+        elif eff["annual_aberration"]:
+            v = v_geo
+        elif eff["diurnal_aberration"]:
+            v = v_all - v_geo
+        else:
+            v = None
+        self.v = v
+        self.bm1 = None if v is None else np.sqrt(1.0 - np.dot(v, v))
+        self.refraction = None
+        if refraction:
+            r = {**REFRACTION_DEFAULTS, **refraction}
+            refa, refb = erfa.refco(r["pressure"], r["temperature"], r["humidity"],
+                                    r["wavelength"])
+            self.refraction = {**r, "refa": float(refa), "refb": float(refb)}
+        self.normal = _unit(self.elong, self.phi)
+
+
+def _space_motion(stars, inst, eff):
+    ra = np.radians(np.asarray(stars["ra"], dtype=float))
+    dec = np.radians(np.asarray(stars["dec"], dtype=float))
+    n = len(ra)
+    pmra = _col(stars, "pmra", n)
+    pmdec = _col(stars, "pmdec", n)
+    px = _col(stars, "parallax", n)
+    rv = _col(stars, "rv", n)
+    known = px > 0
+    if not eff["space_motion"]:
+        return ra, dec, np.where(known, px, 0.0)
+    epoch = float(stars.meta.get("epoch", 2016.0)) if hasattr(stars, "meta") else 2016.0
+    ep1a, ep1b = erfa.epj2jd(epoch)
+    # Unknown parallax: a distant placeholder (0.01 mas = 100 kpc) keeps pmsafe's
+    # rigorous path finite; the radial velocity is then meaningless and set to 0.
+    px_eff = np.where(known, px, 0.01)
+    rv_eff = np.where(known, rv, 0.0)
+    with warnings.catch_warnings():
+        # pmsafe reports distance overrides for tiny parallaxes; handled above.
+        warnings.simplefilter("ignore", erfa.ErfaWarning)
+        ra2, dec2, _, _, px2, _ = erfa.pmsafe(
+            ra, dec, pmra * MAS2R / np.cos(dec), pmdec * MAS2R, px_eff / 1000.0, rv_eff,
+            ep1a, ep1b, inst.tdb[0], inst.tdb[1],
+        )
+    return ra2, dec2, np.where(known, px2 * 1000.0, 0.0)
+
+
+def _col(stars, name, n):
+    if name in stars.colnames:
+        v = np.asarray(stars[name], dtype=float)
+        return np.where(np.isfinite(v), v, 0.0)
+    return np.zeros(n)
+
+
+def _natural_to_itrs(ra, dec, px_mas, inst, eff, astrom):
+    """Steps 2–6: ICRS direction at the instant → unit vectors in the ITRS (no refraction)."""
+    pco = erfa.pmpx(ra, dec, 0.0, 0.0, px_mas / 1000.0 if eff["parallax"] else 0.0, 0.0,
+                    0.0, astrom["eb"])
+    if eff["deflection"]:
+        pco = erfa.ldsun(pco, astrom["eh"], astrom["em"])
+    if inst.v is not None:
+        pco = erfa.ab(pco, inst.v, astrom["em"], inst.bm1)
+    return pco @ inst.rc2t.T
+
+
+def _refract(u, inst):
+    """Normal refraction: move each direction toward the geodetic zenith by
+    A·tan z + B·tan³ z (with the Newton correction used by erfa's atioq)."""
+    if inst.refraction is None:
+        return u
+    n = inst.normal
+    z = u @ n
+    h = u - z[:, None] * n
+    r = np.linalg.norm(h, axis=1)
+    r = np.where(r > 0, r, 1e-6)
+    zz = np.maximum(z, 0.05)  # below ~3° altitude the model is meaningless: clamp
+    tz = r / zz
+    refa, refb = inst.refraction["refa"], inst.refraction["refb"]
+    w = refb * tz * tz
+    delta = (refa + w) * tz / (1.0 + (refa + 3.0 * w) / (zz * zz))
+    cosd = 1.0 - delta * delta / 2.0
+    f = cosd - delta * z / r
+    out = h * f[:, None] + ((cosd * z + delta * r)[:, None]) * n
+    return out / np.linalg.norm(out, axis=1)[:, None]
+
+
+def resolve_effects(effects=None) -> dict:
+    """The effect switches with defaults (all on); unknown names are an InputError."""
+    eff = dict.fromkeys(EFFECTS, True)
+    for k, v in (effects or {}).items():
+        if k not in EFFECTS:
+            raise InputError(f"unknown effect {k!r}; known: {', '.join(EFFECTS)}.")
+        eff[k] = bool(v)
+    return eff
+
+
+# --------------------------------------------------------------------------- main API
+def apparent_places(stars, site, time, frame="itrs", refraction=None, effects=None,
+                    iers_table=None, eop=None) -> Table:
+    """Apparent topocentric Earth-fixed directions of catalogue stars at one instant.
+
+    Parameters
+    ----------
+    stars : astropy.table.Table
+        Catalogue stars (docs/architecture.md): ``ra``, ``dec`` (deg, ICRS at
+        ``meta["epoch"]``, Julian year TDB, default 2016.0), ``pmra`` (µα·cos δ) and
+        ``pmdec`` (mas/yr), ``parallax`` (mas, ≤ 0 = unknown), ``rv`` (km/s); an ``id``
+        column is carried over. Missing motion columns count as 0.
+    site : astropy.coordinates.EarthLocation
+        The station (geodetic latitude, longitude, height on WGS84).
+    time : astropy.time.Time
+        One instant (mid-exposure), any scale (converted to UTC/TT/TDB/UT1).
+    frame : {"itrs", "gast"}
+        ``"itrs"`` (default): topocentric ITRS with the station as location, as astropy's
+        ``ITRS(location=site, obstime=time)``: includes diurnal aberration and polar motion.
+        ``"gast"``: the classical sub-star point L = α_app − GAST, B = δ_app from the
+        geocentric apparent place (true equator and equinox of date): no diurnal
+        aberration, no polar motion, geocentric parallax.
+    refraction : dict or None
+        None/False: no refraction. A dict switches on normal refraction with keys
+        ``pressure`` (hPa), ``temperature`` (°C), ``humidity`` (0–1), ``wavelength`` (µm);
+        missing keys default to :data:`REFRACTION_DEFAULTS`. ITRS frame only.
+    effects : dict, optional
+        ``{name: False}`` switches an effect off (names and implementation:
+        :data:`EFFECTS`).
+    iers_table : astropy IERS table, optional
+        Default: astropy's ``iers.earth_orientation_table`` (offline bundled data).
+    eop : dict, optional
+        Override Earth orientation: ``ut1_utc`` (s), ``xp``, ``yp`` (arcsec), e.g. for
+        analysis or for values from a newer bulletin.
+
+    Returns
+    -------
+    astropy.table.Table
+        ``id`` (if given), ``ra``, ``dec`` (deg, ICRS at the instant, space motion
+        applied), ``lon`` (L, deg, east positive, in (−180, 180]), ``lat`` (B, deg), ``zd``
+        (deg, angle from the geodetic zenith), ``mag`` (if given). ``meta``: ``frame``,
+        ``time_utc``, ``site`` (lon, lat, height), ``iers`` (table, version, status,
+        ut1_utc, xp, yp, warning), ``effects``, ``refraction``, ``catalog_epoch``,
+        ``warnings`` (list of sentences).
+
+    Warns
+    -----
+    IERSRangeWarning
+        The instant is beyond the offline IERS tables (also listed in ``meta``).
+    """
+    time = _check_time(time)
+    if frame not in ("itrs", "gast"):
+        raise InputError(f"frame must be 'itrs' or 'gast', not {frame!r}.")
+    eff = resolve_effects(effects)
+    if frame == "gast":
+        if refraction:
+            raise InputError("refraction is only available in the 'itrs' frame.")
+        eff["diurnal_aberration"] = False
+        eff["polar_motion"] = False
+    inst = _Instant(site, time, eff, refraction if frame == "itrs" else None, iers_table, eop)
+    ra2, dec2, px2 = _space_motion(stars, inst, eff)
+    if frame == "itrs":
+        u = _natural_to_itrs(ra2, dec2, px2, inst, eff, inst.astrom)
+        u = _refract(u, inst)
+        lon, lat = _lonlat(u)
+        frame_name = ("ITRS, topocentric (station as location), "
+                      + ("refracted" if inst.refraction else "unrefracted"))
+    else:
+        lon, lat = _gast_lonlat(ra2, dec2, px2, inst, eff)
+        frame_name = "GAST: L = α_app − GAST, B = δ_app (geocentric, true equator and equinox)"
+    zd = np.degrees(np.arccos(np.clip(_unit(lon, lat) @ inst.normal, -1.0, 1.0)))
+    out = Table()
+    if "id" in stars.colnames:
+        out["id"] = stars["id"]
+    out["ra"] = np.degrees(ra2) % 360.0
+    out["dec"] = np.degrees(dec2)
+    out["lon"] = wrap_lon(np.degrees(lon))
+    out["lat"] = np.degrees(lat)
+    out["zd"] = zd
+    if "mag" in stars.colnames:
+        out["mag"] = stars["mag"]
+    for c in ("ra", "dec", "lon", "lat", "zd"):
+        out[c].unit = "deg"
+    warn = [inst.eop["warning"]] if inst.eop["warning"] else []
+    out.meta.update({
+        "frame": frame_name,
+        "frame_key": frame,
+        "time_utc": time.utc.isot,
+        "site": {"lon": float(np.degrees(inst.elong)), "lat": float(np.degrees(inst.phi)),
+                 "height": inst.hm},
+        "iers": inst.eop,
+        "effects": eff,
+        "refraction": inst.refraction,
+        "catalog_epoch": float(stars.meta.get("epoch", 2016.0)),
+        "warnings": warn,
+    })
+    return out
+
+
+def _gast_lonlat(ra, dec, px_mas, inst, eff):
+    """Classical sub-star point from the geocentric apparent place."""
+    ag = inst.astrom_geo
+    pco = erfa.pmpx(ra, dec, 0.0, 0.0, px_mas / 1000.0 if eff["parallax"] else 0.0, 0.0,
+                    0.0, ag["eb"])
+    if eff["deflection"]:
+        pco = erfa.ldsun(pco, ag["eh"], ag["em"])
+    if eff["annual_aberration"]:
+        v = ag["v"]
+        pco = erfa.ab(pco, v, ag["em"], np.sqrt(1.0 - np.dot(v, v)))
+    bpn = ag["bpn"] if eff["precession_nutation"] else np.eye(3)
+    ri, di = _lonlat(pco @ bpn.T)  # CIRS right ascension, declination
+    # apparent RA (equinox based) = CIRS RA − equation of the origins
+    eo = inst.eo_geo if eff["precession_nutation"] else 0.0
+    alpha_app = ri - eo
+    tt = inst.time.tt
+    gast = erfa.gst06a(inst.ut1[0], inst.ut1[1], tt.jd1, tt.jd2) if eff[
+        "precession_nutation"] else inst.era
+    return alpha_app - gast, di
+
+
+# --------------------------------------------------------------------------- directions
+def icrs_to_earth_fixed(ra, dec, site, time, iers_table=None):
+    """Apparent Earth-fixed direction (topocentric ITRS, unrefracted) of ICRS directions.
+
+    For directions at infinity without motion (e.g. a WCS's world coordinates): Sun
+    deflection, annual + diurnal aberration, precession-nutation, Earth rotation and polar
+    motion, the chain of :func:`apparent_places`.
+
+    Parameters
+    ----------
+    ra, dec : array_like
+        ICRS (deg).
+    site : EarthLocation
+    time : Time
+        One instant.
+
+    Returns
+    -------
+    lon, lat : numpy.ndarray
+        L (east positive, in (−180, 180]) and B in degrees.
+    """
+    time = _check_time(time)
+    inst = _Instant(site, time, resolve_effects(), None, iers_table)
+    ra_r = np.radians(np.asarray(ra, dtype=float))
+    dec_r = np.radians(np.asarray(dec, dtype=float))
+    shape = np.broadcast(ra_r, dec_r).shape
+    ri, di = erfa.atciq(ra_r.ravel(), dec_r.ravel(), 0.0, 0.0, 0.0, 0.0, inst.astrom)
+    u = _unit(ri, di) @ inst.rc2ti.T
+    lon, lat = _lonlat(u)
+    return wrap_lon(np.degrees(lon)).reshape(shape), np.degrees(lat).reshape(shape)
+
+
+def earth_fixed_to_icrs(lon, lat, site, time, iers_table=None):
+    """ICRS direction of apparent Earth-fixed directions (inverse of
+    :func:`icrs_to_earth_fixed`; erfa's iterative ``aticq``, round trip < 0.1 mas).
+
+    Parameters
+    ----------
+    lon, lat : array_like
+        L (east positive) and B in degrees, topocentric ITRS, unrefracted.
+    site : EarthLocation
+    time : Time
+
+    Returns
+    -------
+    ra, dec : numpy.ndarray
+        ICRS, degrees (ra in [0, 360)).
+    """
+    time = _check_time(time)
+    inst = _Instant(site, time, resolve_effects(), None, iers_table)
+    lon_r = np.radians(np.asarray(lon, dtype=float))
+    lat_r = np.radians(np.asarray(lat, dtype=float))
+    shape = np.broadcast(lon_r, lat_r).shape
+    u = _unit(lon_r.ravel(), lat_r.ravel()) @ inst.rc2ti  # ITRS -> CIRS (transpose)
+    ri, di = _lonlat(u)
+    rc, dc = erfa.aticq(ri, di, inst.astrom)
+    return (np.degrees(rc) % 360.0).reshape(shape), np.degrees(dc).reshape(shape)
+
+
+def zenith_icrs(site, time, iers_table=None) -> tuple[float, float]:
+    """ICRS (ra, dec) in degrees of the site's geodetic zenith at ``time``."""
+    lon, lat = geodetic_zenith(site)
+    ra, dec = earth_fixed_to_icrs(lon, lat, site, time, iers_table)
+    return float(ra), float(dec)

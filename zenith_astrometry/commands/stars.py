@@ -1,0 +1,140 @@
+"""Stars around a site's geodetic zenith at an instant, with their apparent places.
+
+  zenith-astrometry stars --site LAT,LON,HEIGHT --time ISO --radius DEG [--mag-limit M] --json
+
+LAT, LON are geodetic (WGS84, degrees, east positive), HEIGHT in metres above the
+ellipsoid; write southern/western sites with ``=``: ``--site=-33.9,-70.7,2500``. ``--time``
+is UTC (ISO 8601). A star is listed when its apparent topocentric direction lies within
+``--radius`` of the geodetic zenith.
+"""
+
+from __future__ import annotations
+
+from zenith_astrometry.commands import emit_json
+from zenith_astrometry.exceptions import InputError
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--site", required=True, metavar="LAT,LON,HEIGHT",
+                        help="geodetic latitude, longitude (deg, east +) and height (m); "
+                             "use --site=-33.9,-70.7,2500 for negative values")
+    parser.add_argument("--time", required=True, metavar="ISO", help="instant, UTC (ISO 8601)")
+    parser.add_argument("--radius", required=True, type=float, metavar="DEG",
+                        help="radius about the geodetic zenith (deg)")
+    parser.add_argument("--mag-limit", type=float, metavar="M", help="faintest magnitude")
+    parser.add_argument("--frame", choices=("itrs", "gast"), default="itrs",
+                        help="itrs: topocentric ITRS (default); gast: L = α_app − GAST")
+    parser.add_argument("--refraction", metavar="P,T,RH,WL",
+                        help="normal refraction: pressure hPa, temperature °C, humidity 0-1, "
+                             "wavelength µm (default: none)")
+    parser.add_argument("--store", help="catalogue store folder")
+    parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
+
+
+def parse_site(text: str):
+    """``"LAT,LON,HEIGHT"`` (deg, deg east, m) → EarthLocation (WGS84)."""
+    import astropy.units as u
+    from astropy.coordinates import EarthLocation
+
+    try:
+        lat, lon, h = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise InputError(f"--site {text!r} is not LAT,LON,HEIGHT (three numbers).") from exc
+    if not -90.0 <= lat <= 90.0:
+        raise InputError(f"--site latitude {lat} is not in [-90, 90] degrees.")
+    if not -360.0 <= lon <= 360.0:
+        raise InputError(f"--site longitude {lon} is not a longitude in degrees.")
+    return EarthLocation.from_geodetic(lon * u.deg, lat * u.deg, h * u.m, ellipsoid="WGS84")
+
+
+def parse_time(text: str):
+    from astropy.time import Time
+
+    try:
+        return Time(text, scale="utc")
+    except ValueError as exc:
+        raise InputError(f"--time {text!r} is not an ISO 8601 instant.") from exc
+
+
+def parse_refraction(text):
+    if not text:
+        return None
+    try:
+        p, t, rh, wl = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise InputError("--refraction needs four numbers P,T,RH,WL.") from exc
+    return {"pressure": p, "temperature": t, "humidity": rh, "wavelength": wl}
+
+
+def stars_at_zenith(site, time, radius, mag_limit=None, frame="itrs", refraction=None,
+                    store=None):
+    """The stars within ``radius`` (deg) of the geodetic zenith at ``time``.
+
+    Returns the apparent-place Table (see :func:`zenith_astrometry.apparent.apparent_places`)
+    limited to ``zd <= radius``, the catalogue Table's meta, and the zenith as a dict.
+    """
+    import numpy as np
+
+    from zenith_astrometry import apparent
+    from zenith_astrometry.catalog import cone
+
+    if not 0.0 < radius <= 30.0:
+        raise InputError(f"--radius {radius} deg is not in (0, 30].")
+    ra0, dec0 = apparent.zenith_icrs(site, time)
+    zlon, zlat = apparent.geodetic_zenith(site)
+    # margin: aberration (≤ 21″) + deflection + refraction, and proper motion since J2016
+    cat = cone(ra0, dec0, radius + 0.05, mag_limit, store=store)
+    ap = apparent.apparent_places(cat, site, time, frame=frame, refraction=refraction)
+    if frame == "gast":
+        d = apparent_sep(ap["lon"], ap["lat"], zlon, zlat)
+    else:
+        d = np.asarray(ap["zd"])
+    keep = d <= radius
+    zenith = {"lon_deg": zlon, "lat_deg": zlat, "ra_deg": ra0, "dec_deg": dec0}
+    return ap[keep], cat.meta, zenith
+
+
+def apparent_sep(lon, lat, lon0, lat0):
+    from zenith_astrometry.catalog.store import angular_distance_deg
+
+    return angular_distance_deg(lon, lat, lon0, lat0)
+
+
+def run(args) -> int:
+    site = parse_site(args.site)
+    time = parse_time(args.time)
+    refr = parse_refraction(args.refraction)
+    ap, cmeta, zenith = stars_at_zenith(site, time, args.radius, args.mag_limit,
+                                        args.frame, refr, args.store)
+    doc = {
+        "stars": [
+            {"id": str(r["id"]), "ra_deg": float(r["ra"]), "dec_deg": float(r["dec"]),
+             "mag": float(r["mag"]), "lon_deg": float(r["lon"]), "lat_deg": float(r["lat"])}
+            for r in ap
+        ],
+        "count": len(ap),
+        "site": {"lat_deg": ap.meta["site"]["lat"],
+                 "lon_deg": float(zenith["lon_deg"]),
+                 "height_m": ap.meta["site"]["height"]},
+        "time_utc": ap.meta["time_utc"],
+        "radius_deg": args.radius,
+        "zenith": zenith,
+        "frame": ap.meta["frame"],
+        "iers": ap.meta["iers"],
+        "refraction": ap.meta["refraction"],
+        "warnings": ap.meta["warnings"],
+        "catalog": {k: cmeta.get(k) for k in ("source", "release", "epoch", "mag_band",
+                                               "mag_limit", "store")},
+    }
+    if args.json:
+        emit_json(doc)
+        return 0
+    print(f"{len(ap)} stars within {args.radius}° of the geodetic zenith "
+          f"({zenith['lat_deg']:.5f}, {zenith['lon_deg']:.5f}) at {doc['time_utc']} UTC; "
+          f"{doc['frame']}; IERS {doc['iers']['status']}")
+    for w in doc["warnings"]:
+        print(f"warning: {w}")
+    for s in doc["stars"]:
+        print(f"{s['id']:>20s} {s['mag']:6.2f} ra {s['ra_deg']:11.6f} dec {s['dec_deg']:+10.6f}"
+              f"  L {s['lon_deg']:+11.6f} B {s['lat_deg']:+10.6f}")
+    return 0
