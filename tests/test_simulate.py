@@ -382,3 +382,36 @@ def test_apparent_vectors_unit(small_cycle):
     # near the zenith of the station
     zen = unit_vector(sc.lon_deg, sc.lat_deg)
     assert np.all(v @ zen > math.cos(math.radians(3)))
+
+
+@pytest.mark.parametrize("name", ["paper", "mirror-gps", "two-position"])
+def test_header_round_trip_through_frames(tmp_path, name):
+    """frames.read_frame recovers every header fact the simulator wrote."""
+    from zenith_astrometry.frames import read_frame
+
+    sc = _quiet(S.scenario(name, size=96), positions=2, direction="cw")
+    stars = S.synthetic_star_field(sc, seed=0)
+    cyc = S.simulate_cycle(sc, str(tmp_path), seed=1, stars=stars, workers=1, progress=False)
+    for k, path in enumerate(cyc.files):
+        fr = cyc.truth["frames"][k]
+        fd = read_frame(path)
+        assert fd.timesys == sc.timesys
+        dt = (fd.time - Time(fr["time_utc_mid_header"], scale="utc")).to_value(u.s)
+        assert abs(dt) < 2e-6
+        assert abs((fd.time - Time(fr["time_utc_mid"], scale="utc")).to_value(u.s)
+                   - fr["time_jitter_s"]) < 2e-6
+        assert fd.site.lat.deg == pytest.approx(sc.geodetic_lat_deg, abs=1e-9)
+        assert fd.site.lon.deg == pytest.approx(sc.geodetic_lon_deg, abs=1e-9)
+        assert fd.site.height.to_value(u.m) == pytest.approx(sc.height_m, abs=1e-3)
+        assert fd.focal_mm == sc.focal_mm and tuple(fd.pixel_um) == (sc.pixel_um,) * 2
+        assert fd.rotation_deg == fr["rotation_deg"]
+        if sc.tiltmeters:
+            assert fd.tilt_x_arcsec == pytest.approx(fr["tiltx_reading_arcsec"])
+            assert fd.tilt_y_arcsec == pytest.approx(fr["tilty_reading_arcsec"])
+            assert abs(fd.tilt_x_arcsec - fr["tilt_x_arcsec"]) < 5 * sc.tiltmeter_noise_arcsec
+        else:
+            assert not fd.has_tiltmeter
+        assert fd.pressure_hpa == sc.pressure_hpa and fd.temperature_c == sc.temperature_c
+        assert fd.humidity == pytest.approx(sc.humidity_pct / 100)
+        assert fd.gain == sc.gain_e_adu and fd.saturation == S.saturation_adu(sc)
+        np.testing.assert_array_equal(fd.data, fits.getdata(path).astype(float))

@@ -152,7 +152,7 @@ class Scenario:
     hot_pixel_fraction: float = 2e-5
     cosmic_rate_cm2_s: float = 2.0
     faint_star_density_deg2: float = 10.0    #: uncatalogued stars, mag_limit … mag_limit+1.5
-    oversample: int = 3                      #: sub-pixel samples per axis for the PSF
+    oversample: int = 2                      #: sub-pixel samples per axis for the PSF
     stamp_fwhm: float = 5.0                  #: stamp half-size in FWHM (trail added)
     extra: dict = field(default_factory=dict)
 
@@ -718,35 +718,54 @@ def sky_electrons_per_px(sc: Scenario) -> float:
     return (sky_rate + sc.dark_e_s) * sc.exptime_s
 
 
+def sky_rows(sc: Scenario, ny: int):
+    """Expected sky + dark electrons per pixel for each row (the gradient runs along y).
+
+    The linear gradient (total ``sky_gradient`` across the frame) is applied in 64 equal
+    row blocks (steps of ``sky_gradient``/64 of the sky), so that each block draws its
+    Poisson noise with one scalar mean.
+    """
+    sky = sky_electrons_per_px(sc)
+    nblk = min(64, ny)
+    blk = np.minimum((np.arange(ny) * nblk) // ny, nblk - 1)
+    frac = (blk + 0.5) / nblk - 0.5
+    return sky * (1.0 + sc.sky_gradient * frac), blk
+
+
 def expose(expected_stars_e, sc: Scenario, rng, hot_idx=None, hot_e_s=None):
     """Noise model: photon (Poisson) noise, read noise, gain, bias, saturation.
 
-    ``expected_stars_e`` are the expected electrons from the stars; the sky (with a linear
-    gradient) and dark current, hot pixels (flat indices ``hot_idx`` with dark rates
-    ``hot_e_s`` in e⁻/s) and cosmic rays are added here. Returns uint16 ADU:
-    ``ADU = bias + e⁻ / gain``, rounded, clipped to [0, 65535], and every pixel whose charge
-    exceeds the full well is set to the saturation level.
+    ``expected_stars_e`` are the expected electrons from the stars; the sky (with a
+    gradient along y, :func:`sky_rows`) and dark current, hot pixels (flat indices
+    ``hot_idx`` with dark rates ``hot_e_s`` in e⁻/s) and cosmic rays are added here.
+    The photon counts are exact Poisson draws: Poisson(sky) per row block plus
+    Poisson(stars + hot pixels) where those are non-zero (the sum of independent Poisson
+    variables is Poisson). Returns uint16 ADU: ``ADU = bias + e⁻ / gain``, rounded, clipped
+    to [0, 65535], and every pixel whose charge exceeds the full well is set to the
+    saturation level.
     """
     ny, nx = expected_stars_e.shape
-    sky = sky_electrons_per_px(sc)
-    gx = sky * (1.0 + sc.sky_gradient * (np.arange(nx, dtype=np.float32) / max(nx - 1, 1) - 0.5))
-    gy = 1.0 + 0.5 * sc.sky_gradient * (np.arange(ny, dtype=np.float32) / max(ny - 1, 1) - 0.5)
-    lam = expected_stars_e + gy[:, None] * gx[None, :]
+    rows, blk = sky_rows(sc, ny)
+    e = np.empty((ny, nx), dtype=np.float32)
+    for b in np.unique(blk):
+        sel = np.nonzero(blk == b)[0]
+        e[sel[0]:sel[-1] + 1] = rng.poisson(rows[sel[0]], size=(len(sel), nx))
+    extra = np.asarray(expected_stars_e, dtype=np.float32).reshape(-1).copy()
     if hot_idx is not None and len(hot_idx):
-        flat = lam.reshape(-1)
-        flat[hot_idx] += np.asarray(hot_e_s, np.float32) * sc.exptime_s
-    e = rng.poisson(lam).astype(np.float32)
-    del lam
+        extra[hot_idx] += np.asarray(hot_e_s, np.float32) * np.float32(sc.exptime_s)
+    nz = np.flatnonzero(extra > 0)
+    ef = e.reshape(-1)
+    ef[nz] += rng.poisson(extra[nz].astype(np.float64))
+    del extra
     _add_cosmics(e, sc, rng)
     sat_mask = e > sc.full_well_e
     e += rng.standard_normal(e.shape, dtype=np.float32) * np.float32(sc.read_noise_e)
     adu = e / np.float32(sc.gain_e_adu) + np.float32(sc.bias_adu)
+    del e
     np.rint(adu, out=adu)
     np.clip(adu, 0, 65535, out=adu)
     adu = adu.astype(np.uint16)
-    sat_level = saturation_adu(sc)
-    adu[sat_mask] = sat_level
-    np.minimum(adu, 65535, out=adu)
+    adu[sat_mask] = saturation_adu(sc)
     return adu
 
 
