@@ -126,3 +126,35 @@ def test_reproject_accepts_camera_wcs():
     yc, xc = np.unravel_index(np.argmax(good), good.shape)
     assert abs(xc - xe) <= 1 and abs(yc - ye) <= 1
     assert footprint.sum() > 0.5 * footprint.size
+
+
+def test_icrs_world_with_site_and_time():
+    """With a site and an instant the world frame is ICRS, via the apparent-place chain."""
+    from astropy.coordinates import EarthLocation
+    from astropy.time import Time
+
+    from zenith_astrometry.apparent import earth_fixed_to_icrs, zenith_icrs
+
+    site = EarthLocation.from_geodetic(108.0 * u.deg, 33.0 * u.deg, 400.0 * u.m)
+    time = Time("2017-07-20T15:00:00", scale="utc")
+    w = CameraWCS(MODEL, FRAME, site=site, time=time)
+    assert w.world_axis_physical_types == ["pos.eq.ra", "pos.eq.dec"]
+    x, y = grid(MODEL, 7)
+    c = w.pixel_to_world(x, y)
+    assert c.frame.name == "icrs"
+    ra, dec = earth_fixed_to_icrs(*MODEL.unproject(x, y, FRAME), site, time)
+    np.testing.assert_allclose(c.ra.deg, ra, atol=1e-10)
+    np.testing.assert_allclose(c.dec.deg, dec, atol=1e-10)
+    x2, y2 = w.world_to_pixel(c)
+    assert np.max(np.hypot(x2 - x, y2 - y)) < 1e-6
+    # The zenith of a camera at the geodetic station lies near the image of the pivot.
+    ra_z, dec_z = zenith_icrs(site, time)
+    xz, yz = w.world_to_pixel(SkyCoord(ra_z * u.deg, dec_z * u.deg))
+    assert np.hypot(xz - MODEL.xc, yz - MODEL.yc) < 5.0  # tilt of 2″ only
+    # And the ICRS TAN-SIP header reproduces it within its reported error.
+    approx = tan_sip_header(MODEL, FRAME, site=site, time=time)
+    assert approx.wcs.wcs.ctype[0] == "RA---TAN-SIP"
+    a, b = approx.wcs.all_pix2world(x, y, 0)
+    sep = SkyCoord(a * u.deg, b * u.deg).separation(c).arcsec / MODEL.scale_arcsec
+    assert sep.max() <= approx.max_error_px * 1.05 + 1e-9
+    assert approx.max_error_px < 0.01  # differential aberration is nearly linear
