@@ -259,3 +259,18 @@ def test_catalog_field_with_a_given_star_table():
     res = ea.analyse(model, field, [c for c in ea.paper_cases() if c.name == "focal_1mm"])
     st = res[0].stats()
     assert st["max_abs_dx"] <= 3.4134 and st["n_stars"] > 8 * 50
+
+
+def test_analyse_spread_of_tilt_type_cases_within_bound():
+    model = ea.paper_model()
+    field = ea.synthetic_field(model, n=120, seed=4)
+    cases = [c for c in ea.paper_cases()
+             if c.name.startswith(("tilt", "optical_axis", "principal"))]
+    for r in ea.analyse(model, field, cases):
+        st = r.stats()
+        assert st["spread_bound_px"] is not None
+        assert st["spread_about_pivot_px"] <= st["spread_bound_px"], r.case.name
+        if r.case.name.startswith("tilt"):
+            # near-uniform: the spread is a small fraction of the per-frame shift
+            shift = np.max(np.hypot(r.d0x, r.d0y))
+            assert st["spread_about_pivot_px"] < 0.03 * shift

@@ -434,6 +434,9 @@ class CaseResult:
     dy_exact: np.ndarray
     qx: np.ndarray           # second-order estimate of dx_exact − dx
     qy: np.ndarray
+    d0x: np.ndarray | None = None   # exact displacement of the pivot (the zenith direction)
+    d0y: np.ndarray | None = None   # in the row's frame
+    spread_bound: float | None = None  # shift_spread_bound + 2·max|q| (tilt-type cases)
 
     @property
     def remainder(self):
@@ -462,6 +465,10 @@ class CaseResult:
             "second_order_max_px": _maxabs(np.hypot(self.qx, self.qy)),
             "third_order_max_px": _maxabs(np.hypot(rx - self.qx, ry - self.qy)),
         }
+        if self.d0x is not None:
+            out["spread_about_pivot_px"] = _maxabs(np.hypot(self.dx_exact - self.d0x,
+                                                            self.dy_exact - self.d0y))
+        out["spread_bound_px"] = self.spread_bound
         return out
 
     def position_stats(self) -> list[dict]:
@@ -522,11 +529,21 @@ def analyse(model: CameraModel, field_: StarField, cases: list[ErrorCase],
     x = np.concatenate([p[3] for p in per_pos])
     y = np.concatenate([p[4] for p in per_pos])
     frame = FrameState(rotation_deg=rot)  # vectorised: one frame per row
+    zlon = np.full(len(rot), float(model.lon_deg))
+    zlat = np.full(len(rot), float(model.lat_deg))
+    rho_max = float(np.max(np.hypot(x - model.xc, y - model.yc))) / model.focal_px
     results = []
     for i, case in enumerate(cases):
         dx1, dy1, dx, dy = displacement(model, lon, lat, frame, case.factors)
         qx, qy = second_order(model, lon, lat, frame, case.factors)
-        results.append(CaseResult(case, ids, pos, rot, x, y, dx1, dy1, dx, dy, qx, qy))
+        _, _, d0x, d0y = displacement(model, zlon, zlat, frame, case.factors)
+        f = case.factors
+        tilt_type = (f.dbeta_arcsec == 0.0 and f.dfocal_mm == 0.0)
+        # First-order bound plus the second-order terms of the star and of the pivot.
+        bound = (shift_spread_bound(model, f, rho_max) + 2.0 * _maxabs(np.hypot(qx, qy)) + 1e-9
+                 if tilt_type else None)
+        results.append(CaseResult(case, ids, pos, rot, x, y, dx1, dy1, dx, dy, qx, qy,
+                                  d0x, d0y, bound))
         if progress is not None:
             progress(i + 1, len(cases))
     return results

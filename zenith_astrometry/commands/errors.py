@@ -152,13 +152,23 @@ def print_tables(results, bounds, field_, rows, out=None) -> None:
           f"{st['fluct_dx']:.4f}, {st['fluct_dy']:.4f} px\n")
         w(f"  second-order remainder (exact − first order): max {st['remainder_max_px']:.3e} px;"
           f" estimate ½ΔpᵀHΔp: max {st['second_order_max_px']:.3e} px; their difference "
-          f"{st['third_order_max_px']:.1e} px\n\n")
+          f"{st['third_order_max_px']:.1e} px\n")
+        if st.get("spread_bound_px") is not None:
+            w(f"  spread about the pivot's shift (per frame): max {st['spread_about_pivot_px']:.4f}"
+              f" px; bound F·(|ΔΛ sin Φ|·ρ + |ω⊥|·ρ²) + 2·second order = "
+              f"{st['spread_bound_px']:.4f} px\n")
+        w("\n")
     # Summary and the paper's figures.
-    w("== summary (px): case, largest |dx|, |dy|, fluctuation dx, dy, remainder\n")
+    w("== summary (px): case, largest |dx|, |dy|, fluctuation dx, dy (all positions pooled),"
+      " largest per-position fluctuation dx, dy, second-order remainder\n")
     for r in results:
         st = r.stats()
+        ps = r.position_stats()
+        pfx = max(p["fluct_dx"] for p in ps)
+        pfy = max(p["fluct_dy"] for p in ps)
         w(f"  {r.case.name:26s} {st['max_abs_dx']:8.4f} {st['max_abs_dy']:8.4f} "
-          f"{st['fluct_dx']:8.4f} {st['fluct_dy']:8.4f} {st['remainder_max_px']:9.2e}\n")
+          f"{st['fluct_dx']:8.4f} {st['fluct_dy']:8.4f}   {pfx:8.4f} {pfy:8.4f} "
+          f"{st['remainder_max_px']:9.2e}\n")
     w("\n== next to the paper's figures and the bounds of the stated geometry (px)\n")
     by = {r.case.name: r.stats() for r in results}
     for name, fig in PAPER_FIGURES.items():
@@ -242,6 +252,19 @@ def quiver_plot(model, result, path) -> None:
     for ax, (title, x, y, u, v, col) in zip(axes, panels):
         mag = np.hypot(u, v)
         top = float(np.max(mag)) if mag.size else 0.0
+        if top < 1e-9:
+            # Nothing to draw: an exactly uniform field has no residual.
+            ax.plot(x, y, ".", ms=2, color="0.6")
+            ax.text(0.5, 0.5, "|d| < 1e-9 px everywhere\n(an exactly uniform shift)",
+                    transform=ax.transAxes, ha="center", va="center", fontsize=12)
+            ax.plot([model.xc], [model.yc], "r+", ms=14, mew=2)
+            ax.set_xlim(-0.5, model.width - 0.5)
+            ax.set_ylim(-0.5, model.height - 0.5)
+            ax.set_aspect("equal")
+            ax.set_xlabel("x (px, 0-based column)")
+            ax.set_ylabel("y (px)")
+            ax.set_title(f"{title}\nlargest |d| = {top:.1e} px", fontsize=10)
+            continue
         key = _nice(top)
         # The longest arrow spans 10 % of the sensor width.
         scale = top / (0.10 * model.width) if top > 0 else 1.0
