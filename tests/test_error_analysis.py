@@ -274,3 +274,55 @@ def test_analyse_spread_of_tilt_type_cases_within_bound():
             # near-uniform: the spread is a small fraction of the per-frame shift
             shift = np.max(np.hypot(r.d0x, r.d0y))
             assert st["spread_about_pivot_px"] < 0.03 * shift
+
+
+def test_catalog_field_from_the_store_against_astropy_altaz():
+    """The default store's stars at the paper's instant: ≈ 170 per position, and each star's
+    distance from the pivot is F·tan z with z from astropy's AltAz (an independent route)."""
+    pytest.importorskip("zenith_astrometry.apparent")
+    from astropy import units as u
+    from astropy.coordinates import AltAz, EarthLocation, SkyCoord
+    from astropy.time import Time
+
+    from zenith_astrometry import catalog
+    from zenith_astrometry.exceptions import CatalogError
+
+    model = ea.paper_model()
+    try:
+        field = ea.catalog_field(model)
+        stars = catalog.cone(0.0, 90.0, 1.0)  # the store is readable
+    except CatalogError as exc:
+        pytest.skip(f"no catalogue store: {exc}")
+    del stars
+    counts = [len(ea.stars_on_sensor(model, field, FrameState(rotation_deg=b))[0])
+              for b in ea.PAPER_POSITIONS_DEG]
+    assert min(counts) > 20
+    t = Time("2017-07-15T15:00:00", scale="utc")
+    site = EarthLocation.from_geodetic(108 * u.deg, 33 * u.deg, 0 * u.m)
+    idx, x, y = ea.stars_on_sensor(model, field, FrameState())
+    full = catalog.cone(*_zenith_radec(t, site), 2.6)
+    by_id = {str(i): k for k, i in enumerate(full["id"])}
+    rows = [by_id[i] for i in field.ids[idx]]
+    def col(name):
+        return np.asarray(full[name], dtype=float)[rows]
+
+    c = SkyCoord(col("ra") * u.deg, col("dec") * u.deg,
+                 pm_ra_cosdec=col("pmra") * u.mas / u.yr, pm_dec=col("pmdec") * u.mas / u.yr,
+                 distance=(1000.0 / np.maximum(col("parallax"), 1e-3)) * u.pc,
+                 radial_velocity=col("rv") * u.km / u.s,
+                 obstime=Time(2016.0, format="jyear", scale="tdb"))
+    aa = c.apply_space_motion(new_obstime=t).transform_to(
+        AltAz(obstime=t, location=site, pressure=0 * u.hPa))
+    r_model = np.hypot(x - model.xc, y - model.yc)
+    r_astropy = model.focal_px * np.tan(np.radians(90.0 - aa.alt.deg))
+    # 0.01 px = 0.03″ (measured: 3·10⁻⁷ px), far below the displacements studied here.
+    assert np.max(np.abs(r_model - r_astropy)) < 0.01
+
+
+def _zenith_radec(t, site):
+    from astropy import units as u
+    from astropy.coordinates import AltAz, SkyCoord
+
+    z = SkyCoord(alt=90 * u.deg, az=0 * u.deg,
+                 frame=AltAz(obstime=t, location=site, pressure=0 * u.hPa)).icrs
+    return float(z.ra.deg), float(z.dec.deg)
