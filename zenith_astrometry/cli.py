@@ -21,6 +21,8 @@ from zenith_astrometry.exceptions import ZenithError
 #: sub-command name -> (module in zenith_astrometry.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "errors": ("errors", "the paper's error analysis: image-coordinate changes per error factor"),
+    "fit-stars": ("fit_stars", "fit the camera model to a star table: station fix, parameters, "
+                  "TAN comparison"),
 }
 
 

@@ -1,0 +1,111 @@
+"""Simulated solver star tables with a known truth (no catalogue, no images).
+
+Star directions are made by unprojecting random pixels with a truth
+:class:`~zenith_astrometry.camera.CameraModel`, so the table is exactly consistent with
+the truth; the observed pixels then carry Gaussian centroid noise and, optionally, a
+per-frame common error (a random shift of the frame's apparent zenith direction on the
+sky, like anomalous refraction, tiltmeter noise or time-tag jitter). Pixel coordinates are
+0-based, x = column. The full image simulator is :mod:`zenith_astrometry.simulate`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from astropy.table import Table
+
+from zenith_astrometry.camera import CameraModel, FrameState
+
+__all__ = ["cycle_rotations", "simulate_star_table"]
+
+
+def cycle_rotations(n_positions=8, both_senses=True, start_deg=0.0):
+    """Turntable angles (deg) of a cycle: ``n_positions`` symmetric positions clockwise,
+    then (``both_senses``) the same positions counter-clockwise, e.g. 8 → 16 frames."""
+    cw = start_deg + np.arange(n_positions) * 360.0 / n_positions
+    return np.concatenate([cw, cw[::-1]]) if both_senses else cw
+
+
+def simulate_star_table(truth: CameraModel, rotations, *, n_per_frame=30, sigma_px=0.1,
+                        frame_sigma_arcsec=0.0, dbeta_arcsec=None, tilt_arcsec=None,
+                        outlier_fraction=0.0, outlier_px=(5.0, 50.0), margin_px=20.0,
+                        seed=None, rng=None) -> Table:
+    """A star table for :func:`zenith_astrometry.solver.fit_cycle` with known truth.
+
+    Parameters
+    ----------
+    truth : the true camera (station, F, θ₀, s, p, pivot, distortion, axis offset).
+    rotations : turntable angles β (deg), one per frame.
+    n_per_frame : stars per frame.
+    sigma_px : centroid noise per axis (px); written as the ``sigma`` column.
+    frame_sigma_arcsec : 1σ per axis on the sky of the per-frame common shift of the
+        apparent zenith direction (arcsec).
+    dbeta_arcsec : true Δβ per frame (arcsec), default 0.
+    tilt_arcsec : (K, 2) tiltmeter readings per frame (arcsec, sensor +x / +y); the truth
+        uses them and they are written to the ``tilt_x``, ``tilt_y`` columns.
+    outlier_fraction : fraction of stars displaced by a random ``outlier_px`` range (px)
+        in a random direction (flagged in the ``outlier`` column).
+    seed, rng : random generator or its seed.
+
+    Returns
+    -------
+    Table with ``id``, ``frame``, ``rotation``, ``x``, ``y``, ``lon``, ``lat``, ``sigma``,
+    ``tilt_x``, ``tilt_y``, ``outlier``, and ``x_true``, ``y_true`` (noise-free).
+    ``meta["frame_shift_arcsec"]`` holds the drawn common shifts (east, north).
+    """
+    rng = rng if rng is not None else np.random.default_rng(seed)
+    rot = np.asarray(rotations, dtype=float)
+    k = len(rot)
+    dbeta = np.zeros(k) if dbeta_arcsec is None else np.broadcast_to(
+        np.asarray(dbeta_arcsec, dtype=float), (k,))
+    tilt = np.zeros((k, 2)) if tilt_arcsec is None else np.asarray(tilt_arcsec, dtype=float)
+    n = int(n_per_frame)
+    fidx = np.repeat(np.arange(k), n)
+    w, h = truth.width, truth.height
+    xt = rng.uniform(margin_px, w - 1 - margin_px, k * n)
+    yt = rng.uniform(margin_px, h - 1 - margin_px, k * n)
+    fs = FrameState(rotation_deg=rot[fidx], dbeta_arcsec=dbeta[fidx],
+                    tilt_x_arcsec=tilt[fidx, 0], tilt_y_arcsec=tilt[fidx, 1])
+    lon, lat = truth.unproject(xt, yt, fs)
+    shifts = rng.normal(0.0, 1.0, (k, 2)) * frame_sigma_arcsec
+    xo, yo = xt.copy(), yt.copy()
+    if frame_sigma_arcsec > 0:
+        cphi = math.cos(math.radians(truth.lat_deg))
+        for i in range(k):
+            sel = fidx == i
+            # the frame sees every star shifted by (east, north) on the sky: the same as a
+            # station shifted the other way
+            m = truth.replace(lon_deg=truth.lon_deg - shifts[i, 0] / 3600.0 / cphi,
+                              lat_deg=truth.lat_deg - shifts[i, 1] / 3600.0)
+            fsi = FrameState(rotation_deg=rot[i], dbeta_arcsec=dbeta[i],
+                             tilt_x_arcsec=tilt[i, 0], tilt_y_arcsec=tilt[i, 1])
+            xo[sel], yo[sel] = m.project(lon[sel], lat[sel], fsi)
+    x_true, y_true = xo.copy(), yo.copy()
+    xo = xo + rng.normal(0.0, sigma_px, k * n)
+    yo = yo + rng.normal(0.0, sigma_px, k * n)
+    outlier = np.zeros(k * n, dtype=bool)
+    if outlier_fraction > 0:
+        n_out = round(outlier_fraction * k * n)
+        idx = rng.choice(k * n, n_out, replace=False)
+        amp = rng.uniform(outlier_px[0], outlier_px[1], n_out)
+        ang = rng.uniform(0, 2 * np.pi, n_out)
+        xo[idx] += amp * np.cos(ang)
+        yo[idx] += amp * np.sin(ang)
+        outlier[idx] = True
+    t = Table()
+    t["id"] = [f"S{i:05d}" for i in range(k * n)]
+    t["frame"] = fidx
+    t["rotation"] = rot[fidx]
+    t["x"] = xo
+    t["y"] = yo
+    t["lon"] = lon
+    t["lat"] = lat
+    t["sigma"] = np.full(k * n, float(sigma_px))
+    t["tilt_x"] = tilt[fidx, 0]
+    t["tilt_y"] = tilt[fidx, 1]
+    t["outlier"] = outlier
+    t["x_true"] = x_true
+    t["y_true"] = y_true
+    t.meta["frame_shift_arcsec"] = shifts.tolist()
+    return t

@@ -1,0 +1,1097 @@
+"""The least-squares compensator: one frame or a whole turntable cycle, and the station fix.
+
+The observation equations are the camera model of :mod:`zenith_astrometry.camera`: every
+star of frame k, with apparent Earth-fixed direction (L, B), is imaged at
+
+    (x, y) = model(L, B; Λ, Φ, F, x_c, y_c, θ₀ + s·β_k + Δβ_k, tilt_k [, axis, k1, k2])
+
+and the solver adjusts the station (Λ, Φ), the focal length F = f / pixel, the pivot
+(x_c, y_c), the image rotation θ₀, one turntable error Δβ_k per frame and optionally the
+optical-axis offset and the radial distortion, by weighted least squares with the analytic
+Jacobian (:meth:`CameraModel.jacobian`). Pixel coordinates are 0-based, x the column.
+
+Conventions and degeneracies, all reported in :attr:`CycleSolution.notes`:
+
+* **Δβ and θ₀.** A common Δβ of all frames is the same thing as θ₀, so the Δβ_k are
+  constrained: ``dbeta_constraint="sum"`` (default, Σ_k Δβ_k = 0, θ₀ is then the mean image
+  rotation offset) or ``"first"`` (Δβ of the first frame = 0).
+* **Pivot.** One frame (or frames that all share one turntable angle) cannot locate the pivot:
+  it trades against (Λ, Φ). It is then held at the given value, by default the sensor centre
+  ((W − 1)/2, (H − 1)/2).
+* **Rotation sense s and parity p** are determined from the data by a first similarity fit
+  per frame (the parity with the smaller residual; the sense that makes θ_k − s·β_k most
+  nearly constant), unless given explicitly.
+* **Per-frame error component.** Anomalous refraction, tiltmeter noise and time-tag jitter
+  are shared by all stars of a frame. They are a random effect: the covariance of frame k is
+  ``σ_s²·diag(σ_j²) + σ_f²·U_k U_kᵀ`` with U_k the derivatives of the star images with respect
+  to a shift of the frame's zenith direction by one arcsecond east and north on the sky. The
+  two variance components (σ_s², a dimensionless scale of the centroid uncertainties, and
+  σ_f in arcsec on the sky) are estimated by REML (iterative, Förstner's form) in a cycle of
+  at least four frames; the parameter covariance is ``(Jᵀ C⁻¹ J)⁻¹`` with the estimated C,
+  i.e. scaled by the reduced χ². In one frame σ_f cannot be estimated (a common shift *is* a
+  station shift): it is 0 unless given (``frame_sigma_arcsec``) and the output says so.
+* **Robust estimation.** Iterative 2-D σ-clipping of the star residuals (after removing each
+  frame's median residual) at ``clip`` times a robust (median-based) scale; rejected stars
+  may come back; they are reported in :attr:`CycleSolution.rejected`.
+
+``mode="lm"`` (default) is Gauss-Newton with Levenberg-Marquardt damping inside the variance
+component iteration; ``mode="paper"`` is the paper's compensator (section 3 of the design
+note): linearise, solve A·X = b for (Δβ, ΔΛ, ΔΦ, Δf, Δx′, Δy′) by least squares with the
+given weights, update until the corrections are stable; no variance components, no robust
+step (the covariance is scaled by the reduced χ² of independent stars).
+
+Units of the parameter vector (and of :attr:`CycleSolution.covariance`): angles (Λ, Φ, θ₀,
+Δβ, axis offset) in arcsec of the angle itself (Λ as a longitude, not on the sky), F and the
+pivot in px, k1, k2 dimensionless.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from astropy.table import Table
+
+from zenith_astrometry.camera import (
+    ARCSEC,
+    CameraModel,
+    FrameState,
+    gnomonic_standard,
+    unit_vector,
+    vector_to_lonlat,
+    wrap_lon,
+)
+from zenith_astrometry.exceptions import InputError, SolveError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "CycleSolution",
+    "FrameSolution",
+    "compensate",
+    "fit_cycle",
+    "fit_frame",
+    "initial_similarity",
+    "rms_px",
+    "stars_from_table",
+]
+
+#: the global parameters the solver knows, with their unit in the parameter vector
+GLOBAL_PARAMETERS = {
+    "lon": "arcsec", "lat": "arcsec", "theta0": "arcsec", "focal_px": "px",
+    "xc": "px", "yc": "px", "axis_x": "arcsec", "axis_y": "arcsec", "k1": "1", "k2": "1",
+}
+_JAC_NAME = {"lon": "lon", "lat": "lat", "theta0": "theta", "focal_px": "focal_px",
+             "xc": "xc", "yc": "yc", "axis_x": "axis_x", "axis_y": "axis_y",
+             "k1": "k1", "k2": "k2"}
+_ANGLE = {"lon", "lat", "theta0", "axis_x", "axis_y"}
+MIN_STARS_PER_FRAME = 4
+
+
+def rms_px(dx, dy) -> float:
+    """Per-axis RMS of residuals, √(mean over stars of (dx² + dy²)/2) (px)."""
+    dx = np.asarray(dx, dtype=float)
+    dy = np.asarray(dy, dtype=float)
+    if dx.size == 0:
+        return float("nan")
+    return float(np.sqrt(np.mean((dx * dx + dy * dy) / 2.0)))
+
+
+# --------------------------------------------------------------------------------------------
+# input
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class _Stars:
+    """Stars sorted by frame, with per-frame bookkeeping (internal)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    lon: np.ndarray
+    lat: np.ndarray
+    sigma: np.ndarray
+    fidx: np.ndarray            # 0..K-1 per star
+    order: np.ndarray           # index into the caller's table for each sorted star
+    ids: np.ndarray             # str
+    frame_keys: list            # the caller's frame labels
+    rotation: np.ndarray        # (K,) deg
+    tilt_x: np.ndarray          # (K,) arcsec
+    tilt_y: np.ndarray          # (K,) arcsec
+    starts: np.ndarray          # (K,) first sorted index of every frame
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frame_keys)
+
+    def frame_state(self, dbeta_arcsec) -> FrameState:
+        k = self.fidx
+        return FrameState(rotation_deg=self.rotation[k], dbeta_arcsec=np.asarray(dbeta_arcsec)[k],
+                          tilt_x_arcsec=self.tilt_x[k], tilt_y_arcsec=self.tilt_y[k])
+
+
+def _column(table, name, default=None):
+    if name in table.colnames:
+        col = table[name]
+        if hasattr(col, "filled"):
+            col = col.filled(np.nan)
+        return np.asarray(col)
+    return default
+
+
+def stars_from_table(table: Table) -> _Stars:
+    """Validate a solver star table and sort it by frame.
+
+    Columns (docs/architecture.md): ``x``, ``y`` (0-based px, x = column), ``lon``, ``lat``
+    (deg, apparent Earth-fixed direction), optional ``frame`` (any label; one frame if
+    absent), ``rotation`` (deg, the turntable angle β of the frame), ``sigma`` (px, centroid
+    1σ per axis; or ``sigma_x``/``sigma_y``), ``id``, ``tilt_x``, ``tilt_y`` (arcsec,
+    tiltmeter readings of the frame, design note section 4).
+    """
+    if not isinstance(table, Table):
+        table = Table(table)
+    missing = [c for c in ("x", "y", "lon", "lat") if c not in table.colnames]
+    if missing:
+        raise InputError(f"the star table lacks the column(s) {', '.join(missing)}")
+    n = len(table)
+    x = _column(table, "x").astype(float)
+    y = _column(table, "y").astype(float)
+    lon = wrap_lon(_column(table, "lon").astype(float))
+    lat = _column(table, "lat").astype(float)
+    sigma = _column(table, "sigma")
+    if sigma is None and "sigma_x" in table.colnames and "sigma_y" in table.colnames:
+        sigma = np.sqrt((_column(table, "sigma_x").astype(float) ** 2
+                         + _column(table, "sigma_y").astype(float) ** 2) / 2.0)
+    sigma = np.ones(n) if sigma is None else np.asarray(sigma, dtype=float)
+    bad = ~(np.isfinite(x) & np.isfinite(y) & np.isfinite(lon) & np.isfinite(lat))
+    if np.any(bad):
+        raise InputError(f"{int(bad.sum())} star(s) have non-finite x, y, lon or lat")
+    if np.any(np.abs(lat) > 90):
+        raise InputError("star latitudes must lie within ±90°")
+    if not np.all(np.isfinite(sigma) & (sigma > 0)):
+        raise InputError("every star's sigma must be a positive number (px)")
+    frame = _column(table, "frame")
+    if frame is None:
+        labels = np.zeros(n, dtype=int)
+    else:
+        labels = np.asarray(frame)
+    keys, fidx = np.unique(labels, return_inverse=True)
+    fidx = fidx.ravel()
+    order = np.argsort(fidx, kind="stable")
+    k = len(keys)
+
+    def per_frame(name, default):
+        col = _column(table, name)
+        out = np.full(k, default, dtype=float)
+        if col is None:
+            return out
+        col = np.asarray(col, dtype=float)
+        for i in range(k):
+            vals = col[fidx == i]
+            if np.ptp(vals) > 1e-9:
+                raise InputError(f"column {name!r} differs between stars of frame {keys[i]!r}")
+            out[i] = vals[0]
+        if not np.all(np.isfinite(out)):
+            raise InputError(f"column {name!r} has non-finite values")
+        return out
+
+    rotation = per_frame("rotation", 0.0)
+    tilt_x = per_frame("tilt_x", 0.0)
+    tilt_y = per_frame("tilt_y", 0.0)
+    ids = _column(table, "id")
+    ids = np.arange(n).astype(str) if ids is None else np.asarray(ids).astype(str)
+    fs = fidx[order]
+    starts = np.searchsorted(fs, np.arange(k))
+    return _Stars(x=x[order], y=y[order], lon=lon[order], lat=lat[order],
+                  sigma=sigma[order], fidx=fs, order=order, ids=ids[order],
+                  frame_keys=[k_.item() if hasattr(k_, "item") else k_ for k_ in keys],
+                  rotation=rotation, tilt_x=tilt_x, tilt_y=tilt_y, starts=starts)
+
+
+# --------------------------------------------------------------------------------------------
+# first similarity fit: parity, θ per frame, F, sense, initial station
+# --------------------------------------------------------------------------------------------
+
+def _circ_mean(a):
+    return float(np.angle(np.mean(np.exp(1j * np.asarray(a)))))
+
+
+def initial_similarity(stars: _Stars, lon0_deg, lat0_deg, pivot, parity=None, sense=None):
+    """A similarity-plus-parity fit per frame, x + i·y = z₀ + A·(ξ + i·p·η).
+
+    ξ, η are the gnomonic standard coordinates about (lon0, lat0). Returns a dict with the
+    parity, the sense, θ₀ (deg), F (px), an initial station (deg) — the direction imaged at
+    ``pivot`` averaged over frames — and how each was determined.
+    """
+    xi, eta = gnomonic_standard(stars.lon, stars.lat, lon0_deg, lat0_deg)
+    z = stars.x + 1j * stars.y
+    w_all = 1.0 / stars.sigma
+    results = {}
+    for p in (1, -1) if parity is None else (int(parity),):
+        cost, thetas, scales, z0s = 0.0, [], [], []
+        for k in range(stars.n_frames):
+            sel = stars.fidx == k
+            u = xi[sel] + 1j * p * eta[sel]
+            a = np.stack([np.ones_like(u), u], axis=1) * w_all[sel, None]
+            coef, *_ = np.linalg.lstsq(a, z[sel] * w_all[sel], rcond=None)
+            res = z[sel] - (coef[0] + coef[1] * u)
+            # a robust cost: the outlying stars of a few frames must not choose the parity
+            cost += float(np.median(np.abs(res)))
+            thetas.append(np.angle(coef[1]))
+            scales.append(np.abs(coef[1]))
+            z0s.append(coef)
+        results[p] = (cost, np.array(thetas), np.array(scales), z0s)
+    if parity is None:
+        p = min(results, key=lambda q: results[q][0])
+        parity_how = "determined from the data (similarity fit)"
+    else:
+        p = int(parity)
+        parity_how = "given"
+    _, thetas, scales, coefs = results[p]
+    rot = np.radians(stars.rotation)
+    distinct = np.ptp(np.mod(stars.rotation - stars.rotation[0] + 180.0, 360.0) - 180.0) > 1.0
+    if sense is not None:
+        s = int(sense)
+        sense_how = "given"
+    elif distinct:
+        spread = {q: 1.0 - abs(np.mean(np.exp(1j * (thetas - q * rot)))) for q in (1, -1)}
+        s = min(spread, key=spread.get)
+        sense_how = "determined from the data (image rotation against turntable angle)"
+    else:
+        s = None
+        sense_how = "not determined (all frames at one turntable angle)"
+    theta0 = _circ_mean(thetas - (s or 1) * rot)
+    focal = float(np.median(scales))
+    # the direction imaged at the pivot in every frame, averaged
+    zp = pivot[0] + 1j * pivot[1]
+    vs = []
+    for k in range(stars.n_frames):
+        c0, a1 = coefs[k]
+        u = (zp - c0) / a1
+        gx, gy = u.real, p * u.imag
+        m = _enu(lon0_deg, lat0_deg)
+        v = m[0] * gx + m[1] * gy + m[2]
+        vs.append(v / np.linalg.norm(v))
+    lon_i, lat_i = vector_to_lonlat(np.mean(vs, axis=0))
+    return {"parity": p, "parity_how": parity_how, "sense": s, "sense_how": sense_how,
+            "theta0_deg": math.degrees(theta0), "focal_px": focal,
+            "lon_deg": float(lon_i), "lat_deg": float(lat_i), "distinct_rotations": distinct}
+
+
+def _enu(lon_deg, lat_deg):
+    from zenith_astrometry.camera import enu_matrix
+    return enu_matrix(lon_deg, lat_deg)
+
+
+# --------------------------------------------------------------------------------------------
+# the weighted least-squares engine with two variance components
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class _Spec:
+    names: list                 # global parameter names
+    tmat: np.ndarray | None     # (K, m) map from free Δβ parameters to Δβ_k (arcsec)
+
+    @property
+    def n_dbeta(self) -> int:
+        return 0 if self.tmat is None else self.tmat.shape[1]
+
+    @property
+    def size(self) -> int:
+        return len(self.names) + self.n_dbeta
+
+
+def _apply(model: CameraModel, dbeta, spec: _Spec, delta):
+    """New (model, dbeta) after a step ``delta`` in the parameter-vector units."""
+    ch = {}
+    for name, d in zip(spec.names, delta[: len(spec.names)]):
+        if name == "lon":
+            ch["lon_deg"] = float(wrap_lon(model.lon_deg + d / 3600.0))
+        elif name == "lat":
+            ch["lat_deg"] = model.lat_deg + d / 3600.0
+        elif name == "theta0":
+            ch["theta0_deg"] = model.theta0_deg + d / 3600.0
+        elif name == "focal_px":
+            ch["focal_px"] = model.focal_px + d
+        elif name in ("xc", "yc", "k1", "k2"):
+            ch[name] = getattr(model, name) + d
+        elif name in ("axis_x", "axis_y"):
+            ch[f"{name}_arcsec"] = getattr(model, f"{name}_arcsec") + d
+    new = model.replace(**ch) if ch else model
+    if spec.n_dbeta:
+        dbeta = dbeta + spec.tmat @ delta[len(spec.names):]
+    return new, dbeta
+
+
+def _residuals(model, dbeta, stars: _Stars):
+    fs = stars.frame_state(dbeta)
+    xm, ym = model.project(stars.lon, stars.lat, fs)
+    return np.stack([stars.x - xm, stars.y - ym], axis=1), fs
+
+
+def _jacobian(model, fs, stars: _Stars, spec: _Spec):
+    """(N, 2, P) design matrix and (N, 2, 2) frame-shift matrix U (px per arcsec on the sky)."""
+    jnames = sorted({_JAC_NAME[n] for n in spec.names} | {"lon", "lat"}
+                    | ({"theta"} if spec.n_dbeta else set()))
+    jac = model.jacobian(stars.lon, stars.lat, fs, parameters=jnames)
+    cols = []
+    for name in spec.names:
+        dx, dy = jac[_JAC_NAME[name]]
+        f = ARCSEC if name in _ANGLE else 1.0
+        cols.append(np.stack([dx, dy], axis=1) * f)
+    if spec.n_dbeta:
+        tx, ty = jac["theta"]
+        jt = np.stack([tx, ty], axis=1) * ARCSEC          # (N, 2)
+        tm = spec.tmat[stars.fidx]                         # (N, m)
+        cols.extend(list(np.moveaxis(jt[:, :, None] * tm[:, None, :], 2, 0)))
+    jmat = np.stack(cols, axis=2) if cols else np.zeros((len(stars.x), 2, 0))
+    coslat = math.cos(math.radians(model.lat_deg))
+    ue = np.stack(jac["lon"], axis=1) * ARCSEC / coslat    # one arcsec east on the sky
+    un = np.stack(jac["lat"], axis=1) * ARCSEC
+    umat = np.stack([ue, un], axis=2)
+    return jmat, umat
+
+
+def _seg(a, starts):
+    return np.add.reduceat(a, starts, axis=0)
+
+
+class _GLS:
+    """Normal equations of ``C = var_s·diag(σ²) + var_f·blockdiag(U Uᵀ)`` (Woodbury per frame)."""
+
+    def __init__(self, jmat, umat, r, sigma, active, fidx, starts, var_s, var_f):
+        self.j, self.u, self.r = jmat, umat, r
+        self.sig2 = sigma * sigma
+        self.act = active.astype(float)
+        self.fidx, self.starts = fidx, starts
+        # the pieces for var_s = 1; set_var scales them (they are linear in 1 / var_s)
+        a1 = self.act / self.sig2
+        self._a1 = a1
+        aj = self.j * a1[:, None, None]
+        au = self.u * a1[:, None, None]
+        ar = self.r * a1[:, None]
+        self._aj1, self._au1, self._ar1 = aj, au, ar
+        self._g1 = _seg(np.einsum("nai,naj->nij", self.u, au), self.starts)      # (K,2,2)
+        self._uaj1 = _seg(np.einsum("nai,nap->nip", self.u, aj), self.starts)    # (K,2,P)
+        self._uar1 = _seg(np.einsum("nai,na->ni", self.u, ar), self.starts)      # (K,2)
+        self._n1 = np.einsum("nap,naq->pq", self.j, aj)
+        self._b1 = np.einsum("nap,na->p", self.j, ar)
+        self.set_var(var_s, var_f)
+
+    def set_var(self, var_s, var_f):
+        self.var_s, self.var_f = var_s, var_f
+        q = 1.0 / var_s
+        self.ainv = self._a1 * q
+        self.au = self._au1 * q
+        self.g = self._g1 * q
+        self.uaj = self._uaj1 * q
+        self.uar = self._uar1 * q
+        if var_f > 0:
+            self.minv = var_f * np.linalg.inv(np.eye(2)[None] + var_f * self.g)
+        else:
+            self.minv = np.zeros_like(self.g)
+        self.n = self._n1 * q - np.einsum("kip,kij,kjq->pq", self.uaj, self.minv, self.uaj)
+        self.b = self._b1 * q - np.einsum("kip,kij,kj->p", self.uaj, self.minv, self.uar)
+
+    def cinv(self, v):
+        """C⁻¹ v for v (N, 2) or (N, 2, P)."""
+        if v.ndim == 2:
+            av = v * self.ainv[:, None]
+            uav = _seg(np.einsum("nai,na->ni", self.u, av), self.starts)
+            t = np.einsum("kij,kj->ki", self.minv, uav)[self.fidx]
+            return av - np.einsum("nai,ni->na", self.au, t)
+        av = v * self.ainv[:, None, None]
+        uav = _seg(np.einsum("nai,nap->nip", self.u, av), self.starts)
+        t = np.einsum("kij,kjp->kip", self.minv, uav)[self.fidx]
+        return av - np.einsum("nai,nip->nap", self.au, t)
+
+    def solve(self, damping=0.0):
+        n = self.n
+        d = np.sqrt(np.diag(n))
+        if np.any(d <= 0) or not np.all(np.isfinite(d)):
+            raise SolveError("the fit is singular: a parameter is not constrained by the stars")
+        ns = n / d[:, None] / d[None, :]
+        if damping:
+            ns = ns + damping * np.eye(len(d))
+        try:
+            step = np.linalg.solve(ns, self.b / d) / d
+        except np.linalg.LinAlgError as exc:
+            raise SolveError("the fit is singular: the parameters are degenerate") from exc
+        return step
+
+    def covariance(self):
+        n = self.n
+        d = np.sqrt(np.diag(n))
+        ns = n / d[:, None] / d[None, :]
+        cond = np.linalg.cond(ns)
+        if not np.isfinite(cond) or cond > 1e14:
+            raise SolveError("the fit is singular: the parameters are degenerate "
+                             f"(condition number {cond:.2g})")
+        return np.linalg.inv(ns) / d[:, None] / d[None, :]
+
+    def chi2(self, e):
+        return float(np.sum(e * self.cinv(e)))
+
+    def restricted_loglik(self):
+        """REML log-likelihood (up to a constant) with var_s profiled out, and that var_s.
+
+        Valid for ``var_s = 1``: C = V(λ) with λ = var_f; returns (l(λ), var_s*).
+        """
+        n_obs = 2.0 * self.act.sum()
+        p = self.n.shape[0]
+        rvr = float(np.sum(self.r * self.cinv(self.r)))
+        d = np.sqrt(np.diag(self.n))
+        ns = self.n / d[:, None] / d[None, :]
+        sol = np.linalg.solve(ns, self.b / d) / d
+        ypy = rvr - float(self.b @ sol)
+        _, logdet_ns = np.linalg.slogdet(ns)
+        logdet_n = logdet_ns + 2.0 * float(np.sum(np.log(d)))
+        act = self.act > 0
+        logdet_v = 2.0 * float(np.sum(np.log(self.sig2[act])))
+        if self.var_f > 0:
+            _, ld = np.linalg.slogdet(np.eye(2)[None] + self.var_f * self.g)
+            logdet_v += float(np.sum(ld))
+        dof = n_obs - p
+        ypy = max(ypy, 1e-300)
+        return -0.5 * (dof * math.log(ypy) + logdet_v + logdet_n), ypy / dof
+
+
+def _variance_components(jmat, umat, r, st, active, var_s, var_f, estimate_s, estimate_f,
+                         lam_scale):
+    """REML estimates of (var_s, var_f) at fixed Jacobian and residual.
+
+    ``estimate_f``: maximise the profile restricted likelihood over λ = var_f / var_s ≥ 0
+    (bounded Brent search in log λ plus the boundary λ = 0). Otherwise var_f is held and
+    var_s (if ``estimate_s``) is the REML value, i.e. the reduced χ² of the weighted fit.
+    """
+    from scipy.optimize import minimize_scalar
+
+    gls = _GLS(jmat, umat, r, st.sigma, active, st.fidx, st.starts, 1.0, 0.0)
+
+    def at(lam):
+        gls.set_var(1.0, lam)
+        return gls.restricted_loglik()
+
+    if estimate_f:
+        lo, hi = math.log(lam_scale) - 18.0, math.log(lam_scale) + 10.0
+        res = minimize_scalar(lambda t: -at(math.exp(t))[0], bounds=(lo, hi), method="bounded",
+                              options={"xatol": 1e-3})
+        l_in, vs_in = at(math.exp(res.x))
+        l0, vs0 = at(0.0)
+        if l0 >= l_in:
+            return vs0, 0.0
+        return vs_in, math.exp(res.x) * vs_in
+    if not estimate_s:
+        return var_s, var_f
+    for _ in range(50):
+        lam = var_f / var_s
+        _, nvs = at(lam)
+        done = abs(nvs - var_s) <= 1e-8 * var_s
+        var_s = nvs
+        if done or var_f == 0:
+            break
+    return var_s, var_f
+
+
+@dataclass
+class _EngineResult:
+    model: CameraModel
+    dbeta: np.ndarray
+    cov: np.ndarray
+    var_s: float
+    var_f: float
+    r: np.ndarray
+    chi2: float
+    n_iter: int
+    converged: bool
+
+
+def _engine(model, dbeta, stars: _Stars, spec: _Spec, active, var_s, var_f, *,
+            estimate_s=True, estimate_f=False, mode="lm", max_iter=50, tol=1e-6):
+    """Iterate the linearised GLS step and the variance components to convergence."""
+    n_obs = 2 * int(active.sum())
+    if n_obs <= spec.size:
+        raise SolveError(f"{int(active.sum())} star(s) cannot determine {spec.size} parameters")
+    damping = 1e-3 if mode == "lm" else 0.0
+    # natural scale of λ = var_f / var_s: one star's noise as an arcsec shift on the sky
+    lam_scale = (float(np.median(stars.sigma)) * model.scale_arcsec) ** 2
+    r, fs = _residuals(model, dbeta, stars)
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):  # noqa: B007
+        jmat, umat = _jacobian(model, fs, stars, spec)
+        gls = _GLS(jmat, umat, r, stars.sigma, active, stars.fidx, stars.starts, var_s, var_f)
+        # variance components at the linearised solution (fixed Jacobian)
+        if estimate_s or estimate_f:
+            var_s, var_f = _variance_components(jmat, umat, r, stars, active, var_s, var_f,
+                                                estimate_s, estimate_f, lam_scale)
+            gls.set_var(var_s, var_f)
+        step = gls.solve()
+        cost0 = gls.chi2(r)
+        new_model, new_dbeta = _apply(model, dbeta, spec, step)
+        r_new, fs_new = _residuals(new_model, new_dbeta, stars)
+        if mode == "lm":
+            cost_new = gls.chi2(r_new)
+            tries = 0
+            while cost_new > cost0 * (1 + 1e-12) and tries < 12:
+                damping = max(damping * 10.0, 1e-3)
+                step = gls.solve(damping)
+                new_model, new_dbeta = _apply(model, dbeta, spec, step)
+                r_new, fs_new = _residuals(new_model, new_dbeta, stars)
+                cost_new = gls.chi2(r_new)
+                tries += 1
+            damping = max(damping / 10.0, 0.0)
+        model, dbeta, r, fs = new_model, new_dbeta, r_new, fs_new
+        sig = np.sqrt(np.diag(gls.covariance()))
+        if np.all(np.abs(step) <= tol * np.maximum(sig, 1e-12)) or np.all(np.abs(step) < 1e-12):
+            converged = True
+            break
+    jmat, umat = _jacobian(model, fs, stars, spec)
+    gls = _GLS(jmat, umat, r, stars.sigma, active, stars.fidx, stars.starts, var_s, var_f)
+    cov = gls.covariance()
+    return _EngineResult(model=model, dbeta=dbeta, cov=cov, var_s=var_s, var_f=var_f, r=r,
+                         chi2=gls.chi2(r), n_iter=it, converged=converged)
+
+
+# --------------------------------------------------------------------------------------------
+# results
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class FrameSolution:
+    """The result for one frame of a cycle.
+
+    ``lon_deg``/``lat_deg`` and their σ are the station fix of this frame alone (pivot, F,
+    θ₀ and distortion held at the cycle values; the per-frame error component included).
+    ``sigma_lon_arcsec`` is on the sky (σ_Λ·cos Φ). Pixel quantities in px.
+    """
+
+    index: int
+    key: object
+    rotation_deg: float
+    dbeta_arcsec: float
+    sigma_dbeta_arcsec: float
+    tilt_x_arcsec: float
+    tilt_y_arcsec: float
+    n_stars: int
+    n_rejected: int
+    rms_px: float
+    lon_deg: float = float("nan")
+    lat_deg: float = float("nan")
+    sigma_lon_arcsec: float = float("nan")
+    sigma_lat_arcsec: float = float("nan")
+    time_utc: str | None = None
+    file: str | None = None
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["frame"] = d.pop("key")
+        d["frame"] = d["frame"] if isinstance(d["frame"], str | int) else str(d["frame"])
+        return d
+
+
+@dataclass
+class CycleSolution:
+    """The compensator's result for one frame or a cycle (see the module docstring).
+
+    Attributes
+    ----------
+    model : the fitted :class:`CameraModel` (station Λ, Φ; F; θ₀; s; p; pivot; …).
+    nominal : the nominal/initial model the error parameters are relative to (its station
+        is the initial station; sense and parity as determined).
+    frames : one :class:`FrameSolution` per frame, in the order of the frame labels.
+    parameters, sigma : the fitted values and their 1σ, keys as in ``fit-stars --json``:
+        ``lon_deg``, ``lat_deg``, ``focal_px``, ``focal_mm``, ``theta_deg`` (θ₀), ``xc``,
+        ``yc``, ``dbeta_arcsec`` (list per frame), optional ``axis_x_arcsec``,
+        ``axis_y_arcsec``, ``k1``, ``k2``; ``parameters`` also has ``parity`` (the sense is
+        ``model.sense``).
+    covariance, covariance_names : covariance of the fitted parameter vector in the units
+        of :data:`GLOBAL_PARAMETERS` (arcsec of angle, px, 1) with Δβ of free frames last.
+    residuals : a Table per star (in the caller's order): ``id``, ``frame``, ``x``, ``y``,
+        ``x_model``, ``y_model``, ``dx``, ``dy`` (observed − model), ``x_corr``, ``y_corr``
+        (compensated: observed minus the fitted error effects, i.e. the image a nominal
+        camera at the fitted station would have recorded), ``sigma``, ``weight``,
+        ``rejected``, ``lon``, ``lat``.
+    rejected : list of dicts (``index``, ``id``, ``frame``, ``x``, ``y``, ``dx``, ``dy``,
+        ``norm``) of the rejected stars.
+    """
+
+    model: CameraModel
+    nominal: CameraModel
+    frames: list
+    parameters: dict
+    sigma: dict
+    covariance: np.ndarray
+    covariance_names: list
+    residuals: Table
+    rejected: list
+    sigma_scale: float
+    frame_sigma_arcsec: float
+    frame_sigma_estimated: bool
+    chi2_reduced: float
+    n_stars: int
+    n_iter: int
+    converged: bool
+    mode: str
+    dbeta_constraint: str
+    pivot_fixed: bool
+    notes: list = field(default_factory=list)
+    geodetic: tuple | None = None
+
+    # -- station -----------------------------------------------------------------------------
+    @property
+    def rms_px(self) -> float:
+        """Per-axis RMS of the residuals of the accepted stars (px)."""
+        t = self.residuals
+        ok = ~np.asarray(t["rejected"])
+        return rms_px(np.asarray(t["dx"])[ok], np.asarray(t["dy"])[ok])
+
+    @property
+    def station_covariance(self) -> np.ndarray:
+        """2×2 covariance of (Λ, Φ) in arcsec² (Λ as a longitude angle)."""
+        i = [self.covariance_names.index("lon"), self.covariance_names.index("lat")]
+        return self.covariance[np.ix_(i, i)]
+
+    def station(self) -> dict:
+        """``lat_deg``, ``lon_deg``, ``sigma_lat_arcsec``, ``sigma_lon_arcsec`` (on the sky,
+        σ_Λ·cos Φ) and the correlation ``corr_lat_lon``."""
+        c = self.station_covariance
+        slon = math.sqrt(c[0, 0])
+        slat = math.sqrt(c[1, 1])
+        return {"lat_deg": self.model.lat_deg, "lon_deg": float(wrap_lon(self.model.lon_deg)),
+                "sigma_lat_arcsec": slat,
+                "sigma_lon_arcsec": slon * math.cos(math.radians(self.model.lat_deg)),
+                "corr_lat_lon": float(c[0, 1] / (slon * slat))}
+
+    def dov(self) -> dict | None:
+        """Deflection of the vertical ξ = Φ − φ, η = (Λ − λ)·cos φ (arcsec) and their 1σ."""
+        if self.geodetic is None:
+            return None
+        glon, glat = self.geodetic
+        c = self.station_covariance
+        cphi = math.cos(math.radians(glat))
+        return {"xi_arcsec": (self.model.lat_deg - glat) * 3600.0,
+                "eta_arcsec": float(wrap_lon(self.model.lon_deg - glon)) * 3600.0 * cphi,
+                "sigma_xi_arcsec": math.sqrt(c[1, 1]),
+                "sigma_eta_arcsec": math.sqrt(c[0, 0]) * cphi,
+                "geodetic_lat_deg": glat, "geodetic_lon_deg": glon}
+
+    def error_table(self) -> Table:
+        """The fitted error parameters against the nominal model, like the paper's Table 5.
+
+        Rows Δβ (RMS over frames of Δβ_k, arcsec), Δθ₀ (arcsec), ΔΛ (arcsec of longitude),
+        ΔΦ (arcsec), Δf (mm), Δx′, Δy′ (px, pivot minus nominal pivot).
+        """
+        m, n0, p, s = self.model, self.nominal, self.parameters, self.sigma
+        db = np.asarray(p["dbeta_arcsec"], dtype=float)
+        rows = [
+            ("dbeta_rms", "Δβ (RMS over frames)", float(np.sqrt(np.mean(db**2))), float("nan"),
+             "arcsec"),
+            ("dtheta0", "Δθ₀", (m.theta0_deg - n0.theta0_deg) * 3600.0, s["theta_deg"] * 3600,
+             "arcsec"),
+            ("dlon", "ΔΛ", float(wrap_lon(m.lon_deg - n0.lon_deg)) * 3600.0,
+             s["lon_deg"] * 3600.0, "arcsec"),
+            ("dlat", "ΔΦ", (m.lat_deg - n0.lat_deg) * 3600.0, s["lat_deg"] * 3600.0, "arcsec"),
+            ("dfocal", "Δf", m.focal_mm - n0.focal_mm, s["focal_mm"], "mm"),
+            ("dxc", "Δx′", m.xc - n0.xc, s["xc"], "px"),
+            ("dyc", "Δy′", m.yc - n0.yc, s["yc"], "px"),
+        ]
+        return Table(rows=rows, names=("key", "parameter", "value", "sigma", "unit"))
+
+    def to_dict(self) -> dict:
+        """A JSON-ready summary (docs/cli.md, ``fit-stars`` and ``fix.json``)."""
+        et = self.error_table()
+        return {
+            "n_stars": self.n_stars,
+            "n_frames": len(self.frames),
+            "rms_px": self.rms_px,
+            "station": self.station(),
+            "dov": self.dov(),
+            "parameters": self.parameters,
+            "sigma": self.sigma,
+            "error_parameters": {r["key"]: {"value": float(r["value"]), "sigma": float(r["sigma"]),
+                                            "unit": str(r["unit"])} for r in et},
+            "frames": [f.to_dict() for f in self.frames],
+            "covariance": {"names": self.covariance_names, "units": [
+                GLOBAL_PARAMETERS.get(n, "arcsec") for n in self.covariance_names],
+                "matrix": self.covariance.tolist()},
+            "sigma_scale": self.sigma_scale,
+            "frame_sigma_arcsec": self.frame_sigma_arcsec,
+            "frame_sigma_estimated": self.frame_sigma_estimated,
+            "chi2_reduced": self.chi2_reduced,
+            "rotation_sense": self.model.sense,
+            "dbeta_constraint": self.dbeta_constraint,
+            "pivot_fixed": self.pivot_fixed,
+            "mode": self.mode,
+            "n_iter": self.n_iter,
+            "converged": self.converged,
+            "notes": list(self.notes),
+            "rejected": self.rejected,
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# the public fits
+# --------------------------------------------------------------------------------------------
+
+def _dbeta_map(k: int, constraint: str) -> np.ndarray | None:
+    if k < 2:
+        return None
+    if constraint == "sum":
+        t = np.zeros((k, k - 1))
+        t[1:, :] = np.eye(k - 1)
+        t[0, :] = -1.0
+        return t
+    if constraint == "first":
+        t = np.zeros((k, k - 1))
+        t[1:, :] = np.eye(k - 1)
+        return t
+    raise InputError(f"dbeta_constraint must be 'sum' or 'first', not {constraint!r}")
+
+
+def _clip(r, stars: _Stars, active, clip):
+    """New active mask from 2-D residuals normalised by σ_j and a robust scale."""
+    dx = r[:, 0].copy()
+    dy = r[:, 1].copy()
+    for k in range(stars.n_frames):
+        sel = (stars.fidx == k)
+        ok = sel & active
+        if ok.sum() >= 3:
+            dx[sel] -= np.median(dx[ok])
+            dy[sel] -= np.median(dy[ok])
+    d2 = (dx * dx + dy * dy) / stars.sigma**2
+    tau2 = np.median(d2[active]) / (2.0 * math.log(2.0))
+    norm = np.sqrt(d2 / max(tau2, 1e-300))
+    return norm <= clip, norm
+
+
+def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
+              width=None, height=None, parity=None, sense=None, fix_pivot=None,
+              fit_distortion=False, fit_axis=False, dbeta_constraint="sum",
+              frame_sigma_arcsec=None, robust=True, clip=4.0, mode="lm",
+              max_iter=50, frame_info=None, per_frame=True) -> CycleSolution:
+    """Fit the camera model to the stars of one frame or a cycle; the station fix.
+
+    Parameters
+    ----------
+    stars : astropy Table (see :func:`stars_from_table`); pixels 0-based, x = column.
+    model0 : the nominal camera (station guess, f, pixel size, sensor, pivot, θ₀). Its
+        station should lie within the field; None builds one from the data (station: mean
+        star direction; F, θ₀ from the similarity fit; sensor size from ``width``/``height``).
+    geodetic : (lon_deg, lat_deg) geodetic coordinates for the deflection of the vertical.
+    width, height : sensor size (px) when ``model0`` is None.
+    parity, sense : ±1 to impose; None (default) determines them from the data.
+    fix_pivot : hold the pivot at ``model0``'s (default: only when the frames do not span
+        two turntable angles).
+    fit_distortion : fit k1, k2 about the principal point (held at ``model0``'s).
+    fit_axis : fit the optical-axis offset (cycle only; second-order effect, weakly determined).
+    dbeta_constraint : "sum" (Σ Δβ_k = 0) or "first" (Δβ of the first frame = 0).
+    frame_sigma_arcsec : the per-frame common error (arcsec on the sky); None estimates it
+        (REML) in a cycle of ≥ 4 frames and sets it to 0 for fewer frames.
+    robust : iterative σ-clipping at ``clip`` × robust scale (2-D residual).
+    mode : "lm" (default) or "paper" (see the module docstring).
+    frame_info : optional dict frame label -> dict with ``time_utc`` and ``file``.
+    per_frame : also compute the station fix of every frame alone.
+
+    Returns
+    -------
+    CycleSolution
+    """
+    if mode not in ("lm", "paper"):
+        raise InputError(f"mode must be 'lm' or 'paper', not {mode!r}")
+    st = stars_from_table(stars)
+    notes = []
+    k = st.n_frames
+    counts = np.bincount(st.fidx, minlength=k)
+    if np.any(counts < MIN_STARS_PER_FRAME):
+        bad = [str(st.frame_keys[i]) for i in np.nonzero(counts < MIN_STARS_PER_FRAME)[0]]
+        raise SolveError(f"frame(s) {', '.join(bad)} have fewer than {MIN_STARS_PER_FRAME} "
+                         "stars")
+    if model0 is None:
+        if width is None or height is None:
+            raise InputError("without a nominal camera model the sensor width and height are "
+                             "needed (the pivot defaults to the sensor centre)")
+        v = unit_vector(st.lon, st.lat).mean(axis=0)
+        lon0, lat0 = vector_to_lonlat(v)
+        model0 = CameraModel(lon_deg=float(lon0), lat_deg=float(lat0), width=int(width),
+                             height=int(height))
+        given_model = False
+    else:
+        given_model = True
+    pivot0 = (model0.xc, model0.yc)
+    sim = initial_similarity(st, model0.lon_deg, model0.lat_deg, pivot0, parity=parity,
+                             sense=sense)
+    notes.append(f"parity p = {sim['parity']:+d}: {sim['parity_how']}")
+    s = sim["sense"] if sim["sense"] is not None else model0.sense
+    notes.append(f"rotation sense s = {s:+d}: {sim['sense_how']}"
+                 + ("" if sim["sense"] is not None else f"; the nominal model's {s:+d} kept"))
+    if fix_pivot is None:
+        fix_pivot = not sim["distinct_rotations"]
+    if fix_pivot:
+        why = ("one frame cannot locate it" if k == 1 else
+               "the frames span one turntable angle only" if not sim["distinct_rotations"]
+               else "requested")
+        notes.append(f"pivot fixed at ({model0.xc:.3f}, {model0.yc:.3f}) px ({why}; it trades "
+                     "against the station)")
+    nominal = model0.replace(parity=sim["parity"], sense=s)
+    if given_model:
+        # keep the nominal θ₀ unless it disagrees with the data by more than a degree
+        dth = (sim["theta0_deg"] - nominal.theta0_deg + 180.0) % 360.0 - 180.0
+        if abs(dth) > 1.0:
+            notes.append(f"nominal θ₀ replaced by the data's {sim['theta0_deg']:.4f}° "
+                         f"(it differed by {dth:.3f}°)")
+            nominal = nominal.replace(theta0_deg=sim["theta0_deg"])
+        if abs(sim["focal_px"] / nominal.focal_px - 1.0) > 0.02:
+            notes.append(f"nominal F replaced by the data's {sim['focal_px']:.2f} px (it was "
+                         f"{nominal.focal_px:.2f} px)")
+            nominal = nominal.replace(focal_px=sim["focal_px"])
+    else:
+        nominal = nominal.replace(theta0_deg=sim["theta0_deg"], focal_px=sim["focal_px"])
+    start = nominal.replace(theta0_deg=sim["theta0_deg"], focal_px=sim["focal_px"],
+                            lon_deg=sim["lon_deg"], lat_deg=sim["lat_deg"])
+    if not given_model:
+        nominal = nominal.replace(lon_deg=sim["lon_deg"], lat_deg=sim["lat_deg"])
+
+    names = ["lon", "lat", "theta0", "focal_px"]
+    if not fix_pivot:
+        names += ["xc", "yc"]
+    if fit_axis:
+        if k < 2 or fix_pivot:
+            raise InputError("the optical-axis offset needs a cycle of several turntable angles")
+        names += ["axis_x", "axis_y"]
+    if fit_distortion:
+        names += ["k1", "k2"]
+    tmat = _dbeta_map(k, dbeta_constraint)
+    spec = _Spec(names=names, tmat=tmat)
+    if tmat is not None:
+        notes.append("Δβ constraint: " + ("Σ_k Δβ_k = 0 (θ₀ is the mean image rotation offset)"
+                                          if dbeta_constraint == "sum"
+                                          else "Δβ of the first frame = 0"))
+    paper = mode == "paper"
+    if frame_sigma_arcsec is not None:
+        var_f, estimate_f = float(frame_sigma_arcsec) ** 2, False
+        notes.append(f"per-frame error component fixed at {float(frame_sigma_arcsec):.4g} arcsec")
+    elif paper:
+        var_f, estimate_f = 0.0, False
+        notes.append("paper mode: no per-frame error component (independent stars)")
+    elif k >= 4:
+        var_f, estimate_f = None, True
+    else:
+        var_f, estimate_f = 0.0, False
+        notes.append(f"per-frame error component not estimable from {k} frame(s): set to 0 "
+                     "(give frame_sigma_arcsec to include it)")
+    if var_f is None:
+        # start at a quarter of the star noise of one star, as an arcsec shift on the sky
+        var_f = (0.5 * float(np.median(st.sigma)) * start.scale_arcsec) ** 2
+
+    active = np.ones(len(st.x), dtype=bool)
+    dbeta = np.zeros(k)
+    res = _engine(start, dbeta, st, spec, active, 1.0, var_f, estimate_s=True,
+                  estimate_f=estimate_f, mode=mode, max_iter=max_iter)
+    norm = np.zeros(len(st.x))
+    n_rounds = 0
+    if robust and not paper:
+        _, norm = _clip(res.r, st, active, clip)
+        if np.any(norm > clip):
+            # a robust start first: Cauchy-weighted iterations (IRLS), so that gross outliers
+            # do not drag the solution before the clipping judges the stars
+            for _ in range(8):
+                wts = 1.0 / (1.0 + (norm / 2.385) ** 2)
+                stw = dataclasses.replace(st, sigma=st.sigma / np.sqrt(wts))
+                res = _engine(res.model, res.dbeta, stw, spec, active, res.var_s, 0.0,
+                              estimate_s=True, estimate_f=False, mode=mode, max_iter=10,
+                              tol=1e-3)
+                _, new_norm = _clip(res.r, st, active, clip)
+                if np.allclose(new_norm > clip, norm > clip) and np.max(
+                        np.abs(new_norm - norm)) < 0.01 * clip:
+                    norm = new_norm
+                    break
+                norm = new_norm
+            active = norm <= clip
+            counts = np.bincount(st.fidx[active], minlength=k)
+            if np.any(counts < MIN_STARS_PER_FRAME):
+                raise SolveError("outlier rejection left a frame with fewer than "
+                                 f"{MIN_STARS_PER_FRAME} stars: the data are inconsistent")
+            res = _engine(res.model, res.dbeta, st, spec, active, res.var_s, var_f,
+                          estimate_s=True, estimate_f=estimate_f, mode=mode, max_iter=max_iter)
+        for n_rounds in range(1, 21):  # noqa: B007
+            new_active, norm = _clip(res.r, st, active, clip)
+            counts = np.bincount(st.fidx[new_active], minlength=k)
+            if np.any(counts < MIN_STARS_PER_FRAME):
+                raise SolveError("σ-clipping left a frame with fewer than "
+                                 f"{MIN_STARS_PER_FRAME} stars: the data are inconsistent")
+            if np.array_equal(new_active, active):
+                break
+            active = new_active
+            res = _engine(res.model, res.dbeta, st, spec, active, res.var_s,
+                          max(res.var_f, 1e-8) if estimate_f else res.var_f,
+                          estimate_s=True, estimate_f=estimate_f, mode=mode,
+                          max_iter=max_iter)
+    if estimate_f:
+        notes.append(f"per-frame error component estimated (REML): σ_f = "
+                     f"{math.sqrt(res.var_f):.4g} arcsec")
+    if not res.converged:
+        notes.append(f"the iteration did not converge in {max_iter} steps")
+    return _assemble(res, st, spec, nominal, active, norm, notes, geodetic=geodetic,
+                     mode=mode, dbeta_constraint=dbeta_constraint, pivot_fixed=fix_pivot,
+                     estimate_f=estimate_f, frame_info=frame_info, per_frame=per_frame,
+                     fit_distortion=fit_distortion, fit_axis=fit_axis)
+
+
+def fit_frame(stars, model0: CameraModel | None = None, **kwargs) -> CycleSolution:
+    """Fit one frame (all stars belong to it; the pivot is held, see :func:`fit_cycle`)."""
+    t = stars if isinstance(stars, Table) else Table(stars)
+    if "frame" in t.colnames and len(np.unique(np.asarray(t["frame"]))) > 1:
+        raise InputError("fit_frame takes the stars of one frame; use fit_cycle for a cycle")
+    return fit_cycle(t, model0, **kwargs)
+
+
+def _assemble(res: _EngineResult, st: _Stars, spec: _Spec, nominal, active, norm, notes, *,
+              geodetic, mode, dbeta_constraint, pivot_fixed, estimate_f, frame_info,
+              per_frame, fit_distortion, fit_axis):
+    model = res.model
+    cov = res.cov
+    k = st.n_frames
+    cnames = list(spec.names) + [f"dbeta_{st.frame_keys[i]}" for i in range(1, k)
+                                 if spec.n_dbeta]
+    if spec.n_dbeta:
+        cnames = list(spec.names) + [f"dbeta[{i}]" for i in range(1, k)]
+    sig = np.sqrt(np.diag(cov))
+    sd = dict(zip(spec.names, sig[: len(spec.names)]))
+    # Δβ per frame and its σ through the constraint map
+    if spec.n_dbeta:
+        ng = len(spec.names)
+        cdb = spec.tmat @ cov[ng:, ng:] @ spec.tmat.T
+        sdb = np.sqrt(np.maximum(np.diag(cdb), 0.0))
+    else:
+        sdb = np.zeros(k)
+    fpx_to_mm = model.pixel_um / 1000.0
+    params = {
+        "lon_deg": float(wrap_lon(model.lon_deg)), "lat_deg": model.lat_deg,
+        "focal_px": model.focal_px, "focal_mm": model.focal_mm,
+        "theta_deg": float(wrap_lon(model.theta0_deg)), "parity": model.parity,
+        "xc": model.xc, "yc": model.yc,
+        "dbeta_arcsec": [float(v) for v in res.dbeta],
+    }
+    sigma = {
+        "lon_deg": sd["lon"] / 3600.0, "lat_deg": sd["lat"] / 3600.0,
+        "focal_px": sd["focal_px"], "focal_mm": sd["focal_px"] * fpx_to_mm,
+        "theta_deg": sd["theta0"] / 3600.0,
+        "xc": sd.get("xc", 0.0), "yc": sd.get("yc", 0.0),
+        "dbeta_arcsec": [float(v) for v in sdb],
+    }
+    if fit_axis:
+        params["axis_x_arcsec"], params["axis_y_arcsec"] = model.axis_x_arcsec, model.axis_y_arcsec
+        sigma["axis_x_arcsec"], sigma["axis_y_arcsec"] = sd["axis_x"], sd["axis_y"]
+    if fit_distortion:
+        params["k1"], params["k2"] = model.k1, model.k2
+        sigma["k1"], sigma["k2"] = sd["k1"], sd["k2"]
+
+    # residuals and compensation
+    r = res.r
+    fs = st.frame_state(res.dbeta)
+    xm, ym = st.x - r[:, 0], st.y - r[:, 1]
+    ideal = nominal.replace(lon_deg=model.lon_deg, lat_deg=model.lat_deg)
+    xi_, yi_ = ideal.project(st.lon, st.lat, FrameState(rotation_deg=st.rotation[st.fidx]))
+    # corrected = observed − (fitted model − ideal model): observed minus the error effects
+    x_corr = st.x - (xm - xi_)
+    y_corr = st.y - (ym - yi_)
+    del fs
+    inv = np.empty_like(st.order)
+    inv[st.order] = np.arange(len(st.order))
+    keys = np.array([str(v) for v in st.frame_keys])
+    tab = Table()
+    tab["id"] = st.ids[inv]
+    tab["frame"] = keys[st.fidx][inv]
+    tab["x"] = st.x[inv]
+    tab["y"] = st.y[inv]
+    tab["lon"] = st.lon[inv]
+    tab["lat"] = st.lat[inv]
+    tab["x_model"] = xm[inv]
+    tab["y_model"] = ym[inv]
+    tab["dx"] = r[inv, 0]
+    tab["dy"] = r[inv, 1]
+    tab["x_corr"] = x_corr[inv]
+    tab["y_corr"] = y_corr[inv]
+    tab["sigma"] = st.sigma[inv]
+    tab["weight"] = (np.where(active, 1.0 / (res.var_s * st.sigma**2), 0.0))[inv]
+    tab["rejected"] = (~active)[inv]
+    tab["norm_residual"] = norm[inv]
+    for c in ("x", "y", "x_model", "y_model", "dx", "dy", "x_corr", "y_corr", "sigma"):
+        tab[c].unit = "pix"
+    tab["lon"].unit = tab["lat"].unit = "deg"
+    rejected = []
+    for i in np.nonzero(~active)[0]:
+        rejected.append({"index": int(st.order[i]), "id": str(st.ids[i]),
+                         "frame": str(keys[st.fidx[i]]), "x": float(st.x[i]),
+                         "y": float(st.y[i]), "dx": float(r[i, 0]), "dy": float(r[i, 1]),
+                         "norm": float(norm[i])})
+    rejected.sort(key=lambda d: d["index"])
+
+    frames = []
+    info = frame_info or {}
+    for i in range(k):
+        sel = st.fidx == i
+        ok = sel & active
+        fi = info.get(st.frame_keys[i], {}) if isinstance(info, dict) else {}
+        frames.append(FrameSolution(
+            index=i, key=st.frame_keys[i], rotation_deg=float(st.rotation[i]),
+            dbeta_arcsec=float(res.dbeta[i]), sigma_dbeta_arcsec=float(sdb[i]),
+            tilt_x_arcsec=float(st.tilt_x[i]), tilt_y_arcsec=float(st.tilt_y[i]),
+            n_stars=int(ok.sum()), n_rejected=int((sel & ~active).sum()),
+            rms_px=rms_px(r[ok, 0], r[ok, 1]), time_utc=fi.get("time_utc"),
+            file=fi.get("file")))
+    if per_frame and k > 1:
+        _per_frame_fixes(res, st, frames, active)
+    elif k == 1:
+        c = cov[:2, :2]
+        frames[0].lon_deg = float(wrap_lon(model.lon_deg))
+        frames[0].lat_deg = model.lat_deg
+        frames[0].sigma_lon_arcsec = math.sqrt(c[0, 0]) * math.cos(math.radians(model.lat_deg))
+        frames[0].sigma_lat_arcsec = math.sqrt(c[1, 1])
+    dof = 2 * int(active.sum()) - spec.size
+    return CycleSolution(
+        model=model, nominal=nominal, frames=frames, parameters=params, sigma=sigma,
+        covariance=cov, covariance_names=cnames, residuals=tab, rejected=rejected,
+        sigma_scale=math.sqrt(res.var_s), frame_sigma_arcsec=math.sqrt(res.var_f),
+        frame_sigma_estimated=estimate_f, chi2_reduced=res.chi2 / max(dof, 1),
+        n_stars=int(active.sum()), n_iter=res.n_iter, converged=res.converged, mode=mode,
+        dbeta_constraint=dbeta_constraint if k > 1 else "none (one frame)",
+        pivot_fixed=bool(pivot_fixed), notes=notes,
+        geodetic=None if geodetic is None else (float(geodetic[0]), float(geodetic[1])))
+
+
+def _per_frame_fixes(res: _EngineResult, st: _Stars, frames, active):
+    """Station fix of each frame alone: Λ, Φ and θ_k free, everything else at the cycle fit."""
+    model = res.model
+    for i, fr in enumerate(frames):
+        sel = np.nonzero(st.fidx == i)[0]
+        sub = _Stars(x=st.x[sel], y=st.y[sel], lon=st.lon[sel], lat=st.lat[sel],
+                     sigma=st.sigma[sel], fidx=np.zeros(len(sel), dtype=int),
+                     order=np.arange(len(sel)), ids=st.ids[sel], frame_keys=[fr.key],
+                     rotation=st.rotation[i:i + 1], tilt_x=st.tilt_x[i:i + 1],
+                     tilt_y=st.tilt_y[i:i + 1], starts=np.array([0]))
+        spec = _Spec(names=["lon", "lat", "theta0"], tmat=None)
+        try:
+            r1 = _engine(model, res.dbeta[i:i + 1], sub, spec, active[sel], res.var_s, res.var_f,
+                         estimate_s=False, estimate_f=False, mode="lm", max_iter=10,
+                         tol=1e-3)
+        except SolveError:
+            continue
+        c = r1.cov
+        fr.lon_deg = float(wrap_lon(r1.model.lon_deg))
+        fr.lat_deg = r1.model.lat_deg
+        fr.sigma_lon_arcsec = math.sqrt(c[0, 0]) * math.cos(math.radians(r1.model.lat_deg))
+        fr.sigma_lat_arcsec = math.sqrt(c[1, 1])
+
+
+def compensate(solution: CycleSolution) -> Table:
+    """The compensated (ideal) image coordinates of every star (px, 0-based).
+
+    ``x_corr = x − (x_model − x_ideal)``: the observed coordinates minus the fitted error
+    effects, where ``x_ideal`` is the image a nominal camera (nominal f, pivot, θ₀, no Δβ, no
+    tilt, no axis offset, no distortion) at the fitted station would record.
+    """
+    return solution.residuals[["id", "frame", "x", "y", "x_corr", "y_corr", "rejected"]]

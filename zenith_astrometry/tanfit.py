@@ -1,0 +1,271 @@
+"""The standard TAN / TAN-SIP comparison fits and the TAN-based station fix.
+
+What a general-purpose calibrator would do with the same stars: one WCS per frame, fitted
+by astropy's :func:`~astropy.wcs.utils.fit_wcs_from_points` (unweighted, no rejection) with
+the zenith as projection point (``proj_point``), as TAN and as TAN-SIP of order 2 and 3,
+plus a weighted linear TAN fit of our own (CRVAL at the same projection point; CD and CRPIX
+by weighted least squares in pixel space, where the centroid errors live). The world
+coordinates are the stars' apparent Earth-fixed (L, B), treated as a spherical coordinate
+pair (``CTYPE`` ``TLON-TAN`` / ``TLAT-TAN`` in the written headers; astropy fits them as a
+longitude/latitude pair of the same handedness as RA/Dec).
+
+The TAN-based station fix: a direction parallel to the turntable axis is imaged at the same
+pixel in every frame, so the pixel that two frames 180° apart map to the same direction is
+the image of the axis and its direction is the TAN estimate of (Λ, Φ) (no tiltmeter
+correction, no shared camera model). Pixels are 0-based, x = column; ``rms_px`` is the
+per-axis RMS √(mean((dx² + dy²)/2)).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from astropy.table import Table
+
+from zenith_astrometry.camera import gnomonic_standard, unit_vector, vector_to_lonlat, wrap_lon
+from zenith_astrometry.exceptions import InputError
+from zenith_astrometry.solver import rms_px
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FrameTanFits", "TanComparison", "fit_tan_frame", "tan_comparison", "weighted_tan"]
+
+SIP_ORDERS = (2, 3)
+
+
+def _wcs_residuals(wcs, x, y, lon, lat):
+    """Pixel residuals observed − WCS(world) (px, 0-based)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        xm, ym = wcs.all_world2pix(np.asarray(lon), np.asarray(lat), 0, quiet=True)
+    return np.asarray(x) - xm, np.asarray(y) - ym
+
+
+def _astropy_fit(x, y, lon, lat, proj_point, sip_degree=None):
+    from astropy import units as u
+    from astropy.coordinates import SkyCoord
+    from astropy.wcs.utils import fit_wcs_from_points
+
+    world = SkyCoord(np.asarray(lon) * u.deg, np.asarray(lat) * u.deg, frame="icrs")
+    pp = SkyCoord(proj_point[0] * u.deg, proj_point[1] * u.deg, frame="icrs")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        wcs = fit_wcs_from_points((np.asarray(x, float), np.asarray(y, float)), world,
+                                  proj_point=pp, projection="TAN", sip_degree=sip_degree)
+    _rename_earth_fixed(wcs)
+    return wcs
+
+
+def _rename_earth_fixed(wcs):
+    """Label the axes as the Earth-fixed (L, B) pair (the numbers are unchanged)."""
+    sip = wcs.sip is not None
+    wcs.wcs.ctype = ["TLON-TAN-SIP", "TLAT-TAN-SIP"] if sip else ["TLON-TAN", "TLAT-TAN"]
+    wcs.wcs.radesys = ""
+    wcs.wcs.equinox = np.nan
+    wcs.wcs.set()
+
+
+def weighted_tan(x, y, lon, lat, proj_point, sigma=None):
+    """Weighted linear TAN fit: (x, y) = c + A·(ξ, η) about ``proj_point`` (deg).
+
+    The centroid errors are in pixels, so the fit is in pixel space with weights 1/σ².
+    Returns an astropy WCS (0-based pixels map through ``origin=0``; CRPIX is 1-based as
+    FITS requires) with CRVAL = ``proj_point``.
+    """
+    from astropy.wcs import WCS
+
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    w = np.ones_like(x)
+    if sigma is not None and np.all(np.asarray(sigma, float) > 0):
+        w = 1.0 / np.asarray(sigma, float)
+    xi, eta = gnomonic_standard(lon, lat, proj_point[0], proj_point[1])
+    xi_d, eta_d = np.degrees(xi), np.degrees(eta)
+    a = np.stack([np.ones_like(xi_d), xi_d, eta_d], axis=1) * w[:, None]
+    cx, *_ = np.linalg.lstsq(a, x * w, rcond=None)
+    cy, *_ = np.linalg.lstsq(a, y * w, rcond=None)
+    amat = np.array([[cx[1], cx[2]], [cy[1], cy[2]]])     # px per degree
+    wcs = WCS(naxis=2)
+    wcs.wcs.ctype = ["TLON-TAN", "TLAT-TAN"]
+    wcs.wcs.cunit = ["deg", "deg"]
+    wcs.wcs.crval = [float(proj_point[0]), float(proj_point[1])]
+    wcs.wcs.crpix = [cx[0] + 1.0, cy[0] + 1.0]
+    wcs.wcs.cd = np.linalg.inv(amat)
+    wcs.wcs.set()
+    return wcs
+
+
+@dataclass
+class FrameTanFits:
+    """The comparison fits of one frame: name -> WCS and name -> residual RMS (px)."""
+
+    key: object
+    rotation_deg: float
+    n_stars: int
+    wcs: dict = field(default_factory=dict)
+    rms: dict = field(default_factory=dict)
+    errors: dict = field(default_factory=dict)
+
+
+def fit_tan_frame(x, y, lon, lat, proj_point, sigma=None, key=0, rotation_deg=0.0):
+    """All comparison fits of one frame: ``tan``, ``tan_sip2``, ``tan_sip3``, ``tan_weighted``."""
+    out = FrameTanFits(key=key, rotation_deg=float(rotation_deg), n_stars=len(x))
+    fits = {"tan": lambda: _astropy_fit(x, y, lon, lat, proj_point)}
+    for order in SIP_ORDERS:
+        fits[f"tan_sip{order}"] = (lambda o=order: _astropy_fit(x, y, lon, lat, proj_point, o))
+    fits["tan_weighted"] = lambda: weighted_tan(x, y, lon, lat, proj_point, sigma)
+    for name, fn in fits.items():
+        n_par = 6 if not name.startswith("tan_sip") else 6 + (int(name[-1]) + 1) * (
+            int(name[-1]) + 2) - 6
+        if len(x) * 2 <= n_par:
+            out.errors[name] = f"{len(x)} stars cannot determine {n_par} parameters"
+            continue
+        try:
+            wcs = fn()
+        except Exception as exc:  # a failed comparison fit must not stop the reduction
+            out.errors[name] = f"{type(exc).__name__}: {exc}"
+            continue
+        dx, dy = _wcs_residuals(wcs, x, y, lon, lat)
+        out.wcs[name] = wcs
+        out.rms[name] = rms_px(dx, dy)
+    return out
+
+
+def _fixed_point(wa, wb, proj_point, start):
+    """Pixel (0-based) that two WCS map to the same direction, and that direction (deg)."""
+    from scipy.optimize import least_squares
+
+    def resid(p):
+        la, ba = wa.all_pix2world(p[0], p[1], 0)
+        lb, bb = wb.all_pix2world(p[0], p[1], 0)
+        xa, ya = gnomonic_standard(la, ba, *proj_point)
+        xb, yb = gnomonic_standard(lb, bb, *proj_point)
+        return np.degrees(np.array([xa - xb, ya - yb]).ravel()) * 3600.0
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sol = least_squares(resid, np.asarray(start, float), x_scale=100.0, xtol=1e-12,
+                            ftol=1e-14)
+        la, ba = wa.all_pix2world(sol.x[0], sol.x[1], 0)
+        lb, bb = wb.all_pix2world(sol.x[0], sol.x[1], 0)
+    v = unit_vector(float(la), float(ba)) + unit_vector(float(lb), float(bb))
+    lon, lat = vector_to_lonlat(v)
+    return sol.x, float(lon), float(lat), float(np.max(np.abs(sol.fun)))
+
+
+@dataclass
+class TanComparison:
+    """The TAN comparison over a frame or a cycle.
+
+    ``rms`` maps fit name -> per-axis RMS over all stars of all frames (px), each frame with
+    its own WCS. ``fix`` is the TAN-based station fix (``lat_deg``, ``lon_deg``, the pairs
+    used, their scatter) or None when no two frames are 180° apart.
+    """
+
+    proj_point: tuple
+    frames: list
+    rms: dict
+    fix: dict | None
+    method: str = "tan"
+
+    def to_dict(self) -> dict:
+        d = {name: {"rms_px": v} for name, v in self.rms.items()}
+        d["tan_sip"] = {"rms_px": min((self.rms[f"tan_sip{o}"] for o in SIP_ORDERS
+                                       if f"tan_sip{o}" in self.rms), default=float("nan")),
+                        "orders": {str(o): self.rms.get(f"tan_sip{o}") for o in SIP_ORDERS}}
+        d["proj_point"] = {"lon_deg": self.proj_point[0], "lat_deg": self.proj_point[1]}
+        d["fix"] = self.fix
+        d["frames"] = [{"frame": f.key if isinstance(f.key, str | int) else str(f.key),
+                        "rotation_deg": f.rotation_deg, "n_stars": f.n_stars,
+                        "rms_px": dict(f.rms), "errors": dict(f.errors)} for f in self.frames]
+        return d
+
+
+def tan_comparison(stars: Table, proj_point, *, method="tan", exclude=None,
+                   width=None, height=None) -> TanComparison:
+    """TAN / TAN-SIP fits per frame of a solver star table, and the TAN-based station fix.
+
+    Parameters
+    ----------
+    stars : solver star table (``x``, ``y`` 0-based px, ``lon``, ``lat`` deg, optional
+        ``frame``, ``rotation``, ``sigma``).
+    proj_point : (lon_deg, lat_deg) of the zenith used as projection point (the nominal or
+        geodetic station; not the physical model's fix, so that the comparison is independent).
+    method : which per-frame fit gives the TAN fix (``tan``, ``tan_sip2``, ``tan_sip3``,
+        ``tan_weighted``).
+    exclude : boolean mask of stars to leave out (e.g. the solver's rejected stars), so
+        that both solutions use the same stars.
+    width, height : sensor size (px) for the fixed-point search start (default: the stars'
+        extent).
+    """
+    t = stars if isinstance(stars, Table) else Table(stars)
+    for c in ("x", "y", "lon", "lat"):
+        if c not in t.colnames:
+            raise InputError(f"the star table lacks the column {c!r}")
+    keep = np.ones(len(t), bool) if exclude is None else ~np.asarray(exclude, bool)
+    x = np.asarray(t["x"], float)[keep]
+    y = np.asarray(t["y"], float)[keep]
+    lon = wrap_lon(np.asarray(t["lon"], float)[keep])
+    lat = np.asarray(t["lat"], float)[keep]
+    sig = np.asarray(t["sigma"], float)[keep] if "sigma" in t.colnames else None
+    frame = np.asarray(t["frame"])[keep] if "frame" in t.colnames else np.zeros(len(x), int)
+    rot = np.asarray(t["rotation"], float)[keep] if "rotation" in t.colnames else np.zeros(len(x))
+    pp = (float(wrap_lon(proj_point[0])), float(proj_point[1]))
+    frames = []
+    sums: dict = {}
+    for key in np.unique(frame):
+        sel = frame == key
+        f = fit_tan_frame(x[sel], y[sel], lon[sel], lat[sel], pp,
+                          None if sig is None else sig[sel],
+                          key=key.item() if hasattr(key, "item") else key,
+                          rotation_deg=rot[sel][0])
+        frames.append(f)
+        for name, wcs in f.wcs.items():
+            dx, dy = _wcs_residuals(wcs, x[sel], y[sel], lon[sel], lat[sel])
+            s = sums.setdefault(name, [0.0, 0])
+            s[0] += float(np.sum((dx * dx + dy * dy) / 2.0))
+            s[1] += int(sel.sum())
+    n_all = len(x)
+    rms = {name: math.sqrt(s[0] / s[1]) for name, s in sums.items() if s[1] == n_all}
+    start = ((width - 1) / 2.0 if width else (x.min() + x.max()) / 2.0,
+             (height - 1) / 2.0 if height else (y.min() + y.max()) / 2.0)
+    fix = _tan_fix(frames, pp, method, start)
+    return TanComparison(proj_point=pp, frames=frames, rms=rms, fix=fix, method=method)
+
+
+def _tan_fix(frames, pp, method, start, tol_deg=5.0):
+    """Average the fixed points of all frame pairs 180° (± ``tol_deg``) apart."""
+    pairs = []
+    used = set()
+    for i, fa in enumerate(frames):
+        for j in range(i + 1, len(frames)):
+            fb = frames[j]
+            d = abs((fb.rotation_deg - fa.rotation_deg) % 360.0 - 180.0)
+            if d <= tol_deg and method in fa.wcs and method in fb.wcs and (i, j) not in used:
+                pairs.append((i, j))
+                used.add((i, j))
+    if not pairs:
+        return None
+    pts, vecs, rows = [], [], []
+    for i, j in pairs:
+        p, lon, lat, miss = _fixed_point(frames[i].wcs[method], frames[j].wcs[method], pp, start)
+        pts.append(p)
+        vecs.append(unit_vector(lon, lat))
+        rows.append({"frames": [str(frames[i].key), str(frames[j].key)],
+                     "pixel": [float(p[0]), float(p[1])], "lon_deg": lon, "lat_deg": lat,
+                     "mismatch_arcsec": miss})
+    lon, lat = vector_to_lonlat(np.mean(vecs, axis=0))
+    lon, lat = float(lon), float(lat)
+    cphi = math.cos(math.radians(lat))
+    dl = np.array([float(wrap_lon(r["lon_deg"] - lon)) * 3600.0 * cphi for r in rows])
+    db = np.array([(r["lat_deg"] - lat) * 3600.0 for r in rows])
+    n = len(rows)
+    scat = {"sigma_lat_arcsec": float(np.std(db, ddof=1) / math.sqrt(n)) if n > 1 else None,
+            "sigma_lon_arcsec": float(np.std(dl, ddof=1) / math.sqrt(n)) if n > 1 else None}
+    pix = np.mean(pts, axis=0)
+    return {"lat_deg": lat, "lon_deg": lon, "method": method, "n_pairs": n,
+            "pixel": [float(pix[0]), float(pix[1])], **scat, "pairs": rows}
