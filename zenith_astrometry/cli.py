@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "stars": ("stars", "stars around a site's geodetic zenith with apparent places"),
     "fit-stars": ("fit_stars", "fit the camera model to a star table: station fix, parameters, "
                   "TAN comparison"),
+    "simulate": ("simulate", "simulated DZC cycles with a known truth (FITS frames + truth.json)"),
 }
 
 
