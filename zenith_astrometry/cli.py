@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fit-stars": ("fit_stars", "fit the camera model to a star table: station fix, parameters, "
                   "TAN comparison"),
     "simulate": ("simulate", "simulated DZC cycles with a known truth (FITS frames + truth.json)"),
+    "demo": ("demo", "the main job: simulate a paper-like cycle and reduce it end to end"),
 }
 
 
