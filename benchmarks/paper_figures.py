@@ -181,6 +181,10 @@ def part2():
           f"{np.max(np.abs(dyt - my)):.2f}; paper {tmx} / {tmy}, {tfx} / {tfy}")
     print(f"  fluct is translation-invariant: max|X − mean X| = {ffx / kf:.0f} px from the focal "
           f"figure but {tfy / kb:.0f} px from the turntable figure: no single star set gives both")
+    print("  pooled over positions that include 90°, 180°, 270° with the pivot at the centre of a "
+          "square sensor (or an unclipped field), the star set is invariant under x → y, so "
+          f"max |dx| = max |dy|: the paper's {fmx} ≠ {fmy} needs one frame or an off-centre "
+          "rotation centre")
     print(f"  if fluct were the standard deviation: σ_Y = {ffy / kf:.0f} px with max |Y| = "
           f"{fmy / kf:.0f} px; a filled field has σ = half-width/√3 "
           f"(= {2048 / np.sqrt(3):.0f} px on this sensor): ruled out")
