@@ -211,3 +211,23 @@ def test_default_store_bright_hip_rows(default_store):
         dec_t = np.degrees(dec) + pmdec * dt * MAS
         sep.append(st.angular_distance_deg(ra_t, dec_t, r["ra"], r["dec"]) / MAS)
     assert np.median(sep) < 100
+
+
+def test_build_from_downloaded_sdist(tmp_path, capsys):
+    """`catalog build --from-sdist` on the sdist that the set-up downloaded."""
+    from zenith_astrometry import cli
+
+    root, _ = st.default_store_path()
+    sdist = root / "downloads" / stellarium.SDIST_NAME
+    if not sdist.is_file():
+        msg = f"no downloaded {stellarium.SDIST_NAME} in {sdist.parent}"
+        if os.environ.get("CI"):
+            pytest.fail("in CI ./setup.sh must have downloaded it: " + msg)
+        pytest.skip(msg)
+    out = tmp_path / "store"
+    assert cli.main(["catalog", "build", "--from-sdist", str(sdist), "--store", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "read  418209 stars" in err
+    ts = st.TileStore(out)
+    assert ts.manifest["counts"]["stars"] == 586213
+    assert ts.manifest["provenance"][0]["url"] == "local file"

@@ -103,3 +103,17 @@ def test_catalog_missing_store_is_exit_2(capsys, tmp_path):
     assert cli.main(["catalog", "info", "--store", str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err
     assert "no catalogue store" in err and "catalog build --default" in err
+
+
+def test_catalog_build_gaia_replay(capsys, tmp_path):
+    from pathlib import Path
+
+    resp = Path(__file__).parent / "data" / "gaia_dr3_cone_response.vot"
+    root = tmp_path / "s"
+    doc = run_json(capsys, ["catalog", "build", "--gaia-cone", "150", "30", "0.25",
+                            "--gmag-limit", "14", "--gaia-response", str(resp),
+                            "--store", str(root), "--json"])
+    assert doc["counts"]["stars"] == 37
+    assert doc["provenance"][0]["kind"] == "gaia-dr3-tap"
+    assert cli.main(["catalog", "build", "--default", "--gaia-response", str(resp),
+                     "--store", str(root)]) == 2

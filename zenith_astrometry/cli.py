@@ -36,14 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module, help_text) in COMMANDS.items():
-        try:
-            mod = importlib.import_module(f"zenith_astrometry.commands.{module}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"zenith_astrometry.commands.{module}":
-                raise
-            # a registered command whose module has not landed yet: keep the others usable
-            sub.add_parser(name, help=f"{help_text} (not available in this build)")
-            continue
+        mod = importlib.import_module(f"zenith_astrometry.commands.{module}")
         p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip())
         mod.add_arguments(p)
         p.set_defaults(_module=mod)

@@ -34,6 +34,9 @@ def add_arguments(parser) -> None:
                      help="add Gaia DR3 stars of a declination band (deg) (online)")
     b.add_argument("--gmag-limit", type=float, default=14.0,
                    help="G limit of the online queries (default 14)")
+    b.add_argument("--gaia-response", metavar="FILE",
+                   help="with --gaia-cone/--gaia-band: use this stored archive response "
+                        "(VOTable/ECSV/FITS of the query's columns) instead of the network")
     b.add_argument("--store", help="store folder (default: see `catalog info`)")
     b.add_argument("--json", action="store_true", help="print the store summary as JSON")
 
@@ -72,19 +75,25 @@ def _build(args) -> int:
 
     root, reason = _store_root(args)
     print(f"catalog: store {root} ({reason})", file=sys.stderr)
+    if args.gaia_response and not (args.gaia_cone or args.gaia_band):
+        raise InputError("--gaia-response goes with --gaia-cone or --gaia-band.")
     if args.default or args.from_sdist:
         stellarium.build_default(root, sdist=args.from_sdist)
     else:
         from zenith_astrometry.catalog import gaia_online
 
+        if args.gaia_response is None:
+            print("catalog: querying the Gaia DR3 archive (network)", file=sys.stderr)
         if args.gaia_cone:
             ra, dec, r = args.gaia_cone
-            gaia_online.fetch_into_store(root, cone=(ra, dec, r), gmag_limit=args.gmag_limit)
+            gaia_online.fetch_into_store(root, cone=(ra, dec, r), gmag_limit=args.gmag_limit,
+                                         response=args.gaia_response)
         else:
             lo, hi = args.gaia_band
             if not lo < hi:
                 raise InputError("--gaia-band needs DEC_MIN < DEC_MAX.")
-            gaia_online.fetch_into_store(root, band=(lo, hi), gmag_limit=args.gmag_limit)
+            gaia_online.fetch_into_store(root, band=(lo, hi), gmag_limit=args.gmag_limit,
+                                         response=args.gaia_response)
     st = TileStore(root)
     st.reason = reason
     if args.json:
