@@ -45,9 +45,11 @@ def main():
         t = store.cone(a, d, 2.0)
         times.append(time.perf_counter() - t0)
         counts.append(len(t))
-    print(f"store: {store.root} ({store.manifest['counts']['stars']} stars), open {t_open*1e3:.1f} ms")
-    print(f"2 deg cone: median {np.median(times)*1e3:.2f} ms, p90 {np.percentile(times, 90)*1e3:.2f} ms "
-          f"(after warm-up, {args.repeat} cones), median {np.median(counts):.0f} stars per cone")
+    nstars = store.manifest["counts"]["stars"]
+    print(f"store: {store.root} ({nstars} stars), open {t_open * 1e3:.1f} ms")
+    print(f"2 deg cone: median {np.median(times) * 1e3:.2f} ms, "
+          f"p90 {np.percentile(times, 90) * 1e3:.2f} ms (after warm-up, {args.repeat} cones), "
+          f"median {np.median(counts):.0f} stars per cone")
 
     site = EarthLocation.from_geodetic(13.4 * u.deg, 52.5 * u.deg, 50 * u.m)
     tm = Time("2025-03-10T21:30:00", scale="utc")

@@ -95,7 +95,7 @@ def iers_version(table=None) -> dict:
     return out
 
 
-def earth_orientation(time, table=None) -> dict:
+def earth_orientation(time, table=None, warn=True) -> dict:
     """UT1−UTC (s) and polar motion xp, yp (arcsec) at ``time`` from the IERS table.
 
     Returns a dict with ``ut1_utc``, ``xp``, ``yp``, ``status`` (``"final"``,
@@ -129,7 +129,8 @@ def earth_orientation(time, table=None) -> dict:
             "be wrong by up to 15″ per second of UT1 drift. Update astropy-iers-data."
         )
         info["warning"] = msg
-        warnings.warn(msg, IERSRangeWarning, stacklevel=3)
+        if warn:
+            warnings.warn(msg, IERSRangeWarning, stacklevel=3)
     return info
 
 
@@ -191,7 +192,8 @@ class _Instant:
     def __init__(self, site, time, eff, refraction, iers_table=None, eop=None):
         self.elong, self.phi, self.hm = _site_geodetic(site)
         self.time = time
-        self.eop = earth_orientation(time, iers_table)
+        full = bool(eop) and {"ut1_utc", "xp", "yp"} <= set(eop)
+        self.eop = earth_orientation(time, iers_table, warn=not full)
         if eop:
             bad = set(eop) - {"ut1_utc", "xp", "yp"}
             if bad:
