@@ -189,12 +189,12 @@ def test_cli_json_and_plots(tmp_path, capsys):
 
     out = tmp_path / "plots"
     rc = main(["errors", "--scenario", "paper", "--stars", "synthetic", "--n-synthetic", "40",
-               "--out", str(out), "--json"])
+               "--out", str(out), "--json", "--cases",
+               "turntable_2arcmin,tilt_1arcmin,principal_point_5_3px"])
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
     names = [c["name"] for c in doc["cases"]]
-    assert {"turntable_2arcmin", "tilt_1arcmin", "focal_1mm", "principal_point_5_3px",
-            "composite_large"} <= set(names)
+    assert names == ["turntable_2arcmin", "tilt_1arcmin", "principal_point_5_3px"]
     assert doc["star_field"]["source"] == "synthetic"
     for c in doc["cases"]:
         assert {"name", "parameters", "stars", "max_abs_dx", "max_abs_dy", "fluct_dx",
@@ -228,6 +228,9 @@ def test_cli_bad_input(capsys):
 
     assert main(["errors", "--stars", "synthetic", "--rows", "-1"]) == 2
     assert "error:" in capsys.readouterr().err
+    assert main(["errors", "--stars", "synthetic", "--cases", "focal_2mm"]) == 2
+    err = capsys.readouterr().err
+    assert "focal_2mm" in err and "focal_1mm" in err and len(err.strip().splitlines()) == 1
 
 
 def test_catalog_field_with_a_given_star_table():

@@ -43,6 +43,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=2017, help="seed of the synthetic field")
     parser.add_argument("--n-synthetic", type=int, default=267,
                         help="directions of the synthetic field (267 ≈ 170 on the sensor)")
+    parser.add_argument("--cases", default=None,
+                        help="comma-separated case names to run (default all; see docs/cli.md)")
     parser.add_argument("--out", default=None,
                         help="folder for the quiver plots (one PNG per case) and errors.json; "
                         "nothing is written without it")
@@ -304,6 +306,14 @@ def run(args) -> int:
     model = ea.paper_model()
     field_ = _field(args, model)
     cases = ea.paper_cases()
+    if args.cases:
+        wanted = [c.strip() for c in args.cases.split(",") if c.strip()]
+        known = {c.name for c in cases}
+        unknown = [w for w in wanted if w not in known]
+        if unknown or not wanted:
+            raise InputError(f"unknown case(s) {', '.join(unknown) or '(none given)'}; the cases "
+                             f"are {', '.join(c.name for c in cases)}")
+        cases = [c for c in cases if c.name in wanted]
     from tqdm import tqdm
 
     with tqdm(total=len(cases), desc="errors", unit="case", file=sys.stderr,
