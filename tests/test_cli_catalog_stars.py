@@ -117,3 +117,13 @@ def test_catalog_build_gaia_replay(capsys, tmp_path):
     assert doc["provenance"][0]["kind"] == "gaia-dr3-tap"
     assert cli.main(["catalog", "build", "--default", "--gaia-response", str(resp),
                      "--store", str(root)]) == 2
+
+
+def test_stars_plot(capsys, zenith_store, tmp_path):
+    root, *_ = zenith_store
+    png = tmp_path / "chart.png"
+    doc = run_json(capsys, ["stars", "--site=-33.9,-70.7,2500", "--time", TIME, "--radius",
+                            "1.0", "--plot", str(png), "--json", "--store", str(root)])
+    assert doc["plot"] == str(png)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(tmp_path.glob("*.tmp"))

@@ -65,11 +65,22 @@ def _iers_table():
     return iers.earth_orientation_table.get()
 
 
+_VERSION_CACHE: dict = {}
+
+
 def iers_version(table=None) -> dict:
     """Name, version and range of the Earth-orientation table in use (astropy's
     ``iers.earth_orientation_table``; offline: the IERS-A ``finals2000A.all`` of
     astropy-iers-data, with Bulletin B values where available)."""
     table = _iers_table() if table is None else table
+    key = (id(table), len(table))
+    if key not in _VERSION_CACHE:
+        _VERSION_CACHE.clear()
+        _VERSION_CACHE[key] = _iers_version(table)
+    return dict(_VERSION_CACHE[key])
+
+
+def _iers_version(table) -> dict:
     try:
         import astropy_iers_data
 

@@ -28,6 +28,9 @@ def add_arguments(parser) -> None:
                         help="normal refraction: pressure hPa, temperature °C, humidity 0-1, "
                              "wavelength µm (default: none)")
     parser.add_argument("--store", help="catalogue store folder")
+    parser.add_argument("--plot", metavar="PNG",
+                        help="write a chart of the stars about the zenith (sky view: north up, "
+                             "east left; marker size by magnitude)")
     parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
 
 
@@ -126,6 +129,8 @@ def run(args) -> int:
         "catalog": {k: cmeta.get(k) for k in ("source", "release", "epoch", "mag_band",
                                                "mag_limit", "store")},
     }
+    if args.plot:
+        doc["plot"] = plot_stars(ap, zenith, args.radius, args.plot, doc)
     if args.json:
         emit_json(doc)
         return 0
@@ -138,3 +143,48 @@ def run(args) -> int:
         print(f"{s['id']:>20s} {s['mag']:6.2f} ra {s['ra_deg']:11.6f} dec {s['dec_deg']:+10.6f}"
               f"  L {s['lon_deg']:+11.6f} B {s['lat_deg']:+10.6f}")
     return 0
+
+
+def plot_stars(ap, zenith, radius, path, doc) -> str:
+    """Chart of the stars about the geodetic zenith, gnomonic, sky view (north up, east
+    left), written atomically as PNG; returns the path."""
+    import os
+    import tempfile
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    lon0, lat0 = np.radians(zenith["lon_deg"]), np.radians(zenith["lat_deg"])
+    lon, lat = np.radians(np.asarray(ap["lon"])), np.radians(np.asarray(ap["lat"]))
+    cosc = np.sin(lat0) * np.sin(lat) + np.cos(lat0) * np.cos(lat) * np.cos(lon - lon0)
+    xi = np.degrees(np.cos(lat) * np.sin(lon - lon0) / cosc)
+    eta = np.degrees((np.cos(lat0) * np.sin(lat) - np.sin(lat0) * np.cos(lat)
+                      * np.cos(lon - lon0)) / cosc)
+    mag = np.asarray(ap["mag"], dtype=float)
+    size = 4.0 * np.clip(11.5 - mag, 0.3, 12.0) ** 1.6
+    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    ax.scatter(xi, eta, s=size, c="k", edgecolors="none")
+    ax.add_patch(plt.Circle((0, 0), radius, fill=False, ls="--", lw=0.8, color="0.5"))
+    ax.plot(0, 0, "+", color="tab:red", ms=12)
+    ax.set_xlim(radius * 1.05, -radius * 1.05)  # east to the left, as seen looking up
+    ax.set_ylim(-radius * 1.05, radius * 1.05)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east of the geodetic zenith (deg, gnomonic)")
+    ax.set_ylabel("north of the geodetic zenith (deg)")
+    ax.set_title(f"{len(ap)} stars, {doc['time_utc'][:19]} UTC\n"
+                 f"site {zenith['lat_deg']:+.4f}, {zenith['lon_deg']:+.4f}; "
+                 f"{doc['frame'].split(',')[0]}", fontsize=9)
+    path = os.path.abspath(path)
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".png.tmp")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
