@@ -65,11 +65,22 @@ def _iers_table():
     return iers.earth_orientation_table.get()
 
 
+_VERSION_CACHE: dict = {}
+
+
 def iers_version(table=None) -> dict:
     """Name, version and range of the Earth-orientation table in use (astropy's
     ``iers.earth_orientation_table``; offline: the IERS-A ``finals2000A.all`` of
     astropy-iers-data, with Bulletin B values where available)."""
     table = _iers_table() if table is None else table
+    key = (id(table), len(table))
+    if key not in _VERSION_CACHE:
+        _VERSION_CACHE.clear()
+        _VERSION_CACHE[key] = _iers_version(table)
+    return dict(_VERSION_CACHE[key])
+
+
+def _iers_version(table) -> dict:
     try:
         import astropy_iers_data
 
@@ -95,7 +106,7 @@ def iers_version(table=None) -> dict:
     return out
 
 
-def earth_orientation(time, table=None) -> dict:
+def earth_orientation(time, table=None, warn=True) -> dict:
     """UT1−UTC (s) and polar motion xp, yp (arcsec) at ``time`` from the IERS table.
 
     Returns a dict with ``ut1_utc``, ``xp``, ``yp``, ``status`` (``"final"``,
@@ -129,7 +140,8 @@ def earth_orientation(time, table=None) -> dict:
             "be wrong by up to 15″ per second of UT1 drift. Update astropy-iers-data."
         )
         info["warning"] = msg
-        warnings.warn(msg, IERSRangeWarning, stacklevel=3)
+        if warn:
+            warnings.warn(msg, IERSRangeWarning, stacklevel=3)
     return info
 
 
@@ -191,7 +203,8 @@ class _Instant:
     def __init__(self, site, time, eff, refraction, iers_table=None, eop=None):
         self.elong, self.phi, self.hm = _site_geodetic(site)
         self.time = time
-        self.eop = earth_orientation(time, iers_table)
+        full = bool(eop) and {"ut1_utc", "xp", "yp"} <= set(eop)
+        self.eop = earth_orientation(time, iers_table, warn=not full)
         if eop:
             bad = set(eop) - {"ut1_utc", "xp", "yp"}
             if bad:
