@@ -40,98 +40,125 @@ def _progress(iterable, desc, enabled, total=None):
                 total=total)
 
 
-def reduce_cycle_files(files, out_dir=None, progress=True, fit_kwargs=None):
+def _reduce_one(job):
+    """One frame: header → extraction → identification → apparent places (a star table).
+
+    Returns ``(k, table or None, info, counts, reason, nominal)``; runs in a worker process.
+    """
+    from astropy.table import Table
+
+    from zenith_astrometry import apparent, catalog, extraction, frames, identify
+    from zenith_astrometry.camera import CameraModel
+
+    k, path = job
+    try:
+        fd = frames.read_frame(path)
+        if fd.site is None or fd.time is None or fd.focal_mm is None or fd.pixel_um is None:
+            raise SolveError("the header lacks site, time, focal length or pixel size")
+        h, w = fd.shape
+        nominal = CameraModel(lon_deg=float(fd.site.lon.deg), lat_deg=float(fd.site.lat.deg),
+                              focal_mm=fd.focal_mm, pixel_um=float(np.mean(fd.pixel_um)),
+                              width=w, height=h)
+        det = extraction.extract(fd)
+        ident = identify.identify_frame(det, fd.shape, site=fd.site, time=fd.time,
+                                        camera=nominal, rotation_deg=fd.rotation_deg)
+        st = ident.stars
+        col = st["catalog_id"]
+        ok = ~np.ma.getmaskarray(col)
+        ids = np.asarray(np.ma.filled(col, "") if hasattr(col, "mask") else col, dtype=object)
+        ok &= np.array([i is not None and str(i) not in ("", "None", "--") for i in ids])
+        st = st[ok]
+        if len(st) < 4:
+            raise SolveError(f"only {len(st)} stars identified")
+        # the identified stars' full catalogue entries (space motion, parallax, rv)
+        ra0, dec0 = apparent.zenith_icrs(fd.site, fd.time)
+        radius = 0.5 * math.hypot(w, h) * nominal.scale_arcsec / 3600 * 1.2 + 0.2
+        cat = catalog.cone(ra0, dec0, radius)
+        index = {str(i): n for n, i in enumerate(np.asarray(cat["id"]).astype(str))}
+        rows = np.array([index.get(str(i), -1) for i in st["catalog_id"]], dtype=int)
+        st, rows = st[rows >= 0], rows[rows >= 0]
+        refr = None
+        if fd.refraction_on:
+            refr = {"pressure": fd.pressure_hpa if fd.pressure_hpa is not None else 1013.25,
+                    "temperature": fd.temperature_c if fd.temperature_c is not None else 10.0,
+                    "humidity": fd.humidity if fd.humidity is not None else 0.5}
+        app = apparent.apparent_places(cat[rows], fd.site, fd.time, refraction=refr)
+        sx = np.asarray(st["sigma_x"], float)
+        sy = np.asarray(st["sigma_y"], float)
+        n = len(st)
+        t = Table({
+            "id": np.asarray(st["catalog_id"]).astype(str),
+            "x": np.asarray(st["x"], float), "y": np.asarray(st["y"], float),
+            "sigma": np.sqrt((sx**2 + sy**2) / 2.0),
+            "lon": np.asarray(app["lon"], float), "lat": np.asarray(app["lat"], float),
+            "frame": np.full(n, k), "rotation": np.full(n, float(fd.rotation_deg)),
+            "tilt_x": np.full(n, float(fd.tilt_x_arcsec or 0.0)),
+            "tilt_y": np.full(n, float(fd.tilt_y_arcsec or 0.0)),
+        })
+        tu = fd.time.utc
+        tu.precision = 6
+        info = {"time_utc": tu.isot, "file": os.path.basename(path)}
+        counts = {"file": os.path.basename(path), "n_detected": int(ident.n_detected),
+                  "n_matched": int(ident.n_matched), "n_used": n}
+        return k, t, info, counts, None, nominal
+    except SolveError as exc:
+        return k, None, None, None, str(exc), None
+
+
+def reduce_cycle_files(files, out_dir=None, progress=True, fit_kwargs=None, workers=None):
     """Reduce FITS frames of one cycle through the full chain.
 
-    If ``zenith_astrometry.reduce`` (the product's ``reduce`` command) is available it does
-    the work; this function then only collects its results. The chain: ``frames.read_frame``
-    (header conventions, ``TIMESYS``), ``extraction.extract`` (sep), ``identify.identify_frame``
-    from the header's site, time, turntable angle and nominal focal length / pixel size (any
-    θ₀ and parity), ``apparent.apparent_places`` at the header's mid-exposure time with the
-    header's refraction, ``solver.fit_cycle`` (tiltmeter readings per frame, geodetic site for
-    the deflection of the vertical) and ``tanfit.tan_comparison``.
+    The chain: ``frames.read_frame`` (header conventions, ``TIMESYS``),
+    ``extraction.extract`` (sep), ``identify.identify_frame`` from the header's site, time,
+    turntable angle and nominal focal length / pixel size (any θ₀ and parity),
+    ``apparent.apparent_places`` at the header's mid-exposure time with the header's
+    refraction, then ``solver.fit_cycle`` over the cycle (tiltmeter readings per frame,
+    geodetic site for the deflection of the vertical) and ``tanfit.tan_comparison``.
+    The per-frame steps run in up to ``workers`` processes (default 2). A frame that cannot
+    be read or identified is skipped with a warning.
 
     Returns
     -------
     dict with ``solution`` (:class:`~zenith_astrometry.solver.CycleSolution`), ``tan``
     (:class:`~zenith_astrometry.tanfit.TanComparison`), ``stars`` (the solver star table),
-    ``frames`` (per-frame identification counts), ``skipped``.
+    ``frames`` (per-frame identification counts), ``skipped``, ``nominal``.
     """
-    from astropy.table import Table, vstack
+    from concurrent.futures import ProcessPoolExecutor
 
-    from zenith_astrometry import apparent, catalog, extraction, frames, identify
-    from zenith_astrometry.camera import CameraModel
+    from astropy.table import vstack
+
     from zenith_astrometry.solver import fit_cycle
     from zenith_astrometry.tanfit import tan_comparison
 
-    tables, info, skipped, per_frame = [], {}, [], []
-    first = None
-    cat = None
-    for k, path in enumerate(_progress(files, "reduce: extract + identify", progress)):
-        try:
-            fd = frames.read_frame(path)
-            if fd.site is None or fd.time is None or fd.focal_mm is None or fd.pixel_um is None:
-                raise SolveError("the header lacks site, time, focal length or pixel size")
-            h, w = fd.shape
-            site_lon, site_lat = float(fd.site.lon.deg), float(fd.site.lat.deg)
-            nominal = CameraModel(lon_deg=site_lon, lat_deg=site_lat, focal_mm=fd.focal_mm,
-                                  pixel_um=float(np.mean(fd.pixel_um)), width=w, height=h)
-            if first is None:
-                first = (fd, nominal)
-            det = extraction.extract(fd)
-            ident = identify.identify_frame(det, fd.shape, site=fd.site, time=fd.time,
-                                            camera=nominal, rotation_deg=fd.rotation_deg)
-            st = ident.stars
-            ok = ~np.ma.getmaskarray(st["catalog_id"])
-            ids = np.asarray(np.ma.filled(st["catalog_id"], ""), dtype=object) \
-                if hasattr(st["catalog_id"], "mask") else np.asarray(st["catalog_id"], object)
-            ok &= np.array([i is not None and str(i) not in ("", "None", "--") for i in ids])
-            st = st[ok]
-            if len(st) < 4:
-                raise SolveError(f"only {len(st)} stars identified")
-            if cat is None:
-                ra0, dec0 = apparent.zenith_icrs(fd.site, fd.time)
-                radius = 0.5 * math.hypot(w, h) * nominal.scale_arcsec / 3600 * 1.5 + 1.5
-                cat = catalog.cone(ra0, dec0, radius)
-                cat_index = {str(i): n for n, i in enumerate(np.asarray(cat["id"]).astype(str))}
-            rows = np.array([cat_index.get(str(i), -1) for i in st["catalog_id"]])
-            st = st[rows >= 0]
-            rows = rows[rows >= 0]
-            refr = None
-            if fd.refraction_on:
-                refr = {"pressure": fd.pressure_hpa if fd.pressure_hpa is not None else 1013.25,
-                        "temperature": fd.temperature_c if fd.temperature_c is not None
-                        else 10.0,
-                        "humidity": fd.humidity if fd.humidity is not None else 0.5}
-            app = apparent.apparent_places(cat[rows], fd.site, fd.time, refraction=refr)
-            sx = np.asarray(st["sigma_x"], float)
-            sy = np.asarray(st["sigma_y"], float)
-            t = Table({
-                "id": np.asarray(st["catalog_id"]).astype(str),
-                "x": np.asarray(st["x"], float), "y": np.asarray(st["y"], float),
-                "sigma": np.sqrt((sx**2 + sy**2) / 2.0),
-                "lon": np.asarray(app["lon"], float), "lat": np.asarray(app["lat"], float),
-                "frame": np.full(len(st), k), "rotation": np.full(len(st), fd.rotation_deg),
-                "tilt_x": np.full(len(st), fd.tilt_x_arcsec or 0.0),
-                "tilt_y": np.full(len(st), fd.tilt_y_arcsec or 0.0),
-            })
-            tables.append(t)
-            tu = fd.time.utc
-            tu.precision = 6
-            info[k] = {"time_utc": tu.isot, "file": os.path.basename(path)}
-            per_frame.append({"file": os.path.basename(path), "n_detected": ident.n_detected,
-                              "n_matched": ident.n_matched, "n_used": len(t)})
-        except SolveError as exc:
-            log.warning("%s skipped: %s", path, exc)
-            skipped.append({"file": os.path.basename(path), "reason": str(exc)})
+    jobs = list(enumerate(files))
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1, len(jobs))
+    if workers > 1:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+            results = list(_progress(ex.map(_reduce_one, jobs), "reduce: extract + identify",
+                                     progress, total=len(jobs)))
+    else:
+        results = [_reduce_one(j) for j in _progress(jobs, "reduce: extract + identify",
+                                                     progress)]
+    tables, info, per_frame, skipped, nominal = [], {}, [], [], None
+    for k, t, inf, counts, reason, nom in sorted(results, key=lambda r: r[0]):
+        if t is None:
+            log.warning("%s skipped: %s", files[k], reason)
+            skipped.append({"file": os.path.basename(files[k]), "reason": reason})
+            continue
+        tables.append(t)
+        info[k] = inf
+        per_frame.append(counts)
+        nominal = nominal or nom
     if not tables:
         raise SolveError("no frame of the cycle could be identified")
     stars = vstack(tables)
-    fd0, nominal = first
-    geod = (float(fd0.site.lon.deg), float(fd0.site.lat.deg))
+    geod = (nominal.lon_deg, nominal.lat_deg)
     sol = fit_cycle(stars, nominal, geodetic=geod, frame_info=info, **(fit_kwargs or {}))
     rejected = np.asarray(sol.residuals["rejected"], bool)
-    # residual rows follow the caller's order
     tan = tan_comparison(stars, geod, exclude=rejected, width=nominal.width,
                          height=nominal.height)
     return {"solution": sol, "tan": tan, "stars": stars, "frames": per_frame,
