@@ -81,7 +81,7 @@ def main():
                  pm_ra_cosdec=stars["pmra"] * u.mas / u.yr, pm_dec=stars["pmdec"] * u.mas / u.yr,
                  distance=(stars["parallax"] * u.mas).to(u.pc, u.parallax()),
                  radial_velocity=stars["rv"] * u.km / u.s,
-                 obstime=Time(2016.0, format="jyear", scale="tdb"))
+                 obstime=Time(2016.0, format="jyear", scale="tcb"))
     v = c.apply_space_motion(new_obstime=tm).transform_to(
         ITRS(obstime=tm, location=site)).cartesian.xyz.value.T
     t_astropy = time.perf_counter() - t0

@@ -65,7 +65,8 @@ def erfa_route(st, site, t, refraction=None):
     az/zd turned into the ITRS through the site's geodetic east-north-up frame."""
     eop = apparent.earth_orientation(t)
     g = site.to_geodetic("WGS84")
-    ep1a, ep1b = erfa.epj2jd(2016.0)
+    ep1 = Time(2016.0, format="jyear", scale="tcb").tdb  # Gaia's J2016.0 is TCB
+    ep1a, ep1b = ep1.jd1, ep1.jd2
     tdb = t.tdb
     ra, dec = np.radians(st["ra"]), np.radians(st["dec"])
     ra2, dec2, _, _, px2, _ = erfa.pmsafe(
@@ -103,7 +104,7 @@ def test_astropy_frames_route_agrees(site):
                  pm_dec=np.asarray(st["pmdec"]) * u.mas / u.yr,
                  distance=Distance(parallax=np.asarray(st["parallax"]) * u.mas),
                  radial_velocity=np.asarray(st["rv"]) * u.km / u.s,
-                 obstime=Time(2016.0, format="jyear", scale="tdb"))
+                 obstime=Time(2016.0, format="jyear", scale="tcb"))
     c2 = c.apply_space_motion(new_obstime=T)
     itrs = c2.transform_to(ITRS(obstime=T, location=site))
     v = itrs.cartesian.xyz.value.T
@@ -279,3 +280,28 @@ def test_ten_thousand_stars_vectorised():
     st = zenith_field(SITE, T, n=10000, radius=5.0)
     ap = apparent.apparent_places(st, SITE, T)
     assert len(ap) == 10000 and np.all(np.isfinite(ap["lon"]))
+
+
+def test_iers_lookup_never_downloads(monkeypatch):
+    """Even with astropy's auto_download switched on (the library default outside the
+    tests), the Earth-orientation look-up stays offline."""
+    from astropy.utils import data, iers
+
+    def no_network(*args, **kwargs):
+        raise AssertionError("tried to download an IERS table")
+
+    monkeypatch.setattr(data, "download_file", no_network)
+    monkeypatch.setattr(iers.conf, "auto_download", True)
+    monkeypatch.setattr(iers.conf, "auto_max_age", 10.0)  # predictions older than that
+    with pytest.warns(IERSRangeWarning):
+        eop = apparent.earth_orientation(Time("2028-03-01T00:00:00", scale="utc"))
+    assert eop["status"] == "beyond tables"
+    assert eop["table"].endswith("(finals2000A.all)")
+    # an instant covered by predictions made long before: usable, with a warning
+    pred = Time(apparent.iers_version()["predictions_from"], scale="utc")
+    with pytest.warns(IERSRangeWarning, match="predictions made"):
+        eop = apparent.earth_orientation(pred + 200 * u.day)
+    assert eop["status"] == "prediction (Bulletin A)"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert apparent.earth_orientation(pred + 3 * u.day)["warning"] is None

@@ -53,6 +53,9 @@ EFFECTS = {
     "polar_motion": "xp = yp = s′ = 0 (TIRS taken as ITRS)",
 }
 
+#: predictions older than this (days before the instant) get a warning
+PREDICTION_WARN_DAYS = 30.0
+
 #: refraction defaults (used for keys a caller leaves out)
 REFRACTION_DEFAULTS = {"pressure": 1013.25, "temperature": 10.0, "humidity": 0.5,
                        "wavelength": 0.55}
@@ -88,7 +91,9 @@ def _iers_version(table) -> dict:
     except ImportError:  # pragma: no cover
         pkg = "astropy-iers-data (not installed)"
     mjd = np.asarray(table["MJD"].value if hasattr(table["MJD"], "value") else table["MJD"])
-    meta_name = getattr(table, "meta", {}).get("data_url") or type(table).__name__
+    meta = getattr(table, "meta", {})
+    src = meta.get("data_url") or meta.get("data_path")
+    meta_name = str(src).replace("\\", "/").rsplit("/", 1)[-1] if src else "in memory"
     first = Time(mjd[0], format="mjd", scale="utc").iso[:10]
     last = Time(mjd[-1], format="mjd", scale="utc").iso[:10]
     out = {"table": f"{type(table).__name__} ({meta_name})", "package": pkg,
@@ -117,10 +122,13 @@ def earth_orientation(time, table=None, warn=True) -> dict:
     """
     from astropy.utils import iers
 
-    table = _iers_table() if table is None else table
     t = Time(time)
-    dut, st1 = table.ut1_utc(t, return_status=True)
-    xp, yp, st2 = table.pm_xy(t, return_status=True)
+    # offline by design: never let astropy try to fetch a newer table here
+    # (no download, and no refusal of old predictions: our own status and warnings below)
+    with iers.conf.set_temp("auto_download", False), iers.conf.set_temp("auto_max_age", None):
+        table = _iers_table() if table is None else table
+        dut, st1 = table.ut1_utc(t, return_status=True)
+        xp, yp, st2 = table.pm_xy(t, return_status=True)
     st = int(np.min([st1, st2]) if (st1 < 0 or st2 < 0) else np.max([st1, st2]))
     status = {
         iers.FROM_IERS_B: "final (Bulletin B)",
@@ -132,6 +140,18 @@ def earth_orientation(time, table=None, warn=True) -> dict:
     info = {"ut1_utc": float(dut.to_value("s")), "xp": float(xp.to_value("arcsec")),
             "yp": float(yp.to_value("arcsec")), "status": status, "warning": None,
             **iers_version(table)}
+    pred_from = info.get("predictions_from")
+    if st == iers.FROM_IERS_A_PREDICTION and pred_from:
+        age = t.utc.mjd - Time(pred_from, scale="utc").mjd
+        if age > PREDICTION_WARN_DAYS:
+            msg = (
+                f"UT1−UTC and polar motion at {t.utc.isot} come from IERS predictions made "
+                f"{age:.0f} days earlier ({info['package']}); their errors can reach tens of "
+                "ms in UT1 (0.1–1″ in longitude) after months. Update astropy-iers-data."
+            )
+            info["warning"] = msg
+            if warn:
+                warnings.warn(msg, IERSRangeWarning, stacklevel=3)
     if st < 0:
         msg = (
             f"{t.utc.isot} is {status.split()[0]} the IERS tables available offline "
@@ -264,7 +284,10 @@ def _space_motion(stars, inst, eff):
     if not eff["space_motion"]:
         return ra, dec, np.where(known, px, 0.0)
     epoch = float(stars.meta.get("epoch", 2016.0)) if hasattr(stars, "meta") else 2016.0
-    ep1a, ep1b = erfa.epj2jd(epoch)
+    # Gaia's reference epoch J2016.0 is in TCB; pmsafe wants TDB (they differ by ≈ 19 s)
+    scale = str(stars.meta.get("epoch_scale", "tcb")) if hasattr(stars, "meta") else "tcb"
+    ep1 = Time(epoch, format="jyear", scale=scale).tdb
+    ep1a, ep1b = ep1.jd1, ep1.jd2
     # Unknown parallax: a distant placeholder (0.01 mas = 100 kpc) keeps pmsafe's
     # rigorous path finite; the radial velocity is then meaningless and set to 0.
     px_eff = np.where(known, px, 0.01)
@@ -337,7 +360,8 @@ def apparent_places(stars, site, time, frame="itrs", refraction=None, effects=No
     ----------
     stars : astropy.table.Table
         Catalogue stars (docs/architecture.md): ``ra``, ``dec`` (deg, ICRS at
-        ``meta["epoch"]``, Julian year TDB, default 2016.0), ``pmra`` (µα·cos δ) and
+        ``meta["epoch"]``, Julian year, default 2016.0, in the scale ``meta["epoch_scale"]``,
+        default TCB as Gaia's), ``pmra`` (µα·cos δ) and
         ``pmdec`` (mas/yr), ``parallax`` (mas, ≤ 0 = unknown), ``rv`` (km/s); an ``id``
         column is carried over. Missing motion columns count as 0.
     site : astropy.coordinates.EarthLocation

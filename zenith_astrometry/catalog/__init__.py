@@ -9,7 +9,8 @@ The catalogue-star Table (docs/architecture.md) has columns ``id`` (str: the Gai
 source_id, or ``"HIP n"`` for the few bright stars without one), ``ra``, ``dec`` (deg, ICRS
 at the catalogue epoch), ``pmra`` (mas/yr, µα·cos δ), ``pmdec`` (mas/yr), ``parallax``
 (mas), ``rv`` (km/s, 0 where unknown), ``mag``, plus ``hip``, ``gmag`` and ``origin``;
-``meta["epoch"]`` (Julian year, TDB), ``meta["source"]``, ``meta["release"]``.
+``meta["epoch"]`` (Julian year; ``meta["epoch_scale"]`` "tcb", Gaia's J2016.0),
+``meta["source"]``, ``meta["release"]``.
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ from zenith_astrometry.exceptions import CatalogError
 
 MAGIC = 0x835F040A
 HEADER = struct.Struct("<IIIIIif")
-#: Julian date of the files' epoch J2016.0 (TDB)
+#: Julian date of the files' epoch J2016.0 (TCB, Gaia DR3's reference epoch)
 J2016_JD = 2457389.0
 
 #: scale of the integer position vector

@@ -446,6 +446,7 @@ def rows_to_table(rows: np.ndarray, manifest: dict, root=None) -> Table:
         if unit:
             t[name].unit = unit
     t.meta["epoch"] = float(manifest["epoch"])
+    t.meta["epoch_scale"] = manifest.get("epoch_scale", "tcb")
     t.meta["source"] = manifest["source"]
     t.meta["release"] = manifest["release"]
     t.meta["mag_band"] = manifest["mag_band"]
@@ -514,7 +515,7 @@ def write_store(root, stars: np.ndarray, meta: dict, provenance: list, progress=
         "source": meta["source"],
         "release": meta["release"],
         "epoch": float(meta["epoch"]),
-        "epoch_scale": "tdb",
+        "epoch_scale": "tcb",
         "mag_limit": float(meta["mag_limit"]),
         "mag_band": meta["mag_band"],
         "healpix": {"level": LEVEL, "nside": NSIDE, "order": "nested", "frame": "icrs",

@@ -119,7 +119,7 @@ def _info(args) -> int:
         f"store:      {info['path']}",
         f"because:    {reason}",
         f"source:     {info['source']}",
-        f"release:    {info['release']}, epoch J{info['epoch']:.1f} (TDB)",
+        f"release:    {info['release']}, epoch J{info['epoch']:.1f} (TCB)",
         f"magnitudes: {info['mag_band']}, {c['mag_min']:.2f} to {c['mag_max']:.2f} "
         f"(limit {info['mag_limit']})",
         f"stars:      {c['stars']} in {c['tiles_nonempty']} of {c['tiles_total']} level-"
