@@ -89,6 +89,9 @@ _JAC_NAME = {"lon": "lon", "lat": "lat", "theta0": "theta", "focal_px": "focal_p
              "k1": "k1", "k2": "k2"}
 _ANGLE = {"lon", "lat", "theta0", "axis_x", "axis_y"}
 MIN_STARS_PER_FRAME = 4
+#: input columns copied into :attr:`CycleSolution.residuals` when present
+CARRIED_COLUMNS = ("ra", "dec", "ra_cat", "dec_cat", "pmra", "pmdec", "mag", "flux",
+                   "snr", "sigma_x", "sigma_y", "tilt_x", "tilt_y", "rotation", "time_utc")
 
 
 def rms_px(dx, dy) -> float:
@@ -934,10 +937,16 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
                      f"{math.sqrt(res.var_f):.4g} arcsec")
     if not res.converged:
         notes.append(f"the iteration did not converge in {max_iter} steps")
-    return _assemble(res, st, spec, nominal, active, norm, notes, geodetic=geodetic,
-                     mode=mode, dbeta_constraint=dbeta_constraint, pivot_fixed=fix_pivot,
-                     estimate_f=estimate_f, frame_info=frame_info, per_frame=per_frame,
-                     fit_distortion=fit_distortion, fit_axis=fit_axis)
+    sol = _assemble(res, st, spec, nominal, active, norm, notes, geodetic=geodetic,
+                    mode=mode, dbeta_constraint=dbeta_constraint, pivot_fixed=fix_pivot,
+                    estimate_f=estimate_f, frame_info=frame_info, per_frame=per_frame,
+                    fit_distortion=fit_distortion, fit_axis=fit_axis)
+    # carry the catalogue columns through (for ZA_STARS): input order is kept
+    src = stars if isinstance(stars, Table) else Table(stars)
+    for name in CARRIED_COLUMNS:
+        if name in src.colnames and name not in sol.residuals.colnames:
+            sol.residuals[name] = src[name]
+    return sol
 
 
 def fit_frame(stars, model0: CameraModel | None = None, **kwargs) -> CycleSolution:
