@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "errors": ("errors", "the paper's error analysis: image-coordinate changes per error factor"),
     "catalog": ("catalog", "the star catalogue tile store: build, info, cone"),
     "stars": ("stars", "stars around a site's geodetic zenith with apparent places"),
+    "identify": ("identify", "extract and identify the stars of one frame against the catalogue"),
 }
 
 

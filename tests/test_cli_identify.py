@@ -1,0 +1,69 @@
+"""The identify command: one JSON document, documented keys, one-line errors."""
+
+import json
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from zenith_astrometry.cli import main
+
+
+def _documented_keys():
+    import os
+    import re
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    text = open(os.path.join(here, "..", "docs", "cli.md")).read()
+    sec = text.split("## identify", 1)[1].split("\n## ", 1)[0]
+    return set(re.findall(r"^\| `([a-z_]+)` \|", sec, flags=re.M))
+
+
+def test_identify_json_on_synthetic_frame(tmp_path, capsys):
+    from starfield import render
+    from test_identify import SHAPE, sky_catalog, true_wcs
+
+    rng = np.random.default_rng(21)
+    cat = sky_catalog(120.0, 40.0, 8.0, 4000, rng)
+    w = true_wcs(120.0, 40.0, 20.0, 33.0, -1)
+    x, y = w.wcs_world2pix(cat["ra"], cat["dec"], 0)
+    on = np.flatnonzero((x > 3) & (x < SHAPE[1] - 4) & (y > 3) & (y < SHAPE[0] - 4))[:40]
+    img = render(SHAPE, x[on], y[on], 10 ** (-0.4 * (np.asarray(cat["mag"][on]) - 17.0)),
+                 sigma=1.2, rng=rng)
+    frame = tmp_path / "f.fits"
+    fits.PrimaryHDU(img.astype(np.float32)).writeto(frame)
+    # a store-less run: give the catalogue through a monkeypatched cone
+    import zenith_astrometry.identify as ident
+
+    orig = ident._catalog_cone
+    ident._catalog_cone = lambda *a, **k: cat
+    try:
+        rc = main(["identify", str(frame), "--radec", "120.3,40.2", "--scale", "20.4",
+                   "--json"])
+    finally:
+        ident._catalog_cone = orig
+    assert rc == 0
+    out = capsys.readouterr().out
+    doc = json.loads(out)
+    for k in ("frame", "n_detected", "n_matched", "stars"):
+        assert k in doc
+    assert set(doc) <= _documented_keys()
+    assert doc["n_matched"] >= 30
+    s = next(s for s in doc["stars"] if s["catalog_id"] is not None)
+    for k in ("x", "y", "sigma_x", "sigma_y", "flux", "flags", "catalog_id", "ra_deg",
+              "dec_deg"):
+        assert k in s
+    assert isinstance(s["catalog_id"], str)
+    assert doc["wcs"]["parity"] == -1
+
+
+def test_identify_error_is_one_line(tmp_path, capsys):
+    frame = tmp_path / "flat.fits"
+    fits.PrimaryHDU(np.random.default_rng(1).normal(100, 5, (64, 64))).writeto(frame)
+    rc = main(["identify", str(frame), "--json"])
+    assert rc == 2
+    err = capsys.readouterr()
+    assert err.out == ""
+    assert len(err.err.strip().splitlines()) == 1 and "identify: error:" in err.err
+    with pytest.raises(SystemExit):
+        main(["identify", str(frame), "--radec", "1,2", "--wcs-hint", "x.wcs"])

@@ -1,0 +1,314 @@
+"""Identification: the stated ranges (rotation, parity, scale ±3 %, pointing off by a quarter
+of the field, half the detections spurious), the three starts, TAN-SIP fits, real frames."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from astropy.table import Table
+from astropy.wcs import WCS
+
+from zenith_astrometry.exceptions import SolveError
+from zenith_astrometry.identify import (
+    fit_tan_sip,
+    gnomonic,
+    identify_frame,
+    inverse_gnomonic,
+    wcs_summary,
+)
+
+SHAPE = (768, 1024)  # (h, w)
+
+
+def sky_catalog(ra0, dec0, radius, n, rng):
+    """Uniform stars on a spherical cap, magnitudes with a realistic (≈ 10^0.45 m) count law."""
+    cosr = math.cos(math.radians(radius))
+    z = rng.uniform(cosr, 1.0, n)
+    phi = rng.uniform(0, 2 * math.pi, n)
+    v = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], 1)
+    # rotate the cap from the pole to (ra0, dec0)
+    a, d = math.radians(ra0), math.radians(dec0)
+    ry = np.array([[math.sin(d), 0, math.cos(d)], [0, 1, 0], [-math.cos(d), 0, math.sin(d)]])
+    rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    v = v @ (rz @ ry).T
+    ra = np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360
+    dec = np.degrees(np.arcsin(v[:, 2]))
+    mag = 10.5 - np.log10(rng.uniform(0, 1, n) ** -1) / 0.45 * 0.9
+    t = Table({"id": [f"S{i}" for i in range(n)], "ra": ra, "dec": dec,
+               "pmra": np.zeros(n), "pmdec": np.zeros(n), "parallax": np.zeros(n),
+               "rv": np.zeros(n), "mag": mag}, meta={"epoch": 2016.0})
+    t.sort("mag")
+    return t
+
+
+def true_wcs(ra0, dec0, scale_arcsec, rot_deg, parity):
+    w = WCS(naxis=2)
+    w.wcs.ctype = ["RA---TAN", "DEC--TAN"]
+    w.wcs.crval = [ra0, dec0]
+    w.wcs.crpix = [(SHAPE[1] - 1) / 2 + 1, (SHAPE[0] - 1) / 2 + 1]
+    s = scale_arcsec / 3600.0
+    c, sn = math.cos(math.radians(rot_deg)), math.sin(math.radians(rot_deg))
+    # pixel → (ξ east, η north): R(rot)·diag(−1, 1) for the sky as seen, parity flips y
+    w.wcs.cd = s * np.array([[-c, sn * parity], [sn, c * parity]])
+    w.wcs.set()
+    w.pixel_shape = (SHAPE[1], SHAPE[0])
+    return w
+
+
+def synthetic_frame(rng, rot, parity, scale=20.0, n_real=60, spurious=0.5, noise=0.15):
+    ra0, dec0 = rng.uniform(0, 360), rng.uniform(-70, 70)
+    cat = sky_catalog(ra0, dec0, 9.0, 5000, rng)
+    w = true_wcs(ra0, dec0, scale, rot, parity)
+    x, y = w.wcs_world2pix(cat["ra"], cat["dec"], 0)
+    on = (x > 2) & (x < SHAPE[1] - 3) & (y > 2) & (y < SHAPE[0] - 3)
+    idx = np.flatnonzero(on)[:n_real]            # the brightest stars are detected
+    n_sp = round(n_real * spurious / (1 - spurious))
+    flux_real = 10 ** (-0.4 * (np.asarray(cat["mag"][idx]) - 12.0))
+    # spurious detections anywhere, as bright as the real ones (hot pixels, cosmics, …)
+    det = Table({
+        "x": np.concatenate([x[idx] + rng.normal(0, noise, len(idx)),
+                             rng.uniform(0, SHAPE[1] - 1, n_sp)]),
+        "y": np.concatenate([y[idx] + rng.normal(0, noise, len(idx)),
+                             rng.uniform(0, SHAPE[0] - 1, n_sp)]),
+        "flux": np.concatenate([flux_real, rng.choice(flux_real, n_sp)]),
+        "sigma_x": np.full(len(idx) + n_sp, noise), "sigma_y": np.full(len(idx) + n_sp, noise),
+        "truth": np.concatenate([np.asarray(cat["id"][idx]), np.full(n_sp, "")]),
+    })
+    return det, cat, w, (ra0, dec0)
+
+
+def _offset_centre(ra0, dec0, fraction, angle_deg, scale):
+    """A point ``fraction`` of the field width away from (ra0, dec0)."""
+    r = math.radians(fraction * SHAPE[1] * scale / 3600.0)
+    xi, eta = r * math.sin(math.radians(angle_deg)), r * math.cos(math.radians(angle_deg))
+    return (float(v) for v in inverse_gnomonic(xi, eta, ra0, dec0))
+
+
+def _check(res, det, w_true):
+    truth = np.asarray(det["truth"])
+    got = np.array(["" if c is None else c for c in res.stars["catalog_id"]])
+    # rows are reordered (brightest first): compare through the x positions
+    order = {round(float(x), 9): i for i, x in enumerate(det["x"])}
+    rows = [order[round(float(x), 9)] for x in res.stars["x"]]
+    truth = truth[rows]
+    matched = got != ""
+    false = matched & (got != truth)
+    assert false.sum() == 0, "false identifications"
+    n_real = (truth != "").sum()
+    assert matched.sum() >= 0.9 * n_real
+    cra, cdec = (float(v) for v in res.wcs.all_pix2world((SHAPE[1] - 1) / 2,
+                                                         (SHAPE[0] - 1) / 2, 0))
+    tra, tdec = (float(v) for v in w_true.all_pix2world((SHAPE[1] - 1) / 2,
+                                                        (SHAPE[0] - 1) / 2, 0))
+    xi, eta = gnomonic(cra, cdec, tra, tdec)
+    assert math.degrees(math.hypot(xi, eta)) * 3600 < 3.0  # arcsec (0.15 px)
+
+
+@pytest.mark.parametrize("rot, parity, scale_err, off_angle", [
+    (0.0, 1, 0.97, 0.0),
+    (73.0, -1, 1.03, 120.0),
+    (190.0, 1, 1.03, 250.0),
+    (301.0, -1, 0.97, 45.0),
+])
+def test_survives_the_stated_ranges(rot, parity, scale_err, off_angle):
+    """Any rotation, either parity, scale ±3 %, pointing off by a quarter of the field,
+    half the detections spurious: all identified, none falsely."""
+    rng = np.random.default_rng(int(rot) + 7)
+    det, cat, w, (ra0, dec0) = synthetic_frame(rng, rot, parity)
+    hra, hdec = _offset_centre(ra0, dec0, 0.25, off_angle, 20.0)
+    res = identify_frame(det, SHAPE, radec=(hra, hdec), scale_arcsec=20.0 * scale_err,
+                         catalog=cat)
+    _check(res, det, w)
+    s = wcs_summary(res.wcs)
+    assert s["parity"] == parity
+    assert abs(s["scale_arcsec"] / 20.0 - 1) < 1e-3
+    assert res.n_detected == len(det)
+    assert res.n_matched + res.n_unmatched + res.n_ambiguous == res.n_detected
+
+
+def test_parity_and_rotation_recovered():
+    rng = np.random.default_rng(3)
+    for rot, parity in ((40.0, 1), (40.0, -1)):
+        det, cat, w, (ra0, dec0) = synthetic_frame(rng, rot, parity, spurious=0.2)
+        res = identify_frame(det, SHAPE, radec=(ra0, dec0), scale_arcsec=20.0, catalog=cat)
+        st, sr = wcs_summary(w), wcs_summary(res.wcs)
+        assert st["parity"] == sr["parity"]
+        assert abs((st["rotation_deg"] - sr["rotation_deg"] + 180) % 360 - 180) < 0.05
+
+
+def test_wcs_hint_start():
+    rng = np.random.default_rng(4)
+    det, cat, w, (ra0, dec0) = synthetic_frame(rng, 15.0, 1)
+    hint = true_wcs(ra0 + 0.3, dec0 - 0.2, 20.0 * 1.02, 18.0, 1)
+    res = identify_frame(det, SHAPE, wcs_hint=hint, catalog=cat)
+    assert res.start == "wcs"
+    _check(res, det, w)
+
+
+def test_wrong_field_is_a_solve_error():
+    rng = np.random.default_rng(5)
+    det, cat, _w, (ra0, dec0) = synthetic_frame(rng, 0.0, 1)
+    other = sky_catalog(ra0 + 40, dec0 * 0.5, 9.0, 5000, rng)
+    with pytest.raises(SolveError, match=r"no identification|no consistent|no star triangle"):
+        identify_frame(det, SHAPE, radec=(ra0 + 40, dec0 * 0.5), scale_arcsec=20.0,
+                       catalog=other)
+    with pytest.raises(SolveError):
+        identify_frame(det[:2], SHAPE, radec=(ra0, dec0), scale_arcsec=20.0, catalog=cat)
+
+
+def test_fit_tan_sip_recovers_a_sip_wcs():
+    """Stars generated through a TAN-SIP WCS are fitted back to 1e-3 px."""
+    rng = np.random.default_rng(6)
+    w = true_wcs(150.0, 30.0, 20.0, 25.0, -1)
+    from astropy.wcs import Sip
+
+    a = np.zeros((3, 3))
+    b = np.zeros((3, 3))
+    a[2, 0], a[0, 2], b[1, 1] = 2e-6, -1e-6, 1.5e-6
+    w.sip = Sip(a, b, None, None, w.wcs.crpix)
+    w.wcs.ctype = ["RA---TAN-SIP", "DEC--TAN-SIP"]
+    x = rng.uniform(0, SHAPE[1] - 1, 80)
+    y = rng.uniform(0, SHAPE[0] - 1, 80)
+    ra, dec = w.all_pix2world(x, y, 0)
+    fit, resid = fit_tan_sip(x, y, ra, dec, SHAPE, order=2)
+    assert np.abs(resid).max() < 1e-3
+    gx, gy = np.meshgrid(np.linspace(0, SHAPE[1] - 1, 9), np.linspace(0, SHAPE[0] - 1, 9))
+    r2, d2 = fit.all_pix2world(gx.ravel(), gy.ravel(), 0)
+    qx, qy = w.all_world2pix(r2, d2, 0)
+    assert np.hypot(qx - gx.ravel(), qy - gy.ravel()).max() < 2e-3
+    # the inverse SIP (AP/BP) is consistent with the forward one
+    px, py = fit.sip_foc2pix(*np.array(fit.sip_pix2foc(gx.ravel() + 1, gy.ravel() + 1, 1)), 1)
+    assert np.hypot(px - gx.ravel() - 1, py - gy.ravel() - 1).max() < 0.01
+
+
+def test_site_time_camera_start():
+    """The zenith-camera start: predicted pixels from apparent places and the camera model;
+    the nominal rotation is off by 100°, the focal length by 2 %."""
+    import astropy.units as u
+    from astropy.coordinates import EarthLocation
+    from astropy.time import Time
+
+    from zenith_astrometry.apparent import apparent_places, zenith_icrs
+    from zenith_astrometry.camera import CameraModel
+
+    site = EarthLocation.from_geodetic(9.7 * u.deg, 52.4 * u.deg, 100 * u.m)
+    time = Time("2024-03-01T22:10:00", scale="utc")
+    zra, zdec = zenith_icrs(site, time)
+    rng = np.random.default_rng(8)
+    cat = sky_catalog(zra, zdec, 4.0, 2500, rng)
+    truth = CameraModel(lon_deg=9.7, lat_deg=52.4, focal_mm=200.0, pixel_um=20.0,
+                        width=SHAPE[1], height=SHAPE[0], theta0_deg=30.0, parity=-1)
+    app = apparent_places(cat, site, time)
+    x, y = truth.project(np.asarray(app["lon"]), np.asarray(app["lat"]))
+    on = np.flatnonzero((x > 2) & (x < SHAPE[1] - 3) & (y > 2) & (y < SHAPE[0] - 3))[:50]
+    det = Table({"x": x[on] + rng.normal(0, 0.1, len(on)),
+                 "y": y[on] + rng.normal(0, 0.1, len(on)),
+                 "flux": 10 ** (-0.4 * (np.asarray(cat["mag"][on]) - 12)),
+                 "sigma_x": np.full(len(on), 0.1), "sigma_y": np.full(len(on), 0.1),
+                 "truth": np.asarray(cat["id"][on])})
+    nominal = truth.replace(theta0_deg=130.0, parity=1, focal_mm=204.0)
+    res = identify_frame(det, SHAPE, site=site, time=time, camera=nominal, catalog=cat)
+    assert res.start == "site"
+    got = np.array(["" if c is None else c for c in res.stars["catalog_id"]])
+    order = {round(float(v), 9): i for i, v in enumerate(det["x"])}
+    rows = [order[round(float(v), 9)] for v in res.stars["x"]]
+    ok = got != ""
+    assert np.all(got[ok] == np.asarray(det["truth"])[rows][ok])
+    assert ok.sum() >= 45
+
+
+# --- the real frames ----------------------------------------------------------------------
+
+def _store_or_skip():
+    from zenith_astrometry.exceptions import CatalogError
+
+    try:
+        from zenith_astrometry.catalog import cone
+
+        cone(0.0, 0.0, 0.1)
+    except (CatalogError, ImportError) as exc:
+        pytest.skip(f"catalogue store not available: {exc}")
+
+
+def test_real_openstartracker_vs_astrometry_net(real_data):
+    """From --radec at the reference centre and --scale only: matched count, TAN-SIP residual
+    RMS and the largest difference to astrometry.net's solution in the hull of its stars."""
+    _store_or_skip()
+    import warnings
+
+    from astropy.io import fits
+    from scipy.spatial import Delaunay
+
+    from zenith_astrometry.extraction import extract
+    from zenith_astrometry.frames import read_frame
+    from zenith_astrometry.interop import read_sources
+
+    out = {}
+    for name in ("img0", "img2", "img3"):
+        fr = read_frame(f"{real_data}/openstartracker/{name}.png")
+        h, w = fr.shape
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ref = WCS(fits.getheader(f"{real_data}/openstartracker/{name}.wcs"))
+        cra, cdec = (float(v) for v in ref.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
+        res = identify_frame(extract(fr), fr.shape, radec=(cra, cdec), scale_arcsec=15.78,
+                             sip_order=2)
+        corr = read_sources(f"{real_data}/openstartracker/{name}.corr")
+        px, py = ref.all_world2pix(corr["ra"], corr["dec"], 0)
+        their_rms = float(np.sqrt(np.mean((px - corr["x"]) ** 2 + (py - corr["y"]) ** 2)))
+        hull = Delaunay(np.column_stack([corr["x"], corr["y"]]))
+        gx, gy = np.meshgrid(np.arange(0, w, 4.0), np.arange(0, h, 4.0))
+        g = np.column_stack([gx.ravel(), gy.ravel()])
+        g = g[hull.find_simplex(g) >= 0]
+        sra, sdec = res.wcs.all_pix2world(g[:, 0], g[:, 1], 0)
+        qx, qy = ref.all_world2pix(sra, sdec, 0)
+        dmax = float(np.hypot(qx - g[:, 0], qy - g[:, 1]).max())
+        # where both identified the same detection, both chose the same star (≤ 10″)
+        m = res.stars[[c is not None for c in res.stars["catalog_id"]]]
+        common = 0
+        for r in m:
+            d = np.hypot(corr["x"] - r["x"], corr["y"] - r["y"])
+            k = int(np.argmin(d))
+            if d[k] < 1.5:
+                xi, eta = gnomonic(r["ra_deg"], r["dec_deg"], corr["ra"][k], corr["dec"][k])
+                assert math.degrees(math.hypot(xi, eta)) * 3600 < 10.0
+                common += 1
+        out[name] = dict(n=res.n_matched, corr=len(corr), rms=res.rms_px, their=their_rms,
+                         dmax=dmax, common=common)
+        assert res.n_matched >= 0.45 * len(corr) and common >= 0.45 * len(corr)
+        assert res.rms_px < 0.6
+    print(json.dumps(out))
+    # astrometry.net's own fits are good on img0 and img3 (0.16, 0.28 px): there the two
+    # solutions agree to within max(0.5 px, their rms) + 0.1 px of centroid noise
+    assert out["img3"]["dmax"] <= max(0.5, out["img3"]["their"])
+    assert out["img0"]["dmax"] <= max(0.5, out["img0"]["their"]) + 0.1
+
+
+def test_real_tetra3_identifies_without_false_matches(real_data):
+    """tetra3 16-bit TIFFs from --radec at the reference centre and --scale (FOV/width)."""
+    _store_or_skip()
+    from zenith_astrometry.extraction import extract
+    from zenith_astrometry.frames import read_frame
+
+    with open(f"{real_data}/tetra3/reference_solutions.json") as fh:
+        ref = json.load(fh)
+    for fn, r in sorted(ref.items())[:2]:
+        fr = read_frame(f"{real_data}/tetra3/{fn}")
+        _h, w = fr.shape
+        res = identify_frame(extract(fr), fr.shape, radec=(r["RA"], r["Dec"]),
+                             scale_arcsec=r["FOV"] * 3600 / w, epoch=2019.58)
+        s = wcs_summary(res.wcs)
+        xi, eta = gnomonic(s["center_ra"], s["center_dec"], r["RA"], r["Dec"])
+        # the reference centre to 0.1 px-equivalents of ~40″/px, the roll convention:
+        # cedar-solve's roll = 180° − our position angle of +y (mirror-imaged frames)
+        assert math.degrees(math.hypot(xi, eta)) * 3600 < 10.0
+        assert abs((r["Roll"] + s["rotation_deg"] - 180.0 + 180) % 360 - 180) < 0.1
+        assert s["parity"] == -1
+        assert res.n_matched >= r["Matches"]
+        assert res.rms_px * s["scale_arcsec"] < 1.5 * r["RMSE"]
+        # no false identification: every match within 4 robust σ of the fit
+        m = res.stars[[c is not None for c in res.stars["catalog_id"]]]
+        rr = np.hypot(m["resid_x"], m["resid_y"])
+        assert rr.max() < 1.0
+        assert res.expected_false < 1.0

@@ -1,0 +1,211 @@
+"""Identify the stars of one frame: extraction (or a source list) and catalogue matching.
+
+  zenith-astrometry identify FRAME [--config FILE] [--wcs-hint FILE | --radec RA,DEC]
+      [--scale ARCSEC_PER_PX] [--method sep|photutils] [--sources FILE] --json
+
+Starts, in this order: ``--radec`` (approximate field centre, ICRS deg) with ``--scale``
+(approximate plate scale, ±3 %; default from FOCALLEN and XPIXSZ) — rotation and parity
+unknown; ``--wcs-hint`` (a FITS header with a celestial WCS, e.g. astrometry.net's
+``.wcs``); a celestial WCS in the frame's own header; site + time + focal length + pixel
+size from the header or ``--config`` (the zenith-camera case). Write a negative declination
+as ``--radec=182.0,-15.9``. Pixels are 0-based, x the column.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+from zenith_astrometry.commands import emit_json
+from zenith_astrometry.exceptions import InputError
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("frame", help="FITS, PNG or TIFF frame")
+    parser.add_argument("--config", metavar="FILE", help="instrument TOML file (docs/frames.md)")
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--wcs-hint", metavar="FILE", help="FITS header with an approximate WCS")
+    g.add_argument("--radec", metavar="RA,DEC", help="approximate field centre, ICRS deg")
+    parser.add_argument("--scale", type=float, metavar="ARCSEC_PER_PX",
+                        help="approximate plate scale (±3 %%)")
+    parser.add_argument("--method", choices=("sep", "photutils"), default="sep",
+                        help="extraction engine (default sep)")
+    parser.add_argument("--sources", metavar="FILE",
+                        help="use this source list (SExtractor FITS_LDAC/ASCII_HEAD, "
+                             "astrometry.net .axy/.xyls/.corr) instead of extracting")
+    parser.add_argument("--threshold", type=float, default=5.0,
+                        help="detection threshold in σ of the frame's filtered noise (5)")
+    parser.add_argument("--epoch", type=float, metavar="YEAR",
+                        help="epoch (Julian year) for catalogue proper motions when the frame "
+                             "has no time (default: the catalogue epoch)")
+    parser.add_argument("--mag-limit", type=float, metavar="M", help="faintest catalogue mag")
+    parser.add_argument("--sip-order", type=int, metavar="N",
+                        help="TAN-SIP order of the final fit (default: from the match count)")
+    parser.add_argument("--store", metavar="DIR", help="catalogue store folder")
+    parser.add_argument("--wcs-out", metavar="FILE", help="write the fitted WCS (FITS header)")
+    parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
+
+
+def _parse_radec(text):
+    try:
+        ra, dec = (float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"--radec {text!r} is not RA,DEC in degrees (two numbers); write "
+                         "negative declinations as --radec=RA,-DEC") from None
+    if not -90.0 <= dec <= 90.0:
+        raise InputError(f"--radec declination {dec} is not in [-90, 90]")
+    return ra % 360.0, dec
+
+
+def _read_wcs(path):
+    import warnings
+
+    from astropy.io import fits
+    from astropy.wcs import WCS, FITSFixedWarning
+
+    if not os.path.exists(path):
+        raise InputError(f"WCS hint {path} does not exist")
+    try:
+        hdr = fits.getheader(path)
+    except OSError as exc:
+        raise InputError(f"{path}: not a FITS header ({exc})") from None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FITSFixedWarning)
+        w = WCS(hdr)
+    if not w.has_celestial:
+        raise InputError(f"{path} holds no celestial WCS")
+    return w.celestial
+
+
+def _header_wcs(header):
+    import warnings
+
+    from astropy.wcs import WCS, FITSFixedWarning
+
+    if "CTYPE1" not in header:
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            warnings.simplefilter("ignore", FITSFixedWarning)
+            w = WCS(header)
+    except Exception:
+        return None
+    return w.celestial if w.has_celestial else None
+
+
+def camera_from_frame(frame, cfg):
+    """Nominal CameraModel from a frame's metadata and the instrument file's [camera]."""
+    from zenith_astrometry.camera import CameraModel
+
+    if frame.site is None or frame.time is None or frame.focal_mm is None or \
+            frame.pixel_um is None:
+        return None
+    cam = dict(cfg.get("camera", {}))
+    h, w = frame.shape
+    return CameraModel(lon_deg=float(frame.site.lon.deg), lat_deg=float(frame.site.lat.deg),
+                       focal_mm=frame.focal_mm,
+                       pixel_um=0.5 * (frame.pixel_um[0] + frame.pixel_um[1]),
+                       width=w, height=h, **cam)
+
+
+def _write_wcs(wcs, path):
+    hdr = wcs.to_header(relax=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    from astropy.io import fits
+
+    fits.PrimaryHDU(header=hdr).writeto(tmp, overwrite=True)
+    os.replace(tmp, path)
+
+
+def run(args) -> int:
+    from zenith_astrometry.extraction import extract, flag_names
+    from zenith_astrometry.frames import load_instrument, read_frame
+    from zenith_astrometry.identify import identify_frame, wcs_summary
+    from zenith_astrometry.interop import read_sources
+
+    cfg = load_instrument(args.config)
+    frame = read_frame(args.frame, cfg)
+    if args.sources:
+        det = read_sources(args.sources)
+        method = det.meta.get("source", "file")
+    else:
+        opts = dict(cfg.get("extraction", {}))
+        opts.setdefault("threshold", args.threshold)
+        det = extract(frame, method=args.method, **opts)
+        method = args.method
+    log.info("%s: %d sources (%s)", args.frame, len(det), method)
+    kw = dict(mag_limit=args.mag_limit, store=args.store, sip_order=args.sip_order,
+              epoch=args.epoch)
+    kw.update(cfg.get("identify", {}))
+    scale = args.scale if args.scale is not None else frame.scale_arcsec
+    if args.radec:
+        if scale is None:
+            raise InputError("--radec needs --scale (or FOCALLEN and XPIXSZ in the header)")
+        res = identify_frame(det, frame.shape, radec=_parse_radec(args.radec),
+                             scale_arcsec=scale, time=frame.time, **kw)
+    elif args.wcs_hint:
+        res = identify_frame(det, frame.shape, wcs_hint=_read_wcs(args.wcs_hint),
+                             time=frame.time, **kw)
+    else:
+        hw = _header_wcs(frame.header)
+        cam = camera_from_frame(frame, cfg)
+        if hw is not None:
+            res = identify_frame(det, frame.shape, wcs_hint=hw, time=frame.time, **kw)
+        elif cam is not None:
+            res = identify_frame(det, frame.shape, site=frame.site, time=frame.time,
+                                 camera=cam, rotation_deg=frame.rotation_deg, **kw)
+        else:
+            raise InputError(f"{args.frame}: no start for identification: give --radec RA,DEC "
+                             "with --scale, or --wcs-hint FILE, or a frame with time, site, "
+                             "focal length and pixel size")
+    if args.wcs_out:
+        _write_wcs(res.wcs, args.wcs_out)
+    summary = wcs_summary(res.wcs)
+    stars = []
+    for r in res.stars:
+        cid = r["catalog_id"]
+        stars.append({
+            "x": float(r["x"]), "y": float(r["y"]),
+            "sigma_x": float(r["sigma_x"]), "sigma_y": float(r["sigma_y"]),
+            "flux": float(r["flux"]), "flags": int(r["flags"]),
+            "catalog_id": None if cid is None else str(cid),
+            "ra_deg": float(r["ra_deg"]), "dec_deg": float(r["dec_deg"]),
+            "snr": float(r["snr"]), "fwhm": float(r["fwhm"]),
+            "flag_names": flag_names(int(r["flags"])),
+            "mag": float(r["mag"]), "resid_x": float(r["resid_x"]),
+            "resid_y": float(r["resid_y"]), "ambiguous": bool(r["ambiguous"]),
+        })
+    doc = {
+        "frame": os.path.abspath(args.frame),
+        "n_detected": res.n_detected,
+        "n_matched": res.n_matched,
+        "n_unmatched": res.n_unmatched,
+        "n_ambiguous": res.n_ambiguous,
+        "n_in_field": res.n_in_field,
+        "rms_px": res.rms_px,
+        "rms_arcsec": res.rms_px * summary["scale_arcsec"],
+        "tolerance_px": res.tolerance_px,
+        "expected_false": res.expected_false,
+        "start": res.start,
+        "method": method,
+        "time_utc": None if frame.time is None else frame.time.utc.isot,
+        "tiltmeter": frame.has_tiltmeter,
+        "wcs": summary,
+        "notes": list(frame.notes) + list(res.notes),
+        "stars": stars,
+    }
+    if args.json:
+        emit_json(doc)
+    else:
+        print(f"{args.frame}: {res.n_detected} detected, {res.n_matched} matched, "
+              f"{res.n_unmatched} unmatched, {res.n_ambiguous} ambiguous; TAN-SIP rms "
+              f"{res.rms_px:.3f} px; centre RA {summary['center_ra']:.5f} Dec "
+              f"{summary['center_dec']:.5f}, {summary['scale_arcsec']:.3f}\"/px, rotation "
+              f"{summary['rotation_deg']:.2f}°, parity {summary['parity']:+d}")
+        for n in doc["notes"]:
+            print(f"  note: {n}", file=sys.stderr)
+    return 0
