@@ -24,6 +24,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "catalog": ("catalog", "the star catalogue tile store: build, info, cone"),
     "stars": ("stars", "stars around a site's geodetic zenith with apparent places"),
     "identify": ("identify", "extract and identify the stars of one frame against the catalogue"),
+    "fit-stars": ("fit_stars", "fit the camera model to a star table: station fix, parameters, "
+                  "TAN comparison"),
+    "simulate": ("simulate", "simulated DZC cycles with a known truth (FITS frames + truth.json)"),
 }
 
 
@@ -37,14 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module, help_text) in COMMANDS.items():
-        try:
-            mod = importlib.import_module(f"zenith_astrometry.commands.{module}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"zenith_astrometry.commands.{module}":
-                raise
-            # a registered command whose module has not landed yet: keep the others usable
-            sub.add_parser(name, help=f"{help_text} (not available in this build)")
-            continue
+        mod = importlib.import_module(f"zenith_astrometry.commands.{module}")
         p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip())
         mod.add_arguments(p)
         p.set_defaults(_module=mod)
