@@ -23,9 +23,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "errors": ("errors", "the paper's error analysis: image-coordinate changes per error factor"),
     "catalog": ("catalog", "the star catalogue tile store: build, info, cone"),
     "stars": ("stars", "stars around a site's geodetic zenith with apparent places"),
+    "identify": ("identify", "extract and identify the stars of one frame against the catalogue"),
     "fit-stars": ("fit_stars", "fit the camera model to a star table: station fix, parameters, "
                   "TAN comparison"),
     "simulate": ("simulate", "simulated DZC cycles with a known truth (FITS frames + truth.json)"),
+    "demo": ("demo", "the main job: simulate a paper-like cycle and reduce it end to end"),
 }
 
 
