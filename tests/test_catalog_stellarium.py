@@ -231,3 +231,48 @@ def test_build_from_downloaded_sdist(tmp_path, capsys):
     ts = st.TileStore(out)
     assert ts.manifest["counts"]["stars"] == 586213
     assert ts.manifest["provenance"][0]["url"] == "local file"
+
+
+class _FakeResponse(io.BytesIO):
+    def __init__(self, data):
+        super().__init__(data)
+        self.headers = {"Content-Length": str(len(data))}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def test_download_finds_link_and_checks_sha256(tmp_path, monkeypatch):
+    """The download path, with the index and the file served locally (no network)."""
+    import urllib.request
+
+    page = (b'<html><body><a href="../../packages/aa/fchart3-0.12.1.tar.gz#sha256=00">x</a>'
+            b'<a href="https://files.example.org/p/fchart3-0.12.2.tar.gz#sha256=3f1b">y</a>'
+            b"</body></html>")
+    served = []
+
+    def fake_urlopen(req, timeout=None):
+        url = req.full_url if hasattr(req, "full_url") else req
+        served.append(url)
+        if url.endswith("/fchart3/"):
+            return _FakeResponse(page)
+        return _FakeResponse(b"not the real sdist")
+
+    monkeypatch.setattr(urllib.request, "urlopen", fake_urlopen)
+    monkeypatch.setenv("PIP_INDEX_URL", "https://index.example.org/simple")
+    assert stellarium.find_sdist_url() == "https://files.example.org/p/fchart3-0.12.2.tar.gz"
+    with pytest.raises(CatalogError, match="refusing to use it"):
+        stellarium.download_sdist(tmp_path)
+    assert served[0] == "https://index.example.org/simple/fchart3/"
+    assert served[-1] == "https://files.example.org/p/fchart3-0.12.2.tar.gz"
+    assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
+
+    def failing(req, timeout=None):
+        raise TimeoutError("timed out")
+
+    monkeypatch.setattr(urllib.request, "urlopen", failing)
+    with pytest.raises(CatalogError, match="cannot download"):
+        stellarium.download_sdist(tmp_path)

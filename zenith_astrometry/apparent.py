@@ -536,3 +536,42 @@ def zenith_icrs(site, time, iers_table=None) -> tuple[float, float]:
     lon, lat = geodetic_zenith(site)
     ra, dec = earth_fixed_to_icrs(lon, lat, site, time, iers_table)
     return float(ra), float(dec)
+
+
+def zenith_stars(site, time, radius, mag_limit=None, frame="itrs", refraction=None,
+                 store=None) -> Table:
+    """Catalogue stars within ``radius`` (deg) of the geodetic zenith at ``time``, with
+    their apparent places.
+
+    The catalogue cone (:func:`zenith_astrometry.catalog.cone`) about the zenith's ICRS
+    direction is padded by 0.05° (aberration, deflection, refraction and proper motion
+    since J2016); the final cut uses the apparent direction's angle from the geodetic
+    zenith (``zd``; in the ``gast`` frame the angle from the zenith's (L, B)).
+
+    Returns
+    -------
+    astropy.table.Table
+        As :func:`apparent_places`, brightest first, plus ``meta["catalog"]`` (the
+        catalogue Table's meta) and ``meta["zenith"]`` (``lon_deg``, ``lat_deg``,
+        ``ra_deg``, ``dec_deg``).
+    """
+    from zenith_astrometry.catalog import cone
+    from zenith_astrometry.catalog.store import angular_distance_deg
+
+    radius = float(radius)
+    if not 0.0 < radius <= 30.0:
+        raise InputError(f"radius {radius} deg is not in (0, 30].")
+    time = _check_time(time)
+    ra0, dec0 = zenith_icrs(site, time)
+    zlon, zlat = geodetic_zenith(site)
+    cat = cone(ra0, dec0, radius + 0.05, mag_limit, store=store)
+    ap = apparent_places(cat, site, time, frame=frame, refraction=refraction)
+    if frame == "gast":
+        d = angular_distance_deg(ap["lon"], ap["lat"], zlon, zlat)
+    else:
+        d = np.asarray(ap["zd"])
+    out = ap[d <= radius]
+    out.meta["catalog"] = {k: v for k, v in cat.meta.items() if k != "query"}
+    out.meta["zenith"] = {"lon_deg": zlon, "lat_deg": zlat, "ra_deg": ra0, "dec_deg": dec0}
+    out.meta["radius_deg"] = radius
+    return out

@@ -282,6 +282,7 @@ def download_sdist(dest_dir, timeout: float = 120.0) -> os.PathLike:
     Returns the path of the verified file; an existing verified file is reused.
     """
     import hashlib
+    import http.client
     import tempfile
     import urllib.error
     import urllib.request
@@ -297,7 +298,7 @@ def download_sdist(dest_dir, timeout: float = 120.0) -> os.PathLike:
         return dest
     try:
         url = find_sdist_url()
-    except (OSError, urllib.error.URLError, CatalogError) as exc:
+    except (OSError, http.client.HTTPException, CatalogError) as exc:
         _log(f"index look-up failed ({exc}); using the pinned URL")
         url = SDIST_URL
     _log(f"downloading {url}")
@@ -320,6 +321,8 @@ def download_sdist(dest_dir, timeout: float = 120.0) -> os.PathLike:
         os.replace(tmp, dest)
     except urllib.error.URLError as exc:
         raise CatalogError(f"cannot download {url}: {exc.reason}.") from exc
+    except (OSError, http.client.HTTPException) as exc:  # timeouts, resets, short reads
+        raise CatalogError(f"cannot download {url}: {exc}.") from exc
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -69,46 +69,14 @@ def parse_refraction(text):
     return {"pressure": p, "temperature": t, "humidity": rh, "wavelength": wl}
 
 
-def stars_at_zenith(site, time, radius, mag_limit=None, frame="itrs", refraction=None,
-                    store=None):
-    """The stars within ``radius`` (deg) of the geodetic zenith at ``time``.
-
-    Returns the apparent-place Table (see :func:`zenith_astrometry.apparent.apparent_places`)
-    limited to ``zd <= radius``, the catalogue Table's meta, and the zenith as a dict.
-    """
-    import numpy as np
-
-    from zenith_astrometry import apparent
-    from zenith_astrometry.catalog import cone
-
-    if not 0.0 < radius <= 30.0:
-        raise InputError(f"--radius {radius} deg is not in (0, 30].")
-    ra0, dec0 = apparent.zenith_icrs(site, time)
-    zlon, zlat = apparent.geodetic_zenith(site)
-    # margin: aberration (≤ 21″) + deflection + refraction, and proper motion since J2016
-    cat = cone(ra0, dec0, radius + 0.05, mag_limit, store=store)
-    ap = apparent.apparent_places(cat, site, time, frame=frame, refraction=refraction)
-    if frame == "gast":
-        d = apparent_sep(ap["lon"], ap["lat"], zlon, zlat)
-    else:
-        d = np.asarray(ap["zd"])
-    keep = d <= radius
-    zenith = {"lon_deg": zlon, "lat_deg": zlat, "ra_deg": ra0, "dec_deg": dec0}
-    return ap[keep], cat.meta, zenith
-
-
-def apparent_sep(lon, lat, lon0, lat0):
-    from zenith_astrometry.catalog.store import angular_distance_deg
-
-    return angular_distance_deg(lon, lat, lon0, lat0)
-
-
 def run(args) -> int:
     site = parse_site(args.site)
     time = parse_time(args.time)
     refr = parse_refraction(args.refraction)
-    ap, cmeta, zenith = stars_at_zenith(site, time, args.radius, args.mag_limit,
-                                        args.frame, refr, args.store)
+    from zenith_astrometry.apparent import zenith_stars
+
+    ap = zenith_stars(site, time, args.radius, args.mag_limit, args.frame, refr, args.store)
+    cmeta, zenith = ap.meta["catalog"], ap.meta["zenith"]
     doc = {
         "stars": [
             {"id": str(r["id"]), "ra_deg": float(r["ra"]), "dec_deg": float(r["dec"]),
