@@ -1,0 +1,576 @@
+"""Campaigns: many turntable cycles (a night of one station, or many stations) on Dask.
+
+A campaign is a set of frame files grouped into cycles, each reduced once through the stage
+contract (:mod:`zenith_astrometry.stage`): every frame is read and its stars extracted in a
+task of its own (in parallel), then each cycle is identified and solved in one task from
+those extractions. The cycles are independent, so a failing cycle is reported with its
+reason while the others finish.
+
+Grouping (:func:`group_cycles`), unless a manifest names the cycles:
+
+1. frames are split by **station** (``OBSGEO-B``/``OBSGEO-L`` or ``SITELAT``/``SITELONG``
+   rounded to 0.001°, else ``TELESCOP``/``INSTRUME``);
+2. within a station, sorted by time (``DATE-AVG``, else ``DATE-OBS``), and split where the
+   **gap** between consecutive frames exceeds ``max_gap_s`` (default: 5 × the median gap of
+   the station, at least 60 s);
+3. each run is cut into cycles by the **turntable-angle sequence**: the shortest period P of
+   the ``ROTANGLE`` sequence (``β[i + P] = β[i]`` for all i) is the cycle length. A
+   clockwise-then-counter-clockwise cycle (0, 45, …, 315, 315, …, 0) has P = 16; a plain
+   two-position cycle P = 2. A run without a period is one cycle.
+
+Results are independent of the scheduler: the serial path (``workers=0``) runs the very same
+task functions in-process, so a campaign gives the same fixes with 0, 1 or N workers.
+
+BLAS threads are pinned to one per worker (``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS``,
+``MKL_NUM_THREADS``, … set in the environment of the LocalCluster's worker processes), so
+that N workers use N cores. Workers of an external scheduler (``scheduler=ADDRESS``) should
+be started with the same variables (docs/cli.md, ``campaign``).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import logging
+import math
+import os
+import sys
+import tempfile
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+from astropy.io import fits
+from astropy.table import Table
+from astropy.time import Time, TimeDelta
+
+from zenith_astrometry.camera import wrap_lon
+from zenith_astrometry.exceptions import InputError, ZenithError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "BLAS_ENV",
+    "Cycle",
+    "FrameHeaderInfo",
+    "find_frames",
+    "group_cycles",
+    "read_manifest",
+    "run_campaign",
+    "turntable_period",
+]
+
+#: environment of every worker process: one BLAS / OpenMP thread each
+BLAS_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "BLIS_NUM_THREADS": "1",
+    "VECLIB_MAXIMUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+}
+
+FRAME_PATTERNS = ("*.fits", "*.fit", "*.fts", "*.fits.gz", "*.fits.fz", "*.fz")
+
+
+@dataclass
+class FrameHeaderInfo:
+    """What grouping needs from one frame's header.
+
+    Attributes
+    ----------
+    path : the file.
+    time : approximate mid-exposure (``DATE-AVG``, else ``DATE-OBS`` + ``EXPTIME``/2), as an
+        astropy Time in the header's time scale (only differences matter for grouping).
+    rotation_deg : ``ROTANGLE`` (deg), NaN when absent.
+    station : station key (see the module docstring).
+    """
+
+    path: str
+    time: Time | None
+    rotation_deg: float
+    station: str
+
+
+@dataclass
+class Cycle:
+    """One cycle of a campaign: a name, its station and its frame files (in time order)."""
+
+    name: str
+    station: str
+    files: list[str]
+    notes: list[str] = field(default_factory=list)
+
+
+def find_frames(paths) -> list[str]:
+    """Frame files in the given folders (FITS, sorted) and files (kept as given)."""
+    out: list[str] = []
+    for p in paths:
+        p = os.fspath(p)
+        if os.path.isdir(p):
+            found = set()
+            for pat in FRAME_PATTERNS:
+                found.update(glob.glob(os.path.join(p, pat)))
+            out.extend(sorted(found))
+        elif os.path.isfile(p):
+            out.append(p)
+        else:
+            raise InputError(f"{p} is neither a folder nor a file")
+    if not out:
+        raise InputError("no FITS frames found in " + ", ".join(map(str, paths)))
+    return out
+
+
+def _first_image_header(path):
+    with fits.open(path, memmap=True) as hdul:
+        for hdu in hdul:
+            if hdu.is_image and hdu.header.get("NAXIS", 0) >= 2:
+                hdr = hdu.header.copy()
+                if hdu is not hdul[0]:
+                    # inherit primary keywords the image extension does not repeat
+                    for card in hdul[0].header.cards:
+                        if card.keyword and card.keyword not in hdr and card.keyword not in (
+                                "SIMPLE", "EXTEND", "NAXIS", "BITPIX", "COMMENT", "HISTORY"):
+                            hdr[card.keyword] = (card.value, card.comment)
+                return hdr
+    raise InputError(f"{path} holds no image")
+
+
+def header_info(path: str) -> FrameHeaderInfo:
+    """Read the grouping keywords of one frame (header only)."""
+    try:
+        hdr = _first_image_header(path)
+    except OSError as exc:
+        raise InputError(f"{path} cannot be read as FITS: {exc}") from None
+    t = None
+    for key in ("DATE-AVG", "DATE-OBS"):
+        if key in hdr:
+            try:
+                t = Time(str(hdr[key]).strip(), format="isot", scale="utc")
+            except ValueError:
+                continue
+            if key == "DATE-OBS" and "EXPTIME" in hdr:
+                t = t + TimeDelta(float(hdr["EXPTIME"]) / 2.0, format="sec")
+            break
+    rot = float(hdr["ROTANGLE"]) if "ROTANGLE" in hdr else float("nan")
+    lat = hdr.get("OBSGEO-B", hdr.get("SITELAT"))
+    lon = hdr.get("OBSGEO-L", hdr.get("SITELONG"))
+    try:
+        station = f"{float(lat):+.3f},{float(wrap_lon(float(lon))):+.3f}"
+    except (TypeError, ValueError):
+        station = str(hdr.get("TELESCOP", hdr.get("INSTRUME", "station")))
+    return FrameHeaderInfo(path=path, time=t, rotation_deg=rot, station=station)
+
+
+def turntable_period(angles_deg, tol_deg: float = 0.5) -> int:
+    """Shortest period P of a turntable-angle sequence (``β[i + P] ≈ β[i]`` for all i).
+
+    Returns ``len(angles)`` when the sequence has no shorter period. Angles are compared
+    modulo 360° within ``tol_deg``; NaN (no ``ROTANGLE``) never matches.
+    """
+    a = np.asarray(angles_deg, dtype=float)
+    n = len(a)
+    for p in range(1, n):
+        d = np.abs(wrap_lon(a[p:] - a[:-p]))
+        if np.all(d <= tol_deg):
+            if p == 1 and n > 1:
+                # one turntable angle throughout: no rotation cycle to cut
+                return n
+            return p
+    return n
+
+
+def group_cycles(infos: list[FrameHeaderInfo], *, max_gap_s: float | None = None,
+                 tol_deg: float = 0.5) -> list[Cycle]:
+    """Group frames into cycles by station, time gaps and the turntable-angle sequence.
+
+    Parameters
+    ----------
+    infos : the frames' header information (:func:`header_info`).
+    max_gap_s : a gap longer than this (s) between consecutive frames of a station starts a
+        new run; default 5 × the station's median gap, at least 60 s.
+    tol_deg : tolerance for equal turntable angles (deg).
+
+    Returns
+    -------
+    list of Cycle, named ``<station-index>-<NNN>`` in time order per station.
+    """
+    by_station: dict[str, list[FrameHeaderInfo]] = {}
+    for info in infos:
+        by_station.setdefault(info.station, []).append(info)
+    cycles: list[Cycle] = []
+    for si, (station, items) in enumerate(sorted(by_station.items())):
+        timed = [i for i in items if i.time is not None]
+        untimed = [i for i in items if i.time is None]
+        if untimed:
+            # without times only the manifest (or the order given) can group them
+            cycles.append(Cycle(name=f"s{si}-untimed", station=station,
+                                files=[i.path for i in untimed],
+                                notes=["frames without DATE-OBS/DATE-AVG kept as one cycle"]))
+        if not timed:
+            continue
+        timed.sort(key=lambda i: i.time.jd)
+        jd = np.array([i.time.jd for i in timed])
+        gaps = np.diff(jd) * 86400.0
+        if max_gap_s is None:
+            med = float(np.median(gaps)) if len(gaps) else 0.0
+            gap_limit = max(60.0, 5.0 * med)
+        else:
+            gap_limit = float(max_gap_s)
+        runs, start = [], 0
+        for k, g in enumerate(gaps):
+            if g > gap_limit:
+                runs.append(timed[start:k + 1])
+                start = k + 1
+        runs.append(timed[start:])
+        n = 0
+        for run in runs:
+            angles = [i.rotation_deg for i in run]
+            p = turntable_period(angles, tol_deg)
+            for c0 in range(0, len(run), p):
+                chunk = run[c0:c0 + p]
+                notes = []
+                if len(chunk) < p:
+                    notes.append(f"incomplete cycle: {len(chunk)} of {p} positions")
+                cycles.append(Cycle(name=f"s{si}-{n:03d}", station=station,
+                                    files=[i.path for i in chunk], notes=notes))
+                n += 1
+    return cycles
+
+
+def read_manifest(path: str) -> list[Cycle]:
+    """Cycles from a manifest: a CSV/ECSV table with columns ``file``, ``cycle`` and
+    optionally ``station``, or JSON ``{"cycles": {"NAME": [files...]}}``.
+
+    Relative file names are taken relative to the manifest's folder. Within a cycle the
+    order of the manifest is kept.
+    """
+    base = os.path.dirname(os.path.abspath(path))
+
+    def resolve(f):
+        f = str(f)
+        return f if os.path.isabs(f) else os.path.join(base, f)
+
+    if not os.path.exists(path):
+        raise InputError(f"manifest {path} does not exist")
+    if path.lower().endswith(".json"):
+        with open(path) as fh:
+            try:
+                doc = json.load(fh)
+            except json.JSONDecodeError as exc:
+                raise InputError(f"manifest {path} is not valid JSON: {exc}") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("cycles"), dict):
+            raise InputError(f"manifest {path} needs an object {{\"cycles\": {{name: [files]}}}}")
+        return [Cycle(name=str(k), station=str(doc.get("station", "")),
+                      files=[resolve(f) for f in v]) for k, v in doc["cycles"].items()]
+    try:
+        fmt = "ascii.ecsv" if path.lower().endswith(".ecsv") else "ascii.csv"
+        t = Table.read(path, format=fmt)
+    except Exception as exc:
+        raise InputError(f"manifest {path} cannot be read as a table: {exc}") from None
+    for col in ("file", "cycle"):
+        if col not in t.colnames:
+            raise InputError(f"manifest {path} has no column {col!r}")
+    cycles: dict[str, Cycle] = {}
+    for row in t:
+        name = str(row["cycle"])
+        station = str(row["station"]) if "station" in t.colnames else ""
+        cycles.setdefault(name, Cycle(name=name, station=station, files=[]))
+        cycles[name].files.append(resolve(row["file"]))
+    return list(cycles.values())
+
+
+# --------------------------------------------------------------------------------------------
+# tasks (plain functions of plain data, so that any worker can run them)
+# --------------------------------------------------------------------------------------------
+
+def _extract_task(path: str, options: dict):
+    """Read one frame and extract its stars: ``(path, PreparedFrame | None, reason)``."""
+    from zenith_astrometry import stage
+
+    try:
+        prepared = stage.prepare_frame(path, **options.get("prepare", {}))
+        return path, prepared, None
+    except ZenithError as exc:
+        return path, None, str(exc)
+
+
+def _solve_task(cycle: Cycle, extracted: list, out_dir: str, options: dict) -> dict:
+    """Identify and solve one cycle from its extracted frames; write its outputs."""
+    from zenith_astrometry import stage
+
+    t0 = _time.perf_counter()
+    skipped = [{"file": p, "reason": r} for p, f, r in extracted if f is None]
+    frames = [f for _, f, _ in extracted if f is not None]
+    record = {"cycle": cycle.name, "station": cycle.station, "n_frames": len(cycle.files),
+              "files": list(cycle.files), "skipped": skipped, "notes": list(cycle.notes)}
+    if not frames:
+        record.update(status="failed", reason="no frame of the cycle could be read")
+        return record
+    try:
+        result = stage.solve_cycle(frames, **options.get("solve", {}))
+        cdir = os.path.join(out_dir, cycle.name)
+        stage.write_cycle(result, cdir, skipped=skipped)
+        record.update(status="ok", reason=None, summary=result.summary(),
+                      out_dir=cdir)
+    except ZenithError as exc:
+        record.update(status="failed", reason=str(exc))
+    record["wall_s"] = _time.perf_counter() - t0
+    return record
+
+
+# --------------------------------------------------------------------------------------------
+# the campaign
+# --------------------------------------------------------------------------------------------
+
+def _progress(total, desc, enabled):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, file=sys.stderr, disable=not enabled, unit="task")
+
+
+def _make_client(workers, scheduler):
+    """A dask.distributed Client: the scheduler at ``scheduler`` or a LocalCluster."""
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:  # pragma: no cover - the `dask` extra
+        raise InputError("campaigns on workers need dask.distributed: "
+                         "pip install 'zenith-astrometry[dask]'") from None
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except OSError as exc:
+            raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+    cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
+                           dashboard_address=None, env=dict(BLAS_ENV),
+                           silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
+                 scheduler: str | None = None, progress: bool = True,
+                 options: dict | None = None) -> dict:
+    """Reduce the cycles of a campaign and write the per-cycle table and plot.
+
+    Parameters
+    ----------
+    cycles : the cycles (:func:`group_cycles` or :func:`read_manifest`).
+    out_dir : output folder: one sub-folder per cycle (annotated frames, ``fix.json``),
+        ``cycles.ecsv`` / ``cycles.csv`` (one row per cycle), ``campaign.json`` and
+        ``fix_vs_time.png``.
+    workers : worker processes of the LocalCluster; 0 runs the same tasks serially in this
+        process (no Dask).
+    scheduler : address of an existing dask.distributed scheduler (overrides ``workers``).
+    progress : tqdm progress bars on stderr.
+    options : ``{"prepare": {...}, "solve": {...}}`` keyword arguments of
+        :func:`zenith_astrometry.stage.prepare_frame` and
+        :func:`zenith_astrometry.stage.solve_cycle`.
+
+    Returns
+    -------
+    dict : the campaign summary (also written to ``campaign.json``; keys in docs/cli.md).
+    """
+    options = dict(options or {})
+    os.makedirs(out_dir, exist_ok=True)
+    t0 = _time.perf_counter()
+    files = sorted({f for c in cycles for f in c.files})
+    records: list[dict] = []
+    if scheduler is None and int(workers) <= 0:
+        mode = "serial"
+        with _progress(len(files) + len(cycles), "campaign", progress) as bar:
+            extracted = {}
+            for f in files:
+                extracted[f] = _extract_task(f, options)
+                bar.update(1)
+            for c in cycles:
+                records.append(_solve_task(c, [extracted[f] for f in c.files], out_dir,
+                                           options))
+                bar.update(1)
+    else:
+        from dask.distributed import as_completed
+
+        client, cluster = _make_client(workers, scheduler)
+        mode = f"dask:{scheduler}" if scheduler else f"dask:LocalCluster({int(workers)})"
+        try:
+            n_workers = len(client.scheduler_info().get("workers", {}))
+            log.info("campaign on %s with %d workers", mode, n_workers)
+            ext = {f: client.submit(_extract_task, f, options, key=f"extract-{i}-{f}",
+                                    pure=False)
+                   for i, f in enumerate(files)}
+            solves = {client.submit(_solve_task, c, [ext[f] for f in c.files], out_dir,
+                                    options, key=f"solve-{c.name}", pure=False): c
+                      for c in cycles}
+            by_name = {}
+            with _progress(len(solves), "cycles", progress) as bar:
+                for fut in as_completed(list(solves)):
+                    c = solves[fut]
+                    try:
+                        by_name[c.name] = fut.result()
+                    except Exception as exc:  # a worker crash or an unexpected error
+                        by_name[c.name] = {"cycle": c.name, "station": c.station,
+                                           "n_frames": len(c.files), "files": c.files,
+                                           "status": "failed",
+                                           "reason": f"{type(exc).__name__}: {exc}"}
+                    bar.set_postfix_str(f"{c.name}: {by_name[c.name]['status']}")
+                    bar.update(1)
+            records = [by_name[c.name] for c in cycles]
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    wall = _time.perf_counter() - t0
+    table = cycle_table(records)
+    _write_table(table, out_dir)
+    plot = None
+    if any(r["status"] == "ok" for r in records):
+        plot = os.path.join(out_dir, "fix_vs_time.png")
+        plot_fix_vs_time(table, plot)
+    summary = {
+        "n_cycles": len(cycles),
+        "n_ok": sum(r["status"] == "ok" for r in records),
+        "n_failed": sum(r["status"] != "ok" for r in records),
+        "n_frames": len(files),
+        "mode": mode,
+        "wall_s": wall,
+        "table": os.path.join(out_dir, "cycles.ecsv"),
+        "plot": plot,
+        "cycles": [_cycle_json(r) for r in records],
+    }
+    _write_json(os.path.join(out_dir, "campaign.json"), summary)
+    return summary
+
+
+def _cycle_json(r: dict) -> dict:
+    s = r.get("summary") or {}
+    return {
+        "cycle": r["cycle"], "station": r.get("station"), "status": r["status"],
+        "reason": r.get("reason"), "n_frames": r.get("n_frames"),
+        "n_used": s.get("n_frames"), "skipped": r.get("skipped", []),
+        "time_utc": s.get("time_utc"),
+        "lat_deg": s.get("lat_deg"), "lon_deg": s.get("lon_deg"),
+        "sigma_lat_arcsec": s.get("sigma_lat_arcsec"),
+        "sigma_lon_arcsec": s.get("sigma_lon_arcsec"),
+        "xi_arcsec": s.get("xi_arcsec"), "eta_arcsec": s.get("eta_arcsec"),
+        "sigma_xi_arcsec": s.get("sigma_xi_arcsec"),
+        "sigma_eta_arcsec": s.get("sigma_eta_arcsec"),
+        "n_stars": s.get("n_stars"), "n_rejected": s.get("n_rejected"),
+        "rms_px": s.get("rms_px"), "out_dir": r.get("out_dir"), "wall_s": r.get("wall_s"),
+    }
+
+
+#: columns of the per-cycle table, with units
+TABLE_COLUMNS = [
+    ("cycle", None), ("station", None), ("status", None), ("time_utc", None),
+    ("n_frames", None), ("n_used", None), ("lat_deg", "deg"), ("sigma_lat_arcsec", "arcsec"),
+    ("lon_deg", "deg"), ("sigma_lon_arcsec", "arcsec"), ("xi_arcsec", "arcsec"),
+    ("sigma_xi_arcsec", "arcsec"), ("eta_arcsec", "arcsec"), ("sigma_eta_arcsec", "arcsec"),
+    ("n_stars", None), ("n_rejected", None), ("rms_px", "pix"), ("reason", None),
+]
+
+
+def cycle_table(records: list[dict]) -> Table:
+    """The per-cycle table (Φ, Λ, ξ, η with σ, star counts, rms) of campaign records."""
+    rows = [_cycle_json(r) for r in records]
+    cols = {}
+    for name, unit in TABLE_COLUMNS:
+        vals = [row.get(name) for row in rows]
+        if unit is not None or name in ("n_frames", "n_used", "n_stars", "n_rejected"):
+            arr = np.array([np.nan if v is None else float(v) for v in vals])
+            if unit is None:
+                arr = np.array([-1 if not np.isfinite(v) else int(v) for v in arr])
+            cols[name] = arr
+        else:
+            cols[name] = np.array(["" if v is None else str(v) for v in vals], dtype=str)
+    t = Table(cols)
+    for name, unit in TABLE_COLUMNS:
+        if unit:
+            t[name].unit = unit
+    t.meta["comments"] = ["zenith_astrometry campaign: one row per cycle",
+                          "sigma_lon_arcsec and eta are on the sky (x cos(lat)); "
+                          "-1 / nan where a cycle failed"]
+    return t
+
+
+def _write_table(table: Table, out_dir: str) -> None:
+    for name, fmt in (("cycles.ecsv", "ascii.ecsv"), ("cycles.csv", "ascii.csv")):
+        final = os.path.join(out_dir, name)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=name, dir=out_dir)
+        os.close(fd)
+        try:
+            table.write(tmp, format=fmt, overwrite=True)
+            os.replace(tmp, final)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+
+def _write_json(path: str, doc: dict) -> None:
+    from zenith_astrometry.commands import _clean, _default
+
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(_clean(doc), fh, default=_default, allow_nan=False, indent=1)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def plot_fix_vs_time(table: Table, path: str) -> None:
+    """Plot ξ and η (or Φ, Λ offsets from their mean) with 1σ bars against time.
+
+    The view geodesists use to see anomalous refraction drift over a night: one panel for
+    the north–south and one for the east–west component (arcsec, on the sky), one series
+    per station.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    ok = np.array([s == "ok" for s in table["status"]])
+    t = table[ok]
+    times = Time(list(t["time_utc"]), format="isot", scale="utc")
+    use_dov = np.all(np.isfinite(np.asarray(t["xi_arcsec"], dtype=float)))
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
+    for station in sorted(set(t["station"])):
+        m = np.array([s == station for s in t["station"]])
+        hours = (times[m].jd - times.jd.min()) * 24.0
+        if use_dov:
+            ns, ew = np.asarray(t["xi_arcsec"])[m], np.asarray(t["eta_arcsec"])[m]
+            sns, sew = np.asarray(t["sigma_xi_arcsec"])[m], np.asarray(t["sigma_eta_arcsec"])[m]
+        else:
+            lat = np.asarray(t["lat_deg"], dtype=float)[m]
+            lon = np.asarray(t["lon_deg"], dtype=float)[m]
+            ns = (lat - lat.mean()) * 3600.0
+            ew = wrap_lon(lon - lon.mean()) * 3600.0 * math.cos(math.radians(lat.mean()))
+            sns = np.asarray(t["sigma_lat_arcsec"])[m]
+            sew = np.asarray(t["sigma_lon_arcsec"])[m]
+        axes[0].errorbar(hours, ns, yerr=sns, fmt="o-", ms=4, capsize=2, label=station)
+        axes[1].errorbar(hours, ew, yerr=sew, fmt="o-", ms=4, capsize=2, label=station)
+    if use_dov:
+        axes[0].set_ylabel("ξ = Φ − φ (arcsec)")
+        axes[1].set_ylabel("η = (Λ − λ) cos φ (arcsec)")
+    else:
+        axes[0].set_ylabel("Φ − mean (arcsec)")
+        axes[1].set_ylabel("(Λ − mean) cos Φ (arcsec)")
+    t0 = times.min().isot if len(times) else ""
+    axes[1].set_xlabel(f"hours since {t0} UTC")
+    axes[0].set_title("Station fix per cycle over the campaign (1σ)")
+    if len(set(t["station"])) > 1:
+        axes[0].legend(fontsize="small")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=folder)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)

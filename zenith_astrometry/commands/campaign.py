@@ -1,0 +1,82 @@
+"""Reduce many cycles (a night of one station, or many stations) on dask.distributed.
+
+Frames found in the given folders are grouped into cycles by station, time gaps and the
+turntable-angle sequence (or by a manifest), extracted in parallel (one task per frame) and
+solved once per cycle; a failing cycle is reported with its reason while the others finish.
+Writes one folder per cycle (annotated frames, fix.json), cycles.ecsv/cycles.csv (Φ, Λ, ξ, η
+with σ, star counts, rms), campaign.json and fix_vs_time.png into --out.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+from zenith_astrometry.commands import emit_json
+from zenith_astrometry.exceptions import InputError
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser):
+    parser.add_argument("inputs", nargs="+", metavar="DIR",
+                        help="folders (or files) holding the frames (FITS)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="worker processes of a local Dask cluster (default: the number "
+                            "of cores); 0 runs serially without Dask")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="address of an existing dask.distributed scheduler, "
+                            "e.g. tcp://127.0.0.1:8786")
+    parser.add_argument("--manifest", metavar="FILE",
+                        help="CSV/ECSV (columns file, cycle[, station]) or JSON "
+                             "{\"cycles\": {name: [files]}} naming the cycles")
+    parser.add_argument("--max-gap", type=float, default=None, metavar="SECONDS",
+                        help="a longer gap between frames starts a new cycle "
+                             "(default: 5 x the median gap, at least 60 s)")
+    parser.add_argument("--config", metavar="FILE", help="instrument TOML file")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--json", action="store_true",
+                        help="print the campaign summary as JSON on stdout")
+
+
+def run(args) -> int:
+    from zenith_astrometry import campaign
+
+    if args.workers is not None and args.workers < 0:
+        raise InputError("--workers must be 0 (serial) or positive")
+    if args.manifest:
+        cycles = campaign.read_manifest(args.manifest)
+    else:
+        files = campaign.find_frames(args.inputs)
+        infos = [campaign.header_info(f) for f in files]
+        cycles = campaign.group_cycles(infos, max_gap_s=args.max_gap)
+    if not cycles:
+        raise InputError("no cycle found")
+    for c in cycles:
+        log.info("cycle %s: %d frames (%s)%s", c.name, len(c.files), c.station,
+                 "; " + "; ".join(c.notes) if c.notes else "")
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    options = {"prepare": {"instrument": args.config, "keep_data": False}}
+    summary = campaign.run_campaign(cycles, args.out, workers=workers,
+                                    scheduler=args.scheduler, progress=not args.no_progress,
+                                    options=options)
+    if args.json:
+        emit_json(summary)
+    else:
+        for c in summary["cycles"]:
+            if c["status"] == "ok":
+                print(f"{c['cycle']}: Φ = {c['lat_deg']:.7f}° ± {c['sigma_lat_arcsec']:.3f}\"  "
+                      f"Λ = {c['lon_deg']:.7f}° ± {c['sigma_lon_arcsec']:.3f}\"  "
+                      f"{c['n_stars']} stars, rms {c['rms_px']:.3f} px")
+            else:
+                print(f"{c['cycle']}: FAILED: {c['reason']}")
+        print(f"{summary['n_ok']} of {summary['n_cycles']} cycles solved in "
+              f"{summary['wall_s']:.1f} s ({summary['mode']}); table {summary['table']}")
+    if summary["n_ok"] == 0:
+        print("zenith-astrometry campaign: error: no cycle could be solved",
+              file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,464 @@
+"""The stage contract: one small API that every pipeline adapter calls.
+
+An adapter (the BANZAI stage, the generic ``annotate`` command, the Dask campaign) hands a
+frame in, and optionally a source table, and gets identified stars, the camera model and its
+WCS, the ``ZA_`` keywords and a report back — for one frame (:func:`solve_frame`) or for a
+whole turntable cycle (:func:`solve_cycle`). The stage holds no science of its own: it
+calls the core in order,
+
+    frames.read_frame → extraction.extract (or interop / the given sources)
+    → identify → apparent places → solver.fit_cycle → wcs.tan_sip_header → annotate
+
+A frame may be given as a path (FITS, PNG, TIFF), a :class:`~zenith_astrometry.frames.
+FrameData`, a ``(data, header)`` pair, an astropy ``CCDData``, an ``HDUList`` (its first
+image HDU) or an image HDU. A source table may be given as a file (SExtractor FITS_LDAC /
+ASCII_HEAD, astrometry.net ``.axy``/``.xyls``/``.corr``: read by :mod:`~zenith_astrometry.
+interop`), or as an in-memory table with ``x``, ``y`` (state ``one_based=True`` for FITS
+pixels, e.g. BANZAI's ``CAT``).
+
+Pixel coordinates are 0-based everywhere in this API, x the column, the centre of the first
+pixel at (0, 0); 1-based inputs are converted on entry. World coordinates are ICRS degrees.
+Errors are :class:`~zenith_astrometry.exceptions.ZenithError` subclasses with one clear
+sentence (an unreadable frame: ``InputError``; no star identified or no fit: ``SolveError``).
+
+See docs/stage.md for a worked example.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import numpy as np
+from astropy.io import fits
+from astropy.table import Table
+
+from zenith_astrometry.exceptions import InputError, SolveError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "CycleResult",
+    "FrameResult",
+    "PreparedFrame",
+    "as_frame",
+    "detections_from_table",
+    "prepare_frame",
+    "solve_cycle",
+    "solve_frame",
+    "write_cycle",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# frames and sources in
+# --------------------------------------------------------------------------------------------
+
+def _header_of(obj):
+    meta = getattr(obj, "meta", None)
+    if meta is None:
+        meta = getattr(obj, "header", None)
+    if meta is None:
+        return fits.Header()
+    if isinstance(meta, fits.Header):
+        return meta.copy()
+    hdr = fits.Header()
+    for k, v in dict(meta).items():
+        try:
+            hdr[k] = v
+        except (ValueError, KeyError):
+            continue
+    return hdr
+
+
+def as_frame(frame, header=None, *, instrument=None, name=None, **overrides):
+    """Any supported frame → :class:`~zenith_astrometry.frames.FrameData`.
+
+    Parameters
+    ----------
+    frame : path, FrameData, 2-D array (with ``header``), astropy ``CCDData``,
+        ``fits.HDUList`` or an image HDU.
+    header : the FITS header of an array frame.
+    instrument : instrument TOML file or dict (keyword mapping and constants, see
+        docs/frames.md).
+    name : a name for the frame in reports (default: the path, or ``"frame"``).
+    **overrides : FrameData fields that win over the header (``time=``, ``site=``,
+        ``focal_mm=``, ``pixel_um=``, ``rotation_deg=``, …).
+
+    Notes
+    -----
+    In-memory frames are parsed by the same header reader as files
+    (:func:`zenith_astrometry.frames.read_frame`), through a temporary FITS file, so that the
+    header conventions are one and the same. Pixel data are ``data[y, x]``.
+    """
+    from zenith_astrometry import frames
+
+    if isinstance(frame, frames.FrameData):
+        for k, v in overrides.items():
+            if v is not None:
+                setattr(frame, k, v)
+        return frame
+    if isinstance(frame, str | os.PathLike):
+        fd = frames.read_frame(frame, instrument, **overrides)
+        if name:
+            fd.path = str(name)
+        return fd
+    if isinstance(frame, fits.HDUList):
+        hdus = [h for h in frame if h.is_image and h.data is not None and h.data.ndim >= 2]
+        if not hdus:
+            raise InputError("the HDUList holds no image")
+        hdr = hdus[0].header.copy()
+        if hdus[0] is not frame[0]:
+            for card in frame[0].header.cards:
+                if card.keyword and card.keyword not in hdr and card.keyword not in (
+                        "SIMPLE", "EXTEND", "NAXIS", "BITPIX", "COMMENT", "HISTORY"):
+                    hdr[card.keyword] = (card.value, card.comment)
+        data = hdus[0].data
+    elif isinstance(frame, fits.PrimaryHDU | fits.ImageHDU | fits.CompImageHDU):
+        data, hdr = frame.data, frame.header.copy()
+    elif isinstance(frame, np.ndarray):
+        data, hdr = frame, (header.copy() if header is not None else fits.Header())
+    elif hasattr(frame, "data") and (hasattr(frame, "meta") or hasattr(frame, "header")):
+        data = np.asarray(frame.data)
+        hdr = header.copy() if header is not None else _header_of(frame)
+    else:
+        raise InputError(f"cannot read a frame from a {type(frame).__name__}")
+    data = np.asarray(data)
+    if data.ndim != 2:
+        raise InputError(f"a frame must be a 2-D image, not {data.ndim}-D")
+    for key in ("SIMPLE", "XTENSION", "BITPIX", "NAXIS", "NAXIS1", "NAXIS2", "EXTEND",
+                "BZERO", "BSCALE", "PCOUNT", "GCOUNT"):
+        hdr.remove(key, ignore_missing=True, remove_all=True)
+    with tempfile.TemporaryDirectory(prefix="zenith-stage-") as tmp:
+        path = os.path.join(tmp, "frame.fits")
+        arr = data if data.dtype.kind == "f" else data.astype(np.float64)
+        fits.PrimaryHDU(arr, header=hdr).writeto(path)
+        fd = frames.read_frame(path, instrument, **overrides)
+    fd.path = str(name) if name else "frame"
+    return fd
+
+
+#: BANZAI's CAT flag bits → ours (extraction.FLAGS): 1 bad pixel, 2 deblended, 4 saturated,
+#: 8 near the edge, 16 cosmic ray in the aperture
+_BANZAI_FLAGS = {1: "centroid", 2: "blended", 4: "saturated", 8: "edge", 16: "centroid"}
+
+
+def detections_from_table(table, *, one_based: bool, flags_map=None) -> Table:
+    """An in-memory source table → our detections table (0-based pixels).
+
+    Parameters
+    ----------
+    table : astropy Table (or anything ``Table()`` accepts) with ``x``, ``y`` and
+        optionally ``flux``, ``fluxerr`` (or ``snr``), ``sigma_x``/``sigma_y`` (px),
+        ``x2``/``y2`` (second moments, px²) or ``a``/``b`` (px), ``fwhm``, ``flag``/``flags``.
+    one_based : True when ``x``, ``y`` are FITS pixels (the first pixel's centre at 1, 1),
+        as in BANZAI's ``CAT``, SExtractor and astrometry.net; they are converted by − 1.
+    flags_map : {bit: our flag name} for the table's flag bits (default: BANZAI's).
+
+    Returns
+    -------
+    Table with ``x``, ``y``, ``sigma_x``, ``sigma_y``, ``flux``, ``snr``, ``fwhm``, ``flags``
+    and ``source_index`` (the row in the input table).
+
+    Notes
+    -----
+    Without given centroid uncertainties they are approximated by the Gaussian-PSF,
+    background-limited Cramér–Rao relation σ_x ≈ √2·σ_PSF,x / SNR (σ_PSF from ``x2``/``y2``
+    or ``a``/``b``; SNR = flux / fluxerr); the solver rescales the weights by its variance
+    components, so only their ratios matter.
+    """
+    from zenith_astrometry.extraction import FLAGS
+
+    t = Table(table, copy=False)
+    for col in ("x", "y"):
+        if col not in t.colnames:
+            raise InputError(f"the source table has no column {col!r}")
+    n = len(t)
+    off = -1.0 if one_based else 0.0
+
+    def col(name, default=np.nan):
+        if name in t.colnames:
+            return np.asarray(t[name], dtype=float)
+        return np.full(n, default, dtype=float)
+
+    x = col("x") + off
+    y = col("y") + off
+    flux = col("flux")
+    if "snr" in t.colnames:
+        snr = col("snr")
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            snr = flux / col("fluxerr")
+    if "sigma_x" in t.colnames and "sigma_y" in t.colnames:
+        sx, sy = col("sigma_x"), col("sigma_y")
+    else:
+        if "x2" in t.colnames and "y2" in t.colnames:
+            px, py = np.sqrt(np.abs(col("x2"))), np.sqrt(np.abs(col("y2")))
+        else:
+            a, b = col("a", 1.0), col("b", 1.0)
+            px = py = np.sqrt(np.abs(a * b))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sx = np.sqrt(2.0) * px / snr
+            sy = np.sqrt(2.0) * py / snr
+        bad = ~(np.isfinite(sx) & (sx > 0))
+        sx[bad] = np.nan
+        bad = ~(np.isfinite(sy) & (sy > 0))
+        sy[bad] = np.nan
+        # a floor: no centroid is better than 0.01 px
+        sx = np.where(np.isfinite(sx), np.maximum(sx, 0.01), sx)
+        sy = np.where(np.isfinite(sy), np.maximum(sy, 0.01), sy)
+    flags = np.zeros(n, dtype=np.int32)
+    raw = None
+    for name in ("flags", "flag", "FLAGS"):
+        if name in t.colnames:
+            raw = np.asarray(t[name]).astype(np.int64)
+            break
+    if raw is not None:
+        fmap = _BANZAI_FLAGS if flags_map is None else flags_map
+        for bit, ours in fmap.items():
+            flags |= np.where(raw & int(bit), FLAGS[ours], 0).astype(np.int32)
+    out = Table({"x": x, "y": y, "sigma_x": sx, "sigma_y": sy, "flux": flux, "snr": snr,
+                 "fwhm": col("fwhm"), "flags": flags, "source_index": np.arange(n)})
+    out.meta["sigma_known"] = "sigma_x" in t.colnames
+    out.meta["origin"] = "table (1-based)" if one_based else "table (0-based)"
+    return out
+
+
+def _sources(sources, one_based):
+    """Source argument → detections table (or None to extract)."""
+    if sources is None:
+        return None
+    if isinstance(sources, str | os.PathLike):
+        from zenith_astrometry import interop
+
+        return interop.read_sources(sources)
+    if one_based is None:
+        raise InputError("an in-memory source table needs one_based=True (FITS pixels) or "
+                         "one_based=False (0-based pixels)")
+    return detections_from_table(sources, one_based=one_based)
+
+
+# --------------------------------------------------------------------------------------------
+# results
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class PreparedFrame:
+    """A frame read and its stars extracted and identified (one worker's share of a cycle).
+
+    Attributes
+    ----------
+    frame : the :class:`~zenith_astrometry.frames.FrameData` (``data`` dropped to an empty
+        array when ``keep_data=False``).
+    detections : the detections table (0-based px).
+    identified : the identified stars (detections matched to catalogue stars, with
+        ``catalog_id`` and catalogue ICRS ``ra``/``dec``, deg), or None when not yet done.
+    report : counts and notes (``n_detected``, ``n_matched``, ``source``, …).
+    """
+
+    frame: object
+    detections: Table
+    identified: Table | None = None
+    report: dict = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return str(self.frame.path)
+
+
+@dataclass
+class FrameResult:
+    """The outcome of one frame (alone, or as part of a cycle).
+
+    Attributes
+    ----------
+    name : the frame's name (path).
+    stars : the identified stars used in the fit: detections columns plus ``catalog_id``,
+        ``ra``, ``dec`` (catalogue, ICRS deg), ``lon``, ``lat`` (apparent Earth-fixed deg),
+        ``dx``, ``dy`` (residual, px), ``rejected``.
+    model : the fitted :class:`~zenith_astrometry.camera.CameraModel`.
+    frame_state : the frame's :class:`~zenith_astrometry.camera.FrameState`.
+    wcs : the exact model as an APE 14 WCS (:class:`~zenith_astrometry.wcs.CameraWCS`, ICRS).
+    sip : the TAN-SIP approximation (:class:`~zenith_astrometry.wcs.SipApproximation`).
+    header : WCS (TAN-SIP) + ``ZA_`` keywords to merge into the frame's header.
+    report : JSON-ready dict (counts, rms, fix of this frame, notes).
+    """
+
+    name: str
+    stars: Table
+    model: object
+    frame_state: object
+    wcs: object
+    sip: object
+    header: fits.Header
+    report: dict
+    prepared: PreparedFrame | None = None
+
+    def pixel_to_world(self, x, y):
+        """ICRS (ra, dec) in degrees of 0-based pixels (x = column), by the exact model."""
+        ra, dec = self.wcs.pixel_to_world_values(np.asarray(x, float), np.asarray(y, float))
+        return np.asarray(ra), np.asarray(dec)
+
+
+@dataclass
+class CycleResult:
+    """The outcome of a cycle: the solution and one :class:`FrameResult` per frame."""
+
+    solution: object
+    frames: list
+    report: dict
+
+    def summary(self) -> dict:
+        """A flat per-cycle summary: fix, σ, ξ, η, star counts, rms (campaign tables)."""
+        st = self.solution.station()
+        dov = self.solution.dov() or {}
+        return {
+            "n_frames": len(self.frames),
+            "time_utc": self.report.get("time_utc"),
+            "lat_deg": st["lat_deg"], "lon_deg": st["lon_deg"],
+            "sigma_lat_arcsec": st["sigma_lat_arcsec"],
+            "sigma_lon_arcsec": st["sigma_lon_arcsec"],
+            "xi_arcsec": dov.get("xi_arcsec"), "eta_arcsec": dov.get("eta_arcsec"),
+            "sigma_xi_arcsec": dov.get("sigma_xi_arcsec"),
+            "sigma_eta_arcsec": dov.get("sigma_eta_arcsec"),
+            "n_stars": int(self.solution.n_stars),
+            "n_rejected": len(self.solution.rejected),
+            "rms_px": float(self.solution.rms_px),
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# the chain
+# --------------------------------------------------------------------------------------------
+
+def prepare_frame(frame, *, header=None, sources=None, one_based=None, instrument=None,
+                  name=None, radec=None, scale_arcsec=None, extract_options=None,
+                  identify_options=None, keep_data=True, **overrides) -> PreparedFrame:
+    """Read a frame, extract (or take) its stars and identify them.
+
+    Parameters
+    ----------
+    frame, header, instrument, name, **overrides : see :func:`as_frame`.
+    sources : a source file (SExtractor, astrometry.net) or an in-memory table; None
+        extracts with :func:`zenith_astrometry.extraction.extract`.
+    one_based : for an in-memory ``sources`` table: True for FITS (1-based) pixels.
+    radec : (ra, dec) ICRS deg, an approximate field centre for identification.
+    scale_arcsec : approximate plate scale (arcsec/px, ±3 %).
+    extract_options, identify_options : keyword arguments of ``extraction.extract`` and
+        ``identify.identify``.
+    keep_data : keep the pixel array in the result (False for campaigns: less to move
+        between workers; annotation re-reads the file).
+
+    Raises
+    ------
+    InputError : the frame or the sources cannot be read.
+    SolveError : no star could be identified.
+    """
+    from zenith_astrometry import extraction
+
+    fd = as_frame(frame, header, instrument=instrument, name=name, **overrides)
+    det = _sources(sources, one_based)
+    report = {"file": str(fd.path), "notes": list(getattr(fd, "notes", []))}
+    if det is None:
+        det = extraction.extract(fd, **(extract_options or {}))
+        report["source"] = "extraction"
+    else:
+        report["source"] = str(det.meta.get("origin", "source file"))
+    report["n_detected"] = len(det)
+    if len(det) == 0:
+        raise SolveError(f"{fd.path}: no star detected")
+    identified = _identify(fd, det, radec=radec, scale_arcsec=scale_arcsec,
+                           **(identify_options or {}))
+    report["n_matched"] = len(identified)
+    if not keep_data:
+        fd.data = np.empty((0, 0))
+        fd.saturated = None
+    return PreparedFrame(frame=fd, detections=det, identified=identified, report=report)
+
+
+def _identify(fd, det, *, radec=None, scale_arcsec=None, **options) -> Table:
+    """Identification through :mod:`zenith_astrometry.identify` (issue 4)."""
+    from zenith_astrometry import identify
+
+    result = identify.identify(fd, det, radec=radec, scale_arcsec=scale_arcsec, **options)
+    stars = getattr(result, "stars", result)
+    if len(stars) == 0:
+        raise SolveError(f"{fd.path}: no star could be identified")
+    return stars
+
+
+def solve_frame(frame, *, header=None, sources=None, one_based=None, instrument=None,
+                name=None, radec=None, scale_arcsec=None, sip_order=3, solver_options=None,
+                **kwargs) -> FrameResult:
+    """Solve one frame on its own (the pivot is held at the sensor centre: one frame cannot
+    locate it, and the report says so).
+
+    Parameters are those of :func:`prepare_frame` (a :class:`PreparedFrame` is accepted as
+    ``frame``), plus ``sip_order`` (the TAN-SIP order of the written WCS) and
+    ``solver_options`` (keyword arguments of :func:`zenith_astrometry.solver.fit_cycle`).
+
+    Returns
+    -------
+    FrameResult
+    """
+    cyc = solve_cycle([frame], header=header, sources=None if sources is None else [sources],
+                      one_based=one_based, instrument=instrument, name=name, radec=radec,
+                      scale_arcsec=scale_arcsec, sip_order=sip_order,
+                      solver_options=solver_options, **kwargs)
+    fr = cyc.frames[0]
+    fr.report["cycle"] = cyc.report
+    return fr
+
+
+def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument=None,
+                name=None, radec=None, scale_arcsec=None, sip_order=3, solver_options=None,
+                **kwargs) -> CycleResult:
+    """Solve a whole turntable cycle (or one frame) with one shared camera model.
+
+    Parameters
+    ----------
+    frames : list of frames (anything :func:`as_frame` takes) or :class:`PreparedFrame`.
+    sources : None, or one source file / table per frame.
+    Other parameters as in :func:`solve_frame`.
+
+    Returns
+    -------
+    CycleResult
+    """
+    from zenith_astrometry import solver
+
+    frames = list(frames)
+    if not frames:
+        raise InputError("a cycle needs at least one frame")
+    if sources is not None and len(sources) != len(frames):
+        raise InputError(f"{len(sources)} source tables for {len(frames)} frames")
+    prepared = []
+    for i, f in enumerate(frames):
+        if isinstance(f, PreparedFrame):
+            prepared.append(f)
+        else:
+            prepared.append(prepare_frame(
+                f, header=header if len(frames) == 1 else None,
+                sources=None if sources is None else sources[i], one_based=one_based,
+                instrument=instrument, name=name if len(frames) == 1 else None,
+                radec=radec, scale_arcsec=scale_arcsec, **kwargs))
+    stars, frame_info, model0, geodetic = _star_table(prepared)
+    sol = solver.fit_cycle(stars, model0, geodetic=geodetic, frame_info=frame_info,
+                           **(solver_options or {}))
+    return _results(sol, prepared, stars, sip_order)
+
+
+def _star_table(prepared):
+    """Stack the identified stars of all frames with apparent places (solver contract)."""
+    raise NotImplementedError  # filled in when apparent.py and identify.py land
+
+
+def _results(sol, prepared, stars, sip_order):
+    raise NotImplementedError  # filled in when annotate.py lands
+
+
+def write_cycle(result: CycleResult, out_dir: str, *, skipped=None) -> list[str]:
+    """Write the annotated frames and ``fix.json`` of a cycle into ``out_dir``."""
+    raise NotImplementedError  # filled in when annotate.py lands
