@@ -47,7 +47,7 @@ def test_group_by_angle_sequence_gap_and_station(tmp_path):
     # station A: two back-to-back 16-frame cycles (no time gap between them), 20 s cadence,
     # then after a 30-minute pause a 2-position cycle pair.
     k = 0
-    for c in range(2):
+    for _c in range(2):
         for rot in CW_CCW:
             files.append(_write(tmp_path, f"a{k:03d}.fits", t0 + TimeDelta(20 * k, format="sec"),
                                 rot))

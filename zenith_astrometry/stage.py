@@ -427,8 +427,6 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
     -------
     CycleResult
     """
-    from zenith_astrometry import solver
-
     frames = list(frames)
     if not frames:
         raise InputError("a cycle needs at least one frame")
@@ -444,6 +442,8 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
                 sources=None if sources is None else sources[i], one_based=one_based,
                 instrument=instrument, name=name if len(frames) == 1 else None,
                 radec=radec, scale_arcsec=scale_arcsec, **kwargs))
+    from zenith_astrometry import solver
+
     stars, frame_info, model0, geodetic = _star_table(prepared)
     sol = solver.fit_cycle(stars, model0, geodetic=geodetic, frame_info=frame_info,
                            **(solver_options or {}))

@@ -28,14 +28,13 @@ import time as _time
 import numpy as np
 from astropy.io import fits
 from astropy.table import Table
-
-from zenith_astrometry import stage as za_stage
-from zenith_astrometry.exceptions import ZenithError
-
 from banzai.astrometry import FAILED_WCS, SUCCESSFUL_WCS, get_ra_dec_in_sexagesimal
 from banzai.data import DataTable
 from banzai.logs import get_logger
 from banzai.stages import Stage
+
+from zenith_astrometry import stage as za_stage
+from zenith_astrometry.exceptions import ZenithError
 
 __all__ = [
     "BANZAI_SITE_KEYWORDS",
