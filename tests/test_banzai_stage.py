@@ -121,9 +121,13 @@ def test_frame_without_pointing_is_marked_failed(db, tmp_path):
     assert out[0].meta["WCSERR"] == FAILED_WCS[0]
 
 
-# BANZAI 1.40's SourceDetector still passes photutils' deprecated `npixels` (photutils 3.0).
-@pytest.mark.filterwarnings("ignore:'npixels' was deprecated:"
-                            "astropy.utils.exceptions.AstropyDeprecationWarning")
+# BANZAI 1.40's SourceDetector still uses names that photutils 3.0 deprecated (npixels,
+# nlevels, xcentroid, …): BANZAI's code, not ours.
+BANZAI_PHOTUTILS = pytest.mark.filterwarnings(
+    "ignore::astropy.utils.exceptions.AstropyDeprecationWarning")
+
+
+@BANZAI_PHOTUTILS
 def test_banzai_stage_sequence_runs_offline_with_sqlite(db, tmp_path):
     """BANZAI's own run_pipeline_stages with our stage in ORDERED_STAGES, SQLite only."""
     ctx = offline.runtime_context(

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from astropy.io import fits
 from astropy.table import Table
+from astropy.time import TimeDelta
 
 from zenith_astrometry.exceptions import InputError, SolveError
 
@@ -450,13 +451,119 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
     return _results(sol, prepared, stars, sip_order)
 
 
+def _frame_key(i, fd):
+    return f"{i}:{os.path.basename(str(fd.path))}"
+
+
+def _refraction(fd):
+    """Normal refraction from the frame's meteorology (None: off or unknown)."""
+    if not fd.refraction_on or fd.pressure_hpa is None:
+        return None
+    r = {"pressure": float(fd.pressure_hpa)}
+    if fd.temperature_c is not None:
+        r["temperature"] = float(fd.temperature_c)
+    if fd.humidity is not None:
+        r["humidity"] = float(fd.humidity)
+    return r
+
+
 def _star_table(prepared):
-    """Stack the identified stars of all frames with apparent places (solver contract)."""
-    raise NotImplementedError  # filled in when apparent.py and identify.py land
+    """Stack the identified stars of all frames with their apparent places.
+
+    Returns the solver's star table (``x``, ``y``, ``sigma``, ``lon``, ``lat``, ``frame``,
+    ``rotation``, ``tilt_x``, ``tilt_y``, ``id``), the per-frame info, the nominal camera and
+    the geodetic (lon, lat) of the station.
+    """
+    from zenith_astrometry import apparent
+    from zenith_astrometry.camera import CameraModel
+
+    rows = []
+    frame_info = {}
+    fd0 = prepared[0].frame
+    for i, p in enumerate(prepared):
+        fd = p.frame
+        if fd.site is None or fd.time is None:
+            raise InputError(f"{fd.path}: the fit needs the site and the mid-exposure time "
+                             "(OBSGEO-B/L/H or SITELAT/SITELONG, DATE-OBS/DATE-AVG)")
+        ident = p.identified
+        cat = Table({c: ident[c] for c in ("ra", "dec", "pmra", "pmdec", "parallax", "rv")
+                     if c in ident.colnames})
+        cat["id"] = [str(v) for v in ident["catalog_id"]]
+        cat.meta["epoch"] = float(ident.meta.get("epoch", ident.meta.get("catalog_epoch",
+                                                                          2016.0)))
+        app = apparent.apparent_places(cat, fd.site, fd.time, refraction=_refraction(fd))
+        key = _frame_key(i, fd)
+        sx = np.asarray(ident["sigma_x"], dtype=float)
+        sy = np.asarray(ident["sigma_y"], dtype=float)
+        sig = np.sqrt(0.5 * (sx**2 + sy**2))
+        t = Table({
+            "x": np.asarray(ident["x"], dtype=float), "y": np.asarray(ident["y"], dtype=float),
+            "sigma": sig, "lon": np.asarray(app["lon"]), "lat": np.asarray(app["lat"]),
+            "id": cat["id"], "frame": [key] * len(ident),
+            "rotation": np.full(len(ident), float(fd.rotation_deg)),
+            "tilt_x": np.full(len(ident), float(fd.tilt_x_arcsec or 0.0)),
+            "tilt_y": np.full(len(ident), float(fd.tilt_y_arcsec or 0.0)),
+        })
+        rows.append(t)
+        frame_info[key] = {"time_utc": fd.time.utc.isot, "file": str(fd.path)}
+        p.report["apparent"] = {k: app.meta[k] for k in ("frame", "time_utc", "warnings")}
+        p.report["iers"] = app.meta.get("iers")
+    from astropy.table import vstack
+
+    stars = vstack(rows, metadata_conflicts="silent")
+    h, w = fd0.shape if fd0.data.size else (int(fd0.header["NAXIS2"]), int(fd0.header["NAXIS1"]))
+    glon = float(fd0.site.lon.deg)
+    glat = float(fd0.site.lat.deg)
+    kwargs = {"lon_deg": glon, "lat_deg": glat, "width": int(w), "height": int(h)}
+    if fd0.focal_mm:
+        kwargs["focal_mm"] = float(fd0.focal_mm)
+    if fd0.pixel_um:
+        kwargs["pixel_um"] = float(fd0.pixel_um[0])
+    model0 = CameraModel(**kwargs)
+    return stars, frame_info, model0, (glon, glat)
 
 
 def _results(sol, prepared, stars, sip_order):
-    raise NotImplementedError  # filled in when annotate.py lands
+    """Per-frame results (model WCS, TAN-SIP, ZA_ keywords) of a cycle solution."""
+    from zenith_astrometry import annotate
+    from zenith_astrometry.camera import FrameState
+    from zenith_astrometry.wcs import CameraWCS, tan_sip_header
+
+    results = []
+    res = sol.residuals
+    for i, (p, fs_sol) in enumerate(zip(prepared, sol.frames)):
+        fd = p.frame
+        fs = FrameState(rotation_deg=float(fd.rotation_deg),
+                        dbeta_arcsec=float(fs_sol.dbeta_arcsec),
+                        tilt_x_arcsec=float(fd.tilt_x_arcsec or 0.0),
+                        tilt_y_arcsec=float(fd.tilt_y_arcsec or 0.0))
+        sip = tan_sip_header(sol.model, fs, order=sip_order, site=fd.site, time=fd.time)
+        cw = CameraWCS(sol.model, fs, site=fd.site, time=fd.time)
+        key = _frame_key(i, fd)
+        m = np.array([str(f) == key for f in res["frame"]])
+        fstars = res[m]
+        ident = p.identified
+        for c in ("catalog_id", "ra", "dec", "flux", "sigma_x", "sigma_y"):
+            if c in ident.colnames and c not in fstars.colnames:
+                fstars[c] = ident[c]
+        header = annotate.frame_header(sol, i, sip=sip)
+        report = dict(p.report)
+        report.update({"file": str(fd.path), "n_stars": int(fs_sol.n_stars),
+                       "n_rejected": int(fs_sol.n_rejected), "rms_px": float(fs_sol.rms_px),
+                       "sip_max_error_px": float(sip.max_error_px),
+                       "lat_deg": fs_sol.lat_deg, "lon_deg": fs_sol.lon_deg,
+                       "sigma_lat_arcsec": fs_sol.sigma_lat_arcsec,
+                       "sigma_lon_arcsec": fs_sol.sigma_lon_arcsec,
+                       "time_utc": fd.time.utc.isot})
+        results.append(FrameResult(name=str(fd.path), stars=fstars, model=sol.model,
+                                   frame_state=fs, wcs=cw, sip=sip, header=header,
+                                   report=report, prepared=p))
+    times = [p.frame.time for p in prepared]
+    mean_t = times[0] + TimeDelta(float(np.mean([(t - times[0]).sec for t in times])),
+                                  format="sec")
+    report = {"n_frames": len(prepared), "time_utc": mean_t.utc.isot,
+              "notes": list(sol.notes), "station": sol.station(), "dov": sol.dov()}
+    return CycleResult(solution=sol, frames=results, report=report)
 
 
 def write_cycle(result: CycleResult, out_dir: str, *, skipped=None) -> list[str]:
