@@ -23,6 +23,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "errors": ("errors", "the paper's error analysis: image-coordinate changes per error factor"),
     "catalog": ("catalog", "the star catalogue tile store: build, info, cone"),
     "stars": ("stars", "stars around a site's geodetic zenith with apparent places"),
+    "fit-stars": ("fit_stars", "fit the camera model to a star table: station fix, parameters, "
+                  "TAN comparison"),
+    "simulate": ("simulate", "simulated DZC cycles with a known truth (FITS frames + truth.json)"),
 }
 
 
