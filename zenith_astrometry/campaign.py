@@ -305,7 +305,9 @@ def _solve_task(cycle: Cycle, extracted: list, out_dir: str, options: dict) -> d
     record = {"cycle": cycle.name, "station": cycle.station, "n_frames": len(cycle.files),
               "files": list(cycle.files), "skipped": skipped, "notes": list(cycle.notes)}
     if not frames:
-        record.update(status="failed", reason="no frame of the cycle could be read")
+        why = "; ".join(f"{os.path.basename(k['file'])}: {k['reason']}" for k in skipped)
+        record.update(status="failed", reason=f"no frame of the cycle could be used ({why})",
+                      wall_s=_time.perf_counter() - t0)
         return record
     try:
         result = stage.solve_cycle(frames, **options.get("solve", {}))

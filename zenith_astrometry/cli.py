@@ -26,6 +26,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fit-stars": ("fit_stars", "fit the camera model to a star table: station fix, parameters, "
                   "TAN comparison"),
     "simulate": ("simulate", "simulated DZC cycles with a known truth (FITS frames + truth.json)"),
+    "annotate": ("annotate", "generic pipeline stage: annotated FITS + SCAMP .head (TPV) and "
+                 "astrometry.net .wcs (TAN-SIP) sidecars"),
+    "campaign": ("campaign", "many cycles on dask.distributed: per-cycle fixes, table, plot"),
 }
 
 

@@ -367,27 +367,92 @@ def prepare_frame(frame, *, header=None, sources=None, one_based=None, instrumen
         report["source"] = "extraction"
     else:
         report["source"] = str(det.meta.get("origin", "source file"))
+    if "source_index" not in det.colnames:
+        det["source_index"] = np.arange(len(det))  # row in the detections table
     report["n_detected"] = len(det)
     if len(det) == 0:
         raise SolveError(f"{fd.path}: no star detected")
     identified = _identify(fd, det, radec=radec, scale_arcsec=scale_arcsec,
                            **(identify_options or {}))
     report["n_matched"] = len(identified)
+    for k in ("n_unmatched", "n_ambiguous", "identify_rms_px", "identify_start"):
+        report[k] = identified.meta.get(k)
     if not keep_data:
         fd.data = np.empty((0, 0))
         fd.saturated = None
     return PreparedFrame(frame=fd, detections=det, identified=identified, report=report)
 
 
+def _nominal_camera(fd):
+    """The nominal camera of a frame (header focal length, pixel size, sensor; station at
+    the geodetic zenith), or None when the header lacks the optics."""
+    from zenith_astrometry.camera import CameraModel
+
+    if fd.site is None or not fd.focal_mm or not fd.pixel_um:
+        return None
+    h, w = fd.shape
+    return CameraModel(lon_deg=float(fd.site.lon.deg), lat_deg=float(fd.site.lat.deg),
+                       focal_mm=float(fd.focal_mm), pixel_um=float(fd.pixel_um[0]),
+                       width=int(w), height=int(h))
+
+
 def _identify(fd, det, *, radec=None, scale_arcsec=None, **options) -> Table:
-    """Identification through :mod:`zenith_astrometry.identify` (issue 4)."""
+    """Identification through :func:`zenith_astrometry.identify.identify_frame` (issue 4).
+
+    Starts from ``radec`` + ``scale_arcsec`` when given (e.g. a BANZAI header's RA/Dec and
+    ``PIXSCALE``), else from the frame's site, time and nominal optics. Returns the matched
+    detections with ``catalog_id``, ``ra_deg``, ``dec_deg`` and ``mag``; ``meta`` holds the
+    identification counts.
+    """
     from zenith_astrometry import identify
 
-    result = identify.identify(fd, det, radec=radec, scale_arcsec=scale_arcsec, **options)
-    stars = getattr(result, "stars", result)
+    kwargs = dict(options)
+    if radec is not None:
+        kwargs.update(radec=radec, scale_arcsec=scale_arcsec)
+    else:
+        cam = _nominal_camera(fd)
+        if cam is None or fd.time is None:
+            raise InputError(f"{fd.path}: identification needs --radec and --scale, or the "
+                             "site, time, focal length and pixel size in the header")
+        kwargs.update(site=fd.site, time=fd.time, camera=cam,
+                      rotation_deg=float(fd.rotation_deg))
+    if fd.time is not None:
+        kwargs.setdefault("epoch", float(fd.time.jyear))
+    ident = identify.identify_frame(det, fd.shape, **kwargs)
+    matched = np.array([c is not None for c in ident.stars["catalog_id"]], dtype=bool)
+    stars = ident.stars[matched]
     if len(stars) == 0:
         raise SolveError(f"{fd.path}: no star could be identified")
+    stars.meta.update({"n_detected": ident.n_detected, "n_matched": ident.n_matched,
+                       "n_unmatched": ident.n_unmatched, "n_ambiguous": ident.n_ambiguous,
+                       "identify_rms_px": ident.rms_px, "identify_start": ident.start,
+                       "identify_notes": list(ident.notes)})
     return stars
+
+
+def _catalog_rows(ident: Table, fd):
+    """The catalogue rows (full space motion) of the identified stars, joined by id."""
+    from zenith_astrometry import catalog
+
+    ra = np.asarray(ident["ra_deg"], float)
+    dec = np.asarray(ident["dec_deg"], float)
+    v = np.stack([np.cos(np.radians(dec)) * np.cos(np.radians(ra)),
+                  np.cos(np.radians(dec)) * np.sin(np.radians(ra)),
+                  np.sin(np.radians(dec))], axis=-1)
+    c = v.mean(axis=0)
+    c /= np.linalg.norm(c)
+    ra0 = float(np.degrees(np.arctan2(c[1], c[0])) % 360.0)
+    dec0 = float(np.degrees(np.arcsin(c[2])))
+    sep = np.degrees(np.arccos(np.clip(v @ c, -1.0, 1.0)))
+    cat = catalog.cone(ra0, dec0, float(sep.max()) + 0.1)
+    index = {str(i): k for k, i in enumerate(cat["id"])}
+    ids = [str(i) for i in ident["catalog_id"]]
+    missing = [i for i in ids if i not in index]
+    if missing:
+        raise SolveError(f"{fd.path}: {len(missing)} identified star(s) not found again in "
+                         "the catalogue (was another store used for identification?)")
+    rows = cat[[index[i] for i in ids]]
+    return rows
 
 
 def solve_frame(frame, *, header=None, sources=None, one_based=None, instrument=None,
@@ -486,11 +551,7 @@ def _star_table(prepared):
             raise InputError(f"{fd.path}: the fit needs the site and the mid-exposure time "
                              "(OBSGEO-B/L/H or SITELAT/SITELONG, DATE-OBS/DATE-AVG)")
         ident = p.identified
-        cat = Table({c: ident[c] for c in ("ra", "dec", "pmra", "pmdec", "parallax", "rv")
-                     if c in ident.colnames})
-        cat["id"] = [str(v) for v in ident["catalog_id"]]
-        cat.meta["epoch"] = float(ident.meta.get("epoch", ident.meta.get("catalog_epoch",
-                                                                          2016.0)))
+        cat = _catalog_rows(ident, fd)
         app = apparent.apparent_places(cat, fd.site, fd.time, refraction=_refraction(fd))
         key = _frame_key(i, fd)
         sx = np.asarray(ident["sigma_x"], dtype=float)
@@ -525,7 +586,6 @@ def _star_table(prepared):
 
 def _results(sol, prepared, stars, sip_order):
     """Per-frame results (model WCS, TAN-SIP, ZA_ keywords) of a cycle solution."""
-    from zenith_astrometry import annotate
     from zenith_astrometry.camera import FrameState
     from zenith_astrometry.wcs import CameraWCS, tan_sip_header
 
@@ -543,10 +603,11 @@ def _results(sol, prepared, stars, sip_order):
         m = np.array([str(f) == key for f in res["frame"]])
         fstars = res[m]
         ident = p.identified
-        for c in ("catalog_id", "ra", "dec", "flux", "sigma_x", "sigma_y"):
+        for c in ("catalog_id", "ra_deg", "dec_deg", "flux", "sigma_x", "sigma_y",
+                  "source_index"):
             if c in ident.colnames and c not in fstars.colnames:
                 fstars[c] = ident[c]
-        header = annotate.frame_header(sol, i, sip=sip)
+        header = _za_keywords(sol, i, sip)
         report = dict(p.report)
         report.update({"file": str(fd.path), "n_stars": int(fs_sol.n_stars),
                        "n_rejected": int(fs_sol.n_rejected), "rms_px": float(fs_sol.rms_px),
@@ -566,6 +627,146 @@ def _results(sol, prepared, stars, sip_order):
     return CycleResult(solution=sol, frames=results, report=report)
 
 
-def write_cycle(result: CycleResult, out_dir: str, *, skipped=None) -> list[str]:
-    """Write the annotated frames and ``fix.json`` of a cycle into ``out_dir``."""
-    raise NotImplementedError  # filled in when annotate.py lands
+def _za_keywords(sol, i, sip) -> fits.Header:
+    """TAN-SIP WCS + ZA_ keywords of frame ``i`` of a cycle solution (docs/stage.md)."""
+    from zenith_astrometry._version import __version__
+
+    hdr = sip.header.copy()
+    st = sol.station()
+    dov = sol.dov()
+    fr = sol.frames[i]
+    m = sol.model
+    hdr["ZA_VER"] = (__version__, "zenith_astrometry version")
+    hdr["ZA_LAT"] = (st["lat_deg"], "[deg] astronomical latitude (cycle fix)")
+    hdr["ZA_LON"] = (st["lon_deg"], "[deg] astronomical longitude, east (cycle fix)")
+    hdr["ZA_ELAT"] = (st["sigma_lat_arcsec"], "[arcsec] 1 sigma of ZA_LAT")
+    hdr["ZA_ELON"] = (st["sigma_lon_arcsec"], "[arcsec] 1 sigma of ZA_LON on the sky")
+    if dov is not None:
+        hdr["ZA_XI"] = (dov["xi_arcsec"], "[arcsec] deflection of the vertical N-S")
+        hdr["ZA_ETA"] = (dov["eta_arcsec"], "[arcsec] deflection of the vertical E-W")
+    hdr["ZA_RMS"] = (float(fr.rms_px), "[px] per-axis rms of this frame's residuals")
+    hdr["ZA_NSTAR"] = (int(fr.n_stars), "stars used in this frame")
+    hdr["ZA_NREJ"] = (int(fr.n_rejected), "stars rejected in this frame")
+    hdr["ZA_NFRM"] = (len(sol.frames), "frames in the cycle solution")
+    hdr["ZA_FOCPX"] = (float(m.focal_px), "[px] focal length F = f / pixel")
+    hdr["ZA_THET0"] = (float(m.theta0_deg), "[deg] image rotation theta0")
+    hdr["ZA_SENSE"] = (int(m.sense), "rotation sense s")
+    hdr["ZA_PARIT"] = (int(m.parity), "image parity p")
+    hdr["ZA_XC"] = (float(m.xc), "[px] pivot x (0-based)")
+    hdr["ZA_YC"] = (float(m.yc), "[px] pivot y (0-based)")
+    hdr["ZA_DBETA"] = (float(fr.dbeta_arcsec), "[arcsec] turntable error of this frame")
+    hdr["ZA_ROT"] = (float(fr.rotation_deg), "[deg] nominal turntable angle")
+    hdr["ZA_SIPER"] = (float(sip.max_error_px), "[px] max TAN-SIP error vs the model")
+    return hdr
+
+
+def write_cycle(result: CycleResult, out_dir: str, *, skipped=None, tpv_order=3,
+                fix_json=True, sidecars=True) -> list[dict]:
+    """Write the annotated frames, their sidecars and ``fix.json`` of a cycle.
+
+    For every frame ``<stem>.fits`` (a copy of the input with the TAN-SIP WCS and the ``ZA_``
+    keywords in the image header and a ``ZA_STARS`` table; the input is never modified),
+    ``<stem>.head`` (SCAMP-style TPV) and ``<stem>.wcs`` (astrometry.net-style TAN-SIP).
+    All files are written atomically.
+
+    Returns
+    -------
+    list of dict, one per frame: ``file``, ``out``, ``head``, ``wcs`` and the frame report.
+    """
+    from zenith_astrometry import sidecars as sc
+
+    os.makedirs(out_dir, exist_ok=True)
+    out = []
+    for fr in result.frames:
+        src = fr.name
+        stem = os.path.basename(src)
+        for ext in (".fits.fz", ".fits.gz", ".fits", ".fit", ".fts"):
+            if stem.lower().endswith(ext):
+                stem = stem[: -len(ext)]
+                break
+        target = os.path.join(out_dir, stem + ".fits")
+        if os.path.abspath(target) == os.path.abspath(src):
+            raise InputError(f"the output {target} would overwrite the input frame")
+        _write_annotated(src, target, fr)
+        rec = {"file": src, "out": target}
+        h, w = fr.model.height, fr.model.width
+        if sidecars:
+            tpv = sc.tpv_header(fr.model, fr.frame_state, order=tpv_order,
+                                site=fr.prepared.frame.site, time=fr.prepared.frame.time)
+            head = os.path.join(out_dir, stem + ".head")
+            sc.write_scamp_head(head, tpv, image_shape=(h, w))
+            wcsf = os.path.join(out_dir, stem + ".wcs")
+            sc.write_anet_wcs(wcsf, fr.sip.header, fr.sip.max_error_px, image_shape=(h, w))
+            rec.update(head=head, wcs=wcsf, tpv_max_error_px=tpv.max_error_px,
+                       tpv_rms_error_px=tpv.rms_error_px)
+        rec.update({k: v for k, v in fr.report.items() if k not in ("cycle", "notes")})
+        out.append(rec)
+    if fix_json:
+        doc = result.solution.to_dict()
+        doc["time_utc"] = result.report["time_utc"]
+        doc["skipped"] = list(skipped or [])
+        doc["frames_files"] = [fr.name for fr in result.frames]
+        _write_json(os.path.join(out_dir, "fix.json"), doc)
+    return out
+
+
+def _write_json(path, doc):
+    import json
+
+    from zenith_astrometry.commands import _clean, _default
+
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(_clean(doc), fh, default=_default, allow_nan=False, indent=1)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _stars_hdu(fr: FrameResult) -> fits.BinTableHDU:
+    t = fr.stars
+    cols = {}
+    for name in ("id", "catalog_id"):
+        if name in t.colnames:
+            cols["catalog_id"] = np.array([str(v) for v in t[name]])
+            break
+    for name in ("x", "y", "x_model", "y_model", "dx", "dy", "x_corr", "y_corr", "sigma",
+                 "weight", "lon", "lat", "ra", "dec", "ra_deg", "dec_deg", "flux"):
+        if name in t.colnames:
+            cols[name] = np.asarray(t[name], dtype=float)
+    if "rejected" in t.colnames:
+        cols["rejected"] = np.asarray(t["rejected"], dtype=bool)
+    hdu = fits.table_to_hdu(Table(cols))
+    hdu.name = "ZA_STARS"
+    hdu.header["COMMENT"] = "pixels 0-based (x = column); lon/lat apparent Earth-fixed deg"
+    return hdu
+
+
+def _write_annotated(src: str, target: str, fr: FrameResult) -> None:
+    """Copy ``src`` to ``target`` with the WCS + ZA_ keywords and ZA_STARS (atomically)."""
+    with fits.open(src) as hdul:
+        new = fits.HDUList([h.copy() for h in hdul
+                            if h.name not in ("ZA_STARS", "ZA_TAN")])
+    idx = next((k for k, h in enumerate(new)
+                if h.is_image and h.data is not None and h.data.ndim >= 2), 0)
+    hdr = new[idx].header
+    for key in list(hdr.keys()):
+        if key.startswith("ZA_") or key.startswith(("A_", "B_", "AP_", "BP_")):
+            hdr.remove(key, ignore_missing=True, remove_all=True)
+    for card in fr.header.cards:
+        if card.keyword in ("COMMENT", "HISTORY", ""):
+            continue
+        hdr[card.keyword] = (card.value, card.comment)
+    new.append(_stars_hdu(fr))
+    folder = os.path.dirname(os.path.abspath(target))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".fits", dir=folder)
+    os.close(fd)
+    try:
+        new.writeto(tmp, overwrite=True)
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)

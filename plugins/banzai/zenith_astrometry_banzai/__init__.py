@@ -99,7 +99,9 @@ class ZenithWCSSolver(Stage):
     ``ZENITH_SIP_ORDER`` (TAN-SIP order of the written WCS, default 3),
     ``ZENITH_INSTRUMENT`` (instrument TOML file or dict for the frame reader; the LCO site
     keywords ``LATITUDE``/``LONGITUD``/``HEIGHT`` are mapped by default),
-    ``ZENITH_SOLVER_OPTIONS`` (dict of :func:`zenith_astrometry.solver.fit_cycle` options).
+    ``ZENITH_SOLVER_OPTIONS`` (dict of :func:`zenith_astrometry.solver.fit_cycle` options),
+    ``ZENITH_IDENTIFY_OPTIONS`` (dict of :func:`zenith_astrometry.identify.identify_frame`
+    options).
     """
 
     def __init__(self, runtime_context):
@@ -128,7 +130,8 @@ class ZenithWCSSolver(Stage):
                 name=image.filename, radec=(float(image.ra), float(image.dec)),
                 scale_arcsec=None if scale is None else float(scale),
                 sip_order=int(self._option("ZENITH_SIP_ORDER", 3)),
-                solver_options=self._option("ZENITH_SOLVER_OPTIONS"))
+                solver_options=self._option("ZENITH_SOLVER_OPTIONS"),
+                identify_options=self._option("ZENITH_IDENTIFY_OPTIONS"))
         except ZenithError as exc:
             logger.error(f"WCS solution failed: {exc}", image=image)
             image.meta["WCSERR"] = FAILED_WCS
@@ -167,6 +170,20 @@ class ZenithWCSSolver(Stage):
             image.add_or_update(DataTable(table, name="CAT"))
             cat = image["CAT"]
         table = cat.data
+        # Which CAT rows the solution used (identified, not rejected), and their star ids.
+        used = np.zeros(len(table), dtype=bool)
+        ids = np.full(len(table), "", dtype=object)
+        st = result.stars
+        if "source_index" in st.colnames:
+            k = np.asarray(st["source_index"], dtype=int)
+            rejected = np.asarray(st["rejected"], dtype=bool) if "rejected" in st.colnames \
+                else np.zeros(len(k), dtype=bool)
+            used[k] = ~rejected
+            ids[k] = [str(v) for v in st["id"]]
+        table["za_used"] = used
+        table["za_used"].description = "used by the zenith_astrometry solution"
+        table["za_id"] = np.array([str(v) for v in ids])
+        table["za_id"].description = "catalogue id (Gaia DR3 source_id) of the identified star"
         # CAT pixels are 1-based: our API is 0-based.
         ra, dec = result.pixel_to_world(np.asarray(table["x"], float) - 1.0,
                                         np.asarray(table["y"], float) - 1.0)
