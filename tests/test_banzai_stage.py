@@ -151,11 +151,23 @@ def test_banzai_stage_sequence_runs_offline_with_sqlite(db, tmp_path):
 
 # --- solving simulated zenith-camera frames -----------------------------------------------
 
+
+def _need_catalogue():
+    from zenith_astrometry import catalog
+    from zenith_astrometry.exceptions import CatalogError
+
+    try:
+        catalog.open_store()
+    except CatalogError as exc:
+        pytest.skip(f"the catalogue store is not built here ({exc})")
+
+
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
     pytest.importorskip("zenith_astrometry.identify",
                         reason="identification (zenith_astrometry.identify, issue 4) not "
                         "available")
+    _need_catalogue()
     from zenith_astrometry import simulate
 
     folder = tmp_path_factory.mktemp("bzsim")

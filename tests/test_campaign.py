@@ -16,6 +16,16 @@ pytest.importorskip("dask.distributed", reason="the `dask` extra is not installe
 pytest.importorskip("zenith_astrometry.identify",
                     reason="identification (zenith_astrometry.identify, issue 4) not available")
 
+def _need_catalogue():
+    from zenith_astrometry import catalog
+    from zenith_astrometry.exceptions import CatalogError
+
+    try:
+        catalog.open_store()
+    except CatalogError as exc:
+        pytest.skip(f"the catalogue store is not built here ({exc})")
+
+
 # small frames, few bright stars, a light identification: the whole module runs in seconds
 OPTIONS = {"prepare": {"keep_data": False, "identify_options": {"n_det": 15}}}
 STARTS = ["2025-07-15T20:00:00", "2025-07-15T20:10:00"]
@@ -23,6 +33,7 @@ STARTS = ["2025-07-15T20:00:00", "2025-07-15T20:10:00"]
 
 @pytest.fixture(scope="module")
 def night(tmp_path_factory):
+    _need_catalogue()
     folder = tmp_path_factory.mktemp("night")
     truth = []
     for k, start in enumerate(STARTS):
