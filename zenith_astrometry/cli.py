@@ -28,6 +28,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
                   "TAN comparison"),
     "simulate": ("simulate", "simulated DZC cycles with a known truth (FITS frames + truth.json)"),
     "demo": ("demo", "the main job: simulate a paper-like cycle and reduce it end to end"),
+    "annotate": ("annotate", "generic pipeline stage: annotated FITS + SCAMP .head (TPV) and "
+                 "astrometry.net .wcs (TAN-SIP) sidecars"),
+    "campaign": ("campaign", "many cycles on dask.distributed: per-cycle fixes, table, plot"),
 }
 
 
