@@ -97,7 +97,8 @@ def _reduce_one(job):
         })
         tu = fd.time.utc
         tu.precision = 6
-        info = {"time_utc": tu.isot, "file": os.path.basename(path)}
+        info = {"time_utc": tu.isot, "file": os.path.basename(path),
+                "height_m": float(fd.site.height.to_value("m"))}
         counts = {"file": os.path.basename(path), "n_detected": int(ident.n_detected),
                   "n_matched": int(ident.n_matched), "n_used": n}
         return k, t, info, counts, None, nominal
@@ -127,9 +128,12 @@ def reduce_cycle_files(files, out_dir=None, progress=True, fit_kwargs=None, work
 
     from astropy.table import vstack
 
+    from zenith_astrometry import apparent, catalog, extraction, frames, identify  # noqa: F401
     from zenith_astrometry.solver import fit_cycle
     from zenith_astrometry.tanfit import tan_comparison
 
+    # load the Earth-orientation table once, before the workers fork (each would read it)
+    apparent.iers_version()
     jobs = list(enumerate(files))
     if workers is None:
         workers = min(2, os.cpu_count() or 1, len(jobs))
@@ -162,20 +166,32 @@ def reduce_cycle_files(files, out_dir=None, progress=True, fit_kwargs=None, work
     tan = tan_comparison(stars, geod, exclude=rejected, width=nominal.width,
                          height=nominal.height)
     return {"solution": sol, "tan": tan, "stars": stars, "frames": per_frame,
-            "skipped": skipped, "nominal": nominal}
+            "skipped": skipped, "nominal": nominal,
+            "height_m": next(iter(info.values()))["height_m"]}
 
 
-def _annotate(files, red, out_dir):
-    """Annotated copies of the frames (``zenith_astrometry.annotate``), if that module exists."""
-    try:
-        from zenith_astrometry import annotate
-    except ImportError:
-        return [], "annotation module not available in this version"
-    fn = getattr(annotate, "annotate_cycle", None)
-    if fn is None:
-        return [], "annotate.annotate_cycle not available in this version"
-    paths = fn(files, red["solution"], out_dir, tan=red["tan"])
-    return list(paths or []), None
+def _annotate(files, red, out_dir, progress=True):
+    """Annotated copies of the frames (``annotate.annotate_frame``: ZA_ keywords, TAN-SIP WCS
+    of the model, ZA_STARS and ZA_TAN tables) in ``out_dir``."""
+    from astropy import units as u
+    from astropy.coordinates import EarthLocation
+    from astropy.time import Time
+
+    from zenith_astrometry import annotate
+
+    sol = red["solution"]
+    nom = red["nominal"]
+    site = EarthLocation.from_geodetic(nom.lon_deg * u.deg, nom.lat_deg * u.deg,
+                                       red.get("height_m", 0.0) * u.m)
+    paths = []
+    for fr in _progress(sol.frames, "annotate frames", progress):
+        k = int(fr.key)
+        src = files[k]
+        out = os.path.join(out_dir, os.path.basename(src).replace(".fits", "_za.fits"))
+        t = Time(fr.time_utc, scale="utc") if fr.time_utc else None
+        r = annotate.annotate_frame(src, out, sol, fr.key, tan=red["tan"], site=site, time=t)
+        paths.append(r["path"])
+    return paths, None
 
 
 def _plots(red, truth, out_dir):
@@ -312,8 +328,11 @@ def _report(summary, red, truth, plots, out_dir):
 
 
 def run_demo(out_dir, seed: int = DEFAULT_SEED, size: int | None = None, progress=True,
-             keep_frames=True) -> dict:
+             keep_frames=True, overrides=None) -> dict:
     """Simulate the paper cycle, reduce it, compare with the truth; write report and plots.
+
+    ``size`` runs the same field on smaller frames; ``overrides`` changes scenario settings
+    (e.g. ``{"positions": 8, "direction": "cw"}`` for a quicker test cycle).
 
     Returns the summary dict printed by ``zenith-astrometry demo --json`` (docs/cli.md):
     ``truth``, ``fix``, ``tan_fix``, ``wall_s`` and the extra keys documented there.
@@ -323,7 +342,7 @@ def run_demo(out_dir, seed: int = DEFAULT_SEED, size: int | None = None, progres
     t0 = time.perf_counter()
     os.makedirs(out_dir, exist_ok=True)
     sim_dir = os.path.join(out_dir, "frames")
-    sc = scenario("paper", size=size)
+    sc = scenario("paper", size=size, **(overrides or {}))
     log.info("simulating the paper cycle (%d frames, %d x %d px) into %s", sc.positions,
              sc.width, sc.height, sim_dir)
     cyc = simulate_cycle(sc, sim_dir, seed=seed, progress=progress)
@@ -333,7 +352,7 @@ def run_demo(out_dir, seed: int = DEFAULT_SEED, size: int | None = None, progres
     t2 = time.perf_counter()
     ann_dir = os.path.join(out_dir, "annotated")
     os.makedirs(ann_dir, exist_ok=True)
-    annotated, note = _annotate(cyc.files, red, ann_dir)
+    annotated, note = _annotate(cyc.files, red, ann_dir, progress=progress)
     truth = cyc.truth
     sol = red["solution"]
     st = sol.station()
