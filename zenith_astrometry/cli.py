@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "identify": ("identify", "extract and identify the stars of one frame against the catalogue"),
     "fit-stars": ("fit_stars", "fit the camera model to a star table: station fix, parameters, "
                   "TAN comparison"),
+    "reduce": ("reduce", "reduce a cycle of frames: station fix, annotated frames, fix.json"),
     "simulate": ("simulate", "simulated DZC cycles with a known truth (FITS frames + truth.json)"),
 }
 

@@ -258,10 +258,14 @@ def initial_similarity(stars: _Stars, lon0_deg, lat0_deg, pivot, parity=None, se
     if sense is not None:
         s = int(sense)
         sense_how = "given"
-    elif distinct:
+    elif distinct and np.any(np.abs(np.sin(rot - rot[0])) > 0.1):
         spread = {q: 1.0 - abs(np.mean(np.exp(1j * (thetas - q * rot)))) for q in (1, -1)}
         s = min(spread, key=spread.get)
         sense_how = "determined from the data (image rotation against turntable angle)"
+    elif distinct:
+        s = None
+        sense_how = ("not determined (the turntable angles differ by 180° only, where both "
+                     "senses give the same image rotation)")
     else:
         s = None
         sense_how = "not determined (all frames at one turntable angle)"
