@@ -4,11 +4,12 @@ import glob
 import json
 import math
 import os
+import warnings
 
 import numpy as np
 import pytest
 from astropy.io import fits
-from astropy.wcs import WCS
+from astropy.wcs import WCS, FITSFixedWarning
 
 from zenith_astrometry.simulate import scenario, simulate_cycle, synthetic_star_field
 
@@ -69,7 +70,10 @@ def test_reduce_cycle_end_to_end(sim, capsys, caplog):
         assert p["ZA_XI"] == pytest.approx(doc["dov"]["xi_arcsec"])
         stars = h["ZA_STARS"].data
         assert p["ZA_NSTAR"] == (~stars["rejected"]).sum()
-        w = WCS(p)
+        with warnings.catch_warnings():
+            # astropy reports that it derived MJD-OBS and OBSGEO-X/Y/Z from the header
+            warnings.simplefilter("ignore", FITSFixedWarning)
+            w = WCS(p)
         ra, dec = w.all_pix2world(stars["x_model"], stars["y_model"], 0)
         sep = np.hypot((ra - stars["ra"]) * math.cos(math.radians(33.0)), dec - stars["dec"])
         # ICRS at the instant against the model through the apparent-place chain: within the
