@@ -274,6 +274,19 @@ def test_bad_input():
         apparent.apparent_places(st, (1, 2, 3), T)
     with pytest.raises(InputError):
         apparent.apparent_places(st, SITE, Time(["2025-01-01", "2025-01-02"]))
+    with pytest.raises(InputError, match="unknown refraction keys"):
+        apparent.apparent_places(st, SITE, T, refraction={"pressure_hpa": 1000})
+    with pytest.raises(InputError, match="humidity"):
+        apparent.apparent_places(st, SITE, T, refraction={"humidity": 60})
+    a = apparent.apparent_places(st, SITE, T, refraction=True)
+    assert a.meta["refraction"]["pressure"] == 1013.25
+
+
+def test_empty_star_list():
+    st = zenith_field(SITE, T, n=3)[:0]
+    for kw in ({}, {"frame": "gast"}, {"refraction": True}):
+        ap = apparent.apparent_places(st, SITE, T, **kw)
+        assert len(ap) == 0 and "lon" in ap.colnames
 
 
 def test_ten_thousand_stars_vectorised():

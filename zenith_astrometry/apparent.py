@@ -265,7 +265,15 @@ class _Instant:
         self.bm1 = None if v is None else np.sqrt(1.0 - np.dot(v, v))
         self.refraction = None
         if refraction:
-            r = {**REFRACTION_DEFAULTS, **refraction}
+            given = {} if refraction is True else dict(refraction)
+            bad = set(given) - set(REFRACTION_DEFAULTS)
+            if bad:
+                raise InputError(f"unknown refraction keys {sorted(bad)}; known: "
+                                 f"{', '.join(REFRACTION_DEFAULTS)}.")
+            r = {**REFRACTION_DEFAULTS, **{k: float(v) for k, v in given.items()}}
+            if not (0 <= r["humidity"] <= 1 and r["pressure"] >= 0 and r["wavelength"] > 0):
+                raise InputError("refraction needs pressure ≥ 0 hPa, humidity in [0, 1] and "
+                                 "a wavelength > 0 µm.")
             refa, refb = erfa.refco(r["pressure"], r["temperature"], r["humidity"],
                                     r["wavelength"])
             self.refraction = {**r, "refa": float(refa), "refb": float(refb)}
@@ -374,8 +382,9 @@ def apparent_places(stars, site, time, frame="itrs", refraction=None, effects=No
         ``"gast"``: the classical sub-star point L = α_app − GAST, B = δ_app from the
         geocentric apparent place (true equator and equinox of date): no diurnal
         aberration, no polar motion, geocentric parallax.
-    refraction : dict or None
-        None/False: no refraction. A dict switches on normal refraction with keys
+    refraction : dict, True or None
+        None/False: no refraction; True: refraction for :data:`REFRACTION_DEFAULTS`. A dict
+        switches on normal refraction with keys
         ``pressure`` (hPa), ``temperature`` (°C), ``humidity`` (0–1), ``wavelength`` (µm);
         missing keys default to :data:`REFRACTION_DEFAULTS`. ITRS frame only.
     effects : dict, optional
