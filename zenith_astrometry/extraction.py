@@ -17,19 +17,27 @@ Detection threshold
 
 Centroids (sep)
     Windowed centroids (``sep.winpos``, SExtractor's XWIN/YWIN) with a Gaussian window of
-    σ_w = 2·r50/2.3548 (r50 the half-flux radius; the frame's median for faint stars). For a
-    Gaussian PSF and background-limited noise this window makes the windowed centroid the
-    maximum-likelihood estimate.
+    σ_w = k·σ_PSF, σ_PSF = 2·r50/2.3548 (r50 the half-flux radius; the frame's median for
+    faint stars) and k from :func:`optimal_window_factor` (the minimum-variance window for
+    the star's flux and the local noise: k = 1, the matched filter and maximum-likelihood
+    estimate, for background-limited stars; wider for photon-limited ones).
 
 Centroid uncertainty (sep)
     Linear error propagation of the windowed-centroid equation
     ``Σ w_i I_i (x_i − x) = 0`` (w_i the window at the solution):
     ``σ_x² = Σ w_i² (x_i − x)² σ_i² / D_x²`` with
     ``D_x = Σ w_i I_i − Σ w_i I_i (x_i − x)²/σ_w²`` and the per-pixel variance
-    σ_i² = background rms² + max(I_i, 0)/gain (the photon term only where the gain is known).
-    For a Gaussian star with σ_w = σ_PSF it reduces to the Cramér–Rao bound
-    ``8π σ⁴ b / F²`` in the background-limited regime. Validated against simulations in
+    σ_i² = c²·(background rms)² + max(I_i, 0)/gain (c ≥ 1 the measured noise-correlation
+    factor; the photon term only where the gain is known). For a Gaussian star with
+    σ_w = σ_PSF it reduces to the Cramér–Rao bound ``8π σ⁴ b / F²`` in the
+    background-limited regime. Validated against simulations in
     ``tests/test_extraction.py`` and ``benchmarks/bench_extraction.py``.
+
+photutils
+    Segmentation of the matched-filtered frame (``detect_sources``, ``deblend_sources``),
+    the frame's PSF width from its bright stars (``photutils.psf.fit_fwhm``) and a weighted
+    circular-Gaussian PSF fit per star (``photutils.psf.fit_2dgaussian``, width fixed);
+    centroid errors from the fit covariance.
 
 Trailed stars
     A zenith camera does not track; every star is trailed along the diurnal motion. The
@@ -41,6 +49,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 
 import numpy as np
 from astropy.table import Table
@@ -51,7 +60,14 @@ from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ELONGATED_RATIO", "FLAGS", "centroid_crb", "extract", "flag_names"]
+__all__ = [
+    "ELONGATED_RATIO",
+    "FLAGS",
+    "centroid_crb",
+    "extract",
+    "flag_names",
+    "optimal_window_factor",
+]
 
 #: detection flag bits (the ``flags`` column)
 FLAGS: dict[str, int] = {
@@ -96,20 +112,33 @@ def _detection_image(sub, fwhm, mask, box, engine="sep"):
     variation over the frame set the threshold, not a white-noise assumption.
     """
     sig = max(fwhm / FWHM_SIGMA, 0.5)
-    filt = np.ascontiguousarray(ndimage.gaussian_filter(sub, sig, truncate=3.0,
-                                                        mode="nearest"))
+    filt = np.empty(sub.shape, dtype=np.float32)
+    ndimage.gaussian_filter(sub, sig, truncate=3.0, mode="nearest", output=filt)
     if engine == "sep":
         b = _background(filt, mask, box)
-        back, rms = b.back(), b.rms()
+        b.subfrom(filt)  # in place: (filt − back)
+        rms = b.rms()
+        good_min = float(rms.min())
+        if good_min <= 0:
+            rms = np.where(rms > 0, rms, float(np.median(rms[rms > 0])) if (rms > 0).any()
+                           else 0.0)
+            if not (rms > 0).any():
+                raise InputError("the frame has no measurable noise (constant or empty "
+                                 "image)")
+        filt /= rms
+        return filt, rms
     else:
         from astropy.stats import SigmaClip
         from photutils.background import Background2D, MedianBackground, StdBackgroundRMS
 
         h, w = filt.shape
         bx = int(min(box, max(16, min(h, w) // 4)))
-        b = Background2D(filt, bx, filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
-                         bkg_estimator=MedianBackground(),
-                         bkg_rms_estimator=StdBackgroundRMS())
+        kw = dict(filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
+                  bkg_estimator=MedianBackground(), bkg_rms_estimator=StdBackgroundRMS())
+        try:
+            b = Background2D(filt, bx, **kw)
+        except ValueError:  # crowded boxes: keep every box (sigma clipping still applies)
+            b = Background2D(filt, bx, exclude_percentile=100.0, **kw)
         back, rms = b.background, b.background_rms
     good = rms > 0
     if not good.any():
@@ -130,11 +159,12 @@ def _noise_correlation(rms_raw, rms_filt, fwhm):
     delta = np.zeros((n, n))
     delta[n // 2, n // 2] = 1.0
     k = ndimage.gaussian_filter(delta, sig, truncate=3.0, mode="constant")
-    pred = np.median(rms_raw) * math.sqrt((k * k).sum())
-    return max(1.0, float(np.median(rms_filt)) / pred)
+    # the rms maps are smooth meshes: a sparse sample gives their medians
+    pred = float(np.median(rms_raw[::8, ::8])) * math.sqrt((k * k).sum())
+    return max(1.0, float(np.median(rms_filt[::8, ::8])) / pred)
 
 
-def _window_sigma_and_moments(sub, var, x, y, sw):
+def _window_sigma_and_moments(sub, rms, x, y, sw, corr=1.0, gain=None):
     """Error propagation of the windowed centroid and windowed second moments.
 
     Returns sigma_x, sigma_y, and the PSF second moments (cxx, cyy, cxy) corrected for the
@@ -152,8 +182,10 @@ def _window_sigma_and_moments(sub, var, x, y, sw):
         y0, y1 = max(yi - r, 0), min(yi + r + 1, h)
         if x1 <= x0 or y1 <= y0:
             continue
-        img = sub[y0:y1, x0:x1]
-        v = var[y0:y1, x0:x1]
+        img = sub[y0:y1, x0:x1].astype(np.float64)
+        v = (corr * rms[y0:y1, x0:x1].astype(np.float64)) ** 2
+        if gain:
+            v = v + np.maximum(img, 0.0) / gain
         dx = np.arange(x0, x1)[None, :] - x[i]
         dy = np.arange(y0, y1)[:, None] - y[i]
         r2 = dx * dx + dy * dy
@@ -264,6 +296,31 @@ def centroid_crb(flux, background, sigma_x, sigma_y=None, theta_deg=0.0, *, read
     return float(math.sqrt(cov[0, 0])), float(math.sqrt(cov[1, 1]))
 
 
+def optimal_window_factor(flux, var_pix, sigma_psf, gain=None):
+    """Window width σ_w / σ_PSF that minimises the windowed-centroid variance.
+
+    For a Gaussian star (flux F, width s) on a background of per-pixel variance v, a
+    Gaussian window of width t gives (continuous limit, per axis)
+
+        Var = [v·π t⁴/2 + (F/g)·a⁴/s²] / [F c²/s² · (1 − c²/t²)]²,
+        1/a² = 2/t² + 1/s²,  1/c² = 1/t² + 1/s²,
+
+    (the second numerator term is the star's own photon noise, present when the gain g is
+    known). Background-limited stars want t = s (the matched filter); photon-limited ones
+    a wider window (t → ∞ is the plain first moment). Searched over t/s in [0.8, 3].
+    """
+    k = np.linspace(0.8, 3.0, 45)[:, None]
+    F = np.maximum(np.asarray(flux, float), 1e-9)[None, :]
+    v = np.maximum(np.asarray(var_pix, float), 1e-30)[None, :]
+    s = np.asarray(sigma_psf, float)[None, :]
+    t = k * s
+    a2 = 1.0 / (2.0 / t**2 + 1.0 / s**2)
+    c2 = 1.0 / (1.0 / t**2 + 1.0 / s**2)
+    photon = (F / gain) * a2**2 / s**2 if gain else 0.0
+    var = (v * math.pi * t**4 / 2.0 + photon) / (F * c2 / s**2 * (1.0 - c2 / t**2)) ** 2
+    return k[np.argmin(var, axis=0), 0]
+
+
 def _flags_common(n, x, y, sw, shape, seg, sat_mask, nlabels_idx, elong, blended):
     h, w = shape
     flags = np.zeros(n, dtype=np.int32)
@@ -364,6 +421,8 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
     table.meta["method"] = method
     table.meta["threshold"] = float(threshold)
     table.meta["fwhm_filter"] = fwhm_f
+    if "fwhm_psf_fit" not in table.meta:
+        table.meta["fwhm_psf_fit"] = None
     return table
 
 
@@ -376,9 +435,10 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
     import sep
 
     bkg = _background(data, mask, box)
-    sub = data - bkg.back()
+    sub = data.astype(np.float32)  # a copy: the caller's array is never modified
+    bkg.subfrom(sub)
     rms = bkg.rms()
-    if not np.all(rms > 0):
+    if float(rms.min()) <= 0:
         rms = np.where(rms > 0, rms, np.nanmax(rms) if np.nanmax(rms) > 0 else 1.0)
     z, rms_f = _detection_image(sub, fwhm, mask, box, "sep")
     corr = _noise_correlation(rms, rms_f, fwhm)
@@ -408,7 +468,12 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
     # one PSF for the frame: per-star radii only within [0.7, 1.5] × the frame's median
     # (a neighbour inside rmax must not inflate a window and drag the centroid)
     r50 = np.where(bright, np.clip(r50, 0.7 * ref, 1.5 * ref), ref)
-    sw = np.clip(2.0 * r50 / FWHM_SIGMA, 2.0 / FWHM_SIGMA * 0.5, 20.0)
+    spsf = np.clip(2.0 * r50 / FWHM_SIGMA, 2.0 / FWHM_SIGMA * 0.5, 20.0)
+    # minimum-variance Gaussian window for each star's flux and the local noise
+    f0, _fe0, _pf0 = sep.sum_circle(sub, x0, y0, np.clip(3.0 * r50, 3.0, 50.0), subpix=1)
+    v0 = (corr * rms[np.clip(np.rint(y0).astype(int), 0, data.shape[0] - 1),
+                     np.clip(np.rint(x0).astype(int), 0, data.shape[1] - 1)]) ** 2
+    sw = spsf * optimal_window_factor(np.maximum(f0, 0.0), v0, spsf, gain)
     xw, yw, wflag = sep.winpos(sub, x0, y0, sw, mask=mask)
     bad = (wflag != 0) | ~np.isfinite(xw) | ~np.isfinite(yw) | (
         np.hypot(xw - x0, yw - y0) > np.maximum(sw, 1.0))
@@ -416,10 +481,7 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
     cflag[bad] = FLAGS["centroid"]
     xw = np.where(bad, x0, xw)
     yw = np.where(bad, y0, yw)
-    var = (corr * rms) ** 2
-    if gain:
-        var = var + np.maximum(sub, 0.0) / gain
-    sx, sy, mom = _window_sigma_and_moments(sub, var, xw, yw, sw)
+    sx, sy, mom = _window_sigma_and_moments(sub, rms, xw, yw, sw, corr, gain)
     a, b, theta = _shape_from_moments(mom)
     # isophotal shape as a fall-back (deconvolved from the matched filter)
     sk2 = (fwhm / FWHM_SIGMA) ** 2
@@ -468,15 +530,23 @@ def _cat(obj, new, old):
 
 
 def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend):
+    """photutils engine: Background2D, segmentation on the matched-filtered frame, then a
+    weighted circular-Gaussian PSF fit per star (``photutils.psf.fit_2dgaussian``) whose
+    width is fitted once for the frame on its bright stars (``fit_fwhm``); centroid errors
+    from the fit covariance."""
     from astropy.stats import SigmaClip
     from photutils.background import Background2D, MedianBackground
-    from photutils.centroids import centroid_2dg
+    from photutils.psf import fit_2dgaussian, fit_fwhm
     from photutils.segmentation import SourceCatalog, deblend_sources, detect_sources
 
     h, w = data.shape
     box = int(min(box, max(16, min(h, w) // 4)))
-    bkg = Background2D(data, box, filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
-                       bkg_estimator=MedianBackground())
+    try:
+        bkg = Background2D(data, box, filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
+                           bkg_estimator=MedianBackground())
+    except ValueError:  # crowded boxes: keep every box (sigma clipping still applies)
+        bkg = Background2D(data, box, filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
+                           bkg_estimator=MedianBackground(), exclude_percentile=100.0)
     sub = data - bkg.background
     rms = np.where(bkg.background_rms > 0, bkg.background_rms,
                    np.nanmax(bkg.background_rms) or 1.0)
@@ -504,74 +574,83 @@ def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, bo
     cat = SourceCatalog(sub, segm_d, convolved_data=filt, error=rms)
     xc = np.asarray(_cat(cat, "x_centroid", "xcentroid"), dtype=float)
     yc = np.asarray(_cat(cat, "y_centroid", "ycentroid"), dtype=float)
-    # refine with a 2-D Gaussian fit in a box of ≈ 2.5 FWHM
-    sig_ax = np.asarray(_cat(cat, "semimajor_axis", "semimajor_sigma").value,
-                        dtype=float)
-    sig_bx = np.asarray(_cat(cat, "semiminor_axis", "semiminor_sigma").value,
-                        dtype=float)
-    half = np.clip(np.ceil(1.5 * fwhm + 2.0 * sig_ax), 3, 25).astype(int)
     n = len(xc)
-    xf, yf = xc.copy(), yc.copy()
-    cflag = np.zeros(n, dtype=np.int32)
-    sxa = np.full(n, np.nan)
-    sya = np.full(n, np.nan)
+    good = np.isfinite(xc) & np.isfinite(yc)
+    xc, yc = np.where(good, xc, 0.0), np.where(good, yc, 0.0)
     var = (corr * rms) ** 2 + (np.maximum(sub, 0.0) / gain if gain else 0.0)
-    for i in range(n):
-        if not (np.isfinite(xc[i]) and np.isfinite(yc[i])):
-            cflag[i] = FLAGS["centroid"]
-            continue
-        hb = half[i]
-        xi, yi = round(xc[i]), round(yc[i])
-        x0, x1 = max(xi - hb, 0), min(xi + hb + 1, w)
-        y0, y1 = max(yi - hb, 0), min(yi + hb + 1, h)
-        stamp = sub[y0:y1, x0:x1]
-        if stamp.shape[0] < 5 or stamp.shape[1] < 5:
-            cflag[i] = FLAGS["centroid"]
-            continue
-        try:
-            fx, fy = centroid_2dg(stamp)
-        except Exception:
-            fx = fy = np.nan
-        if np.isfinite(fx) and np.isfinite(fy) and math.hypot(
-                fx + x0 - xc[i], fy + y0 - yc[i]) < max(2.0, fwhm):
-            xf[i], yf[i] = fx + x0, fy + y0
-        else:
-            cflag[i] = FLAGS["centroid"]
-        # uncertainty of the (uniformly weighted) Gaussian fit: Fisher information of a
-        # Gaussian of the measured width at the measured flux, with the measured variances
-        dx = np.arange(x0, x1)[None, :] - xf[i]
-        dy = np.arange(y0, y1)[:, None] - yf[i]
-        s2 = max(float(np.sqrt(sig_ax[i] * sig_bx[i])), 0.5) ** 2
-        fl = max(float(np.sum(stamp)), 1e-9)
-        g = fl * np.exp(-0.5 * (dx * dx + dy * dy) / s2) / (2 * math.pi * s2)
-        v = var[y0:y1, x0:x1]
-        sxa[i] = 1.0 / math.sqrt(max(((g * dx / s2) ** 2 / v).sum(), 1e-30))
-        sya[i] = 1.0 / math.sqrt(max(((g * dy / s2) ** 2 / v).sum(), 1e-30))
-    flux = np.asarray(cat.segment_flux, dtype=float)
-    ferr = np.asarray(cat.segment_flux_err, dtype=float) * corr
+    err = np.sqrt(var)
+    seg_snr = np.asarray(cat.segment_flux, float) / np.maximum(
+        np.asarray(cat.segment_flux_err, float), 1e-30)
+    # the frame's PSF width from its bright, isolated stars
+    half = max(2, math.ceil(1.5 * fwhm))
+    shape_fit = 2 * half + 1
+    inner = (xc > half) & (xc < w - 1 - half) & (yc > half) & (yc < h - 1 - half) & good
+    bright = np.flatnonzero(inner & (seg_snr > 20))
+    bright = bright[np.argsort(-seg_snr[bright])][:50]
+    fwhm_frame = float(fwhm)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # non-converged fits of single stars
+        if len(bright) >= 3:
+            try:
+                fw = np.asarray(fit_fwhm(sub, xypos=np.column_stack([xc[bright], yc[bright]]),
+                                         fit_shape=shape_fit, error=err), float)
+                fw = fw[np.isfinite(fw) & (fw > 0.5)]
+                if len(fw) >= 3:
+                    fwhm_frame = float(np.median(fw))
+            except Exception as exc:  # photutils raises on degenerate input
+                log.debug("fit_fwhm failed: %s", exc)
+        half = max(2, math.ceil(1.5 * fwhm_frame))
+        shape_fit = 2 * half + 1
+        res = fit_2dgaussian(sub, xypos=np.column_stack([xc, yc]), fwhm=fwhm_frame,
+                             fix_fwhm=True, fit_shape=shape_fit, error=err).results
+    xf = np.asarray(res["x_fit"], float)
+    yf = np.asarray(res["y_fit"], float)
+    sxa = np.asarray(res["x_err"], float)
+    sya = np.asarray(res["y_err"], float)
+    flux = np.asarray(res["flux_fit"], float)
+    ferr = np.asarray(res["flux_err"], float)
     with np.errstate(divide="ignore", invalid="ignore"):
         snr = np.where(ferr > 0, flux / ferr, 0.0)
-    fwhm_s = np.asarray(cat.fwhm.value, dtype=float)
-    # shapes from the catalogue's second moments of the unfiltered segment
-    a = sig_ax
-    b = sig_bx
+    cflag = np.zeros(n, dtype=np.int32)
+    ran = ~good | ~np.isfinite(xf) | ~np.isfinite(yf) | (
+        np.hypot(xf - xc, yf - yc) > max(2.0, fwhm_frame))
+    ran |= np.asarray(res["flags"], int) & ~1 != 0  # bit 1: fit region was truncated
+    cflag[ran] = FLAGS["centroid"]
+    xf = np.where(ran & good, xc, xf)
+    yf = np.where(ran & good, yc, yf)
+    s_fb = math.sqrt(2.0) * fwhm_frame / FWHM_SIGMA / np.maximum(snr, 1.0)
+    sxa = np.where(np.isfinite(sxa) & (sxa > 0) & ~ran, sxa, s_fb)
+    sya = np.where(np.isfinite(sya) & (sya > 0) & ~ran, sya, s_fb)
+    # shapes: the catalogue's moments are of the convolved frame; remove the filter
+    sk2 = max(fwhm / FWHM_SIGMA, 0.5) ** 2
+    a = np.sqrt(np.maximum(np.asarray(
+        _cat(cat, "semimajor_axis", "semimajor_sigma").value, dtype=float) ** 2 - sk2, 0.09))
+    b = np.sqrt(np.maximum(np.asarray(
+        _cat(cat, "semiminor_axis", "semiminor_sigma").value, dtype=float) ** 2 - sk2, 0.09))
     theta = np.asarray(cat.orientation.value, dtype=float)
     elong = a / b
     labels = np.asarray(cat.labels)
     # blended: the parent segment was split by deblending
     blended = np.zeros(n, dtype=bool)
     if segm_d is not segm:
-        parent = segm.data[np.clip(np.rint(yf).astype(int), 0, h - 1),
-                           np.clip(np.rint(xf).astype(int), 0, w - 1)]
+        parent = segm.data[np.clip(np.rint(yc).astype(int), 0, h - 1),
+                           np.clip(np.rint(xc).astype(int), 0, w - 1)]
         counts = np.bincount(parent, minlength=segm.max_label + 1)
         blended = (parent > 0) & (counts[parent] > 1)
-    sw = np.sqrt(a * b)
-    flags = _flags_common(n, xf, yf, np.maximum(sw, 0.5), data.shape, segm_d.data,
-                          saturated, labels, elong, blended)
+    # FWHM as in the sep engine: twice the half-light radius (exact for a Gaussian, robust
+    # for other profiles); the Gaussian-fit width (fwhm_frame) follows the core only
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r50 = np.asarray(cat.flux_radius(0.5).value, dtype=float)
+    fwhm_hl = np.where(np.isfinite(r50) & (r50 > 0), 2.0 * r50, fwhm_frame)
+    sw = np.full(n, fwhm_frame / FWHM_SIGMA)
+    flags = _flags_common(n, xf, yf, sw, data.shape, segm_d.data, saturated, labels, elong,
+                          blended)
     flags |= cflag
     tt = Table({"x": xf, "y": yf, "sigma_x": sxa, "sigma_y": sya, "flux": flux, "snr": snr,
-                "fwhm": fwhm_s, "flags": flags, "a": a, "b": b, "theta": theta,
-                "elongation": elong, "peak": _peaks(sub, xf, yf),
+                "fwhm": fwhm_hl, "flags": flags, "a": a, "b": b,
+                "theta": theta, "elongation": elong, "peak": _peaks(sub, xf, yf),
                 "npix": np.asarray(cat.area.value, dtype=np.int32)}, meta=t.meta)
+    tt.meta["fwhm_psf_fit"] = fwhm_frame
     keep = np.isfinite(tt["x"]) & np.isfinite(tt["y"]) & (tt["flux"] > 0)
     return _finish(tt[keep])
