@@ -53,6 +53,9 @@ EFFECTS = {
     "polar_motion": "xp = yp = s′ = 0 (TIRS taken as ITRS)",
 }
 
+#: predictions older than this (days before the instant) get a warning
+PREDICTION_WARN_DAYS = 30.0
+
 #: refraction defaults (used for keys a caller leaves out)
 REFRACTION_DEFAULTS = {"pressure": 1013.25, "temperature": 10.0, "humidity": 0.5,
                        "wavelength": 0.55}
@@ -65,11 +68,22 @@ def _iers_table():
     return iers.earth_orientation_table.get()
 
 
+_VERSION_CACHE: dict = {}
+
+
 def iers_version(table=None) -> dict:
     """Name, version and range of the Earth-orientation table in use (astropy's
     ``iers.earth_orientation_table``; offline: the IERS-A ``finals2000A.all`` of
     astropy-iers-data, with Bulletin B values where available)."""
     table = _iers_table() if table is None else table
+    key = (id(table), len(table))
+    if key not in _VERSION_CACHE:
+        _VERSION_CACHE.clear()
+        _VERSION_CACHE[key] = _iers_version(table)
+    return dict(_VERSION_CACHE[key])
+
+
+def _iers_version(table) -> dict:
     try:
         import astropy_iers_data
 
@@ -77,7 +91,9 @@ def iers_version(table=None) -> dict:
     except ImportError:  # pragma: no cover
         pkg = "astropy-iers-data (not installed)"
     mjd = np.asarray(table["MJD"].value if hasattr(table["MJD"], "value") else table["MJD"])
-    meta_name = getattr(table, "meta", {}).get("data_url") or type(table).__name__
+    meta = getattr(table, "meta", {})
+    src = meta.get("data_url") or meta.get("data_path")
+    meta_name = str(src).replace("\\", "/").rsplit("/", 1)[-1] if src else "in memory"
     first = Time(mjd[0], format="mjd", scale="utc").iso[:10]
     last = Time(mjd[-1], format="mjd", scale="utc").iso[:10]
     out = {"table": f"{type(table).__name__} ({meta_name})", "package": pkg,
@@ -106,10 +122,13 @@ def earth_orientation(time, table=None, warn=True) -> dict:
     """
     from astropy.utils import iers
 
-    table = _iers_table() if table is None else table
     t = Time(time)
-    dut, st1 = table.ut1_utc(t, return_status=True)
-    xp, yp, st2 = table.pm_xy(t, return_status=True)
+    # offline by design: never let astropy try to fetch a newer table here
+    # (no download, and no refusal of old predictions: our own status and warnings below)
+    with iers.conf.set_temp("auto_download", False), iers.conf.set_temp("auto_max_age", None):
+        table = _iers_table() if table is None else table
+        dut, st1 = table.ut1_utc(t, return_status=True)
+        xp, yp, st2 = table.pm_xy(t, return_status=True)
     st = int(np.min([st1, st2]) if (st1 < 0 or st2 < 0) else np.max([st1, st2]))
     status = {
         iers.FROM_IERS_B: "final (Bulletin B)",
@@ -121,6 +140,18 @@ def earth_orientation(time, table=None, warn=True) -> dict:
     info = {"ut1_utc": float(dut.to_value("s")), "xp": float(xp.to_value("arcsec")),
             "yp": float(yp.to_value("arcsec")), "status": status, "warning": None,
             **iers_version(table)}
+    pred_from = info.get("predictions_from")
+    if st == iers.FROM_IERS_A_PREDICTION and pred_from:
+        age = t.utc.mjd - Time(pred_from, scale="utc").mjd
+        if age > PREDICTION_WARN_DAYS:
+            msg = (
+                f"UT1−UTC and polar motion at {t.utc.isot} come from IERS predictions made "
+                f"{age:.0f} days earlier ({info['package']}); their errors can reach tens of "
+                "ms in UT1 (0.1–1″ in longitude) after months. Update astropy-iers-data."
+            )
+            info["warning"] = msg
+            if warn:
+                warnings.warn(msg, IERSRangeWarning, stacklevel=3)
     if st < 0:
         msg = (
             f"{t.utc.isot} is {status.split()[0]} the IERS tables available offline "
@@ -234,7 +265,15 @@ class _Instant:
         self.bm1 = None if v is None else np.sqrt(1.0 - np.dot(v, v))
         self.refraction = None
         if refraction:
-            r = {**REFRACTION_DEFAULTS, **refraction}
+            given = {} if refraction is True else dict(refraction)
+            bad = set(given) - set(REFRACTION_DEFAULTS)
+            if bad:
+                raise InputError(f"unknown refraction keys {sorted(bad)}; known: "
+                                 f"{', '.join(REFRACTION_DEFAULTS)}.")
+            r = {**REFRACTION_DEFAULTS, **{k: float(v) for k, v in given.items()}}
+            if not (0 <= r["humidity"] <= 1 and r["pressure"] >= 0 and r["wavelength"] > 0):
+                raise InputError("refraction needs pressure ≥ 0 hPa, humidity in [0, 1] and "
+                                 "a wavelength > 0 µm.")
             refa, refb = erfa.refco(r["pressure"], r["temperature"], r["humidity"],
                                     r["wavelength"])
             self.refraction = {**r, "refa": float(refa), "refb": float(refb)}
@@ -253,7 +292,10 @@ def _space_motion(stars, inst, eff):
     if not eff["space_motion"]:
         return ra, dec, np.where(known, px, 0.0)
     epoch = float(stars.meta.get("epoch", 2016.0)) if hasattr(stars, "meta") else 2016.0
-    ep1a, ep1b = erfa.epj2jd(epoch)
+    # Gaia's reference epoch J2016.0 is in TCB; pmsafe wants TDB (they differ by ≈ 19 s)
+    scale = str(stars.meta.get("epoch_scale", "tcb")) if hasattr(stars, "meta") else "tcb"
+    ep1 = Time(epoch, format="jyear", scale=scale).tdb
+    ep1a, ep1b = ep1.jd1, ep1.jd2
     # Unknown parallax: a distant placeholder (0.01 mas = 100 kpc) keeps pmsafe's
     # rigorous path finite; the radial velocity is then meaningless and set to 0.
     px_eff = np.where(known, px, 0.01)
@@ -326,7 +368,8 @@ def apparent_places(stars, site, time, frame="itrs", refraction=None, effects=No
     ----------
     stars : astropy.table.Table
         Catalogue stars (docs/architecture.md): ``ra``, ``dec`` (deg, ICRS at
-        ``meta["epoch"]``, Julian year TDB, default 2016.0), ``pmra`` (µα·cos δ) and
+        ``meta["epoch"]``, Julian year, default 2016.0, in the scale ``meta["epoch_scale"]``,
+        default TCB as Gaia's), ``pmra`` (µα·cos δ) and
         ``pmdec`` (mas/yr), ``parallax`` (mas, ≤ 0 = unknown), ``rv`` (km/s); an ``id``
         column is carried over. Missing motion columns count as 0.
     site : astropy.coordinates.EarthLocation
@@ -339,8 +382,9 @@ def apparent_places(stars, site, time, frame="itrs", refraction=None, effects=No
         ``"gast"``: the classical sub-star point L = α_app − GAST, B = δ_app from the
         geocentric apparent place (true equator and equinox of date): no diurnal
         aberration, no polar motion, geocentric parallax.
-    refraction : dict or None
-        None/False: no refraction. A dict switches on normal refraction with keys
+    refraction : dict, True or None
+        None/False: no refraction; True: refraction for :data:`REFRACTION_DEFAULTS`. A dict
+        switches on normal refraction with keys
         ``pressure`` (hPa), ``temperature`` (°C), ``humidity`` (0–1), ``wavelength`` (µm);
         missing keys default to :data:`REFRACTION_DEFAULTS`. ITRS frame only.
     effects : dict, optional
@@ -501,3 +545,42 @@ def zenith_icrs(site, time, iers_table=None) -> tuple[float, float]:
     lon, lat = geodetic_zenith(site)
     ra, dec = earth_fixed_to_icrs(lon, lat, site, time, iers_table)
     return float(ra), float(dec)
+
+
+def zenith_stars(site, time, radius, mag_limit=None, frame="itrs", refraction=None,
+                 store=None) -> Table:
+    """Catalogue stars within ``radius`` (deg) of the geodetic zenith at ``time``, with
+    their apparent places.
+
+    The catalogue cone (:func:`zenith_astrometry.catalog.cone`) about the zenith's ICRS
+    direction is padded by 0.05° (aberration, deflection, refraction and proper motion
+    since J2016); the final cut uses the apparent direction's angle from the geodetic
+    zenith (``zd``; in the ``gast`` frame the angle from the zenith's (L, B)).
+
+    Returns
+    -------
+    astropy.table.Table
+        As :func:`apparent_places`, brightest first, plus ``meta["catalog"]`` (the
+        catalogue Table's meta) and ``meta["zenith"]`` (``lon_deg``, ``lat_deg``,
+        ``ra_deg``, ``dec_deg``).
+    """
+    from zenith_astrometry.catalog import cone
+    from zenith_astrometry.catalog.store import angular_distance_deg
+
+    radius = float(radius)
+    if not 0.0 < radius <= 30.0:
+        raise InputError(f"radius {radius} deg is not in (0, 30].")
+    time = _check_time(time)
+    ra0, dec0 = zenith_icrs(site, time)
+    zlon, zlat = geodetic_zenith(site)
+    cat = cone(ra0, dec0, radius + 0.05, mag_limit, store=store)
+    ap = apparent_places(cat, site, time, frame=frame, refraction=refraction)
+    if frame == "gast":
+        d = angular_distance_deg(ap["lon"], ap["lat"], zlon, zlat)
+    else:
+        d = np.asarray(ap["zd"])
+    out = ap[d <= radius]
+    out.meta["catalog"] = {k: v for k, v in cat.meta.items() if k != "query"}
+    out.meta["zenith"] = {"lon_deg": zlon, "lat_deg": zlat, "ra_deg": ra0, "dec_deg": dec0}
+    out.meta["radius_deg"] = radius
+    return out

@@ -26,7 +26,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "identify": ("identify", "extract and identify the stars of one frame against the catalogue"),
     "fit-stars": ("fit_stars", "fit the camera model to a star table: station fix, parameters, "
                   "TAN comparison"),
+    "reduce": ("reduce", "reduce a cycle of frames: station fix, annotated frames, fix.json"),
     "simulate": ("simulate", "simulated DZC cycles with a known truth (FITS frames + truth.json)"),
+    "demo": ("demo", "the main job: simulate a paper-like cycle and reduce it end to end"),
+    "annotate": ("annotate", "generic pipeline stage: annotated FITS + SCAMP .head (TPV) and "
+                 "astrometry.net .wcs (TAN-SIP) sidecars"),
+    "campaign": ("campaign", "many cycles on dask.distributed: per-cycle fixes, table, plot"),
 }
 
 
