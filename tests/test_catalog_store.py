@@ -205,3 +205,14 @@ def test_store_location(monkeypatch, tmp_path):
     assert path.name in ("catalog_cache", "catalog")
     assert ("source checkout" in why) == (path.name == "catalog_cache")
 
+
+
+def test_store_pickles_by_location(small_store):
+    import pickle
+
+    root, _ = small_store
+    ts = st.TileStore(root)
+    blob = pickle.dumps(ts)
+    assert len(blob) < 2000  # not the star data
+    again = pickle.loads(blob)
+    assert len(again.cone(200, 50, 1.0)) == len(ts.cone(200, 50, 1.0)) > 0

@@ -286,6 +286,10 @@ class TileStore:
         self._stars_path = spath
         self._verified = np.zeros(NPIX, dtype=bool)
 
+    def __reduce__(self):
+        # pickled by location (e.g. to dask workers), never with the memory-mapped data
+        return (_reopen, (str(self.root), self.reason))
+
     def is_current(self) -> bool:
         """Whether the manifest on disk is still the one this view was opened on."""
         try:
@@ -399,6 +403,12 @@ class TileStore:
             "created": m["created"],
             "files": m["files"],
         }
+
+
+def _reopen(root, reason):
+    st = TileStore(root)
+    st.reason = reason
+    return st
 
 
 def band_pixels(dec_min: float, dec_max: float) -> np.ndarray:
