@@ -223,3 +223,25 @@ def test_bad_input():
         fit_frame(t, NOMINAL)
     with pytest.raises(InputError, match="width"):
         fit_cycle(simulate_star_table(TRUTH, [0.0], n_per_frame=10, seed=1), None)
+
+
+def test_error_floor_is_estimated():
+    """Centroid σ too optimistic for the bright stars (a 0.08 px floor missing): the floor is
+    estimated as a variance component, the bright stars are kept, the σ stay honest."""
+    est, n_rej, n_rej0 = [], 0, 0
+    for seed in range(12):
+        t = simulate_star_table(TRUTH, cycle_rotations(4), n_per_frame=40, sigma_px=0.0,
+                                frame_sigma_arcsec=0.05, seed=seed)
+        rng = np.random.default_rng(seed + 100)
+        sig = rng.choice([0.02, 0.05, 0.2], len(t))
+        tot = np.sqrt(sig**2 + 0.08**2)
+        t["x"] = t["x_true"] + rng.normal(0, 1, len(t)) * tot
+        t["y"] = t["y_true"] + rng.normal(0, 1, len(t)) * tot
+        t["sigma"] = sig
+        sol = fit_cycle(t, NOMINAL, floor="estimate", per_frame=False)
+        est.append(sol.floor_px)
+        n_rej += len(sol.rejected)
+        n_rej0 += len(fit_cycle(t, NOMINAL, per_frame=False).rejected)
+        assert any("error floor estimated" in n for n in sol.notes)
+    assert abs(np.mean(est) - 0.08) < 0.01
+    assert n_rej <= 2 < 10 * max(n_rej, 1) < n_rej0 + 10

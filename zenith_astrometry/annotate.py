@@ -163,6 +163,7 @@ def _primary_keywords(hdr, solution, i, provenance, tan_fix):
     _set(hdr, "ZA_SIGS", solution.sigma_scale, "scale of the centroid sigmas (REML)")
     _set(hdr, "ZA_SIGF", solution.frame_sigma_arcsec, "[arcsec] per-frame common error")
     _set(hdr, "ZA_SIGFE", bool(solution.frame_sigma_estimated), "ZA_SIGF estimated (REML)")
+    _set(hdr, "ZA_FLOOR", solution.floor_px, "[pix] error floor added to the centroid sigmas")
     _set(hdr, "ZA_CHI2", solution.chi2_reduced, "reduced chi2 of the cycle fit")
     _set(hdr, "ZA_MODE", solution.mode, "solver mode")
     if tan_fix:
@@ -427,6 +428,7 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
         "sigma_scale": d["sigma_scale"],
         "frame_sigma_arcsec": d["frame_sigma_arcsec"],
         "frame_sigma_estimated": d["frame_sigma_estimated"],
+        "floor_px": d["floor_px"],
         "chi2_reduced": d["chi2_reduced"],
         "mode": d["mode"],
         "converged": d["converged"],

@@ -34,10 +34,13 @@ __all__ = ["FrameStars", "ReduceResult", "frame_stars", "load_config", "reduce_c
 
 #: keys of the ``[solver]`` table of the instrument file (passed to fit_cycle)
 SOLVER_KEYS = {"mode", "clip", "robust", "frame_sigma_arcsec", "fit_distortion", "fit_axis",
-               "dbeta_constraint", "parity", "sense", "fix_pivot"}
+               "dbeta_constraint", "parity", "sense", "fix_pivot", "floor"}
 #: keys of the ``[reduce]`` table
 REDUCE_KEYS = {"method", "mag_limit", "store", "refraction", "apparent_frame", "tan",
-               "sip_order"}
+               "sip_order", "exclude_flags"}
+#: detection flags (extraction.FLAGS) whose stars are left out of the fit by default: their
+#: centroids are biased (clipped profile, cut window, failed windowed centroid)
+EXCLUDE_FLAGS = ("saturated", "edge", "centroid")
 MIN_STARS = 6
 
 
@@ -119,7 +122,8 @@ def _header_wcs(header):
 
 
 def frame_stars(path, cfg=None, *, key=None, catalog=None, method="sep", mag_limit=None,
-                store=None, refraction="header", apparent_frame="itrs") -> FrameStars:
+                store=None, refraction="header", apparent_frame="itrs",
+                exclude_flags=EXCLUDE_FLAGS) -> FrameStars:
     """Read, extract, identify one frame and compute the apparent places of its stars.
 
     Raises InputError (unreadable), SolveError (no stars / not identifiable) or
@@ -176,7 +180,22 @@ def frame_stars(path, cfg=None, *, key=None, catalog=None, method="sep", mag_lim
                       st["catalog_id"]])
     if "ambiguous" in st.colnames:
         cid &= ~np.asarray(st["ambiguous"], bool)
+    n_flagged = 0
+    if exclude_flags and "flags" in st.colnames:
+        from zenith_astrometry.extraction import FLAGS
+
+        unknown = set(exclude_flags) - set(FLAGS)
+        if unknown:
+            raise InputError(f"unknown detection flag(s) {sorted(unknown)}; known: "
+                             f"{', '.join(FLAGS)}")
+        mask = sum(FLAGS[f] for f in exclude_flags)
+        flagged = (np.asarray(st["flags"], int) & mask) > 0
+        n_flagged = int((flagged & cid).sum())
+        cid &= ~flagged
     st = st[cid]
+    if n_flagged:
+        notes.append(f"{n_flagged} identified star(s) left out for flags "
+                     f"{'/'.join(exclude_flags)}")
     if len(st) < MIN_STARS:
         raise SolveError(f"only {len(st)} star(s) identified")
     ids = np.asarray(st["catalog_id"]).astype(str)
@@ -299,7 +318,8 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
             fs = frame_stars(p, cfg, catalog=catalog, method=method,
                              mag_limit=red.get("mag_limit"), store=red.get("store"),
                              refraction=red.get("refraction", "header"),
-                             apparent_frame=red.get("apparent_frame", "itrs"))
+                             apparent_frame=red.get("apparent_frame", "itrs"),
+                             exclude_flags=tuple(red.get("exclude_flags", EXCLUDE_FLAGS)))
         except (ZenithError, OSError, ValueError) as exc:
             reason = str(exc) or type(exc).__name__
             log.warning("%s skipped: %s", p, reason)
@@ -337,6 +357,8 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
     frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path}
                   for fs in fitted}
     opts = {k: v for k, v in solver_opts.items()}
+    # real centroid σ are optimistic for the brightest stars: estimate an error floor
+    opts.setdefault("floor", "estimate")
     sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info, **opts)
     rej = np.asarray(sol.residuals["rejected"])
     tan = None

@@ -466,40 +466,60 @@ class _GLS:
 
 
 def _variance_components(jmat, umat, r, st, active, var_s, var_f, estimate_s, estimate_f,
-                         lam_scale):
-    """REML estimates of (var_s, var_f) at fixed Jacobian and residual.
+                         lam_scale, floor2=0.0, estimate_floor=False):
+    """REML estimates of (var_s, var_f, floor²) at fixed Jacobian and residual.
 
     ``estimate_f``: maximise the profile restricted likelihood over λ = var_f / var_s ≥ 0
     (bounded Brent search in log λ plus the boundary λ = 0). Otherwise var_f is held and
     var_s (if ``estimate_s``) is the REML value, i.e. the reduced χ² of the weighted fit.
+    ``estimate_floor``: also maximise over τ = floor² ≥ 0 (px², added in quadrature to every
+    given σ before the common scale var_s), an outer Brent search with the boundary τ = 0.
     """
     from scipy.optimize import minimize_scalar
 
-    gls = _GLS(jmat, umat, r, st.sigma, active, st.fidx, st.starts, 1.0, 0.0)
+    sig2 = st.sigma * st.sigma
 
-    def at(lam):
-        gls.set_var(1.0, lam)
-        return gls.restricted_loglik()
+    def profile(tau):
+        """(loglik, var_s, var_f) maximised over λ at floor² = tau."""
+        gls = _GLS(jmat, umat, r, np.sqrt(sig2 + tau), active, st.fidx, st.starts, 1.0, 0.0)
 
-    if estimate_f:
-        lo, hi = math.log(lam_scale) - 18.0, math.log(lam_scale) + 10.0
-        res = minimize_scalar(lambda t: -at(math.exp(t))[0], bounds=(lo, hi), method="bounded",
-                              options={"xatol": 1e-3})
-        l_in, vs_in = at(math.exp(res.x))
-        l0, vs0 = at(0.0)
-        if l0 >= l_in:
-            return vs0, 0.0
-        return vs_in, math.exp(res.x) * vs_in
-    if not estimate_s:
-        return var_s, var_f
-    for _ in range(50):
-        lam = var_f / var_s
-        _, nvs = at(lam)
-        done = abs(nvs - var_s) <= 1e-8 * var_s
-        var_s = nvs
-        if done or var_f == 0:
-            break
-    return var_s, var_f
+        def at(lam):
+            gls.set_var(1.0, lam)
+            return gls.restricted_loglik()
+
+        if estimate_f:
+            lo, hi = math.log(lam_scale) - 18.0, math.log(lam_scale) + 10.0
+            res = minimize_scalar(lambda t: -at(math.exp(t))[0], bounds=(lo, hi),
+                                  method="bounded", options={"xatol": 1e-3})
+            l_in, vs_in = at(math.exp(res.x))
+            l0, vs0 = at(0.0)
+            if l0 >= l_in:
+                return l0, vs0, 0.0
+            return l_in, vs_in, math.exp(res.x) * vs_in
+        if not estimate_s:
+            return at(var_f / var_s)[0], var_s, var_f
+        vs = var_s
+        ll = 0.0
+        for _ in range(50):
+            ll, nvs = at(var_f / vs)
+            done = abs(nvs - vs) <= 1e-8 * vs
+            vs = nvs
+            if done or var_f == 0:
+                break
+        return ll, vs, var_f
+
+    if not estimate_floor:
+        _, vs, vf = profile(floor2)
+        return vs, vf, floor2
+    med = float(np.median(sig2[active]))
+    lo, hi = math.log(med) - 12.0, math.log(med) + 6.0
+    res = minimize_scalar(lambda t: -profile(math.exp(t))[0], bounds=(lo, hi),
+                          method="bounded", options={"xatol": 1e-2})
+    l_in, vs_in, vf_in = profile(math.exp(res.x))
+    l0, vs0, vf0 = profile(0.0)
+    if l0 >= l_in:
+        return vs0, vf0, 0.0
+    return vs_in, vf_in, math.exp(res.x)
 
 
 @dataclass
@@ -513,28 +533,36 @@ class _EngineResult:
     chi2: float
     n_iter: int
     converged: bool
+    floor2: float = 0.0
 
 
 def _engine(model, dbeta, stars: _Stars, spec: _Spec, active, var_s, var_f, *,
-            estimate_s=True, estimate_f=False, mode="lm", max_iter=50, tol=1e-6):
-    """Iterate the linearised GLS step and the variance components to convergence."""
+            estimate_s=True, estimate_f=False, mode="lm", max_iter=50, tol=1e-6,
+            floor2=0.0, estimate_floor=False):
+    """Iterate the linearised GLS step and the variance components to convergence.
+
+    ``floor2`` (px²) is added to every star's σ² (before the common scale var_s); with
+    ``estimate_floor`` it is a third variance component.
+    """
     n_obs = 2 * int(active.sum())
     if n_obs <= spec.size:
         raise SolveError(f"{int(active.sum())} star(s) cannot determine {spec.size} parameters")
     damping = 1e-3 if mode == "lm" else 0.0
     # natural scale of λ = var_f / var_s: one star's noise as an arcsec shift on the sky
     lam_scale = (float(np.median(stars.sigma)) * model.scale_arcsec) ** 2
+    st_eff = _with_floor(stars, floor2)
     r, fs = _residuals(model, dbeta, stars)
     converged = False
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007
         jmat, umat = _jacobian(model, fs, stars, spec)
-        gls = _GLS(jmat, umat, r, stars.sigma, active, stars.fidx, stars.starts, var_s, var_f)
         # variance components at the linearised solution (fixed Jacobian)
-        if estimate_s or estimate_f:
-            var_s, var_f = _variance_components(jmat, umat, r, stars, active, var_s, var_f,
-                                                estimate_s, estimate_f, lam_scale)
-            gls.set_var(var_s, var_f)
+        if estimate_s or estimate_f or estimate_floor:
+            var_s, var_f, floor2 = _variance_components(
+                jmat, umat, r, stars, active, var_s, var_f, estimate_s, estimate_f, lam_scale,
+                floor2=floor2, estimate_floor=estimate_floor)
+            st_eff = _with_floor(stars, floor2)
+        gls = _GLS(jmat, umat, r, st_eff.sigma, active, stars.fidx, stars.starts, var_s, var_f)
         step = gls.solve()
         cost0 = gls.chi2(r)
         new_model, new_dbeta = _apply(model, dbeta, spec, step)
@@ -556,10 +584,16 @@ def _engine(model, dbeta, stars: _Stars, spec: _Spec, active, var_s, var_f, *,
             converged = True
             break
     jmat, umat = _jacobian(model, fs, stars, spec)
-    gls = _GLS(jmat, umat, r, stars.sigma, active, stars.fidx, stars.starts, var_s, var_f)
+    gls = _GLS(jmat, umat, r, st_eff.sigma, active, stars.fidx, stars.starts, var_s, var_f)
     cov = gls.covariance()
     return _EngineResult(model=model, dbeta=dbeta, cov=cov, var_s=var_s, var_f=var_f, r=r,
-                         chi2=gls.chi2(r), n_iter=it, converged=converged)
+                         chi2=gls.chi2(r), n_iter=it, converged=converged, floor2=floor2)
+
+
+def _with_floor(stars: _Stars, floor2: float) -> _Stars:
+    if not floor2:
+        return stars
+    return dataclasses.replace(stars, sigma=np.sqrt(stars.sigma**2 + floor2))
 
 
 # --------------------------------------------------------------------------------------------
@@ -637,6 +671,7 @@ class CycleSolution:
     sigma_scale: float
     frame_sigma_arcsec: float
     frame_sigma_estimated: bool
+    floor_px: float
     chi2_reduced: float
     n_stars: int
     n_iter: int
@@ -727,6 +762,7 @@ class CycleSolution:
             "sigma_scale": self.sigma_scale,
             "frame_sigma_arcsec": self.frame_sigma_arcsec,
             "frame_sigma_estimated": self.frame_sigma_estimated,
+            "floor_px": self.floor_px,
             "chi2_reduced": self.chi2_reduced,
             "rotation_sense": self.model.sense,
             "dbeta_constraint": self.dbeta_constraint,
@@ -778,7 +814,7 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
               width=None, height=None, parity=None, sense=None, fix_pivot=None,
               fit_distortion=False, fit_axis=False, dbeta_constraint="sum",
               frame_sigma_arcsec=None, robust=True, clip=4.0, mode="lm",
-              max_iter=50, frame_info=None, per_frame=True) -> CycleSolution:
+              max_iter=50, frame_info=None, per_frame=True, floor=None) -> CycleSolution:
     """Fit the camera model to the stars of one frame or a cycle; the station fix.
 
     Parameters
@@ -801,6 +837,10 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
     mode : "lm" (default) or "paper" (see the module docstring).
     frame_info : optional dict frame label -> dict with ``time_utc`` and ``file``.
     per_frame : also compute the station fix of every frame alone.
+    floor : an error floor added in quadrature to every star's σ (px, before the common
+        scale): None/0 none (default), a number to hold it, ``"estimate"`` to estimate it as a
+        third variance component (REML) — for centroid σ that are too optimistic for the
+        brightest stars (PSF, trailing, catalogue errors).
 
     Returns
     -------
@@ -895,22 +935,34 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
 
     active = np.ones(len(st.x), dtype=bool)
     dbeta = np.zeros(k)
+    if floor is None or floor == 0:
+        floor2, estimate_floor = 0.0, False
+    elif isinstance(floor, str):
+        if floor != "estimate":
+            raise InputError(f"floor must be a number (px) or 'estimate', not {floor!r}")
+        floor2, estimate_floor = 0.0, not paper
+    else:
+        floor2, estimate_floor = float(floor) ** 2, False
     res = _engine(start, dbeta, st, spec, active, 1.0, var_f, estimate_s=True,
-                  estimate_f=estimate_f, mode=mode, max_iter=max_iter)
+                  estimate_f=estimate_f, mode=mode, max_iter=max_iter, floor2=floor2,
+                  estimate_floor=estimate_floor)
     norm = np.zeros(len(st.x))
     n_rounds = 0
     if robust and not paper:
-        _, norm = _clip(res.r, st, active, clip)
+        _, norm = _clip(res.r, _with_floor(st, res.floor2), active, clip)
         if np.any(norm > clip):
             # a robust start first: Cauchy-weighted iterations (IRLS), so that gross outliers
             # do not drag the solution before the clipping judges the stars
             for _ in range(8):
                 wts = 1.0 / (1.0 + (norm / 2.385) ** 2)
-                stw = dataclasses.replace(st, sigma=st.sigma / np.sqrt(wts))
+                stf = _with_floor(st, res.floor2)
+                stw = dataclasses.replace(st, sigma=stf.sigma / np.sqrt(wts))
+                f2 = res.floor2
                 res = _engine(res.model, res.dbeta, stw, spec, active, res.var_s, 0.0,
                               estimate_s=True, estimate_f=False, mode=mode, max_iter=10,
                               tol=1e-3)
-                _, new_norm = _clip(res.r, st, active, clip)
+                res.floor2 = f2
+                _, new_norm = _clip(res.r, stf, active, clip)
                 if np.allclose(new_norm > clip, norm > clip) and np.max(
                         np.abs(new_norm - norm)) < 0.01 * clip:
                     norm = new_norm
@@ -922,9 +974,10 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
                 raise SolveError("outlier rejection left a frame with fewer than "
                                  f"{MIN_STARS_PER_FRAME} stars: the data are inconsistent")
             res = _engine(res.model, res.dbeta, st, spec, active, res.var_s, var_f,
-                          estimate_s=True, estimate_f=estimate_f, mode=mode, max_iter=max_iter)
+                          estimate_s=True, estimate_f=estimate_f, mode=mode, max_iter=max_iter,
+                          floor2=res.floor2, estimate_floor=estimate_floor)
         for n_rounds in range(1, 21):  # noqa: B007
-            new_active, norm = _clip(res.r, st, active, clip)
+            new_active, norm = _clip(res.r, _with_floor(st, res.floor2), active, clip)
             counts = np.bincount(st.fidx[new_active], minlength=k)
             if np.any(counts < MIN_STARS_PER_FRAME):
                 raise SolveError("σ-clipping left a frame with fewer than "
@@ -935,10 +988,16 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
             res = _engine(res.model, res.dbeta, st, spec, active, res.var_s,
                           max(res.var_f, 1e-8) if estimate_f else res.var_f,
                           estimate_s=True, estimate_f=estimate_f, mode=mode,
-                          max_iter=max_iter)
+                          max_iter=max_iter, floor2=res.floor2, estimate_floor=estimate_floor)
     if estimate_f:
         notes.append(f"per-frame error component estimated (REML): σ_f = "
                      f"{math.sqrt(res.var_f):.4g} arcsec")
+    if estimate_floor:
+        notes.append(f"error floor estimated (REML): {math.sqrt(res.floor2):.4g} px added in "
+                     "quadrature to the given σ (before the common scale)")
+    elif floor2:
+        notes.append(f"error floor {math.sqrt(floor2):.4g} px added in quadrature to the "
+                     "given σ")
     if not res.converged:
         notes.append(f"the iteration did not converge in {max_iter} steps")
     sol = _assemble(res, st, spec, nominal, active, norm, notes, geodetic=geodetic,
@@ -1029,7 +1088,8 @@ def _assemble(res: _EngineResult, st: _Stars, spec: _Spec, nominal, active, norm
     tab["x_corr"] = x_corr[inv]
     tab["y_corr"] = y_corr[inv]
     tab["sigma"] = st.sigma[inv]
-    tab["weight"] = (np.where(active, 1.0 / (res.var_s * st.sigma**2), 0.0))[inv]
+    tab["weight"] = (np.where(active, 1.0 / (res.var_s * (st.sigma**2 + res.floor2)),
+                              0.0))[inv]
     tab["rejected"] = (~active)[inv]
     tab["norm_residual"] = norm[inv]
     for c in ("x", "y", "x_model", "y_model", "dx", "dy", "x_corr", "y_corr", "sigma"):
@@ -1069,6 +1129,7 @@ def _assemble(res: _EngineResult, st: _Stars, spec: _Spec, nominal, active, norm
         model=model, nominal=nominal, frames=frames, parameters=params, sigma=sigma,
         covariance=cov, covariance_names=cnames, residuals=tab, rejected=rejected,
         sigma_scale=math.sqrt(res.var_s), frame_sigma_arcsec=math.sqrt(res.var_f),
+        floor_px=math.sqrt(res.floor2),
         frame_sigma_estimated=estimate_f, chi2_reduced=res.chi2 / max(dof, 1),
         n_stars=int(active.sum()), n_iter=res.n_iter, converged=res.converged, mode=mode,
         dbeta_constraint=dbeta_constraint if k > 1 else "none (one frame)",
@@ -1082,7 +1143,8 @@ def _per_frame_fixes(res: _EngineResult, st: _Stars, frames, active):
     for i, fr in enumerate(frames):
         sel = np.nonzero(st.fidx == i)[0]
         sub = _Stars(x=st.x[sel], y=st.y[sel], lon=st.lon[sel], lat=st.lat[sel],
-                     sigma=st.sigma[sel], fidx=np.zeros(len(sel), dtype=int),
+                     sigma=np.sqrt(st.sigma[sel] ** 2 + res.floor2),
+                     fidx=np.zeros(len(sel), dtype=int),
                      order=np.arange(len(sel)), ids=st.ids[sel], frame_keys=[fr.key],
                      rotation=st.rotation[i:i + 1], tilt_x=st.tilt_x[i:i + 1],
                      tilt_y=st.tilt_y[i:i + 1], starts=np.array([0]))

@@ -50,6 +50,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frame-sigma", type=float, default=None,
                         help="per-frame common error (arcsec on the sky); default: estimated "
                         "in a cycle of >= 4 frames, 0 otherwise")
+    parser.add_argument("--floor", default=None, metavar="PX|estimate",
+                        help="error floor added in quadrature to every σ: a number (px) or "
+                        "'estimate' (a third variance component); default none")
     parser.add_argument("--distortion", action="store_true",
                         help="also fit radial distortion k1, k2 about the sensor centre")
     parser.add_argument("--dbeta-constraint", choices=["sum", "first"], default="sum",
@@ -108,7 +111,13 @@ def run(args) -> int:
     model0 = CameraModel(lon_deg=lon0, lat_deg=lat0, width=w, height=h, xc=args.xc, yc=args.yc,
                          pixel_um=args.pixel_um,
                          focal_mm=args.focal_mm if args.focal_mm else 600.0)
-    sol = fit_cycle(table, model0, geodetic=args.geodetic, parity=args.parity,
+    floor = args.floor
+    if floor is not None and floor != "estimate":
+        try:
+            floor = float(floor)
+        except ValueError:
+            raise InputError(f"--floor takes a number (px) or 'estimate', not {floor!r}") from None
+    sol = fit_cycle(table, model0, geodetic=args.geodetic, parity=args.parity, floor=floor,
                     sense=args.sense, mode=args.mode, clip=args.clip,
                     robust=not args.no_robust, frame_sigma_arcsec=args.frame_sigma,
                     fit_distortion=args.distortion, dbeta_constraint=args.dbeta_constraint)
@@ -136,6 +145,7 @@ def run(args) -> int:
         "sigma_scale": doc["sigma_scale"],
         "frame_sigma_arcsec": doc["frame_sigma_arcsec"],
         "frame_sigma_estimated": doc["frame_sigma_estimated"],
+        "floor_px": doc["floor_px"],
         "chi2_reduced": doc["chi2_reduced"],
         "mode": doc["mode"],
         "converged": doc["converged"],
