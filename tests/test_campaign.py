@@ -27,7 +27,9 @@ def _need_catalogue():
 
 
 # small frames, few bright stars, a light identification: the whole module runs in seconds
-OPTIONS = {"prepare": {"keep_data": False, "identify_options": {"n_det": 15}}}
+# (the TAN comparison fits are the annotate tests' business)
+OPTIONS = {"prepare": {"keep_data": False, "identify_options": {"n_det": 15}},
+           "solve": {"compare_tan": False}}
 STARTS = ["2025-07-15T20:00:00", "2025-07-15T20:10:00"]
 
 
@@ -122,3 +124,10 @@ def test_campaign_cli_json_when_no_cycle_solves(night, tmp_path, capsys):
     assert doc["cycles"][0]["cycle"] == "dark" and doc["cycles"][0]["status"] == "failed"
     assert "no cycle could be solved" in captured.err
     assert (tmp_path / "o" / "cycles.ecsv").exists()
+    # every JSON key is documented in docs/cli.md, section campaign
+    here = os.path.dirname(os.path.abspath(__file__))
+    with open(os.path.join(here, "..", "docs", "cli.md")) as fh:
+        text = fh.read()
+    section = text[text.index("## campaign"):]
+    for key in list(doc) + list(doc["cycles"][0]):
+        assert f"`{key}`" in section, key

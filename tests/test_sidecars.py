@@ -4,6 +4,8 @@ The reference is the camera model itself (CameraWCS); the sidecars are read back
 astropy.wcs (wcslib implements TPV and SIP independently of our fitting code).
 """
 
+import os
+
 import numpy as np
 import pytest
 from astropy.io import fits
@@ -127,3 +129,125 @@ def test_sidecar_writes_are_atomic(tmp_path):
     write_scamp_head(str(path), approx)
     write_scamp_head(str(path), approx)  # overwrite in place
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.head"]
+
+
+# --- the established tools themselves (Debian's swarp and wcstools, where installed) -------
+
+def _tool(*names):
+    import shutil
+
+    for n in names:
+        path = shutil.which(n)
+        if path:
+            return path
+    pytest.skip(f"{'/'.join(names)} not installed (Debian package; .ci/run installs it)")
+
+
+def _celestial(hdr):
+    """The same WCS with celestial axis names (the tools want RA/Dec; the maths is equal)."""
+    h = hdr.copy()
+    h["CTYPE1"] = h["CTYPE1"].replace("TLON", "RA--")
+    h["CTYPE2"] = h["CTYPE2"].replace("TLAT", "DEC-")
+    h["RADESYS"] = "ICRS"
+    h["EQUINOX"] = 2000.0
+    return h
+
+
+def test_wcstools_reads_tpv_and_sip_within_stated_error(tmp_path):
+    """WCSTools' xy2sky (its own WCS library) agrees with the model within the errors."""
+    import subprocess
+
+    xy2sky = _tool("xy2sky")
+    model, frame = _model(), FrameState(rotation_deg=70.0)
+    tpv = tpv_header(model, frame, order=3)
+    sip = tan_sip_header(model, frame, order=3)
+    cw = CameraWCS(model, frame)
+    pts = [(0.0, 0.0), (model.width - 1.0, model.height - 1.0), (100.0, 300.0),
+           (400.0, 20.0), (255.5, 191.5)]
+    for name, hdr, stated in (("tpv.fits", _celestial(tpv.header), tpv.max_error_px),
+                              ("sip.wcs", _celestial(sip.header), sip.max_error_px)):
+        path = tmp_path / name
+        if name.endswith(".wcs"):
+            write_anet_wcs(str(path), hdr, stated, image_shape=(model.height, model.width))
+        else:
+            fits.PrimaryHDU(np.zeros((model.height, model.width), np.float32),
+                            header=hdr).writeto(path)
+        args = [xy2sky, "-d", "-n", "9", str(path)]
+        for x, y in pts:
+            args += [f"{x + 1:.3f}", f"{y + 1:.3f}"]  # the tool's pixels are 1-based
+        out = subprocess.run(args, capture_output=True, text=True, check=True).stdout
+        rows = [line.split() for line in out.strip().splitlines()]
+        assert len(rows) == len(pts)
+        ra = np.array([float(r[0]) for r in rows])
+        dec = np.array([float(r[1]) for r in rows])
+        a0, b0 = cw.pixel_to_world_values(np.array([p[0] for p in pts]),
+                                          np.array([p[1] for p in pts]))
+        from zenith_astrometry.camera import unit_vector
+
+        v0, v1 = unit_vector(a0, b0), unit_vector(ra, dec)
+        err = np.degrees(np.arctan2(np.linalg.norm(np.cross(v0, v1), axis=-1),
+                                    np.sum(v0 * v1, axis=-1))) * 3600 / model.scale_arcsec
+        # the tool prints 9 decimals of a degree (≈ 4e-6″): far below the stated errors
+        assert err.max() <= stated * 1.05 + 1e-3, name
+
+
+def test_swarp_resamples_with_the_head_file(tmp_path):
+    """SWarp takes the solution from frame.head (TPV) as it is: stars resampled onto a plain
+    TAN grid land where the model puts them; without the .head they would not."""
+    import subprocess
+    import sys
+
+    from astropy.wcs import WCS as _WCS
+
+    swarp = _tool("SWarp", "swarp")
+    sys.path.insert(0, os.path.dirname(__file__))
+    from starfield import render
+
+    from zenith_astrometry import extraction
+
+    model, frame = _model(), FrameState(rotation_deg=70.0)
+    rng = np.random.default_rng(8)
+    x = rng.uniform(20, model.width - 21, 60)
+    y = rng.uniform(20, model.height - 21, 60)
+    keep = [i for i in range(len(x))
+            if all(np.hypot(x[i] - x[j], y[i] - y[j]) > 15 for j in range(i))]
+    x, y = x[keep], y[keep]
+    img = render((model.height, model.width), x, y, np.full(len(x), 40000.0), sigma=1.2,
+                 sky=100.0, rng=rng)
+    tpv = tpv_header(model, frame, order=3)
+    head = _celestial(tpv.header)
+    from zenith_astrometry.sidecars import TpvApproximation
+
+    write_scamp_head(str(tmp_path / "frame.head"),
+                     TpvApproximation(head, tpv.max_error_px, tpv.rms_error_px, 3),
+                     image_shape=(model.height, model.width))
+    fits.PrimaryHDU(img.astype(np.float32)).writeto(tmp_path / "frame.fits")
+    cra, cdec = head["CRVAL1"], head["CRVAL2"]
+    scale = model.scale_arcsec
+    subprocess.run([swarp, "frame.fits", "-IMAGEOUT_NAME", "out.fits",
+                    "-WEIGHTOUT_NAME", "out.weight.fits", "-CENTER_TYPE", "MANUAL",
+                    "-CENTER", f"{cra:.8f},{cdec:.8f}", "-PIXELSCALE_TYPE", "MANUAL",
+                    "-PIXEL_SCALE", f"{scale:.6f}", "-IMAGE_SIZE", "640,640",
+                    "-PROJECTION_TYPE", "TAN", "-RESAMPLING_TYPE", "LANCZOS3",
+                    "-SUBTRACT_BACK", "N", "-FSCALASTRO_TYPE", "NONE", "-WRITE_XML", "N",
+                    "-VERBOSE_TYPE", "QUIET", "-COMBINE", "Y"],
+                   cwd=tmp_path, check=True, capture_output=True)
+    with fits.open(tmp_path / "out.fits") as hdul:
+        out = hdul[0].data.astype(float)
+        wout = _WCS(hdul[0].header)
+    det = extraction.extract(np.nan_to_num(out, nan=100.0))
+    cw = CameraWCS(model, frame)
+    a, b = cw.pixel_to_world_values(x, y)
+    px, py = wout.all_world2pix(a, b, 0)
+    d = np.hypot(np.asarray(det["x"])[:, None] - px[None, :],
+                 np.asarray(det["y"])[:, None] - py[None, :])
+    nearest = d.min(axis=0)
+    assert np.median(nearest) < 0.1 and np.quantile(nearest, 0.9) < 0.2
+    # without the distortion terms the same stars would be pixels away
+    lin = head.copy()
+    for key in list(lin.keys()):
+        if key.startswith("PV") and key not in ("PV1_1", "PV2_1"):
+            del lin[key]
+    ax, bx = _WCS(lin).all_pix2world(x, y, 0)
+    qx, qy = wout.all_world2pix(ax, bx, 0)
+    assert np.max(np.hypot(qx - px, qy - py)) > 2.0

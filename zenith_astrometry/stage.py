@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import os
 import tempfile
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -263,6 +264,8 @@ class PreparedFrame:
     detections: Table
     identified: Table | None = None
     report: dict = field(default_factory=dict)
+    instrument: dict = field(default_factory=dict)
+    shape: tuple = (0, 0)
 
     @property
     def name(self) -> str:
@@ -310,6 +313,8 @@ class CycleResult:
     solution: object
     frames: list
     report: dict
+    tan: object = None
+    provenance: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
         """A flat per-cycle summary: fix, σ, ξ, η, star counts, rms (campaign tables)."""
@@ -358,12 +363,14 @@ def prepare_frame(frame, *, header=None, sources=None, one_based=None, instrumen
     SolveError : no star could be identified.
     """
     from zenith_astrometry import extraction
+    from zenith_astrometry.frames import load_instrument
 
-    fd = as_frame(frame, header, instrument=instrument, name=name, **overrides)
+    cfg = load_instrument(instrument)
+    fd = as_frame(frame, header, instrument=cfg, name=name, **overrides)
     det = _sources(sources, one_based)
     report = {"file": str(fd.path), "notes": list(getattr(fd, "notes", []))}
     if det is None:
-        det = extraction.extract(fd, **(extract_options or {}))
+        det = extraction.extract(fd, **{**cfg.get("extraction", {}), **(extract_options or {})})
         report["source"] = "extraction"
     else:
         report["source"] = str(det.meta.get("origin", "source file"))
@@ -373,30 +380,36 @@ def prepare_frame(frame, *, header=None, sources=None, one_based=None, instrumen
     if len(det) == 0:
         raise SolveError(f"{fd.path}: no star detected")
     identified = _identify(fd, det, radec=radec, scale_arcsec=scale_arcsec,
-                           **(identify_options or {}))
+                           camera_constants=cfg.get("camera", {}),
+                           **{**cfg.get("identify", {}), **(identify_options or {})})
     report["n_matched"] = len(identified)
     for k in ("n_unmatched", "n_ambiguous", "identify_rms_px", "identify_start"):
         report[k] = identified.meta.get(k)
+    shape = tuple(int(v) for v in fd.shape)
     if not keep_data:
         fd.data = np.empty((0, 0))
         fd.saturated = None
-    return PreparedFrame(frame=fd, detections=det, identified=identified, report=report)
+    return PreparedFrame(frame=fd, detections=det, identified=identified, report=report,
+                         instrument=cfg, shape=shape)
 
 
-def _nominal_camera(fd):
+def _nominal_camera(fd, constants=None):
     """The nominal camera of a frame (header focal length, pixel size, sensor; station at
-    the geodetic zenith), or None when the header lacks the optics."""
+    the geodetic zenith; θ₀, parity, sense … from the instrument file's ``[camera]``), or
+    None when the header lacks the optics."""
     from zenith_astrometry.camera import CameraModel
 
     if fd.site is None or not fd.focal_mm or not fd.pixel_um:
         return None
     h, w = fd.shape
     return CameraModel(lon_deg=float(fd.site.lon.deg), lat_deg=float(fd.site.lat.deg),
-                       focal_mm=float(fd.focal_mm), pixel_um=float(fd.pixel_um[0]),
-                       width=int(w), height=int(h))
+                       focal_mm=float(fd.focal_mm),
+                       pixel_um=0.5 * (float(fd.pixel_um[0]) + float(fd.pixel_um[1])),
+                       width=int(w), height=int(h), **dict(constants or {}))
 
 
-def _identify(fd, det, *, radec=None, scale_arcsec=None, **options) -> Table:
+def _identify(fd, det, *, radec=None, scale_arcsec=None, camera_constants=None,
+              **options) -> Table:
     """Identification through :func:`zenith_astrometry.identify.identify_frame` (issue 4).
 
     Starts from ``radec`` + ``scale_arcsec`` when given (e.g. a BANZAI header's RA/Dec and
@@ -410,15 +423,29 @@ def _identify(fd, det, *, radec=None, scale_arcsec=None, **options) -> Table:
     if radec is not None:
         kwargs.update(radec=radec, scale_arcsec=scale_arcsec)
     else:
-        cam = _nominal_camera(fd)
+        cam = _nominal_camera(fd, camera_constants)
         if cam is None or fd.time is None:
             raise InputError(f"{fd.path}: identification needs --radec and --scale, or the "
                              "site, time, focal length and pixel size in the header")
         kwargs.update(site=fd.site, time=fd.time, camera=cam,
                       rotation_deg=float(fd.rotation_deg))
     if fd.time is not None:
-        kwargs.setdefault("epoch", float(fd.time.jyear))
-    ident = identify.identify_frame(det, fd.shape, **kwargs)
+        kwargs.setdefault("time", fd.time)  # catalogue positions carried to the epoch
+    det_id = det
+    if "sigma_x" in det.colnames and "sigma_y" in det.colnames:
+        sx = np.asarray(det["sigma_x"], float)
+        sy = np.asarray(det["sigma_y"], float)
+        ok = np.isfinite(sx) & np.isfinite(sy) & (sx > 0) & (sy > 0)
+        if not ok.all():
+            # source lists without uncertainties (astrometry.net .axy): no weights at all
+            # where none are known, the median where some are missing
+            det_id = det.copy()
+            if ok.any():
+                det_id["sigma_x"] = np.where(ok, sx, np.median(sx[ok]))
+                det_id["sigma_y"] = np.where(ok, sy, np.median(sy[ok]))
+            else:
+                det_id.remove_columns(["sigma_x", "sigma_y"])
+    ident = identify.identify_frame(det_id, fd.shape, **kwargs)
     matched = np.array([c is not None for c in ident.stars["catalog_id"]], dtype=bool)
     stars = ident.stars[matched]
     if len(stars) == 0:
@@ -457,13 +484,15 @@ def _catalog_rows(ident: Table, fd):
 
 def solve_frame(frame, *, header=None, sources=None, one_based=None, instrument=None,
                 name=None, radec=None, scale_arcsec=None, sip_order=3, solver_options=None,
-                **kwargs) -> FrameResult:
+                compare_tan=False, **kwargs) -> FrameResult:
     """Solve one frame on its own (the pivot is held at the sensor centre: one frame cannot
     locate it, and the report says so).
 
     Parameters are those of :func:`prepare_frame` (a :class:`PreparedFrame` is accepted as
     ``frame``), plus ``sip_order`` (the TAN-SIP order of the written WCS) and
-    ``solver_options`` (keyword arguments of :func:`zenith_astrometry.solver.fit_cycle`).
+    ``solver_options`` (keyword arguments of :func:`zenith_astrometry.solver.fit_cycle`);
+    ``compare_tan`` also runs the TAN comparison fits (off by default for one frame: its
+    station fix needs opposite turntable positions).
 
     Returns
     -------
@@ -472,7 +501,7 @@ def solve_frame(frame, *, header=None, sources=None, one_based=None, instrument=
     cyc = solve_cycle([frame], header=header, sources=None if sources is None else [sources],
                       one_based=one_based, instrument=instrument, name=name, radec=radec,
                       scale_arcsec=scale_arcsec, sip_order=sip_order,
-                      solver_options=solver_options, **kwargs)
+                      solver_options=solver_options, compare_tan=compare_tan, **kwargs)
     fr = cyc.frames[0]
     fr.report["cycle"] = cyc.report
     return fr
@@ -480,13 +509,15 @@ def solve_frame(frame, *, header=None, sources=None, one_based=None, instrument=
 
 def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument=None,
                 name=None, radec=None, scale_arcsec=None, sip_order=3, solver_options=None,
-                **kwargs) -> CycleResult:
+                compare_tan=True, **kwargs) -> CycleResult:
     """Solve a whole turntable cycle (or one frame) with one shared camera model.
 
     Parameters
     ----------
     frames : list of frames (anything :func:`as_frame` takes) or :class:`PreparedFrame`.
     sources : None, or one source file / table per frame.
+    compare_tan : run the standard TAN / TAN-SIP comparison fits and the TAN-based fix
+        (:func:`zenith_astrometry.tanfit.tan_comparison`; written as ``ZA_TAN``).
     Other parameters as in :func:`solve_frame`.
 
     Returns
@@ -509,11 +540,20 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
                 instrument=instrument, name=name if len(frames) == 1 else None,
                 radec=radec, scale_arcsec=scale_arcsec, **kwargs))
     from zenith_astrometry import solver
+    from zenith_astrometry.tanfit import tan_comparison
 
     stars, frame_info, model0, geodetic = _star_table(prepared)
     sol = solver.fit_cycle(stars, model0, geodetic=geodetic, frame_info=frame_info,
                            **(solver_options or {}))
-    return _results(sol, prepared, stars, sip_order)
+    rejected = np.asarray(sol.residuals["rejected"], bool)
+    tan = None
+    if compare_tan:
+        try:
+            tan = tan_comparison(stars, geodetic, exclude=rejected, width=model0.width,
+                                 height=model0.height)
+        except SolveError as exc:  # too few stars for the comparison fits: the fix stands
+            log.warning("TAN comparison not available: %s", exc)
+    return _results(sol, prepared, stars, sip_order, tan)
 
 
 def _frame_key(i, fd):
@@ -521,10 +561,15 @@ def _frame_key(i, fd):
 
 
 def _refraction(fd):
-    """Normal refraction from the frame's meteorology (None: off or unknown)."""
-    if not fd.refraction_on or fd.pressure_hpa is None:
+    """Normal refraction from the frame's meteorology (``PRESSURE`` = 0: off; unknown values:
+    the standard atmosphere of :data:`zenith_astrometry.apparent.REFRACTION_DEFAULTS`)."""
+    from zenith_astrometry.apparent import REFRACTION_DEFAULTS
+
+    if not fd.refraction_on:
         return None
-    r = {"pressure": float(fd.pressure_hpa)}
+    r = dict(REFRACTION_DEFAULTS)
+    if fd.pressure_hpa is not None:
+        r["pressure"] = float(fd.pressure_hpa)
     if fd.temperature_c is not None:
         r["temperature"] = float(fd.temperature_c)
     if fd.humidity is not None:
@@ -552,11 +597,22 @@ def _star_table(prepared):
                              "(OBSGEO-B/L/H or SITELAT/SITELONG, DATE-OBS/DATE-AVG)")
         ident = p.identified
         cat = _catalog_rows(ident, fd)
+        p.report["catalog_release"] = cat.meta.get("release")
         app = apparent.apparent_places(cat, fd.site, fd.time, refraction=_refraction(fd))
         key = _frame_key(i, fd)
-        sx = np.asarray(ident["sigma_x"], dtype=float)
-        sy = np.asarray(ident["sigma_y"], dtype=float)
+        nan = np.full(len(ident), np.nan)
+        sx = np.asarray(ident["sigma_x"], dtype=float) if "sigma_x" in ident.colnames else nan
+        sy = np.asarray(ident["sigma_y"], dtype=float) if "sigma_y" in ident.colnames else nan
         sig = np.sqrt(0.5 * (sx**2 + sy**2))
+        bad = ~(np.isfinite(sig) & (sig > 0))
+        if bad.all():
+            # a source list without centroid uncertainties (e.g. astrometry.net .axy): equal
+            # weights; the solver's variance components then set their scale
+            sig = np.ones(len(sig))
+            p.report.setdefault("notes", []).append(
+                "no centroid uncertainties in the source list: equal weights")
+        elif bad.any():
+            sig[bad] = np.nanmedian(sig[~bad])
         t = Table({
             "x": np.asarray(ident["x"], dtype=float), "y": np.asarray(ident["y"], dtype=float),
             "sigma": sig, "lon": np.asarray(app["lon"]), "lat": np.asarray(app["lat"]),
@@ -572,19 +628,49 @@ def _star_table(prepared):
     from astropy.table import vstack
 
     stars = vstack(rows, metadata_conflicts="silent")
-    h, w = fd0.shape if fd0.data.size else (int(fd0.header["NAXIS2"]), int(fd0.header["NAXIS1"]))
+    h, w = prepared[0].shape
     glon = float(fd0.site.lon.deg)
     glat = float(fd0.site.lat.deg)
     kwargs = {"lon_deg": glon, "lat_deg": glat, "width": int(w), "height": int(h)}
     if fd0.focal_mm:
         kwargs["focal_mm"] = float(fd0.focal_mm)
     if fd0.pixel_um:
-        kwargs["pixel_um"] = float(fd0.pixel_um[0])
+        kwargs["pixel_um"] = 0.5 * (float(fd0.pixel_um[0]) + float(fd0.pixel_um[1]))
+    kwargs.update(prepared[0].instrument.get("camera", {}))
     model0 = CameraModel(**kwargs)
     return stars, frame_info, model0, (glon, glat)
 
 
-def _results(sol, prepared, stars, sip_order):
+def _provenance(prepared) -> dict:
+    p = prepared[0].report
+    iers = p.get("iers") or {}
+    return {"catalog_release": p.get("catalog_release"),
+            "iers_table_version": iers.get("package") or iers.get("table"),
+            "apparent_frame": (p.get("apparent") or {}).get("frame")}
+
+
+def frame_keywords(solution, i, sip, *, tan=None, provenance=None) -> fits.Header:
+    """The TAN-SIP WCS and the ``ZA_`` keywords (docs/fits-output.md) of frame ``i``.
+
+    The keyword set is the core annotation's (:mod:`zenith_astrometry.annotate`), so that a
+    pipeline that writes its own files (BANZAI) carries the same keywords as
+    ``zenith-astrometry annotate``.
+    """
+    from zenith_astrometry import annotate
+
+    hdr = sip.header.copy()
+    with warnings.catch_warnings():
+        # long provenance strings get their comments truncated, as in annotate's files
+        warnings.simplefilter("ignore", fits.verify.VerifyWarning)
+        annotate._primary_keywords(hdr, solution, i, provenance,
+                                   tan.fix if tan is not None else None)
+        hdr = fits.Header.fromstring(hdr.tostring())  # truncate once, not at every write
+    hdr["ZA_WCS"] = ("TAN-SIP", "primary WCS: approximation of the camera model")
+    hdr["ZA_SIPOR"] = (int(sip.order), "SIP order of the primary WCS")
+    return hdr
+
+
+def _results(sol, prepared, stars, sip_order, tan=None):
     """Per-frame results (model WCS, TAN-SIP, ZA_ keywords) of a cycle solution."""
     from zenith_astrometry.camera import FrameState
     from zenith_astrometry.wcs import CameraWCS, tan_sip_header
@@ -607,7 +693,7 @@ def _results(sol, prepared, stars, sip_order):
                   "source_index"):
             if c in ident.colnames and c not in fstars.colnames:
                 fstars[c] = ident[c]
-        header = _za_keywords(sol, i, sip)
+        header = frame_keywords(sol, i, sip, tan=tan, provenance=_provenance(prepared))
         report = dict(p.report)
         report.update({"file": str(fd.path), "n_stars": int(fs_sol.n_stars),
                        "n_rejected": int(fs_sol.n_rejected), "rms_px": float(fs_sol.rms_px),
@@ -624,149 +710,73 @@ def _results(sol, prepared, stars, sip_order):
                                   format="sec")
     report = {"n_frames": len(prepared), "time_utc": mean_t.utc.isot,
               "notes": list(sol.notes), "station": sol.station(), "dov": sol.dov()}
-    return CycleResult(solution=sol, frames=results, report=report)
-
-
-def _za_keywords(sol, i, sip) -> fits.Header:
-    """TAN-SIP WCS + ZA_ keywords of frame ``i`` of a cycle solution (docs/stage.md)."""
-    from zenith_astrometry._version import __version__
-
-    hdr = sip.header.copy()
-    st = sol.station()
-    dov = sol.dov()
-    fr = sol.frames[i]
-    m = sol.model
-    hdr["ZA_VER"] = (__version__, "zenith_astrometry version")
-    hdr["ZA_LAT"] = (st["lat_deg"], "[deg] astronomical latitude (cycle fix)")
-    hdr["ZA_LON"] = (st["lon_deg"], "[deg] astronomical longitude, east (cycle fix)")
-    hdr["ZA_ELAT"] = (st["sigma_lat_arcsec"], "[arcsec] 1 sigma of ZA_LAT")
-    hdr["ZA_ELON"] = (st["sigma_lon_arcsec"], "[arcsec] 1 sigma of ZA_LON on the sky")
-    if dov is not None:
-        hdr["ZA_XI"] = (dov["xi_arcsec"], "[arcsec] deflection of the vertical N-S")
-        hdr["ZA_ETA"] = (dov["eta_arcsec"], "[arcsec] deflection of the vertical E-W")
-    hdr["ZA_RMS"] = (float(fr.rms_px), "[px] per-axis rms of this frame's residuals")
-    hdr["ZA_NSTAR"] = (int(fr.n_stars), "stars used in this frame")
-    hdr["ZA_NREJ"] = (int(fr.n_rejected), "stars rejected in this frame")
-    hdr["ZA_NFRM"] = (len(sol.frames), "frames in the cycle solution")
-    hdr["ZA_FOCPX"] = (float(m.focal_px), "[px] focal length F = f / pixel")
-    hdr["ZA_THET0"] = (float(m.theta0_deg), "[deg] image rotation theta0")
-    hdr["ZA_SENSE"] = (int(m.sense), "rotation sense s")
-    hdr["ZA_PARIT"] = (int(m.parity), "image parity p")
-    hdr["ZA_XC"] = (float(m.xc), "[px] pivot x (0-based)")
-    hdr["ZA_YC"] = (float(m.yc), "[px] pivot y (0-based)")
-    hdr["ZA_DBETA"] = (float(fr.dbeta_arcsec), "[arcsec] turntable error of this frame")
-    hdr["ZA_ROT"] = (float(fr.rotation_deg), "[deg] nominal turntable angle")
-    hdr["ZA_SIPER"] = (float(sip.max_error_px), "[px] max TAN-SIP error vs the model")
-    return hdr
+    return CycleResult(solution=sol, frames=results, report=report, tan=tan,
+                       provenance=_provenance(prepared))
 
 
 def write_cycle(result: CycleResult, out_dir: str, *, skipped=None, tpv_order=3,
                 fix_json=True, sidecars=True) -> list[dict]:
     """Write the annotated frames, their sidecars and ``fix.json`` of a cycle.
 
-    For every frame ``<stem>.fits`` (a copy of the input with the TAN-SIP WCS and the ``ZA_``
-    keywords in the image header and a ``ZA_STARS`` table; the input is never modified),
-    ``<stem>.head`` (SCAMP-style TPV) and ``<stem>.wcs`` (astrometry.net-style TAN-SIP).
-    All files are written atomically.
+    For every frame ``<stem>.fits`` (:func:`zenith_astrometry.annotate.annotate_frame`: a
+    copy of the input with the TAN-SIP WCS, the ``ZA_`` keywords, ``ZA_STARS`` and ``ZA_TAN``;
+    the input is never modified), ``<stem>.head`` (SCAMP-style TPV) and ``<stem>.wcs``
+    (astrometry.net-style TAN-SIP), plus the cycle's ``fix.json``
+    (:func:`zenith_astrometry.annotate.write_fix_json`). All files are written atomically.
 
     Returns
     -------
-    list of dict, one per frame: ``file``, ``out``, ``head``, ``wcs`` and the frame report.
+    list of dict, one per frame: ``file``, ``out``, ``head``, ``wcs``, their approximation
+    errors and the frame report.
     """
+    from zenith_astrometry import annotate
     from zenith_astrometry import sidecars as sc
 
     os.makedirs(out_dir, exist_ok=True)
-    out = []
-    for fr in result.frames:
+    out, outputs = [], {}
+    sol = result.solution
+    for i, fr in enumerate(result.frames):
         src = fr.name
         stem = os.path.basename(src)
-        for ext in (".fits.fz", ".fits.gz", ".fits", ".fit", ".fts"):
+        for ext in (".fits.fz", ".fits.gz", ".fits", ".fit", ".fts", ".png", ".tiff", ".tif"):
             if stem.lower().endswith(ext):
                 stem = stem[: -len(ext)]
                 break
         target = os.path.join(out_dir, stem + ".fits")
-        if os.path.abspath(target) == os.path.abspath(src):
+        if os.path.exists(src) and os.path.abspath(target) == os.path.abspath(src):
             raise InputError(f"the output {target} would overwrite the input frame")
-        _write_annotated(src, target, fr)
-        rec = {"file": src, "out": target}
-        h, w = fr.model.height, fr.model.width
+        fd = fr.prepared.frame
+        data = header = None
+        is_fits = os.path.exists(src) and src.lower().endswith(
+            (".fits", ".fit", ".fts", ".fits.gz", ".fits.fz", ".fz"))
+        if not is_fits:
+            if fd.data.size == 0:
+                raise InputError(f"{src}: the pixel data were dropped; cannot annotate")
+            data, header = fd.data, fd.header
+        key = sol.frames[i].key
+        ann = annotate.annotate_frame(None if not is_fits else src, target, sol, key,
+                                      tan=result.tan, site=fd.site, time=fd.time,
+                                      sip_order=int(fr.sip.order),
+                                      provenance=result.provenance, data=data, header=header)
+        outputs[key] = target
+        rec = {"file": src, "out": target, "sip_max_error_px": ann["sip_max_error_px"]}
         if sidecars:
-            tpv = sc.tpv_header(fr.model, fr.frame_state, order=tpv_order,
-                                site=fr.prepared.frame.site, time=fr.prepared.frame.time)
+            h, w = fr.model.height, fr.model.width
+            tpv = sc.tpv_header(fr.model, fr.frame_state, order=tpv_order, site=fd.site,
+                                time=fd.time)
             head = os.path.join(out_dir, stem + ".head")
             sc.write_scamp_head(head, tpv, image_shape=(h, w))
             wcsf = os.path.join(out_dir, stem + ".wcs")
             sc.write_anet_wcs(wcsf, fr.sip.header, fr.sip.max_error_px, image_shape=(h, w))
             rec.update(head=head, wcs=wcsf, tpv_max_error_px=tpv.max_error_px,
                        tpv_rms_error_px=tpv.rms_error_px)
-        rec.update({k: v for k, v in fr.report.items() if k not in ("cycle", "notes")})
+        rec.update({k: v for k, v in fr.report.items()
+                    if k in ("source", "n_detected", "n_matched", "n_stars", "n_rejected",
+                             "rms_px", "lat_deg", "lon_deg", "sigma_lat_arcsec",
+                             "sigma_lon_arcsec", "time_utc")})
         out.append(rec)
     if fix_json:
-        doc = result.solution.to_dict()
-        doc["time_utc"] = result.report["time_utc"]
-        doc["skipped"] = list(skipped or [])
-        doc["frames_files"] = [fr.name for fr in result.frames]
-        _write_json(os.path.join(out_dir, "fix.json"), doc)
+        annotate.write_fix_json(os.path.join(out_dir, "fix.json"), sol, tan=result.tan,
+                                skipped=list(skipped or []), provenance=result.provenance,
+                                outputs=outputs)
     return out
-
-
-def _write_json(path, doc):
-    import json
-
-    from zenith_astrometry.commands import _clean, _default
-
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(_clean(doc), fh, default=_default, allow_nan=False, indent=1)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _stars_hdu(fr: FrameResult) -> fits.BinTableHDU:
-    t = fr.stars
-    cols = {}
-    for name in ("id", "catalog_id"):
-        if name in t.colnames:
-            cols["catalog_id"] = np.array([str(v) for v in t[name]])
-            break
-    for name in ("x", "y", "x_model", "y_model", "dx", "dy", "x_corr", "y_corr", "sigma",
-                 "weight", "lon", "lat", "ra", "dec", "ra_deg", "dec_deg", "flux"):
-        if name in t.colnames:
-            cols[name] = np.asarray(t[name], dtype=float)
-    if "rejected" in t.colnames:
-        cols["rejected"] = np.asarray(t["rejected"], dtype=bool)
-    hdu = fits.table_to_hdu(Table(cols))
-    hdu.name = "ZA_STARS"
-    hdu.header["COMMENT"] = "pixels 0-based (x = column); lon/lat apparent Earth-fixed deg"
-    return hdu
-
-
-def _write_annotated(src: str, target: str, fr: FrameResult) -> None:
-    """Copy ``src`` to ``target`` with the WCS + ZA_ keywords and ZA_STARS (atomically)."""
-    with fits.open(src) as hdul:
-        new = fits.HDUList([h.copy() for h in hdul
-                            if h.name not in ("ZA_STARS", "ZA_TAN")])
-    idx = next((k for k, h in enumerate(new)
-                if h.is_image and h.data is not None and h.data.ndim >= 2), 0)
-    hdr = new[idx].header
-    for key in list(hdr.keys()):
-        if key.startswith("ZA_") or key.startswith(("A_", "B_", "AP_", "BP_")):
-            hdr.remove(key, ignore_missing=True, remove_all=True)
-    for card in fr.header.cards:
-        if card.keyword in ("COMMENT", "HISTORY", ""):
-            continue
-        hdr[card.keyword] = (card.value, card.comment)
-    new.append(_stars_hdu(fr))
-    folder = os.path.dirname(os.path.abspath(target))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".fits", dir=folder)
-    os.close(fd)
-    try:
-        new.writeto(tmp, overwrite=True)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
