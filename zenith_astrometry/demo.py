@@ -210,7 +210,7 @@ def _plots(red, truth, out_dir):
     scale_px = max(0.05, 4 * float(np.sqrt(np.mean((dx[ok] ** 2 + dy[ok] ** 2) / 2))))
     q = ax.quiver(x[ok], y[ok], dx[ok], dy[ok], angles="xy", scale_units="xy",
                   scale=scale_px / 150.0, width=0.002, color="C0")
-    ax.quiverkey(q, 0.85, 1.02, scale_px, f"{scale_px:.2f} px", labelpos="E")
+    ax.quiverkey(q, 0.80, -0.10, scale_px, f"{scale_px:.2f} px", labelpos="E")
     if np.any(~ok):
         ax.plot(x[~ok], y[~ok], "rx", ms=5, label="rejected")
         ax.legend(loc="lower right")
