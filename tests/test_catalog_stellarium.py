@@ -263,6 +263,7 @@ def test_download_finds_link_and_checks_sha256(tmp_path, monkeypatch):
 
     monkeypatch.setattr(urllib.request, "urlopen", fake_urlopen)
     monkeypatch.setenv("PIP_INDEX_URL", "https://index.example.org/simple")
+    monkeypatch.setattr(stellarium, "_pip_config_indexes", lambda: [])
     assert stellarium.find_sdist_url() == "https://files.example.org/p/fchart3-0.12.2.tar.gz"
     with pytest.raises(CatalogError, match="refusing to use it"):
         stellarium.download_sdist(tmp_path)
@@ -276,3 +277,20 @@ def test_download_finds_link_and_checks_sha256(tmp_path, monkeypatch):
     monkeypatch.setattr(urllib.request, "urlopen", failing)
     with pytest.raises(CatalogError, match="cannot download"):
         stellarium.download_sdist(tmp_path)
+
+
+def test_local_file_index(tmp_path, monkeypatch):
+    """A PEP 503 tree on disk (file: index, as pip's configured extra indexes here)."""
+    (tmp_path / "simple" / "fchart3").mkdir(parents=True)
+    (tmp_path / "simple" / "fchart3" / "index.html").write_text(
+        '<a href="../../files/fchart3-0.12.2.tar.gz#sha256=3f1b">fchart3-0.12.2.tar.gz</a>')
+    monkeypatch.delenv("PIP_INDEX_URL", raising=False)
+    monkeypatch.setenv("PIP_EXTRA_INDEX_URL", "file://" + str(tmp_path / "empty") + " file://"
+                       + str(tmp_path / "simple"))
+    monkeypatch.setattr(stellarium, "_pip_config_indexes", lambda: [])
+    urls = stellarium.index_urls()
+    assert urls[-1] == stellarium.SIMPLE_INDEX and len(urls) == 3
+    assert stellarium.find_sdist_url(urls[1]) == "file://" + str(tmp_path / "files" /
+                                                                 stellarium.SDIST_NAME)
+    with pytest.raises(CatalogError):
+        stellarium.find_sdist_url(urls[0])

@@ -236,23 +236,60 @@ def _log(msg: str) -> None:
     print(f"catalog: {msg}", file=sys.stderr, flush=True)
 
 
-def _index_url() -> str:
-    """The simple index to use: pip's ``PIP_INDEX_URL`` if it is an http(s) simple index,
-    else PyPI's."""
-    url = os.environ.get("PIP_INDEX_URL", "")
-    if url.startswith(("http://", "https://")):
-        return url.rstrip("/") + "/"
-    return SIMPLE_INDEX
+def index_urls(use_pip_config: bool = True) -> list[str]:
+    """The simple indexes to try, in order: pip's ``PIP_INDEX_URL`` and
+    ``PIP_EXTRA_INDEX_URL``, then pip's configured ``index-url`` and ``extra-index-url``
+    (``pip config list``), then PyPI. http(s) and file: (a local PEP 503 tree) indexes."""
+    cands = [os.environ.get("PIP_INDEX_URL", "")]
+    cands += os.environ.get("PIP_EXTRA_INDEX_URL", "").split()
+    if use_pip_config:
+        cands += _pip_config_indexes()
+    out = []
+    for url in [*cands, SIMPLE_INDEX]:
+        url = url.strip().strip("'\"")
+        if url.startswith(("http://", "https://", "file:")):
+            url = url.rstrip("/") + "/"
+            if url not in out:
+                out.append(url)
+    return out
+
+
+def _pip_config_indexes() -> list[str]:
+    import subprocess
+    import sys
+
+    try:
+        res = subprocess.run([sys.executable, "-m", "pip", "config", "list"],
+                             capture_output=True, text=True, timeout=30, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return []
+    urls = []
+    for line in res.stdout.splitlines():
+        key, _, value = line.partition("=")
+        if key.split(".")[-1] in ("index-url", "extra-index-url"):
+            urls += value.strip().strip("'\"").split()
+    return urls
 
 
 def find_sdist_url(index_url: str | None = None, timeout: float = 60.0) -> str:
-    """Look up the fchart3 0.12.2 sdist link on a PEP 503 simple index."""
+    """Look up the fchart3 0.12.2 sdist link on a PEP 503 simple index (default: the
+    first of :func:`index_urls` that lists it)."""
     import html.parser
+    import http.client
     import urllib.parse
     import urllib.request
 
-    index_url = index_url or _index_url()
+    if index_url is None:
+        errors = []
+        for url in index_urls():
+            try:
+                return find_sdist_url(url, timeout)
+            except (OSError, http.client.HTTPException, CatalogError) as exc:
+                errors.append(f"{url}: {exc}")
+        raise CatalogError(f"{SDIST_NAME} not found on any index ({'; '.join(errors)}).")
     page_url = urllib.parse.urljoin(index_url, "fchart3/")
+    if page_url.startswith("file:"):
+        page_url += "index.html"
 
     class _Links(html.parser.HTMLParser):
         links: list
@@ -264,8 +301,11 @@ def find_sdist_url(index_url: str | None = None, timeout: float = 60.0) -> str:
                     self.links.append(href)
 
     req = urllib.request.Request(page_url, headers={"Accept": "text/html"})
-    with urllib.request.urlopen(req, timeout=timeout) as resp:
-        text = resp.read().decode("utf-8", "replace")
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as resp:
+            text = resp.read().decode("utf-8", "replace")
+    except (OSError, http.client.HTTPException) as exc:
+        raise CatalogError(f"cannot read the index page {page_url}: {exc}") from exc
     parser = _Links()
     parser.links = []
     parser.feed(text)
