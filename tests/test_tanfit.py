@@ -2,12 +2,14 @@
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
 
 from zenith_astrometry.camera import CameraModel
 from zenith_astrometry.simstars import cycle_rotations, simulate_star_table
+from zenith_astrometry.solver import rms_px
 from zenith_astrometry.tanfit import tan_comparison, weighted_tan
 
 TRUTH = CameraModel(lon_deg=108.0003, lat_deg=33.0002, theta0_deg=12.0, sense=-1, parity=-1,
@@ -101,3 +103,47 @@ def test_fit_stars_one_frame_csv(tmp_path, capsys):
     # text output
     assert main(["fit-stars", path, "--width", "2048", "--height", "2048"]) == 0
     assert "station" in capsys.readouterr().out
+
+
+def _corr_stars(folder, i):
+    """astrometry.net's matched stars of a real frame (1-based field_x/y → 0-based)."""
+    import warnings
+
+    from astropy.io import fits
+    from astropy.table import Table
+    from astropy.units import UnitsWarning
+    from astropy.wcs import WCS, FITSFixedWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UnitsWarning)      # 'pixels', 'degrees' in the file
+        c = Table.read(os.path.join(folder, f"img{i}.corr"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FITSFixedWarning)
+        h = fits.getheader(os.path.join(folder, f"img{i}.wcs"))
+        w = WCS(h)
+    t = Table({"x": np.asarray(c["field_x"], float) - 1.0,
+               "y": np.asarray(c["field_y"], float) - 1.0,
+               "lon": np.asarray(c["index_ra"], float), "lat": np.asarray(c["index_dec"], float)})
+    return t, h, w
+
+
+@pytest.mark.parametrize("i", [0, 3])
+def test_real_frames_against_astrometry_net(real_data, i):
+    """Real star-tracker frames (openstartracker) with astrometry.net's TAN-SIP (order 2)
+    solutions: astropy's TAN-SIP 2 through our comparison reproduces astrometry.net's
+    residual RMS on the same matched stars, and the physical model (a gnomonic camera with
+    pivot at the sensor centre) gets the calibrated plate scale and fits like a TAN."""
+    from zenith_astrometry.solver import fit_frame
+
+    folder = os.path.join(real_data, "openstartracker")
+    t, h, w = _corr_stars(folder, i)
+    xa, ya = w.all_world2pix(t["lon"], t["lat"], 0)
+    anet = rms_px(t["x"] - xa, t["y"] - ya)
+    c = tan_comparison(t, (h["CRVAL1"], h["CRVAL2"]), width=1392, height=1040)
+    assert c.rms["tan_sip2"] == pytest.approx(anet, rel=0.02)
+    assert c.rms["tan_weighted"] == pytest.approx(c.rms["tan"], rel=0.01)
+    m0 = CameraModel(lon_deg=h["CRVAL1"], lat_deg=h["CRVAL2"], width=1392, height=1040,
+                     pixel_um=6.45, focal_mm=84.3)
+    sol = fit_frame(t, m0, robust=False)
+    assert sol.model.scale_arcsec == pytest.approx(15.7768, rel=0.005)   # calibration.txt
+    assert sol.rms_px < 1.2 * c.rms["tan"]
