@@ -141,3 +141,16 @@ def test_fix_json(tmp_path, cycle):
     assert doc["tan_fix"]["n_pairs"] == 2
     assert cycle_summary(sol)["tan_fix"] is None
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp-")]
+
+
+def test_non_fits_input_becomes_primary_image(tmp_path, cycle):
+    _, sol, _ = cycle
+    img = np.arange(384 * 512, dtype=np.float32).reshape(384, 512)
+    out = str(tmp_path / "f180.fits")
+    annotate_frame(None, out, sol, "f180.fits", data=img)
+    with fits.open(out) as h:
+        np.testing.assert_array_equal(h[0].data, img)
+        assert h[0].header["ZA_FRAME"] == "f180.fits"
+        assert [x.name for x in h] == ["PRIMARY", "ZA_STARS"]
+    with pytest.raises(InputError, match="not part"):
+        annotate_frame(None, out, sol, "nope", data=img)

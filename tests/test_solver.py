@@ -245,3 +245,22 @@ def test_error_floor_is_estimated():
         assert any("error floor estimated" in n for n in sol.notes)
     assert abs(np.mean(est) - 0.08) < 0.01
     assert n_rej <= 2 < 10 * max(n_rej, 1) < n_rej0 + 10
+
+
+def test_optical_axis_offset_and_distortion_fit():
+    """Optional unknowns: the optical-axis offset (a second-order effect, weakly determined)
+    and k1, k2 come back within 3σ on a wide-field camera where they matter."""
+    wide = CameraModel(lon_deg=108.0, lat_deg=33.0, focal_mm=50.0, pixel_um=9.0,
+                       width=2048, height=2048)
+    truth = wide.replace(axis_x_arcsec=600.0, axis_y_arcsec=-400.0, k1=0.05,
+                         lon_deg=108.0 + 3 / 3600)
+    t = simulate_star_table(truth, cycle_rotations(4), n_per_frame=60, sigma_px=0.05, seed=31)
+    sol = fit_cycle(t, wide, fit_axis=True, fit_distortion=True, per_frame=False)
+    p, s = sol.parameters, sol.sigma
+    assert abs(p["axis_x_arcsec"] - 600.0) < 3 * s["axis_x_arcsec"]
+    assert abs(p["axis_y_arcsec"] + 400.0) < 3 * s["axis_y_arcsec"]
+    assert s["axis_x_arcsec"] < 200.0
+    assert abs(p["k1"] - 0.05) < 3 * s["k1"]
+    assert abs(p["lon_deg"] - truth.lon_deg) < 3 * s["lon_deg"]
+    with pytest.raises(InputError):
+        fit_frame(t[t["frame"] == 0], wide, fit_axis=True)
