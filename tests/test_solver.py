@@ -264,3 +264,18 @@ def test_optical_axis_offset_and_distortion_fit():
     assert abs(p["lon_deg"] - truth.lon_deg) < 3 * s["lon_deg"]
     with pytest.raises(InputError):
         fit_frame(t[t["frame"] == 0], wide, fit_axis=True)
+
+
+@pytest.mark.parametrize(("lon", "lat"), [(179.99, -33.9), (-179.995, 89.2)])
+def test_antimeridian_and_pole(lon, lat):
+    """Longitudes wrap (stars on both sides of ±180°) and the model holds near the pole."""
+    nom = CameraModel(lon_deg=lon, lat_deg=lat)
+    truth = nom.replace(lon_deg=lon + 0.0005, theta0_deg=30.0, parity=-1)
+    t = simulate_star_table(truth, cycle_rotations(4), n_per_frame=30, sigma_px=0.1, seed=2)
+    assert np.ptp(np.asarray(t["lon"])) > 180.0          # the field straddles ±180°
+    sol = fit_cycle(t, nom, per_frame=False)
+    st = sol.station()
+    assert -180.0 < st["lon_deg"] <= 180.0
+    dl = ((st["lon_deg"] - truth.lon_deg + 180.0) % 360.0 - 180.0) * 3600
+    assert abs(dl * math.cos(math.radians(lat))) < 4 * st["sigma_lon_arcsec"]
+    assert abs(st["lat_deg"] - truth.lat_deg) * 3600 < 4 * st["sigma_lat_arcsec"]
