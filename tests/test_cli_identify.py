@@ -14,7 +14,8 @@ def _documented_keys():
     import re
 
     here = os.path.dirname(os.path.abspath(__file__))
-    text = open(os.path.join(here, "..", "docs", "cli.md")).read()
+    with open(os.path.join(here, "..", "docs", "cli.md")) as fh:
+        text = fh.read()
     sec = text.split("## identify", 1)[1].split("\n## ", 1)[0]
     return set(re.findall(r"^\| `([a-z_]+)` \|", sec, flags=re.M))
 

@@ -713,6 +713,10 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         s = np.hypot(np.asarray(det["sigma_x"], float), np.asarray(det["sigma_y"], float))
         s = np.sqrt(s**2 + 0.05**2)  # floor: catalogue and model errors
         wts = 1.0 / s**2
+        if not np.isfinite(wts).any():
+            wts = None  # a source list without uncertainties: equal weights
+        else:
+            wts = np.where(np.isfinite(wts), wts, np.nanmedian(wts))
     res = match_reference(dxy, rxy, shape,
                           scale_tolerance=scale_tolerance, max_offset=max_offset,
                           n_det=n_det, n_ref=n_ref, det_weights=wts)
