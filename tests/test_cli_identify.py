@@ -40,7 +40,8 @@ def test_identify_json_on_synthetic_frame(tmp_path, capsys):
     ident._catalog_cone = lambda *a, **k: cat
     try:
         rc = main(["identify", str(frame), "--radec", "120.3,40.2", "--scale", "20.4",
-                   "--json"])
+                   "--wcs-out", str(tmp_path / "fit.wcs"), "--plot",
+                   str(tmp_path / "id.png"), "--json"])
     finally:
         ident._catalog_cone = orig
     assert rc == 0
@@ -56,6 +57,14 @@ def test_identify_json_on_synthetic_frame(tmp_path, capsys):
         assert k in s
     assert isinstance(s["catalog_id"], str)
     assert doc["wcs"]["parity"] == -1
+    # the written WCS reproduces the reported solution; no temporary files are left
+    from astropy.wcs import WCS
+
+    wfit = WCS(fits.getheader(tmp_path / "fit.wcs"))
+    ra, dec = wfit.all_pix2world(s["x"], s["y"], 0)
+    assert abs(float(ra) - s["ra_deg"]) < 2e-3 and abs(float(dec) - s["dec_deg"]) < 2e-3
+    assert (tmp_path / "id.png").stat().st_size > 10000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.fits", "fit.wcs", "id.png"]
 
 
 def test_identify_error_is_one_line(tmp_path, capsys):

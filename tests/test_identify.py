@@ -125,6 +125,10 @@ def test_survives_the_stated_ranges(rot, parity, scale_err, off_angle):
     assert abs(s["scale_arcsec"] / 20.0 - 1) < 1e-3
     assert res.n_detected == len(det)
     assert res.n_matched + res.n_unmatched + res.n_ambiguous == res.n_detected
+    # catalog_row points at the catalogue row of the identified star
+    m = res.stars[res.stars["catalog_row"] >= 0]
+    assert np.all(np.asarray(res.catalog["id"][m["catalog_row"]]) == np.asarray(
+        m["catalog_id"]).astype(str))
 
 
 def test_parity_and_rotation_recovered():

@@ -49,6 +49,7 @@ __all__ = [
     "gnomonic",
     "identify_frame",
     "match_reference",
+    "plot_identification",
     "propagate",
 ]
 
@@ -586,7 +587,11 @@ def wcs_summary(wcs) -> dict:
 class Identification:
     """Identified stars of one frame."""
 
-    stars: Table                 # all detections + catalog_id/ra_deg/dec_deg/mag/residuals
+    #: all detections (brightest first) plus ``catalog_id`` (str or None), ``catalog_row``
+    #: (row of :attr:`catalog`, −1 if unidentified), ``ra_deg``/``dec_deg`` (the star's
+    #: position at the epoch used; ICRS at the instant for the site start), ``mag``,
+    #: ``resid_x``/``resid_y`` (px, observed − TAN-SIP), ``ambiguous``
+    stars: Table
     n_detected: int
     n_matched: int
     n_unmatched: int
@@ -596,6 +601,7 @@ class Identification:
     start: str
     n_reference: int
     notes: list
+    catalog: Table | None = None         # the catalogue stars searched (rows: catalog_row)
     tolerance_px: float = float("nan")   # final matching radius
     expected_false: float = float("nan")  # chance coincidences expected at that radius
     n_in_field: int = 0                  # catalogue stars on the frame (final WCS)
@@ -776,10 +782,13 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     out_mag = np.full(nrow, np.nan)
     rx = np.full(nrow, np.nan)
     ry = np.full(nrow, np.nan)
+    crow = np.full(nrow, -1, dtype=np.int64)
+    crow[di] = ordr[ri]
     cid[di] = ids[ri]
     out_ra[di], out_dec[di], out_mag[di] = ra[ri], dec[ri], mag[ri]
     rx[di], ry[di] = resid[:, 0], resid[:, 1]
     out["catalog_id"] = cid
+    out["catalog_row"] = crow
     out["ra_deg"] = out_ra
     out["dec_deg"] = out_dec
     out["mag"] = out_mag
@@ -793,5 +802,61 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     return Identification(stars=out, n_detected=nrow, n_matched=len(di),
                           n_unmatched=nrow - len(di) - n_amb, n_ambiguous=n_amb,
                           rms_px=rms_px, wcs=wcs, start=start, n_reference=len(rxy),
-                          notes=notes + res.notes, tolerance_px=float(res.tolerance),
+                          notes=notes + res.notes, catalog=cat,
+                          tolerance_px=float(res.tolerance),
                           expected_false=expected_false, n_in_field=int(on.sum()))
+
+
+def plot_identification(ident, data, path, title=None, resid_scale=None):
+    """Write a PNG: the frame (asinh stretch), detections, identified stars and their
+    TAN-SIP residual vectors (magnified), and the residuals against radius.
+
+    Written atomically (a temporary file in the same folder, then ``os.replace``).
+    """
+    import os
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    st = ident.stars
+    m = np.array([c is not None for c in st["catalog_id"]])
+    h, w = data.shape
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 5.5),
+                                  gridspec_kw={"width_ratios": [1.6, 1]})
+    lo, hi = np.percentile(data[:: max(1, h // 512), :: max(1, w // 512)], [5, 99.7])
+    ax.imshow(np.arcsinh((data - lo) / max(hi - lo, 1e-9) * 10), origin="lower",
+              cmap="gray", interpolation="nearest")
+    ax.scatter(st["x"][~m], st["y"][~m], s=30, facecolors="none", edgecolors="tab:orange",
+               linewidths=0.7, label=f"unmatched ({int((~m).sum())})")
+    ax.scatter(st["x"][m], st["y"][m], s=40, facecolors="none", edgecolors="tab:cyan",
+               linewidths=0.9, label=f"identified ({int(m.sum())})")
+    rx, ry = np.asarray(st["resid_x"][m], float), np.asarray(st["resid_y"][m], float)
+    if resid_scale is None:
+        rr = np.hypot(rx, ry)
+        resid_scale = 0.05 * max(w, h) / max(float(np.percentile(rr, 90)) if len(rr) else 1, 1e-3)
+    ax.quiver(st["x"][m], st["y"][m], rx * resid_scale, ry * resid_scale, angles="xy",
+              scale_units="xy", scale=1, color="tab:red", width=0.002,
+              label=f"residual × {resid_scale:.0f}")
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(-0.5, h - 0.5)
+    ax.set_xlabel("x (px, 0-based)")
+    ax.set_ylabel("y (px, 0-based)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title or "identification")
+    r = np.hypot(np.asarray(st["x"][m], float) - (w - 1) / 2,
+                 np.asarray(st["y"][m], float) - (h - 1) / 2)
+    ax2.plot(r, rx, ".", ms=4, label="x residual")
+    ax2.plot(r, ry, ".", ms=4, label="y residual")
+    ax2.axhline(0, color="k", lw=0.5)
+    ax2.set_xlabel("distance from the frame centre (px)")
+    ax2.set_ylabel("TAN-SIP residual (px)")
+    ax2.set_title(f"rms {ident.rms_px:.3f} px, {ident.n_matched} stars")
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp{os.getpid()}.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)

@@ -1,7 +1,7 @@
 """Identify the stars of one frame: extraction (or a source list) and catalogue matching.
 
   zenith-astrometry identify FRAME [--config FILE] [--wcs-hint FILE | --radec RA,DEC]
-      [--scale ARCSEC_PER_PX] [--method sep|photutils] [--sources FILE] --json
+      [--scale ARCSEC_PER_PX] [--method sep|photutils] [--sources FILE] [--plot PNG] --json
 
 Starts, in this order: ``--radec`` (approximate field centre, ICRS deg) with ``--scale``
 (approximate plate scale, ±3 %; default from FOCALLEN and XPIXSZ) — rotation and parity
@@ -46,6 +46,8 @@ def add_arguments(parser) -> None:
                         help="TAN-SIP order of the final fit (default: from the match count)")
     parser.add_argument("--store", metavar="DIR", help="catalogue store folder")
     parser.add_argument("--wcs-out", metavar="FILE", help="write the fitted WCS (FITS header)")
+    parser.add_argument("--plot", metavar="PNG",
+                        help="write an overview: detections, identified stars, residuals")
     parser.add_argument("--json", action="store_true", help="one JSON document on stdout")
 
 
@@ -164,6 +166,10 @@ def run(args) -> int:
                              "focal length and pixel size")
     if args.wcs_out:
         _write_wcs(res.wcs, args.wcs_out)
+    if args.plot:
+        from zenith_astrometry.identify import plot_identification
+
+        plot_identification(res, frame.data, args.plot, title=os.path.basename(args.frame))
     summary = wcs_summary(res.wcs)
     stars = []
     for r in res.stars:
