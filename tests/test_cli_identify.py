@@ -77,3 +77,55 @@ def test_identify_error_is_one_line(tmp_path, capsys):
     assert len(err.err.strip().splitlines()) == 1 and "identify: error:" in err.err
     with pytest.raises(SystemExit):
         main(["identify", str(frame), "--radec", "1,2", "--wcs-hint", "x.wcs"])
+
+
+def test_identify_zenith_camera_frame_from_its_header(tmp_path, capsys):
+    """A FITS frame with DATE-OBS/EXPTIME, OBSGEO-*, FOCALLEN, XPIXSZ, ROTANGLE identifies
+    with no start option (site + time + nominal camera), the rotation unknown."""
+    import astropy.units as u
+    from astropy.coordinates import EarthLocation
+    from astropy.time import Time
+    from starfield import render
+    from test_identify import SHAPE, sky_catalog
+
+    import zenith_astrometry.identify as ident
+    from zenith_astrometry.apparent import apparent_places, zenith_icrs
+    from zenith_astrometry.camera import CameraModel, FrameState
+
+    site = EarthLocation.from_geodetic(108.9 * u.deg, 34.2 * u.deg, 400 * u.m)
+    start = Time("2024-03-01T15:10:00", scale="utc")
+    mid = start + 0.25 * u.s
+    zra, zdec = zenith_icrs(site, mid)
+    rng = np.random.default_rng(31)
+    cat = sky_catalog(zra, zdec, 4.0, 2500, rng)
+    truth = CameraModel(lon_deg=108.9, lat_deg=34.2, focal_mm=200.0, pixel_um=20.0,
+                        width=SHAPE[1], height=SHAPE[0], theta0_deg=-70.0)
+    app = apparent_places(cat, site, mid)
+    x, y = truth.project(np.asarray(app["lon"]), np.asarray(app["lat"]),
+                         FrameState(rotation_deg=90.0))
+    on = np.flatnonzero((x > 3) & (x < SHAPE[1] - 4) & (y > 3) & (y < SHAPE[0] - 4))[:40]
+    img = render(SHAPE, x[on], y[on], 10 ** (-0.4 * (np.asarray(cat["mag"][on]) - 17.0)),
+                 sigma=1.2, rng=rng)
+    hdu = fits.PrimaryHDU(img.astype(np.float32))
+    h = hdu.header
+    h["DATE-OBS"], h["EXPTIME"], h["TIMESYS"] = start.isot, 0.5, "UTC"
+    h["OBSGEO-B"], h["OBSGEO-L"], h["OBSGEO-H"] = 34.2, 108.9, 400.0
+    h["FOCALLEN"], h["XPIXSZ"], h["YPIXSZ"], h["ROTANGLE"] = 200.0, 20.0, 20.0, 90.0
+    frame = tmp_path / "dzc.fits"
+    hdu.writeto(frame)
+    orig = ident._catalog_cone
+    ident._catalog_cone = lambda *a, **k: cat
+    try:
+        rc = main(["identify", str(frame), "--json"])
+    finally:
+        ident._catalog_cone = orig
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["start"] == "site" and doc["tiltmeter"] is False
+    assert doc["time_utc"].startswith("2024-03-01T15:10:00.25")
+    assert doc["n_matched"] >= 30
+    truth_ids = {str(cat["id"][k]): (x[k], y[k]) for k in on}
+    for s in doc["stars"]:
+        if s["catalog_id"] is not None:
+            tx, ty = truth_ids[s["catalog_id"]]
+            assert abs(s["x"] - tx) < 0.5 and abs(s["y"] - ty) < 0.5

@@ -31,6 +31,14 @@ def add_arguments(parser) -> None:
     g.add_argument("--radec", metavar="RA,DEC", help="approximate field centre, ICRS deg")
     parser.add_argument("--scale", type=float, metavar="ARCSEC_PER_PX",
                         help="approximate plate scale (±3 %%)")
+    parser.add_argument("--time", metavar="ISO",
+                        help="mid-exposure time, UTC (overrides the header/instrument file)")
+    parser.add_argument("--site", metavar="LAT,LON,HEIGHT",
+                        help="station: geodetic deg, deg east, m (write --site=-33.9,-70.7,2500)")
+    parser.add_argument("--focal-mm", type=float, metavar="MM", help="nominal focal length")
+    parser.add_argument("--pixel-um", type=float, metavar="UM", help="pixel size (µm)")
+    parser.add_argument("--rotation", type=float, metavar="DEG",
+                        help="nominal turntable angle β (deg; ROTANGLE)")
     parser.add_argument("--method", choices=("sep", "photutils"), default="sep",
                         help="extraction engine (default sep)")
     parser.add_argument("--sources", metavar="FILE",
@@ -124,13 +132,25 @@ def _write_wcs(wcs, path):
 
 
 def run(args) -> int:
+    from zenith_astrometry.commands.stars import parse_site, parse_time
     from zenith_astrometry.extraction import extract, flag_names
     from zenith_astrometry.frames import load_instrument, read_frame
     from zenith_astrometry.identify import identify_frame, wcs_summary
     from zenith_astrometry.interop import read_sources
 
     cfg = load_instrument(args.config)
-    frame = read_frame(args.frame, cfg)
+    over = {}
+    if args.time:
+        over["time"] = parse_time(args.time)
+    if args.site:
+        over["site"] = parse_site(args.site)
+    if args.focal_mm is not None:
+        over["focal_mm"] = args.focal_mm
+    if args.pixel_um is not None:
+        over["pixel_um"] = (args.pixel_um, args.pixel_um)
+    if args.rotation is not None:
+        over["rotation_deg"] = args.rotation
+    frame = read_frame(args.frame, cfg, **over)
     if args.sources:
         det = read_sources(args.sources)
         method = det.meta.get("source", "file")
