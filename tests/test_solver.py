@@ -208,6 +208,10 @@ def test_per_frame_fixes_and_dov():
     assert sol.frames[0].time_utc == "2017-07-15T15:00:00" and sol.frames[0].file == "a.fits"
     doc = sol.to_dict()
     assert set(doc["parameters"]) - {"parity"} == set(doc["sigma"])
+    b = doc["error_budget"]
+    # the per-frame error makes the achieved σ larger than the centroids alone promise
+    assert b["achieved"]["sigma_lat_arcsec"] > 1.2 * b["stars"]["sigma_lat_arcsec"]
+    assert b["achieved"]["sigma_lat_arcsec"] == pytest.approx(sol.station()["sigma_lat_arcsec"])
 
 
 def test_bad_input():

@@ -433,6 +433,7 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
         "mode": d["mode"],
         "converged": d["converged"],
         "notes": d["notes"],
+        "error_budget": d["error_budget"],
         "provenance": {"software_version": __version__, **(provenance or {})},
     }
     if tan is not None:

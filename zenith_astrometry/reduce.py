@@ -30,14 +30,15 @@ from zenith_astrometry.exceptions import InputError, SolveError, ZenithError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FrameStars", "ReduceResult", "frame_stars", "load_config", "reduce_cycle"]
+__all__ = ["FrameStars", "ReduceResult", "frame_stars", "load_config", "plot_cycle",
+           "reduce_cycle"]
 
 #: keys of the ``[solver]`` table of the instrument file (passed to fit_cycle)
 SOLVER_KEYS = {"mode", "clip", "robust", "frame_sigma_arcsec", "fit_distortion", "fit_axis",
                "dbeta_constraint", "parity", "sense", "fix_pivot", "floor"}
 #: keys of the ``[reduce]`` table
 REDUCE_KEYS = {"method", "mag_limit", "store", "refraction", "apparent_frame", "tan",
-               "sip_order", "exclude_flags"}
+               "sip_order", "exclude_flags", "plots"}
 #: detection flags (extraction.FLAGS) whose stars are left out of the fit by default: their
 #: centroids are biased (clipped profile, cut window, failed windowed centroid)
 EXCLUDE_FLAGS = ("saturated", "edge", "centroid")
@@ -423,8 +424,99 @@ def _write_outputs(write, out_dir, fitted, sol, tan, red, provenance, iers, skip
             f["n_detected"] = fs.n_detected
             f["n_identified"] = fs.n_matched
             f["notes"] = fs.notes
+    if write and red.get("plots", True) and len(fitted) > 0:
+        written.extend(plot_cycle(sol, out_dir, tan))
     if write:
         path = os.path.join(out_dir, "fix.json")
         write_json_atomic(path, doc)
         written.append(path)
     return doc
+
+
+def plot_cycle(solution, out_dir, tan=None) -> list:
+    """Two PNGs of a cycle fit (written atomically; returns their paths).
+
+    ``residuals.png``: the residuals observed − model of every accepted star at its pixel
+    (0-based, x = column), all frames, arrows exaggerated (scale in the title), rejected
+    stars as red crosses; ``fix_per_frame.png``: each frame's own fix (Φ, Λ·cos Φ against
+    the cycle fix, arcsec, with 1σ bars) in frame order, with the cycle's ±1σ band and the
+    TAN-based fix.
+    """
+    import tempfile
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(out_dir, exist_ok=True)
+    paths = []
+
+    def save(fig, name):
+        path = os.path.join(out_dir, name)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=out_dir)
+        os.close(fd)
+        try:
+            fig.savefig(tmp, dpi=110)
+            os.replace(tmp, path)
+        finally:
+            plt.close(fig)
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        paths.append(path)
+
+    r = solution.residuals
+    ok = ~np.asarray(r["rejected"], bool)
+    x, y = np.asarray(r["x"], float), np.asarray(r["y"], float)
+    dx, dy = np.asarray(r["dx"], float), np.asarray(r["dy"], float)
+    m = solution.model
+    rms = max(solution.rms_px, 1e-6)
+    exaggerate = 0.05 * max(m.width, m.height) / (3 * rms)
+    fig, ax = plt.subplots(figsize=(7, 7 * m.height / m.width + 0.6))
+    q = ax.quiver(x[ok], y[ok], dx[ok], dy[ok], angles="xy", scale_units="xy",
+                  scale=1.0 / exaggerate, width=0.002, color="k")
+    ax.quiverkey(q, 0.9, -0.1, 3 * rms, f"{3 * rms:.3f} px", labelpos="W")
+    if (~ok).any():
+        ax.plot(x[~ok], y[~ok], "rx", ms=5, label=f"rejected ({int((~ok).sum())})")
+        ax.legend(loc="lower right", fontsize=8)
+    ax.plot(m.xc, m.yc, "b+", ms=12)
+    ax.set_xlim(-0.5, m.width - 0.5)
+    ax.set_ylim(-0.5, m.height - 0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [px, 0-based]")
+    ax.set_ylabel("y [px]")
+    ax.set_title(f"residuals, {len(solution.frames)} frame(s), RMS {solution.rms_px:.3f} px "
+                 f"per axis, arrows ×{exaggerate:.0f}; + pivot", fontsize=9)
+    fig.tight_layout()
+    save(fig, "residuals.png")
+
+    st = solution.station()
+    cphi = math.cos(math.radians(st["lat_deg"]))
+    fr = solution.frames
+    idx = np.arange(len(fr))
+    dlat = np.array([(f.lat_deg - st["lat_deg"]) * 3600 for f in fr])
+    dlon = np.array([float((f.lon_deg - st["lon_deg"] + 180) % 360 - 180) * 3600 * cphi
+                     for f in fr])
+    slat = np.array([f.sigma_lat_arcsec for f in fr])
+    slon = np.array([f.sigma_lon_arcsec for f in fr])
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    for ax, d, s, name, sc in ((axes[0], dlat, slat, "Φ", st["sigma_lat_arcsec"]),
+                               (axes[1], dlon, slon, "Λ·cos Φ", st["sigma_lon_arcsec"])):
+        ax.errorbar(idx, d, yerr=s, fmt="o", ms=4, capsize=2)
+        ax.axhspan(-sc, sc, color="0.85", label="cycle fit ±1σ")
+        ax.axhline(0, color="k", lw=0.8)
+        if tan is not None and tan.fix:
+            t = (tan.fix["lat_deg"] - st["lat_deg"]) * 3600 if name == "Φ" else float(
+                (tan.fix["lon_deg"] - st["lon_deg"] + 180) % 360 - 180) * 3600 * cphi
+            ax.axhline(t, color="C3", ls="--", lw=1, label="TAN-based fix")
+        ax.set_ylabel(f"{name} − cycle [″]")
+        ax.legend(fontsize=8, loc="upper right")
+    axes[1].set_xticks(idx)
+    axes[1].set_xticklabels([f"{f.rotation_deg:g}°" for f in fr], fontsize=7, rotation=45)
+    axes[1].set_xlabel("frame (turntable angle)")
+    axes[0].set_title(f"fix per frame; cycle Φ = {st['lat_deg']:.7f}° ± "
+                      f"{st['sigma_lat_arcsec']:.3f}″, Λ = {st['lon_deg']:.7f}° ± "
+                      f"{st['sigma_lon_arcsec']:.3f}″", fontsize=9)
+    fig.tight_layout()
+    save(fig, "fix_per_frame.png")
+    return paths

@@ -681,6 +681,7 @@ class CycleSolution:
     pivot_fixed: bool
     notes: list = field(default_factory=list)
     geodetic: tuple | None = None
+    error_budget: dict = field(default_factory=dict)
 
     # -- station -----------------------------------------------------------------------------
     @property
@@ -771,6 +772,7 @@ class CycleSolution:
             "n_iter": self.n_iter,
             "converged": self.converged,
             "notes": list(self.notes),
+            "error_budget": self.error_budget,
             "rejected": self.rejected,
         }
 
@@ -1125,6 +1127,7 @@ def _assemble(res: _EngineResult, st: _Stars, spec: _Spec, nominal, active, norm
         frames[0].sigma_lon_arcsec = math.sqrt(c[0, 0]) * math.cos(math.radians(model.lat_deg))
         frames[0].sigma_lat_arcsec = math.sqrt(c[1, 1])
     dof = 2 * int(active.sum()) - spec.size
+    budget = _error_budget(res, st, spec, active)
     return CycleSolution(
         model=model, nominal=nominal, frames=frames, parameters=params, sigma=sigma,
         covariance=cov, covariance_names=cnames, residuals=tab, rejected=rejected,
@@ -1133,8 +1136,31 @@ def _assemble(res: _EngineResult, st: _Stars, spec: _Spec, nominal, active, norm
         frame_sigma_estimated=estimate_f, chi2_reduced=res.chi2 / max(dof, 1),
         n_stars=int(active.sum()), n_iter=res.n_iter, converged=res.converged, mode=mode,
         dbeta_constraint=dbeta_constraint if k > 1 else "none (one frame)",
-        pivot_fixed=bool(pivot_fixed), notes=notes,
+        pivot_fixed=bool(pivot_fixed), notes=notes, error_budget=budget,
         geodetic=None if geodetic is None else (float(geodetic[0]), float(geodetic[1])))
+
+
+def _error_budget(res: _EngineResult, st: _Stars, spec: _Spec, active) -> dict:
+    """Predicted versus achieved σ of the station (arcsec; Λ on the sky).
+
+    ``predicted``: from the given centroid σ alone, independent stars (what the centroid
+    errors promise); ``stars``: with the estimated σ scale and floor but no per-frame
+    component; ``achieved``: the final covariance (all variance components).
+    """
+    jmat, umat = _jacobian(res.model, st.frame_state(res.dbeta), st, spec)
+    cphi = math.cos(math.radians(res.model.lat_deg))
+    out = {}
+    for name, sig, vs, vf in (("predicted", st.sigma, 1.0, 0.0),
+                              ("stars", np.sqrt(st.sigma**2 + res.floor2), res.var_s, 0.0)):
+        try:
+            c = _GLS(jmat, umat, res.r, sig, active, st.fidx, st.starts, vs, vf).covariance()
+        except SolveError:
+            continue
+        out[name] = {"sigma_lat_arcsec": math.sqrt(c[1, 1]),
+                     "sigma_lon_arcsec": math.sqrt(c[0, 0]) * cphi}
+    out["achieved"] = {"sigma_lat_arcsec": math.sqrt(res.cov[1, 1]),
+                       "sigma_lon_arcsec": math.sqrt(res.cov[0, 0]) * cphi}
+    return out
 
 
 def _per_frame_fixes(res: _EngineResult, st: _Stars, frames, active):

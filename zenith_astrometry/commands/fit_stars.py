@@ -150,6 +150,7 @@ def run(args) -> int:
         "mode": doc["mode"],
         "converged": doc["converged"],
         "notes": doc["notes"],
+        "error_budget": doc["error_budget"],
     }
     if tan is not None:
         td = tan.to_dict()
@@ -186,6 +187,13 @@ def _print_text(out, sol) -> None:
           f"   sense {out['rotation_sense']:+d}")
     print(f"pivot ({p['xc']:.3f} ± {s['xc']:.3f}, {p['yc']:.3f} ± {s['yc']:.3f}) px"
           + ("  [fixed]" if out["pivot_fixed"] else ""))
+    b = out["error_budget"]
+    if "predicted" in b:
+        print("station σ (Φ / Λ on the sky): predicted from the centroid σ "
+              f"{b['predicted']['sigma_lat_arcsec']:.4f}″ / "
+              f"{b['predicted']['sigma_lon_arcsec']:.4f}″, achieved "
+              f"{b['achieved']['sigma_lat_arcsec']:.4f}″ / "
+              f"{b['achieved']['sigma_lon_arcsec']:.4f}″")
     print(f"σ scale {out['sigma_scale']:.4f}, per-frame error σ_f = "
           f"{out['frame_sigma_arcsec']:.4f}″, reduced χ² {out['chi2_reduced']:.3f}")
     print("error parameters (relative to the nominal/initial model, like the paper's Table 5):")
