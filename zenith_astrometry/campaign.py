@@ -343,8 +343,10 @@ def _make_client(workers, scheduler):
             return Client(scheduler, timeout="10s"), None
         except OSError as exc:
             raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+    # ":0": the diagnostics dashboard on a free port, so that two campaigns (or a campaign
+    # and a test run) on one machine never clash over the default port 8787.
     cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                           dashboard_address=None, env=dict(BLAS_ENV),
+                           dashboard_address=":0", env=dict(BLAS_ENV),
                            silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
