@@ -30,6 +30,11 @@ def _write(folder, name, t, rot, lat=52.38, lon=9.71, exptime=0.5, date_avg=Fals
 
 def test_turntable_period():
     assert campaign.turntable_period(CW_CCW * 3) == 16
+    # one complete CW+CCW cycle ends on its first angle: still one cycle of 16
+    assert campaign.turntable_period(CW_CCW) == 16
+    assert campaign.turntable_period(CW_CCW + CW_CCW[:8]) == 16
+    assert campaign.turntable_period([0, 180]) == 2
+    assert campaign.turntable_period([0, 180, 0, 180]) == 2
     assert campaign.turntable_period([0, 180] * 4) == 2
     assert campaign.turntable_period([0, 90, 180, 270] * 2 + [0, 90]) == 4
     assert campaign.turntable_period([10, 20, 30]) == 3
@@ -107,3 +112,25 @@ def test_find_frames_errors(tmp_path):
         campaign.find_frames([tmp_path])
     with pytest.raises(InputError, match="neither a folder nor a file"):
         campaign.find_frames([tmp_path / "nope"])
+
+
+def test_instrument_keyword_mapping_and_sexagesimal_site(tmp_path):
+    t0 = Time("2026-07-01T21:00:00", scale="utc")
+    paths = []
+    for k, rot in enumerate([0, 180, 0, 180]):
+        hdr = fits.Header()
+        hdr["DATE-AVG"] = (t0 + TimeDelta(20 * k, format="sec")).isot
+        hdr["TURNTBL"] = rot  # the station's own keyword for the turntable angle
+        hdr["SITELAT"] = "52:22:48"
+        hdr["SITELONG"] = "9:42:36"
+        path = tmp_path / f"f{k}.fits"
+        fits.PrimaryHDU(np.zeros((4, 4), np.float32), header=hdr).writeto(path)
+        paths.append(str(path))
+    inst = {"keywords": {"rotation_deg": "TURNTBL"}}
+    infos = [campaign.header_info(p, inst) for p in paths]
+    assert [i.rotation_deg for i in infos] == [0, 180, 0, 180]
+    assert infos[0].station == "+52.380,+9.710"
+    assert [len(c.files) for c in campaign.group_cycles(infos)] == [2, 2]
+    # without the mapping there is no turntable angle: one run, one cycle
+    infos = [campaign.header_info(p) for p in paths]
+    assert [len(c.files) for c in campaign.group_cycles(infos)] == [4]

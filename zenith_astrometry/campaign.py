@@ -136,28 +136,64 @@ def _first_image_header(path):
     raise InputError(f"{path} holds no image")
 
 
-def header_info(path: str) -> FrameHeaderInfo:
-    """Read the grouping keywords of one frame (header only)."""
+def _degrees(value):
+    """A header angle (number or sexagesimal string, degrees) or None."""
+    if value is None:
+        return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        pass
+    try:
+        from astropy.coordinates import Angle
+
+        return float(Angle(str(value).strip(), unit="deg").deg)
+    except Exception:
+        return None
+
+
+def header_info(path: str, instrument=None) -> FrameHeaderInfo:
+    """Read the grouping keywords of one frame (header only).
+
+    ``instrument`` (TOML file or dict, docs/frames.md) maps keyword names as for reading the
+    frame: its ``[keywords]`` entries for ``date_avg``, ``date_obs``, ``exptime``,
+    ``rotation_deg``, ``site_lat``, ``site_lon`` are used first.
+    """
+    from zenith_astrometry.frames import FIELDS, load_instrument
+
+    cfg = load_instrument(instrument)
+    mapped = cfg.get("keywords", {})
+
+    def lookup(name):
+        keys = ([mapped[name]] if name in mapped else []) + list(FIELDS.get(name, ()))
+        for k in keys:
+            if k in hdr and str(hdr[k]).strip():
+                return hdr[k]
+        return cfg.get("defaults", {}).get(name)
+
     try:
         hdr = _first_image_header(path)
     except OSError as exc:
         raise InputError(f"{path} cannot be read as FITS: {exc}") from None
     t = None
-    for key in ("DATE-AVG", "DATE-OBS"):
-        if key in hdr:
-            try:
-                t = Time(str(hdr[key]).strip(), format="isot", scale="utc")
-            except ValueError:
-                continue
-            if key == "DATE-OBS" and "EXPTIME" in hdr:
-                t = t + TimeDelta(float(hdr["EXPTIME"]) / 2.0, format="sec")
-            break
-    rot = float(hdr["ROTANGLE"]) if "ROTANGLE" in hdr else float("nan")
-    lat = hdr.get("OBSGEO-B", hdr.get("SITELAT"))
-    lon = hdr.get("OBSGEO-L", hdr.get("SITELONG"))
-    try:
-        station = f"{float(lat):+.3f},{float(wrap_lon(float(lon))):+.3f}"
-    except (TypeError, ValueError):
+    for name in ("date_avg", "date_obs"):
+        value = lookup(name)
+        if value is None:
+            continue
+        try:
+            t = Time(str(value).strip(), format="isot", scale="utc")
+        except ValueError:
+            continue
+        exptime = lookup("exptime")
+        if name == "date_obs" and exptime is not None:
+            t = t + TimeDelta(float(exptime) / 2.0, format="sec")
+        break
+    rot = lookup("rotation_deg")
+    rot = float(rot) if rot is not None else float("nan")
+    lat, lon = _degrees(lookup("site_lat")), _degrees(lookup("site_lon"))
+    if lat is not None and lon is not None:
+        station = f"{lat:+.3f},{float(wrap_lon(lon)):+.3f}"
+    else:
         station = str(hdr.get("TELESCOP", hdr.get("INSTRUME", "station")))
     return FrameHeaderInfo(path=path, time=t, rotation_deg=rot, station=station)
 
@@ -165,12 +201,17 @@ def header_info(path: str) -> FrameHeaderInfo:
 def turntable_period(angles_deg, tol_deg: float = 0.5) -> int:
     """Shortest period P of a turntable-angle sequence (``β[i + P] ≈ β[i]`` for all i).
 
-    Returns ``len(angles)`` when the sequence has no shorter period. Angles are compared
-    modulo 360° within ``tol_deg``; NaN (no ``ROTANGLE``) never matches.
+    Returns ``len(angles)`` when the sequence has no shorter period. A period P counts only
+    when at least max(2, P/2) frames repeat it (so that one complete cycle is not cut where
+    its last angle happens to equal its first). Angles are compared modulo 360° within
+    ``tol_deg``; NaN (no ``ROTANGLE``) never matches.
     """
     a = np.asarray(angles_deg, dtype=float)
     n = len(a)
     for p in range(1, n):
+        # a period needs evidence: at least half a cycle (and two frames) seen again
+        if n - p < max(2, math.ceil(p / 2)):
+            break
         d = np.abs(wrap_lon(a[p:] - a[:-p]))
         if np.all(d <= tol_deg):
             if p == 1 and n > 1:
@@ -377,6 +418,7 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
     t0 = _time.perf_counter()
     files = sorted({f for c in cycles for f in c.files})
     records: list[dict] = []
+    startup = 0.0
     if scheduler is None and int(workers) <= 0:
         mode = "serial"
         with _progress(len(files) + len(cycles), "campaign", progress) as bar:
@@ -392,6 +434,7 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         from dask.distributed import as_completed
 
         client, cluster = _make_client(workers, scheduler)
+        startup = _time.perf_counter() - t0
         mode = f"dask:{scheduler}" if scheduler else f"dask:LocalCluster({int(workers)})"
         try:
             n_workers = len(client.scheduler_info().get("workers", {}))
@@ -434,6 +477,7 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         "n_frames": len(files),
         "mode": mode,
         "wall_s": wall,
+        "startup_s": startup,
         "table": os.path.join(out_dir, "cycles.ecsv"),
         "plot": plot,
         "cycles": [_cycle_json(r) for r in records],

@@ -51,7 +51,7 @@ def run(args) -> int:
         cycles = campaign.read_manifest(args.manifest)
     else:
         files = campaign.find_frames(args.inputs)
-        infos = [campaign.header_info(f) for f in files]
+        infos = [campaign.header_info(f, args.config) for f in files]
         cycles = campaign.group_cycles(infos, max_gap_s=args.max_gap)
     if not cycles:
         raise InputError("no cycle found")
