@@ -13,6 +13,14 @@ from zenith_astrometry import campaign, simulate
 from zenith_astrometry.cli import main
 
 pytest.importorskip("dask.distributed", reason="the `dask` extra is not installed")
+
+# dask.distributed's comms occasionally leave a probe socket for the garbage collector
+# (distributed's, not ours): only that ResourceWarning is ignored here.
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:unclosed <socket.socket:ResourceWarning"),
+    pytest.mark.filterwarnings(
+        "ignore:Exception ignored in. <socket.socket:pytest.PytestUnraisableExceptionWarning"),
+]
 pytest.importorskip("zenith_astrometry.identify",
                     reason="identification (zenith_astrometry.identify, issue 4) not available")
 
@@ -131,3 +139,22 @@ def test_campaign_cli_json_when_no_cycle_solves(night, tmp_path, capsys):
     section = text[text.index("## campaign"):]
     for key in list(doc) + list(doc["cycles"][0]):
         assert f"`{key}`" in section, key
+
+
+def test_existing_scheduler_and_pinned_blas(night, tmp_path):
+    """--scheduler ADDRESS: the campaign runs on a cluster it did not start (and leaves it up);
+    our LocalCluster's workers have one BLAS/OpenMP thread each."""
+    folder, _ = night
+    dark = [c for c in _cycles(folder) if os.path.basename(c.files[0]).startswith("c2")]
+    client, cluster = campaign._make_client(1, None)
+    try:
+        env = client.run(lambda: {k: os.environ.get(k) for k in campaign.BLAS_ENV})
+        assert all(v == "1" for e in env.values() for v in e.values())
+        s = campaign.run_campaign(dark, str(tmp_path / "o"), scheduler=cluster.scheduler_address,
+                                  progress=False, options=OPTIONS)
+        assert s["mode"] == f"dask:{cluster.scheduler_address}"
+        assert s["n_cycles"] == 1 and s["cycles"][0]["status"] == "failed"
+        assert len(client.scheduler_info()["workers"]) == 1  # still up: not ours to close
+    finally:
+        client.close()
+        cluster.close()
