@@ -223,3 +223,59 @@ def test_bad_input():
         fit_frame(t, NOMINAL)
     with pytest.raises(InputError, match="width"):
         fit_cycle(simulate_star_table(TRUTH, [0.0], n_per_frame=10, seed=1), None)
+
+
+def test_error_floor_is_estimated():
+    """Centroid σ too optimistic for the bright stars (a 0.08 px floor missing): the floor is
+    estimated as a variance component, the bright stars are kept, the σ stay honest."""
+    est, n_rej, n_rej0 = [], 0, 0
+    for seed in range(12):
+        t = simulate_star_table(TRUTH, cycle_rotations(4), n_per_frame=40, sigma_px=0.0,
+                                frame_sigma_arcsec=0.05, seed=seed)
+        rng = np.random.default_rng(seed + 100)
+        sig = rng.choice([0.02, 0.05, 0.2], len(t))
+        tot = np.sqrt(sig**2 + 0.08**2)
+        t["x"] = t["x_true"] + rng.normal(0, 1, len(t)) * tot
+        t["y"] = t["y_true"] + rng.normal(0, 1, len(t)) * tot
+        t["sigma"] = sig
+        sol = fit_cycle(t, NOMINAL, floor="estimate", per_frame=False)
+        est.append(sol.floor_px)
+        n_rej += len(sol.rejected)
+        n_rej0 += len(fit_cycle(t, NOMINAL, per_frame=False).rejected)
+        assert any("error floor estimated" in n for n in sol.notes)
+    assert abs(np.mean(est) - 0.08) < 0.01
+    assert n_rej <= 2 < 10 * max(n_rej, 1) < n_rej0 + 10
+
+
+def test_optical_axis_offset_and_distortion_fit():
+    """Optional unknowns: the optical-axis offset (a second-order effect, weakly determined)
+    and k1, k2 come back within 3σ on a wide-field camera where they matter."""
+    wide = CameraModel(lon_deg=108.0, lat_deg=33.0, focal_mm=50.0, pixel_um=9.0,
+                       width=2048, height=2048)
+    truth = wide.replace(axis_x_arcsec=600.0, axis_y_arcsec=-400.0, k1=0.05,
+                         lon_deg=108.0 + 3 / 3600)
+    t = simulate_star_table(truth, cycle_rotations(4), n_per_frame=60, sigma_px=0.05, seed=31)
+    sol = fit_cycle(t, wide, fit_axis=True, fit_distortion=True, per_frame=False)
+    p, s = sol.parameters, sol.sigma
+    assert abs(p["axis_x_arcsec"] - 600.0) < 3 * s["axis_x_arcsec"]
+    assert abs(p["axis_y_arcsec"] + 400.0) < 3 * s["axis_y_arcsec"]
+    assert s["axis_x_arcsec"] < 200.0
+    assert abs(p["k1"] - 0.05) < 3 * s["k1"]
+    assert abs(p["lon_deg"] - truth.lon_deg) < 3 * s["lon_deg"]
+    with pytest.raises(InputError):
+        fit_frame(t[t["frame"] == 0], wide, fit_axis=True)
+
+
+@pytest.mark.parametrize(("lon", "lat"), [(179.99, -33.9), (-179.995, 89.2)])
+def test_antimeridian_and_pole(lon, lat):
+    """Longitudes wrap (stars on both sides of ±180°) and the model holds near the pole."""
+    nom = CameraModel(lon_deg=lon, lat_deg=lat)
+    truth = nom.replace(lon_deg=lon + 0.0005, theta0_deg=30.0, parity=-1)
+    t = simulate_star_table(truth, cycle_rotations(4), n_per_frame=30, sigma_px=0.1, seed=2)
+    assert np.ptp(np.asarray(t["lon"])) > 180.0          # the field straddles ±180°
+    sol = fit_cycle(t, nom, per_frame=False)
+    st = sol.station()
+    assert -180.0 < st["lon_deg"] <= 180.0
+    dl = ((st["lon_deg"] - truth.lon_deg + 180.0) % 360.0 - 180.0) * 3600
+    assert abs(dl * math.cos(math.radians(lat))) < 4 * st["sigma_lon_arcsec"]
+    assert abs(st["lat_deg"] - truth.lat_deg) * 3600 < 4 * st["sigma_lat_arcsec"]
