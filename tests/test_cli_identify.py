@@ -60,7 +60,13 @@ def test_identify_json_on_synthetic_frame(tmp_path, capsys):
     # the written WCS reproduces the reported solution; no temporary files are left
     from astropy.wcs import WCS
 
-    wfit = WCS(fits.getheader(tmp_path / "fit.wcs"))
+    import warnings
+
+    from astropy.wcs import FITSFixedWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FITSFixedWarning)  # a header-only file (NAXIS = 0)
+        wfit = WCS(fits.getheader(tmp_path / "fit.wcs"))
     ra, dec = wfit.all_pix2world(s["x"], s["y"], 0)
     assert abs(float(ra) - s["ra_deg"]) < 2e-3 and abs(float(dec) - s["dec_deg"]) < 2e-3
     assert (tmp_path / "id.png").stat().st_size > 10000

@@ -124,6 +124,8 @@ def camera_from_frame(frame, cfg):
 
 def _write_wcs(wcs, path):
     hdr = wcs.to_header(relax=True)
+    if wcs.pixel_shape:  # the image size, as astrometry.net writes it
+        hdr["IMAGEW"], hdr["IMAGEH"] = wcs.pixel_shape
     tmp = f"{path}.tmp{os.getpid()}"
     from astropy.io import fits
 
