@@ -58,11 +58,9 @@ def test_identify_json_on_synthetic_frame(tmp_path, capsys):
     assert isinstance(s["catalog_id"], str)
     assert doc["wcs"]["parity"] == -1
     # the written WCS reproduces the reported solution; no temporary files are left
-    from astropy.wcs import WCS
-
     import warnings
 
-    from astropy.wcs import FITSFixedWarning
+    from astropy.wcs import WCS, FITSFixedWarning
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FITSFixedWarning)  # a header-only file (NAXIS = 0)
