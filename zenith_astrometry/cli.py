@@ -66,7 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._module.run(args) or 0)
     except ZenithError as exc:
-        print(f"zenith-astrometry {args.command}: error: {exc}", file=sys.stderr)
+        # One line: a wrapped library message may span several (e.g. astropy's format list).
+        lines = str(exc).strip().splitlines() or [type(exc).__name__]
+        print(f"zenith-astrometry {args.command}: error: {lines[0]}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("zenith-astrometry: interrupted", file=sys.stderr)

@@ -1,0 +1,27 @@
+"""The command line's shared rules: one error line, exit status 2, JSON only on stdout."""
+
+import json
+
+from zenith_astrometry.cli import main
+
+
+def test_user_error_is_one_line_and_exit_2(capsys, tmp_path):
+    bad = tmp_path / "stars.csv"
+    bad.write_text("this is\nnot a star table\n")
+    rc = main(["fit-stars", str(bad), "--json"])
+    out, err = capsys.readouterr()
+    assert rc == 2
+    assert out == ""
+    assert len(err.strip().splitlines()) == 1
+    assert err.startswith("zenith-astrometry fit-stars: error:")
+
+
+def test_json_is_one_document(capsys):
+    rc = main(["stars", "--site=-33.9,-70.7,2500", "--time", "2024-03-01T03:00:00",
+               "--radius", "0.3", "--json"])
+    out, _ = capsys.readouterr()
+    if rc != 0:  # no catalogue store on this machine: the error path, still no stdout
+        assert out == ""
+        return
+    doc = json.loads(out)
+    assert set(doc) >= {"stars", "catalog"}
