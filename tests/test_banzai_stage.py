@@ -311,3 +311,28 @@ def test_stage_inside_banzai_sequence_uses_cat(db, sim, tmp_path):
         assert hdul["SCI"].header["WCSERR"] == 0
         assert hdul["SCI"].header["CTYPE1"] == "RA---TAN-SIP"
         assert "RA" in [c.upper() for c in hdul["CAT"].columns.names]
+
+
+def test_stage_solves_a_telescope_frame_off_the_zenith(db, tmp_path):
+    """BANZAI's frames come from telescopes pointing anywhere: a field 20° from the header
+    site's zenith still gets a WCS within the stated error (the model's 'station' is then the
+    pointing direction, and there is no deflection of the vertical to report)."""
+    pytest.importorskip("zenith_astrometry.identify",
+                        reason="identification (zenith_astrometry.identify) not available")
+    _need_catalogue()
+    from zenith_astrometry import simulate
+
+    # no refraction on either side, so that the comparison is about geometry only
+    sc = simulate.scenario("two-position", size=256, mag_limit=9.0,
+                           start_utc="2025-07-15T20:30:00", pressure_hpa=0.0)
+    cyc = simulate.simulate_cycle(sc, str(tmp_path / "sim"), seed=5, workers=1, progress=False)
+    ctx = offline.runtime_context(str(tmp_path / "out"), db, **IDENTIFY_FAST)
+    data, hdr = _banzai_header(cyc.files[0], sc)
+    # the telescope stands 20° further north: the field is 20° south of its zenith
+    hdr["OBSGEO-B"] = hdr["OBSGEO-B"] + 20.0
+    frame = offline.frame_from_hdus(data, hdr, db_address=db,
+                                    file_path="zen-dzc01-20261213-0009-e00.fits")
+    im = zb.ZenithWCSSolver(ctx).run([frame])[0]
+    assert im.meta["WCSERR"] == 0
+    assert "ZA_XI" not in im.meta  # no deflection of the vertical off the zenith
+    _check_wcs_against_catalogue(im, cyc, 0, sc.plate_scale_arcsec)

@@ -547,7 +547,7 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
                            **(solver_options or {}))
     rejected = np.asarray(sol.residuals["rejected"], bool)
     tan = None
-    if compare_tan:
+    if compare_tan and geodetic is not None:
         try:
             tan = tan_comparison(stars, geodetic, exclude=rejected, width=model0.width,
                                  height=model0.height)
@@ -585,7 +585,7 @@ def _star_table(prepared):
     the geodetic (lon, lat) of the station.
     """
     from zenith_astrometry import apparent
-    from zenith_astrometry.camera import CameraModel
+    from zenith_astrometry.camera import CameraModel, unit_vector, vector_to_lonlat
 
     rows = []
     frame_info = {}
@@ -631,6 +631,27 @@ def _star_table(prepared):
     h, w = prepared[0].shape
     glon = float(fd0.site.lon.deg)
     glat = float(fd0.site.lat.deg)
+    geodetic = (glon, glat)
+    # A zenith camera images the plumb line near its pivot; a telescope of a general
+    # pipeline (BANZAI) points anywhere. Off the zenith the model's "station" is the
+    # pointing direction (the image of the pivot): start it at the stars' mean direction,
+    # and there is no deflection of the vertical to report.
+    v = unit_vector(np.asarray(stars["lon"], float), np.asarray(stars["lat"], float))
+    lon0, lat0 = vector_to_lonlat(v.mean(axis=0))
+    zen = unit_vector(glon, glat)
+    off_deg = float(np.degrees(np.arccos(np.clip(np.mean(v, axis=0) @ zen
+                                                 / np.linalg.norm(np.mean(v, axis=0)),
+                                                 -1.0, 1.0))))
+    spread = float(np.degrees(np.max(np.arccos(np.clip(v @ (v.mean(axis=0) / np.linalg.norm(
+        v.mean(axis=0))), -1.0, 1.0)))))
+    if off_deg > max(0.5 * spread, 0.05):  # the zenith is not inside the field
+        for p in prepared:
+            p.report.setdefault("notes", []).append(
+                f"not a zenith frame (the field is {off_deg:.2f} deg from the geodetic "
+                "zenith): the fitted station is the pointing direction; no deflection of "
+                "the vertical")
+        glon, glat = float(lon0), float(lat0)
+        geodetic = None
     kwargs = {"lon_deg": glon, "lat_deg": glat, "width": int(w), "height": int(h)}
     if fd0.focal_mm:
         kwargs["focal_mm"] = float(fd0.focal_mm)
@@ -638,7 +659,7 @@ def _star_table(prepared):
         kwargs["pixel_um"] = 0.5 * (float(fd0.pixel_um[0]) + float(fd0.pixel_um[1]))
     kwargs.update(prepared[0].instrument.get("camera", {}))
     model0 = CameraModel(**kwargs)
-    return stars, frame_info, model0, (glon, glat)
+    return stars, frame_info, model0, geodetic
 
 
 def _provenance(prepared) -> dict:
