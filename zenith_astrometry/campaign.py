@@ -583,7 +583,7 @@ def plot_fix_vs_time(table: Table, path: str) -> None:
     times = Time(list(t["time_utc"]), format="isot", scale="utc")
     use_dov = np.all(np.isfinite(np.asarray(t["xi_arcsec"], dtype=float)))
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
-    for station in sorted(set(t["station"])):
+    for si, station in enumerate(sorted(set(t["station"]))):
         m = np.array([s == station for s in t["station"]])
         hours = (times[m].jd - times.jd.min()) * 24.0
         if use_dov:
@@ -596,8 +596,18 @@ def plot_fix_vs_time(table: Table, path: str) -> None:
             ew = wrap_lon(lon - lon.mean()) * 3600.0 * math.cos(math.radians(lat.mean()))
             sns = np.asarray(t["sigma_lat_arcsec"])[m]
             sew = np.asarray(t["sigma_lon_arcsec"])[m]
-        axes[0].errorbar(hours, ns, yerr=sns, fmt="o-", ms=4, capsize=2, label=station)
-        axes[1].errorbar(hours, ew, yerr=sew, fmt="o-", ms=4, capsize=2, label=station)
+        for ax, val, sig in ((axes[0], ns, sns), (axes[1], ew, sew)):
+            line = ax.errorbar(hours, val, yerr=sig, fmt="o-", ms=4, capsize=2,
+                               label=station)
+            w = 1.0 / np.asarray(sig, float) ** 2
+            if np.all(np.isfinite(w)) and len(val) > 1:
+                mean = float(np.sum(w * val) / np.sum(w))
+                chi2 = float(np.sum(w * (np.asarray(val) - mean) ** 2) / (len(val) - 1))
+                ax.axhline(mean, ls="--", lw=0.8, color=line[0].get_color())
+                ax.text(0.01, 0.03 + 0.08 * si, f"weighted mean {mean:.3f}\u2033 \u00b1 "
+                        f"{1 / np.sqrt(np.sum(w)):.3f}\u2033, scatter/\u03c3: "
+                        f"\u221a\u03c7\u00b2\u1d63 = {np.sqrt(chi2):.2f}",
+                        transform=ax.transAxes, fontsize="small")
     if use_dov:
         axes[0].set_ylabel("ξ = Φ − φ (arcsec)")
         axes[1].set_ylabel("η = (Λ − λ) cos φ (arcsec)")
