@@ -9,13 +9,26 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 . .venv/bin/activate
+# pip_install ARGS...: quiet, but a failure stops the set-up with pip's own message.
+pip_install() {
+  local log
+  log=$(mktemp)
+  if ! python -m pip install -q "$@" >"$log" 2>&1; then
+    grep -v '^WARNING: Location' "$log" >&2 || true
+    rm -f "$log"
+    echo "setup.sh: pip install $* failed" >&2
+    return 1
+  fi
+  grep -v -e '^WARNING: Location' -e 'lco-banzai .* requires' -e 'dependency resolver' \
+    -e 'Editable installation' -e '^ *!!$' -e '^ *\*\*\*' -e 'take precedence' \
+    -e 'name as your package' -e 'with strategy, WheelFile' -e '^ *$' "$log" >&2 || true
+  rm -f "$log"
+}
 python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 # BANZAI adapter (docs/plugins.md): lco-banzai without its dependencies (they pull torch),
 # then the short list its stage and frame classes import (the `banzai` extra).
-python -m pip install -q --no-deps 'lco-banzai==1.40.*' 2>&1 | grep -v '^WARNING: Location' || true
-python -m pip install -q -e '.[test,dask,banzai]' 2>&1 | grep -v '^WARNING: Location' \
-  | grep -v -e "lco-banzai .* requires" -e "dependency resolver" || true
+pip_install --no-deps 'lco-banzai==1.40.*'
+pip_install -e '.[test,dask,banzai]'
 python -c 'import zenith_astrometry' >/dev/null
-if python -c 'import zenith_astrometry.catalog' >/dev/null 2>&1; then
-  zenith-astrometry catalog build --default
-fi
+# The embedded default catalogue (Gaia DR3 to V 10.5, docs/catalog.md) into catalog_cache/.
+zenith-astrometry catalog build --default
