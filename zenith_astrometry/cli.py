@@ -60,9 +60,19 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s: %(message)s",
         stream=sys.stderr,
     )
-    # Warnings go to stderr through logging, never to stdout.
-    logging.captureWarnings(True)
-    warnings.simplefilter("default")
+    # Warnings go to stderr through logging, never to stdout; the filters and the hook are
+    # restored on return, so that a caller's (e.g. pytest's) warning policy is untouched.
+    with warnings.catch_warnings():
+        logging.captureWarnings(True)
+        if not sys.warnoptions:
+            warnings.simplefilter("default")
+        try:
+            return _run(args)
+        finally:
+            logging.captureWarnings(False)
+
+
+def _run(args) -> int:
     try:
         return int(args._module.run(args) or 0)
     except ZenithError as exc:
@@ -73,7 +83,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("zenith-astrometry: interrupted", file=sys.stderr)
         return 130
-
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
