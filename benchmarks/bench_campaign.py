@@ -14,14 +14,20 @@ is printed too: other processes on the 2 cores lower the speed-up.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import tempfile
-import time
 
-import numpy as np
-from astropy.time import Time, TimeDelta
+# One BLAS / OpenMP thread in this process too (before numpy is imported), so that the
+# serial run does the same work per core as the pinned workers.
+for _k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS"):
+    os.environ.setdefault(_k, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from astropy.time import Time, TimeDelta  # noqa: E402
 
 
 def simulate_night(folder, n_cycles, size, positions):
@@ -66,9 +72,12 @@ def main():
         s = campaign.run_campaign(cycles, out, workers=workers, progress=False)
         runs[label] = s
         net = s["wall_s"] - s["startup_s"]
+        cpu = sum(c["cpu_s"] or 0.0 for c in s["cycles"])
+        s["cores"] = cpu / net
         print(f"{label:>9}: {s['wall_s']:6.1f} s wall ({s['startup_s']:.1f} s start-up), "
               f"{n_frames / net:5.2f} frames/s, {len(cycles) / net * 60:5.1f} cycles/min; "
-              f"{s['n_ok']}/{s['n_cycles']} cycles solved")
+              f"{s['n_ok']}/{s['n_cycles']} cycles solved; task CPU {cpu:.1f} s = "
+              f"{s['cores']:.2f} cores obtained")
     one, two = runs["1 worker"], runs["2 workers"]
     speedup = (one["wall_s"] - one["startup_s"]) / (two["wall_s"] - two["startup_s"])
     speedup_all = one["wall_s"] / two["wall_s"]
@@ -78,7 +87,8 @@ def main():
                                                      one["cycles"], two["cycles"])
                for k in keys)
     print(f"speed-up 2 workers / 1 worker: {speedup:.2f}x (start-up excluded), "
-          f"{speedup_all:.2f}x (included)")
+          f"{speedup_all:.2f}x (included); cores obtained {one['cores']:.2f} -> "
+          f"{two['cores']:.2f} (other processes on the machine take the rest)")
     print(f"fixes identical in all three runs: {same}")
     xi = np.array([c["xi_arcsec"] for c in two["cycles"] if c["status"] == "ok"], float)
     eta = np.array([c["eta_arcsec"] for c in two["cycles"] if c["status"] == "ok"], float)

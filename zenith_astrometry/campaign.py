@@ -329,8 +329,10 @@ def _extract_task(path: str, options: dict):
     """Read one frame and extract its stars: ``(path, PreparedFrame | None, reason)``."""
     from zenith_astrometry import stage
 
+    c0 = _time.process_time()
     try:
         prepared = stage.prepare_frame(path, **options.get("prepare", {}))
+        prepared.report["cpu_s"] = _time.process_time() - c0
         return path, prepared, None
     except ZenithError as exc:
         return path, None, str(exc)
@@ -341,6 +343,7 @@ def _solve_task(cycle: Cycle, extracted: list, out_dir: str, options: dict) -> d
     from zenith_astrometry import stage
 
     t0 = _time.perf_counter()
+    c0 = _time.process_time()
     skipped = [{"file": p, "reason": r} for p, f, r in extracted if f is None]
     frames = [f for _, f, _ in extracted if f is not None]
     record = {"cycle": cycle.name, "station": cycle.station, "n_frames": len(cycle.files),
@@ -359,6 +362,10 @@ def _solve_task(cycle: Cycle, extracted: list, out_dir: str, options: dict) -> d
     except ZenithError as exc:
         record.update(status="failed", reason=str(exc))
     record["wall_s"] = _time.perf_counter() - t0
+    # CPU seconds of this task and of the frames' extraction tasks (benchmarks: how many
+    # cores the campaign actually obtained)
+    record["cpu_s"] = _time.process_time() - c0
+    record["extract_cpu_s"] = float(sum(f.report.get("cpu_s", 0.0) for f in frames))
     return record
 
 
@@ -386,9 +393,14 @@ def _make_client(workers, scheduler):
             raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
     # ":0": the diagnostics dashboard on a free port, so that two campaigns (or a campaign
     # and a test run) on one machine never clash over the default port 8787.
-    cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                           dashboard_address=":0", env=dict(BLAS_ENV),
-                           silence_logs=logging.ERROR)
+    import dask
+
+    # the workers' statistical profiler samples every task every 10 ms: CPU the reduction
+    # can use (the dashboard still shows tasks and progress)
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
+                               dashboard_address=":0", env=dict(BLAS_ENV),
+                               silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 
@@ -503,6 +515,7 @@ def _cycle_json(r: dict) -> dict:
         "sigma_eta_arcsec": s.get("sigma_eta_arcsec"),
         "n_stars": s.get("n_stars"), "n_rejected": s.get("n_rejected"),
         "rms_px": s.get("rms_px"), "out_dir": r.get("out_dir"), "wall_s": r.get("wall_s"),
+        "cpu_s": (r.get("cpu_s") or 0.0) + (r.get("extract_cpu_s") or 0.0),
     }
 
 
