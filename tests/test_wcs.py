@@ -158,3 +158,42 @@ def test_icrs_world_with_site_and_time():
     sep = SkyCoord(a * u.deg, b * u.deg).separation(c).arcsec / MODEL.scale_arcsec
     assert sep.max() <= approx.max_error_px * 1.05 + 1e-9
     assert approx.max_error_px < 0.01  # differential aberration is nearly linear
+
+
+def test_icrs_world_undoes_refraction():
+    """Refracted model directions map to unrefracted ICRS; the round trip is exact."""
+    from astropy.coordinates import EarthLocation
+    from astropy.time import Time
+
+    from zenith_astrometry.apparent import earth_fixed_to_icrs, icrs_to_earth_fixed
+
+    site = EarthLocation.from_geodetic(108.0 * u.deg, 33.0 * u.deg, 400.0 * u.m)
+    time = Time("2017-07-20T15:00:00", scale="utc")
+    refr = {"pressure": 960.0, "temperature": 25.0, "humidity": 0.6, "wavelength": 0.6}
+    x, y = grid(MODEL, 5)
+    lon, lat = MODEL.unproject(x, y, FRAME)
+    ra0, dec0 = earth_fixed_to_icrs(lon, lat, site, time)
+    ra1, dec1 = earth_fixed_to_icrs(lon, lat, site, time, refraction=refr)
+    shift = SkyCoord(ra0 * u.deg, dec0 * u.deg).separation(SkyCoord(ra1 * u.deg, dec1 * u.deg))
+    # Undoing refraction moves directions away from the zenith by ≈ A tan z (≈ 55″ tan z).
+    z = np.radians(90.0) - np.arcsin(np.clip(np.sum(
+        np.stack([np.cos(np.radians(lat)) * np.cos(np.radians(lon)),
+                  np.cos(np.radians(lat)) * np.sin(np.radians(lon)),
+                  np.sin(np.radians(lat))], -1) * np.array(
+            [np.cos(np.radians(33.0)) * np.cos(np.radians(108.0)),
+             np.cos(np.radians(33.0)) * np.sin(np.radians(108.0)),
+             np.sin(np.radians(33.0))]), axis=-1), -1, 1))
+    ratio = shift.arcsec[z > 0.01] / np.tan(z[z > 0.01])
+    assert np.all((ratio > 45.0) & (ratio < 65.0))
+    lon2, lat2 = icrs_to_earth_fixed(ra1, dec1, site, time, refraction=refr)
+    assert np.max(np.abs((lon2 - lon + 180) % 360 - 180)) * 3600 < 1e-6
+    assert np.max(np.abs(lat2 - lat)) * 3600 < 1e-6
+    w = CameraWCS(MODEL, FRAME, site=site, time=time, refraction=refr)
+    c = w.pixel_to_world(x, y)
+    np.testing.assert_allclose(c.dec.deg, dec1, atol=1e-10)
+    x2, y2 = w.world_to_pixel(c)
+    assert np.max(np.hypot(x2 - x, y2 - y)) < 1e-6
+    approx = tan_sip_header(MODEL, FRAME, site=site, time=time, refraction=refr)
+    a, b = approx.wcs.all_pix2world(x, y, 0)
+    sep = SkyCoord(a * u.deg, b * u.deg).separation(c).arcsec / MODEL.scale_arcsec
+    assert sep.max() <= approx.max_error_px * 1.05 + 1e-9

@@ -252,7 +252,7 @@ def _tan_hdu(tan, frame_key) -> fits.BinTableHDU | None:
 
 def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, time=None,
                    sip_order=3, provenance=None, data=None, header=None,
-                   refraction_a=None) -> dict:
+                   refraction=None) -> dict:
     """Write one annotated copy of a frame.
 
     Parameters
@@ -268,11 +268,10 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
     sip_order : order of the TAN-SIP approximation.
     provenance : dict with ``catalog_release``, ``iers_table_version``, ``apparent_frame``.
     data, header : the image (and header) when ``src`` is not a FITS file.
-    refraction_a : the refraction constant A (rad, ``erfa.refco``) the star directions were
-        refracted with. The camera model works against *refracted* apparent directions,
-        while the ICRS WCS maps to unrefracted ones: near the zenith normal refraction is a
-        radial scale (1 − A) about the zenith (the tan³ z term is < 0.002″ over 2°), so the
-        ICRS WCS is built from the model with F·(1 − A). Ignored for the Earth-fixed WCS.
+    refraction : the normal refraction (dict of :func:`~zenith_astrometry.apparent.apparent_places`)
+        the star directions of the fit were computed with: the camera model works against
+        refracted directions, and the ICRS WCS has the refraction undone exactly
+        (:class:`~zenith_astrometry.wcs.CameraWCS`). Ignored for the Earth-fixed WCS.
 
     Returns
     -------
@@ -300,11 +299,10 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
     k_img = _image_hdu_index(hdul)
     state = FrameState(rotation_deg=fr.rotation_deg, dbeta_arcsec=fr.dbeta_arcsec,
                        tilt_x_arcsec=fr.tilt_x_arcsec, tilt_y_arcsec=fr.tilt_y_arcsec)
-    wmodel = solution.model
     icrs = site is not None and time is not None
-    if icrs and refraction_a:
-        wmodel = wmodel.replace(focal_px=wmodel.focal_px * (1.0 - float(refraction_a)))
-    approx = tan_sip_header(wmodel, state, order=sip_order, site=site, time=time)
+    refr = dict(refraction) if refraction else None
+    approx = tan_sip_header(solution.model, state, order=sip_order, site=site, time=time,
+                            refraction=refr)
     img_hdr = hdul[k_img].header
     for key in list(dict.fromkeys(img_hdr.keys())):
         if _is_wcs_key(key):
@@ -317,8 +315,11 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
     if not str(approx.header.get("CTYPE1", "")).startswith("RA"):
         img_hdr.add_comment("zenith_astrometry: TLON/TLAT = apparent Earth-fixed L, B")
     img_hdr["ZA_WCS"] = ("TAN-SIP", "primary WCS: approximation of the camera model")
-    if icrs and refraction_a:
-        img_hdr["ZA_REFA"] = (float(refraction_a), "[rad] refraction A undone in the ICRS WCS")
+    if icrs and refr:
+        img_hdr["ZA_REFP"] = (float(refr.get("pressure", np.nan)),
+                              "[hPa] pressure of the refraction undone in the ICRS WCS")
+        img_hdr["ZA_REFT"] = (float(refr.get("temperature", np.nan)),
+                              "[degC] temperature of the refraction undone in the WCS")
     img_hdr["ZA_SIPOR"] = (sip_order, "SIP order of the primary WCS")
     prim = hdul[0].header
     _primary_keywords(prim, solution, i, provenance, tan.fix if tan is not None else None)

@@ -482,8 +482,25 @@ def _gast_lonlat(ra, dec, px_mas, inst, eff):
 
 
 # --------------------------------------------------------------------------- directions
-def icrs_to_earth_fixed(ra, dec, site, time, iers_table=None):
-    """Apparent Earth-fixed direction (topocentric ITRS, unrefracted) of ICRS directions.
+def _refraction_inputs(refraction):
+    """The caller's refraction dict without the derived constants (``refa``/``refb``)."""
+    if not refraction or refraction is True:
+        return refraction
+    return {k: v for k, v in dict(refraction).items() if k not in ("refa", "refb")}
+
+
+def _unrefract(u, inst, iterations=4):
+    """Inverse of :func:`_refract` by fixed-point iteration (refraction is < 1′ near the
+    zenith and smooth: 4 iterations reach < 1 µas)."""
+    t = u.copy()
+    for _ in range(iterations):
+        t = t + (u - _refract(t, inst))
+        t /= np.linalg.norm(t, axis=1)[:, None]
+    return t
+
+
+def icrs_to_earth_fixed(ra, dec, site, time, iers_table=None, refraction=None):
+    """Apparent Earth-fixed direction (topocentric ITRS) of ICRS directions.
 
     For directions at infinity without motion (e.g. a WCS's world coordinates): Sun
     deflection, annual + diurnal aberration, precession-nutation, Earth rotation and polar
@@ -496,6 +513,9 @@ def icrs_to_earth_fixed(ra, dec, site, time, iers_table=None):
     site : EarthLocation
     time : Time
         One instant.
+    refraction : dict, True or None
+        As in :func:`apparent_places`: with it the directions are refracted (observed);
+        without, unrefracted.
 
     Returns
     -------
@@ -503,26 +523,29 @@ def icrs_to_earth_fixed(ra, dec, site, time, iers_table=None):
         L (east positive, in (−180, 180]) and B in degrees.
     """
     time = _check_time(time)
-    inst = _Instant(site, time, resolve_effects(), None, iers_table)
+    inst = _Instant(site, time, resolve_effects(), _refraction_inputs(refraction), iers_table)
     ra_r = np.radians(np.asarray(ra, dtype=float))
     dec_r = np.radians(np.asarray(dec, dtype=float))
     shape = np.broadcast(ra_r, dec_r).shape
     ri, di = erfa.atciq(ra_r.ravel(), dec_r.ravel(), 0.0, 0.0, 0.0, 0.0, inst.astrom)
-    u = _unit(ri, di) @ inst.rc2ti.T
+    u = _refract(_unit(ri, di) @ inst.rc2ti.T, inst)
     lon, lat = _lonlat(u)
     return wrap_lon(np.degrees(lon)).reshape(shape), np.degrees(lat).reshape(shape)
 
 
-def earth_fixed_to_icrs(lon, lat, site, time, iers_table=None):
+def earth_fixed_to_icrs(lon, lat, site, time, iers_table=None, refraction=None):
     """ICRS direction of apparent Earth-fixed directions (inverse of
     :func:`icrs_to_earth_fixed`; erfa's iterative ``aticq``, round trip < 0.1 mas).
 
     Parameters
     ----------
     lon, lat : array_like
-        L (east positive) and B in degrees, topocentric ITRS, unrefracted.
+        L (east positive) and B in degrees, topocentric ITRS (refracted when
+        ``refraction`` is given, which is then undone).
     site : EarthLocation
     time : Time
+    refraction : dict, True or None
+        The refraction the directions carry (as in :func:`apparent_places`).
 
     Returns
     -------
@@ -530,11 +553,14 @@ def earth_fixed_to_icrs(lon, lat, site, time, iers_table=None):
         ICRS, degrees (ra in [0, 360)).
     """
     time = _check_time(time)
-    inst = _Instant(site, time, resolve_effects(), None, iers_table)
+    inst = _Instant(site, time, resolve_effects(), _refraction_inputs(refraction), iers_table)
     lon_r = np.radians(np.asarray(lon, dtype=float))
     lat_r = np.radians(np.asarray(lat, dtype=float))
     shape = np.broadcast(lon_r, lat_r).shape
-    u = _unit(lon_r.ravel(), lat_r.ravel()) @ inst.rc2ti  # ITRS -> CIRS (transpose)
+    u = _unit(lon_r.ravel(), lat_r.ravel())
+    if inst.refraction is not None:
+        u = _unrefract(u, inst)
+    u = u @ inst.rc2ti  # ITRS -> CIRS (transpose)
     ri, di = _lonlat(u)
     rc, dc = erfa.aticq(ri, di, inst.astrom)
     return (np.degrees(rc) % 360.0).reshape(shape), np.degrees(dc).reshape(shape)

@@ -415,7 +415,7 @@ def _write_outputs(write, out_dir, fitted, sol, tan, red, provenance, iers, skip
                                        if red.get("apparent_frame", "itrs") == "itrs"
                                        else "GAST"},
                            data=data, header=fr.header if data is not None else None,
-                           refraction_a=(fs.apparent_meta.get("refraction") or {}).get("refa"))
+                           refraction=fs.apparent_meta.get("refraction"))
             written.append(out)
             outputs[fs.key] = out
     doc = cycle_summary(sol, tan=tan, skipped=skipped, provenance=provenance, outputs=outputs)

@@ -45,21 +45,21 @@ __all__ = ["CameraWCS", "SipApproximation", "tan_sip_header"]
 EARTH_CTYPE = ("TLON", "TLAT")
 
 
-def _to_world_vectors(lon, lat, site, time):
+def _to_world_vectors(lon, lat, site, time, refraction=None):
     """Earth-fixed apparent directions → the WCS world frame (ICRS when site/time given)."""
     if site is None or time is None:
         return lon, lat
     from zenith_astrometry import apparent
 
-    return apparent.earth_fixed_to_icrs(lon, lat, site, time)
+    return apparent.earth_fixed_to_icrs(lon, lat, site, time, refraction=refraction)
 
 
-def _from_world_vectors(a, b, site, time):
+def _from_world_vectors(a, b, site, time, refraction=None):
     if site is None or time is None:
         return a, b
     from zenith_astrometry import apparent
 
-    return apparent.icrs_to_earth_fixed(a, b, site, time)
+    return apparent.icrs_to_earth_fixed(a, b, site, time, refraction=refraction)
 
 
 class CameraWCS(BaseLowLevelWCS, HighLevelWCSMixin):
@@ -75,6 +75,11 @@ class CameraWCS(BaseLowLevelWCS, HighLevelWCSMixin):
         The station (geodetic); with ``time`` it makes the world frame ICRS.
     time : astropy.time.Time, optional
         Mid-exposure instant of the frame.
+    refraction : dict, optional
+        The normal refraction the model's directions carry (the keys of
+        :func:`zenith_astrometry.apparent.apparent_places`: pressure hPa, temperature °C,
+        humidity 0-1, wavelength µm). The ICRS world coordinates then have it undone. Use
+        the same refraction the star directions of the fit were computed with.
 
     Notes
     -----
@@ -84,11 +89,13 @@ class CameraWCS(BaseLowLevelWCS, HighLevelWCSMixin):
     """
 
     def __init__(self, model: CameraModel, frame: FrameState | None = None,
-                 site: EarthLocation | None = None, time: Time | None = None):
+                 site: EarthLocation | None = None, time: Time | None = None,
+                 refraction: dict | None = None):
         self.model = model
         self.frame = frame or FrameState()
         self.site = site
         self.time = time
+        self.refraction = refraction
         self._icrs = site is not None and time is not None
 
     # -- APE 14 low-level API -------------------------------------------------------------
@@ -130,14 +137,14 @@ class CameraWCS(BaseLowLevelWCS, HighLevelWCSMixin):
 
     def pixel_to_world_values(self, x, y):
         lon, lat = self.model.unproject(x, y, self.frame)
-        a, b = _to_world_vectors(lon, lat, self.site, self.time)
+        a, b = _to_world_vectors(lon, lat, self.site, self.time, self.refraction)
         if self._icrs:
             a = np.mod(a, 360.0)
         return a, b
 
     def world_to_pixel_values(self, a, b):
         lon, lat = _from_world_vectors(np.asarray(a, float), np.asarray(b, float),
-                                       self.site, self.time)
+                                       self.site, self.time, self.refraction)
         return self.model.project(lon, lat, self.frame)
 
     @property
@@ -212,7 +219,7 @@ def _poly_terms(u_, v_, order, min_order):
 
 def tan_sip_header(model: CameraModel, frame: FrameState | None = None, order: int = 3,
                    site: EarthLocation | None = None, time: Time | None = None,
-                   grid: int = 33) -> SipApproximation:
+                   grid: int = 33, refraction: dict | None = None) -> SipApproximation:
     """Fit a FITS TAN-SIP WCS to the camera model of one frame.
 
     The projection point (``CRVAL``) is the model's tangent point (the optical axis) and
@@ -228,6 +235,8 @@ def tan_sip_header(model: CameraModel, frame: FrameState | None = None, order: i
     site, time : with both, the header is in ICRS (``RA---TAN-SIP``); otherwise in the
         apparent Earth-fixed frame (``TLON-TAN-SIP``/``TLAT-TAN-SIP``, lon east-positive).
     grid : points per axis of the fitting grid (the error is measured on a finer one).
+    refraction : the normal refraction the model's directions carry, undone in ICRS (see
+        :class:`CameraWCS`).
 
     Returns
     -------
@@ -242,17 +251,18 @@ def tan_sip_header(model: CameraModel, frame: FrameState | None = None, order: i
 
     # Tangent point in the world frame and its pixel.
     lon_t, lat_t = model.tangent_point(frame)
-    crval = _to_world_vectors(np.atleast_1d(lon_t), np.atleast_1d(lat_t), site, time)
+    crval = _to_world_vectors(np.atleast_1d(lon_t), np.atleast_1d(lat_t), site, time,
+                              refraction)
     crval = (float(np.mod(crval[0][0], 360.0)) if icrs else float(wrap_lon(crval[0][0])),
              float(crval[1][0]))
     lon_c, lat_c = _from_world_vectors(np.atleast_1d(crval[0]), np.atleast_1d(crval[1]),
-                                       site, time)
+                                       site, time, refraction)
     x0, y0 = model.project(lon_c, lat_c, frame)
     x0, y0 = float(x0[0]), float(y0[0])
 
     def world_of(xp, yp):
         lon, lat = model.unproject(xp, yp, frame)
-        return _to_world_vectors(lon, lat, site, time)
+        return _to_world_vectors(lon, lat, site, time, refraction)
 
     def standard(a, b):
         """Gnomonic standard coordinates (deg) about CRVAL in the world frame."""
