@@ -41,69 +41,24 @@ def _progress(iterable, desc, enabled, total=None):
 
 
 def _reduce_one(job):
-    """One frame: header → extraction → identification → apparent places (a star table).
-
-    Returns ``(k, table or None, info, counts, reason, nominal)``; runs in a worker process.
-    """
-    from astropy.table import Table
-
-    from zenith_astrometry import apparent, catalog, extraction, frames, identify
-    from zenith_astrometry.camera import CameraModel
+    """One frame through :func:`zenith_astrometry.reduce.frame_stars` (header → extraction →
+    identification → apparent places with the header's refraction): a solver star table."""
+    from zenith_astrometry import reduce
 
     k, path = job
     try:
-        fd = frames.read_frame(path)
-        if fd.site is None or fd.time is None or fd.focal_mm is None or fd.pixel_um is None:
-            raise SolveError("the header lacks site, time, focal length or pixel size")
-        h, w = fd.shape
-        nominal = CameraModel(lon_deg=float(fd.site.lon.deg), lat_deg=float(fd.site.lat.deg),
-                              focal_mm=fd.focal_mm, pixel_um=float(np.mean(fd.pixel_um)),
-                              width=w, height=h)
-        det = extraction.extract(fd)
-        ident = identify.identify_frame(det, fd.shape, site=fd.site, time=fd.time,
-                                        camera=nominal, rotation_deg=fd.rotation_deg)
-        st = ident.stars
-        col = st["catalog_id"]
-        ok = ~np.ma.getmaskarray(col)
-        ids = np.asarray(np.ma.filled(col, "") if hasattr(col, "mask") else col, dtype=object)
-        ok &= np.array([i is not None and str(i) not in ("", "None", "--") for i in ids])
-        st = st[ok]
-        if len(st) < 4:
-            raise SolveError(f"only {len(st)} stars identified")
-        # the identified stars' full catalogue entries (space motion, parallax, rv)
-        ra0, dec0 = apparent.zenith_icrs(fd.site, fd.time)
-        radius = 0.5 * math.hypot(w, h) * nominal.scale_arcsec / 3600 * 1.2 + 0.2
-        cat = catalog.cone(ra0, dec0, radius)
-        index = {str(i): n for n, i in enumerate(np.asarray(cat["id"]).astype(str))}
-        rows = np.array([index.get(str(i), -1) for i in st["catalog_id"]], dtype=int)
-        st, rows = st[rows >= 0], rows[rows >= 0]
-        refr = None
-        if fd.refraction_on:
-            refr = {"pressure": fd.pressure_hpa if fd.pressure_hpa is not None else 1013.25,
-                    "temperature": fd.temperature_c if fd.temperature_c is not None else 10.0,
-                    "humidity": fd.humidity if fd.humidity is not None else 0.5}
-        app = apparent.apparent_places(cat[rows], fd.site, fd.time, refraction=refr)
-        sx = np.asarray(st["sigma_x"], float)
-        sy = np.asarray(st["sigma_y"], float)
-        n = len(st)
-        t = Table({
-            "id": np.asarray(st["catalog_id"]).astype(str),
-            "x": np.asarray(st["x"], float), "y": np.asarray(st["y"], float),
-            "sigma": np.sqrt((sx**2 + sy**2) / 2.0),
-            "lon": np.asarray(app["lon"], float), "lat": np.asarray(app["lat"], float),
-            "frame": np.full(n, k), "rotation": np.full(n, float(fd.rotation_deg)),
-            "tilt_x": np.full(n, float(fd.tilt_x_arcsec or 0.0)),
-            "tilt_y": np.full(n, float(fd.tilt_y_arcsec or 0.0)),
-        })
-        tu = fd.time.utc
-        tu.precision = 6
-        info = {"time_utc": tu.isot, "file": os.path.basename(path),
-                "height_m": float(fd.site.height.to_value("m"))}
-        counts = {"file": os.path.basename(path), "n_detected": int(ident.n_detected),
-                  "n_matched": int(ident.n_matched), "n_used": n}
-        return k, t, info, counts, None, nominal
+        fs = reduce.frame_stars(path, key=str(k))
     except SolveError as exc:
         return k, None, None, None, str(exc), None
+    fd = fs.frame
+    tu = fd.time.utc
+    tu.precision = 6
+    info = {"time_utc": tu.isot, "file": os.path.basename(path),
+            "height_m": float(fd.site.height.to_value("m")),
+            "refraction": fs.apparent_meta.get("refraction")}
+    counts = {"file": os.path.basename(path), "n_detected": int(fs.n_detected),
+              "n_matched": int(fs.n_matched), "n_used": len(fs.stars)}
+    return k, fs.stars, info, counts, None, reduce._nominal_camera(fd, {}, fs.shape)
 
 
 def reduce_cycle_files(files, out_dir=None, progress=True, fit_kwargs=None, workers=None):
@@ -154,7 +109,7 @@ def reduce_cycle_files(files, out_dir=None, progress=True, fit_kwargs=None, work
             skipped.append({"file": os.path.basename(files[k]), "reason": reason})
             continue
         tables.append(t)
-        info[k] = inf
+        info[str(k)] = inf
         per_frame.append(counts)
         nominal = nominal or nom
     if not tables:
@@ -166,7 +121,7 @@ def reduce_cycle_files(files, out_dir=None, progress=True, fit_kwargs=None, work
     tan = tan_comparison(stars, geod, exclude=rejected, width=nominal.width,
                          height=nominal.height)
     return {"solution": sol, "tan": tan, "stars": stars, "frames": per_frame,
-            "skipped": skipped, "nominal": nominal,
+            "skipped": skipped, "nominal": nominal, "info": info,
             "height_m": next(iter(info.values()))["height_m"]}
 
 
@@ -189,7 +144,9 @@ def _annotate(files, red, out_dir, progress=True):
         src = files[k]
         out = os.path.join(out_dir, os.path.basename(src).replace(".fits", "_za.fits"))
         t = Time(fr.time_utc, scale="utc") if fr.time_utc else None
-        r = annotate.annotate_frame(src, out, sol, fr.key, tan=red["tan"], site=site, time=t)
+        refr = red.get("info", {}).get(fr.key, {}).get("refraction")
+        r = annotate.annotate_frame(src, out, sol, fr.key, tan=red["tan"], site=site, time=t,
+                                    refraction=refr)
         paths.append(r["path"])
     return paths, None
 
