@@ -49,6 +49,7 @@ def main():
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--positions", type=int, default=16, choices=(2, 8, 16))
     ap.add_argument("--workdir", default=None, help="keep the simulated night here")
+    ap.add_argument("--no-serial", action="store_true", help="skip the serial run")
     args = ap.parse_args()
 
     from zenith_astrometry import campaign
@@ -67,7 +68,10 @@ def main():
     print(f"{len(cycles)} cycles, {n_frames} frames; load average before: "
           f"{' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     runs = {}
-    for label, workers in (("serial", 0), ("1 worker", 1), ("2 workers", 2)):
+    plan = (("serial", 0), ("1 worker", 1), ("2 workers", 2))
+    if args.no_serial:
+        plan = plan[1:]
+    for label, workers in plan:
         out = os.path.join(work, f"out-{workers}")
         s = campaign.run_campaign(cycles, out, workers=workers, progress=False)
         runs[label] = s
@@ -83,13 +87,14 @@ def main():
     speedup_all = one["wall_s"] / two["wall_s"]
     keys = ("lat_deg", "lon_deg", "sigma_lat_arcsec", "sigma_lon_arcsec", "xi_arcsec",
             "eta_arcsec", "n_stars", "n_rejected", "rms_px")
-    same = all(a[k] == b[k] == c[k] for a, b, c in zip(runs["serial"]["cycles"],
-                                                     one["cycles"], two["cycles"])
+    ref = runs.get("serial", one)
+    same = all(a[k] == b[k] == c[k] for a, b, c in zip(ref["cycles"], one["cycles"],
+                                                     two["cycles"])
                for k in keys)
     print(f"speed-up 2 workers / 1 worker: {speedup:.2f}x (start-up excluded), "
           f"{speedup_all:.2f}x (included); cores obtained {one['cores']:.2f} -> "
           f"{two['cores']:.2f} (other processes on the machine take the rest)")
-    print(f"fixes identical in all three runs: {same}")
+    print(f"fixes identical in all {len(runs)} runs: {same}")
     xi = np.array([c["xi_arcsec"] for c in two["cycles"] if c["status"] == "ok"], float)
     eta = np.array([c["eta_arcsec"] for c in two["cycles"] if c["status"] == "ok"], float)
     print(f"per-cycle xi = {np.mean(xi):.3f} +- {np.std(xi, ddof=1):.3f}\" (truth 4.0), "
