@@ -33,6 +33,7 @@ import numpy as np
 from astropy.table import Table
 from astropy.time import Time
 
+from zenith_astrometry.camera import wrap_lon
 from zenith_astrometry.exceptions import IERSRangeWarning, InputError
 
 AS2R = np.pi / (180.0 * 3600.0)
@@ -166,12 +167,6 @@ def earth_orientation(time, table=None, warn=True) -> dict:
 
 
 # --------------------------------------------------------------------------- helpers
-def wrap_lon(lon_deg):
-    """Longitudes wrapped into (−180, 180] degrees."""
-    lon = np.mod(np.asarray(lon_deg, dtype=float) + 180.0, 360.0) - 180.0
-    return np.where(lon == -180.0, 180.0, lon)
-
-
 def _site_geodetic(site):
     from astropy.coordinates import EarthLocation
 
