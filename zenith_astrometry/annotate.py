@@ -37,8 +37,8 @@ from zenith_astrometry._version import __version__
 from zenith_astrometry.camera import FrameState
 from zenith_astrometry.exceptions import InputError
 
-__all__ = ["ZA_EXTNAMES", "annotate_frame", "cycle_summary", "strip_annotation",
-           "write_fix_json", "write_json_atomic"]
+__all__ = ["ZA_EXTNAMES", "annotate_frame", "cycle_summary", "primary_keywords",
+           "strip_annotation", "write_fix_json", "write_json_atomic"]
 
 ZA_EXTNAMES = ("ZA_STARS", "ZA_TAN")
 
@@ -104,7 +104,13 @@ def _frame_index(solution, frame_key) -> int:
     raise InputError(f"frame {frame_key!r} is not part of the solution")
 
 
-def _primary_keywords(hdr, solution, i, provenance, tan_fix):
+def primary_keywords(hdr, solution, i, provenance, tan_fix):
+    """Set the ZA_ keywords of frame ``i`` of ``solution`` in the header ``hdr`` (in place).
+
+    ``provenance``: dict with ``catalog_release``, ``iers_table_version``, ``apparent_frame``;
+    ``tan_fix``: the TAN-based fix (dict with ``lat_deg``/``lon_deg``) or None.
+    The keywords are listed in docs/fits-output.md.
+    """
     fr = solution.frames[i]
     m = solution.model
     st = solution.station()
@@ -322,7 +328,7 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
                               "[degC] temperature of the refraction undone in the WCS")
     img_hdr["ZA_SIPOR"] = (sip_order, "SIP order of the primary WCS")
     prim = hdul[0].header
-    _primary_keywords(prim, solution, i, provenance, tan.fix if tan is not None else None)
+    primary_keywords(prim, solution, i, provenance, tan.fix if tan is not None else None)
     if k_img != 0:
         prim["ZA_SIPER"] = (approx.max_error_px, "[px] max TAN-SIP error vs the camera model")
         prim["ZA_SIPIE"] = (approx.max_error_inverse_px, "[px] max error of the inverse")

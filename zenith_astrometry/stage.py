@@ -683,7 +683,7 @@ def frame_keywords(solution, i, sip, *, tan=None, provenance=None) -> fits.Heade
     with warnings.catch_warnings():
         # long provenance strings get their comments truncated, as in annotate's files
         warnings.simplefilter("ignore", fits.verify.VerifyWarning)
-        annotate._primary_keywords(hdr, solution, i, provenance,
+        annotate.primary_keywords(hdr, solution, i, provenance,
                                    tan.fix if tan is not None else None)
         hdr = fits.Header.fromstring(hdr.tostring())  # truncate once, not at every write
     hdr["ZA_WCS"] = ("TAN-SIP", "primary WCS: approximation of the camera model")
