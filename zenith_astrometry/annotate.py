@@ -26,13 +26,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import warnings
 
 import numpy as np
 from astropy.io import fits
 from astropy.table import Table
 
+from zenith_astrometry import atomic
 from zenith_astrometry._version import __version__
 from zenith_astrometry.camera import FrameState
 from zenith_astrometry.exceptions import InputError
@@ -342,38 +342,18 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
 
 
 def _atomic_write_hdul(path, hdul):
-    folder = os.path.dirname(os.path.abspath(path)) or "."
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".fits", dir=folder)
-    os.close(fd)
-    try:
-        with warnings.catch_warnings():
-            # long string values (CONTINUE cards) and HIERARCH are legal; keep stderr quiet
-            warnings.simplefilter("ignore", fits.verify.VerifyWarning)
-            hdul.writeto(tmp, overwrite=True, output_verify="fix")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic.atomic_path(path, suffix=".fits") as tmp, warnings.catch_warnings():
+        # long string values (CONTINUE cards) and HIERARCH are legal; keep stderr quiet
+        warnings.simplefilter("ignore", fits.verify.VerifyWarning)
+        hdul.writeto(tmp, overwrite=True, output_verify="fix")
 
 
 def write_json_atomic(path, doc) -> None:
     """Write a strict JSON document atomically (NaN/inf become null)."""
     from zenith_astrometry.commands import _clean, _default
 
-    folder = os.path.dirname(os.path.abspath(path)) or "."
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(_clean(doc), fh, default=_default, allow_nan=False, indent=1)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic.write_text(path, json.dumps(_clean(doc), default=_default, allow_nan=False,
+                                       indent=1) + "\n")
 
 
 def _mean_time(times):

@@ -44,6 +44,7 @@ from astropy.io import fits
 from astropy.table import Table
 from astropy.time import Time, TimeDelta
 
+from zenith_astrometry import atomic
 from zenith_astrometry.camera import wrap_lon
 from zenith_astrometry.exceptions import InputError, ZenithError
 
@@ -635,13 +636,4 @@ def plot_fix_vs_time(table: Table, path: str) -> None:
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=folder)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic.savefig(fig, path)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from astropy.table import Table, vstack
 
+from zenith_astrometry import atomic
 from zenith_astrometry.exceptions import InputError, SolveError, ZenithError
 
 log = logging.getLogger(__name__)
@@ -442,7 +443,6 @@ def plot_cycle(solution, out_dir, tan=None) -> list:
     the cycle fix, arcsec, with 1σ bars) in frame order, with the cycle's ±1σ band and the
     TAN-based fix.
     """
-    import tempfile
 
     import matplotlib
 
@@ -454,15 +454,7 @@ def plot_cycle(solution, out_dir, tan=None) -> list:
 
     def save(fig, name):
         path = os.path.join(out_dir, name)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=out_dir)
-        os.close(fd)
-        try:
-            fig.savefig(tmp, dpi=110)
-            os.replace(tmp, path)
-        finally:
-            plt.close(fig)
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic.savefig(fig, path)
         paths.append(path)
 
     r = solution.residuals

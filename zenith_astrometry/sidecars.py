@@ -24,14 +24,13 @@ the FITS convention (``CRPIX`` 1-based).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 
 import numpy as np
 from astropy.io import fits
 from astropy.wcs import WCS
 
+from zenith_astrometry import atomic
 from zenith_astrometry._version import __version__
 from zenith_astrometry.camera import CameraModel, FrameState, enu_matrix, unit_vector
 from zenith_astrometry.exceptions import InputError
@@ -197,16 +196,7 @@ def tpv_header(model: CameraModel, frame: FrameState | None = None, order: int =
 
 
 def _atomic_write_bytes(path: str, data: bytes) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic.write_bytes(path, data)
 
 
 def write_scamp_head(path: str, approx: TpvApproximation, *, image_shape=None) -> None:

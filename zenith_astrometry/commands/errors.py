@@ -13,9 +13,10 @@ from __future__ import annotations
 import logging
 import os
 import sys
-import tempfile
 
 import numpy as np
+
+from zenith_astrometry import atomic
 
 log = logging.getLogger(__name__)
 
@@ -188,29 +189,11 @@ def print_tables(results, bounds, field_, rows, out=None) -> None:
 
 
 def _atomic_savefig(fig, path) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(suffix=".png", prefix=".tmp-", dir=folder)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", dpi=110)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic.savefig(fig, path, close=False)
 
 
 def _atomic_write_text(path, text) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(suffix=".json", prefix=".tmp-", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic.write_text(path, text)
 
 
 def _nice(v):
