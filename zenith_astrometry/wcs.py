@@ -149,9 +149,7 @@ class CameraWCS(BaseLowLevelWCS, HighLevelWCSMixin):
 
     @property
     def world_axis_object_components(self):
-        if self._icrs:
-            return [("celestial", 0, "spherical.lon.degree"),
-                    ("celestial", 1, "spherical.lat.degree")]
+        # the same in both world frames; the frame itself is in world_axis_object_classes
         return [("celestial", 0, "spherical.lon.degree"),
                 ("celestial", 1, "spherical.lat.degree")]
 
