@@ -1,7 +1,7 @@
 """Centroid accuracy against the Cramér–Rao bound, and extraction + identification speed.
 
   python benchmarks/bench_extraction.py [--method sep|photutils|both] [--seeds N]
-      [--size 4096] [--store PATH]
+      [--size 4096] [--store PATH] [--detection auto|sep|measured|both]
 
 1. Accuracy. Isolated, pixel-integrated Gaussian stars (σ = 1.3 px, random sub-pixel
    positions) on a flat sky (B = 200 e⁻/px, read noise 5 e⁻, gain 1), Poisson noise; for
@@ -34,11 +34,11 @@ from starfield import render  # noqa: E402  (tests/starfield.py: pixel-integrate
 from zenith_astrometry.extraction import centroid_crb, extract  # noqa: E402
 
 
-def accuracy(method, seeds, sigma=1.3, sky=200.0, rn=5.0):
+def accuracy(method, seeds, sigma=1.3, sky=200.0, rn=5.0, detection="auto"):
     fluxes = [500.0, 1000.0, 2000.0, 5000.0, 20000.0, 100000.0]
     shape = (600, 600)
     gx, gy = np.meshgrid(np.arange(25, 575, 25.0), np.arange(25, 575, 25.0))
-    print(f"\n[accuracy] method={method}, PSF σ={sigma} px, sky={sky} e-/px, "
+    print(f"\n[accuracy] method={method}, detection={detection}, PSF σ={sigma} px, sky={sky} e-/px, "
           f"read noise={rn} e-, {seeds} frame(s) of {gx.size} stars per flux")
     print(f"{'flux e-':>9} {'SNR':>6} {'rms err px':>11} {'CRB px':>9} {'err/CRB':>8} "
           f"{'stated/err':>10} {'found':>6}")
@@ -51,7 +51,8 @@ def accuracy(method, seeds, sigma=1.3, sky=200.0, rn=5.0):
             y = gy.ravel() + rng.uniform(-0.5, 0.5, gy.size)
             img = render(shape, x, y, np.full(x.size, flux), sigma=sigma, sky=sky,
                          read_noise=rn, gain=1.0, rng=rng)
-            t = extract(img, method=method, gain=1.0, fwhm=2.3548 * sigma)
+            t = extract(img, method=method, gain=1.0, fwhm=2.3548 * sigma,
+                        **({"detection": detection} if method == "sep" else {}))
             for xi, yi in zip(x, y):
                 d = np.hypot(t["x"] - xi, t["y"] - yi)
                 k = int(np.argmin(d)) if len(d) else -1
@@ -149,10 +150,14 @@ def main():
     p.add_argument("--size", type=int, default=4096, help="speed-test frame size (px)")
     p.add_argument("--store", help="catalogue store (default location otherwise)")
     p.add_argument("--skip-speed", action="store_true")
+    p.add_argument("--detection", choices=("auto", "sep", "measured", "both"),
+                   default="auto", help="sep engine's detection (both: sep and measured)")
     args = p.parse_args()
     methods = ("sep", "photutils") if args.method == "both" else (args.method,)
+    dets = ("sep", "measured") if args.detection == "both" else (args.detection,)
     for m in methods:
-        accuracy(m, args.seeds)
+        for d in (dets if m == "sep" else ("auto",)):
+            accuracy(m, args.seeds, detection=d)
     if not args.skip_speed:
         speed(args.size, args.store)
 

@@ -145,3 +145,58 @@ def test_real_frames_sep_vs_photutils(real_data):
         assert dist.min() < 0.5
         d.append(dist.min())
     assert np.median(d) < 0.05
+
+
+def test_sep_filter_and_measured_detection_agree():
+    """sep's own matched filter finds the same stars at the same centroids as the costlier
+    detection on the fully filtered frame with its own background mesh."""
+    rng = np.random.default_rng(21)
+    x, y, f = random_field(SHAPE, 60, rng, flux_range=(1500.0, 30000.0))
+    img = render(SHAPE, x, y, f, sky=200.0, read_noise=8.0, gain=2.0, rng=rng)
+    a = extract(img, gain=2.0, detection="sep")
+    b = extract(img, gain=2.0, detection="measured")
+    assert a.meta["detection"] == "sep" and b.meta["detection"] == "measured"
+    ia, ib = _match(a, x, y), _match(b, x, y)
+    assert (ia >= 0).all() and (ib >= 0).all()
+    # the same windowed centroid (its window set by the flux and the measured noise): far
+    # inside the centroid errors
+    for c, s in (("x", "sigma_x"), ("y", "sigma_y")):
+        assert np.all(np.abs(a[c][ia] - b[c][ib]) < 0.1 * a[s][ia])
+    np.testing.assert_allclose(a["sigma_x"][ia], b["sigma_x"][ib], rtol=0.05)
+    # white noise: both measure a filtered-noise ratio near 1 (sep's clipped rms is a few
+    # per cent low)
+    assert 0.98 < a.meta["noise_correlation"] / b.meta["noise_correlation"] < 1.06
+    with pytest.raises(InputError, match="detection"):
+        extract(img, detection="fancy")
+
+
+def test_correlated_noise_sets_the_threshold():
+    """Spatially correlated noise (a smoothed, debayer-like field) has a filtered rms well
+    above its white-noise value: the measured ratio lifts the threshold, so pure correlated
+    noise gives (almost) no detections, and stars are still found."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(31)
+    shape = (512, 512)
+    noise = ndimage.gaussian_filter(rng.normal(0.0, 1.0, shape), 0.8)
+    noise *= 10.0 / noise.std()
+    t = extract(noise + 500.0, fwhm=3.0)
+    assert t.meta["noise_correlation"] > 1.5
+    assert len(t) <= 2
+    x, y, f = random_field(shape, 40, rng, flux_range=(20000.0, 60000.0))
+    img = render(shape, x, y, f, sky=0.0, noise=False) + noise + 500.0
+    s = extract(img, fwhm=3.0)
+    assert (_match(s, x, y) >= 0).mean() == 1.0
+
+
+def test_quantised_background_switches_to_measured_detection():
+    """A low-count, integer-valued sky (mode ≠ mean) leaves the filtered background off
+    zero: ``auto`` detects on the filtered frame's own mesh and does not drown in noise."""
+    rng = np.random.default_rng(41)
+    shape = (384, 384)
+    x, y, f = random_field(shape, 25, rng, flux_range=(3000.0, 20000.0))
+    img = np.round(render(shape, x, y, f, sky=0.8, read_noise=0.5, gain=1.0, rng=rng))
+    t = extract(img, fwhm=3.0)
+    assert t.meta["detection"] == "measured"
+    assert (_match(t, x, y) >= 0).mean() >= 0.95
+    assert len(t) < 2 * len(x)

@@ -8,12 +8,20 @@ from +x toward +y), ``elongation`` (a/b), ``peak`` and ``npix``. Rows are sorted
 brightest first.
 
 Detection threshold
-    The background-subtracted frame is smoothed with a Gaussian of the PSF's FWHM (matched
-    filter). The noise of the *smoothed* frame is measured on the frame itself (a robust
-    MAD of the smoothed, background-normalised frame, so correlated noise of debayered or
-    compressed images is included), and pixels ``threshold`` (default 5) of those σ above
-    the background are detected. Nothing is tuned to a particular camera: a frame's own
-    noise sets the threshold, and the PSF width is estimated from the frame when not given.
+    sep's background mesh (``sep.Background``) is subtracted and sep's matched filter
+    (``sep.extract`` with ``filter_kernel`` a Gaussian of the PSF's FWHM) detects pixels
+    ``threshold`` (default 5) σ above the background, σ being the noise of the *filtered*
+    frame: its white-noise value rms·sqrt(Σk²) times a ratio measured on the frame itself
+    (the 3σ-clipped rms of the filtered, background-normalised frame on sampled tiles), so
+    correlated noise of debayered or compressed images is included. Where the filtered
+    background is off zero (a skewed or quantised frame whose mode-based background is not
+    its mean), ``detection="auto"`` switches to the measured detection: the whole frame is
+    filtered and gets its own background mesh (``detection="measured"``, ≈ 3× the cost; the
+    same centroid accuracy on clean frames, ``benchmarks/bench_extraction.py --detection
+    both``). Nothing is tuned to a particular camera: a frame's own noise sets the
+    threshold, and the PSF width is estimated from the frame when not given (on a central
+    band of rows of a large frame, then one detection with the estimated width). Pixels are
+    float32 (what sep computes in); the caller's array is never modified.
 
 Centroids (sep)
     Windowed centroids (``sep.winpos``, SExtractor's XWIN/YWIN) with a Gaussian window of
@@ -104,42 +112,28 @@ def _background(data, mask, box):
     return sep.Background(data, mask=mask, bw=box, bh=box, fw=3, fh=3)
 
 
-def _detection_image(sub, fwhm, mask, box, engine="sep"):
-    """Matched-filtered frame in units of its own local noise.
+def _detection_image(sub, fwhm, mask, box):
+    """photutils engine: the matched-filtered frame in units of its own local noise.
 
     The noise is measured on the filtered frame itself (sigma-clipped rms in a background
     mesh), so spatially correlated noise (debayered colour, compression, banding) and its
     variation over the frame set the threshold, not a white-noise assumption.
     """
+    from astropy.stats import SigmaClip
+    from photutils.background import Background2D, MedianBackground, StdBackgroundRMS
+
     sig = max(fwhm / FWHM_SIGMA, 0.5)
     filt = np.empty(sub.shape, dtype=np.float32)
     ndimage.gaussian_filter(sub, sig, truncate=3.0, mode="nearest", output=filt)
-    if engine == "sep":
-        b = _background(filt, mask, box)
-        b.subfrom(filt)  # in place: (filt − back)
-        rms = b.rms()
-        good_min = float(rms.min())
-        if good_min <= 0:
-            rms = np.where(rms > 0, rms, float(np.median(rms[rms > 0])) if (rms > 0).any()
-                           else 0.0)
-            if not (rms > 0).any():
-                raise InputError("the frame has no measurable noise (constant or empty "
-                                 "image)")
-        filt /= rms
-        return filt, rms
-    else:
-        from astropy.stats import SigmaClip
-        from photutils.background import Background2D, MedianBackground, StdBackgroundRMS
-
-        h, w = filt.shape
-        bx = int(min(box, max(16, min(h, w) // 4)))
-        kw = dict(filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
-                  bkg_estimator=MedianBackground(), bkg_rms_estimator=StdBackgroundRMS())
-        try:
-            b = Background2D(filt, bx, **kw)
-        except ValueError:  # crowded boxes: keep every box (sigma clipping still applies)
-            b = Background2D(filt, bx, exclude_percentile=100.0, **kw)
-        back, rms = b.background, b.background_rms
+    h, w = filt.shape
+    bx = int(min(box, max(16, min(h, w) // 4)))
+    kw = dict(filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
+              bkg_estimator=MedianBackground(), bkg_rms_estimator=StdBackgroundRMS())
+    try:
+        b = Background2D(filt, bx, **kw)
+    except ValueError:  # crowded boxes: keep every box (sigma clipping still applies)
+        b = Background2D(filt, bx, exclude_percentile=100.0, **kw)
+    back, rms = b.background, b.background_rms
     good = rms > 0
     if not good.any():
         raise InputError("the frame has no measurable noise (constant or empty image)")
@@ -337,7 +331,7 @@ def _flags_common(n, x, y, sw, shape, seg, sat_mask, nlabels_idx, elong, blended
 
 def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=None,
             saturation=None, saturated=None, gain=None, background_box=64,
-            deblend=True, max_sources=None) -> Table:
+            deblend=True, max_sources=None, detection="auto") -> Table:
     """Detect stars and measure centroids, fluxes and centroid uncertainties.
 
     Parameters
@@ -368,6 +362,9 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
         Deblend touching sources.
     max_sources : int, optional
         Keep only the brightest ``max_sources``.
+    detection : {'auto', 'sep', 'measured'}
+        sep engine: how the matched-filtered frame is thresholded (module docstring,
+        "Detection threshold"); ``meta["detection"]`` says which ran.
 
     Returns
     -------
@@ -384,7 +381,7 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
             saturation = frame.saturation
         if gain is None:
             gain = frame.gain
-    data = np.ascontiguousarray(np.asarray(data, dtype=np.float64))
+    data = np.asarray(data)
     if data.ndim != 2:
         raise InputError(f"extract needs a 2-D image, got shape {data.shape}")
     if min(data.shape) < 16:
@@ -398,24 +395,25 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
 
     est = fwhm is None
     fwhm_f = 3.0 if fwhm is None else float(fwhm)
-    for _attempt in range(2):
-        if method == "sep":
-            table = _extract_sep(data, threshold, fwhm_f, minarea, mask, saturated, gain,
-                                 background_box, deblend)
-        else:
+    if method == "sep":
+        # float32 is what sep computes in; one copy, background-subtracted in place (the
+        # caller's array is never modified)
+        work = np.array(data, dtype=np.float32, order="C", copy=True)
+        table, fwhm_f = _extract_sep(work, threshold, fwhm_f, minarea, mask, saturated, gain,
+                                     background_box, deblend, est, detection)
+        del work
+    else:
+        data = np.ascontiguousarray(data, dtype=np.float64)
+        for _attempt in range(2):
             table = _extract_photutils(data, threshold, fwhm_f, minarea, mask, saturated,
                                        gain, background_box, deblend)
-        if not est or len(table) < 5:
-            break
-        good = (table["flags"] & (FLAGS["saturated"] | FLAGS["edge"] | FLAGS["blended"]) == 0)
-        good &= table["snr"] > 20
-        if good.sum() < 5:
-            break
-        width = float(np.nanmedian(table["fwhm"][good]))
-        if not np.isfinite(width) or 0.75 < width / fwhm_f < 1.33:
-            break
-        fwhm_f = float(np.clip(width, 1.0, 30.0))
-        est = False  # one re-run at most
+            if not est:
+                break
+            width = _frame_fwhm(table)
+            if width is None or 0.75 < width / fwhm_f < 1.33:
+                break
+            fwhm_f = float(np.clip(width, 1.0, 30.0))
+            est = False  # one re-run at most
     if max_sources is not None:
         table = table[:max_sources]
     table.meta["method"] = method
@@ -431,38 +429,292 @@ def _finish(table, order_by="flux"):
     return table
 
 
-def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend):
+def _gaussian_kernel(fwhm):
+    """The matched filter for a PSF of this FWHM: a sampled Gaussian, ±3σ (σ ≥ 0.5 px)."""
+    sig = max(fwhm / FWHM_SIGMA, 0.5)
+    r = math.ceil(3.0 * sig)
+    g = np.arange(-r, r + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (g[:, None] ** 2 + g[None, :] ** 2) / sig**2)
+    k *= (g[:, None] ** 2 + g[None, :] ** 2) <= (3.0 * sig) ** 2 + 0.5
+    return (k / k.sum()).astype(np.float32)
+
+
+def _clipped_rms(v):
+    """Iterated 3σ-clipped (centre, rms) of ``v``, the rms corrected to the σ of a Gaussian
+    (None if too few values)."""
+    v = v[np.isfinite(v)].astype(np.float64)
+    if v.size < 50:
+        return None
+    c = float(np.median(v))
+    s = float(np.median(np.abs(v - c))) * 1.4826
+    for _ in range(10):
+        sel = v[np.abs(v - c) < 3.0 * s]
+        if sel.size < 50 or not s > 0:
+            return None
+        c, s_new = float(sel.mean()), float(sel.std())
+        if abs(s_new - s) < 1e-4 * s:
+            s = s_new
+            break
+        s = s_new
+    return c, s / 0.9848  # the fixed point of iterated 3σ clipping of a Gaussian
+
+
+def _kernel_norm(kernel):
+    """sqrt(Σ k²) of the kernel normalised to unit sum: the white-noise rms ratio."""
+    k = kernel.astype(np.float64)
+    return math.sqrt(float((k * k).sum())) / float(k.sum())
+
+
+def _sampled_noise_correlation(sub, rms, mask, kernel, tile=64, max_tiles=64):
+    """Noise of the matched-filtered frame, measured on sampled tiles: (ratio, offset).
+
+    The frame normalised by its background rms is filtered with ``kernel`` on up to
+    ``max_tiles`` tiles of ``tile``² px spread over the frame (all tiles of a small frame);
+    per tile the 3σ-clipped centre and rms of the filtered values (stars clipped away), the
+    medians over tiles (tiles crowded with stars outvoted, as in a background mesh).
+
+    ``ratio`` (≥ 1) is the measured rms against its white-noise value sqrt(Σ k²): spatially
+    correlated noise (debayering, compression, banding) or a background rms biased low. The
+    threshold and the centroid variances, which assume independent pixels of that rms, are
+    scaled by it. ``offset`` is the filtered frame's background level in units of the rms:
+    non-zero where the background estimate (sep's mode) is not the mean that filtering
+    averages to (skewed, quantised, low-count noise); detection is relative to it. Costs ≈ 2 %
+    of one full-frame filter on a 4096² frame.
+    """
+    h, w = sub.shape
+    r = kernel.shape[0] // 2
+    size = tile + 2 * r
+    ny, nx = max(1, (h - 2 * r) // tile), max(1, (w - 2 * r) // tile)
+    if ny * nx > max_tiles:
+        ny = nx = int(math.sqrt(max_tiles))
+    ys = np.linspace(0, max(h - size, 0), ny).astype(int)
+    xs = np.linspace(0, max(w - size, 0), nx).astype(int)
+    white = _kernel_norm(kernel)
+    foot = np.ones(kernel.shape, bool)
+    centres, sigmas = [], []
+    for y0 in ys:
+        for x0 in xs:
+            sl = (slice(y0, y0 + size), slice(x0, x0 + size))
+            z = sub[sl] / rms[sl]
+            if mask is None:
+                f = ndimage.correlate(z, kernel, mode="constant")
+                cs = _clipped_rms(f[r:-r or None, r:-r or None])
+            else:
+                good = ~mask[sl]
+                f = ndimage.correlate(np.where(good, z, np.float32(0.0)), kernel,
+                                      mode="constant")
+                cs = _clipped_rms(f[ndimage.binary_erosion(good, foot, border_value=0)])
+            if cs is not None:
+                centres.append(cs[0])
+                sigmas.append(cs[1])
+    if not sigmas:
+        return 1.0, 0.0
+    ratio = max(1.0, float(np.median(sigmas)) / white)
+    offset = float(np.median(centres))
+    # an offset below 0.1 σ of the filtered noise is left alone (no extra pixel array)
+    if abs(offset) < 0.1 * ratio * white:
+        offset = 0.0
+    return ratio, offset
+
+
+def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend,
+                 estimate_fwhm, detection="auto"):
+    """sep engine: sep's background and matched filter; windowed centroids (see module).
+
+    ``data`` (float32, owned by the caller of this function) becomes the
+    background-subtracted frame in place.
+    """
     import sep
 
     bkg = _background(data, mask, box)
-    sub = data.astype(np.float32)  # a copy: the caller's array is never modified
-    bkg.subfrom(sub)
+    bkg.subfrom(data)  # in place: data is our own float32 copy
+    sub = data
     rms = bkg.rms()
     if float(rms.min()) <= 0:
-        rms = np.where(rms > 0, rms, np.nanmax(rms) if np.nanmax(rms) > 0 else 1.0)
-    z, rms_f = _detection_image(sub, fwhm, mask, box, "sep")
-    corr = _noise_correlation(rms, rms_f, fwhm)
+        if not float(rms.max()) > 0:
+            raise InputError("the frame has no measurable noise (constant or empty image)")
+        rms = np.where(rms > 0, rms, np.float32(np.median(rms[rms > 0])))
+    meta = dict(background=float(bkg.globalback), background_rms=float(bkg.globalrms))
+    del bkg
     sep.set_extract_pixstack(max(300000, data.size // 10))
     sep.set_sub_object_limit(4096)
+    want_seg = saturated is not None and bool(np.any(saturated))
+    if estimate_fwhm:
+        fwhm, t = _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea,
+                              deblend, box, detection)
+        if t is not None:  # the pilot ran on the whole frame with the final FWHM
+            t.meta.update(meta)
+            return t, fwhm
+    obj, seg, det_meta = _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg,
+                                 box, detection)
+    t = _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain,
+                     det_meta["noise_correlation"])
+    del seg
+    t.meta.update(meta, **det_meta)
+    return t, fwhm
+
+
+#: frames larger than this (px) estimate their FWHM on a central band of rows first
+PILOT_PIXELS = 4_000_000
+#: detection modes of the sep engine (``extract(detection=...)``)
+DETECTIONS = ("auto", "sep", "measured")
+
+
+def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, detection):
+    """Detected objects (sep structured array), segmentation map or None, and the meta.
+
+    ``"sep"``: sep's own matched filter (``filter_kernel``, a Gaussian of the FWHM) on the
+    background-subtracted frame, the threshold scaled by the noise-correlation ratio and
+    placed above the filtered background level measured on sampled tiles
+    (:func:`_sampled_noise_correlation`). ``"measured"``: the frame is filtered in full,
+    the filtered frame gets its own background mesh (level and rms per mesh) and sep
+    detects on it unfiltered — the filtered noise measured everywhere, at ≈ 3× the cost.
+    ``"auto"``: ``"sep"`` unless the sampled filtered background is off zero by more than
+    0.1 σ (a background estimate that is not the mean: skewed, quantised, low-count
+    frames), then ``"measured"``, whose local mesh follows such a background.
+    """
+    if detection not in DETECTIONS:
+        raise InputError(f"detection must be one of {', '.join(DETECTIONS)}, not "
+                         f"{detection!r}")
+    kernel = _gaussian_kernel(fwhm)
+    corr, offset = _sampled_noise_correlation(sub, rms, mask, kernel)
+    if detection == "sep" or (detection == "auto" and offset == 0.0):
+        obj, seg = _sep_detect(sub, rms, mask, kernel, threshold, corr, offset, minarea,
+                               deblend, want_seg)
+        return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
+                              detection="sep")
+    obj, seg, corr = _measured_detect(sub, rms, mask, fwhm, threshold, minarea, deblend,
+                                      want_seg, box)
+    return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
+                          detection="measured")
+
+
+def _sep_detect(sub, rms, mask, kernel, threshold, corr, offset, minarea, deblend,
+                want_seg):
+    """sep.extract on the background-subtracted frame with the matched filter ``kernel``.
+
+    ``threshold`` is in σ of the filtered frame's own noise (its white-noise value
+    rms·sqrt(Σk²) times ``corr``) above the filtered frame's background level ``offset``·rms
+    (see :func:`_sampled_noise_correlation`).
+    """
+    import sep
+
+    # sep convolves with the normalised kernel and compares with thresh × err ('conv'
+    # equals sep's 'matched' where the noise is constant over the kernel, as the smooth rms
+    # mesh is, at a fraction of its cost)
+    level = threshold * corr * _kernel_norm(kernel)
+    if offset:
+        err, thresh = rms * np.float32(level + offset), 1.0
+    else:
+        err, thresh = rms, level
     try:
-        obj, seg = sep.extract(z, threshold, mask=mask, minarea=minarea, filter_kernel=None,
-                               deblend_cont=0.005 if deblend else 1.0,
-                               segmentation_map=True, clean=True)
+        res = sep.extract(sub, thresh, err=err, mask=mask, minarea=minarea,
+                          filter_kernel=kernel, filter_type="conv",
+                          deblend_cont=0.005 if deblend else 1.0,
+                          segmentation_map=want_seg, clean=True)
     except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
         raise InputError(f"source extraction failed: {exc}") from None
+    return res if want_seg else (res, None)
+
+
+def _measured_detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box):
+    """Detection on the filtered frame normalised by its own background mesh (see
+    :func:`_detect`); returns (objects, segmentation or None, noise-correlation ratio)."""
+    import sep
+
+    sig = max(fwhm / FWHM_SIGMA, 0.5)
+    z = np.empty(sub.shape, dtype=np.float32)
+    ndimage.gaussian_filter(sub, sig, truncate=3.0, mode="nearest", output=z)
+    b = _background(z, mask, box)
+    b.subfrom(z)
+    rms_f = b.rms()
+    del b
+    good = rms_f > 0
+    if not good.any():
+        raise InputError("the frame has no measurable noise (constant or empty image)")
+    if not good.all():
+        rms_f = np.where(good, rms_f, np.float32(np.median(rms_f[good])))
+    z /= rms_f
+    corr = _noise_correlation(rms, rms_f, fwhm)
+    del rms_f
+    try:
+        res = sep.extract(z, threshold, mask=mask, minarea=minarea, filter_kernel=None,
+                          deblend_cont=0.005 if deblend else 1.0,
+                          segmentation_map=want_seg, clean=True)
+    except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
+        raise InputError(f"source extraction failed: {exc}") from None
+    obj, seg = res if want_seg else (res, None)
+    # the objects' pixel statistics are of the filtered frame: the isophotal shape is
+    # deconvolved from the filter (the windowed moments, used when they exist, are not)
+    obj = obj.copy()
+    sk2 = sig * sig
+    obj["a"] = np.sqrt(np.maximum(obj["a"] ** 2 - sk2, 0.25))
+    obj["b"] = np.sqrt(np.maximum(obj["b"] ** 2 - sk2, 0.25))
+    return obj, seg, corr
+
+
+def _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea, deblend, box,
+                detection):
+    """The frame's FWHM: detection with the guess ``fwhm`` (on a central band of full rows
+    when the frame is large), re-estimated from the bright clean stars, once. Returns
+    (fwhm, table): the table of a whole-frame pilot whose FWHM stands, else None."""
+    h, w = sub.shape
+    whole = h * w <= PILOT_PIXELS
+    if not whole:
+        n = max(64, PILOT_PIXELS // w)
+        y0 = (h - n) // 2
+        rows = slice(y0, y0 + n)  # full rows: a C-contiguous view
+        sub, rms = sub[rows], rms[rows]
+        mask = None if mask is None else mask[rows]
+        saturated = None if saturated is None else saturated[rows]
+    obj, seg, det_meta = _detect(sub, rms, mask, fwhm, threshold, minarea, deblend,
+                                 saturated is not None and bool(np.any(saturated)), box,
+                                 detection)
+    t = _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain,
+                     det_meta["noise_correlation"])
+    del seg
+    t.meta.update(det_meta)
+    width = _frame_fwhm(t)
+    if width is None or 0.75 < width / fwhm < 1.33:
+        return fwhm, (t if whole else None)
+    return float(np.clip(width, 1.0, 30.0)), None
+
+
+def _frame_fwhm(table):
+    """The frame's FWHM (px) from its clean, bright stars, or None."""
+    if len(table) < 5:
+        return None
+    good = (table["flags"] & (FLAGS["saturated"] | FLAGS["edge"] | FLAGS["blended"]) == 0)
+    good &= table["snr"] > 20
+    if good.sum() < 5:
+        return None
+    width = float(np.nanmedian(table["fwhm"][good]))
+    return width if np.isfinite(width) else None
+
+
+def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr):
+    """Windowed centroids, their uncertainties, shapes, photometry and flags per object."""
+    import sep
+
     t = _empty_table()
-    t.meta.update(background=float(bkg.globalback), background_rms=float(bkg.globalrms),
-                  noise_correlation=corr)
     if len(obj) == 0:
         return t
+    shape = sub.shape
     x0, y0 = obj["x"].astype(float), obj["y"].astype(float)
     # half-flux radius on the unfiltered frame, for the window width
     rmax = np.clip(6.0 * np.sqrt(obj["a"] * obj["b"]) + 2.0, 4.0, 60.0)
     r50, _rflag = sep.flux_radius(sub, x0, y0, rmax, 0.5, normflux=None, subpix=5)
     r50 = np.asarray(r50, dtype=float)
-    peak_snr = obj["peak"]  # z is in σ of the filtered noise
+    iy = np.clip(np.rint(y0).astype(int), 0, shape[0] - 1)
+    ix = np.clip(np.rint(x0).astype(int), 0, shape[1] - 1)
+    rms0 = rms[iy, ix].astype(float)
     ok = np.isfinite(r50) & (r50 > 0)
-    bright = ok & (peak_snr > 20)
+    # a first aperture flux (3 half-flux radii) and its background-limited SNR: the bright
+    # stars that set the frame's PSF radius, and each star's window
+    rap0 = np.clip(3.0 * np.where(ok, r50, fwhm / 2.0), 3.0, 50.0)
+    f0, _fe0, _pf0 = sep.sum_circle(sub, x0, y0, rap0, subpix=1)
+    snr0 = f0 / np.maximum(corr * rms0 * math.sqrt(math.pi) * rap0, 1e-30)
+    bright = ok & (snr0 > 20)
     ref = np.median(r50[bright]) if bright.sum() >= 3 else (
         np.median(r50[ok]) if ok.any() else fwhm / 2.0)
     # one PSF for the frame: per-star radii only within [0.7, 1.5] × the frame's median
@@ -470,9 +722,7 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
     r50 = np.where(bright, np.clip(r50, 0.7 * ref, 1.5 * ref), ref)
     spsf = np.clip(2.0 * r50 / FWHM_SIGMA, 2.0 / FWHM_SIGMA * 0.5, 20.0)
     # minimum-variance Gaussian window for each star's flux and the local noise
-    f0, _fe0, _pf0 = sep.sum_circle(sub, x0, y0, np.clip(3.0 * r50, 3.0, 50.0), subpix=1)
-    v0 = (corr * rms[np.clip(np.rint(y0).astype(int), 0, data.shape[0] - 1),
-                     np.clip(np.rint(x0).astype(int), 0, data.shape[1] - 1)]) ** 2
+    v0 = (corr * rms0) ** 2
     sw = spsf * optimal_window_factor(np.maximum(f0, 0.0), v0, spsf, gain)
     xw, yw, wflag = sep.winpos(sub, x0, y0, sw, mask=mask)
     bad = (wflag != 0) | ~np.isfinite(xw) | ~np.isfinite(yw) | (
@@ -483,18 +733,15 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
     yw = np.where(bad, y0, yw)
     sx, sy, mom = _window_sigma_and_moments(sub, rms, xw, yw, sw, corr, gain)
     a, b, theta = _shape_from_moments(mom)
-    # isophotal shape as a fall-back (deconvolved from the matched filter)
-    sk2 = (fwhm / FWHM_SIGMA) ** 2
-    a_iso = np.sqrt(np.maximum(obj["a"] ** 2 - sk2, 0.25))
-    b_iso = np.sqrt(np.maximum(obj["b"] ** 2 - sk2, 0.25))
-    a = np.where(np.isfinite(a), a, a_iso)
-    b = np.where(np.isfinite(b), b, b_iso)
+    # isophotal shape as a fall-back (of the unfiltered pixels of the isophote)
+    a = np.where(np.isfinite(a), a, np.maximum(obj["a"], 0.5))
+    b = np.where(np.isfinite(b), b, np.maximum(obj["b"], 0.5))
     theta = np.where(np.isfinite(theta), theta, np.degrees(obj["theta"]))
     # photometry: circular aperture of 3·r50 (≥ 3 px) on the unfiltered frame
     rap = np.clip(3.0 * r50, 3.0, 50.0)
     flux, ferr, _pflag = sep.sum_circle(sub, xw, yw, rap, err=rms, gain=gain, mask=mask,
                                        subpix=5)
-    ferr = ferr * corr  # correlated noise (see _noise_correlation)
+    ferr = ferr * corr  # correlated noise (see _sampled_noise_correlation)
     with np.errstate(divide="ignore", invalid="ignore"):
         snr = np.where(ferr > 0, flux / ferr, 0.0)
     # fall-back where the propagation failed: the background-limited Gaussian bound
@@ -505,7 +752,7 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
     elong = a / b
     blended = (obj["flag"] & sep.OBJ_MERGED) != 0
     labels = np.arange(1, len(obj) + 1)
-    flags = _flags_common(len(obj), xw, yw, sw, data.shape, seg, saturated, labels, elong,
+    flags = _flags_common(len(obj), xw, yw, sw, shape, seg, saturated, labels, elong,
                           blended)
     flags[(obj["flag"] & sep.OBJ_TRUNC) != 0] |= FLAGS["edge"]
     flags |= cflag
@@ -550,7 +797,7 @@ def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, bo
     sub = data - bkg.background
     rms = np.where(bkg.background_rms > 0, bkg.background_rms,
                    np.nanmax(bkg.background_rms) or 1.0)
-    z, rms_f = _detection_image(sub, fwhm, mask, box, "photutils")
+    z, rms_f = _detection_image(sub, fwhm, mask, box)
     corr = _noise_correlation(rms, rms_f, fwhm)
     filt = ndimage.gaussian_filter(sub, max(fwhm / FWHM_SIGMA, 0.5), truncate=3.0)
     if mask is not None:
