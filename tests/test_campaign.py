@@ -120,9 +120,11 @@ def test_serial_and_two_workers_agree_and_failure_is_reported(night, tmp_path):
 
 def test_campaign_cli_json_when_no_cycle_solves(night, tmp_path, capsys):
     folder, _ = night
+    # a manifest names frames inside its own folder (docs/reliability.md): links to them here
     manifest = tmp_path / "m.csv"
-    manifest.write_text("file,cycle\n" + "".join(
-        f"{folder / f'c2_{j:02d}.fits'},dark\n" for j in range(2)))
+    for j in range(2):
+        (tmp_path / f"c2_{j:02d}.fits").symlink_to(folder / f"c2_{j:02d}.fits")
+    manifest.write_text("file,cycle\n" + "".join(f"c2_{j:02d}.fits,dark\n" for j in range(2)))
     rc = main(["campaign", str(folder), "--out", str(tmp_path / "o"), "--workers", "0",
                "--manifest", str(manifest), "--no-progress", "--json"])
     captured = capsys.readouterr()

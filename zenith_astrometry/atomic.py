@@ -1,16 +1,36 @@
-"""Atomic file output: write to a temporary file in the target's folder, then ``os.replace``.
+"""Atomic output: files (temporary file + ``os.replace``) and folders (transactions).
 
-A reader (or a crash) never sees a half-written file; on any error the temporary file is
-removed and the target is left as it was. Used for every output the package writes.
+Files: a reader (or a crash) never sees a half-written file; on any error the temporary
+file is removed and the target is left as it was. Used for every output the package writes.
+
+Folders (:func:`output_folder`): a run checks its output folder before computing anything
+(:func:`check_output_folder`), takes an ``flock`` beside it (a second writer is refused),
+writes into a temporary folder beside it and moves the results in at the end, replacing an
+earlier run's folder as a whole; an interrupted or failed run leaves the folder exactly as it
+was. A marker file (:data:`MARKER`) says which run wrote a folder; a folder holding another
+run's results is replaced only with ``overwrite``, one holding files of anything else never.
+Interrupt points for tests: :func:`checkpoint`. docs/reliability.md.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
+import json
 import os
+import shutil
+import signal
+import sys
 import tempfile
+import time
+from pathlib import Path
 
-__all__ = ["atomic_path", "savefig", "write_bytes", "write_text"]
+from zenith_astrometry.exceptions import InputError
+
+__all__ = ["MARKER", "Interrupted", "OutputTransaction", "atomic_path", "check_output_folder",
+           "checkpoint", "folder_lock", "output_folder", "read_marker", "savefig",
+           "write_bytes", "write_text"]
 
 
 @contextlib.contextmanager
@@ -60,3 +80,314 @@ def savefig(fig, path, dpi: int = 110, close: bool = True) -> None:
             import matplotlib.pyplot as plt
 
             plt.close(fig)
+
+
+# --------------------------------------------------------------------------------------------
+# output folders as transactions
+# --------------------------------------------------------------------------------------------
+#: the marker file saying which run wrote a folder (command, run id, times, version)
+MARKER = ".zenith-run.json"
+#: suffix of the lock file beside an output folder (``.<name>.zenith-lock``)
+LOCK_SUFFIX = ".zenith-lock"
+#: infix of the temporary folder beside an output folder (``.<name>.zenith-tmp-XXXX``)
+TMP_INFIX = ".zenith-tmp-"
+#: the environment variable naming a step at which to interrupt (tests: deterministic
+#: interrupts, ``STEP`` or ``STEP:SIGNAL``, e.g. ``write:SIGTERM``; see :func:`checkpoint`)
+INTERRUPT_ENV = "ZENITH_ASTROMETRY_INTERRUPT"
+#: bytes kept free beyond the expected output
+FREE_MARGIN = 1 << 20
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM (or SIGINT) received inside an output transaction: raised so that the
+    transaction's clean-up runs (the previous results stay as they were)."""
+
+    def __init__(self, signum=signal.SIGINT):
+        super().__init__(f"interrupted by {signal.Signals(signum).name}")
+        self.signum = signum
+
+
+def checkpoint(step: str) -> None:
+    """A named point where a test can interrupt the run deterministically.
+
+    With ``ZENITH_ASTROMETRY_INTERRUPT=STEP`` (or ``STEP:SIGINT``, ``STEP:SIGTERM``,
+    ``STEP:SIGKILL``) in the environment, reaching ``STEP`` raises KeyboardInterrupt (or
+    sends the signal to this process). Steps of an output transaction: ``compute`` (the
+    folder is checked and locked, nothing computed yet), ``write`` (the first outputs are
+    in the temporary folder), ``commit`` (all outputs written, before the move).
+    """
+    want = os.environ.get(INTERRUPT_ENV)
+    if not want:
+        return
+    name, _, sig = want.partition(":")
+    if name != step:
+        return
+    if not sig:
+        raise KeyboardInterrupt(f"{INTERRUPT_ENV}={want}")
+    os.kill(os.getpid(), getattr(signal, sig.upper()))
+    if sig.upper() != "SIGKILL":
+        time.sleep(0.05)  # let the handler run before the next statement
+
+
+def _error(msg):
+    return InputError(msg)
+
+
+def _nearest_existing(p: Path) -> Path:
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def read_marker(folder) -> dict | None:
+    """The marker of an output folder (which run wrote it), or None."""
+    try:
+        with open(os.path.join(folder, MARKER), encoding="utf-8") as fh:
+            doc = json.load(fh)
+        return doc if isinstance(doc, dict) else None
+    except (OSError, ValueError):
+        return None
+
+
+def check_output_folder(out_dir, *, expected_bytes: int = 0, overwrite: bool = False,
+                        owner: str = "zenith-astrometry", inputs=()) -> Path:
+    """Check an output folder before any computation (cheap; raises one-line InputError).
+
+    - it is a folder or can be created (its nearest existing ancestor is a folder);
+    - a file can be created beside it (where the transaction's temporary folder goes);
+    - the file system has ``expected_bytes`` (+ 1 MiB) free;
+    - no input lies inside it (replacing it would delete the input);
+    - if it holds files, a marker says zenith-astrometry wrote them and ``overwrite`` is
+      given (files written by anything else are never replaced).
+
+    Returns the absolute path.
+    """
+    p = Path(os.path.abspath(os.fspath(out_dir)))
+    if p.exists() and not p.is_dir():
+        raise _error(f"the output {p} exists and is not a folder")
+    if p == p.parent:
+        raise _error(f"the output folder {p} is a file-system root; choose a sub-folder")
+    base = _nearest_existing(p.parent)
+    if not base.is_dir():
+        raise _error(f"the output folder {p} cannot be created: {base} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.zenith-probe-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise _error(f"cannot write the output folder {p}: {exc.strerror or exc} "
+                     f"({base})") from None
+    free = shutil.disk_usage(base).free
+    need = int(expected_bytes) + FREE_MARGIN
+    if free < need:
+        raise _error(f"not enough space for the output folder {p}: about "
+                     f"{need / 1e6:.1f} MB needed, {free / 1e6:.1f} MB free")
+    for f in inputs:
+        fa = Path(os.path.abspath(os.fspath(f)))
+        if fa == p or p in fa.parents:
+            raise _error(f"the input {f} lies inside the output folder {p}; choose another "
+                         "output folder")
+    if p.is_dir():
+        entries = [e for e in os.listdir(p)]
+        if entries:
+            marker = read_marker(p)
+            if marker is None:
+                raise _error(f"the output folder {p} holds {len(entries)} file(s) not written "
+                             "by zenith-astrometry; choose a new or empty folder")
+            if not overwrite:
+                raise _error(f"the output folder {p} holds the results of "
+                             f"`{marker.get('command', '?')}` (run {marker.get('run_id', '?')}"
+                             f", {marker.get('finished', '?')}); give --overwrite to replace "
+                             "them")
+    return p
+
+
+def _lock_path(p: Path) -> Path:
+    return p.parent / f".{p.name}{LOCK_SUFFIX}"
+
+
+@contextlib.contextmanager
+def folder_lock(out_dir, owner: str = "zenith-astrometry"):
+    """Exclusive non-blocking ``flock`` on ``.<name>.zenith-lock`` beside ``out_dir``: a
+    second writer is refused with one line. The kernel releases it when the process ends
+    (even by SIGKILL), so nothing stale is left."""
+    p = Path(os.path.abspath(os.fspath(out_dir)))
+    p.parent.mkdir(parents=True, exist_ok=True)
+    lp = _lock_path(p)
+    fd = os.open(lp, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                who = os.pread(fd, 200, 0).decode("utf-8", "replace").strip()
+            except OSError:
+                who = ""
+            raise _error(f"another run ({who or 'zenith-astrometry'}) is writing the output "
+                         f"folder {p}; wait for it or choose another folder") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{owner}, pid {os.getpid()}".encode(), 0)
+        yield lp
+    finally:
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def _signals_as_interrupt():
+    """SIGTERM raises :class:`Interrupted` (main thread only), so clean-up code runs."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two folders atomically (Linux renameat2 RENAME_EXCHANGE); False if unsupported."""
+    if sys.platform != "linux":
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    rc = fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange)
+    if rc != 0:
+        err = ctypes.get_errno()
+        if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+            return False
+        raise OSError(err, os.strerror(err), str(b))
+    return True
+
+
+def _relocate_json(tmp: Path, final: Path) -> None:
+    """JSON files written in the temporary folder that name it get the final folder."""
+    old, new = str(tmp), str(final)
+    pairs = [(old, new), (json.dumps(old)[1:-1], json.dumps(new)[1:-1])]
+    for dirpath, _, names in os.walk(tmp):
+        for n in names:
+            if not n.endswith(".json"):
+                continue
+            fp = os.path.join(dirpath, n)
+            with open(fp, encoding="utf-8") as fh:
+                text = fh.read()
+            changed = text
+            for a, b in pairs:
+                changed = changed.replace(a, b)
+            if changed != text:
+                write_text(fp, changed)
+
+
+class OutputTransaction:
+    """An output folder being written: write into :attr:`path`; committed at the end.
+
+    Attributes
+    ----------
+    path : the temporary folder (beside the final one) to write into.
+    final : the output folder the results will be moved to.
+    owner : the command that writes (for the marker and the lock).
+    run_id : a random id of this run (in the marker).
+    """
+
+    def __init__(self, path: Path, final: Path, owner: str, run_id: str):
+        self.path, self.final, self.owner, self.run_id = path, final, owner, run_id
+        self.started = _now()
+
+    def final_path(self, p) -> str:
+        """Where a file written at ``p`` (inside :attr:`path`) will be after the commit."""
+        rel = os.path.relpath(os.path.abspath(os.fspath(p)), self.path)
+        return str(self.final / rel) if rel != "." else str(self.final)
+
+    def checkpoint(self, step: str) -> None:
+        """:func:`checkpoint` (interrupt points for tests)."""
+        checkpoint(step)
+
+    def _marker(self) -> dict:
+        from zenith_astrometry._version import __version__
+
+        return {"command": self.owner, "run_id": self.run_id, "started": self.started,
+                "finished": _now(), "software": f"zenith_astrometry {__version__}",
+                "pid": os.getpid()}
+
+
+def _now() -> str:
+    import datetime as dt
+
+    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+
+
+def _remove_stale(p: Path) -> None:
+    """Temporary folders of killed runs of this output folder (only under its lock)."""
+    prefix = f".{p.name}{TMP_INFIX}"
+    with contextlib.suppress(OSError):
+        for e in os.scandir(p.parent):
+            if e.name.startswith(prefix) and e.is_dir(follow_symlinks=False):
+                shutil.rmtree(e.path, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def output_folder(out_dir, *, overwrite: bool = False, expected_bytes: int = 0,
+                  owner: str = "zenith-astrometry", inputs=(), lock: bool = True):
+    """An output folder written as one transaction.
+
+    ``with output_folder(out, overwrite=False, expected_bytes=N, owner="reduce") as tx:``
+    checks the folder (:func:`check_output_folder`), takes its lock (:func:`folder_lock`;
+    ``lock=False`` inside a folder a caller already holds), yields an
+    :class:`OutputTransaction` whose ``path`` is a fresh temporary folder beside ``out``,
+    and on success writes the marker (:data:`MARKER`) and moves the temporary folder to
+    ``out``, replacing an earlier folder as a whole (an atomic exchange on Linux). On any
+    error or interrupt (SIGINT; SIGTERM is turned into :class:`Interrupted` meanwhile) the
+    temporary folder is removed and ``out`` is exactly as it was. A SIGKILL leaves only the
+    temporary folder, removed by the next run.
+    """
+    p = check_output_folder(out_dir, expected_bytes=expected_bytes, overwrite=overwrite,
+                            owner=owner, inputs=inputs)
+    import secrets
+
+    with contextlib.ExitStack() as stack:
+        if lock:
+            stack.enter_context(folder_lock(p, owner))
+            # re-checked under the lock: another run may have finished meanwhile
+            p = check_output_folder(p, expected_bytes=expected_bytes, overwrite=overwrite,
+                                    owner=owner, inputs=inputs)
+            _remove_stale(p)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{p.name}{TMP_INFIX}", dir=p.parent))
+        tx = OutputTransaction(tmp, p, owner, secrets.token_hex(6))
+        try:
+            with _signals_as_interrupt():
+                checkpoint("compute")
+                yield tx
+                checkpoint("commit")
+                _relocate_json(tmp, p)
+                write_text(tmp / MARKER, json.dumps(tx._marker(), indent=1) + "\n")
+                os.chmod(tmp, 0o755)
+                if p.is_dir() and os.listdir(p):
+                    if _exchange(tmp, p):
+                        shutil.rmtree(tmp, ignore_errors=True)
+                    else:
+                        old = tmp.with_name(tmp.name + "-old")
+                        os.rename(p, old)
+                        os.rename(tmp, p)
+                        shutil.rmtree(old, ignore_errors=True)
+                else:
+                    if p.is_dir():
+                        os.rmdir(p)
+                    os.rename(tmp, p)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)

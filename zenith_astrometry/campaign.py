@@ -56,8 +56,10 @@ __all__ = [
     "FrameHeaderInfo",
     "find_frames",
     "group_cycles",
+    "prepare_cycles",
     "read_manifest",
     "run_campaign",
+    "scan_frames",
     "turntable_period",
 ]
 
@@ -101,6 +103,11 @@ class Cycle:
     station: str
     files: list[str]
     notes: list[str] = field(default_factory=list)
+    #: the cycle's folder name under the output folder (:func:`validate.safe_name` of the
+    #: name, made unique in the campaign); set by :func:`run_campaign`
+    folder: str = ""
+    #: frames left out before extraction, ``{"file", "reason"}`` (e.g. duplicates)
+    skipped: list[dict] = field(default_factory=list)
 
 
 def find_frames(paths) -> list[str]:
@@ -282,44 +289,82 @@ def group_cycles(infos: list[FrameHeaderInfo], *, max_gap_s: float | None = None
 
 def read_manifest(path: str) -> list[Cycle]:
     """Cycles from a manifest: a CSV/ECSV table with columns ``file``, ``cycle`` and
-    optionally ``station``, or JSON ``{"cycles": {"NAME": [files...]}}``.
+    optionally ``station``, or JSON ``{"cycles": {"NAME": [files...]}, "station": ...}``.
 
-    Relative file names are taken relative to the manifest's folder. Within a cycle the
-    order of the manifest is kept.
+    File names are relative to the manifest's folder and must stay inside it
+    (:func:`zenith_astrometry.validate.inside`: absolute names and ``..`` are refused, the
+    whole manifest with them, before any frame is read). Within a cycle the order of the
+    manifest is kept; a file named twice in one cycle is used once (with a note).
     """
+    from zenith_astrometry import validate
+
+    path = os.fspath(path)
     base = os.path.dirname(os.path.abspath(path))
-
-    def resolve(f):
-        f = str(f)
-        return f if os.path.isabs(f) else os.path.join(base, f)
-
     if not os.path.exists(path):
         raise InputError(f"manifest {path} does not exist")
+    if not os.path.isfile(path):
+        raise InputError(f"manifest {path} is not a file")
+
+    def resolve(f, cycle):
+        if not isinstance(f, str) or not f.strip():
+            raise InputError(f"manifest {path}: cycle {cycle!r} names {f!r}, not a file name")
+        try:
+            return str(validate.inside(base, f.strip(), f"frame {f!r} of manifest {path}"))
+        except validate.ConfinementError as exc:
+            raise validate.ConfinementError(f"{exc} (frames must lie in the manifest's "
+                                            "folder)") from None
+
+    raw: dict[str, tuple[str, list]] = {}
     if path.lower().endswith(".json"):
-        with open(path) as fh:
-            try:
+        try:
+            with open(path, encoding="utf-8") as fh:
                 doc = json.load(fh)
-            except json.JSONDecodeError as exc:
-                raise InputError(f"manifest {path} is not valid JSON: {exc}") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"manifest {path} is not valid JSON: {exc}") from None
         if not isinstance(doc, dict) or not isinstance(doc.get("cycles"), dict):
             raise InputError(f"manifest {path} needs an object {{\"cycles\": {{name: [files]}}}}")
-        return [Cycle(name=str(k), station=str(doc.get("station", "")),
-                      files=[resolve(f) for f in v]) for k, v in doc["cycles"].items()]
-    try:
-        fmt = "ascii.ecsv" if path.lower().endswith(".ecsv") else "ascii.csv"
-        t = Table.read(path, format=fmt)
-    except Exception as exc:
-        raise InputError(f"manifest {path} cannot be read as a table: {exc}") from None
-    for col in ("file", "cycle"):
-        if col not in t.colnames:
-            raise InputError(f"manifest {path} has no column {col!r}")
-    cycles: dict[str, Cycle] = {}
-    for row in t:
-        name = str(row["cycle"])
-        station = str(row["station"]) if "station" in t.colnames else ""
-        cycles.setdefault(name, Cycle(name=name, station=station, files=[]))
-        cycles[name].files.append(resolve(row["file"]))
-    return list(cycles.values())
+        station = doc.get("station", "")
+        if not isinstance(station, str | int | float) or isinstance(station, bool):
+            raise InputError(f"manifest {path}: \"station\" must be a name, not {station!r}")
+        for k, v in doc["cycles"].items():
+            if not isinstance(v, list):
+                raise InputError(f"manifest {path}: cycle {k!r} must be a list of file names, "
+                                 f"not {type(v).__name__} {v!r}"[:300])
+            raw[str(k)] = (str(station), v)
+    else:
+        try:
+            fmt = "ascii.ecsv" if path.lower().endswith(".ecsv") else "ascii.csv"
+            t = Table.read(path, format=fmt)
+        except Exception as exc:
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise InputError(f"manifest {path} cannot be read as a table: {msg}") from None
+        for col in ("file", "cycle"):
+            if col not in t.colnames:
+                raise InputError(f"manifest {path} has no column {col!r} (columns: "
+                                 f"{', '.join(t.colnames) or 'none'})")
+        for i, row in enumerate(t):
+            if np.ma.is_masked(row["cycle"]) or np.ma.is_masked(row["file"]):
+                raise InputError(f"manifest {path}: row {i + 1} has an empty file or cycle")
+            name = str(row["cycle"])
+            station = str(row["station"]) if "station" in t.colnames else ""
+            raw.setdefault(name, (station, []))[1].append(str(row["file"]))
+    cycles = []
+    for name, (station, files) in raw.items():
+        if not name.strip():
+            raise InputError(f"manifest {path}: a cycle has an empty name")
+        if not files:
+            raise InputError(f"manifest {path}: cycle {name!r} names no file")
+        resolved, notes = [], []
+        for f in files:
+            r = resolve(f, name)
+            if r in resolved:
+                notes.append(f"{os.path.basename(r)} named twice: used once")
+                continue
+            resolved.append(r)
+        cycles.append(Cycle(name=name, station=station, files=resolved, notes=notes))
+    if not cycles:
+        raise InputError(f"manifest {path} names no cycle")
+    return cycles
 
 
 # --------------------------------------------------------------------------------------------
@@ -341,11 +386,12 @@ def _extract_task(path: str, options: dict):
 
 def _solve_task(cycle: Cycle, extracted: list, out_dir: str, options: dict) -> dict:
     """Identify and solve one cycle from its extracted frames; write its outputs."""
-    from zenith_astrometry import stage
+    from zenith_astrometry import stage, validate
 
     t0 = _time.perf_counter()
     c0 = _time.process_time()
-    skipped = [{"file": p, "reason": r} for p, f, r in extracted if f is None]
+    skipped = list(cycle.skipped) + [{"file": p, "reason": r}
+                                     for p, f, r in extracted if f is None]
     frames = [f for _, f, _ in extracted if f is not None]
     record = {"cycle": cycle.name, "station": cycle.station, "n_frames": len(cycle.files),
               "files": list(cycle.files), "skipped": skipped, "notes": list(cycle.notes)}
@@ -356,8 +402,10 @@ def _solve_task(cycle: Cycle, extracted: list, out_dir: str, options: dict) -> d
         return record
     try:
         result = stage.solve_cycle(frames, **options.get("solve", {}))
-        cdir = os.path.join(out_dir, cycle.name)
-        stage.write_cycle(result, cdir, skipped=skipped)
+        cdir = os.path.join(out_dir, cycle.folder or validate.safe_name(cycle.name))
+        # one transaction per cycle folder: complete or absent, never half-written
+        with atomic.output_folder(cdir, overwrite=True, lock=False, owner="campaign") as tx:
+            stage.write_cycle(result, str(tx.path), skipped=skipped)
         record.update(status="ok", reason=None, summary=result.summary(),
                       out_dir=cdir)
     except ZenithError as exc:
@@ -380,8 +428,17 @@ def _progress(total, desc, enabled):
     return tqdm(total=total, desc=desc, file=sys.stderr, disable=not enabled, unit="task")
 
 
-def _make_client(workers, scheduler):
-    """A dask.distributed Client: the scheduler at ``scheduler`` or a LocalCluster."""
+#: where the LocalCluster's diagnostics dashboard listens unless the user names an address:
+#: this machine only, on a free port (so that two campaigns never clash over port 8787)
+DASHBOARD_DEFAULT = "127.0.0.1:0"
+
+
+def _make_client(workers, scheduler, dashboard=None):
+    """A dask.distributed Client: the scheduler at ``scheduler`` or a LocalCluster.
+
+    The LocalCluster's scheduler, workers and dashboard bind 127.0.0.1 (the dashboard has no
+    authentication); ``dashboard`` names another address (e.g. ``":8787"`` for every
+    interface), ``"none"`` switches it off."""
     try:
         from dask.distributed import Client, LocalCluster
     except ImportError:  # pragma: no cover - the `dask` extra
@@ -392,22 +449,133 @@ def _make_client(workers, scheduler):
             return Client(scheduler, timeout="10s"), None
         except OSError as exc:
             raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
-    # ":0": the diagnostics dashboard on a free port, so that two campaigns (or a campaign
-    # and a test run) on one machine never clash over the default port 8787.
     import dask
 
     # the workers' statistical profiler samples every task every 10 ms: CPU the reduction
     # can use (the dashboard still shows tasks and progress)
     with dask.config.set({"distributed.worker.profile.enabled": False}):
+        dash = DASHBOARD_DEFAULT if dashboard is None else str(dashboard)
         cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                               dashboard_address=":0", env=dict(BLAS_ENV),
-                               silence_logs=logging.ERROR)
+                               host="127.0.0.1",
+                               dashboard_address=None if dash.lower() == "none" else dash,
+                               env=dict(BLAS_ENV), silence_logs=logging.ERROR)
     return Client(cluster), cluster
+
+
+def _reason(exc: BaseException) -> str:
+    """One line saying why a frame or a cycle failed (the type for unexpected errors)."""
+    if isinstance(exc, ZenithError):
+        text = str(exc)
+    elif isinstance(exc, OSError) and exc.strerror:
+        text = f"{exc.strerror}" + (f": {exc.filename}" if exc.filename else "")
+    else:
+        text = f"{type(exc).__name__}: {exc}"
+    lines = text.strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
+
+
+def _extract_safely(path: str, options: dict):
+    """:func:`_extract_task`, but any error of one frame (an unreadable file, a library
+    failing on odd data) skips that frame with its reason instead of failing its cycle."""
+    try:
+        return _extract_task(path, options)
+    except Exception as exc:  # one bad frame must not stop the batch
+        log.debug("frame %s failed", path, exc_info=True)
+        return path, None, _reason(exc)
+
+
+def _solve_safely(cycle: Cycle, extracted: list, out_dir: str, options: dict) -> dict:
+    """:func:`_solve_task`; an unexpected error fails this cycle only, with its reason."""
+    try:
+        return _solve_task(cycle, extracted, out_dir, options)
+    except Exception as exc:  # one bad cycle must not stop the batch
+        log.debug("cycle %s failed", cycle.name, exc_info=True)
+        return _failed_record(cycle, _reason(exc))
+
+
+def _failed_record(cycle: Cycle, reason: str) -> dict:
+    return {"cycle": cycle.name, "station": cycle.station, "n_frames": len(cycle.files),
+            "files": list(cycle.files), "skipped": list(cycle.skipped),
+            "notes": list(cycle.notes), "status": "failed", "reason": reason}
+
+
+def scan_frames(files, instrument=None) -> tuple[list[FrameHeaderInfo], list[dict]]:
+    """:func:`header_info` of every file; a frame whose header cannot be read is left out
+    with its reason (``{"file", "reason"}``) instead of stopping the campaign."""
+    infos, skipped = [], []
+    for f in files:
+        try:
+            infos.append(header_info(f, instrument))
+        except Exception as exc:  # a bad frame must not stop the batch
+            log.debug("header of %s failed", f, exc_info=True)
+            skipped.append({"file": f, "reason": _reason(exc)})
+    return infos, skipped
+
+
+def prepare_cycles(cycles: list[Cycle]) -> None:
+    """Give each cycle a safe, unique folder name and leave out duplicated frames.
+
+    A frame whose bytes equal those of an earlier frame of the same cycle (the same frame
+    under two names) is skipped with its reason: counted twice it would shrink σ. A frame
+    shared by two cycles is noted.
+    """
+    from zenith_astrometry import validate
+
+    folders = validate.unique_names([c.name for c in cycles], "cycle name",
+                                    reserved=RESERVED_NAMES, fallback="cycle")
+    digests: dict[str, str | None] = {}
+    owner: dict[str, str] = {}
+    for c, folder in zip(cycles, folders, strict=True):
+        c.folder = folder
+        if folder != c.name:
+            c.notes.append(f"written to the folder {folder!r} (the name is not a safe "
+                           "folder name)")
+        seen: dict[str, str] = {}
+        keep = []
+        for f in c.files:
+            if f not in digests:
+                try:
+                    digests[f] = validate.content_digest(f) if os.path.isfile(f) else None
+                except OSError:
+                    digests[f] = None
+            d = digests[f]
+            if d is not None and d in seen:
+                c.skipped.append({"file": f, "reason": f"the same frame as "
+                                  f"{os.path.basename(seen[d])} (identical content): used "
+                                  "once, counted twice it would shrink the σ"})
+                continue
+            if d is not None:
+                seen[d] = f
+                if d in owner and owner[d] != c.name:
+                    c.notes.append(f"{os.path.basename(f)} is also a frame of cycle "
+                                   f"{owner[d]!r}")
+                owner.setdefault(d, c.name)
+            keep.append(f)
+        c.files = keep
+
+
+#: top-level names of a campaign's output folder (no cycle folder may take them)
+RESERVED_NAMES = ("cycles.ecsv", "cycles.csv", "campaign.json", "fix_vs_time.png",
+                  atomic.MARKER)
+
+
+def expected_bytes(cycles: list[Cycle]) -> int:
+    """A campaign's output size, estimated: the annotated copies (about the inputs' size,
+    with star tables and sidecars) plus 1 MB per cycle."""
+    total = 0
+    for c in cycles:
+        for f in c.files:
+            try:
+                total += os.path.getsize(f)
+            except OSError:
+                pass
+    return int(1.2 * total) + (1 << 20) * len(cycles)
 
 
 def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
                  scheduler: str | None = None, progress: bool = True,
-                 options: dict | None = None) -> dict:
+                 options: dict | None = None, overwrite: bool = False,
+                 dashboard: str | None = None, skipped_files=None) -> dict:
     """Reduce the cycles of a campaign and write the per-cycle table and plot.
 
     Parameters
@@ -415,7 +583,9 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
     cycles : the cycles (:func:`group_cycles` or :func:`read_manifest`).
     out_dir : output folder: one sub-folder per cycle (annotated frames, ``fix.json``),
         ``cycles.ecsv`` / ``cycles.csv`` (one row per cycle), ``campaign.json`` and
-        ``fix_vs_time.png``.
+        ``fix_vs_time.png``. Written as one transaction (:func:`atomic.output_folder`):
+        checked before any computation, each cycle folder complete or absent, the whole
+        moved in at the end; an interrupted campaign leaves the folder as it was.
     workers : worker processes of the LocalCluster; 0 runs the same tasks serially in this
         process (no Dask).
     scheduler : address of an existing dask.distributed scheduler (overrides ``workers``).
@@ -423,15 +593,30 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
     options : ``{"prepare": {...}, "solve": {...}}`` keyword arguments of
         :func:`zenith_astrometry.stage.prepare_frame` and
         :func:`zenith_astrometry.stage.solve_cycle`.
+    overwrite : replace an earlier run's results in ``out_dir``.
+    dashboard : address of the LocalCluster's dashboard (default 127.0.0.1 on a free port;
+        ``"none"``: no dashboard).
+    skipped_files : frames left out before grouping (:func:`scan_frames`), reported in the
+        summary.
 
     Returns
     -------
     dict : the campaign summary (also written to ``campaign.json``; keys in docs/cli.md).
     """
     options = dict(options or {})
-    os.makedirs(out_dir, exist_ok=True)
-    t0 = _time.perf_counter()
+    prepare_cycles(cycles)
     files = sorted({f for c in cycles for f in c.files})
+    with atomic.output_folder(out_dir, overwrite=overwrite, owner="campaign",
+                              expected_bytes=expected_bytes(cycles), inputs=files) as tx:
+        summary = _run(cycles, files, str(tx.path), workers, scheduler, progress, options,
+                       dashboard, tx)
+        summary["skipped_files"] = list(skipped_files or [])
+        _write_json(os.path.join(tx.path, "campaign.json"), summary)
+    return summary
+
+
+def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboard, tx):
+    t0 = _time.perf_counter()
     records: list[dict] = []
     startup = 0.0
     if scheduler is None and int(workers) <= 0:
@@ -439,45 +624,47 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         with _progress(len(files) + len(cycles), "campaign", progress) as bar:
             extracted = {}
             for f in files:
-                extracted[f] = _extract_task(f, options)
+                extracted[f] = _extract_safely(f, options)
                 bar.update(1)
             for c in cycles:
-                records.append(_solve_task(c, [extracted[f] for f in c.files], out_dir,
-                                           options))
+                records.append(_solve_safely(c, [extracted[f] for f in c.files], out_dir,
+                                             options))
+                tx.checkpoint("write")
                 bar.update(1)
     else:
         from dask.distributed import as_completed
 
-        client, cluster = _make_client(workers, scheduler)
+        client, cluster = _make_client(workers, scheduler, dashboard)
         startup = _time.perf_counter() - t0
         mode = f"dask:{scheduler}" if scheduler else f"dask:LocalCluster({int(workers)})"
         try:
             n_workers = len(client.scheduler_info().get("workers", {}))
             log.info("campaign on %s with %d workers", mode, n_workers)
-            ext = {f: client.submit(_extract_task, f, options, key=f"extract-{i}-{f}",
+            ext = {f: client.submit(_extract_safely, f, options, key=f"extract-{i}-{f}",
                                     pure=False)
                    for i, f in enumerate(files)}
-            solves = {client.submit(_solve_task, c, [ext[f] for f in c.files], out_dir,
-                                    options, key=f"solve-{c.name}", pure=False): c
+            solves = {client.submit(_solve_safely, c, [ext[f] for f in c.files], out_dir,
+                                    options, key=f"solve-{c.folder}", pure=False): c
                       for c in cycles}
             by_name = {}
             with _progress(len(solves), "cycles", progress) as bar:
                 for fut in as_completed(list(solves)):
                     c = solves[fut]
                     try:
-                        by_name[c.name] = fut.result()
-                    except Exception as exc:  # a worker crash or an unexpected error
-                        by_name[c.name] = {"cycle": c.name, "station": c.station,
-                                           "n_frames": len(c.files), "files": c.files,
-                                           "status": "failed",
-                                           "reason": f"{type(exc).__name__}: {exc}"}
-                    bar.set_postfix_str(f"{c.name}: {by_name[c.name]['status']}")
+                        by_name[c.folder] = fut.result()
+                    except Exception as exc:  # a worker crash
+                        by_name[c.folder] = _failed_record(c, _reason(exc))
+                    bar.set_postfix_str(f"{c.name}: {by_name[c.folder]['status']}")
                     bar.update(1)
-            records = [by_name[c.name] for c in cycles]
+                    tx.checkpoint("write")
+            records = [by_name[c.folder] for c in cycles]
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
+    for r in records:
+        if r.get("out_dir"):
+            r["out_dir"] = tx.final_path(r["out_dir"])
     wall = _time.perf_counter() - t0
     table = cycle_table(records)
     _write_table(table, out_dir)
@@ -485,7 +672,7 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
     if any(r["status"] == "ok" for r in records):
         plot = os.path.join(out_dir, "fix_vs_time.png")
         plot_fix_vs_time(table, plot)
-    summary = {
+    return {
         "n_cycles": len(cycles),
         "n_ok": sum(r["status"] == "ok" for r in records),
         "n_failed": sum(r["status"] != "ok" for r in records),
@@ -493,12 +680,11 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         "mode": mode,
         "wall_s": wall,
         "startup_s": startup,
-        "table": os.path.join(out_dir, "cycles.ecsv"),
-        "plot": plot,
+        "out_dir": str(tx.final),
+        "table": os.path.join(tx.final, "cycles.ecsv"),
+        "plot": tx.final_path(plot) if plot else None,
         "cycles": [_cycle_json(r) for r in records],
     }
-    _write_json(os.path.join(out_dir, "campaign.json"), summary)
-    return summary
 
 
 def _cycle_json(r: dict) -> dict:
@@ -507,6 +693,7 @@ def _cycle_json(r: dict) -> dict:
         "cycle": r["cycle"], "station": r.get("station"), "status": r["status"],
         "reason": r.get("reason"), "n_frames": r.get("n_frames"),
         "n_used": s.get("n_frames"), "skipped": r.get("skipped", []),
+        "notes": r.get("notes", []),
         "time_utc": s.get("time_utc"),
         "lat_deg": s.get("lat_deg"), "lon_deg": s.get("lon_deg"),
         "sigma_lat_arcsec": s.get("sigma_lat_arcsec"),

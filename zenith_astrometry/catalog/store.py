@@ -29,6 +29,7 @@ import fcntl
 import hashlib
 import json
 import os
+import re
 import secrets
 import zlib
 from pathlib import Path
@@ -36,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from astropy.table import Table
 
-from zenith_astrometry import atomic
+from zenith_astrometry import atomic, validate
 from zenith_astrometry.exceptions import CatalogError, InputError
 
 FORMAT = "zenith_astrometry.catalog tile store"
@@ -179,6 +180,37 @@ def _atomic_save_npy(path: Path, arr: np.ndarray) -> None:
         np.save(fh, arr, allow_pickle=False)
 
 
+#: names of the data files a writer creates (and the only files it ever deletes)
+DATA_NAME = re.compile(r"^(stars|tiles)-[0-9A-Za-z]+T[0-9]+-[0-9a-f]+\.npy$")
+
+
+def _manifest_files(m: dict, mpath: Path) -> dict:
+    """The manifest's ``files`` entry, checked for the keys and types readers rely on."""
+    files = m.get("files")
+    ok = isinstance(files, dict)
+    for key in ("stars", "tiles"):
+        f = files.get(key) if ok else None
+        ok = ok and isinstance(f, dict) and isinstance(f.get("name"), str) and all(
+            isinstance(f.get(k), int) and not isinstance(f.get(k), bool)
+            for k in ("bytes", "rows")) and isinstance(f.get("sha256"), str)
+    if not ok:
+        raise CatalogError(f"{mpath} lacks a valid \"files\" entry (stars and tiles: name, "
+                           "bytes, rows, sha256); rebuild the store.")
+    return files
+
+
+def _data_path(root: Path, name: str, mpath: Path) -> Path:
+    """A data file named by the manifest: a plain file name inside the store, else refused
+    (nothing outside the store is ever read or deleted)."""
+    try:
+        if os.path.basename(name) != name:
+            raise validate.ConfinementError(f"{name!r} is not a plain file name")
+        return validate.inside(root, name, "catalogue data file")
+    except validate.ConfinementError as exc:
+        raise CatalogError(f"{mpath} names a data file outside the store ({exc}); refused: "
+                           "rebuild the store.") from None
+
+
 # --------------------------------------------------------------------------- the store
 class TileStore:
     """A read-only view of one version of a tile store.
@@ -229,9 +261,9 @@ class TileStore:
         m = self.manifest
         if m.get("format") != FORMAT or m.get("format_version") != FORMAT_VERSION:
             raise CatalogError(f"{mpath} is not a version-{FORMAT_VERSION} tile-store manifest.")
-        files = m["files"]
-        spath = self.root / files["stars"]["name"]
-        tpath = self.root / files["tiles"]["name"]
+        files = _manifest_files(m, mpath)
+        spath = _data_path(self.root, files["stars"]["name"], mpath)
+        tpath = _data_path(self.root, files["tiles"]["name"], mpath)
         for key, path in (("stars", spath), ("tiles", tpath)):
             size = path.stat().st_size  # FileNotFoundError -> retry / CatalogError
             if size != files[key]["bytes"]:
@@ -489,11 +521,7 @@ def write_store(root, stars: np.ndarray, meta: dict, provenance: list, progress=
     spath, tpath = root / f"stars-{tag}.npy", root / f"tiles-{tag}.npy"
     _atomic_save_npy(spath, stars)
     _atomic_save_npy(tpath, tiles)
-    old = None
     mpath = root / MANIFEST
-    if mpath.is_file():
-        with contextlib.suppress(OSError, ValueError, KeyError):
-            old = json.loads(mpath.read_text())["files"]
     by_origin = {ORIGINS[int(k)]: int(v) for k, v in zip(*np.unique(stars["origin"],
                                                                      return_counts=True))}
     manifest = {
@@ -531,15 +559,23 @@ def write_store(root, stars: np.ndarray, meta: dict, provenance: list, progress=
         },
     }
     _atomic_write_bytes(mpath, (json.dumps(manifest, indent=1) + "\n").encode())
-    if old:
-        for key in ("stars", "tiles"):
-            name = old.get(key, {}).get("name")
-            if name and name not in (spath.name, tpath.name):
-                with contextlib.suppress(OSError):
-                    (root / name).unlink()
+    _remove_old_data(root, keep=(spath.name, tpath.name))
     if progress:
         progress(f"wrote {len(stars)} stars to {root}")
     return root
+
+
+def _remove_old_data(root: Path, keep) -> None:
+    """Remove the store's earlier data files: regular files directly inside ``root`` whose
+    names a writer gives (:data:`DATA_NAME`). No name is taken from the old manifest, so a
+    corrupted or hostile manifest can make nothing outside the store disappear."""
+    real = Path(os.path.realpath(root))
+    for entry in os.scandir(real):
+        if entry.name in keep or not DATA_NAME.match(entry.name):
+            continue
+        if entry.is_file(follow_symlinks=False):
+            with contextlib.suppress(OSError):
+                os.unlink(entry.path)
 
 
 def read_all_rows(root) -> tuple[np.ndarray, dict] | tuple[None, None]:

@@ -37,24 +37,37 @@ def add_arguments(parser):
                         help="a longer gap between frames starts a new cycle "
                              "(default: 5 x the median gap, at least 60 s)")
     parser.add_argument("--config", metavar="FILE", help="instrument TOML file")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier run's results in --out (as a whole, at the "
+                             "end)")
+    parser.add_argument("--dashboard", metavar="ADDRESS", default=None,
+                        help="address of the local Dask cluster's dashboard (default "
+                             "127.0.0.1 on a free port; ':8787' for every interface; 'none')")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true",
                         help="print the campaign summary as JSON on stdout")
 
 
 def run(args) -> int:
-    from zenith_astrometry import campaign
+    from zenith_astrometry import atomic, campaign
 
     if args.workers is not None and args.workers < 0:
         raise InputError("--workers must be 0 (serial) or positive")
+    # the output folder first: a read-only or occupied --out fails before any work
+    atomic.check_output_folder(args.out, overwrite=args.overwrite, owner="campaign")
+    skipped = []
     if args.manifest:
         cycles = campaign.read_manifest(args.manifest)
     else:
         files = campaign.find_frames(args.inputs)
-        infos = [campaign.header_info(f, args.config) for f in files]
+        infos, skipped = campaign.scan_frames(files, args.config)
+        for k in skipped:
+            log.warning("skipped %s: %s", k["file"], k["reason"])
         cycles = campaign.group_cycles(infos, max_gap_s=args.max_gap)
     if not cycles:
-        raise InputError("no cycle found")
+        raise InputError("no cycle found" + (f" ({len(skipped)} frame(s) unreadable, e.g. "
+                                             f"{skipped[0]['file']}: {skipped[0]['reason']})"
+                                             if skipped else ""))
     for c in cycles:
         log.info("cycle %s: %d frames (%s)%s", c.name, len(c.files), c.station,
                  "; " + "; ".join(c.notes) if c.notes else "")
@@ -62,7 +75,8 @@ def run(args) -> int:
     options = {"prepare": {"instrument": args.config, "keep_data": False}}
     summary = campaign.run_campaign(cycles, args.out, workers=workers,
                                     scheduler=args.scheduler, progress=not args.no_progress,
-                                    options=options)
+                                    options=options, overwrite=args.overwrite,
+                                    dashboard=args.dashboard, skipped_files=skipped)
     if args.json:
         emit_json(summary)
     else:
