@@ -11,17 +11,18 @@ def test_user_error_is_one_line_and_exit_2(capsys, tmp_path):
     rc = main(["fit-stars", str(bad), "--json"])
     out, err = capsys.readouterr()
     assert rc == 2
-    assert out == ""
     assert len(err.strip().splitlines()) == 1
     assert err.startswith("zenith-astrometry fit-stars: error:")
+    # under --json the same line, as the one JSON document on stdout
+    assert json.loads(out) == {"error": err.strip(), "command": "fit-stars"}
 
 
 def test_json_is_one_document(capsys):
     rc = main(["stars", "--site=-33.9,-70.7,2500", "--time", "2024-03-01T03:00:00",
                "--radius", "0.3", "--json"])
     out, _ = capsys.readouterr()
-    if rc != 0:  # no catalogue store on this machine: the error path, still no stdout
-        assert out == ""
+    if rc != 0:  # no catalogue store on this machine: the error path, the JSON error object
+        assert set(json.loads(out)) == {"error", "command"}
         return
     doc = json.loads(out)
     assert set(doc) >= {"stars", "catalog"}

@@ -77,8 +77,10 @@ def test_identify_error_is_one_line(tmp_path, capsys):
     rc = main(["identify", str(frame), "--json"])
     assert rc == 2
     err = capsys.readouterr()
-    assert err.out == ""
-    assert len(err.err.strip().splitlines()) == 1 and "identify: error:" in err.err
+    line = err.err.strip().splitlines()[-1]           # the last line (INFO lines may precede)
+    assert line.startswith("zenith-astrometry identify: error:")
+    assert err.err.count(": error:") == 1 and "Traceback" not in err.err
+    assert json.loads(err.out) == {"error": line, "command": "identify"}
     with pytest.raises(SystemExit):
         main(["identify", str(frame), "--radec", "1,2", "--wcs-hint", "x.wcs"])
 

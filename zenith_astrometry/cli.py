@@ -1,17 +1,28 @@
 """The ``zenith-astrometry`` command line.
 
 Each sub-command lives in ``zenith_astrometry/commands/<name>.py`` with two functions,
-``add_arguments(parser)`` and ``run(args) -> int``; the modules import the heavy core lazily
-so that ``--help`` stays fast. Output rules (docs/cli.md): ``--json`` prints exactly one
-JSON document on stdout; progress, logs and warnings go to stderr; a user error is one line
-on stderr and a non-zero exit.
+``add_arguments(parser)`` and ``run(args) -> int``. Only the module of the sub-command being
+run is imported (``zenith-astrometry --help`` imports none), and the modules import the heavy
+core lazily, so that ``--help`` stays fast.
+
+Output rules (docs/cli.md): ``--json`` prints exactly one JSON document on stdout; progress
+bars, logs and warnings go to stderr (log lines are written above an active progress bar,
+never into it); a user error is one line ``zenith-astrometry COMMAND: error: ...`` on stderr
+and exit status 2 (under ``--json`` also ``{"error": ..., "command": ...}`` on stdout).
+
+Global options (``-q``, ``-v``, ``--log-level``) are accepted before or after the
+sub-command. Our own loggers (``zenith_astrometry.*``) log at INFO by default; every other
+logger (numcodecs, matplotlib, dask, ...) at WARNING unless ``-vv`` or
+``--log-level NAME=LEVEL`` asks for it.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
+import os
 import sys
 import warnings
 
@@ -34,35 +45,169 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "campaign": ("campaign", "many cycles on dask.distributed: per-cycle fixes, table, plot"),
 }
 
+#: the loggers that are "ours": INFO by default, DEBUG with -v, ERROR with -q
+OWN_LOGGERS = ("zenith_astrometry", "zenith_astrometry_banzai")
+_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+PROG = "zenith-astrometry"
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="zenith-astrometry",
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error rule: one line on stderr, exit status 2, and under
+    ``--json`` the JSON error object on stdout."""
+
+    json_requested = False
+
+    def error(self, message):
+        line = f"{self.prog}: error: {message} (see {self.prog} --help)"
+        _report(line, self.prog.removeprefix(PROG).strip() or None, _Parser.json_requested)
+        raise SystemExit(2)
+
+
+def _report(line: str, command: str | None, as_json: bool) -> None:
+    print(line, file=sys.stderr)
+    if as_json:
+        from zenith_astrometry.commands import emit_json
+
+        emit_json({"error": line, "command": command})
+
+
+def _log_level(text: str) -> str:
+    name, _, level = text.rpartition("=")
+    if level.upper() not in _LEVELS:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected LEVEL or LOGGER=LEVEL, LEVEL one of {', '.join(_LEVELS)}")
+    return f"{name}={level.upper()}" if name else level.upper()
+
+
+def _global_options(parser, prefix: str) -> None:
+    """The options every sub-command also accepts (``prefix`` keeps the sub-command's values
+    apart from the top level's; they are merged after parsing)."""
+    g = parser.add_argument_group("global options (before or after the command)")
+    kw = {} if not prefix else {"default": argparse.SUPPRESS}
+    g.add_argument("-q", "--quiet", dest=f"{prefix}quiet", action="store_true",
+                   help="errors only: no progress bars, no log lines, no text summary "
+                        "(the --json document is still printed)", **kw)
+    g.add_argument("-v", "--verbose", dest=f"{prefix}verbose", action="count",
+                   help="our debug log lines (-vv: every library's too); with -v an error "
+                        "also prints its traceback", **({"default": 0} if not prefix else kw))
+    g.add_argument("--log-level", dest=f"{prefix}log_level", action="append", type=_log_level,
+                   metavar="[LOGGER=]LEVEL",
+                   help="level of our log lines (DEBUG, INFO, WARNING, ERROR), or of a named "
+                        "library logger, e.g. --log-level distributed=INFO (repeatable)",
+                   **({"default": []} if not prefix else kw))
+
+
+def _command_in(argv: list[str]) -> str | None:
+    """The sub-command named in ``argv`` (its first positional word), if any."""
+    it = iter(argv)
+    for tok in it:
+        if tok == "--log-level":
+            next(it, None)
+        elif tok.startswith("-"):
+            continue
+        else:
+            return tok if tok in COMMANDS else None
+    return None
+
+
+def build_parser(command: str | None = "*") -> argparse.ArgumentParser:
+    """The argument parser. ``command`` names the one sub-command whose module is imported
+    and whose options are added (``"*"``: all of them; ``None``: none, for the top-level
+    ``--help``)."""
+    parser = _Parser(
+        prog=PROG,
         description="Reduction of digital zenith camera frames to astronomical latitude and "
         "longitude and the deflection of the vertical.",
+        epilog=f"'{PROG} COMMAND --help' for the options of a command; docs/cli.md for "
+        "every command and JSON key.",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
+    _global_options(parser, "")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module, help_text) in COMMANDS.items():
+        if command not in ("*", name):
+            sub.add_parser(name, help=help_text)
+            continue
         mod = importlib.import_module(f"zenith_astrometry.commands.{module}")
-        p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip())
+        p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip(),
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
         mod.add_arguments(p)
+        _global_options(p, "sub_")
         p.set_defaults(_module=mod)
     return parser
 
 
+def _merge_globals(args) -> None:
+    args.quiet = bool(args.quiet or getattr(args, "sub_quiet", False))
+    args.verbose = int(args.verbose or 0) + int(getattr(args, "sub_verbose", 0) or 0)
+    args.log_level = list(args.log_level or []) + list(getattr(args, "sub_log_level", []) or [])
+    for k in ("sub_quiet", "sub_verbose", "sub_log_level"):
+        if hasattr(args, k):
+            delattr(args, k)
+    if args.quiet and hasattr(args, "no_progress"):
+        args.no_progress = True
+
+
+class _StderrHandler(logging.Handler):
+    """Log records to the current ``sys.stderr``; while a tqdm bar is active, through
+    ``tqdm.write`` so that the line goes above the bar instead of into it."""
+
+    def emit(self, record):
+        try:
+            msg = self.format(record)
+            tqdm_mod = sys.modules.get("tqdm")
+            if tqdm_mod is not None and getattr(tqdm_mod.tqdm, "_instances", None):
+                tqdm_mod.tqdm.write(msg, file=sys.stderr)
+            else:
+                sys.stderr.write(msg + "\n")
+                sys.stderr.flush()
+        except Exception:  # pragma: no cover - logging must never raise
+            self.handleError(record)
+
+
+@contextlib.contextmanager
+def _logging(args):
+    """Our loggers at INFO (DEBUG with -v, ERROR with -q, or --log-level), every other one
+    at WARNING (DEBUG with -vv, ERROR with -q, or --log-level NAME=LEVEL); restored after."""
+    own = "ERROR" if args.quiet else ("DEBUG" if args.verbose else "INFO")
+    other = "ERROR" if args.quiet else ("DEBUG" if args.verbose >= 2 else "WARNING")
+    named = {}
+    for spec in args.log_level:
+        name, _, level = spec.rpartition("=")
+        if name:
+            named[name] = level
+        else:
+            own = level
+    levels = {"": other, "py.warnings": "ERROR" if args.quiet else "WARNING"}
+    levels.update(dict.fromkeys(OWN_LOGGERS, own))
+    levels.update(named)
+    root = logging.getLogger()
+    handler = _StderrHandler()
+    handler.setFormatter(logging.Formatter(
+        "%(levelname)s %(name)s: %(message)s" if args.verbose else "%(levelname)s: %(message)s"))
+    saved = {name: logging.getLogger(name or None).level for name in levels}
+    for name, level in levels.items():
+        logging.getLogger(name or None).setLevel(level)
+    root.addHandler(handler)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        for name, level in saved.items():
+            logging.getLogger(name or None).setLevel(level)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit
+    status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    _Parser.json_requested = "--json" in argv
+    parser = build_parser(_command_in(argv))
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(levelname)s: %(message)s",
-        stream=sys.stderr,
-    )
+    _merge_globals(args)
     # Warnings go to stderr through logging, never to stdout; the filters and the hook are
     # restored on return, so that a caller's (e.g. pytest's) warning policy is untouched.
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _logging(args):
         logging.captureWarnings(True)
         if not sys.warnoptions:
             warnings.simplefilter("default")
@@ -72,17 +217,41 @@ def main(argv: list[str] | None = None) -> int:
             logging.captureWarnings(False)
 
 
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        where = exc.filename if exc.filename is not None else ""
+        text = f"{exc.strerror}: {where}" if where else exc.strerror
+    else:
+        text = str(exc)
+    # One line: a wrapped library message may span several (e.g. astropy's format list).
+    lines = text.strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
+
+
 def _run(args) -> int:
+    import time
+
+    json_out = bool(getattr(args, "json", False))
+    log = logging.getLogger("zenith_astrometry.cli")
+    log.debug("%s %s %s; Python %s", PROG, __version__, args.command, sys.version.split()[0])
+    t0 = time.perf_counter()
     try:
-        return int(args._module.run(args) or 0)
-    except ZenithError as exc:
-        # One line: a wrapped library message may span several (e.g. astropy's format list).
-        lines = str(exc).strip().splitlines() or [type(exc).__name__]
-        print(f"zenith-astrometry {args.command}: error: {lines[0]}", file=sys.stderr)
+        if args.quiet and not json_out:
+            with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):
+                rc = int(args._module.run(args) or 0)
+        else:
+            rc = int(args._module.run(args) or 0)
+    except (ZenithError, OSError, ValueError) as exc:
+        if args.verbose:
+            log.debug("traceback of the error below", exc_info=exc)
+        _report(f"{PROG} {args.command}: error: {_one_line(exc)}", args.command, json_out)
         return 2
     except KeyboardInterrupt:
-        print("zenith-astrometry: interrupted", file=sys.stderr)
+        print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
+    log.debug("%s finished after %.2f s with status %d", args.command,
+              time.perf_counter() - t0, rc)
+    return rc
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())

@@ -14,7 +14,7 @@ import logging
 import os
 import sys
 
-from zenith_astrometry.commands import emit_json
+from zenith_astrometry.commands import emit_json, progress
 from zenith_astrometry.exceptions import InputError, ZenithError
 
 log = logging.getLogger(__name__)
@@ -38,6 +38,7 @@ def add_arguments(parser):
                         help="TAN-SIP order of the written WCS and .wcs sidecar (default 3)")
     parser.add_argument("--tpv-order", type=int, default=3, metavar="N",
                         help="TPV polynomial order of the .head sidecar (default 3)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -52,6 +53,8 @@ def _radec(text):
 
 
 def run(args) -> int:
+    from tqdm import tqdm
+
     from zenith_astrometry import stage
 
     if args.sources is not None and len(args.sources) != len(args.frames):
@@ -63,6 +66,8 @@ def run(args) -> int:
     frames_out, skipped = [], []
     groups = ([list(range(len(args.frames)))] if args.cycle
               else [[i] for i in range(len(args.frames))])
+    bar = tqdm(total=len(args.frames), desc="annotate", unit="frame", file=sys.stderr,
+               disable=not progress(args))
     for group in groups:
         prepared = []
         for i in group:
@@ -74,6 +79,7 @@ def run(args) -> int:
                 log.warning("%s skipped: %s", args.frames[i], exc)
                 skipped.append({"file": args.frames[i], "reason": str(exc)})
         if not prepared:
+            bar.update(len(group))
             continue
         try:
             result = stage.solve_cycle(prepared, sip_order=args.sip_order)
@@ -84,9 +90,15 @@ def run(args) -> int:
                 log.warning("%s skipped: %s", p.name, exc)
                 skipped.append({"file": p.name, "reason": str(exc)})
             continue
+        finally:
+            bar.update(len(group))
         frames_out.extend(written)
+    bar.close()
     doc = {"out": os.path.abspath(args.out), "mode": "cycle" if args.cycle else "per-frame",
            "frames": frames_out, "skipped": skipped}
+    failed = "zenith-astrometry annotate: error: no frame could be solved"
+    if not frames_out:  # the failure's error object, within the one JSON document
+        doc.update(error=failed, command="annotate")
     if args.json:
         emit_json(doc)
     else:
@@ -97,6 +109,6 @@ def run(args) -> int:
         for s in skipped:
             print(f"{s['file']}: skipped: {s['reason']}")
     if not frames_out:
-        print("zenith-astrometry annotate: error: no frame could be solved", file=sys.stderr)
+        print(failed, file=sys.stderr)
         return 2
     return 0

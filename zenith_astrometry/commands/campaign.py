@@ -13,7 +13,7 @@ import logging
 import os
 import sys
 
-from zenith_astrometry.commands import emit_json
+from zenith_astrometry.commands import emit_json, progress
 from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
@@ -61,8 +61,11 @@ def run(args) -> int:
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     options = {"prepare": {"instrument": args.config, "keep_data": False}}
     summary = campaign.run_campaign(cycles, args.out, workers=workers,
-                                    scheduler=args.scheduler, progress=not args.no_progress,
+                                    scheduler=args.scheduler, progress=progress(args),
                                     options=options)
+    failed = "zenith-astrometry campaign: error: no cycle could be solved"
+    if summary["n_ok"] == 0:  # the failure's error object, within the one JSON document
+        summary = {**summary, "error": failed, "command": "campaign"}
     if args.json:
         emit_json(summary)
     else:
@@ -76,7 +79,6 @@ def run(args) -> int:
         print(f"{summary['n_ok']} of {summary['n_cycles']} cycles solved in "
               f"{summary['wall_s']:.1f} s ({summary['mode']}); table {summary['table']}")
     if summary["n_ok"] == 0:
-        print("zenith-astrometry campaign: error: no cycle could be solved",
-              file=sys.stderr)
+        print(failed, file=sys.stderr)
         return 2
     return 0

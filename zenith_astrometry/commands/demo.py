@@ -15,6 +15,7 @@ def add_arguments(parser):
                         help="simulation seed (default: the README's)")
     parser.add_argument("--size", type=int, default=None,
                         help="sensor size N instead of 4096 (same field; for quick looks)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true",
                         help="print the JSON summary on stdout (docs/cli.md)")
 
@@ -23,11 +24,11 @@ def run(args) -> int:
     import math
     import sys
 
-    from zenith_astrometry.commands import emit_json
+    from zenith_astrometry.commands import emit_json, progress
     from zenith_astrometry.demo import DEFAULT_SEED, run_demo
 
     s = run_demo(args.out, seed=DEFAULT_SEED if args.seed is None else args.seed,
-                 size=args.size, progress=True)
+                 size=args.size, progress=progress(args))
     if args.json:
         emit_json(s)
         return 0

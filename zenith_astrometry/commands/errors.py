@@ -51,6 +51,7 @@ def add_arguments(parser) -> None:
                         "nothing is written without it")
     parser.add_argument("--rows", type=int, default=None,
                         help="per-star rows printed per case (default all; 0: summaries only)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true",
                         help="print one JSON document (see docs/cli.md, section errors)")
 
@@ -281,7 +282,7 @@ def run(args) -> int:
     import json
 
     from zenith_astrometry import error_analysis as ea
-    from zenith_astrometry.commands import _clean, _default, emit_json
+    from zenith_astrometry.commands import _clean, _default, emit_json, progress
     from zenith_astrometry.exceptions import InputError
 
     if args.rows is not None and args.rows < 0:
@@ -300,7 +301,7 @@ def run(args) -> int:
     from tqdm import tqdm
 
     with tqdm(total=len(cases), desc="errors", unit="case", file=sys.stderr,
-              disable=None) as bar:
+              disable=None if progress(args) else True) as bar:
         results = ea.analyse(model, field_, cases,
                              progress=lambda done, total: bar.update(1))
     bounds = ea.per_axis_bounds(model, ea.Factors(dfocal_mm=1.0, dbeta_arcsec=120.0))

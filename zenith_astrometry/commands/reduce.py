@@ -31,7 +31,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     import os
 
-    from zenith_astrometry.commands import emit_json
+    from zenith_astrometry.commands import emit_json, progress
     from zenith_astrometry.exceptions import InputError
     from zenith_astrometry.reduce import reduce_cycle
 
@@ -46,7 +46,7 @@ def run(args) -> int:
         except Exception as exc:
             raise InputError(f"cannot read the catalogue table {args.catalog}: {exc}") from exc
     res = reduce_cycle(args.frames, args.out, args.config, catalog=cat,
-                       progress=not args.no_progress)
+                       progress=progress(args))
     doc = res.doc
     if args.json:
         emit_json(doc)

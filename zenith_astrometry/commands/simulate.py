@@ -36,6 +36,7 @@ def add_arguments(parser):
                         help="random stars instead of the catalogue (no catalogue needed)")
     parser.add_argument("--workers", type=int, default=None,
                         help="rendering processes (default: up to 2)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -43,7 +44,7 @@ def run(args) -> int:
     import logging
     import os
 
-    from zenith_astrometry.commands import emit_json
+    from zenith_astrometry.commands import emit_json, progress
     from zenith_astrometry.exceptions import InputError
     from zenith_astrometry.simulate import scenario, simulate_cycle, synthetic_star_field
 
@@ -64,7 +65,7 @@ def run(args) -> int:
     sc = scenario(args.scenario, size=args.size, keep=args.keep, **over)
     stars = synthetic_star_field(sc, seed=args.seed) if args.synthetic_stars else None
     cyc = simulate_cycle(sc, args.out, seed=args.seed, stars=stars, workers=args.workers,
-                         progress=True)
+                         progress=progress(args))
     wall = time.perf_counter() - t0
     tr = cyc.truth
     if args.json:
