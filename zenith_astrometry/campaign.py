@@ -44,7 +44,6 @@ from astropy.io import fits
 from astropy.table import Table
 from astropy.time import Time, TimeDelta
 
-from zenith_astrometry import atomic
 from zenith_astrometry.camera import wrap_lon
 from zenith_astrometry.exceptions import InputError, ZenithError
 
@@ -580,60 +579,9 @@ def _write_json(path: str, doc: dict) -> None:
             os.unlink(tmp)
 
 
-def plot_fix_vs_time(table: Table, path: str) -> None:
-    """Plot ξ and η (or Φ, Λ offsets from their mean) with 1σ bars against time.
+def plot_fix_vs_time(table: Table, path: str, reference: dict | None = None) -> None:
+    """ξ and η per cycle against time: :func:`zenith_astrometry.plots.plot_dov_time_series`
+    (kept here as an alias for one release)."""
+    from zenith_astrometry import plots
 
-    The view geodesists use to see anomalous refraction drift over a night: one panel for
-    the north–south and one for the east–west component (arcsec, on the sky), one series
-    per station.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    ok = np.array([s == "ok" for s in table["status"]])
-    t = table[ok]
-    times = Time(list(t["time_utc"]), format="isot", scale="utc")
-    use_dov = np.all(np.isfinite(np.asarray(t["xi_arcsec"], dtype=float)))
-    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
-    for si, station in enumerate(sorted(set(t["station"]))):
-        m = np.array([s == station for s in t["station"]])
-        hours = (times[m].jd - times.jd.min()) * 24.0
-        if use_dov:
-            ns, ew = np.asarray(t["xi_arcsec"])[m], np.asarray(t["eta_arcsec"])[m]
-            sns, sew = np.asarray(t["sigma_xi_arcsec"])[m], np.asarray(t["sigma_eta_arcsec"])[m]
-        else:
-            lat = np.asarray(t["lat_deg"], dtype=float)[m]
-            lon = np.asarray(t["lon_deg"], dtype=float)[m]
-            ns = (lat - lat.mean()) * 3600.0
-            ew = wrap_lon(lon - lon.mean()) * 3600.0 * math.cos(math.radians(lat.mean()))
-            sns = np.asarray(t["sigma_lat_arcsec"])[m]
-            sew = np.asarray(t["sigma_lon_arcsec"])[m]
-        for ax, val, sig in ((axes[0], ns, sns), (axes[1], ew, sew)):
-            line = ax.errorbar(hours, val, yerr=sig, fmt="o-", ms=4, capsize=2,
-                               label=station)
-            w = 1.0 / np.asarray(sig, float) ** 2
-            if np.all(np.isfinite(w)) and len(val) > 1:
-                mean = float(np.sum(w * val) / np.sum(w))
-                chi2 = float(np.sum(w * (np.asarray(val) - mean) ** 2) / (len(val) - 1))
-                ax.axhline(mean, ls="--", lw=0.8, color=line[0].get_color())
-                ax.text(0.01, 0.03 + 0.08 * si, f"weighted mean {mean:.3f}\u2033 \u00b1 "
-                        f"{1 / np.sqrt(np.sum(w)):.3f}\u2033, scatter/\u03c3: "
-                        f"\u221a\u03c7\u00b2\u1d63 = {np.sqrt(chi2):.2f}",
-                        transform=ax.transAxes, fontsize="small")
-    if use_dov:
-        axes[0].set_ylabel("ξ = Φ − φ (arcsec)")
-        axes[1].set_ylabel("η = (Λ − λ) cos φ (arcsec)")
-    else:
-        axes[0].set_ylabel("Φ − mean (arcsec)")
-        axes[1].set_ylabel("(Λ − mean) cos Φ (arcsec)")
-    t0 = times.min().isot if len(times) else ""
-    axes[1].set_xlabel(f"hours since {t0} UTC")
-    axes[0].set_title("Station fix per cycle over the campaign (1σ)")
-    if len(set(t["station"])) > 1:
-        axes[0].legend(fontsize="small")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    atomic.savefig(fig, path)
+    plots.plot_dov_time_series(table, path, reference=reference)

@@ -26,7 +26,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from astropy.table import Table, vstack
 
-from zenith_astrometry import atomic
 from zenith_astrometry.exceptions import InputError, SolveError, ZenithError
 
 log = logging.getLogger(__name__)
@@ -240,6 +239,9 @@ def frame_stars(path, cfg=None, *, key=None, catalog=None, method="sep", mag_lim
     t["dec_cat"] = np.asarray(sub["dec"], float)
     if "mag" in sub.colnames:
         t["mag"] = np.asarray(sub["mag"], float)
+    for colour in ("b_v", "bp_rp"):        # for the quality plot against colour
+        if colour in sub.colnames:
+            t[colour] = np.asarray(sub[colour], float)
     tx = frame.tilt_x_arcsec if frame.has_tiltmeter else 0.0
     ty = frame.tilt_y_arcsec if frame.has_tiltmeter else 0.0
     t["tilt_x"] = np.full(len(st), float(tx))
@@ -435,80 +437,8 @@ def _write_outputs(write, out_dir, fitted, sol, tan, red, provenance, iers, skip
 
 
 def plot_cycle(solution, out_dir, tan=None) -> list:
-    """Two PNGs of a cycle fit (written atomically; returns their paths).
+    """The PNGs of a cycle fit: :func:`zenith_astrometry.plots.plot_cycle` (kept here as
+    an alias for one release; ``residuals.png``, ``fix_per_frame.png``, ``quality_*.png``)."""
+    from zenith_astrometry import plots
 
-    ``residuals.png``: the residuals observed − model of every accepted star at its pixel
-    (0-based, x = column), all frames, arrows exaggerated (scale in the title), rejected
-    stars as red crosses; ``fix_per_frame.png``: each frame's own fix (Φ, Λ·cos Φ against
-    the cycle fix, arcsec, with 1σ bars) in frame order, with the cycle's ±1σ band and the
-    TAN-based fix.
-    """
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    os.makedirs(out_dir, exist_ok=True)
-    paths = []
-
-    def save(fig, name):
-        path = os.path.join(out_dir, name)
-        atomic.savefig(fig, path)
-        paths.append(path)
-
-    r = solution.residuals
-    ok = ~np.asarray(r["rejected"], bool)
-    x, y = np.asarray(r["x"], float), np.asarray(r["y"], float)
-    dx, dy = np.asarray(r["dx"], float), np.asarray(r["dy"], float)
-    m = solution.model
-    rms = max(solution.rms_px, 1e-6)
-    exaggerate = 0.05 * max(m.width, m.height) / (3 * rms)
-    fig, ax = plt.subplots(figsize=(7, 7 * m.height / m.width + 0.6))
-    q = ax.quiver(x[ok], y[ok], dx[ok], dy[ok], angles="xy", scale_units="xy",
-                  scale=1.0 / exaggerate, width=0.002, color="k")
-    ax.quiverkey(q, 0.9, -0.1, 3 * rms, f"{3 * rms:.3f} px", labelpos="W")
-    if (~ok).any():
-        ax.plot(x[~ok], y[~ok], "rx", ms=5, label=f"rejected ({int((~ok).sum())})")
-        ax.legend(loc="lower right", fontsize=8)
-    ax.plot(m.xc, m.yc, "b+", ms=12)
-    ax.set_xlim(-0.5, m.width - 0.5)
-    ax.set_ylim(-0.5, m.height - 0.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [px, 0-based]")
-    ax.set_ylabel("y [px]")
-    ax.set_title(f"residuals, {len(solution.frames)} frame(s), RMS {solution.rms_px:.3f} px "
-                 f"per axis, arrows ×{exaggerate:.0f}; + pivot", fontsize=9)
-    fig.tight_layout()
-    save(fig, "residuals.png")
-
-    st = solution.station()
-    cphi = math.cos(math.radians(st["lat_deg"]))
-    fr = solution.frames
-    idx = np.arange(len(fr))
-    dlat = np.array([(f.lat_deg - st["lat_deg"]) * 3600 for f in fr])
-    dlon = np.array([float((f.lon_deg - st["lon_deg"] + 180) % 360 - 180) * 3600 * cphi
-                     for f in fr])
-    slat = np.array([f.sigma_lat_arcsec for f in fr])
-    slon = np.array([f.sigma_lon_arcsec for f in fr])
-    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    for ax, d, s, name, sc in ((axes[0], dlat, slat, "Φ", st["sigma_lat_arcsec"]),
-                               (axes[1], dlon, slon, "Λ·cos Φ", st["sigma_lon_arcsec"])):
-        ax.errorbar(idx, d, yerr=s, fmt="o", ms=4, capsize=2)
-        ax.axhspan(-sc, sc, color="0.85", label="cycle fit ±1σ")
-        ax.axhline(0, color="k", lw=0.8)
-        if tan is not None and tan.fix:
-            t = (tan.fix["lat_deg"] - st["lat_deg"]) * 3600 if name == "Φ" else float(
-                (tan.fix["lon_deg"] - st["lon_deg"] + 180) % 360 - 180) * 3600 * cphi
-            ax.axhline(t, color="C3", ls="--", lw=1, label="TAN-based fix")
-        ax.set_ylabel(f"{name} − cycle [″]")
-        ax.legend(fontsize=8, loc="upper right")
-    axes[1].set_xticks(idx)
-    axes[1].set_xticklabels([f"{f.rotation_deg:g}°" for f in fr], fontsize=7, rotation=45)
-    axes[1].set_xlabel("frame (turntable angle)")
-    axes[0].set_title(f"fix per frame; cycle Φ = {st['lat_deg']:.7f}° ± "
-                      f"{st['sigma_lat_arcsec']:.3f}″, Λ = {st['lon_deg']:.7f}° ± "
-                      f"{st['sigma_lon_arcsec']:.3f}″", fontsize=9)
-    fig.tight_layout()
-    save(fig, "fix_per_frame.png")
-    return paths
+    return plots.plot_cycle(solution, out_dir, tan)

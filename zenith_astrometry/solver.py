@@ -90,7 +90,8 @@ _JAC_NAME = {"lon": "lon", "lat": "lat", "theta0": "theta", "focal_px": "focal_p
 _ANGLE = {"lon", "lat", "theta0", "axis_x", "axis_y"}
 MIN_STARS_PER_FRAME = 4
 #: input columns copied into :attr:`CycleSolution.residuals` when present
-CARRIED_COLUMNS = ("ra", "dec", "ra_cat", "dec_cat", "pmra", "pmdec", "mag", "flux",
+CARRIED_COLUMNS = ("ra", "dec", "ra_cat", "dec_cat", "pmra", "pmdec", "mag", "b_v", "bp_rp",
+                   "flux",
                    "snr", "sigma_x", "sigma_y", "tilt_x", "tilt_y", "rotation", "time_utc")
 
 
