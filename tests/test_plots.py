@@ -66,7 +66,7 @@ def test_binned_map_finds_a_systematic_pattern_a_quiver_hides():
 def test_pixel_phase_and_a_pixel_locking_bias():
     assert plots.pixel_phase([3.2, 2.7, 5.0, -0.5, 0.49])[:4] == pytest.approx(
         [0.2, -0.3, 0.0, -0.5])
-    x, y, dx, dy, _ = _random_residuals(5000, 3)
+    x, _y, dx, dy, _ = _random_residuals(5000, 3)
     ph = plots.pixel_phase(x)
     assert ph.min() >= -0.5 and ph.max() < 0.5
     biased = dx + 0.04 * np.sin(2 * np.pi * ph)        # centroids pulled to pixel centres
