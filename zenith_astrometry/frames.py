@@ -20,7 +20,8 @@ Conventions (full list in ``docs/frames.md``):
   deg).
 * Tiltmeter: ``TILTX``/``TILTY`` (arcsec, along the sensor's +x/+y, positive when the rotation
   axis leans toward +x/+y; design note section 4). The instrument file may flip each sign,
-  rotate the tiltmeter axes into the sensor axes and remove zero offsets. Missing keywords
+  scale each reading, give each tiltmeter's axis direction (:class:`Tiltmeter`) and remove
+  zero offsets. Missing keywords
   mean *no tiltmeter*: ``tilt_x_arcsec``/``tilt_y_arcsec`` are ``None`` (use zero tilt and
   say so).
 * Meteorology: ``PRESSURE`` (hPa; 0 switches refraction off), ``AMBTEMP`` (°C), ``RELHUM``
@@ -28,7 +29,8 @@ Conventions (full list in ``docs/frames.md``):
 
 An instrument file (TOML) has the tables ``[keywords]`` (our field name → the header keyword
 that holds it), ``[defaults]`` (values used where the header lacks one), ``[tiltmeter]``
-(``sign_x``, ``sign_y``, ``rotation_deg``, ``zero_x_arcsec``, ``zero_y_arcsec``) and
+(``sign_x``, ``sign_y``, ``scale_x``, ``scale_y``, ``rotation_deg``, ``rotation_x_deg``,
+``rotation_y_deg``, ``zero_x_arcsec``, ``zero_y_arcsec``; :class:`Tiltmeter`) and
 ``[image]`` (``hdu``, ``channel``, ``saturation``, ``gain``); see ``docs/frames.md``.
 Keyword arguments of :func:`read_frame` override everything.
 """
@@ -36,6 +38,7 @@ Keyword arguments of :func:`read_frame` override everything.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -50,7 +53,7 @@ from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FIELDS", "FrameData", "load_instrument", "read_frame"]
+__all__ = ["FIELDS", "FrameData", "Tiltmeter", "load_instrument", "read_frame"]
 
 #: GPS time runs behind TAI by a constant 19 s.
 GPS_MINUS_TAI_S = -19.0
@@ -84,7 +87,8 @@ FIELDS: dict[str, tuple[str, ...]] = {
 }
 
 _INSTRUMENT_TABLES = {"keywords", "defaults", "tiltmeter", "image"}
-_TILT_KEYS = {"sign_x", "sign_y", "rotation_deg", "zero_x_arcsec", "zero_y_arcsec"}
+_TILT_KEYS = {"sign_x", "sign_y", "scale_x", "scale_y", "rotation_deg", "rotation_x_deg",
+              "rotation_y_deg", "zero_x_arcsec", "zero_y_arcsec"}
 _IMAGE_KEYS = {"hdu", "channel", "saturation", "gain"}
 _DEFAULT_KEYS = set(FIELDS) | {"time_offset_s", "site_lon_sign"}
 
@@ -160,6 +164,129 @@ class FrameData:
         return float(np.degrees(pix * 1e-3 / self.focal_mm) * 3600.0)
 
 
+@dataclass(frozen=True)
+class Tiltmeter:
+    """The instrument file's ``[tiltmeter]`` table: raw readings → tilt along sensor +x/+y.
+
+    Two tiltmeters ride on the turntable. Tiltmeter X, after its zero offset, sign and scale
+    factor, reads the component of the rotation-axis tilt along its sensitive axis
+    ``a_x = (cos φ_x, sin φ_x)`` in sensor coordinates (+x, +y), tiltmeter Y along
+    ``a_y = (−sin φ_y, cos φ_y)``, with ``φ_x = rotation_deg + rotation_x_deg`` and
+    ``φ_y = rotation_deg + rotation_y_deg`` (degrees from +x toward +y; an angle of 0 puts
+    the X tiltmeter along +x and the Y tiltmeter along +y). So
+
+        m_i = sign_i · scale_i · (raw_i − zero_i) = a_i · t,     t = A⁻¹ m,
+
+    A the matrix with rows a_x, a_y. With ``rotation_x_deg = rotation_y_deg`` the axes are
+    orthogonal and this is ``t = R(rotation)·diag(sign·scale)·(raw − zero)``. The cross angle
+    between the two sensitive axes is ``90° + rotation_y_deg − rotation_x_deg``.
+
+    Units: readings, zero offsets and tilts in arcsec; angles in degrees; ``scale_*`` is
+    dimensionless (arcsec of tilt per arcsec of reading; 1.01 means the tiltmeter reads
+    1 % low). Defaults: sign +1, scale 1, every angle 0, zero 0 (the readings are taken as
+    they are). A zero offset turns with the turntable and the cycle fit's pivot absorbs it;
+    scale and orientation errors read as a station shift (design note, section 4): they come
+    from a calibration run (``zenith-astrometry calibrate-tilt``, docs/tilt-calibration.md).
+    """
+
+    sign_x: int = 1
+    sign_y: int = 1
+    scale_x: float = 1.0
+    scale_y: float = 1.0
+    rotation_deg: float = 0.0
+    rotation_x_deg: float = 0.0
+    rotation_y_deg: float = 0.0
+    zero_x_arcsec: float = 0.0
+    zero_y_arcsec: float = 0.0
+
+    def __post_init__(self):
+        for name in ("sign_x", "sign_y"):
+            if getattr(self, name) not in (1, -1):
+                raise InputError(f"[tiltmeter] {name} must be +1 or -1, not "
+                                 f"{getattr(self, name)!r}")
+        for name in ("scale_x", "scale_y"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+                raise InputError(f"[tiltmeter] {name} must be a positive number, not {v!r}")
+        for name in ("rotation_deg", "rotation_x_deg", "rotation_y_deg", "zero_x_arcsec",
+                     "zero_y_arcsec"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v)):
+                raise InputError(f"[tiltmeter] {name} must be a number, not {v!r}")
+        if abs(math.sin(math.radians(self.cross_angle_deg))) < math.sin(math.radians(10.0)):
+            raise InputError(f"[tiltmeter] the two sensitive axes are {self.cross_angle_deg:g}° "
+                             "apart: they must not be (nearly) parallel")
+
+    @classmethod
+    def from_instrument(cls, instrument) -> Tiltmeter:
+        """From an instrument file (path, parsed dict or None: the defaults)."""
+        return cls.from_table(load_instrument(instrument).get("tiltmeter", {}))
+
+    @classmethod
+    def from_table(cls, table) -> Tiltmeter:
+        """From the ``[tiltmeter]`` table (a dict; None or empty: the defaults)."""
+        table = table or {}
+        bad = set(table) - _TILT_KEYS
+        if bad:
+            raise InputError(f"unknown key(s) {sorted(bad)} in [tiltmeter]")
+        kw = {}
+        for k, v in table.items():
+            if k.startswith("sign_"):
+                if not isinstance(v, int | float) or isinstance(v, bool) or v not in (1, -1):
+                    raise InputError(f"[tiltmeter] {k} must be +1 or -1, not {v!r}")
+                kw[k] = int(v)
+            else:
+                if not isinstance(v, int | float) or isinstance(v, bool):
+                    raise InputError(f"[tiltmeter] {k} must be a number, not {v!r}")
+                kw[k] = float(v)
+        return cls(**kw)
+
+    @property
+    def axis_x_deg(self) -> float:
+        """φ_x: direction of tiltmeter X's sensitive axis, deg from sensor +x toward +y."""
+        return self.rotation_deg + self.rotation_x_deg
+
+    @property
+    def axis_y_deg(self) -> float:
+        """φ_y: tiltmeter Y's sensitive axis is at 90° + φ_y from sensor +x toward +y."""
+        return self.rotation_deg + self.rotation_y_deg
+
+    @property
+    def cross_angle_deg(self) -> float:
+        """Angle between the two sensitive axes (90° for orthogonal tiltmeters)."""
+        return 90.0 + self.rotation_y_deg - self.rotation_x_deg
+
+    def axes(self) -> np.ndarray:
+        """A: (2, 2), rows the unit sensitive axes a_x, a_y in sensor coordinates."""
+        px, py = math.radians(self.axis_x_deg), math.radians(self.axis_y_deg)
+        return np.array([[math.cos(px), math.sin(px)], [-math.sin(py), math.cos(py)]])
+
+    def matrix(self) -> np.ndarray:
+        """M = A⁻¹·diag(sign·scale): t = M·(raw − zero)."""
+        gain = np.diag([self.sign_x * self.scale_x, self.sign_y * self.scale_y])
+        return np.linalg.solve(self.axes(), gain)
+
+    def correct(self, raw_x, raw_y):
+        """Tilt (arcsec) along sensor +x, +y from raw readings (scalars or arrays)."""
+        raw = np.stack([np.asarray(raw_x, dtype=float) - self.zero_x_arcsec,
+                        np.asarray(raw_y, dtype=float) - self.zero_y_arcsec])
+        t = np.einsum("ij,j...->i...", self.matrix(), raw)
+        return t[0], t[1]
+
+    def readings(self, tilt_x, tilt_y):
+        """The inverse of :meth:`correct`: raw readings (arcsec) of a tilt along +x, +y."""
+        t = np.stack([np.asarray(tilt_x, dtype=float), np.asarray(tilt_y, dtype=float)])
+        m = np.einsum("ij,j...->i...", np.linalg.inv(self.matrix()), t)
+        return m[0] + self.zero_x_arcsec, m[1] + self.zero_y_arcsec
+
+    def to_table(self) -> dict:
+        """The ``[tiltmeter]`` table (every key, for an instrument-file fragment)."""
+        return {k: getattr(self, k) for k in ("sign_x", "sign_y", "scale_x", "scale_y",
+                                              "rotation_deg", "rotation_x_deg",
+                                              "rotation_y_deg", "zero_x_arcsec",
+                                              "zero_y_arcsec")}
+
+
 def load_instrument(path) -> dict:
     """Read and check an instrument TOML file (see ``docs/frames.md``)."""
     if path is None:
@@ -184,6 +311,10 @@ def load_instrument(path) -> dict:
         if bad:
             raise InputError(f"instrument file {path}: unknown key(s) {sorted(bad)} in "
                              f"[{table}]")
+    try:
+        Tiltmeter.from_table(cfg.get("tiltmeter", {}))
+    except InputError as exc:
+        raise InputError(f"instrument file {path}: {exc}") from None
     return cfg
 
 
@@ -483,12 +614,7 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
     tx = _float(*_lookup(hdr, cfg, "tilt_x_arcsec"), path)
     ty = _float(*_lookup(hdr, cfg, "tilt_y_arcsec"), path)
     if tx is not None and ty is not None:
-        tcfg = cfg.get("tiltmeter", {})
-        tx = float(tcfg.get("sign_x", 1)) * (tx - float(tcfg.get("zero_x_arcsec", 0.0)))
-        ty = float(tcfg.get("sign_y", 1)) * (ty - float(tcfg.get("zero_y_arcsec", 0.0)))
-        rot_t = np.radians(float(tcfg.get("rotation_deg", 0.0)))
-        tx, ty = (np.cos(rot_t) * tx - np.sin(rot_t) * ty,
-                  np.sin(rot_t) * tx + np.cos(rot_t) * ty)
+        tx, ty = Tiltmeter.from_table(cfg.get("tiltmeter", {})).correct(tx, ty)
         tx, ty = float(tx), float(ty)
     else:
         if (tx is None) != (ty is None):
