@@ -44,6 +44,7 @@ from astropy.io import fits
 from astropy.table import Table
 from astropy.time import Time, TimeDelta
 
+from zenith_astrometry import atomic
 from zenith_astrometry.camera import wrap_lon
 from zenith_astrometry.exceptions import InputError, ZenithError
 
