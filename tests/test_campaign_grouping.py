@@ -97,9 +97,13 @@ def test_manifest_csv_and_json(tmp_path):
     cyc = campaign.read_manifest(str(tmp_path / "m.csv"))
     assert [c.name for c in cyc] == ["c1", "c2"]
     assert cyc[0].files == [str(tmp_path / "x1.fits"), str(tmp_path / "x2.fits")]
-    (tmp_path / "m.json").write_text(json.dumps({"cycles": {"n1": ["/abs/a.fits", "b.fits"]}}))
+    (tmp_path / "m.json").write_text(json.dumps({"cycles": {"n1": ["sub/a.fits", "b.fits"]}}))
     cyc = campaign.read_manifest(str(tmp_path / "m.json"))
-    assert cyc[0].files == ["/abs/a.fits", str(tmp_path / "b.fits")]
+    assert cyc[0].files == [str(tmp_path / "sub" / "a.fits"), str(tmp_path / "b.fits")]
+    # names outside the manifest's folder are refused (docs/reliability.md)
+    (tmp_path / "m.json").write_text(json.dumps({"cycles": {"n1": ["/abs/a.fits", "b.fits"]}}))
+    with pytest.raises(InputError, match="absolute"):
+        campaign.read_manifest(str(tmp_path / "m.json"))
     (tmp_path / "bad.csv").write_text("name,cycle\na,1\n")
     with pytest.raises(InputError, match="no column 'file'"):
         campaign.read_manifest(str(tmp_path / "bad.csv"))
