@@ -38,8 +38,8 @@ def accuracy(method, seeds, sigma=1.3, sky=200.0, rn=5.0, detection="auto"):
     fluxes = [500.0, 1000.0, 2000.0, 5000.0, 20000.0, 100000.0]
     shape = (600, 600)
     gx, gy = np.meshgrid(np.arange(25, 575, 25.0), np.arange(25, 575, 25.0))
-    print(f"\n[accuracy] method={method}, detection={detection}, PSF σ={sigma} px, sky={sky} e-/px, "
-          f"read noise={rn} e-, {seeds} frame(s) of {gx.size} stars per flux")
+    print(f"\n[accuracy] method={method}, detection={detection}, PSF σ={sigma} px, "
+          f"sky={sky} e-/px, read noise={rn} e-, {seeds} frame(s) of {gx.size} stars per flux")
     print(f"{'flux e-':>9} {'SNR':>6} {'rms err px':>11} {'CRB px':>9} {'err/CRB':>8} "
           f"{'stated/err':>10} {'found':>6}")
     rows = []
