@@ -62,9 +62,10 @@ def _mc(rotations, n_real, frame_sigma, seed0):
         t = simulate_star_table(TRUTH, rotations, n_per_frame=30, sigma_px=0.1,
                                 frame_sigma_arcsec=frame_sigma, seed=seed)
         m0 = NOMINAL.replace(xc=TRUTH.xc, yc=TRUTH.yc) if one else NOMINAL
-        # one frame: the common error is a station shift, it cannot be estimated there: give it
+        # one frame: the common error is a station shift, it cannot be estimated there: give it;
+        # the pivot is held at the truth, so its prior σ is 0
         sol = fit_cycle(t, m0, frame_sigma_arcsec=frame_sigma if one else None,
-                        per_frame=False)
+                        per_frame=False, budget={"pivot_sigma_px": 0.0} if one else None)
         out.append(pulls(sol, TRUTH))
     return np.array(out)
 

@@ -15,9 +15,19 @@ import math
 import numpy as np
 from astropy.table import Table
 
-from zenith_astrometry.camera import CameraModel, FrameState
+from zenith_astrometry.camera import (
+    ARCSEC,
+    CameraModel,
+    FrameState,
+    enu_matrix,
+    unit_vector,
+    vector_to_lonlat,
+)
 
-__all__ = ["cycle_rotations", "simulate_star_table"]
+#: Earth rotation rate against the stars (rad/s)
+EARTH_ROTATION_RAD_S = 7.292115146706979e-5
+
+__all__ = ["cycle_rotations", "ground_tilt_readings", "simulate_star_table"]
 
 
 def cycle_rotations(n_positions=8, both_senses=True, start_deg=0.0):
@@ -30,6 +40,7 @@ def cycle_rotations(n_positions=8, both_senses=True, start_deg=0.0):
 def simulate_star_table(truth: CameraModel, rotations, *, n_per_frame=30, sigma_px=0.1,
                         frame_sigma_arcsec=0.0, dbeta_arcsec=None, tilt_arcsec=None,
                         outlier_fraction=0.0, outlier_px=(5.0, 50.0), margin_px=20.0,
+                        common=None, tilt_scale_error=0.0, tilt_rotation_error_deg=0.0,
                         seed=None, rng=None) -> Table:
     """A star table for :func:`zenith_astrometry.solver.fit_cycle` with known truth.
 
@@ -39,11 +50,20 @@ def simulate_star_table(truth: CameraModel, rotations, *, n_per_frame=30, sigma_
     rotations : turntable angles β (deg), one per frame.
     n_per_frame : stars per frame.
     sigma_px : centroid noise per axis (px); written as the ``sigma`` column.
-    frame_sigma_arcsec : 1σ per axis on the sky of the per-frame common shift of the
-        apparent zenith direction (arcsec).
+    frame_sigma_arcsec : 1σ on the sky of the per-frame common shift of the apparent zenith
+        direction (arcsec): one number (per axis) or an (east, north) pair.
     dbeta_arcsec : true Δβ per frame (arcsec), default 0.
-    tilt_arcsec : (K, 2) tiltmeter readings per frame (arcsec, sensor +x / +y); the truth
-        uses them and they are written to the ``tilt_x``, ``tilt_y`` columns.
+    tilt_arcsec : (K, 2) true axis tilt per frame (arcsec, sensor +x / +y); the truth uses
+        it, and the readings written to the ``tilt_x``, ``tilt_y`` columns are it with the
+        tiltmeter errors below.
+    common : errors common to the whole cycle, in the directions the solver is given
+        (``lon``, ``lat``): a dict with any of ``time_s`` (a clock or UT1 error: every
+        direction turned about the Earth's axis by ω·t), ``pole_arcsec`` (x, y: turned about
+        the Earth-fixed x and y axes, a polar-motion error), ``catalog_arcsec`` (x, y, z: a
+        catalogue frame rotation) and ``shift_arcsec`` (east, north: a shift of every frame's
+        apparent zenith, anomalous refraction common to the cycle).
+    tilt_scale_error, tilt_rotation_error_deg : the tiltmeter readings are
+        (1 + scale error)·R(rotation error)·true tilt (a calibration error).
     outlier_fraction : fraction of stars displaced by a random ``outlier_px`` range (px)
         in a random direction (flagged in the ``outlier`` column).
     seed, rng : random generator or its seed.
@@ -52,7 +72,8 @@ def simulate_star_table(truth: CameraModel, rotations, *, n_per_frame=30, sigma_
     -------
     Table with ``id``, ``frame``, ``rotation``, ``x``, ``y``, ``lon``, ``lat``, ``sigma``,
     ``tilt_x``, ``tilt_y``, ``outlier``, and ``x_true``, ``y_true`` (noise-free).
-    ``meta["frame_shift_arcsec"]`` holds the drawn common shifts (east, north).
+    ``meta["frame_shift_arcsec"]`` holds the drawn per-frame shifts (east, north),
+    ``meta["common"]`` the cycle-common errors.
     """
     rng = rng if rng is not None else np.random.default_rng(seed)
     rot = np.asarray(rotations, dtype=float)
@@ -68,9 +89,12 @@ def simulate_star_table(truth: CameraModel, rotations, *, n_per_frame=30, sigma_
     fs = FrameState(rotation_deg=rot[fidx], dbeta_arcsec=dbeta[fidx],
                     tilt_x_arcsec=tilt[fidx, 0], tilt_y_arcsec=tilt[fidx, 1])
     lon, lat = truth.unproject(xt, yt, fs)
-    shifts = rng.normal(0.0, 1.0, (k, 2)) * frame_sigma_arcsec
+    fsig = np.broadcast_to(np.asarray(frame_sigma_arcsec, dtype=float), (2,))
+    shifts = rng.normal(0.0, 1.0, (k, 2)) * fsig
+    common = dict(common or {})
+    shifts = shifts + np.asarray(common.get("shift_arcsec", (0.0, 0.0)), dtype=float)
     xo, yo = xt.copy(), yt.copy()
-    if frame_sigma_arcsec > 0:
+    if np.any(shifts != 0):
         cphi = math.cos(math.radians(truth.lat_deg))
         for i in range(k):
             sel = fidx == i
@@ -81,6 +105,21 @@ def simulate_star_table(truth: CameraModel, rotations, *, n_per_frame=30, sigma_
             fsi = FrameState(rotation_deg=rot[i], dbeta_arcsec=dbeta[i],
                              tilt_x_arcsec=tilt[i, 0], tilt_y_arcsec=tilt[i, 1])
             xo[sel], yo[sel] = m.project(lon[sel], lat[sel], fsi)
+    # the directions the solver is given carry the cycle-common errors (rigid rotations)
+    rotvec = np.zeros(3)
+    rotvec[2] += EARTH_ROTATION_RAD_S * float(common.get("time_s", 0.0))
+    rotvec[:2] += np.asarray(common.get("pole_arcsec", (0.0, 0.0)), dtype=float) * ARCSEC
+    rotvec += np.asarray(common.get("catalog_arcsec", (0.0, 0.0, 0.0)), dtype=float) * ARCSEC
+    if np.any(rotvec != 0):
+        from scipy.spatial.transform import Rotation
+
+        v = Rotation.from_rotvec(rotvec).apply(unit_vector(lon, lat))
+        lon, lat = vector_to_lonlat(v)
+    # tiltmeter readings with a scale and orientation error
+    a = math.radians(tilt_rotation_error_deg)
+    rmat = (1.0 + tilt_scale_error) * np.array([[math.cos(a), -math.sin(a)],
+                                                [math.sin(a), math.cos(a)]])
+    reading = tilt @ rmat.T
     x_true, y_true = xo.copy(), yo.copy()
     xo = xo + rng.normal(0.0, sigma_px, k * n)
     yo = yo + rng.normal(0.0, sigma_px, k * n)
@@ -102,10 +141,30 @@ def simulate_star_table(truth: CameraModel, rotations, *, n_per_frame=30, sigma_
     t["lon"] = lon
     t["lat"] = lat
     t["sigma"] = np.full(k * n, float(sigma_px))
-    t["tilt_x"] = tilt[fidx, 0]
-    t["tilt_y"] = tilt[fidx, 1]
+    t["tilt_x"] = reading[fidx, 0]
+    t["tilt_y"] = reading[fidx, 1]
     t["outlier"] = outlier
     t["x_true"] = x_true
     t["y_true"] = y_true
     t.meta["frame_shift_arcsec"] = shifts.tolist()
+    t.meta["common"] = {k_: np.asarray(v).tolist() for k_, v in common.items()}
     return t
+
+
+def ground_tilt_readings(truth: CameraModel, rotations, east_arcsec, north_arcsec,
+                         dbeta_arcsec=None) -> np.ndarray:
+    """(K, 2) components along the sensor's +x, +y of a rotation-axis tilt fixed to the
+    ground (the direction the axis leans to: east, north components in arcsec) in each frame:
+    what ideal tiltmeters on the turntable read (design note section 4)."""
+    rot = np.asarray(rotations, dtype=float)
+    k = len(rot)
+    dbeta = np.zeros(k) if dbeta_arcsec is None else np.broadcast_to(
+        np.asarray(dbeta_arcsec, dtype=float), (k,))
+    plain = truth.replace(axis_x_arcsec=0.0, axis_y_arcsec=0.0)
+    enu = enu_matrix(truth.lon_deg, truth.lat_deg)
+    tau = east_arcsec * enu[0] + north_arcsec * enu[1]
+    out = np.empty((k, 2))
+    for i in range(k):
+        m = plain.rotation_matrix(FrameState(rotation_deg=rot[i], dbeta_arcsec=dbeta[i]))
+        out[i] = m[0] @ tau, m[1] @ tau
+    return out

@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from astropy.table import Table
 
+from zenith_astrometry.budget import budget_config
 from zenith_astrometry.camera import (
     ARCSEC,
     CameraModel,
@@ -89,6 +90,10 @@ _JAC_NAME = {"lon": "lon", "lat": "lat", "theta0": "theta", "focal_px": "focal_p
              "k1": "k1", "k2": "k2"}
 _ANGLE = {"lon", "lat", "theta0", "axis_x", "axis_y"}
 MIN_STARS_PER_FRAME = 4
+#: frames from which the per-frame error is estimated by direction (east, north) by default
+MIN_FRAMES_DIRECTIONAL = 6
+#: likelihood-ratio threshold (χ²₁, 95 %) for one per-frame component per direction ("auto")
+LR_DIRECTIONAL = 3.841
 #: input columns copied into :attr:`CycleSolution.residuals` when present
 CARRIED_COLUMNS = ("ra", "dec", "ra_cat", "dec_cat", "pmra", "pmdec", "mag", "flux",
                    "snr", "sigma_x", "sigma_y", "tilt_x", "tilt_y", "rotation", "time_utc")
@@ -133,6 +138,22 @@ class _Stars:
         k = self.fidx
         return FrameState(rotation_deg=self.rotation[k], dbeta_arcsec=np.asarray(dbeta_arcsec)[k],
                           tilt_x_arcsec=self.tilt_x[k], tilt_y_arcsec=self.tilt_y[k])
+
+
+def _counts(value) -> dict:
+    """Stars left out before the fit, by reason (``frame_info[key]["excluded"]``): a dict
+    reason -> count, checked."""
+    if not value:
+        return {}
+    if not isinstance(value, dict):
+        raise InputError("frame_info 'excluded' must map a reason to a number of stars")
+    out = {}
+    for k, v in value.items():
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+            raise InputError(f"frame_info 'excluded' count for {k!r} must be a non-negative "
+                             "integer")
+        out[str(k)] = int(v)
+    return out
 
 
 def _column(table, name, default=None):
@@ -365,8 +386,14 @@ def _seg(a, starts):
     return np.add.reduceat(a, starts, axis=0)
 
 
+def _var_pair(var_f) -> np.ndarray:
+    """The per-frame variance components (east, north on the sky, arcsec²) as an array (2,)."""
+    return np.broadcast_to(np.asarray(var_f, dtype=float), (2,)).copy()
+
+
 class _GLS:
-    """Normal equations of ``C = var_s·diag(σ²) + var_f·blockdiag(U Uᵀ)`` (Woodbury per frame)."""
+    """Normal equations of ``C = var_s·diag(σ²) + blockdiag(U Σ_f Uᵀ)``, Σ_f = diag(var_f)
+    (east, north), by the Woodbury identity per frame."""
 
     def __init__(self, jmat, umat, r, sigma, active, fidx, starts, var_s, var_f):
         self.j, self.u, self.r = jmat, umat, r
@@ -385,6 +412,7 @@ class _GLS:
         self._uar1 = _seg(np.einsum("nai,na->ni", self.u, ar), self.starts)      # (K,2)
         self._n1 = np.einsum("nap,naq->pq", self.j, aj)
         self._b1 = np.einsum("nap,na->p", self.j, ar)
+        self._rar1 = float(np.sum(self.r * ar))
         self.set_var(var_s, var_f)
 
     def set_var(self, var_s, var_f):
@@ -395,12 +423,34 @@ class _GLS:
         self.g = self._g1 * q
         self.uaj = self._uaj1 * q
         self.uar = self._uar1 * q
-        if var_f > 0:
-            self.minv = var_f * np.linalg.inv(np.eye(2)[None] + var_f * self.g)
+        vf = _var_pair(var_f)
+        self.var_f = vf
+        g = self.g
+        if np.any(vf > 0):
+            # (Σ⁻¹ + G)⁻¹ = Σ (I + G Σ)⁻¹ with Σ = diag(var_east, var_north): valid at 0;
+            # the 2×2 inverse and determinant written out (this runs inside the REML search)
+            d0, d1 = vf
+            m00 = 1.0 + g[:, 0, 0] * d0
+            m01 = g[:, 0, 1] * d1
+            m10 = g[:, 1, 0] * d0
+            m11 = 1.0 + g[:, 1, 1] * d1
+            det = m00 * m11 - m01 * m10
+            minv = np.empty_like(g)
+            minv[:, 0, 0] = d0 * m11 / det
+            minv[:, 0, 1] = -d0 * m01 / det
+            minv[:, 1, 0] = -d1 * m10 / det
+            minv[:, 1, 1] = d1 * m00 / det
+            self.minv = minv
+            self._logdet_m = float(np.sum(np.log(det)))
         else:
-            self.minv = np.zeros_like(self.g)
-        self.n = self._n1 * q - np.einsum("kip,kij,kjq->pq", self.uaj, self.minv, self.uaj)
-        self.b = self._b1 * q - np.einsum("kip,kij,kj->p", self.uaj, self.minv, self.uar)
+            self.minv = np.zeros_like(g)
+            self._logdet_m = 0.0
+        p = self.uaj.shape[2]
+        uaj2 = self.uaj.reshape(-1, p)
+        mu = np.matmul(self.minv, self.uar[:, :, None])[:, :, 0]              # (K, 2)
+        self.n = self._n1 * q - uaj2.T @ np.matmul(self.minv, self.uaj).reshape(-1, p)
+        self.b = self._b1 * q - uaj2.T @ mu.reshape(-1)
+        self._rvr = self._rar1 * q - float(np.sum(self.uar * mu))
 
     def cinv(self, v):
         """C⁻¹ v for v (N, 2) or (N, 2, P)."""
@@ -448,18 +498,20 @@ class _GLS:
         """
         n_obs = 2.0 * self.act.sum()
         p = self.n.shape[0]
-        rvr = float(np.sum(self.r * self.cinv(self.r)))
+        rvr = self._rvr
         d = np.sqrt(np.diag(self.n))
         ns = self.n / d[:, None] / d[None, :]
-        sol = np.linalg.solve(ns, self.b / d) / d
-        ypy = rvr - float(self.b @ sol)
-        _, logdet_ns = np.linalg.slogdet(ns)
-        logdet_n = logdet_ns + 2.0 * float(np.sum(np.log(d)))
-        act = self.act > 0
-        logdet_v = 2.0 * float(np.sum(np.log(self.sig2[act])))
-        if self.var_f > 0:
-            _, ld = np.linalg.slogdet(np.eye(2)[None] + self.var_f * self.g)
-            logdet_v += float(np.sum(ld))
+        try:
+            lc = np.linalg.cholesky(ns)
+        except np.linalg.LinAlgError as exc:
+            raise SolveError("the fit is singular: the parameters are degenerate") from exc
+        z = np.linalg.solve(lc, self.b / d)
+        ypy = rvr - float(z @ z)
+        logdet_n = 2.0 * float(np.sum(np.log(np.diag(lc)))) + 2.0 * float(np.sum(np.log(d)))
+        if not hasattr(self, "_logdet_a"):
+            act = self.act > 0
+            self._logdet_a = 2.0 * float(np.sum(np.log(self.sig2[act])))
+        logdet_v = self._logdet_a + self._logdet_m
         dof = n_obs - p
         ypy = max(ypy, 1e-300)
         return -0.5 * (dof * math.log(ypy) + logdet_v + logdet_n), ypy / dof
@@ -469,15 +521,28 @@ def _variance_components(jmat, umat, r, st, active, var_s, var_f, estimate_s, es
                          lam_scale, floor2=0.0, estimate_floor=False):
     """REML estimates of (var_s, var_f, floor²) at fixed Jacobian and residual.
 
-    ``estimate_f``: maximise the profile restricted likelihood over λ = var_f / var_s ≥ 0
-    (bounded Brent search in log λ plus the boundary λ = 0). Otherwise var_f is held and
+    ``var_f`` is the pair (east, north) of per-frame variance components (arcsec² on the
+    sky). ``estimate_f``: ``"isotropic"`` (or True) maximises the profile restricted
+    likelihood over one λ = var_f / var_s ≥ 0 shared by both directions (bounded Brent
+    search in log λ plus the boundary λ = 0); ``"directional"`` over (λ_east, λ_north), a
+    bounded Nelder–Mead search in log λ started at the isotropic optimum, with the boundaries
+    λ_east = 0 and λ_north = 0 (each a Brent search) and λ = 0. Otherwise var_f is held and
     var_s (if ``estimate_s``) is the REML value, i.e. the reduced χ² of the weighted fit.
+    ``"auto"``: both, and the directional pair only when the likelihood-ratio statistic
+    2·(l_directional − l_isotropic) exceeds :data:`LR_DIRECTIONAL` (χ²₁ at 95 %).
     ``estimate_floor``: also maximise over τ = floor² ≥ 0 (px², added in quadrature to every
     given σ before the common scale var_s), an outer Brent search with the boundary τ = 0.
+    Returns (var_s, var_f pair, floor², {"model": the per-frame model used, "lr": the
+    likelihood-ratio statistic}).
     """
-    from scipy.optimize import minimize_scalar
+    from scipy.optimize import minimize, minimize_scalar
 
     sig2 = st.sigma * st.sigma
+    var_f = _var_pair(var_f)
+    choice = {"model": estimate_f or "held", "lr": float("nan")}
+    if estimate_f is True:
+        estimate_f = "isotropic"
+    lo, hi = math.log(lam_scale) - 18.0, math.log(lam_scale) + 10.0
 
     def profile(tau):
         """(loglik, var_s, var_f) maximised over λ at floor² = tau."""
@@ -487,15 +552,40 @@ def _variance_components(jmat, umat, r, st, active, var_s, var_f, estimate_s, es
             gls.set_var(1.0, lam)
             return gls.restricted_loglik()
 
-        if estimate_f:
-            lo, hi = math.log(lam_scale) - 18.0, math.log(lam_scale) + 10.0
-            res = minimize_scalar(lambda t: -at(math.exp(t))[0], bounds=(lo, hi),
+        def brent(make):
+            res = minimize_scalar(lambda t: -at(make(math.exp(t)))[0], bounds=(lo, hi),
                                   method="bounded", options={"xatol": 1e-3})
-            l_in, vs_in = at(math.exp(res.x))
+            return math.exp(res.x), -res.fun
+
+        if estimate_f:
             l0, vs0 = at(0.0)
-            if l0 >= l_in:
-                return l0, vs0, 0.0
-            return l_in, vs_in, math.exp(res.x) * vs_in
+            cands = [(l0, vs0, np.zeros(2))]
+            lam_i, _ = brent(lambda v: v)
+            l_i, vs_i = at(lam_i)
+            cands.append((l_i, vs_i, np.array([lam_i, lam_i])))
+            if estimate_f in ("directional", "auto"):
+                # log λ from lo (λ ≈ 0: 10⁻⁸ of one star's noise) to hi; the boundaries
+                # λ_east = 0, λ_north = 0 are checked at the optimum of the other
+                t0 = math.log(max(lam_i, lam_scale * 1e-3))
+                res = minimize(lambda t: -at(np.exp(np.clip(t, lo, hi)))[0],
+                               np.array([t0, t0]), method="Nelder-Mead",
+                               bounds=[(lo, hi), (lo, hi)],
+                               options={"xatol": 1e-2, "fatol": 1e-6, "maxiter": 300,
+                                        "initial_simplex": np.array(
+                                            [[t0, t0], [t0 + 1.5, t0], [t0, t0 + 1.5]])})
+                lam_d = np.exp(np.clip(res.x, lo, hi))
+                for lam_c in (lam_d, lam_d * [1.0, 0.0], lam_d * [0.0, 1.0]):
+                    lc_, vsc = at(lam_c)
+                    cands.append((lc_, vsc, lam_c))
+            iso = max(cands[:2], key=lambda c: c[0])
+            best = max(cands, key=lambda c: c[0])
+            lr = 2.0 * (best[0] - iso[0])
+            if estimate_f == "auto" and lr <= LR_DIRECTIONAL:
+                best = iso
+            choice["model"] = ("isotropic" if best is iso else "directional")
+            choice["lr"] = lr
+            ll, vs, lam = best
+            return ll, vs, lam * vs
         if not estimate_s:
             return at(var_f / var_s)[0], var_s, var_f
         vs = var_s
@@ -504,22 +594,23 @@ def _variance_components(jmat, umat, r, st, active, var_s, var_f, estimate_s, es
             ll, nvs = at(var_f / vs)
             done = abs(nvs - vs) <= 1e-8 * vs
             vs = nvs
-            if done or var_f == 0:
+            if done or not np.any(var_f > 0):
                 break
         return ll, vs, var_f
 
     if not estimate_floor:
         _, vs, vf = profile(floor2)
-        return vs, vf, floor2
+        return vs, vf, floor2, choice
     med = float(np.median(sig2[active]))
-    lo, hi = math.log(med) - 12.0, math.log(med) + 6.0
-    res = minimize_scalar(lambda t: -profile(math.exp(t))[0], bounds=(lo, hi),
+    flo, fhi = math.log(med) - 12.0, math.log(med) + 6.0
+    res = minimize_scalar(lambda t: -profile(math.exp(t))[0], bounds=(flo, fhi),
                           method="bounded", options={"xatol": 1e-2})
     l_in, vs_in, vf_in = profile(math.exp(res.x))
+    c_in = dict(choice)
     l0, vs0, vf0 = profile(0.0)
     if l0 >= l_in:
-        return vs0, vf0, 0.0
-    return vs_in, vf_in, math.exp(res.x)
+        return vs0, vf0, 0.0, choice
+    return vs_in, vf_in, math.exp(res.x), c_in
 
 
 @dataclass
@@ -528,12 +619,13 @@ class _EngineResult:
     dbeta: np.ndarray
     cov: np.ndarray
     var_s: float
-    var_f: float
+    var_f: np.ndarray          # (east, north) arcsec² on the sky
     r: np.ndarray
     chi2: float
     n_iter: int
     converged: bool
     floor2: float = 0.0
+    frame_model: dict = field(default_factory=dict)
 
 
 def _engine(model, dbeta, stars: _Stars, spec: _Spec, active, var_s, var_f, *,
@@ -554,11 +646,12 @@ def _engine(model, dbeta, stars: _Stars, spec: _Spec, active, var_s, var_f, *,
     r, fs = _residuals(model, dbeta, stars)
     converged = False
     it = 0
+    choice = {"model": estimate_f or "held", "lr": float("nan")}
     for it in range(1, max_iter + 1):  # noqa: B007
         jmat, umat = _jacobian(model, fs, stars, spec)
         # variance components at the linearised solution (fixed Jacobian)
         if estimate_s or estimate_f or estimate_floor:
-            var_s, var_f, floor2 = _variance_components(
+            var_s, var_f, floor2, choice = _variance_components(
                 jmat, umat, r, stars, active, var_s, var_f, estimate_s, estimate_f, lam_scale,
                 floor2=floor2, estimate_floor=estimate_floor)
             st_eff = _with_floor(stars, floor2)
@@ -586,8 +679,9 @@ def _engine(model, dbeta, stars: _Stars, spec: _Spec, active, var_s, var_f, *,
     jmat, umat = _jacobian(model, fs, stars, spec)
     gls = _GLS(jmat, umat, r, st_eff.sigma, active, stars.fidx, stars.starts, var_s, var_f)
     cov = gls.covariance()
-    return _EngineResult(model=model, dbeta=dbeta, cov=cov, var_s=var_s, var_f=var_f, r=r,
-                         chi2=gls.chi2(r), n_iter=it, converged=converged, floor2=floor2)
+    return _EngineResult(model=model, dbeta=dbeta, cov=cov, var_s=var_s,
+                         var_f=_var_pair(var_f), r=r, chi2=gls.chi2(r), n_iter=it,
+                         converged=converged, floor2=floor2, frame_model=choice)
 
 
 def _with_floor(stars: _Stars, floor2: float) -> _Stars:
@@ -625,6 +719,7 @@ class FrameSolution:
     sigma_lat_arcsec: float = float("nan")
     time_utc: str | None = None
     file: str | None = None
+    excluded: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -682,6 +777,11 @@ class CycleSolution:
     notes: list = field(default_factory=list)
     geodetic: tuple | None = None
     error_budget: dict = field(default_factory=dict)
+    frame_sigma_east_arcsec: float = 0.0
+    frame_sigma_north_arcsec: float = 0.0
+    frame_components: str = "isotropic"
+    systematic: dict = field(default_factory=dict)
+    excluded: dict = field(default_factory=dict)
 
     # -- station -----------------------------------------------------------------------------
     @property
@@ -697,29 +797,83 @@ class CycleSolution:
         i = [self.covariance_names.index("lon"), self.covariance_names.index("lat")]
         return self.covariance[np.ix_(i, i)]
 
-    def station(self) -> dict:
-        """``lat_deg``, ``lon_deg``, ``sigma_lat_arcsec``, ``sigma_lon_arcsec`` (on the sky,
-        σ_Λ·cos Φ) and the correlation ``corr_lat_lon``."""
+    @property
+    def sky_covariance(self) -> np.ndarray:
+        """Statistical 2×2 covariance of (Φ, Λ·cos Φ) on the sky, arcsec²."""
         c = self.station_covariance
-        slon = math.sqrt(c[0, 0])
-        slat = math.sqrt(c[1, 1])
+        cphi = math.cos(math.radians(self.model.lat_deg))
+        j = np.array([[0.0, 1.0], [cphi, 0.0]])
+        return j @ c @ j.T
+
+    @property
+    def systematic_covariance(self) -> np.ndarray:
+        """2×2 covariance of (Φ, Λ·cos Φ) of the terms common to the cycle, arcsec²."""
+        if not self.systematic:
+            return np.zeros((2, 2))
+        return np.asarray(self.systematic["covariance"]["matrix"], dtype=float)
+
+    @property
+    def total_covariance(self) -> np.ndarray:
+        """Statistical plus systematic covariance of (Φ, Λ·cos Φ), arcsec²."""
+        return self.sky_covariance + self.systematic_covariance
+
+    def station(self) -> dict:
+        """``lat_deg``, ``lon_deg``, ``sigma_lat_arcsec``, ``sigma_lon_arcsec`` (the
+        statistical σ of the cycle; Λ on the sky, σ_Λ·cos Φ) and the correlation
+        ``corr_lat_lon``; the same σ as ``sigma_lat_stat_arcsec``/``sigma_lon_stat_arcsec``,
+        the systematic budget's ``…_sys_…``, their quadrature sum ``…_total_…`` and
+        ``corr_lat_lon_total``."""
+        c = self.sky_covariance
+        slat, slon = math.sqrt(c[0, 0]), math.sqrt(c[1, 1])
+        cs = self.systematic_covariance
+        ct = c + cs
+        tlat, tlon = math.sqrt(ct[0, 0]), math.sqrt(ct[1, 1])
         return {"lat_deg": self.model.lat_deg, "lon_deg": float(wrap_lon(self.model.lon_deg)),
-                "sigma_lat_arcsec": slat,
-                "sigma_lon_arcsec": slon * math.cos(math.radians(self.model.lat_deg)),
-                "corr_lat_lon": float(c[0, 1] / (slon * slat))}
+                "sigma_lat_arcsec": slat, "sigma_lon_arcsec": slon,
+                "corr_lat_lon": float(c[0, 1] / (slon * slat)),
+                "sigma_lat_stat_arcsec": slat, "sigma_lon_stat_arcsec": slon,
+                "sigma_lat_sys_arcsec": math.sqrt(cs[0, 0]),
+                "sigma_lon_sys_arcsec": math.sqrt(cs[1, 1]),
+                "sigma_lat_total_arcsec": tlat, "sigma_lon_total_arcsec": tlon,
+                "corr_lat_lon_total": float(ct[0, 1] / (tlat * tlon))}
 
     def dov(self) -> dict | None:
-        """Deflection of the vertical ξ = Φ − φ, η = (Λ − λ)·cos φ (arcsec) and their 1σ."""
+        """Deflection of the vertical ξ = Φ − φ, η = (Λ − λ)·cos φ (arcsec) and their 1σ:
+        ``sigma_xi_arcsec``/``sigma_eta_arcsec`` statistical (as ``…_stat_…``), ``…_sys_…``
+        the systematic budget, ``…_total_…`` both."""
         if self.geodetic is None:
             return None
         glon, glat = self.geodetic
-        c = self.station_covariance
+        st = self.station()
         cphi = math.cos(math.radians(glat))
-        return {"xi_arcsec": (self.model.lat_deg - glat) * 3600.0,
-                "eta_arcsec": float(wrap_lon(self.model.lon_deg - glon)) * 3600.0 * cphi,
-                "sigma_xi_arcsec": math.sqrt(c[1, 1]),
-                "sigma_eta_arcsec": math.sqrt(c[0, 0]) * cphi,
-                "geodetic_lat_deg": glat, "geodetic_lon_deg": glon}
+        k = cphi / math.cos(math.radians(self.model.lat_deg))   # σ_η = σ_Λ·cos φ
+        out = {"xi_arcsec": (self.model.lat_deg - glat) * 3600.0,
+               "eta_arcsec": float(wrap_lon(self.model.lon_deg - glon)) * 3600.0 * cphi,
+               "sigma_xi_arcsec": st["sigma_lat_arcsec"],
+               "sigma_eta_arcsec": st["sigma_lon_arcsec"] * k,
+               "geodetic_lat_deg": glat, "geodetic_lon_deg": glon}
+        for part in ("stat", "sys", "total"):
+            out[f"sigma_xi_{part}_arcsec"] = st[f"sigma_lat_{part}_arcsec"]
+            out[f"sigma_eta_{part}_arcsec"] = st[f"sigma_lon_{part}_arcsec"] * k
+        return out
+
+    def budget_table(self) -> Table:
+        """The systematic budget as a Table: ``term``, ``description``, ``value``, ``unit``,
+        ``sigma_lat_arcsec``, ``sigma_lon_arcsec`` (on the sky), ``source``; then the rows
+        ``systematic``, ``statistical`` and ``total``."""
+        st = self.station()
+        rows = [(r["term"], r["description"], float(r["value"]), r["unit"],
+                 float(r["sigma_lat_arcsec"]), float(r["sigma_lon_arcsec"]), r["source"])
+                for r in self.systematic.get("terms", [])]
+        for part, what in (("sys", "systematic (quadrature sum of the terms)"),
+                           ("stat", "statistical (the cycle fit)"),
+                           ("total", "total")):
+            rows.append(({"sys": "systematic", "stat": "statistical"}.get(part, part), what,
+                         float("nan"), "", st[f"sigma_lat_{part}_arcsec"],
+                         st[f"sigma_lon_{part}_arcsec"], ""))
+        return Table(rows=rows, names=("term", "description", "value", "unit",
+                                       "sigma_lat_arcsec", "sigma_lon_arcsec", "source"),
+                     dtype=(str, str, float, str, float, float, str))
 
     def error_table(self) -> Table:
         """The fitted error parameters against the nominal model, like the paper's Table 5.
@@ -762,6 +916,9 @@ class CycleSolution:
                 "matrix": self.covariance.tolist()},
             "sigma_scale": self.sigma_scale,
             "frame_sigma_arcsec": self.frame_sigma_arcsec,
+            "frame_sigma_east_arcsec": self.frame_sigma_east_arcsec,
+            "frame_sigma_north_arcsec": self.frame_sigma_north_arcsec,
+            "frame_components": self.frame_components,
             "frame_sigma_estimated": self.frame_sigma_estimated,
             "floor_px": self.floor_px,
             "chi2_reduced": self.chi2_reduced,
@@ -773,6 +930,8 @@ class CycleSolution:
             "converged": self.converged,
             "notes": list(self.notes),
             "error_budget": self.error_budget,
+            "systematic_budget": self.systematic,
+            "excluded": dict(self.excluded),
             "rejected": self.rejected,
         }
 
@@ -816,7 +975,8 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
               width=None, height=None, parity=None, sense=None, fix_pivot=None,
               fit_distortion=False, fit_axis=False, dbeta_constraint="sum",
               frame_sigma_arcsec=None, robust=True, clip=4.0, mode="lm",
-              max_iter=50, frame_info=None, per_frame=True, floor=None) -> CycleSolution:
+              max_iter=50, frame_info=None, per_frame=True, floor=None,
+              frame_components="auto", budget=None) -> CycleSolution:
     """Fit the camera model to the stars of one frame or a cycle; the station fix.
 
     Parameters
@@ -833,8 +993,13 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
     fit_distortion : fit k1, k2 about the principal point (held at ``model0``'s).
     fit_axis : fit the optical-axis offset (cycle only; second-order effect, weakly determined).
     dbeta_constraint : "sum" (Σ Δβ_k = 0) or "first" (Δβ of the first frame = 0).
-    frame_sigma_arcsec : the per-frame common error (arcsec on the sky); None estimates it
-        (REML) in a cycle of ≥ 4 frames and sets it to 0 for fewer frames.
+    frame_sigma_arcsec : the per-frame common error (arcsec on the sky per axis; one number
+        or an (east, north) pair); None estimates it (REML) in a cycle of ≥ 4 frames and
+        uses the budget's ``frame_sigma_arcsec`` (default 0.3″) for fewer frames.
+    frame_components : ``"auto"`` (default: from 6 frames on, one component per direction,
+        east–west and north–south, when the likelihood ratio against one shared component
+        exceeds χ²₁(95 %) = 3.84, else one shared; with 4–5 frames one shared),
+        ``"isotropic"`` or ``"directional"`` (always one per direction).
     robust : iterative σ-clipping at ``clip`` × robust scale (2-D residual).
     mode : "lm" (default) or "paper" (see the module docstring).
     frame_info : optional dict frame label -> dict with ``time_utc`` and ``file``.
@@ -843,6 +1008,11 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
         scale): None/0 none (default), a number to hold it, ``"estimate"`` to estimate it as a
         third variance component (REML) — for centroid σ that are too optimistic for the
         brightest stars (PSF, trailing, catalogue errors).
+    budget : the instrument file's ``[budget]`` table (dict; keys in
+        :data:`zenith_astrometry.budget.BUDGET_KEYS`, docs/frames.md): σ of the terms common
+        to the cycle (time offset, Earth orientation, anomalous refraction, tiltmeter scale
+        and orientation, catalogue frame), the per-frame error where it cannot be estimated,
+        and the prior σ of a held pivot. Missing keys take the defaults of docs/solver.md.
 
     Returns
     -------
@@ -919,18 +1089,36 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
                                           if dbeta_constraint == "sum"
                                           else "Δβ of the first frame = 0"))
     paper = mode == "paper"
+    bcfg = budget_config(budget)
+    if frame_components not in ("auto", "isotropic", "directional"):
+        raise InputError("frame_components must be 'auto', 'isotropic' or 'directional', not "
+                         f"{frame_components!r}")
     if frame_sigma_arcsec is not None:
-        var_f, estimate_f = float(frame_sigma_arcsec) ** 2, False
-        notes.append(f"per-frame error component fixed at {float(frame_sigma_arcsec):.4g} arcsec")
+        fs_pair = _var_pair(np.asarray(frame_sigma_arcsec, dtype=float))
+        if not np.all(np.isfinite(fs_pair)):
+            raise InputError("frame_sigma_arcsec must be one number or an (east, north) pair")
+        var_f, estimate_f, frame_how = fs_pair**2, False, "given"
+        notes.append("per-frame error component fixed at "
+                     + (f"{fs_pair[0]:.4g} arcsec" if fs_pair[0] == fs_pair[1] else
+                        f"{fs_pair[0]:.4g} arcsec east, {fs_pair[1]:.4g} arcsec north"))
     elif paper:
-        var_f, estimate_f = 0.0, False
+        var_f, estimate_f, frame_how = 0.0, False, "none"
         notes.append("paper mode: no per-frame error component (independent stars)")
     elif k >= 4:
-        var_f, estimate_f = None, True
+        var_f = None
+        if frame_components == "auto":
+            estimate_f = "auto" if k >= MIN_FRAMES_DIRECTIONAL else "isotropic"
+        else:
+            estimate_f = frame_components
     else:
-        var_f, estimate_f = 0.0, False
-        notes.append(f"per-frame error component not estimable from {k} frame(s): set to 0 "
-                     "(give frame_sigma_arcsec to include it)")
+        fsd = bcfg["frame_sigma_arcsec"]
+        var_f, estimate_f, frame_how = fsd**2, False, "budget"
+        src = ("the instrument file's [budget] frame_sigma_arcsec"
+               if "frame_sigma_arcsec" in bcfg["_given"] else
+               "the default of docs/solver.md (≈ 0.3″ per frame, VESTA)")
+        notes.append(f"per-frame error component not estimable from {k} frame(s): "
+                     f"{fsd:.4g} arcsec from {src} is included in σ "
+                     "(give frame_sigma_arcsec to change it)")
     if var_f is None:
         # start at a quarter of the star noise of one star, as an arcsec shift on the sky
         var_f = (0.5 * float(np.median(st.sigma)) * start.scale_arcsec) ** 2
@@ -988,12 +1176,25 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
                 break
             active = new_active
             res = _engine(res.model, res.dbeta, st, spec, active, res.var_s,
-                          max(res.var_f, 1e-8) if estimate_f else res.var_f,
+                          np.maximum(res.var_f, 1e-8) if estimate_f else res.var_f,
                           estimate_s=True, estimate_f=estimate_f, mode=mode,
                           max_iter=max_iter, floor2=res.floor2, estimate_floor=estimate_floor)
     if estimate_f:
-        notes.append(f"per-frame error component estimated (REML): σ_f = "
-                     f"{math.sqrt(res.var_f):.4g} arcsec")
+        frame_how = res.frame_model.get("model", estimate_f)
+        lr = res.frame_model.get("lr", float("nan"))
+        why = ("" if not math.isfinite(lr) else
+               f"; likelihood ratio against one shared component 2Δl = {lr:.3g}"
+               + ("" if estimate_f != "auto" else
+                  f", {'above' if frame_how == 'directional' else 'not above'} "
+                  f"{LR_DIRECTIONAL:.2f} (χ²₁, 95 %)"))
+        if frame_how == "directional":
+            notes.append("per-frame error components estimated by direction (REML): σ_f = "
+                         f"{math.sqrt(res.var_f[0]):.4g} arcsec east–west, "
+                         f"{math.sqrt(res.var_f[1]):.4g} arcsec north–south" + why)
+        else:
+            notes.append("per-frame error component estimated (REML), the same in both "
+                         f"directions ({k} frames): σ_f = {math.sqrt(res.var_f[0]):.4g} "
+                         "arcsec" + why)
     if estimate_floor:
         notes.append(f"error floor estimated (REML): {math.sqrt(res.floor2):.4g} px added in "
                      "quadrature to the given σ (before the common scale)")
@@ -1002,10 +1203,28 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
                      "given σ")
     if not res.converged:
         notes.append(f"the iteration did not converge in {max_iter} steps")
+    pivot_prior = None
+    if fix_pivot and not paper:
+        pivot_prior = bcfg["pivot_sigma_px"]
+        if pivot_prior > 0:
+            gp = _response(res, st, spec, active, _pivot_shift(res, st), station_only=False)
+            res.cov = res.cov + pivot_prior**2 * (gp @ gp.T)
+            g = gp[[spec.names.index("lon"), spec.names.index("lat")]]
+            src = ("the instrument file's [budget] pivot_sigma_px"
+                   if "pivot_sigma_px" in bcfg["_given"] else "the default of docs/solver.md")
+            cphi = math.cos(math.radians(res.model.lat_deg))
+            notes.append(f"the held pivot's prior uncertainty ({pivot_prior:.3g} px per axis, "
+                         f"{src}) is included in σ: it adds "
+                         f"{math.hypot(g[1, 0], g[1, 1]) * pivot_prior:.3g}″ to Φ and "
+                         f"{math.hypot(g[0, 0], g[0, 1]) * pivot_prior * cphi:.3g}″ to Λ·cos Φ "
+                         "(one frame cannot locate the pivot)")
+    systematic = _systematic_budget(res, st, spec, active, bcfg, frame_info, pivot_prior)
     sol = _assemble(res, st, spec, nominal, active, norm, notes, geodetic=geodetic,
                     mode=mode, dbeta_constraint=dbeta_constraint, pivot_fixed=fix_pivot,
                     estimate_f=estimate_f, frame_info=frame_info, per_frame=per_frame,
                     fit_distortion=fit_distortion, fit_axis=fit_axis)
+    sol.systematic = systematic
+    sol.frame_components = frame_how
     # carry the catalogue columns through (for ZA_STARS): input order is kept
     src = stars if isinstance(stars, Table) else Table(stars)
     for name in CARRIED_COLUMNS:
@@ -1117,7 +1336,11 @@ def _assemble(res: _EngineResult, st: _Stars, spec: _Spec, nominal, active, norm
             tilt_x_arcsec=float(st.tilt_x[i]), tilt_y_arcsec=float(st.tilt_y[i]),
             n_stars=int(ok.sum()), n_rejected=int((sel & ~active).sum()),
             rms_px=rms_px(r[ok, 0], r[ok, 1]), time_utc=fi.get("time_utc"),
-            file=fi.get("file")))
+            file=fi.get("file"), excluded=_counts(fi.get("excluded"))))
+    excluded = {}
+    for fr in frames:
+        for name, n in fr.excluded.items():
+            excluded[name] = excluded.get(name, 0) + n
     if per_frame and k > 1:
         _per_frame_fixes(res, st, frames, active)
     elif k == 1:
@@ -1131,7 +1354,9 @@ def _assemble(res: _EngineResult, st: _Stars, spec: _Spec, nominal, active, norm
     return CycleSolution(
         model=model, nominal=nominal, frames=frames, parameters=params, sigma=sigma,
         covariance=cov, covariance_names=cnames, residuals=tab, rejected=rejected,
-        sigma_scale=math.sqrt(res.var_s), frame_sigma_arcsec=math.sqrt(res.var_f),
+        sigma_scale=math.sqrt(res.var_s), frame_sigma_arcsec=math.sqrt(np.mean(res.var_f)),
+        frame_sigma_east_arcsec=math.sqrt(res.var_f[0]),
+        frame_sigma_north_arcsec=math.sqrt(res.var_f[1]), excluded=excluded,
         floor_px=math.sqrt(res.floor2),
         frame_sigma_estimated=estimate_f, chi2_reduced=res.chi2 / max(dof, 1),
         n_stars=int(active.sum()), n_iter=res.n_iter, converged=res.converged, mode=mode,
@@ -1160,6 +1385,107 @@ def _error_budget(res: _EngineResult, st: _Stars, spec: _Spec, active) -> dict:
                      "sigma_lon_arcsec": math.sqrt(c[0, 0]) * cphi}
     out["achieved"] = {"sigma_lat_arcsec": math.sqrt(res.cov[1, 1]),
                        "sigma_lon_arcsec": math.sqrt(res.cov[0, 0]) * cphi}
+    return out
+
+
+def _response(res: _EngineResult, st: _Stars, spec: _Spec, active, dr,
+              station_only=True) -> np.ndarray:
+    """Change of the station (Λ, Φ in arcsec of angle) per unit of m perturbations.
+
+    ``dr`` (N, 2, m): the change of the modelled pixel positions of every star for a unit
+    change of each of m quantities the fit holds (pivot, tiltmeter readings); the fitted
+    parameters then move by −(Jᵀ C⁻¹ J)⁻¹ Jᵀ C⁻¹ dr (the sign is irrelevant for a σ).
+    Returns (2, m), or (P, m) for all fitted parameters when not ``station_only``.
+    """
+    jmat, umat = _jacobian(res.model, st.frame_state(res.dbeta), st, spec)
+    gls = _GLS(jmat, umat, res.r, _with_floor(st, res.floor2).sigma, active, st.fidx,
+               st.starts, res.var_s, res.var_f)
+    b = np.einsum("nap,naq->pq", jmat, gls.cinv(dr))
+    g = gls.covariance() @ b
+    if not station_only:
+        return g
+    return g[[spec.names.index("lon"), spec.names.index("lat")]]
+
+
+def _pivot_shift(res: _EngineResult, st: _Stars) -> np.ndarray:
+    """(N, 2, 2) image change per px of pivot x and y."""
+    jac = res.model.jacobian(st.lon, st.lat, st.frame_state(res.dbeta), parameters=["xc", "yc"])
+    return np.stack([np.stack(jac["xc"], axis=1), np.stack(jac["yc"], axis=1)], axis=2)
+
+
+def _tilt_shifts(res: _EngineResult, st: _Stars) -> np.ndarray:
+    """(N, 2, 2) image change for a relative scale error (per unit) and an orientation error
+    (per radian) of the tiltmeter readings."""
+    jac = res.model.jacobian(st.lon, st.lat, st.frame_state(res.dbeta),
+                             parameters=["tilt_x", "tilt_y"])
+    jx = np.stack(jac["tilt_x"], axis=1)    # px per rad
+    jy = np.stack(jac["tilt_y"], axis=1)
+    tx = (st.tilt_x[st.fidx] * ARCSEC)[:, None]
+    ty = (st.tilt_y[st.fidx] * ARCSEC)[:, None]
+    scale = jx * tx + jy * ty
+    rotation = -jx * ty + jy * tx
+    return np.stack([scale, rotation], axis=2)
+
+
+def _systematic_budget(res: _EngineResult, st: _Stars, spec: _Spec, active, bcfg, frame_info,
+                       pivot_prior) -> dict:
+    """The terms common to the cycle (zenith_astrometry.budget) as a σ of Φ and Λ·cos Φ."""
+    from zenith_astrometry.budget import BUDGET_DEFAULTS, shift_terms
+
+    lat = res.model.lat_deg
+    cphi = math.cos(math.radians(lat))
+    times = None
+    if isinstance(frame_info, dict):
+        tt = [v.get("time_utc") for v in frame_info.values() if isinstance(v, dict)]
+        tt = [t for t in tt if t]
+        if tt:
+            try:
+                from astropy.time import Time
+
+                times = list(np.atleast_1d(Time(tt, scale="utc").mjd))
+            except ValueError:
+                times = None
+    rows = shift_terms(bcfg, lat, times)
+    cov = np.zeros((2, 2))                       # (Φ, Λ·cos Φ), arcsec²
+    for r in rows:
+        cov += np.diag([r["sigma_lat_arcsec"] ** 2, r["sigma_lon_arcsec"] ** 2])
+    tilt = np.hypot(st.tilt_x, st.tilt_y)
+    if np.any(tilt > 0):
+        g = _response(res, st, spec, active, _tilt_shifts(res, st))
+        g = (g * np.array([[cphi], [1.0]]))[[1, 0]]     # rows (Φ, Λ·cos Φ), arcsec
+        given = bcfg["_given"]
+        for j, key, unit, f in ((0, "tilt_scale", "1", 1.0),
+                                (1, "tilt_rotation_deg", "deg", math.radians(1.0))):
+            sig = bcfg[key]
+            v = g[:, j] * sig * f
+            cov += np.outer(v, v)
+            rows.append({
+                "term": key.replace("_deg", ""),
+                "description": ("tiltmeter scale × the measured axis tilt" if j == 0 else
+                                "tiltmeter orientation × the measured axis tilt"),
+                "value": sig, "unit": unit, "sigma_lat_arcsec": abs(float(v[0])),
+                "sigma_lon_arcsec": abs(float(v[1])),
+                "corr_lat_lon": float(np.sign(v[0] * v[1])) if v[0] * v[1] else 0.0,
+                "axis_tilt_arcsec": float(np.hypot(*g[:, 0])),
+                "source": ("instrument file [budget]" if key in given
+                           else BUDGET_DEFAULTS[key][2])})
+    else:
+        for key in ("tilt_scale", "tilt_rotation"):
+            rows.append({"term": key, "description": "no tiltmeter readings (zero tilt)",
+                         "value": 0.0, "unit": "", "sigma_lat_arcsec": 0.0,
+                         "sigma_lon_arcsec": 0.0, "corr_lat_lon": 0.0,
+                         "source": "no TILTX/TILTY: the axis tilt is not corrected and not "
+                                   "in this budget"})
+    out = {
+        "terms": rows,
+        "covariance": {"names": ["lat", "lon_sky"], "unit": "arcsec2", "matrix": cov.tolist()},
+        "sigma_lat_arcsec": math.sqrt(cov[0, 0]),
+        "sigma_lon_arcsec": math.sqrt(cov[1, 1]),
+    }
+    if pivot_prior:
+        out["pivot_prior_px"] = pivot_prior
+        out["pivot_note"] = ("the held pivot's prior uncertainty is part of the statistical "
+                             "σ (it is a parameter with a prior), not of this table")
     return out
 
 
