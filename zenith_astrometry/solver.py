@@ -95,7 +95,8 @@ MIN_FRAMES_DIRECTIONAL = 6
 #: likelihood-ratio threshold (χ²₁, 95 %) for one per-frame component per direction ("auto")
 LR_DIRECTIONAL = 3.841
 #: input columns copied into :attr:`CycleSolution.residuals` when present
-CARRIED_COLUMNS = ("ra", "dec", "ra_cat", "dec_cat", "pmra", "pmdec", "mag", "flux",
+CARRIED_COLUMNS = ("ra", "dec", "ra_cat", "dec_cat", "pmra", "pmdec", "mag", "b_v", "bp_rp",
+                   "flux",
                    "snr", "sigma_x", "sigma_y", "tilt_x", "tilt_y", "rotation", "time_utc")
 
 
