@@ -120,6 +120,10 @@ def primary_keywords(hdr, solution, i, provenance, tan_fix):
     _set(hdr, "ZA_ELAT", st["sigma_lat_arcsec"], "[arcsec] 1 sigma of Phi")
     _set(hdr, "ZA_ELON", st["sigma_lon_arcsec"], "[arcsec] 1 sigma of Lambda on sky (x cos Phi)")
     _set(hdr, "ZA_CLL", st["corr_lat_lon"], "correlation of Phi and Lambda")
+    _set(hdr, "ZA_SLAT", st["sigma_lat_sys_arcsec"], "[arcsec] systematic sigma of Phi (budget)")
+    _set(hdr, "ZA_SLON", st["sigma_lon_sys_arcsec"], "[arcsec] systematic sigma of Lambda on sky")
+    _set(hdr, "ZA_TLAT", st["sigma_lat_total_arcsec"], "[arcsec] total sigma of Phi")
+    _set(hdr, "ZA_TLON", st["sigma_lon_total_arcsec"], "[arcsec] total sigma of Lambda on sky")
     dov = solution.dov()
     if dov is not None:
         _set(hdr, "ZA_XI", dov["xi_arcsec"], "[arcsec] DOV xi = Phi - phi (north-south)")
@@ -169,6 +173,10 @@ def primary_keywords(hdr, solution, i, provenance, tan_fix):
     _set(hdr, "ZA_SIGS", solution.sigma_scale, "scale of the centroid sigmas (REML)")
     _set(hdr, "ZA_SIGF", solution.frame_sigma_arcsec, "[arcsec] per-frame common error")
     _set(hdr, "ZA_SIGFE", bool(solution.frame_sigma_estimated), "ZA_SIGF estimated (REML)")
+    _set(hdr, "ZA_SFEW", solution.frame_sigma_east_arcsec,
+         "[arcsec] per-frame common error east-west")
+    _set(hdr, "ZA_SFNS", solution.frame_sigma_north_arcsec,
+         "[arcsec] per-frame common error north-south")
     _set(hdr, "ZA_FLOOR", solution.floor_px, "[pix] error floor added to the centroid sigmas")
     _set(hdr, "ZA_CHI2", solution.chi2_reduced, "reduced chi2 of the cycle fit")
     _set(hdr, "ZA_MODE", solution.mode, "solver mode")
@@ -387,11 +395,8 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
     csky = j @ c @ j.T
     times = [f.get("time_utc") for f in d["frames"]]
     doc = {
-        "station": {k: st[k] for k in ("lat_deg", "lon_deg", "sigma_lat_arcsec",
-                                       "sigma_lon_arcsec", "corr_lat_lon")},
-        "dov": None if dov is None else {k: dov[k] for k in (
-            "xi_arcsec", "eta_arcsec", "sigma_xi_arcsec", "sigma_eta_arcsec",
-            "geodetic_lat_deg", "geodetic_lon_deg")},
+        "station": dict(st),
+        "dov": None if dov is None else dict(dov),
         "parameters": d["parameters"],
         "sigma": d["sigma"],
         "error_parameters": d["error_parameters"],
@@ -421,6 +426,11 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
         "converged": d["converged"],
         "notes": d["notes"],
         "error_budget": d["error_budget"],
+        "systematic_budget": d["systematic_budget"],
+        "frame_sigma_east_arcsec": d["frame_sigma_east_arcsec"],
+        "frame_sigma_north_arcsec": d["frame_sigma_north_arcsec"],
+        "frame_components": d["frame_components"],
+        "excluded": d["excluded"],
         "provenance": {"software_version": __version__, **(provenance or {})},
     }
     if tan is not None:

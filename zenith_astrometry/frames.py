@@ -86,7 +86,7 @@ FIELDS: dict[str, tuple[str, ...]] = {
     "gain": ("GAIN", "EGAIN"),
 }
 
-_INSTRUMENT_TABLES = {"keywords", "defaults", "tiltmeter", "image"}
+_INSTRUMENT_TABLES = {"keywords", "defaults", "tiltmeter", "image", "budget"}
 _TILT_KEYS = {"sign_x", "sign_y", "scale_x", "scale_y", "rotation_deg", "rotation_x_deg",
               "rotation_y_deg", "zero_x_arcsec", "zero_y_arcsec"}
 _IMAGE_KEYS = {"hdu", "channel", "saturation", "gain"}
@@ -313,6 +313,10 @@ def load_instrument(path) -> dict:
                              f"[{table}]")
     try:
         Tiltmeter.from_table(cfg.get("tiltmeter", {}))
+        if "budget" in cfg:
+            from zenith_astrometry.budget import budget_config
+
+            budget_config(cfg["budget"])
     except InputError as exc:
         raise InputError(f"instrument file {path}: {exc}") from None
     return cfg

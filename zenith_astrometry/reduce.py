@@ -35,7 +35,7 @@ __all__ = ["FrameStars", "ReduceResult", "frame_stars", "load_config", "plot_cyc
 
 #: keys of the ``[solver]`` table of the instrument file (passed to fit_cycle)
 SOLVER_KEYS = {"mode", "clip", "robust", "frame_sigma_arcsec", "fit_distortion", "fit_axis",
-               "dbeta_constraint", "parity", "sense", "fix_pivot", "floor"}
+               "dbeta_constraint", "parity", "sense", "fix_pivot", "floor", "frame_components"}
 #: keys of the ``[reduce]`` table
 REDUCE_KEYS = {"method", "mag_limit", "store", "refraction", "apparent_frame", "tan",
                "sip_order", "exclude_flags", "plots"}
@@ -363,7 +363,8 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
     opts = {k: v for k, v in solver_opts.items()}
     # real centroid σ are optimistic for the brightest stars: estimate an error floor
     opts.setdefault("floor", "estimate")
-    sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info, **opts)
+    sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info,
+                    budget=cfg.get("budget"), **opts)
     rej = np.asarray(sol.residuals["rejected"])
     tan = None
     if red.get("tan", True):

@@ -27,7 +27,8 @@ from zenith_astrometry.camera import (
 #: Earth rotation rate against the stars (rad/s)
 EARTH_ROTATION_RAD_S = 7.292115146706979e-5
 
-__all__ = ["cycle_rotations", "ground_tilt_readings", "simulate_star_table"]
+__all__ = ["cycle_rotations", "ground_tilt_readings", "simulate_budget_cycle",
+           "simulate_star_table"]
 
 
 def cycle_rotations(n_positions=8, both_senses=True, start_deg=0.0):
@@ -168,3 +169,47 @@ def ground_tilt_readings(truth: CameraModel, rotations, east_arcsec, north_arcse
         m = plain.rotation_matrix(FrameState(rotation_deg=rot[i], dbeta_arcsec=dbeta[i]))
         out[i] = m[0] @ tau, m[1] @ tau
     return out
+
+
+def simulate_budget_cycle(truth: CameraModel, rotations, *, budget=None, common=True,
+                          axis_tilt_arcsec=3.0, n_per_frame=30, sigma_px=0.05,
+                          frame_sigma_arcsec=0.0, seed=None, rng=None) -> Table:
+    """A star table whose cycle-common errors are drawn at the systematic budget.
+
+    ``budget``: a ``[budget]`` table (docs/frames.md; defaults as in
+    :mod:`zenith_astrometry.budget`, the Earth-orientation σ from ``eop_age_days`` or the
+    rapid-value level). With ``common`` every term is drawn once for the cycle: a clock offset
+    and a UT1 error (time, σ ``time_offset_ms`` and the UT1 σ), a pole error (σ per axis), a
+    catalogue frame rotation (σ per axis), anomalous refraction common to the cycle (σ per
+    axis) and the tiltmeter scale and orientation errors on a ground-fixed axis tilt of
+    ``axis_tilt_arcsec`` in a random azimuth (the truth uses the true tilt, the table's
+    readings carry the errors). Without ``common`` the tilt is read exactly and nothing else is
+    added. ``frame_sigma_arcsec``: the per-frame error, one number or an (east, north) pair.
+    ``meta["common"]`` holds the drawn values.
+    """
+    from zenith_astrometry.budget import budget_config, eop_sigmas
+
+    rng = rng if rng is not None else np.random.default_rng(seed)
+    cfg = budget_config(budget)
+    ut1_ms, pole_mas, _ = eop_sigmas(cfg, None)
+    az = rng.uniform(0.0, 2.0 * np.pi)
+    east, north = axis_tilt_arcsec * math.sin(az), axis_tilt_arcsec * math.cos(az)
+    tilt = ground_tilt_readings(truth, rotations, east, north)
+    draws = {}
+    scale_err = rot_err = 0.0
+    if common:
+        draws = {
+            "time_s": 1e-3 * (rng.normal(0.0, cfg["time_offset_ms"]) + rng.normal(0.0, ut1_ms)),
+            "pole_arcsec": rng.normal(0.0, pole_mas * 1e-3, 2),
+            "catalog_arcsec": rng.normal(0.0, cfg["catalog_arcsec"], 3),
+            "shift_arcsec": rng.normal(0.0, cfg["refraction_arcsec"], 2),
+        }
+        scale_err = float(rng.normal(0.0, cfg["tilt_scale"]))
+        rot_err = float(rng.normal(0.0, cfg["tilt_rotation_deg"]))
+    t = simulate_star_table(truth, rotations, n_per_frame=n_per_frame, sigma_px=sigma_px,
+                            frame_sigma_arcsec=frame_sigma_arcsec, tilt_arcsec=tilt,
+                            common=draws, tilt_scale_error=scale_err,
+                            tilt_rotation_error_deg=rot_err, rng=rng)
+    t.meta["common"].update({"tilt_scale_error": scale_err, "tilt_rotation_error_deg": rot_err,
+                             "axis_tilt_east_arcsec": east, "axis_tilt_north_arcsec": north})
+    return t

@@ -151,6 +151,10 @@ def run(args) -> int:
         "converged": doc["converged"],
         "notes": doc["notes"],
         "error_budget": doc["error_budget"],
+        "systematic_budget": doc["systematic_budget"],
+        "frame_sigma_east_arcsec": doc["frame_sigma_east_arcsec"],
+        "frame_sigma_north_arcsec": doc["frame_sigma_north_arcsec"],
+        "frame_components": doc["frame_components"],
     }
     if tan is not None:
         td = tan.to_dict()
