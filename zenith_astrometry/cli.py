@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "annotate": ("annotate", "generic pipeline stage: annotated FITS + SCAMP .head (TPV) and "
                  "astrometry.net .wcs (TAN-SIP) sidecars"),
     "campaign": ("campaign", "many cycles on dask.distributed: per-cycle fixes, table, plot"),
+    "calibrate-tilt": ("calibrate_tilt", "tiltmeter scale factors and orientations from a run"),
 }
 
 

@@ -1,0 +1,216 @@
+"""Tiltmeter calibration from simulated runs (star tables, fixed seeds).
+
+The run: a levelled cycle and deliberate axis tilts at evenly spaced azimuths, read by
+tiltmeters whose true scale factors and axis orientations differ from the instrument file.
+Checks: the estimated [tiltmeter] values agree with the truth within 3σ and σ is small enough
+for 0.1 % in scale and 0.05° in orientation; the fix bias of a 1 % scale error with the
+paper's 3″ axis tilt (≈ 0.03″) is there with the readings as they are and gone (< 3σ) with
+the calibrated table; the command writes a valid instrument-file fragment.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from zenith_astrometry import simulate as S
+from zenith_astrometry.cli import main
+from zenith_astrometry.exceptions import InputError, SolveError
+from zenith_astrometry.frames import Tiltmeter, load_instrument
+from zenith_astrometry.simulate_calibration import calibration_star_tables, calibration_tilts
+from zenith_astrometry.solver import fit_cycle
+from zenith_astrometry.tiltcal import calibrate, compose, cycle_axis
+
+KEYS = ("scale_x", "scale_y", "rotation_x_deg", "rotation_y_deg")
+ROT = np.arange(8) * 45.0          # 8 positions (fast); the calibration works per frame
+TRUE = Tiltmeter(scale_x=1.01, scale_y=1.004, rotation_x_deg=0.4, rotation_y_deg=-0.25)
+
+
+@pytest.fixture(scope="module")
+def camera():
+    sc = S.scenario("paper")
+    cam = sc.camera()
+    return cam, cam.replace(focal_mm=sc.focal_mm, xc=None, yc=None)
+
+
+@pytest.fixture(scope="module")
+def run(camera):
+    cam, model0 = camera
+    tabs = calibration_star_tables(cam, calibration_tilts(8, 60.0), TRUE, rotations=ROT,
+                                   n_per_frame=25, seed=11)
+    axes = [cycle_axis(t, model0, name=f"c{i}") for i, t in enumerate(tabs)]
+    return tabs, axes, calibrate(axes)
+
+
+def test_recovers_scale_and_orientation(run):
+    _, _, cal = run
+    for k in KEYS:
+        err = getattr(cal.tiltmeter, k) - getattr(TRUE, k)
+        sig = cal.tiltmeter_sigma[k]
+        assert abs(err) < 3 * sig, (k, err, sig)
+        # the run resolves 0.1 % of scale and 0.05° of orientation at 3σ
+        assert 3 * sig < (1e-3 if k.startswith("scale") else 0.05), (k, sig)
+    # signs and the common rotation are the current (default) file's
+    assert (cal.tiltmeter.sign_x, cal.tiltmeter.sign_y, cal.tiltmeter.rotation_deg) == (1, 1, 0)
+    # the tiltmeter noise (0.05″ per reading) is estimated
+    assert cal.reading_sigma_arcsec == pytest.approx(0.05, rel=0.2)
+    # each cycle's tilt: the levelled one near zero, the others 60″
+    mags = [c["tilt_arcsec"] for c in cal.cycles]
+    assert mags[0] < 0.1 and all(abs(m - 60.0) < 0.5 for m in mags[1:])
+
+
+def test_plumb_line_of_the_run(run, camera):
+    cam, _ = camera
+    _, _, cal = run
+    st = cal.station
+    de = (st["lon_deg"] - cam.lon_deg) * 3600 * math.cos(math.radians(cam.lat_deg))
+    dn = (st["lat_deg"] - cam.lat_deg) * 3600
+    assert abs(de) < 3 * st["sigma_lon_arcsec"] and abs(dn) < 3 * st["sigma_lat_arcsec"]
+
+
+def test_bias_of_a_scale_error_disappears(camera):
+    """A 1 % scale error with a 3″ axis tilt biases the fix by ≈ 0.03″; after calibration
+    the bias is below 3σ (σ of the fix and of the calibration propagated)."""
+    cam, model0 = camera
+    one_pct = Tiltmeter(scale_x=1.01, scale_y=1.01)
+    az = math.radians(40.0)
+    tau = 3.0 * np.array([math.sin(az), math.cos(az)])
+    (tab,) = calibration_star_tables(cam, [tau], one_pct, n_per_frame=40, sigma_px=0.01,
+                                     frame_sigma_arcsec=0.0, reading_noise_arcsec=0.0,
+                                     seed=5)
+    # calibrate the same tiltmeters (the run above with their truth swapped in)
+    tabs = calibration_star_tables(cam, calibration_tilts(8, 60.0), one_pct, rotations=ROT,
+                                   n_per_frame=25, seed=12)
+    cal1 = calibrate([cycle_axis(t, model0, name=str(i)) for i, t in enumerate(tabs)])
+    raw = np.asarray(tab.meta["raw_readings_arcsec"])
+    k = np.array([int(f[-2:]) for f in tab["frame"]])
+    cphi = math.cos(math.radians(cam.lat_deg))
+    errs = {}
+    for label, tm in (("raw", Tiltmeter()), ("calibrated", cal1.tiltmeter)):
+        t = tab.copy()
+        rx, ry = tm.correct(raw[:, 0], raw[:, 1])
+        t["tilt_x"], t["tilt_y"] = rx[k], ry[k]
+        sol = fit_cycle(t, model0, per_frame=False)
+        s = sol.station()
+        errs[label] = (np.array([(sol.model.lon_deg - cam.lon_deg) * 3600 * cphi,
+                                 (sol.model.lat_deg - cam.lat_deg) * 3600]),
+                       np.array([s["sigma_lon_arcsec"], s["sigma_lat_arcsec"]]))
+    sig_cal = 3.0 * (max(cal1.tiltmeter_sigma["scale_x"], cal1.tiltmeter_sigma["scale_y"])
+                     + math.radians(max(cal1.tiltmeter_sigma["rotation_x_deg"],
+                                        cal1.tiltmeter_sigma["rotation_y_deg"])))
+    e_raw, s_raw = errs["raw"]
+    e_cal, s_cal = errs["calibrated"]
+    # readings 1 % low: the fitted plumb line is the axis minus 0.99 τ, i.e. n + 0.0099 τ
+    want = tau * (1 - 1 / 1.01)
+    assert np.hypot(*want) == pytest.approx(0.0297, abs=1e-4)
+    np.testing.assert_array_less(np.abs(e_raw - want), 3 * np.hypot(s_raw, sig_cal))
+    assert np.all(np.abs(e_raw) > 10 * s_raw)
+    np.testing.assert_array_less(np.abs(e_cal), 3 * np.hypot(s_cal, sig_cal))
+
+
+def test_composes_with_the_current_table(camera):
+    """Readings already corrected for signs and a 90° mounting: the calibration composes."""
+    cam, model0 = camera
+    current = Tiltmeter(sign_y=-1, rotation_deg=90.0)
+    true = Tiltmeter(sign_y=-1, rotation_deg=90.0, scale_x=0.992, rotation_x_deg=-0.3,
+                     rotation_y_deg=0.2, zero_x_arcsec=1.5)
+    tabs = calibration_star_tables(cam, calibration_tilts(4, 60.0, level=False), true,
+                                   current=current, rotations=ROT, n_per_frame=20, seed=3)
+    cal = calibrate([cycle_axis(t, model0, name=str(i)) for i, t in enumerate(tabs)], current)
+    got = cal.tiltmeter
+    assert (got.sign_x, got.sign_y, got.rotation_deg) == (1, -1, 90.0)
+    for k in (*KEYS, "zero_x_arcsec", "zero_y_arcsec"):
+        assert abs(getattr(got, k) - getattr(true, k)) < 3 * cal.tiltmeter_sigma[k], k
+
+
+def test_compose_is_exact():
+    """compose() of the exact sensitivities gives back the true table."""
+    current = Tiltmeter(sign_x=-1, rotation_deg=30.0, scale_y=1.02)
+    true = Tiltmeter(sign_x=-1, rotation_deg=30.0, scale_x=1.013, scale_y=1.02 * 0.997,
+                     rotation_x_deg=0.5, rotation_y_deg=-0.7, zero_y_arcsec=-2.0)
+    # readings through the current table: m = M_cur (raw − zero_cur), raw from the truth
+    rng = np.random.default_rng(0)
+    t = rng.normal(0, 30, (2, 50))
+    m = np.stack(current.correct(*true.readings(*t)))
+    # fit m = G t + z exactly (linear least squares)
+    a = np.vstack([t, np.ones(50)]).T
+    coef, *_ = np.linalg.lstsq(a, m.T, rcond=None)
+    g, z = coef[:2].T, coef[2]
+    p = [np.hypot(*g[0]), math.atan2(g[0, 1], g[0, 0]), np.hypot(*g[1]),
+         math.atan2(-g[1, 0], g[1, 1]), z[0], z[1]]
+    got = compose(current, p)
+    for k, v in true.to_table().items():
+        assert getattr(got, k) == pytest.approx(v, abs=1e-9), k
+
+
+def test_degenerate_runs_are_refused(run, camera):
+    _, axes, _ = run
+    with pytest.raises(InputError, match="at least two cycles"):
+        calibrate(axes[:1])
+    cam, model0 = camera
+    same = calibration_star_tables(cam, [[10.0, 0.0], [10.0, 0.0]], TRUE, rotations=ROT,
+                                   n_per_frame=15, seed=1, reading_noise_arcsec=0.0)
+    with pytest.raises(SolveError, match="different axis tilts"):
+        calibrate([cycle_axis(t, model0, name=str(i)) for i, t in enumerate(same)])
+
+
+def test_command_writes_a_fragment(run, tmp_path, capsys):
+    tabs, _, _ = run
+    paths = []
+    for i, t in enumerate(tabs[:5]):
+        p = tmp_path / f"cycle{i}.ecsv"
+        t.write(p, format="ascii.ecsv")
+        paths.append(str(p))
+    frag = tmp_path / "tilt.toml"
+    rc = main(["calibrate-tilt", *paths, "--width", "4096", "--height", "4096",
+               "--out", str(frag), "--json"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    doc = json.loads(out)
+    assert doc["n_cycles"] == 5 and doc["fragment_file"] == str(frag)
+    for k in ("parameters", "sigma", "tiltmeter", "tiltmeter_sigma", "station", "cycles",
+              "reading_sigma_arcsec", "covariance", "fragment", "notes"):
+        assert k in doc
+    tm = Tiltmeter.from_instrument(str(frag))
+    assert tm == Tiltmeter.from_table(doc["tiltmeter"])
+    for k in KEYS:
+        assert abs(getattr(tm, k) - getattr(TRUE, k)) < 3 * doc["tiltmeter_sigma"][k]
+    assert load_instrument(str(frag))["tiltmeter"]["scale_x"] == tm.scale_x
+    # bad input: one line, exit 2, nothing written
+    rc = main(["calibrate-tilt", paths[0], "--width", "4096", "--height", "4096",
+               "--out", str(tmp_path / "no.toml")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "two cycles" in err[0]
+    assert not (tmp_path / "no.toml").exists()
+
+
+def test_simulated_frames_carry_the_true_tiltmeters_readings(tmp_path):
+    from zenith_astrometry.frames import read_frame
+    from zenith_astrometry.simulate_calibration import simulate_calibration_run
+
+    sc = S.scenario("paper", size=128, positions=8, direction="cw")
+    true = Tiltmeter(scale_x=1.01, rotation_y_deg=0.5, zero_y_arcsec=0.3)
+    cycles = simulate_calibration_run(sc, tmp_path, [[0.0, 0.0], [30.0, 0.0]], true, seed=2,
+                                      stars=S.synthetic_star_field(sc, seed=1), workers=1)
+    assert len(cycles) == 2
+    toml = tmp_path / "true.toml"
+    toml.write_text("[tiltmeter]\n" + "".join(f"{k} = {v}\n"
+                                             for k, v in true.to_table().items()))
+    noise = sc.tiltmeter_noise_arcsec
+    for cyc in cycles:
+        with open(cyc.truth_path) as fh:
+            truth = json.load(fh)
+        assert truth["true_tiltmeter"] == true.to_table()
+        for path, fr in zip(cyc.files, truth["frames"]):
+            t = (fr["tilt_x_arcsec"], fr["tilt_y_arcsec"])
+            good = read_frame(path, toml)           # the true table gives the true tilt
+            assert abs(good.tilt_x_arcsec - t[0]) < 5 * noise * 1.01
+            assert abs(good.tilt_y_arcsec - t[1]) < 5 * noise * 1.01
+            raw = read_frame(path)
+            assert raw.tilt_x_arcsec == pytest.approx(fr["tiltx_reading_arcsec"])
+    # the 30″ tilt read 1 % low by X shows in the raw readings (up to 0.3″ ≫ the noise)
+    fr = cycles[1].truth["frames"]
+    dx = [abs(f["tiltx_reading_arcsec"] * 1.01 - f["tilt_x_arcsec"]) for f in fr]
+    raw_err = [abs(f["tiltx_reading_arcsec"] - f["tilt_x_arcsec"]) for f in fr]
+    assert max(dx) < 5 * noise * 1.01 and max(raw_err) > 0.2

@@ -1,0 +1,496 @@
+"""Tiltmeter calibration: scale factor and axis orientation of each tiltmeter from a run.
+
+A zero offset of a tiltmeter turns with the turntable and the cycle fit's pivot absorbs it;
+a scale or orientation error does not (design note section 4): with the axis tilt fixed to
+the ground, the error is fixed to the ground too and reads as a station shift. One cycle
+cannot see it. A **calibration run** can: several cycles between which the rotation axis is
+deliberately tilted (or re-levelled), each giving
+
+* from the star images alone, the direction of the rotation axis on the sky, a_c (the
+  cycle fitted with the tiltmeter readings set to zero: the pivot is then the image of the
+  axis and the fitted "station" is the axis direction), and
+* in every frame k, the tiltmeter readings m_k (the instrument file's current corrections
+  applied, :class:`zenith_astrometry.frames.Tiltmeter`).
+
+With n the plumb line (the same for the whole run), τ_c = a_c − n the cycle's true axis tilt
+(east, north in the tangent plane at n, arcsec) and T_k the map from east/north to the
+sensor's +x/+y in frame k (from the fitted image rotation θ_k and parity), the observation
+equations (derived in docs/tilt-calibration.md) are
+
+    m_k = G·T_k·τ_c + z + ε_k,       G = [[g_x cos φ_x, g_x sin φ_x], [−g_y sin φ_y, g_y cos φ_y]]
+    ô_c = τ_c + (n − n₀) + e_c
+
+with g_x, g_y the tiltmeters' sensitivities and φ_x, φ_y the directions of their sensitive
+axes relative to the current instrument file (1 and 0 for a perfect file), z the zero
+offsets, ô_c the fitted axis direction's gnomonic coordinates about a reference n₀, ε_k the
+reading noise (σ_t per axis, estimated) and e_c the image fit's error (its covariance).
+Unknowns: g_x, φ_x, g_y, φ_y, z (2), n (2) and τ_c (2 per cycle), solved by weighted least
+squares (Gauss-Newton, re-centred on n until the tangent-plane approximation is exact to
+second order), the weights by variance-component estimation (Förstner) of the readings and
+of the image fits. At least two different tilts are needed (one cycle cannot separate the
+station from the scale).
+
+The result is the instrument file's new ``[tiltmeter]`` table (the current one composed
+with the calibration) with the uncertainties of its values, the plumb line of the run, each
+cycle's tilt, and the residuals. Angles in degrees unless a name says ``_arcsec``/``_rad``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from zenith_astrometry.camera import (
+    ARCSEC,
+    CameraModel,
+    FrameState,
+    enu_matrix,
+    gnomonic_standard,
+    vector_to_lonlat,
+    wrap_lon,
+)
+from zenith_astrometry.exceptions import InputError, SolveError
+from zenith_astrometry.frames import Tiltmeter
+
+__all__ = ["CycleAxis", "TiltCalibration", "calibrate", "compose", "cycle_axis",
+           "fragment_toml"]
+
+#: names of the calibration parameters, in the order of the covariance matrix
+PARAMETERS = ("g_x", "phi_x", "g_y", "phi_y", "zero_x", "zero_y", "station_e", "station_n")
+PARAMETER_UNITS = ("1", "rad", "1", "rad", "arcsec", "arcsec", "arcsec", "arcsec")
+
+
+@dataclass
+class CycleAxis:
+    """One cycle of a calibration run: the axis direction from the images, the readings.
+
+    Attributes
+    ----------
+    name : the cycle's label.
+    lon_deg, lat_deg : direction of the rotation axis (Earth-fixed, deg): the cycle fitted
+        with zero tilt.
+    cov_arcsec2 : (2, 2) covariance of that direction, (east on the sky, north) in arcsec².
+    sensor_axes : (K, 2, 3) the sensor's +x and +y axes of every frame as Earth-fixed unit
+        vectors (rows 0, 1 of the fitted rotation matrix).
+    readings : (K, 2) tiltmeter readings (arcsec, the instrument file's current corrections
+        applied: the star table's ``tilt_x``, ``tilt_y``).
+    frames : the frame labels; ``rotation_deg`` (K,) the turntable angles.
+    n_stars, rms_px, sigma_lon_arcsec... : from the cycle fit.
+    """
+
+    name: str
+    lon_deg: float
+    lat_deg: float
+    cov_arcsec2: np.ndarray
+    sensor_axes: np.ndarray
+    readings: np.ndarray
+    frames: list
+    rotation_deg: np.ndarray
+    n_stars: int = 0
+    rms_px: float = float("nan")
+    frame_sigma_arcsec: float = float("nan")
+    parity: int = 1
+    sense: int = 1
+    notes: list = field(default_factory=list)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames)
+
+
+def _zero_tilt(stars):
+    from astropy.table import Table
+
+    t = stars.copy(copy_data=True) if isinstance(stars, Table) else Table(stars)
+    for c in ("tilt_x", "tilt_y"):
+        if c not in t.colnames:
+            raise InputError(f"the star table has no {c!r} column: a calibration run needs the "
+                             "tiltmeter readings of every frame")
+    readings = np.stack([np.asarray(t["tilt_x"], float), np.asarray(t["tilt_y"], float)], 1)
+    t["tilt_x"] = 0.0
+    t["tilt_y"] = 0.0
+    return t, readings
+
+
+def cycle_axis(stars, model0: CameraModel | None = None, *, name: str = "cycle",
+               **fit_kwargs) -> CycleAxis:
+    """Fit one cycle of a calibration run with zero tilt: the axis direction, the readings.
+
+    ``stars`` is a solver star table (docs/architecture.md) with ``frame``, ``rotation``,
+    ``tilt_x``, ``tilt_y`` (the readings through the current instrument file); ``model0``
+    and ``fit_kwargs`` go to :func:`zenith_astrometry.solver.fit_cycle` (the pivot must be
+    free: the frames must span several turntable angles).
+    """
+    from zenith_astrometry.solver import fit_cycle, stars_from_table
+
+    table, _ = _zero_tilt(stars)
+    st = stars_from_table(stars)         # per-frame readings, checked constant per frame
+    if st.n_frames < 2:
+        raise InputError(f"cycle {name}: one frame cannot locate the rotation axis")
+    fit_kwargs.setdefault("per_frame", False)
+    sol = fit_cycle(table, model0, **fit_kwargs)
+    if sol.pivot_fixed:
+        raise InputError(f"cycle {name}: the pivot was held fixed (the frames span one "
+                         "turntable angle): the axis direction is not measured")
+    c = sol.station_covariance
+    cphi = math.cos(math.radians(sol.model.lat_deg))
+    jac = np.diag([cphi, 1.0])
+    plain = sol.model.replace(axis_x_arcsec=0.0, axis_y_arcsec=0.0)
+    fs = FrameState(rotation_deg=st.rotation, dbeta_arcsec=np.asarray(
+        sol.parameters["dbeta_arcsec"], float))
+    mats = plain.rotation_matrix(fs)                      # (K, 3, 3)
+    readings = np.stack([st.tilt_x, st.tilt_y], axis=1)
+    return CycleAxis(name=str(name), lon_deg=float(wrap_lon(sol.model.lon_deg)),
+                     lat_deg=float(sol.model.lat_deg), cov_arcsec2=jac @ c @ jac,
+                     sensor_axes=np.asarray(mats)[:, :2, :], readings=readings,
+                     frames=list(st.frame_keys), rotation_deg=np.asarray(st.rotation),
+                     n_stars=sol.n_stars, rms_px=sol.rms_px,
+                     frame_sigma_arcsec=sol.frame_sigma_arcsec, parity=sol.model.parity,
+                     sense=sol.model.sense, notes=list(sol.notes))
+
+
+# --------------------------------------------------------------------------------------------
+# the least-squares calibration
+# --------------------------------------------------------------------------------------------
+
+def _gmat(p):
+    gx, fx, gy, fy = p[:4]
+    return np.array([[gx * math.cos(fx), gx * math.sin(fx)],
+                     [-gy * math.sin(fy), gy * math.cos(fy)]])
+
+
+def _unit(lon_deg, lat_deg):
+    lo, la = np.radians(lon_deg), np.radians(lat_deg)
+    return np.array([np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)])
+
+
+def _offset(n_lonlat, de_arcsec, dn_arcsec):
+    """The direction at gnomonic (east, north) offsets (arcsec) from n."""
+    m = enu_matrix(*n_lonlat)
+    v = m[2] + de_arcsec * ARCSEC * m[0] + dn_arcsec * ARCSEC * m[1]
+    lon, lat = vector_to_lonlat(v / np.linalg.norm(v))
+    return float(lon), float(lat)
+
+
+@dataclass
+class TiltCalibration:
+    """The result of :func:`calibrate` (keys of :meth:`to_dict` in docs/cli.md).
+
+    ``parameters``/``sigma``: g_x, g_y (sensitivities, 1), phi_x_deg, phi_y_deg (axis
+    directions relative to the current instrument file), zero_x_arcsec, zero_y_arcsec;
+    ``tiltmeter``: the new ``[tiltmeter]`` table (:class:`Tiltmeter`) and
+    ``tiltmeter_sigma`` the 1σ of its values; ``station``: the plumb line of the run.
+    """
+
+    parameters: dict
+    sigma: dict
+    covariance: np.ndarray
+    tiltmeter: Tiltmeter
+    tiltmeter_sigma: dict
+    current: Tiltmeter
+    station: dict
+    cycles: list
+    reading_sigma_arcsec: float
+    axis_sigma_scale: float
+    redundancy: dict
+    n_frames: int
+    n_iter: int
+    notes: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {
+            "n_cycles": len(self.cycles),
+            "n_frames": self.n_frames,
+            "parameters": self.parameters,
+            "sigma": self.sigma,
+            "tiltmeter": self.tiltmeter.to_table(),
+            "tiltmeter_sigma": self.tiltmeter_sigma,
+            "current_tiltmeter": self.current.to_table(),
+            "station": self.station,
+            "cycles": self.cycles,
+            "reading_sigma_arcsec": self.reading_sigma_arcsec,
+            "axis_sigma_scale": self.axis_sigma_scale,
+            "redundancy": self.redundancy,
+            "covariance": {"names": list(PARAMETERS), "units": list(PARAMETER_UNITS),
+                           "matrix": self.covariance.tolist()},
+            "n_iter": self.n_iter,
+            "notes": list(self.notes),
+        }
+
+    def fragment(self) -> str:
+        """The instrument-file fragment (TOML) with the new ``[tiltmeter]`` table."""
+        return fragment_toml(self)
+
+
+def compose(current: Tiltmeter, p) -> Tiltmeter:
+    """The ``[tiltmeter]`` table after a calibration ``p`` = (g_x, φ_x, g_y, φ_y, z_x, z_y)
+    (φ in rad, z in arcsec) measured with ``current`` applied.
+
+    Readings through ``current`` obey m = G·t + z, so the true tilt is
+    t = G⁻¹·(M_cur·(raw − zero_cur) − z) = M_new·(raw − zero_new) with M_new = G⁻¹·M_cur and
+    zero_new = zero_cur + M_cur⁻¹·z. M_new⁻¹ = diag(1/(sign·scale))·A has the sensitive axes,
+    divided by sign·scale, as rows: each row's length is 1/scale, its direction the axis.
+    """
+    p = np.asarray(p, dtype=float)
+    m_cur = current.matrix()
+    m_new = np.linalg.solve(_gmat(p), m_cur)
+    zero = np.array([current.zero_x_arcsec, current.zero_y_arcsec]) + np.linalg.solve(m_cur,
+                                                                                     p[4:6])
+    rows = np.linalg.inv(m_new)
+    a_cur = current.axes()
+    out = {}
+    for i, ax in enumerate("xy"):
+        sign = current.sign_x if i == 0 else current.sign_y
+        row = rows[i]
+        scale = 1.0 / float(np.linalg.norm(row))
+        a = sign * scale * row
+        if a @ a_cur[i] < 0:           # the reading's sign was wrong: flip it
+            sign, a = -sign, -a
+        if i == 0:
+            phi = math.degrees(math.atan2(a[1], a[0]))
+        else:
+            phi = math.degrees(math.atan2(-a[0], a[1]))
+        out[f"sign_{ax}"] = int(sign)
+        out[f"scale_{ax}"] = scale
+        out[f"rotation_{ax}_deg"] = float(wrap_lon(phi - current.rotation_deg))
+    return Tiltmeter(rotation_deg=current.rotation_deg, zero_x_arcsec=float(zero[0]),
+                     zero_y_arcsec=float(zero[1]), **out)
+
+
+def _tiltmeter_sigma(current, p, cov6):
+    """1σ of the new table's values by numerical propagation of the parameter covariance."""
+    keys = ("scale_x", "scale_y", "rotation_x_deg", "rotation_y_deg", "zero_x_arcsec",
+            "zero_y_arcsec")
+
+    def values(q):
+        t = compose(current, q)
+        return np.array([getattr(t, k) for k in keys])
+
+    steps = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-4, 1e-4])
+    jac = np.empty((len(keys), 6))
+    for j in range(6):
+        dq = np.zeros(6)
+        dq[j] = steps[j]
+        jac[:, j] = (values(p + dq) - values(p - dq)) / (2 * steps[j])
+    c = jac @ cov6 @ jac.T
+    return {k: float(math.sqrt(max(c[i, i], 0.0))) for i, k in enumerate(keys)}
+
+
+def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
+              reading_sigma_arcsec: float | None = None, estimate_axis_scale: bool = True,
+              max_iter: int = 30) -> TiltCalibration:
+    """Estimate the tiltmeters' scale factors, orientations and zero offsets from a run.
+
+    Parameters
+    ----------
+    cycles : the run's cycles (:func:`cycle_axis`), at least two with different tilts.
+    current : the instrument file's ``[tiltmeter]`` table the readings were corrected with
+        (default: none, the readings as they are).
+    reading_sigma_arcsec : the tiltmeter noise per reading (arcsec); None estimates it.
+    estimate_axis_scale : also estimate a variance factor of the image fits' covariances
+        (when the run has the redundancy for it), else take them as they are.
+
+    Returns
+    -------
+    TiltCalibration
+    """
+    current = current or Tiltmeter()
+    nc = len(cycles)
+    if nc < 2:
+        raise InputError("a tiltmeter calibration needs at least two cycles with different "
+                         f"axis tilts (got {nc})")
+    kk = np.array([c.n_frames for c in cycles])
+    nk = int(kk.sum())
+    npar = 8 + 2 * nc
+    # reference direction: the mean axis direction
+    v = np.mean([_unit(c.lon_deg, c.lat_deg) for c in cycles], axis=0)
+    n_ll = tuple(float(x) for x in vector_to_lonlat(v / np.linalg.norm(v)))
+    m_all = np.concatenate([c.readings for c in cycles])          # (nk, 2)
+    if not np.all(np.isfinite(m_all)):
+        raise InputError("non-finite tiltmeter readings in the calibration run")
+    cidx = np.repeat(np.arange(nc), kk)
+
+    def geometry(n_ll):
+        enu = enu_matrix(*n_ll)
+        tk = np.concatenate([np.einsum("kai,bi->kab", c.sensor_axes, enu[:2])
+                             for c in cycles])                    # (nk, 2, 2)
+        obs = np.array([np.array(gnomonic_standard(c.lon_deg, c.lat_deg, *n_ll)) / ARCSEC
+                        for c in cycles])                         # (nc, 2) arcsec
+        return tk, obs
+
+    tk, obs = geometry(n_ll)
+    # start: G = I, z = mean reading, τ_c = mean of T_kᵀ (m − z) per cycle
+    p = np.zeros(npar)
+    p[0], p[2] = 1.0, 1.0
+    p[4:6] = m_all.mean(axis=0)
+    for c in range(nc):
+        sel = cidx == c
+        p[8 + 2 * c: 10 + 2 * c] = np.mean(np.einsum("kba,kb->ka", tk[sel],
+                                                     m_all[sel] - p[4:6]), axis=0)
+    p[6:8] = np.mean(obs - p[8:].reshape(nc, 2), axis=0)
+    cov_o = np.array([c.cov_arcsec2 for c in cycles])
+    if np.any(~np.isfinite(cov_o)) or np.any(np.linalg.det(cov_o) <= 0):
+        raise InputError("a cycle of the run has no valid axis covariance")
+    wo_given = np.linalg.inv(cov_o)                               # (nc, 2, 2)
+    var_m = (float(reading_sigma_arcsec) ** 2 if reading_sigma_arcsec is not None
+             else max(float(np.median(np.sqrt(cov_o[:, [0, 1], [0, 1]]))), 0.01) ** 2)
+    var_o = 1.0
+    notes = []
+
+    def model(p, tk):
+        g = _gmat(p)
+        tau = p[8:].reshape(nc, 2)[cidx]                         # (nk, 2)
+        t = np.einsum("kab,kb->ka", tk, tau)                      # sensor-frame tilt
+        mm = t @ g.T + p[4:6]
+        oo = p[8:].reshape(nc, 2) + p[6:8]
+        return mm, oo, t
+
+    def design(p, tk):
+        gx, fx, gy, fy = p[:4]
+        _, _, t = model(p, tk)
+        jm = np.zeros((nk, 2, npar))
+        ax = np.array([math.cos(fx), math.sin(fx)])
+        ay = np.array([-math.sin(fy), math.cos(fy)])
+        jm[:, 0, 0] = t @ ax
+        jm[:, 0, 1] = gx * (t @ np.array([-math.sin(fx), math.cos(fx)]))
+        jm[:, 1, 2] = t @ ay
+        jm[:, 1, 3] = gy * (t @ np.array([-math.cos(fy), -math.sin(fy)]))
+        jm[:, 0, 4] = 1.0
+        jm[:, 1, 5] = 1.0
+        gt = np.einsum("ab,kbc->kac", _gmat(p), tk)               # ∂m/∂τ_c
+        for c in range(nc):
+            sel = cidx == c
+            jm[sel, :, 8 + 2 * c: 10 + 2 * c] = gt[sel]
+        jo = np.zeros((nc, 2, npar))
+        jo[:, 0, 6] = jo[:, 1, 7] = 1.0
+        for c in range(nc):
+            jo[c, :, 8 + 2 * c: 10 + 2 * c] = np.eye(2)
+        return jm, jo
+
+    it = 0
+    converged = False
+    for it in range(1, max_iter + 1):  # noqa: B007
+        mm, oo, _ = model(p, tk)
+        rm = m_all - mm
+        ro = obs - oo
+        jm, jo = design(p, tk)
+        wo = wo_given / var_o
+        jm2 = jm.reshape(2 * nk, npar)
+        nmat = jm2.T @ jm2 / var_m + np.einsum("cai,cab,cbj->ij", jo, wo, jo)
+        bvec = jm2.T @ rm.reshape(-1) / var_m + np.einsum("cai,cab,cb->i", jo, wo, ro)
+        d = np.sqrt(np.diag(nmat))
+        ns = nmat / d[:, None] / d[None, :]
+        cond = np.linalg.cond(ns)
+        if not np.isfinite(cond) or cond > 1e12:
+            raise SolveError("the calibration run cannot separate the tiltmeter scale and "
+                             "orientation from the station: the cycles need different axis "
+                             f"tilts (condition number {cond:.2g})")
+        cov = np.linalg.inv(ns) / d[:, None] / d[None, :]
+        step = cov @ bvec
+        p = p + step
+        # variance components (Förstner): redundancy of each group
+        mm, oo, _ = model(p, tk)
+        rm = m_all - mm
+        ro = obs - oo
+        nm_ = jm2.T @ jm2 / var_m
+        red_m = 2 * nk - float(np.trace(cov @ nm_))
+        red_o = 2 * nc - float(np.trace(cov @ (nmat - nm_)))
+        chi_m = float(np.sum(rm * rm)) / var_m
+        chi_o = float(np.einsum("ca,cab,cb->", ro, wo, ro))
+        new_var_m = var_m
+        if reading_sigma_arcsec is None and red_m > 0.5:
+            new_var_m = var_m * chi_m / red_m
+        new_var_o = var_o
+        if estimate_axis_scale and red_o >= 2.0:
+            new_var_o = var_o * chi_o / red_o
+        # re-centre the tangent plane on the estimated plumb line
+        if np.hypot(*p[6:8]) > 1e-7:
+            n_ll = _offset(n_ll, p[6], p[7])
+            tk, obs = geometry(n_ll)
+            p[6:8] = 0.0
+        small = np.all(np.abs(step) <= 1e-6 * np.sqrt(np.diag(cov)))
+        vc_done = (abs(new_var_m / var_m - 1) < 1e-4 and abs(new_var_o / var_o - 1) < 1e-4)
+        var_m, var_o = new_var_m, new_var_o
+        if small and vc_done:
+            converged = True
+            break
+    if not converged:
+        notes.append(f"the calibration did not converge in {max_iter} iterations")
+    # final covariance at the solution
+    jm, jo = design(p, tk)
+    jm2 = jm.reshape(2 * nk, npar)
+    wo = wo_given / var_o
+    nmat = jm2.T @ jm2 / var_m + np.einsum("cai,cab,cbj->ij", jo, wo, jo)
+    d = np.sqrt(np.diag(nmat))
+    cov = np.linalg.inv(nmat / d[:, None] / d[None, :]) / d[:, None] / d[None, :]
+    mm, oo, _ = model(p, tk)
+    rm = m_all - mm
+    ro = obs - oo
+    sig = np.sqrt(np.diag(cov))
+    cov8 = cov[:8, :8]
+    new = compose(current, p[:6])
+    tsig = _tiltmeter_sigma(current, p[:6], cov8[:6, :6])
+    if reading_sigma_arcsec is None:
+        notes.append(f"tiltmeter noise estimated: σ_t = {math.sqrt(var_m):.4g} arcsec per "
+                     "reading")
+    if estimate_axis_scale and red_o >= 2.0:
+        notes.append(f"image-fit covariances scaled by {var_o:.4g} (variance component)")
+    else:
+        notes.append("image-fit covariances taken as given (too little redundancy to scale "
+                     "them)")
+    cphi = math.cos(math.radians(n_ll[1]))
+    params = {"g_x": float(p[0]), "g_y": float(p[2]), "phi_x_deg": math.degrees(p[1]),
+              "phi_y_deg": math.degrees(p[3]), "zero_x_arcsec": float(p[4]),
+              "zero_y_arcsec": float(p[5])}
+    sigma = {"g_x": float(sig[0]), "g_y": float(sig[2]), "phi_x_deg": math.degrees(sig[1]),
+             "phi_y_deg": math.degrees(sig[3]), "zero_x_arcsec": float(sig[4]),
+             "zero_y_arcsec": float(sig[5])}
+    station = {"lon_deg": float(wrap_lon(n_ll[0])), "lat_deg": float(n_ll[1]),
+               "sigma_lon_arcsec": float(sig[6]), "sigma_lat_arcsec": float(sig[7]),
+               "corr_lat_lon": float(cov[6, 7] / (sig[6] * sig[7]))}
+    del cphi
+    out_cycles = []
+    for c, cy in enumerate(cycles):
+        sel = cidx == c
+        te, tn = p[8 + 2 * c: 10 + 2 * c]
+        s_e, s_n = sig[8 + 2 * c: 10 + 2 * c]
+        r = rm[sel]
+        out_cycles.append({
+            "name": cy.name, "n_frames": cy.n_frames, "n_stars": cy.n_stars,
+            "tilt_east_arcsec": float(te), "tilt_north_arcsec": float(tn),
+            "sigma_tilt_east_arcsec": float(s_e), "sigma_tilt_north_arcsec": float(s_n),
+            "tilt_arcsec": float(math.hypot(te, tn)),
+            "tilt_azimuth_deg": float(math.degrees(math.atan2(te, tn)) % 360.0),
+            "axis_lon_deg": cy.lon_deg, "axis_lat_deg": cy.lat_deg,
+            "axis_residual_arcsec": [float(x) for x in ro[c]],
+            "reading_rms_arcsec": float(np.sqrt(np.mean(r * r))),
+            "cycle_rms_px": cy.rms_px, "cycle_frame_sigma_arcsec": cy.frame_sigma_arcsec,
+        })
+    tilts = p[8:].reshape(nc, 2)
+    spread = np.linalg.svd(tilts - tilts.mean(axis=0), compute_uv=False)
+    if nc >= 2 and spread[0] < 10 * math.sqrt(var_m):
+        notes.append("the cycles' tilts differ by little more than the tiltmeter noise: the "
+                     "scale factors are weakly determined")
+    return TiltCalibration(
+        parameters=params, sigma=sigma, covariance=cov8, tiltmeter=new,
+        tiltmeter_sigma=tsig, current=current, station=station, cycles=out_cycles,
+        reading_sigma_arcsec=math.sqrt(var_m), axis_sigma_scale=math.sqrt(var_o),
+        redundancy={"readings": red_m, "axes": red_o}, n_frames=nk, n_iter=it, notes=notes)
+
+
+def fragment_toml(cal: TiltCalibration) -> str:
+    """The instrument-file fragment: the new ``[tiltmeter]`` table, σ in comments."""
+    t = cal.tiltmeter.to_table()
+    s = cal.tiltmeter_sigma
+    lines = ["# [tiltmeter] from zenith-astrometry calibrate-tilt "
+             f"({len(cal.cycles)} cycles, {cal.n_frames} frames); replaces the table of the",
+             "# instrument file the readings were corrected with. 1σ in the comments.",
+             "[tiltmeter]"]
+    for k, v in t.items():
+        val = f"{int(v):d}" if k.startswith("sign_") else repr(float(v))
+        com = f"  # ± {s[k]:.3g}" if k in s else ""
+        lines.append(f"{k} = {val}{com}")
+    return "\n".join(lines) + "\n"
+
