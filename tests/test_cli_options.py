@@ -79,6 +79,7 @@ def _failing_argv(name, tmp_path):
         "annotate": ["annotate", missing, "--out", out, "--radec", "nonsense"],
         "campaign": ["campaign", str(tmp_path / "no-such-folder"), "--out", out,
                      "--workers", "0"],
+        "calibrate-tilt": ["calibrate-tilt", str(bad_table)],
     }[name]
 
 

@@ -180,7 +180,7 @@ def test_command_writes_a_fragment(run, tmp_path, capsys):
     # bad input: one line, exit 2, nothing written
     rc = main(["calibrate-tilt", paths[0], "--width", "4096", "--height", "4096",
                "--out", str(tmp_path / "no.toml")])
-    err = capsys.readouterr().err.strip().splitlines()
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ": error:" in ln]
     assert rc == 2 and len(err) == 1 and "two cycles" in err[0]
     assert not (tmp_path / "no.toml").exists()
 

@@ -72,6 +72,11 @@ def _table_cycles(paths, args, cfg):
     out = []
     for p in paths:
         t = read_star_table(p)
+        missing = [c for c in ("x", "y", "lon", "lat", "frame", "rotation", "tilt_x", "tilt_y")
+                   if c not in t.colnames]
+        if missing:
+            raise InputError(f"{p}: the star table lacks the column(s) {', '.join(missing)} "
+                             "(a calibration cycle needs them)")
         if (args.width is None) != (args.height is None):
             raise InputError("give both --width and --height")
         w, h = args.width, args.height
