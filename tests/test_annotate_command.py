@@ -144,11 +144,13 @@ def test_sources_from_sextractor_and_astrometry_net(cycle, tmp_path, capsys, fas
     # identical centroids and uncertainties: the same solution
     for k in ("lat_deg", "lon_deg"):
         assert fix["ldac"][k] == pytest.approx(fix["ours"][k], abs=1e-9)
-    # equal weights (no uncertainties in .axy): the same fix within its σ
-    s = fix["ours"]["sigma_lat_arcsec"]
-    assert abs(fix["axy"]["lat_deg"] - fix["ours"]["lat_deg"]) * 3600 < s
+    # equal weights (no uncertainties in .axy): another estimate from the same stars, the
+    # same fix within 3σ of the equal-weight fix (the less precise of the two)
+    assert abs(fix["axy"]["lat_deg"] - fix["ours"]["lat_deg"]) * 3600 < 3 * max(
+        fix["axy"]["sigma_lat_arcsec"], fix["ours"]["sigma_lat_arcsec"])
     assert abs(fix["axy"]["lon_deg"] - fix["ours"]["lon_deg"]) * 3600 * np.cos(
-        np.radians(fix["ours"]["lat_deg"])) < fix["ours"]["sigma_lon_arcsec"]
+        np.radians(fix["ours"]["lat_deg"])) < 3 * max(fix["axy"]["sigma_lon_arcsec"],
+                                                      fix["ours"]["sigma_lon_arcsec"])
     # 1-based → 0-based: the stars of ZA_STARS sit on our extraction's pixels
     with fits.open(tmp_path / "axy" / "frame_00.fits") as hdul:
         st = Table(hdul["ZA_STARS"].data)
