@@ -214,3 +214,48 @@ def test_simulated_frames_carry_the_true_tiltmeters_readings(tmp_path):
     dx = [abs(f["tiltx_reading_arcsec"] * 1.01 - f["tilt_x_arcsec"]) for f in fr]
     raw_err = [abs(f["tiltx_reading_arcsec"] - f["tilt_x_arcsec"]) for f in fr]
     assert max(dx) < 5 * noise * 1.01 and max(raw_err) > 0.2
+
+
+def test_only_the_mean_scale_and_orientation_move_the_station(camera):
+    """Opposite scale (or orientation) errors of the two tiltmeters average out over a
+    symmetric cycle; equal ones shift the station by |τ|·δ (design note §4)."""
+    cam, model0 = camera
+    az = math.radians(40.0)
+    tau = 3.0 * np.array([math.sin(az), math.cos(az)])
+    cphi = math.cos(math.radians(cam.lat_deg))
+    shifts = {}
+    for label, tm in (("same", Tiltmeter(scale_x=1.01, scale_y=1.01)),
+                      ("opposite", Tiltmeter(scale_x=1.01, scale_y=1 / 1.01)),
+                      ("rot_same", Tiltmeter(rotation_x_deg=1.0, rotation_y_deg=1.0)),
+                      ("rot_opposite", Tiltmeter(rotation_x_deg=1.0, rotation_y_deg=-1.0))):
+        (tab,) = calibration_star_tables(cam, [tau], tm, n_per_frame=40, sigma_px=0.01,
+                                         frame_sigma_arcsec=0.0, reading_noise_arcsec=0.0,
+                                         seed=8)
+        sol = fit_cycle(tab, model0, per_frame=False)
+        s = sol.station()
+        shifts[label] = (np.hypot((sol.model.lon_deg - cam.lon_deg) * 3600 * cphi,
+                                  (sol.model.lat_deg - cam.lat_deg) * 3600),
+                         np.hypot(s["sigma_lon_arcsec"], s["sigma_lat_arcsec"]))
+    for label, want in (("same", 3.0 * (1 - 1 / 1.01)),
+                        ("rot_same", 3.0 * 2 * math.sin(math.radians(0.5))),
+                        ("opposite", 0.0), ("rot_opposite", 0.0)):
+        got, sig = shifts[label]
+        assert abs(got - want) < 3 * sig + 0.002 * want, (label, got, want, sig)
+    assert shifts["same"][0] > 10 * shifts["same"][1]
+    # the stated calibration σ turns into station σ as |τ|·σ
+    tm = Tiltmeter(sigma_scale=3e-4, sigma_rotation_deg=0.02)
+    along, across = tm.station_sigma_arcsec(3.0)
+    assert along == pytest.approx(9e-4) and across == pytest.approx(3 * math.radians(0.02))
+    assert Tiltmeter().station_sigma_arcsec(3.0) is None
+
+
+def test_calibration_states_the_sigma_that_moves_a_station(run):
+    _, _, cal = run
+    tm = cal.tiltmeter
+    c = cal.covariance
+    # σ of the mean relative scale and the mean orientation, from the covariance
+    w = np.array([0.5 / cal.parameters["g_x"], 0, 0.5 / cal.parameters["g_y"], 0])
+    assert tm.sigma_scale == pytest.approx(math.sqrt(w @ c[:4, :4] @ w), rel=1e-9)
+    assert tm.sigma_scale < min(cal.tiltmeter_sigma["scale_x"], cal.tiltmeter_sigma["scale_y"])
+    assert 0 < tm.sigma_rotation_deg < max(cal.tiltmeter_sigma["rotation_x_deg"],
+                                           cal.tiltmeter_sigma["rotation_y_deg"])

@@ -88,7 +88,8 @@ FIELDS: dict[str, tuple[str, ...]] = {
 
 _INSTRUMENT_TABLES = {"keywords", "defaults", "tiltmeter", "image"}
 _TILT_KEYS = {"sign_x", "sign_y", "scale_x", "scale_y", "rotation_deg", "rotation_x_deg",
-              "rotation_y_deg", "zero_x_arcsec", "zero_y_arcsec"}
+              "rotation_y_deg", "zero_x_arcsec", "zero_y_arcsec", "sigma_scale",
+              "sigma_rotation_deg"}
 _IMAGE_KEYS = {"hdu", "channel", "saturation", "gain"}
 _DEFAULT_KEYS = set(FIELDS) | {"time_offset_s", "site_lon_sign"}
 
@@ -198,6 +199,8 @@ class Tiltmeter:
     rotation_y_deg: float = 0.0
     zero_x_arcsec: float = 0.0
     zero_y_arcsec: float = 0.0
+    sigma_scale: float | None = None
+    sigma_rotation_deg: float | None = None
 
     def __post_init__(self):
         for name in ("sign_x", "sign_y"):
@@ -213,6 +216,10 @@ class Tiltmeter:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v)):
                 raise InputError(f"[tiltmeter] {name} must be a number, not {v!r}")
+        for name in ("sigma_scale", "sigma_rotation_deg"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
+                raise InputError(f"[tiltmeter] {name} must be a non-negative number, not {v!r}")
         if abs(math.sin(math.radians(self.cross_angle_deg))) < math.sin(math.radians(10.0)):
             raise InputError(f"[tiltmeter] the two sensitive axes are {self.cross_angle_deg:g}° "
                              "apart: they must not be (nearly) parallel")
@@ -279,12 +286,28 @@ class Tiltmeter:
         m = np.einsum("ij,j...->i...", np.linalg.inv(self.matrix()), t)
         return m[0] + self.zero_x_arcsec, m[1] + self.zero_y_arcsec
 
+    def station_sigma_arcsec(self, tilt_arcsec: float) -> tuple[float, float] | None:
+        """1σ of the station shift (arcsec on the sky) that the calibration uncertainty of
+        the scale and orientation gives with an axis tilt of ``tilt_arcsec``: (along the
+        tilt, across it), i.e. |τ|·σ_scale and |τ|·σ_rotation (rad). None when the table
+        states no calibration uncertainty (``sigma_scale``/``sigma_rotation_deg``).
+
+        Over a symmetric cycle only the mean of the two tiltmeters' scale errors and the
+        mean of their orientation errors move the station (the differences turn at twice
+        the turntable angle and average out): these are what ``sigma_scale`` and
+        ``sigma_rotation_deg`` state (docs/tilt-calibration.md).
+        """
+        if self.sigma_scale is None or self.sigma_rotation_deg is None:
+            return None
+        t = abs(float(tilt_arcsec))
+        return t * float(self.sigma_scale), t * math.radians(float(self.sigma_rotation_deg))
+
     def to_table(self) -> dict:
-        """The ``[tiltmeter]`` table (every key, for an instrument-file fragment)."""
-        return {k: getattr(self, k) for k in ("sign_x", "sign_y", "scale_x", "scale_y",
-                                              "rotation_deg", "rotation_x_deg",
-                                              "rotation_y_deg", "zero_x_arcsec",
-                                              "zero_y_arcsec")}
+        """The ``[tiltmeter]`` table (every key set, for an instrument-file fragment)."""
+        keys = ("sign_x", "sign_y", "scale_x", "scale_y", "rotation_deg", "rotation_x_deg",
+                "rotation_y_deg", "zero_x_arcsec", "zero_y_arcsec", "sigma_scale",
+                "sigma_rotation_deg")
+        return {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
 
 
 def load_instrument(path) -> dict:

@@ -37,6 +37,7 @@ cycle's tilt, and the residuals. Angles in degrees unless a name says ``_arcsec`
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -430,7 +431,13 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
     ro = obs - oo
     sig = np.sqrt(np.diag(cov))
     cov8 = cov[:8, :8]
-    new = compose(current, p[:6])
+    # what moves a station: the mean relative scale error and the mean orientation error
+    wsc = np.array([0.5 / p[0], 0.0, 0.5 / p[2], 0.0])
+    wrot = np.array([0.0, 0.5, 0.0, 0.5])
+    sig_scale = float(math.sqrt(wsc @ cov8[:4, :4] @ wsc))
+    sig_rot = float(math.degrees(math.sqrt(wrot @ cov8[:4, :4] @ wrot)))
+    new = dataclasses.replace(compose(current, p[:6]), sigma_scale=sig_scale,
+                              sigma_rotation_deg=sig_rot)
     tsig = _tiltmeter_sigma(current, p[:6], cov8[:6, :6])
     if reading_sigma_arcsec is None:
         notes.append(f"tiltmeter noise estimated: σ_t = {math.sqrt(var_m):.4g} arcsec per "
@@ -486,10 +493,12 @@ def fragment_toml(cal: TiltCalibration) -> str:
     s = cal.tiltmeter_sigma
     lines = ["# [tiltmeter] from zenith-astrometry calibrate-tilt "
              f"({len(cal.cycles)} cycles, {cal.n_frames} frames); replaces the table of the",
-             "# instrument file the readings were corrected with. 1σ in the comments.",
+             "# instrument file the readings were corrected with. 1σ in the comments;",
+             "# sigma_scale, sigma_rotation_deg: 1σ of the mean scale and orientation (what",
+             "# moves a station; the systematic error budget uses them).",
              "[tiltmeter]"]
     for k, v in t.items():
-        val = f"{int(v):d}" if k.startswith("sign_") else repr(float(v))
+        val = f"{int(v):d}" if k.startswith("sign_") else f"{float(v)!r}"
         com = f"  # ± {s[k]:.3g}" if k in s else ""
         lines.append(f"{k} = {val}{com}")
     return "\n".join(lines) + "\n"
