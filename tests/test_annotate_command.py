@@ -129,7 +129,10 @@ def test_sources_from_sextractor_and_astrometry_net(cycle, tmp_path, capsys, fas
     ldac = [tmp_path / f"f{k}.ldac" for k in range(2)]
     axy = [tmp_path / f"f{k}.axy" for k in range(2)]
     for k, d in enumerate(dets):
-        _write_ldac(ldac[k], d, (256, 256))
+        # SExtractor has no "centroid failed" flag: such detections (never paired by
+        # identify) are left out of its list, so both runs pair the same stars
+        _write_ldac(ldac[k], d[(np.asarray(d["flags"]) & extraction.FLAGS["centroid"]) == 0],
+                    (256, 256))
         _write_axy(axy[k], d)
     docs = {}
     for name, src in (("ours", None), ("ldac", ldac), ("axy", axy)):

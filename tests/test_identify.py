@@ -1,7 +1,6 @@
 """Identification: the stated ranges (rotation, parity, scale ±3 %, pointing off by a quarter
 of the field, half the detections spurious), the three starts, TAN-SIP fits, real frames."""
 
-import json
 import math
 
 import numpy as np
@@ -222,97 +221,4 @@ def test_site_time_camera_start():
     assert ok.sum() >= 45
 
 
-# --- the real frames ----------------------------------------------------------------------
-
-def _store_or_skip():
-    from zenith_astrometry.exceptions import CatalogError
-
-    try:
-        from zenith_astrometry.catalog import cone
-
-        cone(0.0, 0.0, 0.1)
-    except (CatalogError, ImportError) as exc:
-        pytest.skip(f"catalogue store not available: {exc}")
-
-
-def test_real_openstartracker_vs_astrometry_net(real_data):
-    """From --radec at the reference centre and --scale only: matched count, TAN-SIP residual
-    RMS and the largest difference to astrometry.net's solution in the hull of its stars."""
-    _store_or_skip()
-    import warnings
-
-    from astropy.io import fits
-    from scipy.spatial import Delaunay
-
-    from zenith_astrometry.extraction import extract
-    from zenith_astrometry.frames import read_frame
-    from zenith_astrometry.interop import read_sources
-
-    out = {}
-    for name in ("img0", "img2", "img3"):
-        fr = read_frame(f"{real_data}/openstartracker/{name}.png")
-        h, w = fr.shape
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            ref = WCS(fits.getheader(f"{real_data}/openstartracker/{name}.wcs"))
-        cra, cdec = (float(v) for v in ref.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
-        res = identify_frame(extract(fr), fr.shape, radec=(cra, cdec), scale_arcsec=15.78,
-                             sip_order=2)
-        corr = read_sources(f"{real_data}/openstartracker/{name}.corr")
-        px, py = ref.all_world2pix(corr["ra"], corr["dec"], 0)
-        their_rms = float(np.sqrt(np.mean((px - corr["x"]) ** 2 + (py - corr["y"]) ** 2)))
-        hull = Delaunay(np.column_stack([corr["x"], corr["y"]]))
-        gx, gy = np.meshgrid(np.arange(0, w, 4.0), np.arange(0, h, 4.0))
-        g = np.column_stack([gx.ravel(), gy.ravel()])
-        g = g[hull.find_simplex(g) >= 0]
-        sra, sdec = res.wcs.all_pix2world(g[:, 0], g[:, 1], 0)
-        qx, qy = ref.all_world2pix(sra, sdec, 0)
-        dmax = float(np.hypot(qx - g[:, 0], qy - g[:, 1]).max())
-        # where both identified the same detection, both chose the same star (≤ 10″)
-        m = res.stars[[c is not None for c in res.stars["catalog_id"]]]
-        common = 0
-        for r in m:
-            d = np.hypot(corr["x"] - r["x"], corr["y"] - r["y"])
-            k = int(np.argmin(d))
-            if d[k] < 1.5:
-                xi, eta = gnomonic(r["ra_deg"], r["dec_deg"], corr["ra"][k], corr["dec"][k])
-                assert math.degrees(math.hypot(xi, eta)) * 3600 < 10.0
-                common += 1
-        out[name] = dict(n=res.n_matched, corr=len(corr), rms=res.rms_px, their=their_rms,
-                         dmax=dmax, common=common)
-        assert res.n_matched >= 0.45 * len(corr) and common >= 0.45 * len(corr)
-        assert res.rms_px < 0.6
-    print(json.dumps(out))
-    # astrometry.net's own fits are good on img0 and img3 (0.16, 0.28 px): there the two
-    # solutions agree to within max(0.5 px, their rms) + 0.1 px of centroid noise
-    assert out["img3"]["dmax"] <= max(0.5, out["img3"]["their"])
-    assert out["img0"]["dmax"] <= max(0.5, out["img0"]["their"]) + 0.1
-
-
-def test_real_tetra3_identifies_without_false_matches(real_data):
-    """tetra3 16-bit TIFFs from --radec at the reference centre and --scale (FOV/width)."""
-    _store_or_skip()
-    from zenith_astrometry.extraction import extract
-    from zenith_astrometry.frames import read_frame
-
-    with open(f"{real_data}/tetra3/reference_solutions.json") as fh:
-        ref = json.load(fh)
-    for fn, r in sorted(ref.items())[:2]:
-        fr = read_frame(f"{real_data}/tetra3/{fn}")
-        _h, w = fr.shape
-        res = identify_frame(extract(fr), fr.shape, radec=(r["RA"], r["Dec"]),
-                             scale_arcsec=r["FOV"] * 3600 / w, epoch=2019.58)
-        s = wcs_summary(res.wcs)
-        xi, eta = gnomonic(s["center_ra"], s["center_dec"], r["RA"], r["Dec"])
-        # the reference centre to 0.1 px-equivalents of ~40″/px, the roll convention:
-        # cedar-solve's roll = 180° − our position angle of +y (mirror-imaged frames)
-        assert math.degrees(math.hypot(xi, eta)) * 3600 < 10.0
-        assert abs((r["Roll"] + s["rotation_deg"] - 180.0 + 180) % 360 - 180) < 0.1
-        assert s["parity"] == -1
-        assert res.n_matched >= r["Matches"]
-        assert res.rms_px * s["scale_arcsec"] < 1.5 * r["RMSE"]
-        # no false identification: every match within 4 robust σ of the fit
-        m = res.stars[[c is not None for c in res.stars["catalog_id"]]]
-        rr = np.hypot(m["resid_x"], m["resid_y"])
-        assert rr.max() < 1.0
-        assert res.expected_false < 1.0
+# the real frames: tests/test_identify_real.py

@@ -10,27 +10,27 @@ How it works
    that WCS (``all_world2pix``); (c) from site, time and a nominal camera, by
    :func:`zenith_astrometry.apparent.apparent_places` and
    :class:`zenith_astrometry.camera.CameraModel` (predicted pixels).
-2. **Asterism hashing.** Triangles of the brightest detections and of the brightest
-   reference stars are described by their side ratios (invariant to rotation, scale and
-   reflection) and by their size (the plate scale is known to ±3 %). Every triangle pair
-   that agrees gives a similarity transform (both parities are tried); the transforms vote
-   in a (parity, rotation, scale, shift) histogram, so half the detections may be spurious
-   and the pointing may be off by a quarter of the field.
-3. **Verification.** The best-voted transforms are checked by counting the bright
-   detections that land on a reference star; the winner must beat the count expected by
-   chance (from the densities) by a wide margin, else :class:`SolveError`.
-4. **Refinement.** Nearest-neighbour matching (one-to-one; a detection with two candidates
-   inside the tolerance is *ambiguous* and left unmatched), a polynomial fit of the
-   detections onto the reference plane, and a tolerance that shrinks to 5× the robust
-   residual scatter (not below 1 px), iterated until the matched set is stable.
-5. **Sky solution.** A weighted TAN-SIP fit (:func:`fit_tan_sip`) of the matched stars'
-   ICRS positions gives a FITS WCS and the per-star residuals.
+2. **Hypotheses** (:mod:`zenith_astrometry.matching`): star triangles of the frame and of
+   the reference plane, hashed by their side ratios and size; each agreeing pair is a
+   candidate similarity for either parity; the best-voted ones are scored.
+3. **Decision** (:func:`verify_match`, :func:`match_reference`): the odds of the match
+   against chance, astrometry.net-style, from every detection other than the hypothesis's
+   own (flux order, each predicted from the pairs before it, with its centroid σ and the
+   fit's leverage). Accept iff ln odds − ln(trials) ≥ ln 1e9, trials = every candidate
+   hypothesis; else :class:`SolveError`. Reported in :attr:`Identification.decision`.
+4. **Refinement** (:func:`refine_match`): the match grown from the verified pairs with a
+   polynomial map whose order the data choose (BIC), pairing a detection only when the
+   posterior of its nearest catalogue star is ≥ 0.95 (loose predictions far from the
+   matched stars, and two candidates, stay unmatched).
+5. **Sky solution** (:func:`fit_sky`): a robust weighted TAN-SIP fit (:func:`fit_tan_sip`,
+   order by held-out residuals, excess variance from its own residuals) of the matched
+   stars' ICRS positions gives a FITS WCS and the per-star residuals.
+
+docs/frames.md ("Identification") states the rules and the figures on real frames.
 """
 
 from __future__ import annotations
 
-import functools
-import itertools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -40,17 +40,32 @@ from astropy.table import Table
 from scipy.spatial import cKDTree
 
 from zenith_astrometry.exceptions import InputError, SolveError
+from zenith_astrometry.matching import (
+    PolyMap,
+    Transform,
+    fit_poly,
+    fit_similarity,
+    hypotheses,
+    inside_convex,
+    poly_terms,
+    polygon_area,
+)
 
 log = logging.getLogger(__name__)
 
 __all__ = [
     "Identification",
+    "MatchResult",
+    "Verification",
+    "choose_sip_order",
     "fit_tan_sip",
     "gnomonic",
     "identify_frame",
     "match_reference",
     "plot_identification",
     "propagate",
+    "refine_match",
+    "verify_match",
 ]
 
 
@@ -99,363 +114,532 @@ def propagate(stars, epoch):
     return (ra + pmra * dt / 3.6e6 / cosd) % 360.0, dec + pmdec * dt / 3.6e6
 
 
-# --- asterism hashing ------------------------------------------------------------------
+# --- verification: the odds of a match against chance -----------------------------------
 
-@functools.lru_cache(maxsize=8)
-def _combinations3(n):
-    """All index triples i < j < k < n as an (C, 3) int32 array (cached, read-only)."""
-    c = math.comb(n, 3)
-    a = np.fromiter(itertools.chain.from_iterable(itertools.combinations(range(n), 3)),
-                    dtype=np.int32, count=3 * c).reshape(c, 3)
-    a.flags.writeable = False
-    return a
-
-
-def _inside_convex(poly, pts):
-    """Points inside a convex polygon (vertices in order, either orientation)."""
-    n = len(poly)
-    area = sum(poly[i][0] * poly[(i + 1) % n][1] - poly[(i + 1) % n][0] * poly[i][1]
-               for i in range(n))
-    sgn = 1.0 if area > 0 else -1.0
-    inside = np.ones(len(pts), dtype=bool)
-    for k in range(n):
-        a, b = poly[k], poly[(k + 1) % n]
-        cr = (b[0] - a[0]) * (pts[:, 1] - a[1]) - (b[1] - a[1]) * (pts[:, 0] - a[0])
-        inside &= cr * sgn >= 0
-    return inside
-
-
-def _triangles(xy, min_side, max_side):
-    """Triangles of a point set: vertex indices ordered by the opposite side (short,
-    middle, long), invariants (L_mid/L_long, L_short/L_long) and the long side."""
-    n = len(xy)
-    if n < 3:
-        return np.empty((0, 3), int), np.empty((0, 2)), np.empty(0)
-    tri = _combinations3(n)
-    p = xy[tri]  # (T, 3, 2)
-    # side opposite vertex k joins the other two
-    opp = np.stack([np.linalg.norm(p[:, 1] - p[:, 2], axis=1),
-                    np.linalg.norm(p[:, 0] - p[:, 2], axis=1),
-                    np.linalg.norm(p[:, 0] - p[:, 1], axis=1)], axis=1)
-    order = np.argsort(opp, axis=1)
-    s = np.take_along_axis(opp, order, axis=1)
-    keep = (s[:, 0] >= min_side) & (s[:, 2] <= max_side)
-    tri = np.take_along_axis(tri, order, axis=1)[keep]
-    s = s[keep]
-    inv = np.stack([s[:, 1] / s[:, 2], s[:, 0] / s[:, 2]], axis=1)
-    return tri, inv, s[:, 2]
-
-
-def _similarity(P, Q):
-    """Least-squares similarity Q ≈ a·P + b for batches of complex point triples.
-
-    Returns a, b, rms residual (each shape (T,)).
-    """
-    pm = P.mean(axis=1, keepdims=True)
-    qm = Q.mean(axis=1, keepdims=True)
-    dp, dq = P - pm, Q - qm
-    a = (dq * np.conj(dp)).sum(axis=1) / np.maximum((np.abs(dp) ** 2).sum(axis=1), 1e-300)
-    b = qm[:, 0] - a * pm[:, 0]
-    res = Q - (a[:, None] * P + b[:, None])
-    return a, b, np.sqrt((np.abs(res) ** 2).mean(axis=1))
+#: odds against chance a match must reach after the trials factor (astrometry.net's
+#: ``odds_to_solve`` default): accept iff ln Λ − ln(trials) ≥ ln 1e9
+ODDS_TO_ACCEPT = 1e9
+#: star fractions q of the mixture (each weighted equally; a mixture of test martingales
+#: is one, so the bound P(Λ ≥ K | chance) ≤ 1/K holds for the mixture)
+Q_GRID = (0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.9)
+#: reference depths of the mixture: the brightest d·N_det catalogue stars on the footprint
+DEPTH_FACTORS = (1.0, 2.0, 4.0)
+#: centroid σ assumed where a source list gives none (astrometry.net's default pixel error)
+DEFAULT_SIGMA_PX = 1.0
+#: floor of a centroid σ (px): catalogue positions, proper motions, unmodelled optics
+SIGMA_FLOOR_PX = 0.05
 
 
 @dataclass
-class Transform:
-    """ref = a·z + b with z = x + i·y (parity +1) or z = x − i·y (parity −1)."""
+class Verification:
+    """The evidence for one hypothesis (:func:`verify_match`)."""
 
-    a: complex
-    b: complex
+    #: ln Λ: natural log of the odds of the match against chance (mixture over the star
+    #: fraction and the reference depth, best flux-ordered prefix)
+    log_odds: float
+    n_scored: int            # detections scored (hypothesis stars left out)
+    n_matched: int           # detections matched in the best prefix, beyond the hypothesis
+    det_index: np.ndarray    # matched detection rows, hypothesis first
+    ref_index: np.ndarray    # their reference rows
+    q: float                 # most probable star fraction
+    n_reference: int         # reference stars on the footprint at the most probable depth
+    area: float              # footprint area in the reference plane (nominal px²)
+    mapping: object          # the last sequential model (pixels → reference plane)
     parity: int
 
+
+class _SimilarityModel:
+    """Weighted similarity with the leverage of its predictions (per-axis variance)."""
+
+    def __init__(self, src, dst, w, parity, prior_var=None, base=None):
+        self.parity = parity
+        if base is not None:  # a given transform, no fitted stars yet
+            self.T = base
+            self.var0 = float(prior_var)
+            self.zm, self.W, self.S, self.f = 0j, np.inf, np.inf, 1.0
+            return
+        self.T = fit_similarity(src, dst, parity, w)
+        z = src[:, 0] + 1j * src[:, 1] * parity
+        self.W = float(w.sum())
+        self.zm = complex((w * z).sum() / self.W)
+        self.S = float((w * np.abs(z - self.zm) ** 2).sum())
+        r = self.T.apply(src) - dst
+        dof = 2 * len(src) - 4
+        chi2 = float(np.sum(w[:, None] * r**2))
+        self.f = max(chi2 / dof, 1.0) if dof > 0 else 1.0
+        self.var0 = 0.0
+
     def apply(self, xy):
+        return self.T.apply(xy)
+
+    def leverage(self, xy):
+        if not np.isfinite(self.W):
+            return np.full(len(xy), self.var0)
         z = xy[:, 0] + 1j * xy[:, 1] * self.parity
-        w = self.a * z + self.b
-        return np.stack([w.real, w.imag], axis=1)
+        return self.f * (1.0 / self.W + np.abs(z - self.zm) ** 2 * (
+            abs(self.T.a) ** 2) / max(self.S, 1e-300))
 
     @property
     def scale(self):
-        return abs(self.a)
-
-    @property
-    def rotation_deg(self):
-        return math.degrees(np.angle(self.a))
+        return self.T.scale
 
 
-def _fit_similarity(src, dst, parity, w=None):
-    z = src[:, 0] + 1j * src[:, 1] * parity
-    q = dst[:, 0] + 1j * dst[:, 1]
-    w = np.ones(len(z)) if w is None else w
-    zm = (w * z).sum() / w.sum()
-    qm = (w * q).sum() / w.sum()
-    a = (w * (q - qm) * np.conj(z - zm)).sum() / (w * np.abs(z - zm) ** 2).sum()
-    return Transform(complex(a), complex(qm - a * zm), parity)
+def _sequential_model(P, R, W, parity, cx, cy, s, base=None, prior_var=None):
+    """The prediction model after n fitted pairs: similarity below 6, affine below 12,
+    quadratic below 30, cubic from 30 (degrees of freedom ≥ the parameters)."""
+    n = len(P)
+    if n < 3:
+        return _SimilarityModel(None, None, None, parity, prior_var=prior_var, base=base)
+    if n < 6:
+        return _SimilarityModel(P, R, W, parity)
+    order = 1 if n < 12 else (2 if n < 30 else 3)
+    return fit_poly(P, R, order, W, cx, cy, s)
 
 
-def _poly_terms(u, v, order):
-    cols = [u**i * v**j for n in range(order + 1) for i in range(n, -1, -1)
-            for j in [n - i]]
-    return np.stack(cols, axis=1)
+def _inflation(model):
+    """max(1, reduced χ²) of a fitted model: the factor on a new star's own variance."""
+    if isinstance(model, _SimilarityModel):
+        return model.f
+    return max(float(getattr(model, "chi2_red", 1.0)), 1.0)
 
 
-@dataclass
-class PolyMap:
-    """Polynomial map of (normalised) pixel coordinates onto the reference plane."""
-
-    order: int
-    cx: np.ndarray
-    cy: np.ndarray
-    x0: float
-    y0: float
-    s: float
-
-    def apply(self, xy):
-        A = _poly_terms((xy[:, 0] - self.x0) / self.s, (xy[:, 1] - self.y0) / self.s,
-                        self.order)
-        return np.stack([A @ self.cx, A @ self.cy], axis=1)
+def _model_scale(model):
+    if isinstance(model, _SimilarityModel):
+        return model.scale
+    # |det| of the linear part per pixel (normalised coordinates ÷ s)
+    j = np.array([[model.cx[1], model.cx[2]], [model.cy[1], model.cy[2]]]) / model.s
+    return math.sqrt(abs(np.linalg.det(j)))
 
 
-def _fit_poly(src, dst, order, w, x0, y0, s):
-    A = _poly_terms((src[:, 0] - x0) / s, (src[:, 1] - y0) / s, order)
-    sw = np.sqrt(w)[:, None]
-    cx = np.linalg.lstsq(A * sw, dst[:, 0] * sw[:, 0], rcond=None)[0]
-    cy = np.linalg.lstsq(A * sw, dst[:, 1] * sw[:, 0], rcond=None)[0]
-    return PolyMap(order, cx, cy, x0, y0, s)
+def _det_sigma(det_sigma, n):
+    """Per-axis centroid σ (px) with the floor; NaN → the median, none → the default."""
+    if det_sigma is None:
+        return np.full(n, DEFAULT_SIGMA_PX)
+    s = np.asarray(det_sigma, float).copy()
+    ok = np.isfinite(s) & (s > 0)
+    if not ok.any():
+        return np.full(n, DEFAULT_SIGMA_PX)
+    s[~ok] = np.median(s[ok])
+    return np.sqrt(s**2 + SIGMA_FLOOR_PX**2)
 
 
-def _nn_match(pred, ref_tree, tol, ambiguity=1.5):
-    """One-to-one nearest-neighbour matching of predicted detection positions.
+def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=(),
+                 hyp_ref=(), prior_sigma=None, ref_sigma=0.0, max_det=200,
+                 q_grid=Q_GRID, depth_factors=DEPTH_FACTORS) -> Verification:
+    """ln odds of a proposed match against chance (docs/frames.md, "The decision").
 
-    Returns (ref index per detection, −1 if none), ambiguous mask, distance.
+    The detections are scored one by one in flux order; each is predicted by a model
+    fitted only to the pairs matched before it (the hypothesis stars first; similarity →
+    affine → quadratic → cubic as pairs accrue), with the variance of that prediction
+    (its centroid σ², the fit's leverage × max(1, reduced χ²), ``ref_sigma``²). Its ratio
+    of densities, match against chance, is
+
+        λ_i = (1 − q) + q · (A / N_R) · Σ_j N₂(p_i; r_j, σ_i²)
+
+    over the unclaimed reference stars within 5σ (A the frame's footprint in the
+    reference plane, N_R the reference stars on it, cut to a depth of d × the detections);
+    the best candidate is claimed (one-to-one) when its posterior at q = ½ exceeds ½.
+    Under chance E[λ_i] ≤ 1, so the running product is a non-negative supermartingale and
+    P(max_k Π_{i≤k} λ_i ≥ K) ≤ 1/K (Ville). The returned ln Λ is the best prefix of the
+    equal-weight mixture over ``q_grid`` × ``depth_factors`` — still a supermartingale, so
+    the same bound holds with no penalty for having looked at several q or depths.
+
+    Parameters
+    ----------
+    det_xy : (N, 2) detections (0-based px), brightest first.
+    ref_xy : (M, 2) reference stars in the reference plane, brightest first.
+    shape : (height, width) of the frame.
+    transform : :class:`~zenith_astrometry.matching.Transform` from frame pixels to the
+        reference plane (the hypothesis). With predicted pixels as the reference plane
+        (the site + time + camera start) this is the identity ``Transform(1, 0, 1)``.
+    det_sigma : per-axis centroid σ (px) per detection (NaN or None: 1 px).
+    hyp_det, hyp_ref : rows of the detections and reference stars that made the
+        hypothesis: left out of the score, fitted first.
+    prior_sigma : σ (px) of the transform's predictions while fewer than 3 pairs are
+        fitted (needed when no hypothesis stars are given).
+    ref_sigma : extra σ of the reference positions (reference-plane units).
+    max_det : detections scored at most.
+
+    Returns
+    -------
+    Verification
     """
-    n = len(pred)
-    k = min(2, ref_tree.n)
-    d, j = ref_tree.query(pred, k=k, distance_upper_bound=tol)
-    if k == 1:
-        d = np.stack([d, np.full(n, np.inf)], 1)
-        j = np.stack([j, np.full(n, ref_tree.n)], 1)
-    idx = np.where(np.isfinite(d[:, 0]), j[:, 0], -1)
-    dist = d[:, 0]
-    # a second reference star inside the tolerance and not clearly farther: ambiguous
-    amb = np.isfinite(d[:, 1]) & (d[:, 1] < ambiguity * d[:, 0] + 0.5)
-    amb &= idx >= 0
-    idx = np.where(amb, -1, idx)
-    # one-to-one: a reference star claimed twice goes to the closer detection
-    claimed = idx >= 0
-    if claimed.any():
-        order = np.argsort(dist)
-        seen = set()
-        for i in order:
-            if idx[i] < 0:
-                continue
-            if idx[i] in seen:
-                idx[i] = -1
-                amb[i] = True
-            else:
-                seen.add(int(idx[i]))
-    return idx, amb, dist
+    det_xy = np.asarray(det_xy, float)
+    ref_xy = np.asarray(ref_xy, float)
+    h, w = shape
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    s_norm = 0.5 * max(w, h)
+    hyp_det = np.asarray(hyp_det, int)
+    hyp_ref = np.asarray(hyp_ref, int)
+    if len(hyp_det) != len(hyp_ref):
+        raise ValueError("hyp_det and hyp_ref must pair up")
+    if len(hyp_det) < 3 and prior_sigma is None:
+        raise ValueError("verify_match needs 3 hypothesis pairs or prior_sigma")
+    sig = _det_sigma(det_sigma, len(det_xy))
+    parity = int(transform.parity)
+    scale = transform.scale
+    # the footprint of the frame in the reference plane (the border, 8 points an edge)
+    t = np.linspace(0.0, 1.0, 9)[:-1]
+    x0, x1, y0, y1 = -0.5, w - 0.5, -0.5, h - 0.5
+    border = np.concatenate([
+        np.column_stack([x0 + (x1 - x0) * t, np.full_like(t, y0)]),
+        np.column_stack([np.full_like(t, x1), y0 + (y1 - y0) * t]),
+        np.column_stack([x1 - (x1 - x0) * t, np.full_like(t, y1)]),
+        np.column_stack([np.full_like(t, x0), y1 - (y1 - y0) * t])])
+    foot = transform.apply(border)
+    area = polygon_area(foot)
+    on = np.flatnonzero(inside_convex(foot, ref_xy))
+    hyp_set = set(int(i) for i in hyp_det)
+    order = [i for i in range(len(det_xy)) if i not in hyp_set][:max_det]
+    n_scored = len(order)
+    q = np.asarray(q_grid, float)
+    n_det_all = n_scored + len(hyp_det)
+    var_ref = float(ref_sigma) ** 2
+    prior_var = None if prior_sigma is None else (float(prior_sigma) * scale) ** 2
+    passes = []
+    seen_depth = set()
+    for dfac in depth_factors:
+        n_keep = int(min(len(on), max(math.ceil(dfac * n_det_all), 5)))
+        if n_keep in seen_depth:
+            continue
+        seen_depth.add(n_keep)
+        rows = on[:n_keep]
+        claimed = np.zeros(len(ref_xy), dtype=bool)
+        claimed[hyp_ref] = True
+        n_free = n_keep
+        if n_keep == 0 or n_scored == 0:
+            passes.append((np.zeros((len(q), n_scored)), [], [], n_keep))
+            continue
+        tree = cKDTree(ref_xy[rows])
+        dens_norm = area / n_free
+        P = [det_xy[i] for i in hyp_det]
+        R = [ref_xy[j] for j in hyp_ref]
+        Wt = [1.0 / ((sig[i] * scale) ** 2 + var_ref) for i in hyp_det]
+        model = _sequential_model(np.array(P).reshape(-1, 2), np.array(R).reshape(-1, 2),
+                                  np.array(Wt), parity, cx, cy, s_norm, base=transform,
+                                  prior_var=prior_var)
+        terms = np.zeros((len(q), n_scored))
+        claims = []  # (rank, det row, ref row)
+        last_fit = len(P)
+        order_a = np.asarray(order, int)
+        ratios = np.zeros(n_scored)
+        pos = 0
+        while pos < n_scored:
+            # predictions of the remaining detections by the current model (it changes
+            # only at a refit, so they are computed in one go)
+            idx = order_a[pos:]
+            pred = model.apply(det_xy[idx])
+            var = model.leverage(det_xy[idx]) + _inflation(model) * (
+                (sig[idx] * scale) ** 2 + var_ref)
+            cands = tree.query_ball_point(pred, 5.0 * np.sqrt(var))
+            refit_at = None
+            for t in range(len(idx)):
+                cand = cands[t]
+                if not cand:
+                    continue
+                cand = np.asarray(cand, int)
+                cand = cand[~claimed[rows[cand]]]
+                if not len(cand):
+                    continue
+                v = var[t]
+                d2 = np.sum((ref_xy[rows[cand]] - pred[t]) ** 2, axis=1)
+                rj = dens_norm * np.exp(-0.5 * d2 / v) / (2.0 * math.pi * v)
+                ratio = float(rj.sum())
+                ratios[pos + t] = ratio
+                k = int(np.argmax(rj))
+                if rj[k] > 0.5 * (1.0 + ratio):
+                    i = int(idx[t])
+                    j = int(rows[cand[k]])
+                    claimed[j] = True
+                    claims.append((pos + t, i, j))
+                    P.append(det_xy[i])
+                    R.append(ref_xy[j])
+                    Wt.append(1.0 / ((sig[i] * scale) ** 2 + var_ref))
+                    n = len(P)
+                    if n <= 6 or n >= 1.25 * last_fit:
+                        model = _sequential_model(np.array(P), np.array(R), np.array(Wt),
+                                                  parity, cx, cy, s_norm, base=transform,
+                                                  prior_var=prior_var)
+                        last_fit = n
+                        refit_at = t
+                        break
+            pos = n_scored if refit_at is None else pos + refit_at + 1
+        terms[:] = np.log((1.0 - q)[:, None] + q[:, None] * ratios[None, :])
+        passes.append((terms, claims, model, n_keep))
+    # the mixture over (depth, q), best prefix
+    L = np.concatenate([np.cumsum(p[0], axis=1) for p in passes], axis=0)  # (C, n)
+    L = np.concatenate([np.zeros((len(L), 1)), L], axis=1)                  # prefix 0
+    mix = np.logaddexp.reduce(L, axis=0) - math.log(len(L))
+    kbest = int(np.argmax(mix))
+    cbest = int(np.argmax(L[:, kbest]))
+    pbest = passes[cbest // len(q)]
+    claims = [c for c in pbest[1] if c[0] < kbest]
+    det_index = np.concatenate([hyp_det, np.array([c[1] for c in claims], int)])
+    ref_index = np.concatenate([hyp_ref, np.array([c[2] for c in claims], int)])
+    model = pbest[2] if claims or len(hyp_det) else None
+    return Verification(log_odds=float(mix[kbest]), n_scored=n_scored,
+                        n_matched=len(claims), det_index=det_index.astype(int),
+                        ref_index=ref_index.astype(int), q=float(q[cbest % len(q)]),
+                        n_reference=int(pbest[3]), area=float(area), mapping=model,
+                        parity=parity)
 
+
+# --- refinement: grow the match from the verified pairs ----------------------------------
 
 @dataclass
 class MatchResult:
-    """Result of :func:`match_reference` (indices into the inputs)."""
+    """Result of :func:`match_reference` / :func:`refine_match` (indices into the inputs)."""
 
     det_index: np.ndarray      # matched detection rows
     ref_index: np.ndarray      # their reference rows
     ambiguous: np.ndarray      # detection rows left ambiguous
-    transform: Transform       # initial similarity
+    transform: Transform       # the accepted hypothesis
     mapping: PolyMap           # final polynomial map pixel → reference plane
-    rms: float                 # robust residual scatter in the reference plane (px)
-    tolerance: float           # final matching radius (px)
-    votes: int
-    n_verify: int
-    expected_random: float
+    rms: float                 # robust per-axis residual σ in the reference plane
+    tolerance: float           # typical matching radius (5 σ at the frame centre, px)
+    votes: int = 0
+    n_verify: int = 0
+    expected_random: float = float("nan")
     notes: list = field(default_factory=list)
+    verification: Verification | None = None
+    decision: dict = field(default_factory=dict)
 
 
-def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, max_offset=None,
-                    n_det=30, n_ref=None, det_weights=None, min_matches=5) -> MatchResult:
+def _choose_order(P, R, W, cx, cy, s, max_order):
+    """Polynomial order (1…max_order) of the map with the least BIC,
+    n·ln(RSS_w/n) + k·ln n (n = 2 × pairs, k = 2 × terms; the scale left free), among
+    the orders with at least twice as many pairs as terms."""
+    best = None
+    n = len(P)
+    for order in range(1, max_order + 1):
+        nt = (order + 1) * (order + 2) // 2
+        if n < 2 * nt:
+            break
+        m = fit_poly(P, R, order, W, cx, cy, s)
+        r = m.apply(P) - R
+        rss = float(np.sum(W[:, None] * r**2))
+        bic = 2 * n * math.log(max(rss, 1e-300) / (2 * n)) + 2 * nt * math.log(2 * n)
+        if best is None or bic < best[0]:
+            best = (bic, m)
+    return None if best is None else best[1]
+
+
+def _robust_fit(det_xy, ref_xy, di, ri, sig, parity, cx, cy, s, max_order, scale, s_ex2):
+    """Fit the map to the pairs with an excess variance s_ex² (unmodelled optics,
+    catalogue errors: from the robust residual scatter beyond the centroid σ) and drop
+    pairs beyond 4σ of it; repeated until stable. Returns (model, di, ri, s_ex², scale)."""
+    model = None
+    for _ in range(6):
+        W = 1.0 / ((sig[di] * scale) ** 2 + s_ex2)
+        model = None
+        if len(di) >= 6:
+            model = _choose_order(det_xy[di], ref_xy[ri], W, cx, cy, s, max_order)
+        if model is None:
+            model = _SimilarityModel(det_xy[di], ref_xy[ri], W, parity)
+        scale = _model_scale(model)
+        r = model.apply(det_xy[di]) - ref_xy[ri]
+        r2 = np.sum(r**2, axis=1)
+        # per-axis robust variance from the median of the 2-D χ²₂ (median = 1.386 σ²)
+        s_rob2 = float(np.median(r2)) / 1.386
+        s_ex2 = max(s_rob2 - float(np.median((sig[di] * scale) ** 2)), 0.0)
+        tot = (sig[di] * scale) ** 2 + s_ex2
+        keep = r2 <= 32.0 * tot  # |r| ≤ 4σ per axis, 2-D
+        if keep.all() or keep.sum() < 3:
+            break
+        di, ri = di[keep], ri[keep]
+    return model, di, ri, s_ex2, scale
+
+
+def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
+                 parity=1, max_order=4, q=0.5, min_posterior=0.95, n_iter=25,
+                 transform=None) -> MatchResult:
+    """Grow a verified match over the frame, the model following the optics.
+
+    From the pairs given (those of :func:`verify_match`), repeatedly: fit the map
+    pixels → reference plane (order 1…``max_order`` chosen by BIC; a similarity while
+    fewer than 6 pairs), predict every detection with its σ (centroid ⊕ leverage ×
+    max(1, reduced χ²)), and pair it with its nearest reference star when the posterior
+    of that pairing, q·r₁ / ((1 − q) + q·Σr), r = (A/N_R)·N₂(d; σ²) over the candidates
+    within 5σ, is at least ``min_posterior`` — so a star whose prediction is loose (far
+    from the matched region) or that has two candidates is left unmatched, and the
+    matched region grows from the verified stars outwards as the model tightens.
+    One-to-one: a reference star claimed twice goes to the more probable pairing.
+
+    Returns
+    -------
+    MatchResult
+    """
+    det_xy = np.asarray(det_xy, float)
+    ref_xy = np.asarray(ref_xy, float)
+    h, w = shape
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    s_norm = 0.5 * max(w, h)
+    sig = _det_sigma(det_sigma, len(det_xy))
+    di = np.asarray(det_index, int)
+    ri = np.asarray(ref_index, int)
+    if len(di) < 3:
+        raise SolveError(f"only {len(di)} verified pair(s): nothing to refine")
+    prev = None
+    model = None
+    n_all = len(ref_xy)
+    scale = transform.scale if transform is not None else 1.0
+    s_ex2 = 0.0
+    for _it in range(n_iter):
+        # reference stars as deep as the matched ones go (brightness order), 1.5 × the
+        # deepest matched rank + 10, at least 2 per detection: a faint catalogue star
+        # is not a candidate for a detection while nothing near its depth has matched
+        n_cut = int(min(n_all, max(1.5 * (int(ri.max()) + 1) + 10, 2 * len(det_xy))))
+        tree = cKDTree(ref_xy[:n_cut])
+        k_max = min(8, n_cut)
+        model, di, ri, s_ex2, scale = _robust_fit(det_xy, ref_xy, di, ri, sig, parity,
+                                                  cx, cy, s_norm, max_order, scale,
+                                                  s_ex2)
+        if len(di) < 3:
+            break
+        pred = model.apply(det_xy)
+        var = model.leverage(det_xy) + _inflation(model) * ((sig * scale) ** 2 + s_ex2)
+        sd = np.sqrt(var)
+        # the footprint density of reference stars
+        foot = model.apply(np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5],
+                                     [-0.5, h - 0.5]]))
+        area = polygon_area(foot)
+        n_on = max(int(inside_convex(foot, ref_xy[:n_cut]).sum()), 1)
+        dn = area / n_on
+        d, j = tree.query(pred, k=k_max, distance_upper_bound=float(5.0 * sd.max()))
+        d = np.atleast_2d(d)
+        j = np.atleast_2d(j)
+        inside = d <= 5.0 * sd[:, None]
+        with np.errstate(over="ignore", invalid="ignore"):
+            r = np.where(inside, dn * np.exp(-0.5 * d**2 / var[:, None])
+                         / (2 * math.pi * var[:, None]), 0.0)
+        tot = r.sum(axis=1)
+        post = q * r[:, 0] / ((1.0 - q) + q * tot)
+        cand = np.where(inside[:, 0] & (post >= min_posterior), j[:, 0], -1)
+        # one-to-one: the more probable pairing wins
+        amb = inside[:, 0] & (post < min_posterior)
+        order_ = np.argsort(-post)
+        seen = set()
+        for i in order_:
+            if cand[i] < 0:
+                continue
+            if int(cand[i]) in seen:
+                cand[i] = -1
+                amb[i] = True
+            else:
+                seen.add(int(cand[i]))
+        new_di = np.flatnonzero(cand >= 0)
+        new_ri = cand[new_di]
+        log.debug("refine: %d pairs in, %d out; model %s order %s, inflation %.2f, "
+                  "N_on %d", len(di), len(new_di), type(model).__name__,
+                  getattr(model, "order", "sim"), _inflation(model), n_on)
+        if len(new_di) < 3:
+            break
+        key = (tuple(new_di), tuple(new_ri))
+        di, ri = new_di, new_ri
+        if key == prev:
+            break
+        prev = key
+    res_r = model.apply(det_xy[di]) - ref_xy[ri]
+    rr = np.hypot(res_r[:, 0], res_r[:, 1])
+    rms = float(1.4826 * np.median(rr) / 1.1774) if len(rr) else float("nan")
+    lev0 = float(np.sqrt(model.leverage(np.array([[cx, cy]]))[0] + (
+        np.median(sig) * _model_scale(model)) ** 2))
+    return MatchResult(det_index=di, ref_index=ri, ambiguous=np.flatnonzero(amb),
+                       transform=transform, mapping=model, rms=rms,
+                       tolerance=5.0 * lev0 / max(_model_scale(model), 1e-12))
+
+
+def _distinct(v1, v2, shape):
+    """Whether two verified hypotheses are different solutions: another parity, or fewer
+    than half of the smaller one's pairs (detection, reference star) in common."""
+    if v1.parity != v2.parity:
+        return True
+    a = set(zip(v1.det_index.tolist(), v1.ref_index.tolist()))
+    b = set(zip(v2.det_index.tolist(), v2.ref_index.tolist()))
+    return len(a & b) < 0.5 * max(min(len(a), len(b)), 1)
+
+
+def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=None,
+                    max_offset=None, n_det=30, n_ref=None, det_weights=None,
+                    det_sigma=None, max_hypotheses=12, odds_to_accept=ODDS_TO_ACCEPT,
+                    max_order=4, min_matches=None) -> MatchResult:
     """Match detections (pixels) to reference stars (nominal pixels), robustly.
+
+    Hypotheses from star triangles (:func:`zenith_astrometry.matching.hypotheses`), each
+    scored by :func:`verify_match`; the best is accepted iff
+    ln Λ − ln(trials) ≥ ln ``odds_to_accept`` (trials = every candidate hypothesis that
+    passed the search filters: both parities, the scale range, the search region) and
+    it matches at least 3 stars beyond its own; it is then grown by
+    :func:`refine_match`.
 
     Parameters
     ----------
     det_xy : (N, 2) detections, brightest first (0-based px).
     ref_xy : (M, 2) reference stars in the reference plane (nominal px), brightest first.
     shape : (height, width) of the frame.
-    scale_tolerance : relative uncertainty of the nominal plate scale (default 3 %).
-    max_offset : largest shift (px) of the frame centre in the reference plane (default
-        a third of the field diagonal).
-    n_det, n_ref : numbers of bright stars used for the asterisms.
+    scale_tolerance : relative uncertainty of the nominal plate scale (default 3 %);
+        or ``scale_range`` = (lo, hi) factors.
+    max_offset : largest shift (px) of the frame centre in the reference plane.
+    det_sigma : per-axis centroid σ per detection (px); ``det_weights`` (1/σ²) is the
+        older spelling.
 
     Raises
     ------
     SolveError
-        When no transform is supported clearly above chance.
+        When the best hypothesis does not reach the odds (the message gives them).
     """
     det_xy = np.asarray(det_xy, float)
     ref_xy = np.asarray(ref_xy, float)
-    h, w = shape
-    diag = math.hypot(w, h)
-    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
-    if max_offset is None:
-        max_offset = diag / 3.0
-    if len(det_xy) < 3:
-        raise SolveError(f"only {len(det_xy)} star(s) detected: at least 3 are needed to "
-                         "identify a frame")
-    if len(ref_xy) < 3:
-        raise SolveError(f"only {len(ref_xy)} catalogue star(s) near the field: nothing "
-                         "to identify against")
-    # bright detections used for asterisms; centred coordinates
-    nd = min(n_det, len(det_xy))
-    D = det_xy[:nd] - [cx, cy]
-    if n_ref is None:
-        n_ref = 3 * nd
-    nr = min(n_ref, len(ref_xy))
-    R = ref_xy[:nr]
-    lo, hi = 1.0 / (1.0 + scale_tolerance + 0.01), 1.0 + scale_tolerance + 0.01
-    min_side = 0.04 * min(w, h)
-    tri_d, inv_d, L_d = _triangles(D, min_side, diag)
-    tri_r, inv_r, L_r = _triangles(R, min_side * lo, diag * hi)
-    if len(tri_d) == 0 or len(tri_r) == 0:
-        raise SolveError("no usable star triangles (too few stars spread over the frame)")
-    tol_inv = 0.012
-    tol_logl = math.log(hi)
-    fd = np.column_stack([inv_d / tol_inv, np.log(L_d) / tol_logl])
-    fr = np.column_stack([inv_r / tol_inv, np.log(L_r) / tol_logl])
-    tree = cKDTree(fr)
-    lists = tree.query_ball_point(fd, r=math.sqrt(2.0))
-    counts = np.fromiter((len(x) for x in lists), int, len(lists))
-    if counts.sum() == 0:
-        raise SolveError("no star triangle of the frame matches the catalogue "
-                         "(wrong field centre or plate scale?)")
-    di = np.repeat(np.arange(len(lists)), counts)
-    ri = np.fromiter(itertools.chain.from_iterable(lists), int, counts.sum())
-    P0 = D[tri_d[di]]
-    Q0 = R[tri_r[ri]]
-    Q = Q0[..., 0] + 1j * Q0[..., 1]
-    best = []
-    for parity in (1, -1):
-        P = P0[..., 0] + 1j * P0[..., 1] * parity
-        a, b, res = _similarity(P, Q)
-        sc = np.abs(a)
-        ok = (sc > lo) & (sc < hi) & (res < 0.01 * L_d[di] + 1.5) & (np.abs(b) < max_offset)
-        best.append((parity, a[ok], b[ok]))
-    # vote: (parity, rotation 2°, log scale 0.5 %, shift 2 % of the diagonal)
-    keys, trans = [], []
-    for parity, a, b in best:
-        if len(a) == 0:
-            continue
-        k = np.column_stack([
-            np.full(len(a), parity),
-            np.floor(np.degrees(np.angle(a)) / 2.0),
-            np.floor(np.log(np.abs(a)) / 0.005),
-            np.floor(b.real / (0.02 * diag)),
-            np.floor(b.imag / (0.02 * diag))]).astype(np.int64)
-        keys.append(k)
-        trans.append(np.column_stack([np.full(len(a), parity), a.real, a.imag, b.real,
-                                      b.imag]))
-    if not keys:
-        raise SolveError("no consistent transform between the frame's and the catalogue's "
-                         "star triangles (wrong field centre, plate scale beyond ±3 %?)")
-    keys = np.concatenate(keys)
-    trans = np.concatenate(trans)
-    _uniq, inverse, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
-    top = np.argsort(-cnt)[:8]
-
-    n_ver = min(len(det_xy), max(nd, 60))
-    V = det_xy[:n_ver] - [cx, cy]
-    tol0 = max(0.005 * diag, 3.0)
-    def bright_inside(T):
-        """Reference rows of the 2·n_ver brightest stars on the frame's footprint."""
-        corners = T.apply(np.array([[-cx, -cy], [cx, -cy], [cx, cy], [-cx, cy]]))
-        inside = np.flatnonzero(_inside_convex(corners, ref_xy))
-        return inside[: 2 * n_ver], corners
-
-    best_result = None
-    for t in top:
-        sel = inverse == t
-        tr = trans[sel]
-        parity = int(tr[0, 0])
-        a = complex(np.median(tr[:, 1]), np.median(tr[:, 2]))
-        b = complex(np.median(tr[:, 3]), np.median(tr[:, 4]))
-        T = Transform(a, b, parity)
-        nm = 0
-        for _ in range(4):
-            rows, _c = bright_inside(T)
-            if len(rows) < 3:
-                break
-            tree_b = cKDTree(ref_xy[rows])
-            idx, _amb, _d = _nn_match(T.apply(V), tree_b, tol0)
-            m = idx >= 0
-            nm = int(m.sum())
-            if nm < 3:
-                break
-            T = _fit_similarity(V[m], ref_xy[rows[idx[m]]], parity)
-        if best_result is None or nm > best_result[0]:
-            best_result = (nm, T, int(cnt[t]))
-    nm, T, votes = best_result
-    # chance level: bright detections × bright reference density × tolerance disc
-    rows, _c = bright_inside(T)
-    area = w * h * T.scale**2
-    expected = n_ver * len(rows) * math.pi * tol0**2 / max(area, 1.0)
-    need = max(min_matches, math.ceil(3.0 * expected + 3.0 * math.sqrt(expected) + 3))
-    if nm < need:
-        raise SolveError(f"no identification: the best transform matches {nm} of "
-                         f"{n_ver} bright detections, {need} needed (chance level "
-                         f"{expected:.1f})")
-    bright_tree = cKDTree(ref_xy[rows])
-    ref_tree = cKDTree(ref_xy)
-    # --- refinement -------------------------------------------------------------------
-    allD = det_xy
-    if det_weights is None:
-        det_weights = np.ones(len(allD))
-    wts = np.nan_to_num(np.asarray(det_weights, float), nan=np.nanmedian(det_weights)
-                        if np.isfinite(det_weights).any() else 1.0)
-    mapping_T = T
-    tol = tol0
-    s = 0.5 * max(w, h)
-
-    def apply_current(xy, poly):
-        if poly is None:
-            return mapping_T.apply(xy - [cx, cy])
-        return poly.apply(xy)
-
-    poly = None
-    prev = None
-    rms = float("nan")
-    # bright reference stars while the tolerance is wide, then all of them
-    stage_rows = [rows, np.arange(len(ref_xy))]
-    stage = 0
-    for _it in range(16):
-        tree_s = bright_tree if stage == 0 else ref_tree
-        rws = stage_rows[stage]
-        pred = apply_current(allD, poly)
-        idx, _amb, _dist = _nn_match(pred, tree_s, tol)
-        m = idx >= 0
-        idx = np.where(m, rws[np.maximum(idx, 0)], -1)
-        nmatch = int(m.sum())
-        if nmatch < 3:
-            break
-        order = 1 if nmatch < 12 else (2 if nmatch < 30 else 3)
-        poly = _fit_poly(allD[m], ref_xy[idx[m]], order, wts[m], cx, cy, s)
-        r = poly.apply(allD[m]) - ref_xy[idx[m]]
-        rr = np.hypot(r[:, 0], r[:, 1])
-        rms = float(1.4826 * np.median(rr) / 1.1774)  # per-axis σ from the 2-D median
-        new_tol = float(np.clip(5.0 * max(rms, 0.1), 0.5, tol))
-        key = tuple(np.flatnonzero(m)), tuple(idx[m])
-        if key == prev and new_tol >= tol * 0.98:
-            if stage == 1:
-                break
-            stage = 1
-        prev = key
-        tol = new_tol
-    pred = apply_current(allD, poly)
-    idx, amb, _dist = _nn_match(pred, ref_tree, tol)
-    m = idx >= 0
-    return MatchResult(det_index=np.flatnonzero(m), ref_index=idx[m],
-                       ambiguous=np.flatnonzero(amb), transform=T, mapping=poly, rms=rms,
-                       tolerance=tol, votes=votes, n_verify=n_ver, expected_random=expected)
+    if det_sigma is None and det_weights is not None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            det_sigma = 1.0 / np.sqrt(np.asarray(det_weights, float))
+    if scale_range is None:
+        scale_range = (1.0 / (1.0 + scale_tolerance), 1.0 + scale_tolerance)
+    hyps, n_cand = hypotheses(det_xy, ref_xy, shape, scale_range=scale_range,
+                              max_offset=max_offset, n_det=n_det, n_ref=n_ref,
+                              max_hypotheses=max_hypotheses)
+    scored = []
+    for hy in hyps:
+        v = verify_match(det_xy, ref_xy, shape, hy.transform, det_sigma=det_sigma,
+                         hyp_det=hy.det_index, hyp_ref=hy.ref_index)
+        scored.append((v.log_odds, hy, v))
+    scored.sort(key=lambda t: -t[0])
+    best_L, best_h, best_v = scored[0]
+    second = next((s for s in scored[1:] if _distinct(s[2], best_v, shape)), None)
+    trials = max(n_cand, len(scored))
+    threshold = math.log(odds_to_accept) + math.log(trials)
+    accepted = best_L >= threshold and best_v.n_matched >= 3
+    decision = {
+        "accepted": bool(accepted),
+        "log_odds": float(best_L),
+        "threshold": float(threshold),
+        "log_odds_to_accept": float(math.log(odds_to_accept)),
+        "trials": int(trials),
+        "n_hypotheses_scored": len(scored),
+        "second_log_odds": None if second is None else float(second[0]),
+        "n_verified": int(best_v.n_matched),
+        "n_scored": int(best_v.n_scored),
+        "q": float(best_v.q),
+        "n_reference": int(best_v.n_reference),
+        "votes": int(best_h.votes),
+    }
+    if not accepted:
+        why = ("" if best_v.n_matched >= 3 else
+               f"; only {best_v.n_matched} star(s) beyond the hypothesis")
+        err = SolveError(f"no identification: the best hypothesis has ln odds "
+                         f"{best_L:.1f} against chance, {threshold:.1f} needed "
+                         f"(ln {odds_to_accept:.0e} + ln {trials} trials){why}")
+        err.decision = decision
+        raise err
+    res = refine_match(det_xy, ref_xy, shape, best_v.det_index, best_v.ref_index,
+                       det_sigma=det_sigma, parity=best_h.transform.parity,
+                       max_order=max_order, q=max(best_v.q, 0.05),
+                       transform=best_h.transform)
+    res.votes = best_h.votes
+    res.n_verify = best_v.n_scored
+    res.verification = best_v
+    res.decision = decision
+    return res
 
 
 # --- TAN-SIP fit -----------------------------------------------------------------------
@@ -500,7 +684,7 @@ def fit_tan_sip(x, y, ra, dec, shape, order=2, weights=None, crpix=None, n_iter=
     ra0 = math.degrees(math.atan2(v[1], v[0])) % 360.0
     dec0 = math.degrees(math.atan2(v[2], math.hypot(v[0], v[1])))
     u_, v_ = x - crpix[0], y - crpix[1]
-    A = _poly_terms(u_, v_, order)
+    A = poly_terms(u_, v_, order)
     sw = np.sqrt(wts)[:, None]
     for _ in range(n_iter):
         xi, eta = gnomonic(ra, dec, ra0, dec0)
@@ -535,7 +719,7 @@ def fit_tan_sip(x, y, ra, dec, shape, order=2, weights=None, crpix=None, n_iter=
         fv = gv + sum(b[i, j] * gu**i * gv**j for i in range(order + 1)
                       for j in range(order + 1))
         inv_order = order + 1
-        G = _poly_terms(fu, fv, inv_order)
+        G = poly_terms(fu, fv, inv_order)
         cap = np.linalg.lstsq(G, gu - fu, rcond=None)[0]
         cbp = np.linalg.lstsq(G, gv - fv, rcond=None)[0]
         ap = np.zeros((inv_order + 1, inv_order + 1))
@@ -547,8 +731,110 @@ def fit_tan_sip(x, y, ra, dec, shape, order=2, weights=None, crpix=None, n_iter=
                 k += 1
         wcs.sip = Sip(a, b, ap, bp, wcs.wcs.crpix)
     wcs.wcs.set()
-    px, py = wcs.all_world2pix(ra, dec, 0)
+    px, py = wcs.all_world2pix(ra, dec, 0, quiet=True)
     return wcs, np.stack([x - px, y - py], 1)
+
+
+def choose_sip_order(x, y, ra, dec, shape, weights=None, max_order=4):
+    """TAN-SIP order (1…``max_order``) chosen by the data: the least leave-one-out
+    (held-out) weighted residual of the linear fit in standard coordinates, among the orders
+    with at least twice as many stars as terms per axis.
+
+    The held-out residual of star i is its fitted residual / (1 − h_ii) (h the hat
+    matrix), so an order that fits noise (large leverage) loses.
+    """
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    n = len(x)
+    h, w = shape
+    wts = np.ones(n) if weights is None else np.asarray(weights, float)
+    if n < 6:
+        return 1
+    wcs1, _r = fit_tan_sip(x, y, ra, dec, shape, order=1, weights=wts)
+    ra0, dec0 = wcs1.wcs.crval
+    xi, eta = gnomonic(ra, dec, ra0, dec0)
+    crx, cry = (w - 1) / 2.0, (h - 1) / 2.0
+    s = 0.5 * max(w, h)
+    best = (np.inf, 1)
+    for order in range(1, max_order + 1):
+        nt = (order + 1) * (order + 2) // 2
+        if n < 2 * nt:
+            break
+        A = poly_terms((x - crx) / s, (y - cry) / s, order)
+        sw = np.sqrt(wts)[:, None]
+        Aw = A * sw
+        pinv = np.linalg.pinv(Aw)
+        hat = np.einsum("ij,ji->i", Aw, pinv)
+        r2 = 0.0
+        for comp in (xi, eta):
+            bw = comp * sw[:, 0]
+            rw = bw - Aw @ (pinv @ bw)
+            r2 = r2 + (rw / np.maximum(1.0 - hat, 1e-6)) ** 2
+        loo = float(np.mean(r2))
+        if loo < best[0]:
+            best = (loo, order)
+    return best[1]
+
+
+def _excess_variance(r2, s2, dof):
+    """e ≥ 0 with Σ r²ᵢ/(s²ᵢ + e) = dof (r² 2-D, s² per axis): the scatter beyond the
+    stated centroid σ (unmodelled optics, catalogue errors, σ too small for saturated
+    stars), from the frame's own residuals."""
+    r2 = np.asarray(r2, float)
+    s2 = np.asarray(s2, float)
+    if dof <= 0 or np.sum(r2 / s2) <= dof:
+        return 0.0
+    lo, hi = 0.0, float(np.max(r2)) + 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if np.sum(r2 / (s2 + mid)) > dof:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def fit_sky(x, y, ra, dec, shape, sigma, order=None, max_order=4, clip=5.0):
+    """Robust weighted TAN-SIP fit of matched stars.
+
+    Weights 1/(σ² + e), e the excess variance (:func:`_excess_variance`) of the fit's own
+    residuals; the order chosen by held-out residuals (:func:`choose_sip_order`) unless
+    given; matches beyond ``clip`` σ (2-D, σ² = σᵢ² + e) are rejected and the fit is
+    repeated (at most a fifth of the stars, at least 6 kept).
+
+    Returns
+    -------
+    (wcs, residuals (N, 2) with NaN rows for rejected stars, order, e (px²), n_rejected)
+    """
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ra, dec = np.asarray(ra, float), np.asarray(dec, float)
+    s2 = np.asarray(sigma, float) ** 2
+    n = len(x)
+    keep = np.ones(n, dtype=bool)
+    e = 0.0
+    for _ in range(8):
+        k = np.flatnonzero(keep)
+        wts = 1.0 / (s2[k] + e)
+        o = order if order is not None else choose_sip_order(
+            x[k], y[k], ra[k], dec[k], shape, weights=wts, max_order=max_order)
+        while (o + 1) * (o + 2) // 2 + 2 > len(k) and o > 1:
+            o -= 1
+        wcs, r = fit_tan_sip(x[k], y[k], ra[k], dec[k], shape, order=o, weights=wts)
+        nt = (o + 1) * (o + 2) // 2
+        r2 = np.sum(r**2, axis=1)
+        e_new = _excess_variance(r2, s2[k], 2 * (len(k) - nt))
+        bad = r2 > clip**2 * (s2[k] + e_new)
+        converged = abs(e_new - e) <= 0.05 * max(e, 1e-6)
+        e = e_new
+        # never more than a fifth of the stars, never below 6
+        if bad.any() and keep.sum() - bad.sum() >= 6 and (~keep).sum() + bad.sum() <= n / 5:
+            keep[k[bad]] = False
+            continue
+        if converged:
+            break
+    resid = np.full((n, 2), np.nan)
+    resid[k] = r
+    order_used = o
+    return wcs, resid, order_used, e, int((~keep).sum())
 
 
 def wcs_summary(wcs) -> dict:
@@ -605,6 +891,27 @@ class Identification:
     tolerance_px: float = float("nan")   # final matching radius
     expected_false: float = float("nan")  # chance coincidences expected at that radius
     n_in_field: int = 0                  # catalogue stars on the frame (final WCS)
+    #: the accept/reject decision (:func:`match_reference`): ``accepted``, ``log_odds``
+    #: (ln of the odds against chance), ``threshold`` (ln 1e9 + ln trials), ``trials``,
+    #: ``second_log_odds`` (the best distinct other hypothesis), ``n_verified``, …
+    decision: dict = field(default_factory=dict)
+    sip_order: int = 0                   # order of the final TAN-SIP fit
+
+    @property
+    def log_odds(self) -> float:
+        return float(self.decision.get("log_odds", float("nan")))
+
+    @property
+    def log_odds_threshold(self) -> float:
+        return float(self.decision.get("threshold", float("nan")))
+
+    @property
+    def trials(self) -> int:
+        return int(self.decision.get("trials", 0))
+
+    @property
+    def second_log_odds(self):
+        return self.decision.get("second_log_odds")
 
 
 def _catalog_cone(ra, dec, radius, mag_limit, store):
@@ -714,42 +1021,33 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     search_area = math.pi * (0.5 * math.hypot(w, h) + max_offset) ** 2
     nd = min(n_det, len(dxy))
     n_ref = int(min(len(rxy), max(3 * nd, 1.5 * nd * search_area / field_area), 150))
-    wts = None
-    if "sigma_x" in det.colnames:
-        s = np.hypot(np.asarray(det["sigma_x"], float), np.asarray(det["sigma_y"], float))
-        s = np.sqrt(s**2 + 0.05**2)  # floor: catalogue and model errors
-        wts = 1.0 / s**2
-        if not np.isfinite(wts).any():
-            wts = None  # a source list without uncertainties: equal weights
+    dsig = None
+    if "sigma_x" in det.colnames and "sigma_y" in det.colnames:
+        sx = np.asarray(det["sigma_x"], float)
+        sy = np.asarray(det["sigma_y"], float)
+        dsig = np.sqrt(0.5 * (sx**2 + sy**2))  # per-axis σ
+        if not np.isfinite(dsig).any():
+            dsig = None  # a source list without uncertainties
         else:
-            wts = np.where(np.isfinite(wts), wts, np.nanmedian(wts))
+            dsig = np.where(np.isfinite(dsig), dsig, np.nanmedian(dsig))
     res = match_reference(dxy, rxy, shape,
                           scale_tolerance=scale_tolerance, max_offset=max_offset,
-                          n_det=n_det, n_ref=n_ref, det_weights=wts)
+                          n_det=n_det, n_ref=n_ref, det_sigma=dsig)
     di, ri = res.det_index, res.ref_index
-    n = len(di)
-    if sip_order is None:
-        sip_order = 1 if n < 12 else (2 if n < 40 else 3)
-    asked = sip_order
-    while (sip_order + 1) * (sip_order + 2) // 2 + 2 > n and sip_order > 1:
-        sip_order -= 1
-    if sip_order != asked:
-        notes.append(f"TAN-SIP order lowered from {asked} to {sip_order}: {n} matched stars")
-    wfit = None if wts is None else wts[di]
-    wcs, resid = fit_tan_sip(dxy[di, 0], dxy[di, 1], ra[ri], dec[ri], shape, order=sip_order,
-                             weights=wfit)
-    # outliers of the sky fit (beyond 5 robust σ, at least 1 px) are unmatched again
-    rr = np.hypot(resid[:, 0], resid[:, 1])
-    sig = 1.4826 * np.median(rr) / 1.1774
-    bad = rr > max(5.0 * sig, 1.0)
-    if bad.any() and (~bad).sum() >= 6:
-        notes.append(f"{int(bad.sum())} match(es) rejected by the TAN-SIP fit")
-        di, ri = di[~bad], ri[~bad]
-        wfit = None if wts is None else wts[di]
-        wcs, resid = fit_tan_sip(dxy[di, 0], dxy[di, 1], ra[ri], dec[ri], shape,
-                                 order=sip_order, weights=wfit)
-    # photometric plausibility: mag ≈ zp − 2.5 log10(flux); a match more than 2 mag off the
-    # frame's relation (bandpass and colour scatter are ≈ 0.5 mag) is a chance coincidence
+    if "flags" in det.colnames:
+        from zenith_astrometry.extraction import FLAGS
+
+        # a detection whose centroid failed (isophotal position kept) has no stated σ
+        # worth the name: it is not paired, so no fit downstream uses it
+        badc = (np.asarray(det["flags"], int)[di] & FLAGS["centroid"]) != 0
+        if badc.any() and (~badc).sum() >= 6:
+            notes.append(f"{int(badc.sum())} identified detection(s) with a failed centroid "
+                         "left unmatched")
+            di, ri = di[~badc], ri[~badc]
+    sig_all = _det_sigma(dsig, len(dxy))
+    # photometric plausibility: mag ≈ zp − 2.5 log10(flux); a match more than
+    # max(2 mag, 4 robust σ) off the frame's relation (bandpass and colour scatter are
+    # ≈ 0.5 mag) is a chance coincidence
     flux = np.asarray(det["flux"], float)[di]
     with np.errstate(divide="ignore", invalid="ignore"):
         zp = mag[ri] + 2.5 * np.log10(flux)
@@ -761,15 +1059,19 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         if off.any() and (~off).sum() >= 6:
             notes.append(f"{int(off.sum())} match(es) rejected as photometrically implausible")
             di, ri = di[~off], ri[~off]
-            wfit = None if wts is None else wts[di]
-            wcs, resid = fit_tan_sip(dxy[di, 0], dxy[di, 1], ra[ri], dec[ri], shape,
-                                     order=sip_order, weights=wfit)
+    wcs, resid, sip_order, _excess, n_rej = fit_sky(dxy[di, 0], dxy[di, 1], ra[ri], dec[ri],
+                                                    shape, sig_all[di], order=sip_order)
+    if n_rej:
+        keep = np.isfinite(resid[:, 0])
+        notes.append(f"{n_rej} match(es) rejected by the TAN-SIP fit (beyond 5σ)")
+        di, ri, resid = di[keep], ri[keep], resid[keep]
     rms_px = float(np.sqrt(np.mean(np.sum(resid**2, axis=1))))
     # chance coincidences expected among the matches. Detections without a catalogue
     # counterpart (N0: spurious or fainter than the catalogue) land within the tolerance of
     # some catalogue star with probability p = density·π·tol²: N0(1 − p) of them are seen
     # unmatched, N0·p are expected among the matches.
-    px_all, py_all = wcs.all_world2pix(ra, dec, 0)
+    with np.errstate(invalid="ignore"):
+        px_all, py_all = wcs.all_world2pix(ra, dec, 0, quiet=True)
     on = (px_all > -0.5) & (px_all < w - 0.5) & (py_all > -0.5) & (py_all < h - 0.5)
     p_chance = min(float(on.sum() * math.pi * res.tolerance**2 / (w * h)), 0.5)
     n_not = len(dxy) - len(di)
@@ -804,7 +1106,8 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
                           rms_px=rms_px, wcs=wcs, start=start, n_reference=len(rxy),
                           notes=notes + res.notes, catalog=cat,
                           tolerance_px=float(res.tolerance),
-                          expected_false=expected_false, n_in_field=int(on.sum()))
+                          expected_false=expected_false, n_in_field=int(on.sum()),
+                          decision=dict(res.decision), sip_order=int(sip_order))
 
 
 def plot_identification(ident, data, path, title=None, resid_scale=None):

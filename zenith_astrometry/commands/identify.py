@@ -133,6 +133,14 @@ def _write_wcs(wcs, path):
     os.replace(tmp, path)
 
 
+def _decision_json(d):
+    """The accept/reject decision for JSON (docs/cli.md, ``decision``)."""
+    keys = ("accepted", "log_odds", "threshold", "log_odds_to_accept", "trials",
+            "n_hypotheses_scored", "second_log_odds", "n_verified", "n_scored", "q",
+            "n_reference")
+    return {k: d.get(k) for k in keys}
+
+
 def run(args) -> int:
     from zenith_astrometry.commands.stars import parse_site, parse_time
     from zenith_astrometry.extraction import extract, flag_names
@@ -218,6 +226,7 @@ def run(args) -> int:
         "rms_arcsec": res.rms_px * summary["scale_arcsec"],
         "tolerance_px": res.tolerance_px,
         "expected_false": res.expected_false,
+        "decision": _decision_json(res.decision),
         "start": res.start,
         "method": method,
         "time_utc": None if frame.time is None else frame.time.utc.isot,
@@ -229,6 +238,10 @@ def run(args) -> int:
     if args.json:
         emit_json(doc)
     else:
+        dec = res.decision
+        print(f"{args.frame}: identified, ln odds {dec.get('log_odds', float('nan')):.1f} "
+              f"against chance (threshold {dec.get('threshold', float('nan')):.1f}, "
+              f"{dec.get('trials', 0)} trials)")
         print(f"{args.frame}: {res.n_detected} detected, {res.n_matched} matched, "
               f"{res.n_unmatched} unmatched, {res.n_ambiguous} ambiguous; TAN-SIP rms "
               f"{res.rms_px:.3f} px; centre RA {summary['center_ra']:.5f} Dec "
