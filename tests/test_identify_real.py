@@ -32,11 +32,8 @@ ANET = realcheck.astrometry_net_frames(SHARED_REAL) if SHARED_REAL else []
 #: list cannot go stale)
 KNOWN_FAILING = {
     "openstartracker-more/feb16/2.png":
-        "wide lens, 32-px blobs: TAN-SIP rms of our 67 stars 3.6 px > astrometry.net's "
-        "2.4 px on its 20 (sep centroids; photutils PSF fits reach 2.3 px)",
-    "openstartracker-more/science_cam_may8_0.1sec_gain40/img9.png":
-        "TAN-SIP rms of our 20 stars 0.703 px > 0.7 px (astrometry.net: 0.29 px on 16): "
-        "the faint (SNR 6-9) matches scatter by up to 1.7 px",
+        "wide lens, 32-px blobs: TAN-SIP rms of our 86 stars 2.44 px > astrometry.net's "
+        "2.42 px on its 20 (sep centroids)",
 }
 TETRA3 = realcheck.tetra3_frames(SHARED_REAL) if SHARED_REAL else []
 
