@@ -259,3 +259,24 @@ def test_calibration_states_the_sigma_that_moves_a_station(run):
     assert tm.sigma_scale < min(cal.tiltmeter_sigma["scale_x"], cal.tiltmeter_sigma["scale_y"])
     assert 0 < tm.sigma_rotation_deg < max(cal.tiltmeter_sigma["rotation_x_deg"],
                                            cal.tiltmeter_sigma["rotation_y_deg"])
+
+
+def test_calibrated_sigma_feeds_the_systematic_budget(camera):
+    from zenith_astrometry.tiltcal import budget_table
+
+    cam, model0 = camera
+    inst = {"tiltmeter": {"scale_x": 1.01, "sigma_scale": 3e-4, "sigma_rotation_deg": 0.02}}
+    assert budget_table(inst) == {"tilt_scale": 3e-4, "tilt_rotation_deg": 0.02}
+    # an explicit [budget] value wins
+    assert budget_table({**inst, "budget": {"tilt_scale": 0.002}})["tilt_scale"] == 0.002
+    assert budget_table({}) == {}
+    (tab,) = calibration_star_tables(cam, [[0.0, 3.0]], Tiltmeter(), n_per_frame=20,
+                                     rotations=ROT, seed=4)
+    sol = fit_cycle(tab, model0, per_frame=False, budget=budget_table(inst))
+    terms = {r["term"]: r for r in sol.systematic["terms"]}
+    # 3″ north tilt: the scale term moves Φ by 3″·3e-4, the orientation term Λ·cos Φ by
+    # 3″·0.02° (rad)
+    assert terms["tilt_scale"]["value"] == 3e-4
+    assert terms["tilt_scale"]["sigma_lat_arcsec"] == pytest.approx(9e-4, rel=0.05)
+    assert terms["tilt_rotation"]["sigma_lon_arcsec"] == pytest.approx(
+        3 * math.radians(0.02), rel=0.05)

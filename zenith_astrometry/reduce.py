@@ -301,6 +301,7 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
     from zenith_astrometry.apparent import iers_version
     from zenith_astrometry.solver import fit_cycle, fit_frame
     from zenith_astrometry.tanfit import tan_comparison
+    from zenith_astrometry.tiltcal import budget_table
 
     cfg, solver_opts, red = load_config(config)
     paths = [str(p) for p in paths]
@@ -364,7 +365,7 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
     # real centroid σ are optimistic for the brightest stars: estimate an error floor
     opts.setdefault("floor", "estimate")
     sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info,
-                    budget=cfg.get("budget"), **opts)
+                    budget=budget_table(cfg), **opts)
     rej = np.asarray(sol.residuals["rejected"])
     tan = None
     if red.get("tan", True):

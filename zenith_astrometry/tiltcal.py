@@ -55,8 +55,8 @@ from zenith_astrometry.camera import (
 from zenith_astrometry.exceptions import InputError, SolveError
 from zenith_astrometry.frames import Tiltmeter
 
-__all__ = ["CycleAxis", "TiltCalibration", "calibrate", "compose", "cycle_axis",
-           "fragment_toml"]
+__all__ = ["CycleAxis", "TiltCalibration", "budget_table", "calibrate", "compose",
+           "cycle_axis", "fragment_toml"]
 
 #: names of the calibration parameters, in the order of the covariance matrix
 PARAMETERS = ("g_x", "phi_x", "g_y", "phi_y", "zero_x", "zero_y", "station_e", "station_n")
@@ -503,3 +503,21 @@ def fragment_toml(cal: TiltCalibration) -> str:
         lines.append(f"{k} = {val}{com}")
     return "\n".join(lines) + "\n"
 
+
+
+def budget_table(instrument) -> dict:
+    """The instrument file's ``[budget]`` table with the tiltmeter terms from its calibration.
+
+    Where ``[tiltmeter]`` states ``sigma_scale`` / ``sigma_rotation_deg`` (written by
+    ``calibrate-tilt``) and ``[budget]`` does not set ``tilt_scale`` / ``tilt_rotation_deg``,
+    those become the systematic budget's tiltmeter terms (instead of the uncalibrated
+    defaults of :mod:`zenith_astrometry.budget`). ``instrument``: a parsed instrument dict.
+    """
+    cfg = instrument or {}
+    out = dict(cfg.get("budget", {}) or {})
+    tm = Tiltmeter.from_table(cfg.get("tiltmeter", {}))
+    if tm.sigma_scale is not None:
+        out.setdefault("tilt_scale", float(tm.sigma_scale))
+    if tm.sigma_rotation_deg is not None:
+        out.setdefault("tilt_rotation_deg", float(tm.sigma_rotation_deg))
+    return out
