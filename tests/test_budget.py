@@ -206,3 +206,36 @@ def test_excluded_counts_are_reported():
     assert sol.to_dict()["excluded"] == {"blended": 3, "saturated": 1}
     with pytest.raises(InputError):
         fit_cycle(t, NOMINAL, per_frame=False, frame_info={0: {"excluded": {"blended": -1}}})
+
+
+def test_tan_fix_with_and_without_the_tiltmeter_correction():
+    """A 3″ axis tilt: the plain TAN-based fix is off by the tilt, the tilt-corrected one
+    agrees with the model fix within their σ, and the explanation says so."""
+    from zenith_astrometry.tanfit import explain_tan_fix, tan_comparison
+
+    rot = cycle_rotations()
+    tilt = ground_tilt_readings(TRUTH, rot, 1.9, 2.3)
+    t = simulate_star_table(TRUTH, rot, n_per_frame=40, sigma_px=0.05, tilt_arcsec=tilt,
+                            seed=3)
+    sol = fit_cycle(t, NOMINAL, per_frame=False)
+    tan = tan_comparison(t, (108.0, 33.0), width=4096, height=4096)
+    ex = explain_tan_fix(tan.fix, sol)
+    d0, d1, tp = (ex["difference_arcsec"], ex["difference_tilt_corrected_arcsec"],
+                  ex["tilt_part_arcsec"])
+    # the axis leans 2.3″ north and 1.9″ east: the plain TAN fix is the axis direction
+    assert d0["lat"] == pytest.approx(2.3, abs=0.03) and d0["lon_sky"] == pytest.approx(1.9,
+                                                                                      abs=0.03)
+    assert tp["lat"] == pytest.approx(2.3, abs=0.01) and tp["lon_sky"] == pytest.approx(1.9,
+                                                                                      abs=0.01)
+    st = sol.station()
+    for k, s_model in (("lat", st["sigma_lat_arcsec"]), ("lon_sky", st["sigma_lon_arcsec"])):
+        s_tan = ex["tan_sigma_arcsec"][k]
+        assert abs(d1[k]) < 4 * math.hypot(s_tan, s_model)
+    assert ex["axis_tilt_arcsec"] == pytest.approx(math.hypot(1.9, 2.3), rel=1e-6)
+    assert "rotation-axis tilt the tiltmeters read" in ex["summary"]
+    # without readings there is nothing to correct and the text says so
+    t0 = simulate_star_table(TRUTH, rot, n_per_frame=40, sigma_px=0.05, seed=3)
+    sol0 = fit_cycle(t0, NOMINAL, per_frame=False)
+    tan0 = tan_comparison(t0, (108.0, 33.0), width=4096, height=4096)
+    assert tan0.fix["tilt_corrected"] is None
+    assert "no tiltmeter readings" in explain_tan_fix(tan0.fix, sol0)["summary"]

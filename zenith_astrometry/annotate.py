@@ -402,6 +402,7 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
         "error_parameters": d["error_parameters"],
         "frames": frames,
         "tan_fix": None,
+        "tan_fix_explained": None,
         "tan": None,
         "time_utc": {"mean": _mean_time(times), "frames": times},
         "covariance": {
@@ -436,6 +437,9 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
     if tan is not None:
         td = tan.to_dict()
         doc["tan_fix"] = td["fix"]
+        from zenith_astrometry.tanfit import explain_tan_fix
+
+        doc["tan_fix_explained"] = explain_tan_fix(td["fix"], solution)
         doc["tan"] = {k: td[k] for k in ("tan", "tan_sip", "tan_weighted") if k in td}
         doc["tan"]["proj_point"] = td["proj_point"]
     return doc

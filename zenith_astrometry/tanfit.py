@@ -32,7 +32,8 @@ from zenith_astrometry.solver import rms_px
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FrameTanFits", "TanComparison", "fit_tan_frame", "tan_comparison", "weighted_tan"]
+__all__ = ["FrameTanFits", "TanComparison", "explain_tan_fix", "fit_tan_frame", "tan_comparison",
+           "weighted_tan"]
 
 SIP_ORDERS = (2, 3)
 
@@ -106,6 +107,7 @@ class FrameTanFits:
     key: object
     rotation_deg: float
     n_stars: int
+    tilt_arcsec: tuple = (0.0, 0.0)      #: tiltmeter readings (sensor +x, +y) of the frame
     wcs: dict = field(default_factory=dict)
     rms: dict = field(default_factory=dict)
     errors: dict = field(default_factory=dict)
@@ -214,6 +216,8 @@ def tan_comparison(stars: Table, proj_point, *, method="tan", exclude=None,
     sig = np.asarray(t["sigma"], float)[keep] if "sigma" in t.colnames else None
     frame = np.asarray(t["frame"])[keep] if "frame" in t.colnames else np.zeros(len(x), int)
     rot = np.asarray(t["rotation"], float)[keep] if "rotation" in t.colnames else np.zeros(len(x))
+    tilts = np.stack([np.asarray(t[c], float)[keep] if c in t.colnames else np.zeros(len(x))
+                      for c in ("tilt_x", "tilt_y")], axis=1)
     pp = (float(wrap_lon(proj_point[0])), float(proj_point[1]))
     frames = []
     sums: dict = {}
@@ -223,6 +227,7 @@ def tan_comparison(stars: Table, proj_point, *, method="tan", exclude=None,
                           None if sig is None else sig[sel],
                           key=key.item() if hasattr(key, "item") else key,
                           rotation_deg=rot[sel][0])
+        f.tilt_arcsec = (float(tilts[sel][0, 0]), float(tilts[sel][0, 1]))
         frames.append(f)
         for name, wcs in f.wcs.items():
             dx, dy = _wcs_residuals(wcs, x[sel], y[sel], lon[sel], lat[sel])
@@ -250,22 +255,109 @@ def _tan_fix(frames, pp, method, start, tol_deg=5.0):
                 used.add((i, j))
     if not pairs:
         return None
-    pts, vecs, rows = [], [], []
+    pts, vecs, tvecs, rows = [], [], [], []
     for i, j in pairs:
         p, lon, lat, miss = _fixed_point(frames[i].wcs[method], frames[j].wcs[method], pp, start)
         pts.append(p)
         vecs.append(unit_vector(lon, lat))
+        # with the tiltmeter readings: the zenith is imaged at the pivot − F·tilt in each frame
+        tv = sum(_zenith_direction(frames[m].wcs[method], p, frames[m].tilt_arcsec)
+                 for m in (i, j))
+        tl, tb = vector_to_lonlat(tv)
+        tvecs.append(tv / np.linalg.norm(tv))
         rows.append({"frames": [str(frames[i].key), str(frames[j].key)],
                      "pixel": [float(p[0]), float(p[1])], "lon_deg": lon, "lat_deg": lat,
-                     "mismatch_arcsec": miss})
+                     "mismatch_arcsec": miss, "tilt_corrected": {"lon_deg": float(tl),
+                                                                "lat_deg": float(tb)}})
+    out = _mean_fix(vecs, [(r["lon_deg"], r["lat_deg"]) for r in rows])
+    pix = np.mean(pts, axis=0)
+    tilted = any(f.tilt_arcsec != (0.0, 0.0) for f in frames)
+    return {**out, "method": method, "n_pairs": len(rows),
+            "pixel": [float(pix[0]), float(pix[1])], "tilt_corrected": _mean_fix(
+                tvecs, [(r["tilt_corrected"]["lon_deg"], r["tilt_corrected"]["lat_deg"])
+                        for r in rows]) if tilted else None, "pairs": rows}
+
+
+def _zenith_direction(wcs, pivot, tilt_arcsec):
+    """Unit vector of the direction a WCS maps to pivot − F·tilt (F from the WCS's scale)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scale_deg = math.sqrt(abs(np.linalg.det(wcs.pixel_scale_matrix)))
+        f_px = 1.0 / math.radians(scale_deg)
+        q = np.asarray(pivot, float) - f_px * np.radians(np.asarray(tilt_arcsec) / 3600.0)
+        lon, lat = wcs.all_pix2world(q[0], q[1], 0)
+    return unit_vector(float(lon), float(lat))
+
+
+def _mean_fix(vecs, pairs):
+    """Mean direction of the pairs' fixes and its scatter / √n (on the sky, arcsec)."""
     lon, lat = vector_to_lonlat(np.mean(vecs, axis=0))
     lon, lat = float(lon), float(lat)
     cphi = math.cos(math.radians(lat))
-    dl = np.array([float(wrap_lon(r["lon_deg"] - lon)) * 3600.0 * cphi for r in rows])
-    db = np.array([(r["lat_deg"] - lat) * 3600.0 for r in rows])
-    n = len(rows)
-    scat = {"sigma_lat_arcsec": float(np.std(db, ddof=1) / math.sqrt(n)) if n > 1 else None,
+    dl = np.array([float(wrap_lon(a - lon)) * 3600.0 * cphi for a, _ in pairs])
+    db = np.array([(b - lat) * 3600.0 for _, b in pairs])
+    n = len(pairs)
+    return {"lat_deg": lat, "lon_deg": lon,
+            "sigma_lat_arcsec": float(np.std(db, ddof=1) / math.sqrt(n)) if n > 1 else None,
             "sigma_lon_arcsec": float(np.std(dl, ddof=1) / math.sqrt(n)) if n > 1 else None}
-    pix = np.mean(pts, axis=0)
-    return {"lat_deg": lat, "lon_deg": lon, "method": method, "n_pairs": n,
-            "pixel": [float(pix[0]), float(pix[1])], **scat, "pairs": rows}
+
+
+def explain_tan_fix(tan_fix: dict | None, solution) -> dict | None:
+    """What the TAN-based fix's difference from the model fix is made of.
+
+    Returns ``difference_arcsec`` (TAN − model, without the tiltmeter correction: ``lat``,
+    ``lon_sky``), ``difference_tilt_corrected_arcsec`` (with it; null without tiltmeter
+    readings), ``tilt_part_arcsec`` (the two's difference: the rotation-axis tilt the TAN fix
+    leaves uncorrected), ``axis_tilt_arcsec`` (the tilt the readings measure, RMS over the
+    frames), ``model_sigma_total_arcsec``, ``tan_sigma_arcsec`` (the pairs' scatter / √n),
+    and ``summary``: one paragraph for the report.
+    """
+    if not tan_fix:
+        return None
+    st = solution.station()
+    cphi = math.cos(math.radians(st["lat_deg"]))
+
+    def diff(f):
+        if not f:
+            return None
+        return {"lat": (f["lat_deg"] - st["lat_deg"]) * 3600.0,
+                "lon_sky": float(wrap_lon(f["lon_deg"] - st["lon_deg"])) * 3600.0 * cphi}
+
+    d0, d1 = diff(tan_fix), diff(tan_fix.get("tilt_corrected"))
+    tilts = np.array([[f.tilt_x_arcsec, f.tilt_y_arcsec] for f in solution.frames])
+    axis_tilt = float(np.sqrt(np.mean(np.sum(tilts**2, axis=1)))) if len(tilts) else 0.0
+    tsig = {"lat": tan_fix.get("sigma_lat_arcsec"), "lon_sky": tan_fix.get("sigma_lon_arcsec")}
+    msig = {"lat": st["sigma_lat_total_arcsec"], "lon_sky": st["sigma_lon_total_arcsec"]}
+    out = {"difference_arcsec": d0, "difference_tilt_corrected_arcsec": d1,
+           "tilt_part_arcsec": None if d1 is None else {
+               k: d0[k] - d1[k] for k in ("lat", "lon_sky")},
+           "axis_tilt_arcsec": axis_tilt, "tan_sigma_arcsec": tsig,
+           "model_sigma_total_arcsec": msig}
+
+    def fmt(d):
+        return f"{d['lat']:+.3f}″ in Φ, {d['lon_sky']:+.3f}″ in Λ·cos Φ"
+
+    text = [f"The TAN-based fix (per-frame TAN fits, the fixed point of frames 180° apart, "
+            f"no shared camera model) differs from the model fix by {fmt(d0)}."]
+    if d1 is None:
+        text.append("There are no tiltmeter readings, so neither fix corrects the "
+                    "rotation-axis tilt: the difference is what the per-frame TAN fits lack "
+                    "(one shared pivot, focal length, turntable errors, optical-axis offset, "
+                    "distortion) plus the scatter of the TAN pairs.")
+    else:
+        tp = out["tilt_part_arcsec"]
+        text.append(f"Of that, {fmt(tp)} is the rotation-axis tilt the tiltmeters read "
+                    f"({axis_tilt:.2f}″) and the plain TAN fix leaves uncorrected. With the "
+                    f"readings applied (the zenith imaged at the fixed point − F·tilt) the TAN "
+                    f"fix differs by {fmt(d1)}: that remainder is what the per-frame TAN fits "
+                    "lack (one shared pivot, focal length, turntable errors, optical-axis "
+                    "offset, distortion) plus the scatter of the TAN pairs")
+        if tsig["lat"] is not None:
+            z = [d1[k] / math.hypot(tsig[k], msig[k]) for k in ("lat", "lon_sky")]
+            text[-1] += (f" (σ of the TAN fix ≈ {tsig['lat']:.3f}″ / {tsig['lon_sky']:.3f}″; "
+                         f"the remainder is {abs(z[0]):.1f}σ / {abs(z[1]):.1f}σ of the two "
+                         "fixes' σ combined).")
+        else:
+            text[-1] += "."
+    out["summary"] = " ".join(text)
+    return out
