@@ -239,3 +239,19 @@ def test_tan_fix_with_and_without_the_tiltmeter_correction():
     tan0 = tan_comparison(t0, (108.0, 33.0), width=4096, height=4096)
     assert tan0.fix["tilt_corrected"] is None
     assert "no tiltmeter readings" in explain_tan_fix(tan0.fix, sol0)["summary"]
+
+
+def test_composite_pixel_size_error_is_a_focal_length_error():
+    """The composite case's 0.01 µm pixel-size error: the compensator sees Δf ≈ +0.67 mm."""
+    from zenith_astrometry.simulate import scenario
+
+    sc = scenario("composite")
+    cam = sc.camera()
+    assert cam.pixel_um == pytest.approx(8.99)
+    # F = f / pixel: (600 + 1) mm / 8.99 µm read with the header's 9 µm
+    assert cam.focal_px * 9.0 / 1000.0 - 600.0 == pytest.approx(601.0 * 9.0 / 8.99 - 600.0)
+    truth = TRUTH.replace(pixel_um=8.99, focal_mm=600.0)
+    t = simulate_star_table(truth, cycle_rotations(), n_per_frame=30, sigma_px=0.05, seed=8)
+    sol = fit_cycle(t, NOMINAL, per_frame=False)
+    row = {r["key"]: (r["value"], r["sigma"]) for r in sol.error_table()}["dfocal"]
+    assert abs(row[0] - 600.0 * 0.01 / 8.99) < 4 * row[1] + 1e-3

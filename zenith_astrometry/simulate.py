@@ -119,6 +119,7 @@ class Scenario:
     principal_dy_px: float = 0.0
     # -- error factors (the paper's Table 5 for the paper scenario) -----------------------
     dfocal_mm: float = 0.30                  #: true f − nominal f
+    dpixel_um: float = 0.0                   #: true pixel size − nominal (header) pixel size
     pivot_dx_px: float = 2.32                #: pivot − sensor centre (Δx′)
     pivot_dy_px: float = -1.09               #: (Δy′)
     axis_x_arcsec: float = 1.27              #: optical axis against rotation axis (Δλ)
@@ -223,7 +224,7 @@ class Scenario:
         cx, cy = (self.width - 1) / 2.0, (self.height - 1) / 2.0
         return CameraModel(
             lon_deg=self.lon_deg, lat_deg=self.lat_deg,
-            focal_mm=self.focal_mm + self.dfocal_mm, pixel_um=self.pixel_um,
+            focal_mm=self.focal_mm + self.dfocal_mm, pixel_um=self.pixel_um + self.dpixel_um,
             width=self.width, height=self.height, theta0_deg=self.theta0_deg,
             sense=self.sense, parity=self.parity,
             xc=cx + self.pivot_dx_px, yc=cy + self.pivot_dy_px,
@@ -261,9 +262,11 @@ SCENARIOS: dict[str, tuple[str, dict]] = {
     "principal-point": ("Paper error case: principal-point (pivot) offset Δx = 5 px, Δy = 3 px.",
                         _no_errors(pivot_dx_px=5.0, pivot_dy_px=3.0)),
     "composite": ("Paper error case: all four factors at once (Δβ 2′ RMS, optical-axis tilt "
-                  "1′/1′, Δf 1 mm, pivot 5/3 px).",
+                  "1′/1′, Δf 1 mm, pivot 5/3 px) and the paper's 0.01 µm pixel-size error "
+                  "(true pixel 8.99 µm against the header's 9 µm: like Δf +0.67 mm).",
                   _no_errors(dbeta_rms_arcsec=120.0, axis_x_arcsec=60.0, axis_y_arcsec=60.0,
-                             dfocal_mm=1.0, pivot_dx_px=5.0, pivot_dy_px=3.0)),
+                             dfocal_mm=1.0, pivot_dx_px=5.0, pivot_dy_px=3.0,
+                             dpixel_um=-0.01)),
     "axis-tilt": ("Paper set-up with a 20″ rotation-axis tilt read by the tiltmeters "
                   "(0.05″ noise) and no other error factor.",
                   _no_errors(axis_tilt_arcsec=20.0, axis_tilt_azimuth_deg=120.0)),
@@ -1069,7 +1072,9 @@ def _truth_doc(sc, seed, cam, plan, frames_truth, stars, cone, fwhm, trail_px, n
             "k1": cam.k1, "k2": cam.k2, "ppx": cam.ppx, "ppy": cam.ppy,
         },
         "errors": {
-            "dfocal_mm": sc.dfocal_mm, "pivot_dx_px": sc.pivot_dx_px,
+            "dfocal_mm": sc.dfocal_mm, "dpixel_um": sc.dpixel_um,
+            "dfocal_equivalent_mm": cam.focal_px * sc.pixel_um / 1000.0 - sc.focal_mm,
+            "pivot_dx_px": sc.pivot_dx_px,
             "pivot_dy_px": sc.pivot_dy_px, "axis_x_arcsec": sc.axis_x_arcsec,
             "axis_y_arcsec": sc.axis_y_arcsec, "dbeta_rms_arcsec": sc.dbeta_rms_arcsec,
             "dbeta_fixed_arcsec": sc.dbeta_fixed_arcsec,
