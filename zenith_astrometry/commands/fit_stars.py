@@ -179,7 +179,14 @@ def _print_text(out, sol) -> None:
     print(f"stars used {out['n_stars']} of {out['n_input']} in {out['n_frames']} frame(s); "
           f"rejected {len(out['rejected'])}; residual RMS {out['rms_px']:.4f} px per axis")
     print(f"station  Φ = {st['lat_deg']:.8f}° ± {st['sigma_lat_arcsec']:.4f}″   "
-          f"Λ = {st['lon_deg']:.8f}° ± {st['sigma_lon_arcsec']:.4f}″ (on the sky)")
+          f"Λ = {st['lon_deg']:.8f}° ± {st['sigma_lon_arcsec']:.4f}″ (on the sky; statistical)")
+    print(f"σ (Φ / Λ on the sky): statistical {st['sigma_lat_stat_arcsec']:.4f}″ / "
+          f"{st['sigma_lon_stat_arcsec']:.4f}″, systematic {st['sigma_lat_sys_arcsec']:.4f}″ / "
+          f"{st['sigma_lon_sys_arcsec']:.4f}″, total {st['sigma_lat_total_arcsec']:.4f}″ / "
+          f"{st['sigma_lon_total_arcsec']:.4f}″")
+    for r in out["systematic_budget"].get("terms", []):
+        print(f"  {r['term']:<14} σ {r['value']:.4g} {r['unit']:<6} → {r['sigma_lat_arcsec']:.4f}″"
+              f" / {r['sigma_lon_arcsec']:.4f}″")
     if out["dov"]:
         d = out["dov"]
         print(f"deflection of the vertical  ξ = {d['xi_arcsec']:.4f}″ ± "
