@@ -543,8 +543,10 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
     from zenith_astrometry.tanfit import tan_comparison
 
     stars, frame_info, model0, geodetic = _star_table(prepared)
-    sol = solver.fit_cycle(stars, model0, geodetic=geodetic, frame_info=frame_info,
-                           **(solver_options or {}))
+    opts = dict(solver_options or {})
+    # the instrument file's [budget] (systematic terms, priors: docs/solver.md)
+    opts.setdefault("budget", prepared[0].instrument.get("budget"))
+    sol = solver.fit_cycle(stars, model0, geodetic=geodetic, frame_info=frame_info, **opts)
     rejected = np.asarray(sol.residuals["rejected"], bool)
     tan = None
     if compare_tan and geodetic is not None:
