@@ -150,13 +150,15 @@ def read_marker(folder) -> dict | None:
 
 
 def check_output_folder(out_dir, *, expected_bytes: int = 0, overwrite: bool = False,
-                        owner: str = "zenith-astrometry", inputs=()) -> Path:
+                        owner: str = "zenith-astrometry", inputs=(),
+                        _holding_lock: bool = False) -> Path:
     """Check an output folder before any computation (cheap; raises one-line InputError).
 
     - it is a folder or can be created (its nearest existing ancestor is a folder);
     - a file can be created beside it (where the transaction's temporary folder goes);
     - the file system has ``expected_bytes`` (+ 1 MiB) free;
     - no input lies inside it (replacing it would delete the input);
+    - no other run holds its lock (:func:`folder_lock`);
     - if it holds files, a marker says zenith-astrometry wrote them and ``overwrite`` is
       given (files written by anything else are never replaced).
 
@@ -187,6 +189,8 @@ def check_output_folder(out_dir, *, expected_bytes: int = 0, overwrite: bool = F
         if fa == p or p in fa.parents:
             raise _error(f"the input {f} lies inside the output folder {p}; choose another "
                          "output folder")
+    if not _holding_lock:
+        _probe_lock(p)
     if p.is_dir():
         entries = [e for e in os.listdir(p)]
         if entries:
@@ -206,6 +210,28 @@ def _lock_path(p: Path) -> Path:
     return p.parent / f".{p.name}{LOCK_SUFFIX}"
 
 
+def _busy(p: Path, who: str):
+    return _error(f"another run ({who or 'zenith-astrometry'}) is writing the output folder "
+                  f"{p}; wait for it or choose another folder")
+
+
+def _probe_lock(p: Path) -> None:
+    """Refuse at once if another process holds the folder's lock (without taking it)."""
+    lp = _lock_path(p)
+    try:
+        fd = os.open(lp, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise _busy(p, os.pread(fd, 200, 0).decode("utf-8", "replace").strip()) from None
+        fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
 @contextlib.contextmanager
 def folder_lock(out_dir, owner: str = "zenith-astrometry"):
     """Exclusive non-blocking ``flock`` on ``.<name>.zenith-lock`` beside ``out_dir``: a
@@ -223,8 +249,7 @@ def folder_lock(out_dir, owner: str = "zenith-astrometry"):
                 who = os.pread(fd, 200, 0).decode("utf-8", "replace").strip()
             except OSError:
                 who = ""
-            raise _error(f"another run ({who or 'zenith-astrometry'}) is writing the output "
-                         f"folder {p}; wait for it or choose another folder") from None
+            raise _busy(p, who) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{owner}, pid {os.getpid()}".encode(), 0)
         yield lp
@@ -363,7 +388,7 @@ def output_folder(out_dir, *, overwrite: bool = False, expected_bytes: int = 0,
             stack.enter_context(folder_lock(p, owner))
             # re-checked under the lock: another run may have finished meanwhile
             p = check_output_folder(p, expected_bytes=expected_bytes, overwrite=overwrite,
-                                    owner=owner, inputs=inputs)
+                                    owner=owner, inputs=inputs, _holding_lock=True)
             _remove_stale(p)
         p.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{p.name}{TMP_INFIX}", dir=p.parent))

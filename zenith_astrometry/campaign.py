@@ -130,6 +130,17 @@ def find_frames(paths) -> list[str]:
 
 
 def _first_image_header(path):
+    import warnings
+
+    with warnings.catch_warnings():
+        # only the header is read here; truncated data are refused when the frame is read
+        warnings.filterwarnings("ignore", message="File may have been truncated")
+        # a file that is no FITS is refused with one line (OSError below), not a warning
+        warnings.filterwarnings("ignore", category=fits.verify.VerifyWarning)
+        return _first_image_header_of(path)
+
+
+def _first_image_header_of(path):
     with fits.open(path, memmap=True) as hdul:
         for hdu in hdul:
             if hdu.is_image and hdu.header.get("NAXIS", 0) >= 2:
@@ -309,7 +320,7 @@ def read_manifest(path: str) -> list[Cycle]:
         if not isinstance(f, str) or not f.strip():
             raise InputError(f"manifest {path}: cycle {cycle!r} names {f!r}, not a file name")
         try:
-            return str(validate.inside(base, f.strip(), f"frame {f!r} of manifest {path}"))
+            return str(validate.inside(base, f.strip(), f"manifest {path}: frame"))
         except validate.ConfinementError as exc:
             raise validate.ConfinementError(f"{exc} (frames must lie in the manifest's "
                                             "folder)") from None

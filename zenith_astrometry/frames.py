@@ -400,24 +400,53 @@ def _find_image_hdu(hdul, hdu, path):
 
 
 def _read_fits(path, hdu, channel):
-    try:
-        hdul = fits.open(path, memmap=False)
-    except FileNotFoundError:
-        raise InputError(f"frame {path} does not exist") from None
-    except OSError as exc:
-        raise InputError(f"{path}: not a readable FITS file ({exc})") from None
-    with hdul:
-        h = _find_image_hdu(hdul, hdu, path)
-        raw = h.data
-        hdr = h.header.copy()
-        if h is not hdul[0]:
-            # Inherit primary keywords (INHERIT convention) that the extension lacks.
-            for card in hdul[0].header.cards:
-                if card.keyword and card.keyword not in hdr and card.keyword not in (
-                        "SIMPLE", "BITPIX", "NAXIS", "EXTEND", "COMMENT", "HISTORY", ""):
-                    hdr[card.keyword] = (card.value, card.comment)
-        arr = np.squeeze(np.asarray(raw))
-        bitpix = h.header.get("BITPIX", hdr.get("ZBITPIX"))
+    import warnings
+
+    from zenith_astrometry import validate
+
+    with warnings.catch_warnings(record=True) as caught:
+        # truncation is checked here (validate.fits_images; for gzip files astropy's
+        # warning), one line instead of a warning and garbage pixels
+        warnings.simplefilter("always")
+        try:
+            hdul = fits.open(path, memmap=False)
+        except FileNotFoundError:
+            raise InputError(f"frame {path} does not exist") from None
+        except (OSError, ValueError, TypeError, IndexError, KeyError) as exc:
+            raise InputError(f"{path}: not a readable FITS file "
+                             f"({validate.first_line(exc)})") from None
+        with hdul:
+            try:
+                validate.fits_images(hdul, path)
+                h = _find_image_hdu(hdul, hdu, path)
+                raw = h.data
+            except (OSError, ValueError, TypeError, IndexError, KeyError, MemoryError) as exc:
+                raise InputError(f"{path}: the image data cannot be read "
+                                 f"({validate.first_line(exc)})") from None
+            hdr, arr, bitpix = _fits_parts(hdul, h, raw)
+    for w in caught:
+        if "truncated" in str(w.message):
+            raise InputError(f"{path}: truncated ({validate.first_line(w.message)})")
+    for w in caught:  # anything else is passed on
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return _fits_image(path, channel, h, hdr, arr, bitpix)
+
+
+def _fits_parts(hdul, h, raw):
+    """The image HDU's header (primary keywords inherited), pixels and BITPIX."""
+    hdr = h.header.copy()
+    if h is not hdul[0]:
+        # Inherit primary keywords (INHERIT convention) that the extension lacks.
+        for card in hdul[0].header.cards:
+            if card.keyword and card.keyword not in hdr and card.keyword not in (
+                    "SIMPLE", "BITPIX", "NAXIS", "EXTEND", "COMMENT", "HISTORY", ""):
+                hdr[card.keyword] = (card.value, card.comment)
+    arr = np.squeeze(np.asarray(raw))
+    bitpix = h.header.get("BITPIX", hdr.get("ZBITPIX"))
+    return hdr, arr, bitpix
+
+
+def _fits_image(path, channel, h, hdr, arr, bitpix):
     if arr.ndim == 3:
         if channel in (None, "sum") and arr.shape[0] not in (3, 4):
             raise InputError(f"{path}: image cube with {arr.shape[0]} planes; choose one with "
@@ -451,24 +480,25 @@ def _lookup(hdr, cfg, name):
                                                     not hdr[k].strip()):
             return hdr[k], k
     if name in cfg.get("defaults", {}):
-        return cfg["defaults"][name], "instrument file"
+        return cfg["defaults"][name], f"the instrument file's [defaults] {name}"
     return None, None
 
 
-def _float(value, key, path):
-    if value is None:
-        return None
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{path}: {key} = {value!r} is not a number") from None
+def _float(value, key, path, field=None):
+    """A header number: finite, not a boolean, inside ``field``'s physical range
+    (:func:`zenith_astrometry.validate.check_number`; a warning where unusual)."""
+    from zenith_astrometry import validate
+
+    return validate.check_number(value, key, path, field)
 
 
 def _angle_deg(value, key, path):
     if value is None:
         return None
+    if isinstance(value, bool | np.bool_):
+        raise InputError(f"{path}: {key} = {value!r} is a boolean, not an angle")
     if isinstance(value, int | float):
-        return float(value)
+        return _float(value, key, path)
     try:
         return float(value)
     except ValueError:
@@ -488,11 +518,16 @@ def _time_from_header(hdr, cfg, path, exptime, notes):
     scale = {"UTC": "utc", "TAI": "tai", "GPS": "tai", "TT": "tt"}[timesys]
 
     def parse(value, key, fmt=None):
+        import warnings
+
         try:
-            if fmt == "mjd":
-                return Time(float(value), format="mjd", scale=scale)
-            return Time(str(value).strip(), format="isot" if "T" in str(value) else None,
-                        scale=scale)
+            with warnings.catch_warnings():
+                # "dubious year": the instant is range-checked (validate.check_time)
+                warnings.filterwarnings("ignore", message=".*dubious year")
+                if fmt == "mjd":
+                    return Time(float(value), format="mjd", scale=scale)
+                return Time(str(value).strip(), format="isot" if "T" in str(value) else None,
+                            scale=scale)
         except Exception:
             raise InputError(f"{path}: {key} = {value!r} is not a valid time") from None
 
@@ -541,15 +576,20 @@ def _site_from_header(hdr, cfg, path):
         h, k_h = _lookup(hdr, cfg, "site_height")
         lat_d = _angle_deg(lat, k_lat, path)
         lon_d = _angle_deg(lon, k_lon, path)
-        if k_lon == "SITELONG" or (k_lon == "instrument file"):
+        if k_lon == "SITELONG" or k_lon.startswith("the instrument file"):
             lon_d *= float(cfg.get("defaults", {}).get("site_lon_sign", 1))
-        if not -90.0 <= lat_d <= 90.0:
-            raise InputError(f"{path}: {k_lat} = {lat!r} is not a latitude")
+        lat_d = _float(lat_d, k_lat, path, "site_lat")
+        lon_d = _float(lon_d, k_lon, path, "site_lon")
         return EarthLocation.from_geodetic(lon_d * u.deg, lat_d * u.deg,
-                                           (_float(h, k_h, path) or 0.0) * u.m)
+                                           (_float(h, k_h, path, "site_height") or 0.0) * u.m)
     xyz = [_lookup(hdr, cfg, n) for n in ("site_x", "site_y", "site_z")]
     if all(v is not None for v, _ in xyz):
-        return EarthLocation.from_geocentric(*[_float(v, k, path) for v, k in xyz], unit=u.m)
+        from zenith_astrometry import validate
+
+        x, y, z = (_float(v, k, path, n) for (v, k), n in
+                   zip(xyz, ("site_x", "site_y", "site_z"), strict=True))
+        validate.check_geocentric(x, y, z, path)
+        return EarthLocation.from_geocentric(x, y, z, unit=u.m)
     return None
 
 
@@ -583,6 +623,10 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
     channel = channel if channel is not None else img_cfg.get("channel")
     if not os.path.exists(path):
         raise InputError(f"frame {path} does not exist")
+    if os.path.isdir(path):
+        raise InputError(f"{path} is a folder, not a frame")
+    if os.path.getsize(path) == 0:
+        raise InputError(f"frame {path} is an empty file")
     low = path.lower()
     is_fits = low.endswith((".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fits.fz",
                             ".fz", ".new"))
@@ -593,26 +637,41 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
         data, hdr, level, sat = _read_fits(path, hdu, channel)
     else:
         data, hdr, level, sat = _read_raster(path, channel)
+    if data.size == 0 or min(data.shape) < 2:
+        raise InputError(f"{path}: the image is {' × '.join(map(str, data.shape[::-1]))} "
+                         "pixels, too small to be a frame")
     if not np.all(np.isfinite(data)):
         nbad = int((~np.isfinite(data)).sum())
+        if nbad == data.size:
+            raise InputError(f"{path}: no pixel has a finite value")
         log.warning("%s: %d non-finite pixels set to the median", path, nbad)
         data = np.where(np.isfinite(data), data, np.nanmedian(data))
     notes: list[str] = []
 
-    exptime = _float(*_lookup(hdr, cfg, "exptime"), path)
-    time, timesys = _time_from_header(hdr, cfg, path, exptime, notes)
+    exptime = _float(*_lookup(hdr, cfg, "exptime"), path, "exptime")
+    import warnings
+
+    from zenith_astrometry import validate
+
+    with warnings.catch_warnings():
+        # ERFA's "dubious year" for an instant outside its tables: the instant is
+        # range-checked here instead (validate.check_time)
+        warnings.filterwarnings("ignore", message=".*dubious year")
+        time, timesys = _time_from_header(hdr, cfg, path, exptime, notes)
+        if time is not None:
+            validate.check_time(time, path)
     site = _site_from_header(hdr, cfg, path)
-    focal = _float(*_lookup(hdr, cfg, "focal_mm"), path)
-    px = _float(*_lookup(hdr, cfg, "pixel_x_um"), path)
-    py = _float(*_lookup(hdr, cfg, "pixel_y_um"), path)
+    focal = _float(*_lookup(hdr, cfg, "focal_mm"), path, "focal_mm")
+    px = _float(*_lookup(hdr, cfg, "pixel_x_um"), path, "pixel_x_um")
+    py = _float(*_lookup(hdr, cfg, "pixel_y_um"), path, "pixel_y_um")
     if px is not None and py is None:
         py = px
     if py is not None and px is None:
         px = py
     pixel = (px, py) if px is not None else None
-    rot = _float(*_lookup(hdr, cfg, "rotation_deg"), path)
-    tx = _float(*_lookup(hdr, cfg, "tilt_x_arcsec"), path)
-    ty = _float(*_lookup(hdr, cfg, "tilt_y_arcsec"), path)
+    rot = _float(*_lookup(hdr, cfg, "rotation_deg"), path, "rotation_deg")
+    tx = _float(*_lookup(hdr, cfg, "tilt_x_arcsec"), path, "tilt_x_arcsec")
+    ty = _float(*_lookup(hdr, cfg, "tilt_y_arcsec"), path, "tilt_y_arcsec")
     if tx is not None and ty is not None:
         tx, ty = Tiltmeter.from_table(cfg.get("tiltmeter", {})).correct(tx, ty)
         tx, ty = float(tx), float(ty)
@@ -621,18 +680,18 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
             notes.append("only one tiltmeter keyword present: tiltmeter ignored")
         tx = ty = None
         notes.append("no tiltmeter keywords (TILTX/TILTY): zero tilt assumed")
-    pres = _float(*_lookup(hdr, cfg, "pressure_hpa"), path)
-    temp = _float(*_lookup(hdr, cfg, "temperature_c"), path)
-    hum = _float(*_lookup(hdr, cfg, "humidity_pct"), path)
+    pres = _float(*_lookup(hdr, cfg, "pressure_hpa"), path, "pressure_hpa")
+    temp = _float(*_lookup(hdr, cfg, "temperature_c"), path, "temperature_c")
+    hum = _float(*_lookup(hdr, cfg, "humidity_pct"), path, "humidity_pct")
     if pres == 0:
         notes.append("PRESSURE = 0: refraction switched off")
-    sat_kw = _float(*_lookup(hdr, cfg, "saturation"), path)
+    sat_kw = _float(*_lookup(hdr, cfg, "saturation"), path, "saturation")
     if img_cfg.get("saturation") is not None:
         sat_kw = float(img_cfg["saturation"])
     if sat_kw is not None and sat_kw != level:
         level = sat_kw
         sat = data >= level
-    gain = _float(*_lookup(hdr, cfg, "gain"), path)
+    gain = _float(*_lookup(hdr, cfg, "gain"), path, "gain")
     if img_cfg.get("gain") is not None:
         gain = float(img_cfg["gain"])
     if gain is not None and gain <= 0:

@@ -283,6 +283,7 @@ def _numeric_column(col, name, where):
                 out[i] = float(str(v).strip()) if isinstance(v, str | bytes | np.str_) \
                     else float(v)
             except (TypeError, ValueError):
+                v = v.item() if hasattr(v, "item") else v
                 raise InputError(f"{where}: column {name!r} row {i + 1} holds {v!r}, "
                                  "not a number") from None
         data = out
@@ -290,8 +291,8 @@ def _numeric_column(col, name, where):
     bad = ~np.isfinite(data)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise InputError(f"{where}: column {name!r} row {i + 1} is {data[i]!r}, not a "
-                         "finite number")
+        raise InputError(f"{where}: column {name!r} row {i + 1} is {float(data[i])!r}, not "
+                         "a finite number")
     return data
 
 
@@ -385,3 +386,85 @@ def star_table(table, where, columns=None, *, duplicates: str = "error"):
             drop = {b for _, b in dup}
             out = out[[i for i in range(len(out)) if i not in drop]]
     return out
+
+
+# --------------------------------------------------------------------------- frames
+#: the largest image accepted (pixels): 2^28 = 16384 × 16384; larger is no DZC frame and
+#: would need gigabytes of memory
+MAX_PIXELS = 2**28
+#: the instants accepted (UTC years): before 1960 there is no UTC, after 2100 no
+#: Earth-orientation model worth the name
+TIME_RANGE_YEARS = (1960.0, 2100.0)
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (its type where it has none)."""
+    if isinstance(exc, OSError) and exc.strerror:
+        text = exc.strerror + (f": {exc.filename}" if exc.filename else "")
+    else:
+        text = str(exc)
+    lines = text.strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
+
+
+def fits_images(hdul, where) -> None:
+    """Check the image HDUs of an open FITS file before their data are read: a size that
+    fits in memory (:data:`MAX_PIXELS`) and, for uncompressed files, data that the file
+    really holds (a truncated file is refused instead of read as garbage)."""
+    path = os.fspath(where)
+    try:
+        with open(path, "rb") as fh:
+            gz = fh.read(2) == b"\x1f\x8b"
+        size = os.path.getsize(path)
+    except OSError:
+        gz, size = True, None
+    for i, h in enumerate(hdul):
+        if not getattr(h, "is_image", False):
+            continue
+        hdr = h.header
+        comp = "ZNAXIS" in hdr or h.__class__.__name__ == "CompImageHDU"
+        prefix = "ZNAXIS" if "ZNAXIS" in hdr else "NAXIS"
+        n_ax = hdr.get(prefix, 0)
+        if not isinstance(n_ax, int) or isinstance(n_ax, bool) or not 0 <= n_ax <= 999:
+            raise InputError(f"{where}: HDU {i} has {prefix} = {n_ax!r}")
+        npix = 1
+        for k in range(1, n_ax + 1):
+            v = hdr.get(f"{prefix}{k}")
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise InputError(f"{where}: HDU {i} has {prefix}{k} = {v!r}, not a size")
+            npix *= v
+        if n_ax and npix > MAX_PIXELS:
+            dims = " × ".join(str(hdr.get(f"{prefix}{k}")) for k in range(1, n_ax + 1))
+            raise InputError(f"{where}: HDU {i} is {dims} pixels, more than the "
+                             f"{MAX_PIXELS} accepted")
+        if n_ax and not comp and not gz and size is not None:
+            info = hdul.fileinfo(i)
+            end = info["datLoc"] + h.size if info else None
+            if end is not None and end > size:
+                raise InputError(f"{where}: truncated: HDU {i}'s data need {end} bytes, the "
+                                 f"file has {size}")
+
+
+def check_time(t, where, key: str = "DATE-OBS/DATE-AVG") -> None:
+    """An observation instant inside :data:`TIME_RANGE_YEARS`."""
+    try:
+        year = float(t.utc.jyear)
+    except Exception as exc:  # an astropy Time that cannot be converted
+        raise InputError(f"{where}: the time {t} cannot be used ({first_line(exc)})") from None
+    lo, hi = TIME_RANGE_YEARS
+    if not lo <= year <= hi:
+        raise InputError(f"{where}: the time {t.utc.isot} ({key}) is outside {lo:.0f}–"
+                         f"{hi:.0f}")
+
+
+#: geocentric distance of a station (m): from the Dead Sea shore to 100 km altitude
+GEOCENTRIC_RANGE_M = (6.34e6, 6.48e6)
+
+
+def check_geocentric(x, y, z, where) -> None:
+    """OBSGEO-X/Y/Z (m) at a distance from the geocentre a station can have."""
+    r = math.sqrt(x * x + y * y + z * z)
+    lo, hi = GEOCENTRIC_RANGE_M
+    if not lo <= r <= hi:
+        raise InputError(f"{where}: OBSGEO-X/Y/Z are {r:.0f} m from the geocentre, not a "
+                         f"place on the Earth ({lo:.3g}–{hi:.3g} m); are they in metres?")

@@ -66,8 +66,7 @@ def run(args) -> int:
         cycles = campaign.group_cycles(infos, max_gap_s=args.max_gap)
     if not cycles:
         raise InputError("no cycle found" + (f" ({len(skipped)} frame(s) unreadable, e.g. "
-                                             f"{skipped[0]['file']}: {skipped[0]['reason']})"
-                                             if skipped else ""))
+                                             f"{skipped[0]['reason']})" if skipped else ""))
     for c in cycles:
         log.info("cycle %s: %d frames (%s)%s", c.name, len(c.files), c.station,
                  "; " + "; ".join(c.notes) if c.notes else "")

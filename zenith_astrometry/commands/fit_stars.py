@@ -76,10 +76,15 @@ def read_star_table(path):
     try:
         t = Table.read(path, format=fmt) if fmt else Table.read(path)
     except Exception as exc:
-        raise InputError(f"cannot read the star table {path}: {exc}") from exc
+        from zenith_astrometry.validate import first_line
+
+        raise InputError(f"cannot read the star table {path}: {first_line(exc)}") from None
     if len(t) == 0:
         raise InputError(f"the star table {path} has no rows")
-    return t
+    from zenith_astrometry import validate
+
+    # types, units (angles in radians converted), empty cells, duplicated stars
+    return validate.star_table(t, path)
 
 
 def run(args) -> int:
