@@ -69,6 +69,75 @@ def _iers_table():
     return iers.earth_orientation_table.get()
 
 
+def load_eop_file(path):
+    """Read a user's IERS Earth-orientation file (offline), as an astropy IERS table.
+
+    Formats: IERS ``finals2000A`` (``finals2000A.all``/``.data``/``.daily``: the Bulletin A
+    rapid service and predictions, with Bulletin B values where given; read with
+    ``astropy.utils.iers.IERS_A.open``) or IERS EOP C04 / Bulletin B (``eopc04…``; read with
+    ``IERS_B.open``). Raises :class:`InputError` when the file is missing or neither.
+    """
+    import os
+
+    from astropy.utils import iers
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise InputError(f"no such Earth-orientation file: {path}")
+    errors = []
+    for cls in (iers.IERS_A, iers.IERS_B):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                table = cls.open(path, cache=False)
+        except Exception as exc:       # astropy raises various errors for a wrong format
+            errors.append(f"{cls.__name__}: {str(exc).splitlines()[0] if str(exc) else exc}")
+            continue
+        mjd = np.asarray(table["MJD"].value if hasattr(table["MJD"], "value") else
+                         table["MJD"], dtype=float)
+        dut = np.asarray(table["UT1_UTC"].value if hasattr(table["UT1_UTC"], "value") else
+                         table["UT1_UTC"], dtype=float)
+        if len(table) and np.all(np.isfinite(mjd)) and np.any(np.isfinite(dut)):
+            table.meta.setdefault("data_path", path)
+            return table
+        errors.append(f"{cls.__name__}: no UT1−UTC values")
+    raise InputError(f"{path} is not an IERS finals2000A (Bulletin A) or EOP C04 "
+                     f"(Bulletin B) file ({'; '.join(errors)})")
+
+
+class use_eop_file:  # noqa: N801 (used as a context manager, like a function)
+    """Use a user's IERS file for UT1−UTC and polar motion (``--eop FILE``; offline).
+
+    ``with apparent.use_eop_file(path): ...`` makes every Earth-orientation look-up of the
+    package (:func:`earth_orientation`, :func:`apparent_places`, :func:`icrs_to_earth_fixed`,
+    …) and of astropy (``Time.ut1``, ``ITRS`` transforms) use the file's values inside the
+    block, through astropy's ``iers.earth_orientation_table`` science state; the previous
+    table is restored on exit. ``path=None`` changes nothing (so callers can pass an
+    optional option straight through). :func:`iers_version` then names the file, and
+    ``fix.json``'s provenance with it. The state is per process: parallel workers must
+    enter the context themselves. Formats: :func:`load_eop_file`.
+    """
+
+    def __init__(self, path):
+        self.path = None if path is None else str(path)
+        self.table = None if path is None else load_eop_file(path)
+        self._ctx = None
+
+    def __enter__(self):
+        if self.table is not None:
+            from astropy.utils import iers
+
+            self._ctx = iers.earth_orientation_table.set(self.table)
+            self._ctx.__enter__()
+        return self.table
+
+    def __exit__(self, *exc):
+        if self._ctx is not None:
+            self._ctx.__exit__(*exc)
+            self._ctx = None
+        return False
+
+
 _VERSION_CACHE: dict = {}
 
 
@@ -95,6 +164,8 @@ def _iers_version(table) -> dict:
     meta = getattr(table, "meta", {})
     src = meta.get("data_url") or meta.get("data_path")
     meta_name = str(src).replace("\\", "/").rsplit("/", 1)[-1] if src else "in memory"
+    if src and "astropy_iers_data" not in str(src) and "astropy" not in str(src):
+        pkg = f"user file {src}"           # apparent.use_eop_file / --eop
     first = Time(mjd[0], format="mjd", scale="utc").iso[:10]
     last = Time(mjd[-1], format="mjd", scale="utc").iso[:10]
     out = {"table": f"{type(table).__name__} ({meta_name})", "package": pkg,
