@@ -105,7 +105,7 @@ def load_eop_file(path):
                      f"(Bulletin B) file ({'; '.join(errors)})")
 
 
-class use_eop_file:  # noqa: N801 (used as a context manager, like a function)
+class use_eop_file:
     """Use a user's IERS file for UT1−UTC and polar motion (``--eop FILE``; offline).
 
     ``with apparent.use_eop_file(path): ...`` makes every Earth-orientation look-up of the
