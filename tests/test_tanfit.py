@@ -141,9 +141,10 @@ def test_real_frames_against_astrometry_net(real_data, i):
     anet = rms_px(t["x"] - xa, t["y"] - ya)
     c = tan_comparison(t, (h["CRVAL1"], h["CRVAL2"]), width=1392, height=1040)
     assert c.rms["tan_sip2"] == pytest.approx(anet, rel=0.02)
-    assert c.rms["tan_weighted"] == pytest.approx(c.rms["tan"], rel=0.01)
+    # nested models: a fitted tangent point cannot fit worse than one held at CRVAL
+    assert c.rms["tan"] <= c.rms["tan_weighted"] * (1 + 1e-9)
     m0 = CameraModel(lon_deg=h["CRVAL1"], lat_deg=h["CRVAL2"], width=1392, height=1040,
                      pixel_um=6.45, focal_mm=84.3)
     sol = fit_frame(t, m0, robust=False)
     assert sol.model.scale_arcsec == pytest.approx(15.7768, rel=0.005)   # calibration.txt
-    assert sol.rms_px < 1.2 * c.rms["tan"]
+    assert sol.rms_px < 1.2 * c.rms["tan_weighted"]

@@ -1,13 +1,19 @@
-"""The standard TAN / TAN-SIP comparison fits and the TAN-based station fix.
+"""The TAN / TAN-SIP comparison fits and the TAN-based station fix.
 
-What a general-purpose calibrator would do with the same stars: one WCS per frame, fitted
-by astropy's :func:`~astropy.wcs.utils.fit_wcs_from_points` (unweighted, no rejection) with
-the zenith as projection point (``proj_point``), as TAN and as TAN-SIP of order 2 and 3,
-plus a weighted linear TAN fit of our own (CRVAL at the same projection point; CD and CRPIX
-by weighted least squares in pixel space, where the centroid errors live). The world
-coordinates are the stars' apparent Earth-fixed (L, B), treated as a spherical coordinate
-pair (``CTYPE`` ``TLON-TAN`` / ``TLAT-TAN`` in the written headers; astropy fits them as a
-longitude/latitude pair of the same handedness as RA/Dec).
+What a general-purpose calibrator would do with the same stars: one WCS per frame, fitted by
+:func:`zenith_astrometry.wcsfit.fit_wcs` (linear least squares once the tangent point is
+fixed; weights 1/σ² of the centroids; the same stars as the physical model, no further
+rejection):
+
+* ``tan``: a TAN whose tangent point is *fitted* (as astrometry.net and SCAMP do), started
+  at the projection point ``proj_point`` (the zenith);
+* ``tan_sip2``, ``tan_sip3``: TAN-SIP of order 2 and 3 about the tangent point of ``tan``
+  (the quadratic terms would absorb a tangent-point shift: it is not re-fitted);
+* ``tan_weighted``: a TAN with the tangent point *held* at ``proj_point`` (CD and CRPIX
+  fitted): the comparison of a fixed projection point.
+
+The world coordinates are the stars' apparent Earth-fixed (L, B), a spherical coordinate
+pair of the same handedness as RA/Dec (``CTYPE`` ``TLON-TAN`` / ``TLAT-TAN``, with ``-SIP``).
 
 The TAN-based station fix: a direction parallel to the turntable axis is imaged at the same
 pixel in every frame, so the pixel that two frames 180° apart map to the same direction is
@@ -28,7 +34,6 @@ from astropy.table import Table
 
 from zenith_astrometry.camera import gnomonic_standard, unit_vector, vector_to_lonlat, wrap_lon
 from zenith_astrometry.exceptions import InputError
-from zenith_astrometry.solver import rms_px
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +41,8 @@ __all__ = ["FrameTanFits", "TanComparison", "explain_tan_fix", "fit_tan_frame", 
            "weighted_tan"]
 
 SIP_ORDERS = (2, 3)
+#: CTYPE base names of the Earth-fixed (L, B) pair
+EARTH_FIXED = ("TLON", "TLAT")
 
 
 def _wcs_residuals(wcs, x, y, lon, lat):
@@ -46,58 +53,14 @@ def _wcs_residuals(wcs, x, y, lon, lat):
     return np.asarray(x) - xm, np.asarray(y) - ym
 
 
-def _astropy_fit(x, y, lon, lat, proj_point, sip_degree=None):
-    from astropy import units as u
-    from astropy.coordinates import SkyCoord
-    from astropy.wcs.utils import fit_wcs_from_points
-
-    world = SkyCoord(np.asarray(lon) * u.deg, np.asarray(lat) * u.deg, frame="icrs")
-    pp = SkyCoord(proj_point[0] * u.deg, proj_point[1] * u.deg, frame="icrs")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        wcs = fit_wcs_from_points((np.asarray(x, float), np.asarray(y, float)), world,
-                                  proj_point=pp, projection="TAN", sip_degree=sip_degree)
-    _rename_earth_fixed(wcs)
-    return wcs
-
-
-def _rename_earth_fixed(wcs):
-    """Label the axes as the Earth-fixed (L, B) pair (the numbers are unchanged)."""
-    sip = wcs.sip is not None
-    wcs.wcs.ctype = ["TLON-TAN-SIP", "TLAT-TAN-SIP"] if sip else ["TLON-TAN", "TLAT-TAN"]
-    wcs.wcs.radesys = ""
-    wcs.wcs.equinox = np.nan
-    wcs.wcs.set()
-
-
 def weighted_tan(x, y, lon, lat, proj_point, sigma=None):
-    """Weighted linear TAN fit: (x, y) = c + A·(ξ, η) about ``proj_point`` (deg).
+    """Weighted TAN with the tangent point held at ``proj_point`` (deg): CD and CRPIX by
+    linear least squares (weights 1/σ²). Returns an astropy WCS (0-based pixels map through
+    ``origin=0``; CRPIX is 1-based as FITS requires) with CRVAL = ``proj_point``."""
+    from zenith_astrometry.wcsfit import fit_wcs
 
-    The centroid errors are in pixels, so the fit is in pixel space with weights 1/σ².
-    Returns an astropy WCS (0-based pixels map through ``origin=0``; CRPIX is 1-based as
-    FITS requires) with CRVAL = ``proj_point``.
-    """
-    from astropy.wcs import WCS
-
-    x = np.asarray(x, float)
-    y = np.asarray(y, float)
-    w = np.ones_like(x)
-    if sigma is not None and np.all(np.asarray(sigma, float) > 0):
-        w = 1.0 / np.asarray(sigma, float)
-    xi, eta = gnomonic_standard(lon, lat, proj_point[0], proj_point[1])
-    xi_d, eta_d = np.degrees(xi), np.degrees(eta)
-    a = np.stack([np.ones_like(xi_d), xi_d, eta_d], axis=1) * w[:, None]
-    cx, *_ = np.linalg.lstsq(a, x * w, rcond=None)
-    cy, *_ = np.linalg.lstsq(a, y * w, rcond=None)
-    amat = np.array([[cx[1], cx[2]], [cy[1], cy[2]]])     # px per degree
-    wcs = WCS(naxis=2)
-    wcs.wcs.ctype = ["TLON-TAN", "TLAT-TAN"]
-    wcs.wcs.cunit = ["deg", "deg"]
-    wcs.wcs.crval = [float(proj_point[0]), float(proj_point[1])]
-    wcs.wcs.crpix = [cx[0] + 1.0, cy[0] + 1.0]
-    wcs.wcs.cd = np.linalg.inv(amat)
-    wcs.wcs.set()
-    return wcs
+    return fit_wcs(x, y, lon, lat, order=1, sigma=sigma, tangent=proj_point,
+                   fit_tangent=False, clip=None, ctype=EARTH_FIXED).wcs
 
 
 @dataclass
@@ -111,29 +74,40 @@ class FrameTanFits:
     wcs: dict = field(default_factory=dict)
     rms: dict = field(default_factory=dict)
     errors: dict = field(default_factory=dict)
+    #: name -> tangent point (lon, lat) deg of each fit; name -> its σ (east, north arcsec)
+    #: where fitted
+    tangent: dict = field(default_factory=dict)
+    tangent_sigma_arcsec: dict = field(default_factory=dict)
 
 
-def fit_tan_frame(x, y, lon, lat, proj_point, sigma=None, key=0, rotation_deg=0.0):
-    """All comparison fits of one frame: ``tan``, ``tan_sip2``, ``tan_sip3``, ``tan_weighted``."""
+def fit_tan_frame(x, y, lon, lat, proj_point, sigma=None, key=0, rotation_deg=0.0,
+                  shape=None):
+    """All comparison fits of one frame: ``tan``, ``tan_sip2``, ``tan_sip3``, ``tan_weighted``
+    (module docstring); ``shape`` (height, width) sets the reference pixel (the frame centre;
+    else the stars' extent) and the SIP inverse grid."""
+    from zenith_astrometry.exceptions import ZenithError
+    from zenith_astrometry.wcsfit import fit_wcs
+
     out = FrameTanFits(key=key, rotation_deg=float(rotation_deg), n_stars=len(x))
-    fits = {"tan": lambda: _astropy_fit(x, y, lon, lat, proj_point)}
-    for order in SIP_ORDERS:
-        fits[f"tan_sip{order}"] = (lambda o=order: _astropy_fit(x, y, lon, lat, proj_point, o))
-    fits["tan_weighted"] = lambda: weighted_tan(x, y, lon, lat, proj_point, sigma)
-    for name, fn in fits.items():
-        n_par = 6 if not name.startswith("tan_sip") else 6 + (int(name[-1]) + 1) * (
-            int(name[-1]) + 2) - 6
-        if len(x) * 2 <= n_par:
-            out.errors[name] = f"{len(x)} stars cannot determine {n_par} parameters"
-            continue
+    common = dict(sigma=sigma, clip=None, ctype=EARTH_FIXED, shape=shape)
+    fits = [("tan", 1, True), *((f"tan_sip{o}", o, False) for o in SIP_ORDERS),
+            ("tan_weighted", 1, False)]
+    for name, order, fit_tangent in fits:
+        tangent = proj_point
+        if name.startswith("tan_sip") and "tan" in out.tangent:
+            tangent = out.tangent["tan"]
         try:
-            wcs = fn()
-        except Exception as exc:  # a failed comparison fit must not stop the reduction
-            out.errors[name] = f"{type(exc).__name__}: {exc}"
+            f = fit_wcs(x, y, lon, lat, order=order, tangent=tangent, fit_tangent=fit_tangent,
+                        **common)
+        except (ZenithError, np.linalg.LinAlgError) as exc:
+            # a failed comparison fit must not stop the reduction
+            out.errors[name] = str(exc) or type(exc).__name__
             continue
-        dx, dy = _wcs_residuals(wcs, x, y, lon, lat)
-        out.wcs[name] = wcs
-        out.rms[name] = rms_px(dx, dy)
+        out.wcs[name] = f.wcs
+        out.rms[name] = f.rms_px
+        out.tangent[name] = f.tangent
+        if fit_tangent:
+            out.tangent_sigma_arcsec[name] = f.tangent_sigma_arcsec()
     return out
 
 
@@ -183,8 +157,18 @@ class TanComparison:
         d["fix"] = self.fix
         d["frames"] = [{"frame": f.key if isinstance(f.key, str | int) else str(f.key),
                         "rotation_deg": f.rotation_deg, "n_stars": f.n_stars,
-                        "rms_px": dict(f.rms), "errors": dict(f.errors)} for f in self.frames]
+                        "rms_px": dict(f.rms), "errors": dict(f.errors),
+                        "tangent": _tangent_doc(f)} for f in self.frames]
         return d
+
+
+def _tangent_doc(f):
+    """The fitted tangent point of a frame's ``tan`` fit (deg) and its σ (arcsec)."""
+    if "tan" not in f.tangent:
+        return None
+    sig = f.tangent_sigma_arcsec.get("tan") or (None, None)
+    return {"lon_deg": float(f.tangent["tan"][0]), "lat_deg": float(f.tangent["tan"][1]),
+            "sigma_east_arcsec": sig[0], "sigma_north_arcsec": sig[1]}
 
 
 def tan_comparison(stars: Table, proj_point, *, method="tan", exclude=None,
@@ -226,7 +210,8 @@ def tan_comparison(stars: Table, proj_point, *, method="tan", exclude=None,
         f = fit_tan_frame(x[sel], y[sel], lon[sel], lat[sel], pp,
                           None if sig is None else sig[sel],
                           key=key.item() if hasattr(key, "item") else key,
-                          rotation_deg=rot[sel][0])
+                          rotation_deg=rot[sel][0],
+                          shape=(height, width) if width and height else None)
         f.tilt_arcsec = (float(tilts[sel][0, 0]), float(tilts[sel][0, 1]))
         frames.append(f)
         for name, wcs in f.wcs.items():
