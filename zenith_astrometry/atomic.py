@@ -114,7 +114,8 @@ def checkpoint(step: str) -> None:
     ``STEP:SIGKILL``) in the environment, reaching ``STEP`` raises KeyboardInterrupt (or
     sends the signal to this process). Steps of an output transaction: ``compute`` (the
     folder is checked and locked, nothing computed yet), ``write`` (the first outputs are
-    in the temporary folder), ``commit`` (all outputs written, before the move).
+    in the temporary folder), ``commit`` (all outputs written, before the move); writers
+    may add their own (``campaign``: ``extract``, after each frame's extraction).
     """
     want = os.environ.get(INTERRUPT_ENV)
     if not want:

@@ -636,6 +636,7 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
             extracted = {}
             for f in files:
                 extracted[f] = _extract_safely(f, options)
+                tx.checkpoint("extract")
                 bar.update(1)
             for c in cycles:
                 records.append(_solve_safely(c, [extracted[f] for f in c.files], out_dir,
