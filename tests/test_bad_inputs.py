@@ -590,3 +590,25 @@ def test_corpus_is_large_and_documented():
         doc = fh.read()
     documented = set(re.findall(r"^\| `([a-z0-9-]+)` \|", doc, flags=re.M))
     assert documented == {c[0] for c in CASES}
+
+
+@pytest.mark.parametrize("changes,field", [({"EXPTIME": 900.0}, "EXPTIME"),
+                                           ({"AMBTEMP": -70.0}, "AMBTEMP"),
+                                           ({"PRESSURE": 250.0}, "PRESSURE"),
+                                           ({"FOCALLEN": 5.0}, "FOCALLEN")])
+def test_legal_but_unusual_values_warn_and_are_used(tmp_path, changes, field):
+    from zenith_astrometry.exceptions import ZenithWarning
+    from zenith_astrometry.frames import read_frame
+
+    with pytest.warns(ZenithWarning, match=f"{field} = .* is unusual"):
+        fd = read_frame(frame(tmp_path, **changes))
+    value = {"EXPTIME": fd.exptime, "AMBTEMP": fd.temperature_c, "PRESSURE": fd.pressure_hpa,
+             "FOCALLEN": fd.focal_mm}[field]
+    assert value == next(iter(changes.values()))
+
+
+def test_pressure_zero_is_refraction_off_without_warning(tmp_path):
+    from zenith_astrometry.frames import read_frame
+
+    fd = read_frame(frame(tmp_path, PRESSURE=0.0))  # warnings are errors here
+    assert not fd.refraction_on

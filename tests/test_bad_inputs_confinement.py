@@ -207,3 +207,38 @@ def test_cycle_names_become_safe_unique_folders(tmp_path):
 def test_dashboard_binds_localhost_by_default():
     pytest.importorskip("dask.distributed")
     assert campaign.DASHBOARD_DEFAULT.startswith("127.0.0.1:")
+
+
+def test_interrupted_store_write_keeps_the_old_version(tmp_path, monkeypatch):
+    """An interrupt after the new data files are written but before the manifest is
+    replaced: readers still see the old version; the next writer removes the orphans (and
+    any temporary file a killed writer left)."""
+    from zenith_astrometry import atomic
+
+    root = tmp_path / "store"
+    with st.write_lock(root):
+        st.write_store(root, _rows(), META, [{"kind": "test"}])
+    old = st.TileStore(root)
+    monkeypatch.setenv(atomic.INTERRUPT_ENV, "write")
+    with pytest.raises(KeyboardInterrupt), st.write_lock(root):
+        st.write_store(root, _rows(n=300, seed=8), META, [{"kind": "test"}])
+    monkeypatch.delenv(atomic.INTERRUPT_ENV)
+    again = st.TileStore(root)
+    assert again.manifest == old.manifest and len(again.stars) == 200
+    assert len(list(root.glob("stars-*.npy"))) == 2  # the orphan of the interrupted write
+    (root / ".stars-20260101T000000-abcdef.npy.k1l2m3.tmp").write_bytes(b"half")
+    with st.write_lock(root):
+        st.write_store(root, _rows(n=300, seed=8), META, [{"kind": "test"}])
+    assert len(list(root.glob("stars-*.npy"))) == 1
+    assert not list(root.glob(".*.tmp"))
+    assert len(st.TileStore(root).stars) == 300
+
+
+def test_store_build_checks_space_before_work(tmp_path, monkeypatch):
+    from zenith_astrometry.catalog import stellarium
+
+    monkeypatch.setattr(st.atomic.shutil, "disk_usage",
+                        lambda p: type("U", (), {"free": 1000})())
+    with pytest.raises(InputError, match="not enough space for the catalogue store"):
+        stellarium.build_default(tmp_path / "store", sdist=tmp_path / "never-read.tar.gz")
+    assert not (tmp_path / "store").exists()

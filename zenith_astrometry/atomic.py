@@ -29,7 +29,7 @@ from pathlib import Path
 from zenith_astrometry.exceptions import InputError
 
 __all__ = ["MARKER", "Interrupted", "OutputTransaction", "atomic_path", "check_output_folder",
-           "checkpoint", "folder_lock", "output_folder", "read_marker", "savefig",
+           "check_writable", "checkpoint", "folder_lock", "output_folder", "read_marker", "savefig",
            "write_bytes", "write_text"]
 
 
@@ -150,6 +150,34 @@ def read_marker(folder) -> dict | None:
         return None
 
 
+def check_writable(folder, *, expected_bytes: int = 0, beside: bool = False,
+                   what: str = "the output folder") -> Path:
+    """A folder that exists or can be created, where a file can be created (``beside``:
+    in its parent, where a transaction's temporary folder goes) and ``expected_bytes``
+    (+ 1 MiB) are free. Cheap: call it before any computation. Returns the absolute path;
+    raises a one-line InputError."""
+    p = Path(os.path.abspath(os.fspath(folder)))
+    if p.exists() and not p.is_dir():
+        raise _error(f"{what} {p} exists and is not a folder")
+    if beside and p == p.parent:
+        raise _error(f"{what} {p} is a file-system root; choose a sub-folder")
+    base = _nearest_existing(p.parent if beside or not p.exists() else p)
+    if not base.is_dir():
+        raise _error(f"{what} {p} cannot be created: {base} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.zenith-probe-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise _error(f"cannot write {what} {p}: {exc.strerror or exc} ({base})") from None
+    free = shutil.disk_usage(base).free
+    need = int(expected_bytes) + FREE_MARGIN
+    if free < need:
+        raise _error(f"not enough space for {what} {p}: about {need / 1e6:.1f} MB needed, "
+                     f"{free / 1e6:.1f} MB free")
+    return p
+
+
 def check_output_folder(out_dir, *, expected_bytes: int = 0, overwrite: bool = False,
                         owner: str = "zenith-astrometry", inputs=(),
                         _holding_lock: bool = False) -> Path:
@@ -165,26 +193,7 @@ def check_output_folder(out_dir, *, expected_bytes: int = 0, overwrite: bool = F
 
     Returns the absolute path.
     """
-    p = Path(os.path.abspath(os.fspath(out_dir)))
-    if p.exists() and not p.is_dir():
-        raise _error(f"the output {p} exists and is not a folder")
-    if p == p.parent:
-        raise _error(f"the output folder {p} is a file-system root; choose a sub-folder")
-    base = _nearest_existing(p.parent)
-    if not base.is_dir():
-        raise _error(f"the output folder {p} cannot be created: {base} is not a folder")
-    try:
-        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.zenith-probe-", dir=base)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise _error(f"cannot write the output folder {p}: {exc.strerror or exc} "
-                     f"({base})") from None
-    free = shutil.disk_usage(base).free
-    need = int(expected_bytes) + FREE_MARGIN
-    if free < need:
-        raise _error(f"not enough space for the output folder {p}: about "
-                     f"{need / 1e6:.1f} MB needed, {free / 1e6:.1f} MB free")
+    p = check_writable(out_dir, expected_bytes=expected_bytes, beside=True)
     for f in inputs:
         fa = Path(os.path.abspath(os.fspath(f)))
         if fa == p or p in fa.parents:

@@ -167,6 +167,10 @@ def fetch_into_store(root=None, cone=None, band=None, gmag_limit=14.0, response=
     """
     if (cone is None) == (band is None):
         raise InputError("give exactly one of a cone and a declination band.")
+    from zenith_astrometry.catalog import store as _store
+
+    _store.check_writable(root if root is not None else _store.default_store_path()[0],
+                          40 << 20)
     adql = cone_query(*cone, gmag_limit) if cone is not None else band_query(*band, gmag_limit)
     if response is None:
         table, service = run_query(adql), TAP_URL

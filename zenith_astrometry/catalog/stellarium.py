@@ -459,6 +459,8 @@ def build_default(root=None, sdist=None) -> os.PathLike:
     from zenith_astrometry.catalog import store as st
 
     root = Path(root) if root is not None else st.default_store_path()[0]
+    # before the download: room for the sdist (32 MB) and a new version beside the old
+    st.check_writable(root, (40 << 20) + (0 if sdist is not None else 32 << 20))
     t0 = __import__("time").perf_counter()
     if sdist is None:
         sdist = download_sdist(root / "downloads")

@@ -521,6 +521,7 @@ def write_store(root, stars: np.ndarray, meta: dict, provenance: list, progress=
     spath, tpath = root / f"stars-{tag}.npy", root / f"tiles-{tag}.npy"
     _atomic_save_npy(spath, stars)
     _atomic_save_npy(tpath, tiles)
+    atomic.checkpoint("write")  # tests: an interrupt here leaves the old version readable
     mpath = root / MANIFEST
     by_origin = {ORIGINS[int(k)]: int(v) for k, v in zip(*np.unique(stars["origin"],
                                                                      return_counts=True))}
@@ -571,11 +572,23 @@ def _remove_old_data(root: Path, keep) -> None:
     corrupted or hostile manifest can make nothing outside the store disappear."""
     real = Path(os.path.realpath(root))
     for entry in os.scandir(real):
-        if entry.name in keep or not DATA_NAME.match(entry.name):
+        # the data files of earlier versions, and the temporary files of a killed writer
+        # (``.stars-<tag>.npy.XXXX.tmp``; the caller holds the writers' lock)
+        name = entry.name
+        if name.startswith(".") and name.endswith(".tmp"):
+            name = name[1:].rsplit(".", 2)[0]
+        if entry.name in keep or not DATA_NAME.match(name):
             continue
         if entry.is_file(follow_symlinks=False):
             with contextlib.suppress(OSError):
                 os.unlink(entry.path)
+
+
+def check_writable(root, expected_bytes: int) -> Path:
+    """Before a build: the store folder can be created and written and has room for a new
+    version (the old one stays until the new one is complete). One-line InputError."""
+    return atomic.check_writable(root, expected_bytes=expected_bytes,
+                                 what="the catalogue store")
 
 
 def read_all_rows(root) -> tuple[np.ndarray, dict] | tuple[None, None]:
