@@ -255,3 +255,15 @@ def test_composite_pixel_size_error_is_a_focal_length_error():
     sol = fit_cycle(t, NOMINAL, per_frame=False)
     row = {r["key"]: (r["value"], r["sigma"]) for r in sol.error_table()}["dfocal"]
     assert abs(row[0] - 600.0 * 0.01 / 8.99) < 4 * row[1] + 1e-3
+
+
+def test_report_lines_show_the_three_sigmas_and_the_pivot_prior():
+    from zenith_astrometry.budget import report_lines
+
+    t = simulate_star_table(TRUTH, [30.0], n_per_frame=30, sigma_px=0.1, seed=12)
+    sol = fit_frame(t, NOMINAL)
+    text = "\n".join(report_lines(sol))
+    st = sol.station()
+    assert f"| **total** | | {st['sigma_lat_total_arcsec']:.4f} |" in text
+    assert "prior uncertainty of 2.5 px per axis" in text
+    assert text.count("\n| ") == 2 + 7 + 3 - 1   # header, rule, 7 terms, 3 sums

@@ -36,7 +36,7 @@ import math
 from zenith_astrometry.exceptions import InputError
 
 __all__ = ["BUDGET_DEFAULTS", "BUDGET_KEYS", "EARTH_ROTATION_ARCSEC_S", "budget_config",
-           "eop_sigmas", "shift_terms"]
+           "eop_sigmas", "report_lines", "shift_terms"]
 
 #: Earth rotation rate against the stars, arcsec of rotation angle per second (IERS).
 EARTH_ROTATION_ARCSEC_S = math.degrees(7.292115146706979e-5) * 3600.0
@@ -204,3 +204,38 @@ def shift_terms(cfg: dict, lat_deg: float, times_mjd=None) -> list[dict]:
     for r in rows:
         r["corr_lat_lon"] = 0.0
     return rows
+
+
+def report_lines(solution, tan_fix=None) -> list[str]:
+    """Markdown lines for a report: the σ in two parts with the budget table, the held
+    pivot's prior (one frame), and what the TAN-based fix's difference is made of
+    (``tan_fix``: ``TanComparison.fix`` or None)."""
+    st = solution.station()
+    lines = ["", "## σ in two parts", "",
+             "The **statistical** σ is what the cycle itself shows (its stars and the "
+             "per-frame error, east–west "
+             f"{solution.frame_sigma_east_arcsec:.3f}″ and north–south "
+             f"{solution.frame_sigma_north_arcsec:.3f}″ per frame, "
+             f"{solution.frame_components}). The **systematic** σ is the budget of the terms "
+             "every frame of the cycle shares, which no cycle fit can see (docs/solver.md, "
+             "\"The systematic budget\"); the **total** is both in quadrature.", "",
+             "| term | σ of the term | σ_Φ (″) | σ_Λ cos Φ (″) | source |",
+             "|---|---|---|---|---|"]
+    for r in solution.systematic.get("terms", []):
+        lines.append(f"| {r['term']} | {r['value']:.3g} {r['unit']} | "
+                     f"{r['sigma_lat_arcsec']:.4f} | {r['sigma_lon_arcsec']:.4f} | "
+                     f"{r['source']} |")
+    for part, name in (("sys", "systematic"), ("stat", "statistical"), ("total", "total")):
+        lines.append(f"| **{name}** | | {st[f'sigma_lat_{part}_arcsec']:.4f} | "
+                     f"{st[f'sigma_lon_{part}_arcsec']:.4f} | |")
+    prior = solution.systematic.get("pivot_prior_px")
+    if prior:
+        lines += ["", f"The pivot was held (one frame or one turntable angle cannot locate "
+                  f"it): its prior uncertainty of {prior:.3g} px per axis is part of the "
+                  "statistical σ above."]
+    if tan_fix:
+        from zenith_astrometry.tanfit import explain_tan_fix
+
+        ex = explain_tan_fix(tan_fix, solution)
+        lines += ["", "## The TAN-based fix", "", ex["summary"]]
+    return lines

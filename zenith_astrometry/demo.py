@@ -252,6 +252,12 @@ def _report(summary, red, truth, plots, out_dir):
         f"{e_lon / f['sigma_lon_arcsec']:+.2f} σ (Λ). Wall time {summary['wall_s']:.1f} s "
         f"(simulation {summary['timing']['simulate_s']:.1f} s, reduction "
         f"{summary['timing']['reduce_s']:.1f} s).",
+    ]
+    from zenith_astrometry.budget import report_lines
+
+    tan = red.get("tan")
+    lines += report_lines(sol, tan.fix if tan is not None else None)
+    lines += [
         "",
         f"Stars used {sol.n_stars} in {len(sol.frames)} frames, rejected "
         f"{len(sol.rejected)}; residual rms {sol.rms_px:.3f} px per axis; per-frame error "
