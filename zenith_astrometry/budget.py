@@ -222,7 +222,9 @@ def report_lines(solution, tan_fix=None) -> list[str]:
              "| term | σ of the term | σ_Φ (″) | σ_Λ cos Φ (″) | source |",
              "|---|---|---|---|---|"]
     for r in solution.systematic.get("terms", []):
-        lines.append(f"| {r['term']} | {r['value']:.3g} {r['unit']} | "
+        val = (f"{100 * r['value']:.3g} %" if r["unit"] == "1" else
+               f"{r['value']:.3g} {r['unit']}")
+        lines.append(f"| {r['term']} | {val} | "
                      f"{r['sigma_lat_arcsec']:.4f} | {r['sigma_lon_arcsec']:.4f} | "
                      f"{r['source']} |")
     for part, name in (("sys", "systematic"), ("stat", "statistical"), ("total", "total")):
