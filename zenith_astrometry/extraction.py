@@ -466,7 +466,8 @@ def _kernel_norm(kernel):
 
 
 def _sampled_noise_correlation(sub, rms, mask, kernel, tile=64, max_tiles=64):
-    """Noise of the matched-filtered frame, measured on sampled tiles: (ratio, offset).
+    """Noise of the matched-filtered frame, measured on sampled tiles: (ratio, offset,
+    spread).
 
     The frame normalised by its background rms is filtered with ``kernel`` on up to
     ``max_tiles`` tiles of ``tile``² px spread over the frame (all tiles of a small frame);
@@ -478,8 +479,10 @@ def _sampled_noise_correlation(sub, rms, mask, kernel, tile=64, max_tiles=64):
     threshold and the centroid variances, which assume independent pixels of that rms, are
     scaled by it. ``offset`` is the filtered frame's background level in units of the rms:
     non-zero where the background estimate (sep's mode) is not the mean that filtering
-    averages to (skewed, quantised, low-count noise); detection is relative to it. Costs ≈ 2 %
-    of one full-frame filter on a 4096² frame.
+    averages to (skewed, quantised, low-count noise); detection is relative to it.
+    ``spread`` is the robust scatter of that level between tiles, in σ of the filtered
+    noise (reported). Costs ≈ 2 % of one full-frame filter on a
+    4096² frame.
     """
     h, w = sub.shape
     r = kernel.shape[0] // 2
@@ -508,13 +511,12 @@ def _sampled_noise_correlation(sub, rms, mask, kernel, tile=64, max_tiles=64):
                 centres.append(cs[0])
                 sigmas.append(cs[1])
     if not sigmas:
-        return 1.0, 0.0
+        return 1.0, 0.0, 0.0
     ratio = max(1.0, float(np.median(sigmas)) / white)
-    offset = float(np.median(centres))
-    # an offset below 0.1 σ of the filtered noise is left alone (no extra pixel array)
-    if abs(offset) < 0.1 * ratio * white:
-        offset = 0.0
-    return ratio, offset
+    c = np.asarray(centres)
+    offset = float(np.median(c))
+    spread = float(1.4826 * np.median(np.abs(c - offset))) if len(c) >= 4 else 0.0
+    return ratio, offset, spread / (ratio * white)
 
 
 def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend,
@@ -556,6 +558,9 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
 
 #: frames larger than this (px) estimate their FWHM on a central band of rows first
 PILOT_PIXELS = 4_000_000
+#: offset of the filtered background (σ of the filtered noise) above which
+#: ``detection="auto"`` measures the filtered frame's background everywhere
+MAX_OFFSET = 0.5
 #: detection modes of the sep engine (``extract(detection=...)``)
 DETECTIONS = ("auto", "sep", "measured")
 
@@ -569,24 +574,28 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
     (:func:`_sampled_noise_correlation`). ``"measured"``: the frame is filtered in full,
     the filtered frame gets its own background mesh (level and rms per mesh) and sep
     detects on it unfiltered — the filtered noise measured everywhere, at ≈ 3× the cost.
-    ``"auto"``: ``"sep"`` unless the sampled filtered background is off zero by more than
-    0.1 σ (a background estimate that is not the mean: skewed, quantised, low-count
-    frames), then ``"measured"``, whose local mesh follows such a background.
+    ``"auto"``: ``"sep"`` (the filtered background's offset applied to the threshold)
+    unless that offset exceeds :data:`MAX_OFFSET` σ of the filtered noise — a background
+    estimate that is not the mean: skewed, quantised, low-count frames, whose background the
+    sampled tiles do not follow well enough —, then ``"measured"``, whose local mesh does.
     """
     if detection not in DETECTIONS:
         raise InputError(f"detection must be one of {', '.join(DETECTIONS)}, not "
                          f"{detection!r}")
     kernel = _gaussian_kernel(fwhm)
-    corr, offset = _sampled_noise_correlation(sub, rms, mask, kernel)
-    if detection == "sep" or (detection == "auto" and offset == 0.0):
+    corr, offset, spread = _sampled_noise_correlation(sub, rms, mask, kernel)
+    rel = offset / (corr * _kernel_norm(kernel))  # in σ of the filtered noise
+    if abs(rel) < 0.1:
+        offset = 0.0  # a shift of the threshold by < 2 %: no extra pixel array
+    if detection == "sep" or (detection == "auto" and abs(rel) <= MAX_OFFSET):
         obj, seg = _sep_detect(sub, rms, mask, kernel, threshold, corr, offset, minarea,
                                deblend, want_seg)
         return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
-                              detection="sep")
+                              filtered_offset_spread=spread, detection="sep")
     obj, seg, corr = _measured_detect(sub, rms, mask, fwhm, threshold, minarea, deblend,
                                       want_seg, box)
     return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
-                          detection="measured")
+                          filtered_offset_spread=spread, detection="measured")
 
 
 def _sep_detect(sub, rms, mask, kernel, threshold, corr, offset, minarea, deblend,

@@ -1030,9 +1030,23 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
             dsig = None  # a source list without uncertainties
         else:
             dsig = np.where(np.isfinite(dsig), dsig, np.nanmedian(dsig))
-    res = match_reference(dxy, rxy, shape,
-                          scale_tolerance=scale_tolerance, max_offset=max_offset,
-                          n_det=n_det, n_ref=n_ref, det_sigma=dsig)
+    res = None
+    if start == "site":
+        # the zenith-camera case: nearest neighbour to the predicted pixels, the same odds
+        # and refinement (zenith_astrometry.predict); pattern matching only if it fails
+        from zenith_astrometry.matching import Transform
+        from zenith_astrometry.predict import match_predicted
+
+        try:
+            res = match_predicted(dxy, rxy, shape, det_sigma=dsig,
+                                  transform=Transform(1.0 + 0j, -((w - 1) / 2 + 1j * (h - 1) / 2),
+                                                      1))
+        except SolveError as exc:
+            notes.append(f"{exc}; pattern matching instead")
+    if res is None:
+        res = match_reference(dxy, rxy, shape,
+                              scale_tolerance=scale_tolerance, max_offset=max_offset,
+                              n_det=n_det, n_ref=n_ref, det_sigma=dsig)
     di, ri = res.det_index, res.ref_index
     if "flags" in det.colnames:
         from zenith_astrometry.extraction import FLAGS

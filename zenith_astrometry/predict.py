@@ -1,0 +1,119 @@
+"""Identification by prediction: the zenith-camera case (site, time and nominal optics known).
+
+With the station, the mid-exposure time and the nominal camera (focal length, pixel size,
+θ₀, parity, sense, turntable angle), the catalogue stars' pixels are *predicted*
+(:func:`zenith_astrometry.apparent.apparent_places` then
+:meth:`zenith_astrometry.camera.CameraModel.project`), and the detections are matched to them
+by nearest neighbour with a growing tolerance — no asterism search. Each tolerance is one
+hypothesis: "the nominal prediction, good to σ = tolerance", scored by the same odds against
+chance as the pattern-matching hypotheses (:func:`zenith_astrometry.identify.verify_match`:
+the prediction is the identity map from frame pixels to the predicted-pixel plane, with
+``prior_sigma`` = the tolerance until three pairs are fitted) and accepted by the same rule
+(ln Λ − ln trials ≥ ln odds, trials = the tolerances tried, and at least 3 matched stars);
+the accepted match is grown by the same refinement
+(:func:`zenith_astrometry.identify.refine_match`). When no tolerance is accepted (a wrong
+nominal θ₀ or parity, a wrong clock), :class:`~zenith_astrometry.exceptions.SolveError` is
+raised and the caller falls back to pattern matching.
+
+Pixels are 0-based, x the column.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from zenith_astrometry.exceptions import SolveError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TOLERANCES_PX", "match_predicted"]
+
+#: the growing tolerances (px, 1σ of the nominal prediction) tried in turn
+TOLERANCES_PX = (3.0, 10.0, 30.0, 80.0)
+
+
+def match_predicted(det_xy, ref_xy, shape, *, det_sigma=None, transform=None,
+                    tolerances=TOLERANCES_PX, odds_to_accept=None, max_order=4):
+    """Match detections to predicted catalogue pixels (see the module docstring).
+
+    Parameters
+    ----------
+    det_xy : (N, 2) detections, brightest first (0-based px).
+    ref_xy : (M, 2) predicted catalogue positions in the reference plane, brightest first.
+    shape : (height, width) of the frame.
+    det_sigma : per-axis centroid σ per detection (px).
+    transform : frame pixels → reference plane for the nominal prediction (default the
+        identity: ``ref_xy`` are predicted frame pixels); e.g. a shift by minus the frame
+        centre when ``ref_xy`` are centred.
+    tolerances : the prediction σ (px) tried in turn.
+
+    Returns
+    -------
+    identify.MatchResult, with ``decision`` as :func:`identify.match_reference` gives it
+    plus ``method`` = ``"prediction"`` and ``tolerance_px`` (the prediction σ accepted).
+
+    Raises
+    ------
+    SolveError
+        No tolerance reaches the odds; ``decision`` attached as in ``match_reference``.
+    """
+    from zenith_astrometry.identify import ODDS_TO_ACCEPT, refine_match, verify_match
+    from zenith_astrometry.matching import Transform
+
+    det_xy = np.asarray(det_xy, float)
+    ref_xy = np.asarray(ref_xy, float)
+    if odds_to_accept is None:
+        odds_to_accept = ODDS_TO_ACCEPT
+    if transform is None:
+        transform = Transform(1.0 + 0j, 0j, 1)
+    if len(det_xy) < 3 or len(ref_xy) < 3:
+        raise SolveError(f"prediction: {len(det_xy)} detections, {len(ref_xy)} predicted "
+                         "stars: too few to match")
+    trials = len(tolerances)
+    threshold = math.log(odds_to_accept) + math.log(trials)
+    best = None
+    for k, tol in enumerate(tolerances):  # noqa: B007  (k is read after the loop)
+        v = verify_match(det_xy, ref_xy, shape, transform, det_sigma=det_sigma,
+                         prior_sigma=float(tol))
+        log.debug("prediction σ %.0f px: ln odds %.1f, %d matched", tol, v.log_odds,
+                  v.n_matched)
+        if best is None or v.log_odds > best[1].log_odds:
+            best = (tol, v)
+        if v.log_odds >= threshold and v.n_matched >= 3:
+            break
+    else:
+        k = None
+    tol, v = best
+    decision = {
+        "method": "prediction",
+        "accepted": k is not None,
+        "log_odds": float(v.log_odds),
+        "threshold": float(threshold),
+        "log_odds_to_accept": float(math.log(odds_to_accept)),
+        "trials": int(trials),
+        "n_hypotheses_scored": int((k + 1) if k is not None else trials),
+        "second_log_odds": None,
+        "n_verified": int(v.n_matched),
+        "n_scored": int(v.n_scored),
+        "q": float(v.q),
+        "n_reference": int(v.n_reference),
+        "votes": 0,
+        "tolerance_px": float(tol),
+    }
+    if k is None:
+        err = SolveError(f"no identification by prediction: the best tolerance ({tol:g} px) "
+                         f"has ln odds {v.log_odds:.1f} against chance, {threshold:.1f} "
+                         f"needed")
+        err.decision = decision
+        raise err
+    res = refine_match(det_xy, ref_xy, shape, v.det_index, v.ref_index, det_sigma=det_sigma,
+                       parity=transform.parity, max_order=max_order, q=max(v.q, 0.05),
+                       transform=transform)
+    res.votes = 0
+    res.n_verify = v.n_scored
+    res.verification = v
+    res.decision = decision
+    return res
