@@ -560,7 +560,7 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
 PILOT_PIXELS = 4_000_000
 #: offset of the filtered background (σ of the filtered noise) above which
 #: ``detection="auto"`` measures the filtered frame's background everywhere
-MAX_OFFSET = 0.5
+MAX_OFFSET = 0.1
 #: detection modes of the sep engine (``extract(detection=...)``)
 DETECTIONS = ("auto", "sep", "measured")
 
@@ -587,7 +587,7 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
     rel = offset / (corr * _kernel_norm(kernel))  # in σ of the filtered noise
     if abs(rel) < 0.1:
         offset = 0.0  # a shift of the threshold by < 2 %: no extra pixel array
-    if detection == "sep" or (detection == "auto" and abs(rel) <= MAX_OFFSET):
+    if detection == "sep" or (detection == "auto" and abs(rel) < MAX_OFFSET):
         obj, seg = _sep_detect(sub, rms, mask, kernel, threshold, corr, offset, minarea,
                                deblend, want_seg)
         return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
