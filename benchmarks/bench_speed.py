@@ -1,0 +1,223 @@
+"""A cycle at the pixel floor: `reduce` against a floor process and `solve-field`, one run.
+
+    nice -n 10 python benchmarks/bench_speed.py [--workdir /tmp/zenith_bench_speed]
+        [--frames 8 16] [--size 4096] [--seed 1] [--solve-field-frames 2]
+        [--reduce-args "--workers 2"] [--compare BEFORE_fix.json]
+
+1. Simulates (once; kept in the work folder) a 16-frame `paper` cycle (docs/simulator.md,
+   4096², catalogue stars from the store; `--synthetic-stars` without one).
+2. For each N of ``--frames``, the first N frames (N = 8: the clockwise positions):
+   * ``reduce``: ``python -m zenith_astrometry reduce FRAMES --out DIR --no-progress --json``
+     in a subprocess (all its outputs written);
+   * the floor: a subprocess that only reads the same frames (astropy.io.fits) and runs
+     sep's background (``sep.Background``, subtracted) and ``sep.extract`` (its default
+     3×3 filter, 1.5 σ of the global rms) on each, serially;
+   and their wall time, the peak RSS of the largest process of the tree and the peak of the
+   summed RSS of the tree (psutil, sampled every 20 ms), and the ratio reduce / floor.
+3. ``solve-field`` (astrometry.net, where installed) with position and scale hints (the
+   header's zenith at mid-exposure, radius 2°, 2.9–3.3″/px) on the first
+   ``--solve-field-frames`` frames: wall time per frame, against reduce's per frame.
+4. Linearity: the per-frame cost of reduce between N = 8 and N = 16.
+5. ``--compare``: the station fix of the 16-frame reduce against another ``fix.json`` of the
+   same frames (e.g. the chain before the speed work): differences in units of σ.
+
+The goals (issue 12): reduce ≤ 1.5 × the floor; peak RSS of one process ≤ 3 frames + 300 MiB
+(≈ 490 MiB for 4096² 16-bit frames read as float64); ≥ 5 × faster than solve-field per
+frame; cost linear in frames. Figures go into docs/benchmarks.md with the machine and the
+load average (printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import math
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.abspath(os.path.join(HERE, ".."))
+
+FLOOR = r"""
+import sys, numpy as np, sep
+from astropy.io import fits
+sep.set_extract_pixstack(2_000_000)
+n = 0
+for path in sys.argv[1:]:
+    data = fits.getdata(path).astype(np.float32)
+    bkg = sep.Background(data)
+    bkg.subfrom(data)
+    obj = sep.extract(data, 1.5, err=bkg.globalrms)
+    n += len(obj)
+    del data, bkg
+print(n)
+"""
+
+
+def run_measured(cmd, env=None, cwd=None, stdout_path=None):
+    """Run ``cmd``; return (wall s, peak RSS of one process MiB, peak summed RSS MiB, rc)."""
+    import psutil
+
+    out = open(stdout_path, "w") if stdout_path else subprocess.DEVNULL
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=out, stderr=subprocess.DEVNULL)
+    root = psutil.Process(p.pid)
+    peak_one = peak_sum = 0
+    while p.poll() is None:
+        try:
+            procs = [root, *root.children(recursive=True)]
+            rss = []
+            for q in procs:
+                try:
+                    rss.append(q.memory_info().rss)
+                except (psutil.NoSuchProcess, psutil.AccessDenied):
+                    pass
+            if rss:
+                peak_one = max(peak_one, max(rss))
+                peak_sum = max(peak_sum, sum(rss))
+        except psutil.NoSuchProcess:
+            pass
+        time.sleep(0.02)
+    wall = time.perf_counter() - t0
+    if stdout_path:
+        out.close()
+    mib = 1024.0 * 1024.0
+    return wall, peak_one / mib, peak_sum / mib, p.returncode
+
+
+def simulate(workdir, size, seed, synthetic):
+    sim = os.path.join(workdir, f"sim_{size}_{seed}{'_syn' if synthetic else ''}")
+    frames = sorted(glob.glob(os.path.join(sim, "frame_*.fits")))
+    if len(frames) >= 16:
+        return frames
+    cmd = [sys.executable, "-m", "zenith_astrometry", "simulate", "--scenario", "paper",
+           "--out", sim, "--seed", str(seed), "--positions", "16"]
+    if size != 4096:
+        cmd += ["--size", str(size)]
+    if synthetic:
+        cmd += ["--synthetic-stars"]
+    print(f"simulating the cycle into {sim} ...", file=sys.stderr)
+    subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+    return sorted(glob.glob(os.path.join(sim, "frame_*.fits")))
+
+
+def zenith_hint(path):
+    """(ra, dec) deg of the header's geodetic zenith at mid-exposure (the solve-field hint)."""
+    sys.path.insert(0, ROOT)
+    from zenith_astrometry.apparent import zenith_icrs
+    from zenith_astrometry.frames import read_frame
+
+    fr = read_frame(path)
+    return zenith_icrs(fr.site, fr.time)
+
+
+def solve_field(path, out_dir):
+    ra, dec = zenith_hint(path)
+    cmd = ["solve-field", path, "--overwrite", "--no-plots", "--dir", out_dir,
+           "--scale-units", "arcsecperpix", "--scale-low", "2.9", "--scale-high", "3.3",
+           "--ra", f"{ra:.6f}", "--dec", f"{dec:.6f}", "--radius", "2", "--cpulimit", "300",
+           "--new-fits", "none"]
+    wall, one, tot, rc = run_measured(cmd)
+    solved = os.path.exists(os.path.join(out_dir, os.path.splitext(os.path.basename(path))[0]
+                                         + ".solved"))
+    return wall, one, tot, rc == 0 and solved
+
+
+def machine():
+    import platform
+
+    import psutil
+
+    info = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+            "memory_gib": psutil.virtual_memory().total / 2**30,
+            "python": platform.python_version()}
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    info["cpu"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return info
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(),
+                                                      "zenith_bench_speed"))
+    ap.add_argument("--frames", type=int, nargs="+", default=[8, 16])
+    ap.add_argument("--size", type=int, default=4096)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--synthetic-stars", action="store_true")
+    ap.add_argument("--solve-field-frames", type=int, default=2)
+    ap.add_argument("--reduce-args", default="", help="extra arguments for reduce")
+    ap.add_argument("--compare", help="fix.json of the same 16 frames to compare with")
+    args = ap.parse_args(argv)
+    os.makedirs(args.workdir, exist_ok=True)
+    frames = simulate(args.workdir, args.size, args.seed, args.synthetic_stars)
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    m = machine()
+    print(f"machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']:.1f} GiB, Python "
+          f"{m['python']}; load average at start {os.getloadavg()}")
+    print(f"frames: {args.size}² paper scenario, seed {args.seed}, {len(frames)} simulated")
+    rows = {}
+    for n in args.frames:
+        sel = frames[:n]
+        out = os.path.join(args.workdir, f"reduce_{n}")
+        shutil.rmtree(out, ignore_errors=True)
+        red = run_measured([sys.executable, "-m", "zenith_astrometry", "reduce", *sel,
+                            "--out", out, "--no-progress", "--json",
+                            *shlex.split(args.reduce_args)], env=env, cwd=args.workdir,
+                           stdout_path=os.path.join(args.workdir, f"reduce_{n}.json"))
+        flo = run_measured([sys.executable, "-c", FLOOR, *sel], env=env, cwd=args.workdir)
+        rows[n] = (red, flo)
+        print(f"\n{n} frames")
+        print(f"  reduce : {red[0]:7.1f} s  {red[0] / n:6.2f} s/frame  peak RSS one process "
+              f"{red[1]:6.0f} MiB, summed {red[2]:6.0f} MiB  (exit {red[3]})")
+        print(f"  floor  : {flo[0]:7.1f} s  {flo[0] / n:6.2f} s/frame  peak RSS one process "
+              f"{flo[1]:6.0f} MiB, summed {flo[2]:6.0f} MiB")
+        print(f"  reduce / floor = {red[0] / flo[0]:.2f} (goal ≤ 1.5)")
+    if len(rows) >= 2:
+        (n1, (r1, _)), (n2, (r2, _)) = sorted(rows.items())[:2]
+        print(f"\nlinearity: {(r2[0] - r1[0]) / (n2 - n1):.2f} s per added frame "
+              f"({n1} → {n2}), {r1[0] / n1:.2f} s/frame at {n1}, {r2[0] / n2:.2f} at {n2}")
+    if args.solve_field_frames and shutil.which("solve-field"):
+        sf_dir = os.path.join(args.workdir, "solve_field")
+        os.makedirs(sf_dir, exist_ok=True)
+        walls = []
+        for path in frames[:args.solve_field_frames]:
+            w, one, _tot, ok = solve_field(path, sf_dir)
+            walls.append(w)
+            print(f"\nsolve-field {os.path.basename(path)}: {w:.1f} s, peak RSS {one:.0f} MiB"
+                  f" ({'solved' if ok else 'NOT solved'})")
+        per = sum(walls) / len(walls)
+        nmax = max(rows)
+        ours = rows[nmax][0][0] / nmax
+        print(f"solve-field {per:.1f} s per frame; reduce {ours:.2f} s per frame "
+              f"({nmax}-frame cycle): {per / ours:.1f}× faster (goal ≥ 5)")
+    elif args.solve_field_frames:
+        print("\nsolve-field: not installed (Debian packages astrometry.net, "
+              "astrometry-data-tycho2-*)")
+    if args.compare and 16 in rows:
+        with open(args.compare) as fh:
+            a = json.load(fh)["station"]
+        with open(os.path.join(args.workdir, "reduce_16.json")) as fh:
+            b = json.load(fh)["station"]
+        c = math.cos(math.radians(a["lat_deg"]))
+        dl = (b["lat_deg"] - a["lat_deg"]) * 3600
+        dn = (b["lon_deg"] - a["lon_deg"]) * 3600 * c
+        print(f"\nfix against {args.compare}: ΔΦ {dl:+.4f}″ ({dl / a['sigma_lat_arcsec']:+.3f} σ), "
+              f"ΔΛ·cos Φ {dn:+.4f}″ ({dn / a['sigma_lon_arcsec']:+.3f} σ)")
+    print(f"\nload average at end {os.getloadavg()}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
