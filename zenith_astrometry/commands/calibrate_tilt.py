@@ -50,6 +50,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-gap", type=float, default=None, metavar="SECONDS",
                         help="frames: a longer gap starts a new cycle (default: 5 x the "
                         "median gap, at least 60 s)")
+    parser.add_argument("--eop", metavar="FILE",
+                        help="frames: UT1−UTC and polar motion from this IERS file "
+                        "(finals2000A / Bulletin A or EOP C04 / Bulletin B; offline)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true",
                         help="print one JSON document (docs/cli.md, section calibrate-tilt)")
@@ -137,7 +140,16 @@ def run(args) -> int:
     frames = [p for p in args.inputs if not _is_table(p)]
     if tables and frames:
         raise InputError("give star tables or frames, not both")
-    runs = _table_cycles(tables, args, cfg) if tables else _frame_cycles(frames, args)
+    if tables and args.eop:
+        raise InputError("--eop applies to frames: star tables carry their apparent places "
+                         "(reduce them again with --eop)")
+    if tables:
+        runs = _table_cycles(tables, args, cfg)
+    else:
+        from zenith_astrometry.apparent import use_eop_file
+
+        with use_eop_file(args.eop):
+            runs = _frame_cycles(frames, args)
     axes = []
     for name, table, model0, opts in runs:
         try:
