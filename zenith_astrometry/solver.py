@@ -322,6 +322,7 @@ def _enu(lon_deg, lat_deg):
 class _Spec:
     names: list                 # global parameter names
     tmat: np.ndarray | None     # (K, m) map from free Δβ parameters to Δβ_k (arcsec)
+    priors: dict | None = None  # name -> (value, σ) in parameter-vector units (fit_cycle)
 
     @property
     def n_dbeta(self) -> int:
@@ -352,6 +353,41 @@ def _apply(model: CameraModel, dbeta, spec: _Spec, delta):
     if spec.n_dbeta:
         dbeta = dbeta + spec.tmat @ delta[len(spec.names):]
     return new, dbeta
+
+
+def _param_value(model: CameraModel, name: str) -> float:
+    """A global parameter's value in the parameter-vector units (arcsec of angle, px, 1)."""
+    if name == "lon":
+        return model.lon_deg * 3600.0
+    if name == "lat":
+        return model.lat_deg * 3600.0
+    if name == "theta0":
+        return model.theta0_deg * 3600.0
+    if name == "focal_px":
+        return model.focal_px
+    if name in ("axis_x", "axis_y"):
+        return getattr(model, f"{name}_arcsec")
+    return float(getattr(model, name))
+
+
+def _prior_terms(spec: _Spec, model: CameraModel):
+    """(index, prior − current, weight) of the prior constraints (θ₀ wrapped)."""
+    if not spec.priors:
+        return None
+    idx, dv, w = [], [], []
+    for name, (value, sigma) in spec.priors.items():
+        d = value - _param_value(model, name)
+        if name == "theta0":
+            d = (d + 648000.0) % 1296000.0 - 648000.0
+        idx.append(spec.names.index(name))
+        dv.append(d)
+        w.append(1.0 / sigma**2)
+    return np.array(idx), np.array(dv), np.array(w)
+
+
+def _prior_cost(spec: _Spec, model: CameraModel) -> float:
+    t = _prior_terms(spec, model)
+    return 0.0 if t is None else float(np.sum(t[2] * t[1] ** 2))
 
 
 def _residuals(model, dbeta, stars: _Stars):
@@ -452,6 +488,21 @@ class _GLS:
         self.n = self._n1 * q - uaj2.T @ np.matmul(self.minv, self.uaj).reshape(-1, p)
         self.b = self._b1 * q - uaj2.T @ mu.reshape(-1)
         self._rvr = self._rar1 * q - float(np.sum(self.uar * mu))
+        prior = getattr(self, "_prior", None)
+        if prior is not None:
+            idx, dv, w = prior
+            self.n[idx, idx] += w
+            self.b[idx] += w * dv
+
+    def add_prior(self, terms) -> None:
+        """Add prior constraints (index, prior − current, weight) to the normal equations
+        (absolute weights: not scaled by var_s)."""
+        if terms is None:
+            return
+        self._prior = terms
+        idx, dv, w = terms
+        self.n[idx, idx] += w
+        self.b[idx] += w * dv
 
     def cinv(self, v):
         """C⁻¹ v for v (N, 2) or (N, 2, P)."""
@@ -657,19 +708,20 @@ def _engine(model, dbeta, stars: _Stars, spec: _Spec, active, var_s, var_f, *,
                 floor2=floor2, estimate_floor=estimate_floor)
             st_eff = _with_floor(stars, floor2)
         gls = _GLS(jmat, umat, r, st_eff.sigma, active, stars.fidx, stars.starts, var_s, var_f)
+        gls.add_prior(_prior_terms(spec, model))
         step = gls.solve()
-        cost0 = gls.chi2(r)
+        cost0 = gls.chi2(r) + _prior_cost(spec, model)
         new_model, new_dbeta = _apply(model, dbeta, spec, step)
         r_new, fs_new = _residuals(new_model, new_dbeta, stars)
         if mode == "lm":
-            cost_new = gls.chi2(r_new)
+            cost_new = gls.chi2(r_new) + _prior_cost(spec, new_model)
             tries = 0
             while cost_new > cost0 * (1 + 1e-12) and tries < 12:
                 damping = max(damping * 10.0, 1e-3)
                 step = gls.solve(damping)
                 new_model, new_dbeta = _apply(model, dbeta, spec, step)
                 r_new, fs_new = _residuals(new_model, new_dbeta, stars)
-                cost_new = gls.chi2(r_new)
+                cost_new = gls.chi2(r_new) + _prior_cost(spec, new_model)
                 tries += 1
             damping = max(damping / 10.0, 0.0)
         model, dbeta, r, fs = new_model, new_dbeta, r_new, fs_new
@@ -679,6 +731,7 @@ def _engine(model, dbeta, stars: _Stars, spec: _Spec, active, var_s, var_f, *,
             break
     jmat, umat = _jacobian(model, fs, stars, spec)
     gls = _GLS(jmat, umat, r, st_eff.sigma, active, stars.fidx, stars.starts, var_s, var_f)
+    gls.add_prior(_prior_terms(spec, model))
     cov = gls.covariance()
     return _EngineResult(model=model, dbeta=dbeta, cov=cov, var_s=var_s,
                          var_f=_var_pair(var_f), r=r, chi2=gls.chi2(r), n_iter=it,
@@ -783,6 +836,7 @@ class CycleSolution:
     frame_components: str = "isotropic"
     systematic: dict = field(default_factory=dict)
     excluded: dict = field(default_factory=dict)
+    prior_report: list = field(default_factory=list)
 
     # -- station -----------------------------------------------------------------------------
     @property
@@ -934,6 +988,7 @@ class CycleSolution:
             "systematic_budget": self.systematic,
             "excluded": dict(self.excluded),
             "rejected": self.rejected,
+            "priors": list(self.prior_report),
         }
 
 
@@ -972,12 +1027,55 @@ def _clip(r, stars: _Stars, active, clip):
     return norm <= clip, norm
 
 
+#: parameters that can take a prior (fit_cycle ``priors=``)
+PRIOR_PARAMETERS = ("theta0", "focal_px", "xc", "yc", "axis_x", "axis_y", "k1", "k2")
+
+
+def _check_priors(priors) -> dict:
+    if not priors:
+        return {}
+    out = {}
+    for name, pair in dict(priors).items():
+        if name not in PRIOR_PARAMETERS:
+            raise InputError(f"no prior can be given for {name!r} (known: "
+                             f"{', '.join(PRIOR_PARAMETERS)}; the station takes none)")
+        try:
+            value, sigma = (float(v) for v in pair)
+        except (TypeError, ValueError):
+            raise InputError(f"prior {name}: expected (value, sigma), not {pair!r}") from None
+        if not (math.isfinite(value) and math.isfinite(sigma) and sigma > 0):
+            raise InputError(f"prior {name}: value must be finite and sigma positive")
+        out[name] = (value, sigma)
+    for a, b in (("xc", "yc"), ("axis_x", "axis_y")):
+        if (a in out) != (b in out):
+            raise InputError(f"priors on {a} and {b} go together")
+    return out
+
+
+def _prior_report(spec: _Spec, model: CameraModel, cov) -> list:
+    """Per prior: the prior, the fitted value, their σ and how far the fit moved it."""
+    out = []
+    for name, (value, sigma) in (spec.priors or {}).items():
+        i = spec.names.index(name)
+        got = _param_value(model, name)
+        moved = got - value
+        if name == "theta0":
+            moved = (moved + 648000.0) % 1296000.0 - 648000.0
+        post = math.sqrt(max(cov[i, i], 0.0))
+        # the prior's residual has variance σ_prior² − σ_post² (the fit includes the prior)
+        denom = math.sqrt(max(sigma**2 - post**2, 1e-30 * sigma**2))
+        out.append({"parameter": name, "unit": GLOBAL_PARAMETERS[name],
+                    "prior": value, "sigma_prior": sigma, "fitted": got, "sigma_fitted": post,
+                    "moved": moved, "moved_sigma": moved / denom})
+    return out
+
+
 def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
               width=None, height=None, parity=None, sense=None, fix_pivot=None,
               fit_distortion=False, fit_axis=False, dbeta_constraint="sum",
               frame_sigma_arcsec=None, robust=True, clip=4.0, mode="lm",
               max_iter=50, frame_info=None, per_frame=True, floor=None,
-              frame_components="auto", budget=None) -> CycleSolution:
+              frame_components="auto", budget=None, priors=None) -> CycleSolution:
     """Fit the camera model to the stars of one frame or a cycle; the station fix.
 
     Parameters
@@ -1005,6 +1103,14 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
     mode : "lm" (default) or "paper" (see the module docstring).
     frame_info : optional dict frame label -> dict with ``time_utc`` and ``file``.
     per_frame : also compute the station fix of every frame alone.
+    priors : the instrument's calibration from earlier cycles as prior constraints: a dict
+        parameter name → (value, σ) in the parameter-vector units (``focal_px`` px,
+        ``theta0`` arcsec, ``xc``/``yc`` px, ``axis_x``/``axis_y`` arcsec, ``k1``/``k2``;
+        :func:`zenith_astrometry.priors.load_priors` reads them from a fix.json or a TOML
+        file). Each adds (value − p)²/σ² to the χ²; a prior on a parameter the fit would
+        hold (the pivot of one frame, distortion, axis offset) frees it under the prior.
+        The station never takes a prior. ``CycleSolution.prior_report`` says how much each
+        moved.
     floor : an error floor added in quadrature to every star's σ (px, before the common
         scale): None/0 none (default), a number to hold it, ``"estimate"`` to estimate it as a
         third variance component (REML) — for centroid σ that are too optimistic for the
@@ -1074,17 +1180,27 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
     if not given_model:
         nominal = nominal.replace(lon_deg=sim["lon_deg"], lat_deg=sim["lat_deg"])
 
+    priors = _check_priors(priors)
+    if priors:
+        if ({"xc", "yc"} & set(priors)) and fix_pivot:
+            fix_pivot = False
+            notes.append("pivot fitted under its prior (it would be held otherwise)")
+        if {"k1", "k2"} & set(priors):
+            fit_distortion = True
     names = ["lon", "lat", "theta0", "focal_px"]
     if not fix_pivot:
         names += ["xc", "yc"]
-    if fit_axis:
-        if k < 2 or fix_pivot:
-            raise InputError("the optical-axis offset needs a cycle of several turntable angles")
+    axis_prior = bool(priors) and {"axis_x", "axis_y"} <= set(priors)
+    if fit_axis or axis_prior:
+        if not axis_prior and (k < 2 or fix_pivot):
+            raise InputError("the optical-axis offset needs a cycle of several turntable "
+                             "angles (or priors on it)")
         names += ["axis_x", "axis_y"]
+        fit_axis = True
     if fit_distortion:
         names += ["k1", "k2"]
     tmat = _dbeta_map(k, dbeta_constraint)
-    spec = _Spec(names=names, tmat=tmat)
+    spec = _Spec(names=names, tmat=tmat, priors=priors or None)
     if tmat is not None:
         notes.append("Δβ constraint: " + ("Σ_k Δβ_k = 0 (θ₀ is the mean image rotation offset)"
                                           if dbeta_constraint == "sum"
@@ -1226,6 +1342,12 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
                     fit_distortion=fit_distortion, fit_axis=fit_axis)
     sol.systematic = systematic
     sol.frame_components = frame_how
+    if spec.priors:
+        sol.prior_report = _prior_report(spec, res.model, res.cov)
+        notes.append("priors (value ± σ → fitted ± σ): " + "; ".join(
+            f"{p['parameter']} {p['prior']:.6g} ± {p['sigma_prior']:.3g} → {p['fitted']:.6g} "
+            f"± {p['sigma_fitted']:.3g} {p['unit']} (moved {p['moved_sigma']:+.2f}σ)"
+            for p in sol.prior_report))
     # carry the catalogue columns through (for ZA_STARS): input order is kept
     src = stars if isinstance(stars, Table) else Table(stars)
     for name in CARRIED_COLUMNS:

@@ -58,6 +58,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--dbeta-constraint", choices=["sum", "first"], default="sum",
                         help="how Δβ is separated from θ₀: sum of Δβ = 0 (default) or Δβ of "
                         "the first frame = 0")
+    parser.add_argument("--prior", metavar="FILE",
+                        help="the instrument's calibration from an earlier cycle as priors: "
+                        "its fix.json (or fit-stars --json output) or a TOML prior file "
+                        "(docs/solver.md, Priors)")
+    parser.add_argument("--prior-scale", type=float, default=1.0, metavar="K",
+                        help="multiply every prior σ by K (drift between cycles; default 1)")
     parser.add_argument("--no-tan", action="store_true", help="skip the TAN comparison fits")
     parser.add_argument("--json", action="store_true",
                         help="print one JSON document (docs/cli.md, section fit-stars)")
@@ -122,10 +128,19 @@ def run(args) -> int:
             floor = float(floor)
         except ValueError:
             raise InputError(f"--floor takes a number (px) or 'estimate', not {floor!r}") from None
-    sol = fit_cycle(table, model0, geodetic=args.geodetic, parity=args.parity, floor=floor,
-                    sense=args.sense, mode=args.mode, clip=args.clip,
+    parity, sense, priors = args.parity, args.sense, None
+    if args.prior:
+        from zenith_astrometry.priors import load_priors
+
+        pr = load_priors(args.prior, scale=args.prior_scale, pixel_um=args.pixel_um)
+        priors = pr["priors"]
+        parity = parity if parity is not None else pr["parity"]
+        sense = sense if sense is not None else pr["sense"]
+    sol = fit_cycle(table, model0, geodetic=args.geodetic, parity=parity, floor=floor,
+                    sense=sense, mode=args.mode, clip=args.clip,
                     robust=not args.no_robust, frame_sigma_arcsec=args.frame_sigma,
-                    fit_distortion=args.distortion, dbeta_constraint=args.dbeta_constraint)
+                    fit_distortion=args.distortion, dbeta_constraint=args.dbeta_constraint,
+                    priors=priors)
     tan = None
     if not args.no_tan:
         rej = np.asarray(sol.residuals["rejected"])
@@ -160,6 +175,7 @@ def run(args) -> int:
         "frame_sigma_east_arcsec": doc["frame_sigma_east_arcsec"],
         "frame_sigma_north_arcsec": doc["frame_sigma_north_arcsec"],
         "frame_components": doc["frame_components"],
+        "priors": doc["priors"],
     }
     if tan is not None:
         td = tan.to_dict()
@@ -233,5 +249,11 @@ def _print_text(out, sol) -> None:
             tf = out["tan_fix"]
             print(f"TAN-based fix ({tf['n_pairs']} opposite pairs): Φ = {tf['lat_deg']:.8f}°  "
                   f"Λ = {tf['lon_deg']:.8f}°")
+    if out["priors"]:
+        print("priors (the instrument's calibration carried from an earlier cycle):")
+        for p in out["priors"]:
+            print(f"  {p['parameter']:<9} prior {p['prior']:.6g} ± {p['sigma_prior']:.3g} → "
+                  f"fitted {p['fitted']:.6g} ± {p['sigma_fitted']:.3g} {p['unit']}, moved "
+                  f"{p['moved']:+.4g} ({p['moved_sigma']:+.2f}σ)")
     for n in out["notes"]:
         print(f"note: {n}")
