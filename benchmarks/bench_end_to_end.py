@@ -2,7 +2,8 @@
 
 Simulates N cycles (fixed seeds 1..N) of the ``paper`` scenario (16 frames; real catalogue
 stars; all error factors, tilt, anomalous refraction, jitter), reduces each through the full
-chain (``zenith_astrometry.demo.reduce_cycle_files``: extraction, identification, apparent
+chain (``zenith_astrometry.chain.reduce_cycle``, the one chain behind ``reduce``, ``annotate``,
+``campaign``, the stage API and the demo: extraction, identification, apparent
 places, compensator) and prints the pulls (fix − truth) / σ per coordinate: their mean must
 satisfy |mean| < 3/√N and their scatter 1 ± 3/√(2N).
 
@@ -35,8 +36,8 @@ def main(argv=None):
 
     from astropy.table import Table
 
+    from zenith_astrometry import chain
     from zenith_astrometry.camera import wrap_lon
-    from zenith_astrometry.demo import reduce_cycle_files
     from zenith_astrometry.simulate import scenario, simulate_cycle
 
     sc = scenario(a.scenario, size=a.size if a.size != 4096 else None)
@@ -46,17 +47,17 @@ def main(argv=None):
         d = tempfile.mkdtemp(prefix="zbench-")
         try:
             cyc = simulate_cycle(sc, d, seed=seed, progress=False)
-            red = reduce_cycle_files(cyc.files, progress=False)
+            red = chain.reduce_cycle(cyc.files, None, chain.ChainOptions(), write=False)
         finally:
             shutil.rmtree(d, ignore_errors=True)
-        st = red["solution"].station()
+        st = red.solution.station()
         tr = cyc.truth["station"]
         cphi = math.cos(math.radians(tr["lat_deg"]))
         elat = (st["lat_deg"] - tr["lat_deg"]) * 3600
         elon = float(wrap_lon(st["lon_deg"] - tr["lon_deg"])) * 3600 * cphi
         rows.append((seed, elat, elon, st["sigma_lat_arcsec"], st["sigma_lon_arcsec"],
                      elat / st["sigma_lat_arcsec"], elon / st["sigma_lon_arcsec"],
-                     red["solution"].n_stars, red["solution"].frame_sigma_arcsec))
+                     red.solution.n_stars, red.solution.frame_sigma_arcsec))
         print(f"seed {seed:3d}: ΔΦ {elat:+.4f}″ (σ {st['sigma_lat_arcsec']:.4f}) "
               f"ΔΛcosΦ {elon:+.4f}″ (σ {st['sigma_lon_arcsec']:.4f}) "
               f"pulls {rows[-1][5]:+.2f} {rows[-1][6]:+.2f}", file=sys.stderr)

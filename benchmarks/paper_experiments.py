@@ -3,7 +3,8 @@
 For each error case (none, dbeta, tilt, focal, principal-point, composite; docs/simulator.md)
 simulate N cycles (seeds 1..N; 16 frames, real catalogue stars, anomalous refraction and
 jitter as in the ``paper`` scenario), reduce every cycle through the full chain
-(``zenith_astrometry.demo.reduce_cycle_files``) and compute the station fix
+(``zenith_astrometry.chain.reduce_cycle``, the one chain behind ``reduce``, ``annotate``,
+``campaign``, the stage API and the demo) and compute the station fix
 
 * **with compensation**: the compensator (all of Δβ_k, Λ, Φ, f, pivot, θ₀ fitted);
 * **without compensation**: the same stars and apparent places, only Λ, Φ and θ₀ fitted with
@@ -72,8 +73,8 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from zenith_astrometry import chain
     from zenith_astrometry.camera import wrap_lon
-    from zenith_astrometry.demo import reduce_cycle_files
     from zenith_astrometry.simulate import scenario, simulate_cycle
 
     os.makedirs(a.out, exist_ok=True)
@@ -86,12 +87,12 @@ def main(argv=None):
             d = tempfile.mkdtemp(prefix="zexp-")
             try:
                 cyc = simulate_cycle(sc, d, seed=seed, progress=False)
-                red = reduce_cycle_files(cyc.files, progress=False)
+                red = chain.reduce_cycle(cyc.files, None, chain.ChainOptions(), write=False)
             finally:
                 shutil.rmtree(d, ignore_errors=True)
-            sol = red["solution"]
+            sol = red.solution
             st = sol.station()
-            ulon, ulat = uncompensated_fix(red["stars"], sol)
+            ulon, ulat = uncompensated_fix(red.stars, sol)
             tr = cyc.truth["station"]
             c = math.cos(math.radians(tr["lat_deg"]))
             rec.append({"seed": seed,

@@ -131,10 +131,14 @@ def test_sources_from_sextractor_and_astrometry_net(cycle, tmp_path, capsys, fas
     for k, d in enumerate(dets):
         _write_ldac(ldac[k], d, (256, 256))
         _write_axy(axy[k], d)
+    # .axy files carry no flags: compare with the flagged-star policy off (one instrument
+    # file serves both the [identify] and the [reduce] tables)
+    cfg = tmp_path / "noflags.toml"
+    cfg.write_text("[identify]\nn_det = 15\n[reduce]\nexclude_flags = []\n")
     docs = {}
     for name, src in (("ours", None), ("ldac", ldac), ("axy", axy)):
         args = ["annotate", *cycle.files, "--out", str(tmp_path / name), "--cycle", "--json",
-                *fast]
+                "--config", str(cfg)]
         if src:
             args += ["--sources", *map(str, src)]
         assert main(args) == 0

@@ -23,7 +23,6 @@ convention (CRPIX 1-based).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import warnings
@@ -37,7 +36,8 @@ from zenith_astrometry._version import __version__
 from zenith_astrometry.camera import FrameState
 from zenith_astrometry.exceptions import InputError
 
-__all__ = ["ZA_EXTNAMES", "annotate_frame", "cycle_summary", "primary_keywords",
+__all__ = ["ZA_EXTNAMES", "annotate_frame", "cycle_summary", "frame_keywords",
+           "observation_keywords", "primary_keywords", "refraction_keywords",
            "strip_annotation", "write_fix_json", "write_json_atomic"]
 
 ZA_EXTNAMES = ("ZA_STARS", "ZA_TAN")
@@ -182,6 +182,102 @@ def primary_keywords(hdr, solution, i, provenance, tan_fix):
     _set(hdr, "ZA_TIME", fr.time_utc, "mid-exposure UTC used")
 
 
+#: TIMESYS values → the astropy scale their date strings are read in (GPS: TAI − 19 s)
+_TIMESYS_SCALE = {"UTC": "utc", "TAI": "tai", "TT": "tt", "GPS": "tai"}
+
+
+def _mjd_of(value, timesys):
+    """MJD (in the header's own time scale) of a FITS date string, or None."""
+    from astropy.time import Time
+
+    try:
+        return float(Time(str(value).strip(), scale=_TIMESYS_SCALE.get(timesys, "utc")).mjd)
+    except (ValueError, TypeError):
+        return None
+
+
+def observation_keywords(hdr, frame=None, *, site=None, time=None, timesys=None,
+                         source_header=None) -> fits.Header:
+    """Set the observation keywords a FITS reader checks, consistent with each other (in
+    place): ``DATE-OBS`` with ``MJD-OBS``, ``DATE-AVG`` with ``MJD-AVG`` (the mid-exposure
+    instant the reduction used, in the header's ``TIMESYS``), ``OBSGEO-X/Y/Z`` (m) with
+    ``OBSGEO-L/B/H`` (deg east, deg, m), so that ``astropy.wcs.WCS(header)`` has nothing to
+    fix. ``frame`` (a FrameData) gives site, time, time system and the input header."""
+    from astropy.time import TimeDelta
+
+    from zenith_astrometry.camera import wrap_lon
+
+    if frame is not None:
+        site = frame.site if site is None else site
+        time = frame.time if time is None else time
+        timesys = timesys or getattr(frame, "timesys", None)
+        source_header = frame.header if source_header is None else source_header
+    src = source_header if source_header is not None else hdr
+    timesys = str(timesys or src.get("TIMESYS", "UTC")).strip().upper()
+    if timesys not in _TIMESYS_SCALE:
+        timesys = "UTC"
+    if time is not None:
+        if "TIMESYS" in src or timesys != "UTC":
+            hdr["TIMESYS"] = (timesys, "time scale of the DATE-* and MJD-* keywords")
+        for date_key, mjd_key in (("DATE-OBS", "MJD-OBS"), ("DATE-AVG", "MJD-AVG")):
+            if date_key in src and str(src[date_key]).strip():
+                value = str(src[date_key]).strip()
+                if date_key == "DATE-OBS" and "T" not in value and src.get("TIME-OBS"):
+                    value = f"{value}T{str(src['TIME-OBS']).strip()}"
+                hdr[date_key] = (src[date_key], src.comments[date_key] or None)
+            elif date_key == "DATE-AVG":
+                t = time.utc if timesys == "UTC" else getattr(time, _TIMESYS_SCALE[timesys])
+                if timesys == "GPS":
+                    t = t - TimeDelta(19.0, format="sec")
+                t.precision = 6
+                value = t.isot
+                hdr[date_key] = (value, f"[{timesys}] mid-exposure used by the reduction")
+            else:
+                continue
+            mjd = src.get(mjd_key) if mjd_key in src else _mjd_of(value, timesys)
+            if mjd is not None:
+                hdr[mjd_key] = (float(mjd), f"[d] MJD of {date_key}")
+    if site is not None:
+        x, y, z = (float(v.to_value("m")) for v in site.geocentric)
+        g = site.to_geodetic()
+        hdr["OBSGEO-X"] = (x, "[m] station, geocentric X (ITRS)")
+        hdr["OBSGEO-Y"] = (y, "[m] station, geocentric Y")
+        hdr["OBSGEO-Z"] = (z, "[m] station, geocentric Z")
+        hdr["OBSGEO-L"] = (float(wrap_lon(g.lon.deg)), "[deg] station longitude, east +")
+        hdr["OBSGEO-B"] = (float(g.lat.deg), "[deg] station geodetic latitude")
+        hdr["OBSGEO-H"] = (float(g.height.to_value("m")), "[m] station ellipsoidal height")
+    return hdr
+
+
+def refraction_keywords(hdr, refraction, source=None) -> fits.Header:
+    """The normal refraction undone in the ICRS WCS (``ZA_REFP``/``ZA_REFT``/``ZA_REFH``)
+    and where its weather came from (``ZA_REFS``), in place; ``ZA_REFP = 0`` when off."""
+    r = refraction or {}
+    _set(hdr, "ZA_REFP", float(r.get("pressure", 0.0)),
+         "[hPa] pressure of the refraction undone in the WCS (0: none)")
+    _set(hdr, "ZA_REFT", r.get("temperature"), "[degC] temperature of that refraction")
+    _set(hdr, "ZA_REFH", r.get("humidity"), "relative humidity (0-1) of that refraction")
+    if source:
+        _set(hdr, "ZA_REFS", str(source)[:68], "source of the refraction weather")
+    return hdr
+
+
+def frame_keywords(solution, i, sip, *, tan=None, provenance=None, refraction=None,
+                   refraction_source=None) -> fits.Header:
+    """The TAN-SIP WCS and the ``ZA_`` keywords (docs/fits-output.md) of frame ``i``, as
+    written into an annotated frame: for pipelines that write their own files (BANZAI)."""
+    hdr = sip.header.copy()
+    with warnings.catch_warnings():
+        # long provenance strings get their comments truncated, as in annotated files
+        warnings.simplefilter("ignore", fits.verify.VerifyWarning)
+        primary_keywords(hdr, solution, i, provenance, tan.fix if tan is not None else None)
+        refraction_keywords(hdr, refraction, refraction_source)
+        hdr = fits.Header.fromstring(hdr.tostring())  # truncate once, not at every write
+    hdr["ZA_WCS"] = ("TAN-SIP", "primary WCS: approximation of the camera model")
+    hdr["ZA_SIPOR"] = (int(sip.order), "SIP order of the primary WCS")
+    return hdr
+
+
 def _stars_hdu(solution, frame_key) -> fits.BinTableHDU:
     r = solution.residuals
     sel = np.asarray([str(v) == str(frame_key) for v in r["frame"]])
@@ -258,7 +354,7 @@ def _tan_hdu(tan, frame_key) -> fits.BinTableHDU | None:
 
 def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, time=None,
                    sip_order=3, provenance=None, data=None, header=None,
-                   refraction=None) -> dict:
+                   refraction=None, approx=None, frame=None, refraction_source=None) -> dict:
     """Write one annotated copy of a frame.
 
     Parameters
@@ -278,6 +374,11 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
         the star directions of the fit were computed with: the camera model works against
         refracted directions, and the ICRS WCS has the refraction undone exactly
         (:class:`~zenith_astrometry.wcs.CameraWCS`). Ignored for the Earth-fixed WCS.
+    approx : the frame's TAN-SIP approximation when already computed (the chain's
+        ``FrameResult.sip``), else it is fitted here.
+    frame : the frame's FrameData: its site, time and header give the observation
+        keywords (:func:`observation_keywords`).
+    refraction_source : where the refraction's weather came from (``ZA_REFS``).
 
     Returns
     -------
@@ -307,8 +408,9 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
                        tilt_x_arcsec=fr.tilt_x_arcsec, tilt_y_arcsec=fr.tilt_y_arcsec)
     icrs = site is not None and time is not None
     refr = dict(refraction) if refraction else None
-    approx = tan_sip_header(solution.model, state, order=sip_order, site=site, time=time,
-                            refraction=refr)
+    if approx is None:
+        approx = tan_sip_header(solution.model, state, order=sip_order, site=site, time=time,
+                                refraction=refr)
     img_hdr = hdul[k_img].header
     for key in list(dict.fromkeys(img_hdr.keys())):
         if _is_wcs_key(key):
@@ -321,12 +423,10 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
     if not str(approx.header.get("CTYPE1", "")).startswith("RA"):
         img_hdr.add_comment("zenith_astrometry: TLON/TLAT = apparent Earth-fixed L, B")
     img_hdr["ZA_WCS"] = ("TAN-SIP", "primary WCS: approximation of the camera model")
-    if icrs and refr:
-        img_hdr["ZA_REFP"] = (float(refr.get("pressure", np.nan)),
-                              "[hPa] pressure of the refraction undone in the ICRS WCS")
-        img_hdr["ZA_REFT"] = (float(refr.get("temperature", np.nan)),
-                              "[degC] temperature of the refraction undone in the WCS")
-    img_hdr["ZA_SIPOR"] = (sip_order, "SIP order of the primary WCS")
+    if icrs:
+        refraction_keywords(img_hdr, refr, refraction_source)
+    observation_keywords(img_hdr, frame, site=site, time=time)
+    img_hdr["ZA_SIPOR"] = (int(approx.order), "SIP order of the primary WCS")
     prim = hdul[0].header
     primary_keywords(prim, solution, i, provenance, tan.fix if tan is not None else None)
     if k_img != 0:
@@ -350,10 +450,7 @@ def _atomic_write_hdul(path, hdul):
 
 def write_json_atomic(path, doc) -> None:
     """Write a strict JSON document atomically (NaN/inf become null)."""
-    from zenith_astrometry.commands import _clean, _default
-
-    atomic.write_text(path, json.dumps(_clean(doc), default=_default, allow_nan=False,
-                                       indent=1) + "\n")
+    atomic.write_json(path, doc)
 
 
 def _mean_time(times):

@@ -7,10 +7,13 @@ removed and the target is left as it was. Used for every output the package writ
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import tempfile
 
-__all__ = ["atomic_path", "savefig", "write_bytes", "write_text"]
+__all__ = ["atomic_path", "json_text", "jsonable", "savefig", "write_bytes", "write_json",
+           "write_table", "write_text"]
 
 
 @contextlib.contextmanager
@@ -60,3 +63,40 @@ def savefig(fig, path, dpi: int = 110, close: bool = True) -> None:
             import matplotlib.pyplot as plt
 
             plt.close(fig)
+
+
+def jsonable(obj):
+    """``obj`` with numpy scalars/arrays turned into Python values and non-finite floats
+    into None, so that it serialises as strict JSON (RFC 8259: no NaN, no Infinity)."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def json_text(doc, indent: int | None = 1) -> str:
+    """One strict JSON document (see :func:`jsonable`), newline-terminated."""
+    return json.dumps(jsonable(doc), allow_nan=False, indent=indent) + "\n"
+
+
+def write_json(path, doc, indent: int | None = 1) -> None:
+    """Write ``doc`` as strict JSON to ``path`` atomically."""
+    write_text(path, json_text(doc, indent=indent))
+
+
+def write_table(table, path, format: str) -> None:
+    """Write an astropy Table to ``path`` atomically in ``format`` (e.g. ``"ascii.ecsv"``)."""
+    ext = os.path.splitext(os.fspath(path))[1] or ".tmp"
+    with atomic_path(path, suffix=ext) as tmp:
+        table.write(tmp, format=format, overwrite=True)

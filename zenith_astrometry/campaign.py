@@ -35,7 +35,6 @@ import logging
 import math
 import os
 import sys
-import tempfile
 import time as _time
 from dataclasses import dataclass, field
 
@@ -128,11 +127,9 @@ def _first_image_header(path):
             if hdu.is_image and hdu.header.get("NAXIS", 0) >= 2:
                 hdr = hdu.header.copy()
                 if hdu is not hdul[0]:
-                    # inherit primary keywords the image extension does not repeat
-                    for card in hdul[0].header.cards:
-                        if card.keyword and card.keyword not in hdr and card.keyword not in (
-                                "SIMPLE", "EXTEND", "NAXIS", "BITPIX", "COMMENT", "HISTORY"):
-                            hdr[card.keyword] = (card.value, card.comment)
+                    from zenith_astrometry.frames import inherit_primary
+
+                    inherit_primary(hdr, hdul[0].header)
                 return hdr
     raise InputError(f"{path} holds no image")
 
@@ -326,22 +323,40 @@ def read_manifest(path: str) -> list[Cycle]:
 # tasks (plain functions of plain data, so that any worker can run them)
 # --------------------------------------------------------------------------------------------
 
-def _extract_task(path: str, options: dict):
-    """Read one frame and extract its stars: ``(path, PreparedFrame | None, reason)``."""
-    from zenith_astrometry import stage
+def campaign_options(options=None):
+    """The chain options of a campaign: a :class:`~zenith_astrometry.chain.ChainOptions`,
+    or the dict ``{"prepare": {...}, "solve": {...}}`` of :func:`zenith_astrometry.stage.
+    prepare_frame` / :func:`~zenith_astrometry.stage.solve_cycle` keyword arguments."""
+    from zenith_astrometry import chain, stage
+
+    if isinstance(options, chain.ChainOptions):
+        return options
+    options = dict(options or {})
+    prep = dict(options.get("prepare", {}))
+    solve = dict(options.get("solve", {}))
+    prep.pop("keep_data", None)
+    kw = {**prep, **solve}
+    return stage.options(**kw)
+
+
+def _extract_task(path: str, opts):
+    """One frame through the chain's per-frame part: ``(path, FrameStars | None, reason)``."""
+    from zenith_astrometry import chain
 
     c0 = _time.process_time()
     try:
-        prepared = stage.prepare_frame(path, **options.get("prepare", {}))
-        prepared.report["cpu_s"] = _time.process_time() - c0
-        return path, prepared, None
-    except ZenithError as exc:
-        return path, None, str(exc)
+        fs = chain.reduce_frame(path, opts, keep_data=False)
+        fs.identification["cpu_s"] = _time.process_time() - c0
+        return path, fs, None
+    except (ZenithError, OSError, ValueError) as exc:
+        return path, None, str(exc) or type(exc).__name__
 
 
-def _solve_task(cycle: Cycle, extracted: list, out_dir: str, options: dict) -> dict:
-    """Identify and solve one cycle from its extracted frames; write its outputs."""
-    from zenith_astrometry import stage
+def _solve_task(cycle: Cycle, extracted: list, out_dir: str, opts) -> dict:
+    """Solve one cycle from its reduced frames and write its outputs (the chain's
+    :func:`~zenith_astrometry.chain.solve_cycle` and :func:`~zenith_astrometry.chain.
+    write_cycle`)."""
+    from zenith_astrometry import chain
 
     t0 = _time.perf_counter()
     c0 = _time.process_time()
@@ -355,18 +370,18 @@ def _solve_task(cycle: Cycle, extracted: list, out_dir: str, options: dict) -> d
                       wall_s=_time.perf_counter() - t0)
         return record
     try:
-        result = stage.solve_cycle(frames, **options.get("solve", {}))
+        result = chain.solve_cycle(frames, opts, skipped=skipped)
         cdir = os.path.join(out_dir, cycle.name)
-        stage.write_cycle(result, cdir, skipped=skipped)
+        chain.write_cycle(result, cdir, opts)
         record.update(status="ok", reason=None, summary=result.summary(),
-                      out_dir=cdir)
+                      out_dir=cdir, skipped=result.skipped)
     except ZenithError as exc:
         record.update(status="failed", reason=str(exc))
     record["wall_s"] = _time.perf_counter() - t0
     # CPU seconds of this task and of the frames' extraction tasks (benchmarks: how many
     # cores the campaign actually obtained)
     record["cpu_s"] = _time.process_time() - c0
-    record["extract_cpu_s"] = float(sum(f.report.get("cpu_s", 0.0) for f in frames))
+    record["extract_cpu_s"] = float(sum(f.identification.get("cpu_s", 0.0) for f in frames))
     return record
 
 
@@ -420,15 +435,14 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         process (no Dask).
     scheduler : address of an existing dask.distributed scheduler (overrides ``workers``).
     progress : tqdm progress bars on stderr.
-    options : ``{"prepare": {...}, "solve": {...}}`` keyword arguments of
-        :func:`zenith_astrometry.stage.prepare_frame` and
-        :func:`zenith_astrometry.stage.solve_cycle`.
+    options : :class:`~zenith_astrometry.chain.ChainOptions` (or the dict of
+        :func:`campaign_options`).
 
     Returns
     -------
     dict : the campaign summary (also written to ``campaign.json``; keys in docs/cli.md).
     """
-    options = dict(options or {})
+    options = campaign_options(options)
     os.makedirs(out_dir, exist_ok=True)
     t0 = _time.perf_counter()
     files = sorted({f for c in cycles for f in c.files})
@@ -554,30 +568,16 @@ def cycle_table(records: list[dict]) -> Table:
 
 
 def _write_table(table: Table, out_dir: str) -> None:
+    from zenith_astrometry.atomic import write_table
+
     for name, fmt in (("cycles.ecsv", "ascii.ecsv"), ("cycles.csv", "ascii.csv")):
-        final = os.path.join(out_dir, name)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=name, dir=out_dir)
-        os.close(fd)
-        try:
-            table.write(tmp, format=fmt, overwrite=True)
-            os.replace(tmp, final)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        write_table(table, os.path.join(out_dir, name), fmt)
 
 
 def _write_json(path: str, doc: dict) -> None:
-    from zenith_astrometry.commands import _clean, _default
+    from zenith_astrometry.atomic import write_json
 
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(_clean(doc), fh, default=_default, allow_nan=False, indent=1)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_json(path, doc)
 
 
 def plot_fix_vs_time(table: Table, path: str) -> None:

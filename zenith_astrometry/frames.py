@@ -50,7 +50,8 @@ from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FIELDS", "FrameData", "load_instrument", "read_frame"]
+__all__ = ["FIELDS", "FrameData", "frame_from_image", "inherit_primary", "load_instrument",
+           "read_frame"]
 
 #: GPS time runs behind TAI by a constant 19 s.
 GPS_MINUS_TAI_S = -19.0
@@ -114,6 +115,8 @@ class FrameData:
     gain : electrons per data unit, or ``None`` (unknown: noise from the background only).
     timesys : the time scale the header's times were written in.
     notes : human-readable remarks (e.g. "no tiltmeter keywords: zero tilt assumed").
+    meteo_source : where ``pressure_hpa`` came from: ``"header"``, ``"instrument file"`` or
+        ``None`` (unknown: the reduction then uses a standard atmosphere).
     """
 
     data: np.ndarray
@@ -135,6 +138,7 @@ class FrameData:
     gain: float | None = None
     timesys: str = "UTC"
     notes: list[str] = field(default_factory=list)
+    meteo_source: str | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -280,11 +284,7 @@ def _read_fits(path, hdu, channel):
         raw = h.data
         hdr = h.header.copy()
         if h is not hdul[0]:
-            # Inherit primary keywords (INHERIT convention) that the extension lacks.
-            for card in hdul[0].header.cards:
-                if card.keyword and card.keyword not in hdr and card.keyword not in (
-                        "SIMPLE", "BITPIX", "NAXIS", "EXTEND", "COMMENT", "HISTORY", ""):
-                    hdr[card.keyword] = (card.value, card.comment)
+            inherit_primary(hdr, hdul[0].header)
         arr = np.squeeze(np.asarray(raw))
         bitpix = h.header.get("BITPIX", hdr.get("ZBITPIX"))
     if arr.ndim == 3:
@@ -307,6 +307,20 @@ def _read_fits(path, hdu, channel):
 
 
 # --- header conventions ----------------------------------------------------------------
+
+#: structural keywords never inherited from a primary header
+_STRUCTURAL = {"SIMPLE", "XTENSION", "BITPIX", "NAXIS", "NAXIS1", "NAXIS2", "NAXIS3", "EXTEND",
+               "PCOUNT", "GCOUNT", "BZERO", "BSCALE", "COMMENT", "HISTORY", ""}
+
+
+def inherit_primary(header, primary) -> fits.Header:
+    """Copy into an extension's ``header`` (in place) the primary-header keywords it lacks
+    (the FITS ``INHERIT`` convention), structural keywords excepted; returns ``header``."""
+    for card in primary.cards:
+        if card.keyword and card.keyword not in header and card.keyword not in _STRUCTURAL:
+            header[card.keyword] = (card.value, card.comment)
+    return header
+
 
 def _lookup(hdr, cfg, name):
     """Value of our field ``name``: mapped keyword, default keywords, instrument default."""
@@ -462,8 +476,42 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
         data, hdr, level, sat = _read_fits(path, hdu, channel)
     else:
         data, hdr, level, sat = _read_raster(path, channel)
+    return frame_from_image(data, hdr, cfg, path=path, saturation_level=level, saturated=sat,
+                            **overrides)
+
+
+def frame_from_image(data, header=None, instrument=None, *, path="frame",
+                     saturation_level=None, saturated=None, **overrides) -> FrameData:
+    """A 2-D image and its header → :class:`FrameData`, by the header conventions above.
+
+    The one header reader: :func:`read_frame` calls it after reading the pixels, and
+    in-memory frames (arrays, HDUs, ``CCDData``: :func:`zenith_astrometry.stage.as_frame`)
+    come here directly, without a temporary file.
+
+    Parameters
+    ----------
+    data : (H, W) array, ``data[y, x]`` (0-based pixels, x the column).
+    header : ``fits.Header`` (or None: an empty one).
+    instrument : instrument TOML file, dict or None (see :func:`load_instrument`).
+    path : the name of the frame in messages and reports.
+    saturation_level, saturated : the storage type's saturation level and mask, when known.
+    **overrides : FrameData fields that win over header and instrument file.
+    """
+    cfg = load_instrument(instrument)
+    img_cfg = cfg.get("image", {})
+    hdr = header if header is not None else fits.Header()
+    level, sat = saturation_level, saturated
+    data = np.asarray(data)
+    if data.ndim != 2:
+        raise InputError(f"{path}: a frame must be a 2-D image, not {data.ndim}-D")
+    if data.dtype.kind not in "fiub":
+        raise InputError(f"{path}: the image has a non-numeric type {data.dtype}")
+    if data.dtype.kind != "f":
+        data = data.astype(np.float64)
     if not np.all(np.isfinite(data)):
         nbad = int((~np.isfinite(data)).sum())
+        if nbad == data.size:
+            raise InputError(f"{path}: the image holds no finite pixel")
         log.warning("%s: %d non-finite pixels set to the median", path, nbad)
         data = np.where(np.isfinite(data), data, np.nanmedian(data))
     notes: list[str] = []
@@ -495,7 +543,8 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
             notes.append("only one tiltmeter keyword present: tiltmeter ignored")
         tx = ty = None
         notes.append("no tiltmeter keywords (TILTX/TILTY): zero tilt assumed")
-    pres = _float(*_lookup(hdr, cfg, "pressure_hpa"), path)
+    pres_v, pres_k = _lookup(hdr, cfg, "pressure_hpa")
+    pres = _float(pres_v, pres_k, path)
     temp = _float(*_lookup(hdr, cfg, "temperature_c"), path)
     hum = _float(*_lookup(hdr, cfg, "humidity_pct"), path)
     if pres == 0:
@@ -519,6 +568,8 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
         pressure_hpa=pres, temperature_c=temp,
         humidity=None if hum is None else hum / 100.0, saturation=level, saturated=sat,
         gain=gain, timesys=timesys, notes=notes,
+        meteo_source=None if pres_k is None else (
+            "instrument file" if pres_k == "instrument file" else "header"),
     )
     for key, value in overrides.items():
         if not hasattr(frame, key):

@@ -32,7 +32,7 @@ from astropy.table import Table
 from zenith_astrometry.exceptions import InputError
 from zenith_astrometry.extraction import ELONGATED_RATIO, FLAGS
 
-__all__ = ["read_astrometry_net", "read_sextractor", "read_sources"]
+__all__ = ["detections_from_table", "read_astrometry_net", "read_sextractor", "read_sources"]
 
 #: offset from 1-based FITS pixel coordinates to ours
 FITS_TO_ZERO_BASED = -1.0
@@ -218,3 +218,87 @@ def read_sources(path, format=None) -> Table:
     if "LDAC_OBJECTS" in names or any(c.endswith("_image") for c in cols):
         return read_sextractor(path)
     return read_astrometry_net(path)
+
+
+#: BANZAI's CAT flag bits → ours (extraction.FLAGS): 1 bad pixel, 2 deblended, 4 saturated,
+#: 8 near the edge, 16 cosmic ray in the aperture
+_BANZAI_FLAGS = {1: "centroid", 2: "blended", 4: "saturated", 8: "edge", 16: "centroid"}
+
+
+def detections_from_table(table, *, one_based: bool, flags_map=None) -> Table:
+    """An in-memory source table → our detections table (0-based pixels).
+
+    Parameters
+    ----------
+    table : astropy Table (or anything ``Table()`` accepts) with ``x``, ``y`` and
+        optionally ``flux``, ``fluxerr`` (or ``snr``), ``sigma_x``/``sigma_y`` (px),
+        ``x2``/``y2`` (second moments, px²) or ``a``/``b`` (px), ``fwhm``, ``flag``/``flags``.
+    one_based : True when ``x``, ``y`` are FITS pixels (the first pixel's centre at 1, 1),
+        as in BANZAI's ``CAT``, SExtractor and astrometry.net; they are converted by − 1.
+    flags_map : {bit: our flag name} for the table's flag bits (default: BANZAI's).
+
+    Returns
+    -------
+    Table with ``x``, ``y``, ``sigma_x``, ``sigma_y``, ``flux``, ``snr``, ``fwhm``, ``flags``
+    and ``source_index`` (the row in the input table).
+
+    Notes
+    -----
+    Without given centroid uncertainties they are approximated by the Gaussian-PSF,
+    background-limited Cramér–Rao relation σ_x ≈ √2·σ_PSF,x / SNR (σ_PSF from ``x2``/``y2``
+    or ``a``/``b``; SNR = flux / fluxerr); the solver rescales the weights by its variance
+    components, so only their ratios matter.
+    """
+    t = Table(table, copy=False)
+    for col in ("x", "y"):
+        if col not in t.colnames:
+            raise InputError(f"the source table has no column {col!r}")
+    n = len(t)
+    off = -1.0 if one_based else 0.0
+
+    def col(name, default=np.nan):
+        if name in t.colnames:
+            return np.asarray(t[name], dtype=float)
+        return np.full(n, default, dtype=float)
+
+    x = col("x") + off
+    y = col("y") + off
+    flux = col("flux")
+    if "snr" in t.colnames:
+        snr = col("snr")
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            snr = flux / col("fluxerr")
+    if "sigma_x" in t.colnames and "sigma_y" in t.colnames:
+        sx, sy = col("sigma_x"), col("sigma_y")
+    else:
+        if "x2" in t.colnames and "y2" in t.colnames:
+            px, py = np.sqrt(np.abs(col("x2"))), np.sqrt(np.abs(col("y2")))
+        else:
+            a, b = col("a", 1.0), col("b", 1.0)
+            px = py = np.sqrt(np.abs(a * b))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sx = np.sqrt(2.0) * px / snr
+            sy = np.sqrt(2.0) * py / snr
+        bad = ~(np.isfinite(sx) & (sx > 0))
+        sx[bad] = np.nan
+        bad = ~(np.isfinite(sy) & (sy > 0))
+        sy[bad] = np.nan
+        # a floor: no centroid is better than 0.01 px
+        sx = np.where(np.isfinite(sx), np.maximum(sx, 0.01), sx)
+        sy = np.where(np.isfinite(sy), np.maximum(sy, 0.01), sy)
+    flags = np.zeros(n, dtype=np.int32)
+    raw = None
+    for name in ("flags", "flag", "FLAGS"):
+        if name in t.colnames:
+            raw = np.asarray(t[name]).astype(np.int64)
+            break
+    if raw is not None:
+        fmap = _BANZAI_FLAGS if flags_map is None else flags_map
+        for bit, ours in fmap.items():
+            flags |= np.where(raw & int(bit), FLAGS[ours], 0).astype(np.int32)
+    out = Table({"x": x, "y": y, "sigma_x": sx, "sigma_y": sy, "flux": flux, "snr": snr,
+                 "fwhm": col("fwhm"), "flags": flags, "source_index": np.arange(n)})
+    out.meta["sigma_known"] = "sigma_x" in t.colnames
+    out.meta["origin"] = "table (1-based)" if one_based else "table (0-based)"
+    return out

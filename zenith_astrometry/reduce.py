@@ -1,15 +1,12 @@
-"""The whole reduction of a turntable cycle: frames in, station fix and annotated frames out.
+"""``zenith-astrometry reduce``: a cycle of frames in, station fix and annotated frames out.
 
-Per frame: read (:mod:`zenith_astrometry.frames`), extract the stars
-(:mod:`zenith_astrometry.extraction`), identify them against the catalogue
-(:mod:`zenith_astrometry.identify`, started from the frame's site, time and nominal camera,
-else from a WCS in its header), apparent places at mid-exposure
-(:func:`zenith_astrometry.apparent.apparent_places`, topocentric ITRS, normal refraction
-from the header's pressure/temperature/humidity when given). A frame that cannot be read,
-identified or fitted on its own is skipped with a warning and listed under ``skipped``. Then
-one cycle fit (:func:`zenith_astrometry.solver.fit_cycle`), the TAN comparison
-(:mod:`zenith_astrometry.tanfit`), one annotated FITS file per frame and ``fix.json``
-(:mod:`zenith_astrometry.annotate`). Nothing is written unless a solvable cycle remains.
+A thin door to the one reduction chain (:mod:`zenith_astrometry.chain`): the instrument
+file (with its optional ``[solver]`` and ``[reduce]`` tables) becomes the chain's options,
+and :func:`zenith_astrometry.chain.reduce_cycle` does the work — per frame extraction,
+identification and apparent places (in parallel processes), one cycle fit, the TAN
+comparison, then the annotated frames, their ``.head``/``.wcs`` sidecars, ``fix.json`` and
+the plots. A frame that cannot be read, identified or fitted is skipped with a warning and
+listed under ``skipped``; nothing is written unless a solvable cycle remains.
 
 Pixel coordinates are 0-based, x = column.
 """
@@ -17,243 +14,28 @@ Pixel coordinates are 0-based, x = column.
 from __future__ import annotations
 
 import logging
-import math
 import os
-import sys
-import tomllib
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass
 
-import numpy as np
-from astropy.table import Table, vstack
-
-from zenith_astrometry import atomic
-from zenith_astrometry.exceptions import InputError, SolveError, ZenithError
+from zenith_astrometry import chain
+from zenith_astrometry.chain import EXCLUDE_FLAGS, MIN_STARS, REDUCE_KEYS, SOLVER_KEYS
+from zenith_astrometry.plots import plot_cycle
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FrameStars", "ReduceResult", "frame_stars", "load_config", "plot_cycle",
-           "reduce_cycle"]
-
-#: keys of the ``[solver]`` table of the instrument file (passed to fit_cycle)
-SOLVER_KEYS = {"mode", "clip", "robust", "frame_sigma_arcsec", "fit_distortion", "fit_axis",
-               "dbeta_constraint", "parity", "sense", "fix_pivot", "floor"}
-#: keys of the ``[reduce]`` table
-REDUCE_KEYS = {"method", "mag_limit", "store", "refraction", "apparent_frame", "tan",
-               "sip_order", "exclude_flags", "plots"}
-#: detection flags (extraction.FLAGS) whose stars are left out of the fit by default: their
-#: centroids are biased (clipped profile, cut window, failed windowed centroid)
-EXCLUDE_FLAGS = ("saturated", "edge", "centroid")
-MIN_STARS = 6
+__all__ = ["EXCLUDE_FLAGS", "MIN_STARS", "REDUCE_KEYS", "SOLVER_KEYS", "ReduceResult",
+           "frame_stars", "load_config", "plot_cycle", "reduce_cycle"]
 
 
 def load_config(path) -> tuple[dict, dict, dict]:
     """Instrument TOML (docs/frames.md) plus our ``[solver]`` and ``[reduce]`` tables.
 
-    Returns (instrument config for :func:`frames.load_instrument`, solver options,
-    reduce options).
+    Returns (instrument config, solver options, reduce options).
     """
-    from zenith_astrometry.frames import load_instrument
-
-    if path is None:
-        return {}, {}, {}
-    if isinstance(path, dict):
-        raw = dict(path)
-    else:
-        try:
-            with open(path, "rb") as fh:
-                raw = tomllib.load(fh)
-        except FileNotFoundError:
-            raise InputError(f"config file {path} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise InputError(f"config file {path} is not valid TOML: {exc}") from None
-    solver = dict(raw.pop("solver", {}))
-    red = dict(raw.pop("reduce", {}))
-    for name, got, allowed in (("solver", solver, SOLVER_KEYS), ("reduce", red, REDUCE_KEYS)):
-        bad = set(got) - allowed
-        if bad:
-            raise InputError(f"config file {path}: unknown key(s) {sorted(bad)} in [{name}]")
-    return load_instrument(raw), solver, red
-
-
-@dataclass
-class FrameStars:
-    """The identified stars of one frame with apparent places (a solver star table)."""
-
-    path: str
-    key: str
-    stars: Table
-    frame: object              # FrameData (the image is kept for non-FITS inputs only)
-    n_detected: int
-    n_matched: int
-    shape: tuple = (0, 0)
-    catalog_meta: dict = field(default_factory=dict)
-    apparent_meta: dict = field(default_factory=dict)
-    notes: list = field(default_factory=list)
-
-
-def _nominal_camera(frame, cfg, shape=None):
-    from zenith_astrometry.camera import CameraModel
-
-    if frame.focal_mm is None or frame.pixel_um is None:
-        return None
-    h, w = shape if shape is not None else frame.shape
-    cam = dict(cfg.get("camera", {}))
-    lon = float(frame.site.lon.deg) if frame.site is not None else 0.0
-    lat = float(frame.site.lat.deg) if frame.site is not None else 0.0
-    return CameraModel(lon_deg=lon, lat_deg=lat, focal_mm=frame.focal_mm,
-                       pixel_um=0.5 * (frame.pixel_um[0] + frame.pixel_um[1]),
-                       width=w, height=h, **cam)
-
-
-def _header_wcs(header):
-    import warnings
-
-    from astropy.wcs import WCS
-
-    if "CTYPE1" not in header:
-        return None
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            w = WCS(header)
-    except Exception:
-        return None
-    if not w.has_celestial or not str(w.wcs.ctype[0]).startswith("RA"):
-        return None
-    return w.celestial
-
-
-def frame_stars(path, cfg=None, *, key=None, catalog=None, method="sep", mag_limit=None,
-                store=None, refraction="header", apparent_frame="itrs",
-                exclude_flags=EXCLUDE_FLAGS) -> FrameStars:
-    """Read, extract, identify one frame and compute the apparent places of its stars.
-
-    Raises InputError (unreadable), SolveError (no stars / not identifiable) or
-    CatalogError (no catalogue).
-    """
-    from zenith_astrometry import apparent
-    from zenith_astrometry.extraction import extract
-    from zenith_astrometry.frames import read_frame
-    from zenith_astrometry.identify import identify_frame
-
-    cfg = cfg or {}
-    try:
-        frame = read_frame(path, cfg)
-    except OSError as exc:
-        raise InputError(f"cannot read {path}: {exc}") from exc
-    notes = list(frame.notes)
-    if frame.time is None:
-        raise InputError(f"{path}: no time tag (DATE-AVG / DATE-OBS)")
-    if frame.site is None:
-        raise InputError(f"{path}: no station coordinates (OBSGEO-B/L/H or SITELAT/SITELONG)")
-    opts = dict(cfg.get("extraction", {}))
-    det = extract(frame, method=method, **opts)
-    if len(det) < MIN_STARS:
-        raise SolveError(f"only {len(det)} star(s) detected")
-    cam = _nominal_camera(frame, cfg)
-    id_kw = dict(cfg.get("identify", {}))
-    id_kw.setdefault("mag_limit", mag_limit)
-    id_kw.setdefault("store", store)
-    if catalog is None:
-        from zenith_astrometry import catalog as catmod
-
-        zra, zdec = apparent.zenith_icrs(frame.site, frame.time)
-        h, w = frame.shape
-        scale = cam.scale_arcsec if cam is not None else (frame.scale_arcsec or 3.0)
-        radius = 0.5 * math.hypot(w, h) * scale / 3600.0 * 1.3 + 0.1
-        cat = catmod.cone(zra, zdec, radius, mag_limit=id_kw.get("mag_limit"),
-                          store=id_kw.get("store"))
-    else:
-        cat = catalog
-    id_kw.pop("store", None)
-    if cam is not None:
-        res = identify_frame(det, frame.shape, site=frame.site, time=frame.time, camera=cam,
-                             rotation_deg=frame.rotation_deg, catalog=cat, **id_kw)
-    else:
-        hw = _header_wcs(frame.header)
-        if hw is None:
-            raise InputError(f"{path}: no start for identification (needs FOCALLEN and "
-                             "XPIXSZ, or a celestial WCS in the header)")
-        res = identify_frame(det, frame.shape, wcs_hint=hw, time=frame.time, catalog=cat,
-                             **id_kw)
-    notes += list(res.notes)
-    st = res.stars
-    cid = np.asarray([c is not None and str(c) not in ("", "None", "--") for c in
-                      st["catalog_id"]])
-    if "ambiguous" in st.colnames:
-        cid &= ~np.asarray(st["ambiguous"], bool)
-    n_flagged = 0
-    if exclude_flags and "flags" in st.colnames:
-        from zenith_astrometry.extraction import FLAGS
-
-        unknown = set(exclude_flags) - set(FLAGS)
-        if unknown:
-            raise InputError(f"unknown detection flag(s) {sorted(unknown)}; known: "
-                             f"{', '.join(FLAGS)}")
-        mask = sum(FLAGS[f] for f in exclude_flags)
-        flagged = (np.asarray(st["flags"], int) & mask) > 0
-        n_flagged = int((flagged & cid).sum())
-        cid &= ~flagged
-    st = st[cid]
-    if n_flagged:
-        notes.append(f"{n_flagged} identified star(s) left out for flags "
-                     f"{'/'.join(exclude_flags)}")
-    if len(st) < MIN_STARS:
-        raise SolveError(f"only {len(st)} star(s) identified")
-    ids = np.asarray(st["catalog_id"]).astype(str)
-    cat_ids = np.asarray(cat["id"]).astype(str)
-    index = {c: i for i, c in enumerate(cat_ids)}
-    rows = np.array([index.get(c, -1) for c in ids])
-    ok = rows >= 0
-    st, ids, rows = st[ok], ids[ok], rows[ok]
-    sub = cat[rows]
-    refr = None
-    if refraction == "header" and frame.pressure_hpa is not None and frame.refraction_on:
-        refr = {"pressure": frame.pressure_hpa}
-        if frame.temperature_c is not None:
-            refr["temperature"] = frame.temperature_c
-        if frame.humidity is not None:
-            refr["humidity"] = frame.humidity
-    elif isinstance(refraction, dict):
-        refr = refraction
-    app = apparent.apparent_places(sub, frame.site, frame.time, frame=apparent_frame,
-                                   refraction=refr)
-    key = key or os.path.basename(path)
-    sx = np.asarray(st["sigma_x"], float) if "sigma_x" in st.colnames else np.full(len(st), 0.1)
-    sy = np.asarray(st["sigma_y"], float) if "sigma_y" in st.colnames else sx
-    sig = np.sqrt((sx * sx + sy * sy) / 2.0)
-    good = np.isfinite(sig) & (sig > 0)
-    if not good.all():
-        sig[~good] = np.median(sig[good]) if good.any() else 0.1
-    t = Table()
-    t["id"] = ids
-    t["frame"] = np.full(len(st), key)
-    t["rotation"] = np.full(len(st), float(frame.rotation_deg))
-    t["x"] = np.asarray(st["x"], float)
-    t["y"] = np.asarray(st["y"], float)
-    t["sigma"] = sig
-    t["lon"] = np.asarray(app["lon"], float)
-    t["lat"] = np.asarray(app["lat"], float)
-    t["ra"] = np.asarray(app["ra"], float)
-    t["dec"] = np.asarray(app["dec"], float)
-    t["ra_cat"] = np.asarray(sub["ra"], float)
-    t["dec_cat"] = np.asarray(sub["dec"], float)
-    if "mag" in sub.colnames:
-        t["mag"] = np.asarray(sub["mag"], float)
-    tx = frame.tilt_x_arcsec if frame.has_tiltmeter else 0.0
-    ty = frame.tilt_y_arcsec if frame.has_tiltmeter else 0.0
-    t["tilt_x"] = np.full(len(st), float(tx))
-    t["tilt_y"] = np.full(len(st), float(ty))
-    keep_image = not str(path).lower().endswith((".fits", ".fit", ".fts", ".fz", ".fits.gz",
-                                                  ".fit.gz"))
-    shape = tuple(frame.shape)
-    if not keep_image:
-        frame.data = None
-        frame.saturated = None
-    return FrameStars(path=str(path), key=key, stars=t, frame=frame,
-                      n_detected=len(det), n_matched=len(t), shape=shape,
-                      catalog_meta={k: cat.meta.get(k) for k in ("source", "release", "epoch")},
-                      apparent_meta=dict(app.meta), notes=notes)
+    opts = chain.ChainOptions.from_config(path)
+    red = {k: getattr(opts, k) for k in REDUCE_KEYS if hasattr(opts, k)}
+    return opts.instrument, dict(opts.solver), red
 
 
 @dataclass
@@ -265,250 +47,40 @@ class ReduceResult:
     tan: object
     written: list
     skipped: list
+    cycle: object = None
 
 
-def _out_name(path):
-    base = os.path.basename(path)
-    low = base.lower()
-    if low.endswith((".fits", ".fit", ".fts", ".fits.gz", ".fit.gz")):
-        return base
-    if low.endswith(".fz"):
-        return base[:-3]
-    return os.path.splitext(base)[0] + ".fits"
+def frame_stars(path, cfg=None, *, key=None, catalog=None, **kwargs):
+    """Deprecated alias of :func:`zenith_astrometry.chain.reduce_frame` (one release)."""
+    warnings.warn("reduce.frame_stars is deprecated: use chain.reduce_frame",
+                  DeprecationWarning, stacklevel=2)
+    opts = chain.ChainOptions.from_config(cfg, catalog=catalog, **kwargs)
+    return chain.reduce_frame(path, opts, key=key)
 
 
 def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
-                 write=True) -> ReduceResult:
-    """Reduce a cycle of frames: see the module docstring.
+                 write=True, workers=None, options=None) -> ReduceResult:
+    """Reduce a cycle of frames through the one chain.
 
     Parameters
     ----------
     paths : frame files (FITS, PNG, TIFF) of one cycle.
-    out_dir : folder for the annotated frames and ``fix.json`` (created at the end).
+    out_dir : folder for the annotated frames, sidecars, plots and ``fix.json``.
     config : instrument TOML path or dict (docs/frames.md) with optional ``[solver]`` and
         ``[reduce]`` tables (docs/cli.md, section reduce).
     catalog : catalogue-star Table to use instead of the store (e.g. a simulator's field).
+    workers : processes for the per-frame work (default: one per core).
+    options : ready :class:`~zenith_astrometry.chain.ChainOptions` (instead of ``config``).
 
     Raises
     ------
     SolveError
         No solvable cycle remains (nothing is written).
     """
-    from tqdm import tqdm
-
-    from zenith_astrometry.apparent import iers_version
-    from zenith_astrometry.solver import fit_cycle, fit_frame
-    from zenith_astrometry.tanfit import tan_comparison
-
-    cfg, solver_opts, red = load_config(config)
-    paths = [str(p) for p in paths]
-    if not paths:
-        raise InputError("no frames given")
-    names = [_out_name(p) for p in paths]
-    dup = {n for n in names if names.count(n) > 1}
-    if dup:
-        raise InputError(f"frames with the same file name cannot share one output folder: "
-                         f"{sorted(dup)[0]}")
-    out_dir = os.path.abspath(out_dir)
-    for p in paths:
-        if os.path.abspath(os.path.dirname(p)) == out_dir:
-            raise InputError(f"the output folder {out_dir} holds the input {p}; choose another")
-    skipped, good = [], []
-    method = red.get("method", "sep")
-    for p in tqdm(paths, desc="frames", file=sys.stderr, disable=not progress, unit="frame"):
-        try:
-            fs = frame_stars(p, cfg, catalog=catalog, method=method,
-                             mag_limit=red.get("mag_limit"), store=red.get("store"),
-                             refraction=red.get("refraction", "header"),
-                             apparent_frame=red.get("apparent_frame", "itrs"),
-                             exclude_flags=tuple(red.get("exclude_flags", EXCLUDE_FLAGS)))
-        except (ZenithError, OSError, ValueError) as exc:
-            reason = str(exc) or type(exc).__name__
-            log.warning("%s skipped: %s", p, reason)
-            skipped.append({"file": p, "reason": reason})
-            continue
-        good.append(fs)
-    if not good:
-        raise SolveError("no frame of the cycle could be read and identified: "
-                         + "; ".join(f"{os.path.basename(s['file'])}: {s['reason']}"
-                                     for s in skipped[:3]))
-    first = good[0].frame
-    model0 = _nominal_camera(first, cfg, good[0].shape)
-    if model0 is None:
-        # identification through a header WCS: nominal camera from the geodetic zenith
-        from zenith_astrometry.camera import CameraModel
-
-        h, w = good[0].shape
-        model0 = CameraModel(lon_deg=float(first.site.lon.deg),
-                             lat_deg=float(first.site.lat.deg), width=w, height=h)
-    # frames that cannot be fitted on their own are skipped (misidentification, too few)
-    fitted = []
-    for fs in good:
-        try:
-            fit_frame(fs.stars, model0, per_frame=False)
-        except ZenithError as exc:
-            log.warning("%s skipped: cannot be fitted: %s", fs.path, exc)
-            skipped.append({"file": fs.path, "reason": f"cannot be fitted: {exc}"})
-            continue
-        fitted.append(fs)
-    if not fitted:
-        raise SolveError("no frame of the cycle could be fitted")
-    table = vstack([fs.stars for fs in fitted], metadata_conflicts="silent")
-    site = first.site
-    geodetic = (float(site.lon.deg), float(site.lat.deg))
-    frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path}
-                  for fs in fitted}
-    opts = {k: v for k, v in solver_opts.items()}
-    # real centroid σ are optimistic for the brightest stars: estimate an error floor
-    opts.setdefault("floor", "estimate")
-    sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info, **opts)
-    rej = np.asarray(sol.residuals["rejected"])
-    tan = None
-    if red.get("tan", True):
-        try:
-            tan = tan_comparison(table, geodetic, exclude=rej, width=model0.width,
-                                 height=model0.height)
-        except ZenithError as exc:
-            log.warning("TAN comparison failed: %s", exc)
-    cmeta = fitted[0].catalog_meta
-    ameta = fitted[0].apparent_meta
-    iers = iers_version()
-    provenance = {
-        "catalog_source": cmeta.get("source"),
-        "catalog_release": cmeta.get("release"),
-        "catalog_epoch": cmeta.get("epoch"),
-        "iers_table_version": f"{iers.get('package')}; {iers.get('table')}",
-        "iers": iers,
-        "apparent_frame": ameta.get("frame"),
-        "config": None if config is None or isinstance(config, dict) else str(config),
-    }
-    written = []
-    outputs = {}
-    try:
-        doc = _write_outputs(write, out_dir, fitted, sol, tan, red, provenance, iers, skipped,
-                             written, outputs, progress)
-    except BaseException:
-        for p in written:          # no half-written cycle
-            if os.path.exists(p):
-                os.unlink(p)
-        raise
-    return ReduceResult(doc=doc, solution=sol, tan=tan, written=written, skipped=skipped)
-
-
-def _write_outputs(write, out_dir, fitted, sol, tan, red, provenance, iers, skipped, written,
-                   outputs, progress):
-    from tqdm import tqdm
-
-    from zenith_astrometry.annotate import annotate_frame, cycle_summary, write_json_atomic
-
-    if write:
-        os.makedirs(out_dir, exist_ok=True)
-        for fs in tqdm(fitted, desc="annotate", file=sys.stderr, disable=not progress,
-                       unit="frame"):
-            out = os.path.join(out_dir, _out_name(fs.path))
-            fr = fs.frame
-            data = fr.data if fr.data is not None else None
-            annotate_frame(None if data is not None else fs.path, out, sol, fs.key, tan=tan,
-                           site=fr.site, time=fr.time, sip_order=int(red.get("sip_order", 3)),
-                           provenance={"catalog_release": provenance["catalog_release"],
-                                       "iers_table_version": iers.get("package"),
-                                       "apparent_frame": "topocentric ITRS"
-                                       if red.get("apparent_frame", "itrs") == "itrs"
-                                       else "GAST"},
-                           data=data, header=fr.header if data is not None else None,
-                           refraction=fs.apparent_meta.get("refraction"))
-            written.append(out)
-            outputs[fs.key] = out
-    doc = cycle_summary(sol, tan=tan, skipped=skipped, provenance=provenance, outputs=outputs)
-    for f, fs in zip(doc["frames"], sorted(fitted, key=lambda s: s.key)):
-        if str(f["frame"]) == fs.key:
-            f["n_detected"] = fs.n_detected
-            f["n_identified"] = fs.n_matched
-            f["notes"] = fs.notes
-    if write and red.get("plots", True) and len(fitted) > 0:
-        written.extend(plot_cycle(sol, out_dir, tan))
-    if write:
-        path = os.path.join(out_dir, "fix.json")
-        write_json_atomic(path, doc)
-        written.append(path)
-    return doc
-
-
-def plot_cycle(solution, out_dir, tan=None) -> list:
-    """Two PNGs of a cycle fit (written atomically; returns their paths).
-
-    ``residuals.png``: the residuals observed − model of every accepted star at its pixel
-    (0-based, x = column), all frames, arrows exaggerated (scale in the title), rejected
-    stars as red crosses; ``fix_per_frame.png``: each frame's own fix (Φ, Λ·cos Φ against
-    the cycle fix, arcsec, with 1σ bars) in frame order, with the cycle's ±1σ band and the
-    TAN-based fix.
-    """
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    os.makedirs(out_dir, exist_ok=True)
-    paths = []
-
-    def save(fig, name):
-        path = os.path.join(out_dir, name)
-        atomic.savefig(fig, path)
-        paths.append(path)
-
-    r = solution.residuals
-    ok = ~np.asarray(r["rejected"], bool)
-    x, y = np.asarray(r["x"], float), np.asarray(r["y"], float)
-    dx, dy = np.asarray(r["dx"], float), np.asarray(r["dy"], float)
-    m = solution.model
-    rms = max(solution.rms_px, 1e-6)
-    exaggerate = 0.05 * max(m.width, m.height) / (3 * rms)
-    fig, ax = plt.subplots(figsize=(7, 7 * m.height / m.width + 0.6))
-    q = ax.quiver(x[ok], y[ok], dx[ok], dy[ok], angles="xy", scale_units="xy",
-                  scale=1.0 / exaggerate, width=0.002, color="k")
-    ax.quiverkey(q, 0.9, -0.1, 3 * rms, f"{3 * rms:.3f} px", labelpos="W")
-    if (~ok).any():
-        ax.plot(x[~ok], y[~ok], "rx", ms=5, label=f"rejected ({int((~ok).sum())})")
-        ax.legend(loc="lower right", fontsize=8)
-    ax.plot(m.xc, m.yc, "b+", ms=12)
-    ax.set_xlim(-0.5, m.width - 0.5)
-    ax.set_ylim(-0.5, m.height - 0.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [px, 0-based]")
-    ax.set_ylabel("y [px]")
-    ax.set_title(f"residuals, {len(solution.frames)} frame(s), RMS {solution.rms_px:.3f} px "
-                 f"per axis, arrows ×{exaggerate:.0f}; + pivot", fontsize=9)
-    fig.tight_layout()
-    save(fig, "residuals.png")
-
-    st = solution.station()
-    cphi = math.cos(math.radians(st["lat_deg"]))
-    fr = solution.frames
-    idx = np.arange(len(fr))
-    dlat = np.array([(f.lat_deg - st["lat_deg"]) * 3600 for f in fr])
-    dlon = np.array([float((f.lon_deg - st["lon_deg"] + 180) % 360 - 180) * 3600 * cphi
-                     for f in fr])
-    slat = np.array([f.sigma_lat_arcsec for f in fr])
-    slon = np.array([f.sigma_lon_arcsec for f in fr])
-    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    for ax, d, s, name, sc in ((axes[0], dlat, slat, "Φ", st["sigma_lat_arcsec"]),
-                               (axes[1], dlon, slon, "Λ·cos Φ", st["sigma_lon_arcsec"])):
-        ax.errorbar(idx, d, yerr=s, fmt="o", ms=4, capsize=2)
-        ax.axhspan(-sc, sc, color="0.85", label="cycle fit ±1σ")
-        ax.axhline(0, color="k", lw=0.8)
-        if tan is not None and tan.fix:
-            t = (tan.fix["lat_deg"] - st["lat_deg"]) * 3600 if name == "Φ" else float(
-                (tan.fix["lon_deg"] - st["lon_deg"] + 180) % 360 - 180) * 3600 * cphi
-            ax.axhline(t, color="C3", ls="--", lw=1, label="TAN-based fix")
-        ax.set_ylabel(f"{name} − cycle [″]")
-        ax.legend(fontsize=8, loc="upper right")
-    axes[1].set_xticks(idx)
-    axes[1].set_xticklabels([f"{f.rotation_deg:g}°" for f in fr], fontsize=7, rotation=45)
-    axes[1].set_xlabel("frame (turntable angle)")
-    axes[0].set_title(f"fix per frame; cycle Φ = {st['lat_deg']:.7f}° ± "
-                      f"{st['sigma_lat_arcsec']:.3f}″, Λ = {st['lon_deg']:.7f}° ± "
-                      f"{st['sigma_lon_arcsec']:.3f}″", fontsize=9)
-    fig.tight_layout()
-    save(fig, "fix_per_frame.png")
-    return paths
+    opts = options or chain.ChainOptions.from_config(config, catalog=catalog,
+                                                     progress=progress, workers=workers)
+    paths = [os.fspath(p) for p in paths]
+    res = chain.reduce_cycle(paths, out_dir if write else None, opts, write=write)
+    doc = chain._outputs_doc(res) if write else res.document()
+    return ReduceResult(doc=doc, solution=res.solution, tan=res.tan, written=res.written,
+                        skipped=res.skipped, cycle=res)

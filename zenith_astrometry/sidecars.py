@@ -110,7 +110,7 @@ def _angle_between(a1, b1, a2, b2):
 
 
 def tpv_header(model: CameraModel, frame: FrameState | None = None, order: int = 3,
-               site=None, time=None, grid: int = 33) -> TpvApproximation:
+               site=None, time=None, grid: int = 33, refraction=None) -> TpvApproximation:
     """Fit a FITS TPV WCS (SCAMP's convention) to the camera model of one frame.
 
     The projection point is the model's tangent point in the world frame (as for
@@ -125,6 +125,8 @@ def tpv_header(model: CameraModel, frame: FrameState | None = None, order: int =
     site, time : the station (``EarthLocation``) and mid-exposure ``Time``; with both the
         header is in ICRS, otherwise in the apparent Earth-fixed frame.
     grid : fitting grid points per axis (the error is measured on a finer, offset grid).
+    refraction : the normal refraction the model's directions carry (as for
+        :class:`~zenith_astrometry.wcs.CameraWCS`): undone in the ICRS header.
 
     Returns
     -------
@@ -133,7 +135,7 @@ def tpv_header(model: CameraModel, frame: FrameState | None = None, order: int =
     from zenith_astrometry.wcs import CameraWCS
 
     frame = frame or FrameState()
-    cw = CameraWCS(model, frame, site=site, time=time)
+    cw = CameraWCS(model, frame, site=site, time=time, refraction=refraction)
     icrs = site is not None and time is not None
     w, h = model.width, model.height
 

@@ -11,11 +11,9 @@ the frames).
 from __future__ import annotations
 
 import logging
-import os
-import sys
 
 from zenith_astrometry.commands import emit_json
-from zenith_astrometry.exceptions import InputError, ZenithError
+from zenith_astrometry.exceptions import InputError, SolveError
 
 log = logging.getLogger(__name__)
 
@@ -52,41 +50,16 @@ def _radec(text):
 
 
 def run(args) -> int:
-    from zenith_astrometry import stage
+    from zenith_astrometry import chain
 
     if args.sources is not None and len(args.sources) != len(args.frames):
         raise InputError(f"--sources names {len(args.sources)} files for "
                          f"{len(args.frames)} frames (one per frame, in the same order)")
-    radec = _radec(args.radec)
-    common = {"instrument": args.config, "radec": radec, "scale_arcsec": args.scale}
-    os.makedirs(args.out, exist_ok=True)
-    frames_out, skipped = [], []
-    groups = ([list(range(len(args.frames)))] if args.cycle
-              else [[i] for i in range(len(args.frames))])
-    for group in groups:
-        prepared = []
-        for i in group:
-            try:
-                prepared.append(stage.prepare_frame(
-                    args.frames[i], sources=None if args.sources is None else args.sources[i],
-                    **common))
-            except ZenithError as exc:
-                log.warning("%s skipped: %s", args.frames[i], exc)
-                skipped.append({"file": args.frames[i], "reason": str(exc)})
-        if not prepared:
-            continue
-        try:
-            result = stage.solve_cycle(prepared, sip_order=args.sip_order)
-            written = stage.write_cycle(result, args.out, skipped=None,
-                                        tpv_order=args.tpv_order, fix_json=args.cycle)
-        except ZenithError as exc:
-            for p in prepared:
-                log.warning("%s skipped: %s", p.name, exc)
-                skipped.append({"file": p.name, "reason": str(exc)})
-            continue
-        frames_out.extend(written)
-    doc = {"out": os.path.abspath(args.out), "mode": "cycle" if args.cycle else "per-frame",
-           "frames": frames_out, "skipped": skipped}
+    opts = chain.ChainOptions.from_config(args.config, radec=_radec(args.radec),
+                                          scale_arcsec=args.scale, sip_order=args.sip_order,
+                                          tpv_order=args.tpv_order, progress=True)
+    doc = chain.annotate_frames(args.frames, args.out, opts, sources=args.sources, cycle=args.cycle)
+    frames_out, skipped = doc["frames"], doc["skipped"]
     if args.json:
         emit_json(doc)
     else:
@@ -97,6 +70,6 @@ def run(args) -> int:
         for s in skipped:
             print(f"{s['file']}: skipped: {s['reason']}")
     if not frames_out:
-        print("zenith-astrometry annotate: error: no frame could be solved", file=sys.stderr)
-        return 2
+        raise SolveError("no frame could be solved" + (
+            f" ({skipped[0]['file']}: {skipped[0]['reason']})" if skipped else ""))
     return 0

@@ -188,14 +188,6 @@ def print_tables(results, bounds, field_, rows, out=None) -> None:
       "paper's set-up)\n")
 
 
-def _atomic_savefig(fig, path) -> None:
-    atomic.savefig(fig, path, close=False)
-
-
-def _atomic_write_text(path, text) -> None:
-    atomic.write_text(path, text)
-
-
 def _nice(v):
     """A round arrow length near v (1, 2, 5 × 10ⁿ)."""
     if not np.isfinite(v) or v <= 0:
@@ -273,15 +265,15 @@ def quiver_plot(model, result, path) -> None:
                  f"{st['max_abs_dx']:.3f}, {st['max_abs_dy']:.3f} px; fluctuation about the "
                  f"mean {st['fluct_dx']:.3f}, {st['fluct_dy']:.3f} px; + = pivot",
                  fontsize=11)
-    _atomic_savefig(fig, path)
+    atomic.savefig(fig, path)
     plt.close(fig)
 
 
 def run(args) -> int:
-    import json
 
     from zenith_astrometry import error_analysis as ea
-    from zenith_astrometry.commands import _clean, _default, emit_json
+    from zenith_astrometry.atomic import json_text
+    from zenith_astrometry.commands import emit_json
     from zenith_astrometry.exceptions import InputError
 
     if args.rows is not None and args.rows < 0:
@@ -322,8 +314,7 @@ def run(args) -> int:
         log.info("wrote %d quiver plots into %s", len(plots), args.out)
     doc = build_document(model, field_, results, bounds, plots)
     if args.out:
-        _atomic_write_text(os.path.join(args.out, "errors.json"),
-                           json.dumps(_clean(doc), default=_default, allow_nan=False))
+        atomic.write_text(os.path.join(args.out, "errors.json"), json_text(doc, indent=None))
     if args.json:
         emit_json(doc)
     else:

@@ -1,0 +1,1256 @@
+"""The one reduction chain: a frame, a cycle, their outputs.
+
+Every door — ``zenith-astrometry reduce``, ``annotate``, ``campaign`` tasks, ``watch``, the
+stage API (:mod:`zenith_astrometry.stage`), the BANZAI stage and the demo — builds a
+:class:`ChainOptions` and calls the functions here; none re-implements a step. The path of
+one frame, each module entered once and in the order of the science::
+
+    frames (read / frame_from_image) → extraction (or interop: given sources)
+    → identify (against catalog) → apparent (places at mid-exposure, refraction policy)
+    → solver (cycle fit) → tanfit (TAN comparison) → wcs / sidecars / annotate (outputs)
+
+:func:`reduce_frame` does the per-frame work (a :class:`FrameStars`), :func:`reduce_frames`
+runs it over many frames (in parallel processes by default), :func:`solve_cycle` fits the
+cycle (a :class:`CycleResult`, with one :class:`FrameResult` per frame whose WCSs undo the
+refraction and aberration exactly), :func:`write_cycle` writes the annotated frames, the
+``.head``/``.wcs`` sidecars, ``fix.json`` and the plots, and :func:`reduce_cycle` does all
+of it.
+
+One policy each, here and nowhere else:
+
+* **refraction** (:func:`refraction_for`): the header's ``PRESSURE``/``AMBTEMP``/``RELHUM``,
+  else the instrument file's ``[defaults]``, else a standard atmosphere for the station's
+  height; ``PRESSURE = 0`` (or ``refraction="off"``) switches it off. The source is
+  reported per frame (``refraction_source``) and written (``ZA_REFP``, ``ZA_REFS``).
+* **flagged stars** (:data:`EXCLUDE_FLAGS`): identified stars with these detection flags are
+  left out of the fit and counted (``n_excluded``).
+* **frame keys and output names**: a frame's key is its file name (:func:`frame_key`); its
+  outputs are ``<stem>.fits``, ``<stem>.head``, ``<stem>.wcs`` (:func:`output_stem`).
+* **errors**: a frame that cannot be read, identified or fitted is skipped and named (with
+  its reason) and the cycle goes on; :class:`~zenith_astrometry.exceptions.SolveError` when
+  no frame remains.
+
+Pixel coordinates are 0-based, x the column; angles in degrees unless a name says
+``_arcsec``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import sys
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from functools import cached_property
+
+import numpy as np
+
+from zenith_astrometry.exceptions import InputError, SolveError, ZenithError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "EXCLUDE_FLAGS",
+    "ChainOptions",
+    "CycleResult",
+    "FrameResult",
+    "FrameStars",
+    "annotate_frames",
+    "frame_key",
+    "load_frame",
+    "output_stem",
+    "reduce_cycle",
+    "reduce_frame",
+    "reduce_frames",
+    "refraction_for",
+    "solve_cycle",
+    "write_cycle",
+]
+
+#: detection flags (extraction.FLAGS) whose identified stars are left out of the fit: their
+#: centroids are biased (clipped profile, cut window, failed windowed centroid) or belong
+#: to two stars (blended / unresolved doubles)
+EXCLUDE_FLAGS = ("saturated", "edge", "centroid", "blended")
+#: the fewest identified stars a frame needs to enter a cycle
+MIN_STARS = 6
+#: keys of the ``[solver]`` table of the instrument file (passed to ``solver.fit_cycle``)
+SOLVER_KEYS = {"mode", "clip", "robust", "frame_sigma_arcsec", "fit_distortion", "fit_axis",
+               "dbeta_constraint", "parity", "sense", "fix_pivot", "floor"}
+#: keys of the ``[reduce]`` table of the instrument file (fields of :class:`ChainOptions`)
+REDUCE_KEYS = {"method", "mag_limit", "store", "refraction", "apparent_frame", "tan",
+               "sip_order", "tpv_order", "exclude_flags", "plots", "sidecars", "workers",
+               "floor", "screen"}
+FITS_SUFFIXES = (".fits.fz", ".fits.gz", ".fit.gz", ".fits", ".fit", ".fts", ".fz", ".new")
+RASTER_SUFFIXES = (".png", ".tiff", ".tif", ".jpg", ".jpeg")
+
+
+# ============================================================================================
+# options
+# ============================================================================================
+
+@dataclass
+class ChainOptions:
+    """How the chain reduces frames; every door builds one (docs/architecture.md).
+
+    Attributes
+    ----------
+    instrument : the instrument file's content (:func:`zenith_astrometry.frames.
+        load_instrument`: ``[keywords]``, ``[defaults]``, ``[tiltmeter]``, ``[image]``,
+        ``[camera]``, ``[extraction]``, ``[identify]``).
+    solver : keyword arguments of :func:`zenith_astrometry.solver.fit_cycle`.
+    method : extraction engine (``"sep"`` or ``"photutils"``).
+    extract, identify : keyword arguments of ``extraction.extract`` and
+        ``identify.identify_frame`` (over the instrument file's tables).
+    radec, scale_arcsec : identification start from a field centre (ICRS deg) and a plate
+        scale (arcsec/px); default: the frame's site, time and nominal optics, else a
+        celestial WCS in its header.
+    mag_limit, store, catalog : the catalogue (a cone of the store, or a given Table).
+    refraction : ``"auto"`` (the policy of :func:`refraction_for`), ``"off"``, or a dict
+        of :func:`zenith_astrometry.apparent.apparent_places` refraction keys.
+    apparent_frame : ``"itrs"`` (topocentric ITRS, default) or ``"gast"``.
+    exclude_flags : detection flags whose stars are left out of the fit.
+    floor : the solver's centroid error floor (``"estimate"``: REML; a number in px).
+    screen : fit every frame on its own first and skip those that cannot be fitted.
+    tan : run the TAN / TAN-SIP comparison fits and the TAN-based fix.
+    sip_order, tpv_order : orders of the written TAN-SIP WCS and the TPV ``.head`` sidecar.
+    sidecars, plots, fix_json : which outputs :func:`write_cycle` writes.
+    workers : processes for the per-frame work (None: one per core; 1: serial).
+    progress : progress bars on stderr.
+    """
+
+    instrument: dict = field(default_factory=dict)
+    solver: dict = field(default_factory=dict)
+    method: str = "sep"
+    extract: dict = field(default_factory=dict)
+    identify: dict = field(default_factory=dict)
+    radec: tuple | None = None
+    scale_arcsec: float | None = None
+    mag_limit: float | None = None
+    store: str | None = None
+    catalog: object = None
+    refraction: object = "auto"
+    apparent_frame: str = "itrs"
+    exclude_flags: tuple = EXCLUDE_FLAGS
+    floor: object = "estimate"
+    screen: bool = True
+    tan: bool = True
+    sip_order: int = 3
+    tpv_order: int = 3
+    sidecars: bool = True
+    plots: bool = True
+    fix_json: bool = True
+    workers: int | None = None
+    progress: bool = False
+    config_path: str | None = None
+
+    def __post_init__(self):
+        from zenith_astrometry.frames import load_instrument
+
+        self.instrument = load_instrument(self.instrument or None)
+        self.exclude_flags = tuple(self.exclude_flags or ())
+        if self.exclude_flags:
+            from zenith_astrometry.extraction import FLAGS
+
+            unknown = set(self.exclude_flags) - set(FLAGS)
+            if unknown:
+                raise InputError(f"unknown detection flag(s) {sorted(unknown)}; known: "
+                                 f"{', '.join(FLAGS)}")
+        if isinstance(self.refraction, str) and self.refraction not in ("auto", "off",
+                                                                         "header"):
+            raise InputError(f"refraction = {self.refraction!r}: use \"auto\", \"off\" or a "
+                             "table of pressure/temperature/humidity")
+        if self.radec is not None:
+            if len(self.radec) != 2:
+                raise InputError("radec needs (RA, Dec) in degrees")
+            self.radec = (float(self.radec[0]), float(self.radec[1]))
+        for name in ("sip_order", "tpv_order"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | np.integer) and 1 <= int(v) <= 7):
+                raise InputError(f"{name} must be an integer from 1 to 7, not {v!r}")
+        if self.workers is not None and int(self.workers) < 1:
+            raise InputError(f"workers must be 1 or more, not {self.workers!r}")
+
+    @classmethod
+    def from_config(cls, config=None, **overrides) -> ChainOptions:
+        """Options from an instrument TOML file (path or dict) with its optional
+        ``[solver]`` and ``[reduce]`` tables (docs/cli.md), then ``overrides``."""
+        raw = _read_toml(config)
+        solver = dict(raw.pop("solver", {}))
+        red = dict(raw.pop("reduce", {}))
+        for name, got, allowed in (("solver", solver, SOLVER_KEYS),
+                                   ("reduce", red, REDUCE_KEYS)):
+            bad = set(got) - allowed
+            if bad:
+                raise InputError(f"config file {config}: unknown key(s) {sorted(bad)} in "
+                                 f"[{name}]")
+        kw = {"instrument": raw, "solver": solver, **red}
+        if config is not None and not isinstance(config, dict):
+            kw["config_path"] = os.fspath(config)
+        given_solver = overrides.pop("solver", None)
+        kw.update({k: v for k, v in overrides.items() if v is not None})
+        if given_solver:
+            kw["solver"] = {**solver, **given_solver}
+        names = {f.name for f in fields(cls)}
+        bad = set(kw) - names
+        if bad:
+            raise InputError(f"unknown chain option(s) {sorted(bad)}")
+        return cls(**kw)
+
+    def but(self, **changes) -> ChainOptions:
+        """A copy with some fields changed."""
+        return replace(self, **changes)
+
+
+def _read_toml(config) -> dict:
+    if config is None:
+        return {}
+    if isinstance(config, dict):
+        return {k: (dict(v) if isinstance(v, dict) else v) for k, v in config.items()}
+    try:
+        with open(config, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise InputError(f"config file {config} does not exist") from None
+    except IsADirectoryError:
+        raise InputError(f"config file {config} is a folder") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"config file {config} is not valid TOML: {exc}") from None
+
+
+def as_options(options) -> ChainOptions:
+    """``None``, a :class:`ChainOptions`, a config path or dict → :class:`ChainOptions`."""
+    if options is None:
+        return ChainOptions()
+    if isinstance(options, ChainOptions):
+        return options
+    return ChainOptions.from_config(options)
+
+
+# ============================================================================================
+# one frame
+# ============================================================================================
+
+def frame_key(path) -> str:
+    """A frame's key in a cycle (and in fix.json, ``ZA_FRAME``): its file name."""
+    return os.path.basename(str(path)) or str(path)
+
+
+def output_stem(path) -> str:
+    """The stem of a frame's outputs: the file name without its image suffix."""
+    base = os.path.basename(str(path))
+    low = base.lower()
+    for ext in FITS_SUFFIXES + RASTER_SUFFIXES:
+        if low.endswith(ext):
+            return base[: -len(ext)]
+    return base
+
+
+def _is_fits_path(path) -> bool:
+    return str(path).lower().endswith(FITS_SUFFIXES)
+
+
+@dataclass
+class FrameStars:
+    """One frame through the per-frame part of the chain (extraction, identification,
+    apparent places): the solver's star table and everything a report needs.
+
+    Attributes
+    ----------
+    path : the frame's file (or the name of an in-memory frame).
+    key : its key in the cycle (:func:`frame_key`).
+    stars : the solver star table (``id``, ``frame``, ``rotation``, ``x``, ``y``, ``sigma``,
+        ``lon``, ``lat`` apparent Earth-fixed, ``ra``/``dec`` ICRS at the instant,
+        ``ra_cat``/``dec_cat`` catalogue, ``mag``, ``tilt_x``/``tilt_y``, ``source_index``).
+    frame : the :class:`~zenith_astrometry.frames.FrameData` (pixels dropped for FITS files:
+        annotation re-reads them).
+    detections : all detections (0-based px) with ``source_index``.
+    identified : the identified detections (``catalog_id``, ``ra_deg``, ``dec_deg``, ``mag``).
+    refraction, refraction_source : the normal refraction of the apparent places and where
+        its weather came from.
+    """
+
+    path: str
+    key: str
+    stars: object
+    frame: object
+    detections: object
+    identified: object
+    shape: tuple
+    refraction: dict | None
+    refraction_source: str
+    n_detected: int = 0
+    n_matched: int = 0
+    n_excluded: int = 0
+    catalog_meta: dict = field(default_factory=dict)
+    apparent_meta: dict = field(default_factory=dict)
+    identification: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+    source: str = "extraction"
+    instrument: dict = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return str(self.path)
+
+    @property
+    def n_used(self) -> int:
+        return len(self.stars)
+
+    @property
+    def report(self) -> dict:
+        """JSON-ready counts and notes of this frame."""
+        fd = self.frame
+        return {"file": self.path, "frame": self.key, "source": self.source,
+                "n_detected": self.n_detected, "n_matched": self.n_matched,
+                "n_excluded": self.n_excluded, "n_used": self.n_used,
+                "time_utc": fd.time.utc.isot if fd.time is not None else None,
+                "refraction": self.refraction, "refraction_source": self.refraction_source,
+                "identification": dict(self.identification), "notes": list(self.notes)}
+
+
+def load_frame(frame, options=None, *, header=None, name=None, **overrides):
+    """Any supported frame → :class:`~zenith_astrometry.frames.FrameData`.
+
+    ``frame``: a path (FITS, PNG, TIFF), a FrameData, a 2-D array (with ``header``), an
+    astropy ``CCDData`` / ``NDData``, a ``fits.HDUList`` (its first image HDU, with the
+    primary's keywords it lacks) or an image HDU. In-memory frames go through the same
+    header reader as files (:func:`zenith_astrometry.frames.frame_from_image`).
+    """
+    from astropy.io import fits
+
+    from zenith_astrometry import frames
+
+    opts = as_options(options)
+    cfg = opts.instrument
+    if isinstance(frame, frames.FrameData):
+        for k, v in overrides.items():
+            if v is not None:
+                setattr(frame, k, v)
+        return frame
+    if isinstance(frame, str | os.PathLike):
+        if os.path.isdir(frame):
+            raise InputError(f"{frame} is a folder, not a frame")
+        fd = frames.read_frame(frame, cfg, **overrides)
+        if name:
+            fd.path = str(name)
+        return fd
+    if isinstance(frame, fits.HDUList):
+        imgs = [h for h in frame if h.is_image and h.data is not None and h.data.ndim >= 2]
+        if not imgs:
+            raise InputError("the HDUList holds no image")
+        hdr = imgs[0].header.copy()
+        if imgs[0] is not frame[0]:
+            frames.inherit_primary(hdr, frame[0].header)
+        data = imgs[0].data
+    elif isinstance(frame, fits.PrimaryHDU | fits.ImageHDU | fits.CompImageHDU):
+        data, hdr = frame.data, frame.header.copy()
+    elif isinstance(frame, np.ndarray):
+        data, hdr = frame, (header.copy() if header is not None else fits.Header())
+    elif hasattr(frame, "data") and (hasattr(frame, "meta") or hasattr(frame, "header")):
+        data = np.asarray(frame.data)
+        hdr = header.copy() if header is not None else _header_of(frame)
+    else:
+        raise InputError(f"cannot read a frame from a {type(frame).__name__}")
+    if data is None:
+        raise InputError("the frame holds no pixel data")
+    return frames.frame_from_image(np.asarray(data), hdr, cfg, path=str(name or "frame"),
+                                   **overrides)
+
+
+def _header_of(obj):
+    from astropy.io import fits
+
+    meta = getattr(obj, "meta", None)
+    if meta is None:
+        meta = getattr(obj, "header", None)
+    if meta is None:
+        return fits.Header()
+    if isinstance(meta, fits.Header):
+        return meta.copy()
+    hdr = fits.Header()
+    for k, v in dict(meta).items():
+        try:
+            hdr[k] = v
+        except (ValueError, KeyError, TypeError):
+            continue
+    return hdr
+
+
+def _detections(fd, opts: ChainOptions, sources, one_based):
+    """Extract (or take) the detections of a frame; returns (table, source description)."""
+    from zenith_astrometry import extraction, interop
+
+    if sources is None:
+        kw = {**opts.instrument.get("extraction", {}), **opts.extract}
+        det = extraction.extract(fd, method=opts.method, **kw)
+        src = "extraction"
+    elif isinstance(sources, str | os.PathLike):
+        det = interop.read_sources(sources)
+        src = str(det.meta.get("origin", f"source file {os.path.basename(str(sources))}"))
+    else:
+        if one_based is None:
+            raise InputError("an in-memory source table needs one_based=True (FITS pixels) "
+                             "or one_based=False (0-based pixels)")
+        det = interop.detections_from_table(sources, one_based=one_based)
+        src = str(det.meta.get("origin"))
+    if "source_index" not in det.colnames:
+        det["source_index"] = np.arange(len(det))
+    return det, src
+
+
+def nominal_camera(fd, opts: ChainOptions, shape=None):
+    """The nominal camera of a frame: the header's focal length and pixel size, the station
+    at the geodetic zenith, θ₀, parity, sense … from the instrument file's ``[camera]``;
+    None when the header lacks the optics or the site."""
+    from zenith_astrometry.camera import CameraModel
+
+    if fd.site is None or not fd.focal_mm or not fd.pixel_um:
+        return None
+    h, w = shape if shape is not None else fd.shape
+    return CameraModel(lon_deg=float(fd.site.lon.deg), lat_deg=float(fd.site.lat.deg),
+                       focal_mm=float(fd.focal_mm),
+                       pixel_um=0.5 * (float(fd.pixel_um[0]) + float(fd.pixel_um[1])),
+                       width=int(w), height=int(h), **dict(opts.instrument.get("camera", {})))
+
+
+def _header_wcs(header):
+    import warnings
+
+    from astropy.wcs import WCS
+
+    if header is None or "CTYPE1" not in header:
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            w = WCS(header)
+    except Exception:
+        return None
+    if not w.has_celestial or not str(w.wcs.ctype[0]).startswith("RA"):
+        return None
+    return w.celestial
+
+
+def _catalog_for(fd, opts: ChainOptions, start: dict):
+    """The catalogue stars searched for a frame (a cone of the store, or the given table)."""
+    if opts.catalog is not None:
+        return opts.catalog
+    from zenith_astrometry import apparent
+    from zenith_astrometry import catalog as catmod
+
+    h, w = fd.shape
+    diag = 0.5 * math.hypot(w, h)
+    if "camera" in start:
+        ra0, dec0 = apparent.zenith_icrs(fd.site, fd.time)
+        radius = diag * start["camera"].scale_arcsec / 3600.0 * 1.3 + 0.1
+    elif "radec" in start:
+        ra0, dec0 = start["radec"]
+        sc = start["scale_arcsec"]
+        radius = diag * sc / 3600.0 * 1.1 + 0.25 * max(w, h) * sc / 3600.0 + 0.05
+    else:
+        wh = start["wcs_hint"]
+        ra0, dec0 = (float(v) for v in wh.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
+        sc = math.sqrt(abs(np.linalg.det(wh.pixel_scale_matrix)))
+        radius = diag * sc * 1.35
+    return catmod.cone(ra0, dec0, radius, mag_limit=opts.mag_limit, store=opts.store)
+
+
+def _identification_start(fd, opts: ChainOptions, radec=None, scale_arcsec=None) -> dict:
+    radec = radec if radec is not None else opts.radec
+    scale = scale_arcsec if scale_arcsec is not None else opts.scale_arcsec
+    if radec is not None:
+        if scale is None:
+            scale = fd.scale_arcsec
+        if scale is None or not scale > 0:
+            raise InputError("an identification from --radec needs an approximate plate "
+                             "scale (--scale ARCSEC_PER_PX, or FOCALLEN and XPIXSZ)")
+        return {"radec": (float(radec[0]), float(radec[1])), "scale_arcsec": float(scale)}
+    cam = nominal_camera(fd, opts)
+    if cam is not None and fd.time is not None:
+        return {"site": fd.site, "time": fd.time, "camera": cam,
+                "rotation_deg": float(fd.rotation_deg)}
+    hw = _header_wcs(fd.header)
+    if hw is not None:
+        return {"wcs_hint": hw}
+    raise InputError(f"{fd.path}: no start for identification: give --radec and --scale, "
+                     "or the site (OBSGEO-*), time (DATE-OBS) and optics (FOCALLEN, XPIXSZ) "
+                     "in the header, or a celestial WCS")
+
+
+def _identify(fd, det, opts: ChainOptions, start: dict):
+    from zenith_astrometry import identify
+
+    kwargs = {**opts.instrument.get("identify", {}), **opts.identify, **start}
+    kwargs.pop("mag_limit", None)
+    if fd.time is not None:
+        kwargs.setdefault("time", fd.time)  # catalogue positions carried to the epoch
+    det_id = det
+    if "sigma_x" in det.colnames and "sigma_y" in det.colnames:
+        sx = np.asarray(det["sigma_x"], float)
+        sy = np.asarray(det["sigma_y"], float)
+        ok = np.isfinite(sx) & np.isfinite(sy) & (sx > 0) & (sy > 0)
+        if not ok.all():
+            # source lists without uncertainties (astrometry.net .axy): the median where
+            # some are missing, no weights at all where none are known
+            det_id = det.copy()
+            if ok.any():
+                det_id["sigma_x"] = np.where(ok, sx, np.median(sx[ok]))
+                det_id["sigma_y"] = np.where(ok, sy, np.median(sy[ok]))
+            else:
+                det_id.remove_columns(["sigma_x", "sigma_y"])
+    cat = _catalog_for(fd, opts, start)
+    return identify.identify_frame(det_id, fd.shape, catalog=cat,
+                                   mag_limit=opts.mag_limit, **kwargs)
+
+
+def standard_atmosphere(height_m: float) -> dict:
+    """Pressure (hPa) and temperature (°C) of the ICAO standard atmosphere at a height (m);
+    humidity and wavelength from :data:`zenith_astrometry.apparent.REFRACTION_DEFAULTS`."""
+    from zenith_astrometry.apparent import REFRACTION_DEFAULTS
+
+    h = float(np.clip(height_m, -500.0, 11000.0))
+    return {**REFRACTION_DEFAULTS,
+            "pressure": 1013.25 * (1.0 - 2.25577e-5 * h) ** 5.25588,
+            "temperature": 15.0 - 0.0065 * h}
+
+
+def refraction_for(fd, policy="auto") -> tuple[dict | None, str]:
+    """The normal refraction of a frame's apparent places, and where its weather came from.
+
+    ``policy``: ``"auto"`` — the header's ``PRESSURE`` (``AMBTEMP``, ``RELHUM``), else the
+    instrument file's ``[defaults]`` (already merged into the frame by the reader), else a
+    standard atmosphere for the station's height; ``PRESSURE = 0`` switches it off.
+    ``"off"`` — none. A dict — those values (keys of ``apparent.apparent_places``).
+    Returns (refraction dict or None, source).
+    """
+    from zenith_astrometry.apparent import REFRACTION_DEFAULTS
+
+    if isinstance(policy, dict):
+        return dict(policy), "given"
+    if policy in ("off", False, None):
+        return None, "off (option)"
+    if not fd.refraction_on:
+        return None, "off (PRESSURE = 0)"
+    if fd.pressure_hpa is not None:
+        r = {"pressure": float(fd.pressure_hpa),
+             "temperature": float(fd.temperature_c if fd.temperature_c is not None
+                                  else REFRACTION_DEFAULTS["temperature"]),
+             "humidity": float(fd.humidity if fd.humidity is not None
+                               else REFRACTION_DEFAULTS["humidity"])}
+        return r, fd.meteo_source or "header"
+    h = float(fd.site.height.to_value("m")) if fd.site is not None else 0.0
+    r = standard_atmosphere(h)
+    r.pop("wavelength", None)
+    if fd.temperature_c is not None:
+        r["temperature"] = float(fd.temperature_c)
+    if fd.humidity is not None:
+        r["humidity"] = float(fd.humidity)
+    return r, f"standard atmosphere at {h:.0f} m"
+
+
+def _star_sigma(st):
+    n = len(st)
+    nan = np.full(n, np.nan)
+    sx = np.asarray(st["sigma_x"], float) if "sigma_x" in st.colnames else nan
+    sy = np.asarray(st["sigma_y"], float) if "sigma_y" in st.colnames else sx
+    sig = np.sqrt(0.5 * (sx * sx + sy * sy))
+    good = np.isfinite(sig) & (sig > 0)
+    note = None
+    if not good.any():
+        # a source list without centroid uncertainties: equal weights; the solver's
+        # variance components set their scale
+        sig = np.ones(n)
+        note = "no centroid uncertainties in the source list: equal weights"
+    elif not good.all():
+        sig[~good] = np.median(sig[good])
+    return sig, note
+
+
+def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None, header=None,
+                 name=None, radec=None, scale_arcsec=None, keep_data=None,
+                 **overrides) -> FrameStars:
+    """One frame through extraction, identification and apparent places.
+
+    Parameters
+    ----------
+    frame : anything :func:`load_frame` takes.
+    options : :class:`ChainOptions` (or a config path / dict).
+    key : the frame's key in its cycle (default :func:`frame_key` of its name).
+    sources : a source file (SExtractor, astrometry.net) or an in-memory table (with
+        ``one_based``) instead of our extraction.
+    header, name, **overrides : see :func:`load_frame`.
+    radec, scale_arcsec : a per-frame identification start (over the options').
+    keep_data : keep the pixels (default: only for frames that are not FITS files, which
+        annotation cannot re-read).
+
+    Raises
+    ------
+    InputError : unreadable frame or sources, no time or site, no identification start.
+    SolveError : too few stars detected or identified.
+    CatalogError : no catalogue.
+    """
+    from astropy.table import Table
+
+    from zenith_astrometry import apparent
+
+    opts = as_options(options)
+    fd = load_frame(frame, opts, header=header, name=name, **overrides)
+    path = str(fd.path)
+    notes = list(fd.notes)
+    if fd.time is None:
+        raise InputError(f"{path}: no time tag (DATE-AVG / DATE-OBS / MJD-OBS)")
+    if fd.site is None:
+        raise InputError(f"{path}: no station coordinates (OBSGEO-B/L/H, OBSGEO-X/Y/Z or "
+                         "SITELAT/SITELONG)")
+    det, src = _detections(fd, opts, sources, one_based)
+    if len(det) < MIN_STARS:
+        raise SolveError(f"{path}: no star detected" if len(det) == 0 else
+                         f"{path}: only {len(det)} star(s) detected, {MIN_STARS} needed")
+    start = _identification_start(fd, opts, radec, scale_arcsec)
+    ident = _identify(fd, det, opts, start)
+    notes += list(ident.notes)
+    st = ident.stars
+    rows = np.asarray(st["catalog_row"], int)
+    use = rows >= 0
+    if "ambiguous" in st.colnames:
+        use &= ~np.asarray(st["ambiguous"], bool)
+    identified = st[use]
+    n_matched = int(use.sum())
+    n_excluded = 0
+    if opts.exclude_flags and "flags" in st.colnames:
+        from zenith_astrometry.extraction import FLAGS
+
+        mask = sum(FLAGS[f] for f in opts.exclude_flags)
+        flagged = (np.asarray(st["flags"], int) & mask) > 0
+        n_excluded = int((flagged & use).sum())
+        use &= ~flagged
+    if n_excluded:
+        notes.append(f"{n_excluded} identified star(s) left out of the fit for the flags "
+                     f"{'/'.join(opts.exclude_flags)}")
+    st = st[use]
+    if len(st) < MIN_STARS:
+        raise SolveError(f"{path}: only {len(st)} usable star(s) identified "
+                         f"({n_matched} matched, {n_excluded} flagged)")
+    cat = ident.catalog
+    sub = cat[np.asarray(st["catalog_row"], int)]
+    refr, refr_source = refraction_for(fd, opts.refraction)
+    app = apparent.apparent_places(sub, fd.site, fd.time, frame=opts.apparent_frame,
+                                   refraction=refr)
+    key = key or frame_key(path)
+    sig, note = _star_sigma(st)
+    if note:
+        notes.append(note)
+    n = len(st)
+    t = Table()
+    t["id"] = np.asarray(sub["id"]).astype(str)
+    t["frame"] = np.full(n, key)
+    t["rotation"] = np.full(n, float(fd.rotation_deg))
+    t["x"] = np.asarray(st["x"], float)
+    t["y"] = np.asarray(st["y"], float)
+    t["sigma"] = sig
+    for c in ("sigma_x", "sigma_y", "flux", "snr"):
+        if c in st.colnames:
+            t[c] = np.asarray(st[c], float)
+    t["lon"] = np.asarray(app["lon"], float)
+    t["lat"] = np.asarray(app["lat"], float)
+    t["ra"] = np.asarray(app["ra"], float)
+    t["dec"] = np.asarray(app["dec"], float)
+    t["ra_cat"] = np.asarray(sub["ra"], float)
+    t["dec_cat"] = np.asarray(sub["dec"], float)
+    for c in ("pmra", "pmdec", "mag"):
+        if c in sub.colnames:
+            t[c] = np.asarray(sub[c], float)
+    t["tilt_x"] = np.full(n, float(fd.tilt_x_arcsec) if fd.has_tiltmeter else 0.0)
+    t["tilt_y"] = np.full(n, float(fd.tilt_y_arcsec) if fd.has_tiltmeter else 0.0)
+    t["source_index"] = np.asarray(st["source_index"], int) if "source_index" in st.colnames \
+        else np.arange(n)
+    shape = tuple(int(v) for v in fd.shape)
+    if keep_data is None:
+        keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
+    if not keep_data:
+        fd.data = np.empty((0, 0), dtype=np.float32)
+        fd.saturated = None
+    ident_doc = {"start": ident.start, "n_reference": int(ident.n_reference),
+                 "rms_px": float(ident.rms_px), "n_unmatched": int(ident.n_unmatched),
+                 "n_ambiguous": int(ident.n_ambiguous)}
+    for k in ("log_odds", "log_odds_threshold", "decision", "n_trials"):
+        if hasattr(ident, k):
+            ident_doc[k] = getattr(ident, k)
+    return FrameStars(path=path, key=key, stars=t, frame=fd, detections=det,
+                      identified=identified, shape=shape, refraction=refr,
+                      refraction_source=refr_source, n_detected=len(det),
+                      n_matched=n_matched, n_excluded=n_excluded,
+                      catalog_meta={k: cat.meta.get(k) for k in ("source", "release", "epoch")},
+                      apparent_meta=dict(app.meta), identification=ident_doc, notes=notes,
+                      source=src, instrument=opts.instrument)
+
+
+def _reduce_job(job):
+    """One frame in a worker process: (index, FrameStars | None, skipped record | None)."""
+    i, frame, opts, sources, one_based = job
+    try:
+        return i, reduce_frame(frame, opts, sources=sources, one_based=one_based), None
+    except (ZenithError, OSError, ValueError) as exc:
+        return i, None, {"file": str(frame), "reason": str(exc) or type(exc).__name__}
+
+
+def _in_dask_worker() -> bool:
+    if "distributed" not in sys.modules:
+        return False
+    try:
+        from distributed import get_worker
+
+        get_worker()
+        return True
+    except (ImportError, ValueError):
+        return False
+
+
+def reduce_frames(frames, options=None, *, sources=None, one_based=None):
+    """:func:`reduce_frame` over many frames, in parallel processes where it pays.
+
+    A frame that fails (unreadable, not identified) is skipped and named. Processes: the
+    options' ``workers`` (default one per core, at most one per frame); serial for one
+    frame, for in-memory frames and inside a Dask worker (no oversubscribed cores).
+
+    Returns
+    -------
+    (list of FrameStars in input order, list of skipped ``{"file", "reason"}``)
+    """
+    opts = as_options(options)
+    frames = list(frames)
+    if sources is not None and len(sources) != len(frames):
+        raise InputError(f"{len(sources)} source lists for {len(frames)} frames "
+                         "(one per frame, in the same order)")
+    jobs = [(i, f, opts, None if sources is None else sources[i], one_based)
+            for i, f in enumerate(frames)]
+    workers = opts.workers or (os.cpu_count() or 1)
+    workers = min(int(workers), len(jobs))
+    paths_only = all(isinstance(f, str | os.PathLike) for f in frames)
+    from tqdm.auto import tqdm
+
+    bar = dict(desc="frames", unit="frame", file=sys.stderr, disable=not opts.progress,
+               total=len(jobs), leave=False)
+    if workers > 1 and paths_only and not _in_dask_worker():
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        from zenith_astrometry import apparent
+
+        apparent.iers_version()   # read the Earth-orientation table once, before the fork
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+            results = list(tqdm(ex.map(_reduce_job, jobs), **bar))
+    else:
+        results = [_reduce_job(j) for j in tqdm(jobs, **bar)]
+    good, skipped = [], []
+    for _, fs, skip in sorted(results, key=lambda r: r[0]):
+        if fs is None:
+            log.warning("%s skipped: %s", skip["file"], skip["reason"])
+            skipped.append(skip)
+        else:
+            good.append(fs)
+    return good, skipped
+
+
+# ============================================================================================
+# the cycle
+# ============================================================================================
+
+@dataclass
+class FrameResult:
+    """One frame of a solved cycle.
+
+    Attributes
+    ----------
+    name, key : the frame's file (or name) and its key in the cycle.
+    stars : this frame's rows of the solver's residual table (``id``, ``x``, ``y``, ``dx``,
+        ``dy``, ``x_corr``, ``y_corr``, ``rejected``, ``lon``, ``lat``, ``ra``, ``dec``, …)
+        plus ``source_index`` (row in the detections / the input source table).
+    model : the fitted :class:`~zenith_astrometry.camera.CameraModel`.
+    frame_state : the frame's :class:`~zenith_astrometry.camera.FrameState`.
+    refraction : the normal refraction the fit's directions carry (undone in every WCS).
+    report : JSON-ready counts, rms, this frame's own fix, notes.
+    prepared : the :class:`FrameStars` it came from.
+
+    ``wcs`` (the exact model, APE 14 :class:`~zenith_astrometry.wcs.CameraWCS`, ICRS),
+    ``sip`` (its TAN-SIP approximation with the observation keywords), ``fits_wcs`` (that
+    as an astropy ``WCS``: ``Cutout2D``, ``CCDData``, ``SkyCoord.to_pixel``,
+    ``proj_plane_pixel_scales`` take it) and ``header`` (WCS + ``ZA_`` keywords) are
+    computed on first use.
+    """
+
+    name: str
+    key: str
+    stars: object
+    model: object
+    frame_state: object
+    refraction: dict | None
+    report: dict
+    prepared: FrameStars
+    index: int = 0
+    cycle: object = field(default=None, repr=False)
+
+    @property
+    def site(self):
+        return self.prepared.frame.site
+
+    @property
+    def time(self):
+        return self.prepared.frame.time
+
+    @cached_property
+    def wcs(self):
+        from zenith_astrometry.wcs import CameraWCS
+
+        return CameraWCS(self.model, self.frame_state, site=self.site, time=self.time,
+                         refraction=self.refraction)
+
+    @cached_property
+    def sip(self):
+        from zenith_astrometry.annotate import observation_keywords
+        from zenith_astrometry.wcs import tan_sip_header
+
+        order = self.cycle.options.sip_order if self.cycle is not None else 3
+        approx = tan_sip_header(self.model, self.frame_state, order=order, site=self.site,
+                                time=self.time, refraction=self.refraction)
+        observation_keywords(approx.header, self.prepared.frame)
+        return approx
+
+    @property
+    def fits_wcs(self):
+        """The TAN-SIP approximation as an astropy ``WCS`` (ICRS, refraction undone)."""
+        return self.sip.wcs
+
+    @cached_property
+    def header(self):
+        from zenith_astrometry.annotate import frame_keywords
+
+        c = self.cycle
+        return frame_keywords(c.solution, self.index, self.sip, tan=c.tan,
+                              provenance=c.provenance, refraction=self.refraction,
+                              refraction_source=self.prepared.refraction_source)
+
+    def pixel_to_world(self, x, y):
+        """ICRS (ra, dec) in degrees of 0-based pixels (x = column), by the exact model."""
+        ra, dec = self.wcs.pixel_to_world_values(np.asarray(x, float), np.asarray(y, float))
+        return np.asarray(ra), np.asarray(dec)
+
+
+@dataclass
+class CycleResult:
+    """A solved cycle: the solution, one :class:`FrameResult` per frame, the TAN comparison,
+    the frames skipped and the provenance; ``document()`` is ``fix.json``."""
+
+    solution: object
+    frames: list
+    tan: object
+    stars: object
+    skipped: list
+    provenance: dict
+    options: ChainOptions
+    notes: list = field(default_factory=list)
+    written: list = field(default_factory=list)
+    outputs: dict = field(default_factory=dict)
+
+    @property
+    def report(self) -> dict:
+        sol = self.solution
+        return {"n_frames": len(self.frames), "time_utc": _mean_time(
+            [f.time.utc.isot for f in self.frames]), "notes": list(sol.notes) + self.notes,
+                "station": sol.station(), "dov": sol.dov()}
+
+    def summary(self) -> dict:
+        """A flat per-cycle summary: fix, σ, ξ, η, star counts, rms (campaign tables)."""
+        st = self.solution.station()
+        dov = self.solution.dov() or {}
+        return {
+            "n_frames": len(self.frames), "time_utc": self.report["time_utc"],
+            "lat_deg": st["lat_deg"], "lon_deg": st["lon_deg"],
+            "sigma_lat_arcsec": st["sigma_lat_arcsec"],
+            "sigma_lon_arcsec": st["sigma_lon_arcsec"],
+            "xi_arcsec": dov.get("xi_arcsec"), "eta_arcsec": dov.get("eta_arcsec"),
+            "sigma_xi_arcsec": dov.get("sigma_xi_arcsec"),
+            "sigma_eta_arcsec": dov.get("sigma_eta_arcsec"),
+            "n_stars": int(self.solution.n_stars),
+            "n_rejected": len(self.solution.rejected),
+            "rms_px": float(self.solution.rms_px),
+        }
+
+    def document(self) -> dict:
+        """The ``fix.json`` document (docs/cli.md, section reduce)."""
+        from zenith_astrometry.annotate import cycle_summary
+
+        doc = cycle_summary(self.solution, tan=self.tan, skipped=self.skipped,
+                            provenance=self.provenance, outputs=self.outputs)
+        by_key = {f.key: f for f in self.frames}
+        for f in doc["frames"]:
+            fr = by_key.get(str(f["frame"]))
+            if fr is None:
+                continue
+            p = fr.prepared
+            f.update({"file": p.path, "source": p.source, "n_detected": p.n_detected,
+                      "n_identified": p.n_matched, "n_excluded": p.n_excluded,
+                      "n_used": p.n_used, "refraction": p.refraction,
+                      "refraction_source": p.refraction_source,
+                      "identification": p.identification, "notes": p.notes})
+            if fr.key in self.outputs.get("sidecars", {}):
+                f["sidecars"] = self.outputs["sidecars"][fr.key]
+        doc["notes"] = list(doc.get("notes", [])) + self.notes
+        doc["n_excluded_flagged"] = int(sum(f.prepared.n_excluded for f in self.frames))
+        doc["excluded_flags"] = list(self.options.exclude_flags)
+        return doc
+
+
+def _mean_time(times):
+    from astropy.time import Time
+
+    ok = [t for t in times if t]
+    if not ok:
+        return None
+    t = Time(ok, scale="utc")
+    return Time(np.mean(t.tai.mjd), format="mjd", scale="tai").utc.isot
+
+
+def _nominal_model(frames: list[FrameStars], opts: ChainOptions):
+    """The start of the cycle fit: the nominal camera, the geodetic station, and notes.
+
+    A zenith camera images the plumb line near its pivot; a telescope of a general
+    pipeline (BANZAI) points anywhere. Off the zenith the model's "station" is the pointing
+    direction: it starts at the stars' mean direction, and there is no deflection of the
+    vertical (``geodetic`` None).
+    """
+    from zenith_astrometry.camera import CameraModel, unit_vector, vector_to_lonlat
+
+    f0 = frames[0]
+    fd0 = f0.frame
+    h, w = f0.shape
+    glon, glat = float(fd0.site.lon.deg), float(fd0.site.lat.deg)
+    geodetic = (glon, glat)
+    notes = []
+    lon = np.concatenate([np.asarray(f.stars["lon"], float) for f in frames])
+    lat = np.concatenate([np.asarray(f.stars["lat"], float) for f in frames])
+    v = unit_vector(lon, lat)
+    m = v.mean(axis=0)
+    m /= np.linalg.norm(m)
+    off = float(np.degrees(np.arccos(np.clip(m @ unit_vector(glon, glat), -1.0, 1.0))))
+    spread = float(np.degrees(np.max(np.arccos(np.clip(v @ m, -1.0, 1.0)))))
+    if off > max(0.5 * spread, 0.05):
+        lon0, lat0 = (float(a) for a in vector_to_lonlat(m))
+        notes.append(f"not a zenith frame (the field is {off:.2f} deg from the geodetic "
+                     "zenith): the fitted station is the pointing direction; no deflection "
+                     "of the vertical")
+        glon, glat, geodetic = lon0, lat0, None
+    kw = {"lon_deg": glon, "lat_deg": glat, "width": int(w), "height": int(h)}
+    if fd0.focal_mm and fd0.pixel_um:
+        kw["focal_mm"] = float(fd0.focal_mm)
+        kw["pixel_um"] = 0.5 * (float(fd0.pixel_um[0]) + float(fd0.pixel_um[1]))
+    else:
+        # no optics in the header: the identification's plate scale
+        sc = f0.identification.get("scale_arcsec") or _wcs_scale_arcsec(f0)
+        if sc:
+            pix = 0.5 * (float(fd0.pixel_um[0]) + float(fd0.pixel_um[1])) if fd0.pixel_um \
+                else 9.0
+            kw["pixel_um"] = pix
+            kw["focal_mm"] = pix * 1e-3 / math.radians(sc / 3600.0)
+    kw.update(opts.instrument.get("camera", {}))
+    return CameraModel(**kw), geodetic, notes
+
+
+def _wcs_scale_arcsec(fs: FrameStars):
+    """Plate scale (arcsec/px) of the identified stars (a similarity fit)."""
+    st = fs.stars
+    if len(st) < 3:
+        return None
+    from zenith_astrometry.camera import unit_vector
+
+    x, y = np.asarray(st["x"], float), np.asarray(st["y"], float)
+    v = unit_vector(np.asarray(st["ra_cat"], float), np.asarray(st["dec_cat"], float))
+    i, j = np.triu_indices(len(x), 1)
+    dpix = np.hypot(x[i] - x[j], y[i] - y[j])
+    dang = np.degrees(np.arccos(np.clip(np.sum(v[i] * v[j], axis=1), -1, 1))) * 3600
+    ok = dpix > 10
+    return float(np.median(dang[ok] / dpix[ok])) if ok.any() else None
+
+
+def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
+    """Fit one camera model to the stars of a cycle (or of one frame); the station fix.
+
+    Parameters
+    ----------
+    frames : :class:`FrameStars` from :func:`reduce_frame` (one per frame).
+    options : :class:`ChainOptions`.
+    skipped : frames already skipped (``{"file", "reason"}``), carried into the report.
+
+    Frames that cannot be fitted on their own (``options.screen``) are skipped with the
+    reason. Raises SolveError when no frame remains.
+    """
+    from astropy.table import vstack
+
+    from zenith_astrometry.apparent import iers_version
+    from zenith_astrometry.camera import FrameState
+    from zenith_astrometry.solver import fit_cycle, fit_frame
+
+    opts = as_options(options)
+    skipped = list(skipped)
+    frames = list(frames)
+    if not frames:
+        raise SolveError("no frame of the cycle could be read and identified" + (
+            ": " + "; ".join(f"{os.path.basename(s['file'])}: {s['reason']}"
+                             for s in skipped[:3]) if skipped else ""))
+    keys = [f.key for f in frames]
+    if len(set(keys)) != len(keys):
+        for i, f in enumerate(frames):
+            if keys.count(f.key) > 1:
+                f.key = f"{i}:{f.key}"
+                f.stars["frame"] = f.key
+    model0, geodetic, notes = _nominal_model(frames, opts)
+    solver_kw = {"floor": opts.floor, **opts.solver}
+    if opts.screen and len(frames) > 1:
+        kept = []
+        for fs in frames:
+            try:
+                fit_frame(fs.stars, model0, per_frame=False,
+                          **{k: v for k, v in solver_kw.items() if k != "floor"})
+            except ZenithError as exc:
+                log.warning("%s skipped: cannot be fitted: %s", fs.path, exc)
+                skipped.append({"file": fs.path, "reason": f"cannot be fitted: {exc}"})
+                continue
+            kept.append(fs)
+        frames = kept
+        if not frames:
+            raise SolveError("no frame of the cycle could be fitted")
+        model0, geodetic, notes = _nominal_model(frames, opts)
+    table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
+    frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path}
+                  for fs in frames}
+    sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info, **solver_kw)
+    tan = None
+    if opts.tan and geodetic is not None:
+        from zenith_astrometry.tanfit import tan_comparison
+
+        try:
+            tan = tan_comparison(table, geodetic, exclude=np.asarray(
+                sol.residuals["rejected"], bool), width=model0.width, height=model0.height)
+        except ZenithError as exc:
+            log.warning("TAN comparison not available: %s", exc)
+            notes.append(f"TAN comparison not available: {exc}")
+    c0, a0 = frames[0].catalog_meta, frames[0].apparent_meta
+    iers = iers_version()
+    provenance = {
+        "catalog_source": c0.get("source"), "catalog_release": c0.get("release"),
+        "catalog_epoch": c0.get("epoch"),
+        "iers_table_version": f"{iers.get('package')}; {iers.get('table')}", "iers": iers,
+        "apparent_frame": a0.get("frame"), "config": opts.config_path,
+        "refraction_sources": sorted({fs.refraction_source for fs in frames}),
+    }
+    result = CycleResult(solution=sol, frames=[], tan=tan, stars=table, skipped=skipped,
+                         provenance=provenance, options=opts, notes=notes)
+    res = sol.residuals
+    start = 0
+    by_key = {str(f.key): f for f in sol.frames}
+    for fs in frames:
+        n = len(fs.stars)
+        rows = res[start:start + n]
+        start += n
+        fsol = by_key[str(fs.key)]
+        idx = next(k for k, f in enumerate(sol.frames) if str(f.key) == str(fs.key))
+        fd = fs.frame
+        state = FrameState(rotation_deg=float(fd.rotation_deg),
+                           dbeta_arcsec=float(fsol.dbeta_arcsec),
+                           tilt_x_arcsec=float(fd.tilt_x_arcsec or 0.0),
+                           tilt_y_arcsec=float(fd.tilt_y_arcsec or 0.0))
+        stars = rows.copy()
+        stars["source_index"] = np.asarray(fs.stars["source_index"], int)
+        stars["catalog_id"] = np.asarray(fs.stars["id"]).astype(str)
+        stars["ra_deg"] = np.asarray(fs.stars["ra"], float)
+        stars["dec_deg"] = np.asarray(fs.stars["dec"], float)
+        report = dict(fs.report)
+        report.update({"n_stars": int(fsol.n_stars), "n_rejected": int(fsol.n_rejected),
+                       "rms_px": float(fsol.rms_px), "lat_deg": fsol.lat_deg,
+                       "lon_deg": fsol.lon_deg, "sigma_lat_arcsec": fsol.sigma_lat_arcsec,
+                       "sigma_lon_arcsec": fsol.sigma_lon_arcsec,
+                       "notes": list(fs.notes) + notes})
+        result.frames.append(FrameResult(name=fs.path, key=fs.key, stars=stars, model=sol.model,
+                                         frame_state=state, refraction=fs.refraction,
+                                         report=report, prepared=fs, index=idx, cycle=result))
+    return result
+
+
+# ============================================================================================
+# outputs
+# ============================================================================================
+
+def check_output_folder(out_dir, inputs=()) -> str:
+    """Refuse an output folder that cannot be used, before any computation."""
+    out_dir = os.path.abspath(out_dir)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise InputError(f"the output {out_dir} exists and is not a folder")
+    for p in inputs:
+        if isinstance(p, str | os.PathLike) and \
+                os.path.abspath(os.path.dirname(os.fspath(p))) == out_dir:
+            raise InputError(f"the output folder {out_dir} holds the input {p}; choose another")
+    probe = out_dir
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise InputError(f"the output folder {out_dir} is not writable")
+    stems = [output_stem(p) for p in inputs if isinstance(p, str | os.PathLike)]
+    dup = sorted({s for s in stems if stems.count(s) > 1})
+    if dup:
+        raise InputError(f"frames with the same file name cannot share one output folder: "
+                         f"{dup[0]}")
+    return out_dir
+
+
+def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) -> list[str]:
+    """Write a solved cycle's outputs into ``out_dir``; returns the files written.
+
+    Per frame ``<stem>.fits`` (a copy of the input with the TAN-SIP WCS of the model —
+    refraction and aberration undone —, the ``ZA_`` keywords, ``ZA_STARS`` and ``ZA_TAN``;
+    the input is never modified), and with ``sidecars`` ``<stem>.head`` (SCAMP-style TPV)
+    and ``<stem>.wcs`` (astrometry.net-style TAN-SIP); per cycle ``fix.json`` and, with
+    ``plots``, ``residuals.png`` and ``fix_per_frame.png``. Every file is written
+    atomically; on an error the files of this call are removed again.
+    """
+    from zenith_astrometry import annotate, atomic
+    from zenith_astrometry import sidecars as sc
+
+    opts = as_options(options) if options is not None else result.options
+    fix_json = opts.fix_json if fix_json is None else fix_json
+    out_dir = check_output_folder(out_dir, [f.name for f in result.frames
+                                            if os.path.exists(f.name)])
+    os.makedirs(out_dir, exist_ok=True)
+    written = []
+    outputs = {"sidecars": {}}
+    from tqdm.auto import tqdm
+
+    try:
+        for fr in tqdm(result.frames, desc="write", unit="frame", file=sys.stderr,
+                       disable=not opts.progress, leave=False):
+            fs = fr.prepared
+            fd = fs.frame
+            stem = output_stem(fs.path)
+            target = os.path.join(out_dir, stem + ".fits")
+            src = fs.path if (os.path.exists(fs.path) and _is_fits_path(fs.path)) else None
+            data = header = None
+            if src is None:
+                if fd.data is None or fd.data.size == 0:
+                    raise InputError(f"{fs.path}: the pixel data were dropped; cannot annotate")
+                data, header = fd.data, fd.header
+            annotate.annotate_frame(src, target, result.solution, fr.key, tan=result.tan,
+                                    site=fd.site, time=fd.time, sip_order=opts.sip_order,
+                                    provenance=result.provenance, data=data, header=header,
+                                    refraction=fr.refraction, approx=fr.sip, frame=fd,
+                                    refraction_source=fs.refraction_source)
+            written.append(target)
+            outputs[fr.key] = target
+            if opts.sidecars:
+                h, w = fr.model.height, fr.model.width
+                tpv = sc.tpv_header(fr.model, fr.frame_state, order=opts.tpv_order,
+                                    site=fd.site, time=fd.time, refraction=fr.refraction)
+                head = os.path.join(out_dir, stem + ".head")
+                sc.write_scamp_head(head, tpv, image_shape=(h, w))
+                written.append(head)
+                wcsf = os.path.join(out_dir, stem + ".wcs")
+                sc.write_anet_wcs(wcsf, fr.sip.header, fr.sip.max_error_px, image_shape=(h, w))
+                written.append(wcsf)
+                outputs["sidecars"][fr.key] = {
+                    "head": head, "wcs": wcsf, "tpv_max_error_px": tpv.max_error_px,
+                    "tpv_rms_error_px": tpv.rms_error_px,
+                    "sip_max_error_px": fr.sip.max_error_px}
+        result.outputs = {k: v for k, v in outputs.items() if k != "sidecars"}
+        result.outputs["sidecars"] = outputs["sidecars"]
+        if opts.plots:
+            from zenith_astrometry.plots import plot_cycle
+
+            written.extend(plot_cycle(result.solution, out_dir, result.tan))
+        if fix_json:
+            path = os.path.join(out_dir, "fix.json")
+            atomic.write_json(path, _outputs_doc(result))
+            written.append(path)
+    except BaseException:
+        for p in written:      # no half-written cycle
+            if os.path.exists(p):
+                os.unlink(p)
+        raise
+    result.written = list(written)
+    return written
+
+
+def _outputs_doc(result: CycleResult) -> dict:
+    doc = result.document()
+    doc["outputs"] = {k: v for k, v in result.outputs.items() if k != "sidecars"}
+    return doc
+
+
+def reduce_cycle(frames, out_dir=None, options=None, *, sources=None, one_based=None,
+                 write=True) -> CycleResult:
+    """The whole chain over a cycle: :func:`reduce_frames`, :func:`solve_cycle` and, with
+    ``write`` and ``out_dir``, :func:`write_cycle`.
+
+    Raises
+    ------
+    InputError : no frames, or an output folder that cannot be used (checked first).
+    SolveError : no solvable frame remains (nothing is written).
+    """
+    opts = as_options(options)
+    frames = list(frames)
+    if not frames:
+        raise InputError("no frames given")
+    if write and out_dir is not None:
+        check_output_folder(out_dir, frames)
+    good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based)
+    result = solve_cycle(good, opts, skipped=skipped)
+    if write and out_dir is not None:
+        write_cycle(result, out_dir, opts)
+    return result
+
+
+def _frame_records(result: CycleResult) -> list[dict]:
+    out = []
+    for fr in result.frames:
+        rec = {"file": fr.name, "frame": fr.key, "out": result.outputs.get(fr.key),
+               "sip_max_error_px": fr.sip.max_error_px}
+        rec.update(result.outputs.get("sidecars", {}).get(fr.key, {}))
+        rec.update({k: v for k, v in fr.report.items()
+                    if k in ("source", "n_detected", "n_matched", "n_excluded", "n_stars",
+                             "n_rejected", "rms_px", "lat_deg", "lon_deg", "sigma_lat_arcsec",
+                             "sigma_lon_arcsec", "time_utc", "refraction_source")})
+        out.append(rec)
+    return out
+
+
+def annotate_frames(frames, out_dir, options=None, *, sources=None, one_based=None,
+                    cycle=False) -> dict:
+    """Solve frames one by one (``cycle=False``: each its own one-frame solution, the pivot
+    held) or jointly as one cycle, and write their annotated copies and sidecars (plus
+    ``fix.json`` and the plots for a cycle). A frame that fails is skipped and named.
+
+    Returns the document ``zenith-astrometry annotate --json`` prints: ``out``, ``mode``,
+    ``frames`` (one record per written frame), ``skipped``.
+    """
+    opts = as_options(options)
+    frames = list(frames)
+    if not frames:
+        raise InputError("no frames given")
+    out_dir = check_output_folder(out_dir, frames)
+    good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based)
+    groups = [good] if cycle else [[g] for g in good]
+    records = []
+    for group in groups:
+        if not group:
+            continue
+        try:
+            result = solve_cycle(group, opts)
+            write_cycle(result, out_dir, opts.but(fix_json=cycle, plots=opts.plots and cycle))
+        except ZenithError as exc:
+            for fs in group:
+                log.warning("%s skipped: %s", fs.path, exc)
+                skipped.append({"file": fs.path, "reason": str(exc)})
+            continue
+        skipped.extend(s for s in result.skipped if s not in skipped)
+        records.extend(_frame_records(result))
+    return {"out": out_dir, "mode": "cycle" if cycle else "per-frame", "frames": records,
+            "skipped": skipped}
