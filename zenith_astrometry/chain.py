@@ -117,6 +117,8 @@ class ChainOptions:
     sidecars, plots, fix_json : which outputs :func:`write_cycle` writes.
     workers : processes for the per-frame work (None: one per core; 1: serial).
     progress : progress bars on stderr.
+    overwrite : replace an earlier run's results in the output folder (as a whole, at the
+        end); without it such a folder is refused before any computation.
     """
 
     instrument: dict = field(default_factory=dict)
@@ -142,6 +144,7 @@ class ChainOptions:
     fix_json: bool = True
     workers: int | None = None
     progress: bool = False
+    overwrite: bool = False
     config_path: str | None = None
 
     def __post_init__(self):
@@ -658,7 +661,7 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
     t["dec"] = np.asarray(app["dec"], float)
     t["ra_cat"] = np.asarray(sub["ra"], float)
     t["dec_cat"] = np.asarray(sub["dec"], float)
-    for c in ("pmra", "pmdec", "mag"):
+    for c in ("pmra", "pmdec", "mag", "b_v", "bp_rp"):   # colours: the quality plots
         if c in sub.colnames:
             t[c] = np.asarray(sub[c], float)
     t["tilt_x"] = np.full(n, float(fd.tilt_x_arcsec) if fd.has_tiltmeter else 0.0)
@@ -1082,26 +1085,54 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
 # outputs
 # ============================================================================================
 
-def check_output_folder(out_dir, inputs=()) -> str:
-    """Refuse an output folder that cannot be used, before any computation."""
-    out_dir = os.path.abspath(out_dir)
-    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        raise InputError(f"the output {out_dir} exists and is not a folder")
-    for p in inputs:
-        if isinstance(p, str | os.PathLike) and \
-                os.path.abspath(os.path.dirname(os.fspath(p))) == out_dir:
-            raise InputError(f"the output folder {out_dir} holds the input {p}; choose another")
-    probe = out_dir
-    while not os.path.exists(probe):
-        probe = os.path.dirname(probe)
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise InputError(f"the output folder {out_dir} is not writable")
+def _check_stems(inputs) -> None:
     stems = [output_stem(p) for p in inputs if isinstance(p, str | os.PathLike)]
     dup = sorted({s for s in stems if stems.count(s) > 1})
     if dup:
         raise InputError(f"frames with the same file name cannot share one output folder: "
                          f"{dup[0]}")
-    return out_dir
+
+
+def _expected_bytes(frames) -> int:
+    """About what a cycle's outputs take: a copy of every input frame (FITS, or float32
+    pixels of a raster) plus sidecars and plots."""
+    n = 0
+    for f in frames:
+        if isinstance(f, str | os.PathLike) and os.path.isfile(f):
+            size = os.path.getsize(f)
+            n += size if _is_fits_path(f) else 4 * size
+        n += 200_000
+    return n
+
+
+def _in_transaction(out_dir, opts: ChainOptions, owner: str, inputs, work):
+    """Run ``work(folder)`` inside an output transaction (:func:`zenith_astrometry.atomic.
+    output_folder`: checked before any computation, locked, written into a temporary folder
+    and moved in whole at the end; an earlier run's results are replaced only with
+    ``overwrite``). Returns (work's result, the transaction)."""
+    from zenith_astrometry import atomic
+
+    paths = [os.fspath(p) for p in inputs if isinstance(p, str | os.PathLike)]
+    _check_stems(paths)
+    with atomic.output_folder(out_dir, overwrite=opts.overwrite, owner=owner, inputs=paths,
+                              expected_bytes=_expected_bytes(inputs)) as tx:
+        value = work(str(tx.path))
+    return value, tx
+
+
+def _relocate(result: CycleResult, tx) -> None:
+    """The paths of a result written in a transaction's temporary folder → final paths."""
+    def fix(v):
+        if isinstance(v, str) and v.startswith(str(tx.path)):
+            return tx.final_path(v)
+        if isinstance(v, dict):
+            return {k: fix(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [fix(x) for x in v]
+        return v
+
+    result.written = fix(result.written)
+    result.outputs = fix(result.outputs)
 
 
 def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) -> list[str]:
@@ -1119,8 +1150,10 @@ def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) ->
 
     opts = as_options(options) if options is not None else result.options
     fix_json = opts.fix_json if fix_json is None else fix_json
-    out_dir = check_output_folder(out_dir, [f.name for f in result.frames
-                                            if os.path.exists(f.name)])
+    out_dir = os.path.abspath(out_dir)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise InputError(f"the output {out_dir} exists and is not a folder")
+    _check_stems([f.name for f in result.frames])
     os.makedirs(out_dir, exist_ok=True)
     written = []
     outputs = {"sidecars": {}}
@@ -1168,7 +1201,7 @@ def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) ->
             written.extend(plot_cycle(result.solution, out_dir, result.tan))
         if fix_json:
             path = os.path.join(out_dir, "fix.json")
-            atomic.write_json(path, _outputs_doc(result))
+            atomic.write_json(path, outputs_document(result))
             written.append(path)
     except BaseException:
         for p in written:      # no half-written cycle
@@ -1179,7 +1212,8 @@ def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) ->
     return written
 
 
-def _outputs_doc(result: CycleResult) -> dict:
+def outputs_document(result: CycleResult) -> dict:
+    """``fix.json``: :meth:`CycleResult.document` with the files written (``outputs``)."""
     doc = result.document()
     doc["outputs"] = {k: v for k, v in result.outputs.items() if k != "sidecars"}
     return doc
@@ -1199,12 +1233,21 @@ def reduce_cycle(frames, out_dir=None, options=None, *, sources=None, one_based=
     frames = list(frames)
     if not frames:
         raise InputError("no frames given")
-    if write and out_dir is not None:
-        check_output_folder(out_dir, frames)
-    good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based)
-    result = solve_cycle(good, opts, skipped=skipped)
-    if write and out_dir is not None:
-        write_cycle(result, out_dir, opts)
+
+    def work(folder):
+        good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based)
+        result = solve_cycle(good, opts, skipped=skipped)
+        if folder is not None:
+            from zenith_astrometry import atomic
+
+            atomic.checkpoint("write")
+            write_cycle(result, folder, opts)
+        return result
+
+    if not (write and out_dir is not None):
+        return work(None)
+    result, tx = _in_transaction(out_dir, opts, "reduce", frames, work)
+    _relocate(result, tx)
     return result
 
 
@@ -1235,22 +1278,44 @@ def annotate_frames(frames, out_dir, options=None, *, sources=None, one_based=No
     frames = list(frames)
     if not frames:
         raise InputError("no frames given")
-    out_dir = check_output_folder(out_dir, frames)
-    good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based)
-    groups = [good] if cycle else [[g] for g in good]
+
+    def work(folder):
+        good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based)
+        groups = [good] if cycle else [[g] for g in good]
+        results = []
+        for group in groups:
+            if not group:
+                continue
+            try:
+                result = solve_cycle(group, opts)
+                write_cycle(result, folder, opts.but(fix_json=cycle,
+                                                     plots=opts.plots and cycle))
+            except ZenithError as exc:
+                for fs in group:
+                    log.warning("%s skipped: %s", fs.path, exc)
+                    skipped.append({"file": fs.path, "reason": str(exc)})
+                continue
+            skipped.extend(s for s in result.skipped if s not in skipped)
+            results.append(result)
+        if not results:
+            # nothing solved: the transaction is abandoned, the folder stays as it was
+            raise _NothingSolved(skipped)
+        return results, skipped
+
+    try:
+        (results, skipped), tx = _in_transaction(out_dir, opts, "annotate", frames, work)
+    except _NothingSolved as exc:
+        return {"out": os.path.abspath(out_dir), "mode": "cycle" if cycle else "per-frame",
+                "frames": [], "skipped": exc.skipped}
     records = []
-    for group in groups:
-        if not group:
-            continue
-        try:
-            result = solve_cycle(group, opts)
-            write_cycle(result, out_dir, opts.but(fix_json=cycle, plots=opts.plots and cycle))
-        except ZenithError as exc:
-            for fs in group:
-                log.warning("%s skipped: %s", fs.path, exc)
-                skipped.append({"file": fs.path, "reason": str(exc)})
-            continue
-        skipped.extend(s for s in result.skipped if s not in skipped)
-        records.extend(_frame_records(result))
-    return {"out": out_dir, "mode": "cycle" if cycle else "per-frame", "frames": records,
-            "skipped": skipped}
+    for r in results:
+        _relocate(r, tx)
+        records.extend(_frame_records(r))
+    return {"out": str(tx.final), "mode": "cycle" if cycle else "per-frame",
+            "frames": records, "skipped": skipped}
+
+
+class _NothingSolved(Exception):
+    def __init__(self, skipped):
+        super().__init__("no frame could be solved")
+        self.skipped = skipped

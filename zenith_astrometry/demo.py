@@ -115,7 +115,7 @@ def run_demo(out_dir, seed: int = DEFAULT_SEED, size: int | None = None, progres
     t1 = time.perf_counter()
     log.info("reducing %d frames", len(cyc.files))
     from zenith_astrometry import chain
-    from zenith_astrometry.plots import plot_fix_vs_truth, plot_residual_quiver
+    from zenith_astrometry.plots import plot_fix_per_frame, plot_residual_quiver
 
     reduced_dir = os.path.join(out_dir, "annotated")
     red = chain.reduce_cycle(cyc.files, reduced_dir, chain.ChainOptions(progress=progress))
@@ -150,8 +150,9 @@ def run_demo(out_dir, seed: int = DEFAULT_SEED, size: int | None = None, progres
     summary["refraction_sources"] = red.provenance["refraction_sources"]
     plots = {"residuals_quiver": plot_residual_quiver(
                  sol, os.path.join(out_dir, "residuals_quiver.png")),
-             "fix_per_frame": plot_fix_vs_truth(
-                 sol, truth["station"], os.path.join(out_dir, "fix_per_frame.png"))}
+             "fix_per_frame": plot_fix_per_frame(
+                 sol, os.path.join(out_dir, "fix_per_frame.png"), red.tan,
+                 reference=(truth["station"]["lon_deg"], truth["station"]["lat_deg"]))["path"]}
     t3 = time.perf_counter()
     summary["wall_s"] = t3 - t0
     summary["timing"] = {"simulate_s": t1 - t0, "reduce_s": t2 - t1, "report_s": t3 - t2}

@@ -59,7 +59,7 @@ def frame_stars(path, cfg=None, *, key=None, catalog=None, **kwargs):
 
 
 def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
-                 write=True, workers=None, options=None) -> ReduceResult:
+                 write=True, workers=None, overwrite=False, options=None) -> ReduceResult:
     """Reduce a cycle of frames through the one chain.
 
     Parameters
@@ -70,6 +70,7 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
         ``[reduce]`` tables (docs/cli.md, section reduce).
     catalog : catalogue-star Table to use instead of the store (e.g. a simulator's field).
     workers : processes for the per-frame work (default: one per core).
+    overwrite : replace an earlier run's results in ``out_dir`` (refused otherwise).
     options : ready :class:`~zenith_astrometry.chain.ChainOptions` (instead of ``config``).
 
     Raises
@@ -78,9 +79,10 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
         No solvable cycle remains (nothing is written).
     """
     opts = options or chain.ChainOptions.from_config(config, catalog=catalog,
-                                                     progress=progress, workers=workers)
+                                                     progress=progress, workers=workers,
+                                                     overwrite=overwrite)
     paths = [os.fspath(p) for p in paths]
     res = chain.reduce_cycle(paths, out_dir if write else None, opts, write=write)
-    doc = chain._outputs_doc(res) if write else res.document()
+    doc = chain.outputs_document(res) if write else res.document()
     return ReduceResult(doc=doc, solution=res.solution, tan=res.tan, written=res.written,
                         skipped=res.skipped, cycle=res)

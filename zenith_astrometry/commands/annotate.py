@@ -11,9 +11,10 @@ the frames).
 from __future__ import annotations
 
 import logging
+import sys
 
-from zenith_astrometry.commands import emit_json
-from zenith_astrometry.exceptions import InputError, SolveError
+from zenith_astrometry.commands import emit_json, progress
+from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +37,12 @@ def add_arguments(parser):
                         help="TAN-SIP order of the written WCS and .wcs sidecar (default 3)")
     parser.add_argument("--tpv-order", type=int, default=3, metavar="N",
                         help="TPV polynomial order of the .head sidecar (default 3)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier run's results in --out (as a whole, at the "
+                        "end); without it such a folder is refused before any computation")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="processes for the per-frame work (default: one per core)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -57,9 +64,14 @@ def run(args) -> int:
                          f"{len(args.frames)} frames (one per frame, in the same order)")
     opts = chain.ChainOptions.from_config(args.config, radec=_radec(args.radec),
                                           scale_arcsec=args.scale, sip_order=args.sip_order,
-                                          tpv_order=args.tpv_order, progress=True)
-    doc = chain.annotate_frames(args.frames, args.out, opts, sources=args.sources, cycle=args.cycle)
+                                          tpv_order=args.tpv_order, progress=progress(args),
+                                          overwrite=args.overwrite, workers=args.workers)
+    doc = chain.annotate_frames(args.frames, args.out, opts, sources=args.sources,
+                                cycle=args.cycle)
     frames_out, skipped = doc["frames"], doc["skipped"]
+    failed = "zenith-astrometry annotate: error: no frame could be solved"
+    if not frames_out:  # the failure's error object, within the one JSON document
+        doc.update(error=failed, command="annotate")
     if args.json:
         emit_json(doc)
     else:
@@ -70,6 +82,6 @@ def run(args) -> int:
         for s in skipped:
             print(f"{s['file']}: skipped: {s['reason']}")
     if not frames_out:
-        raise SolveError("no frame could be solved" + (
-            f" ({skipped[0]['file']}: {skipped[0]['reason']})" if skipped else ""))
+        print(failed, file=sys.stderr)
+        return 2
     return 0

@@ -24,6 +24,11 @@ def add_arguments(parser) -> None:
                         help="catalogue-star table (ECSV/FITS, docs/architecture.md) to use "
                         "instead of the catalogue store")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier run's results in --out (as a whole, at the "
+                        "end); without it such a folder is refused before any computation")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="processes for the per-frame work (default: one per core)")
     parser.add_argument("--json", action="store_true",
                         help="print the fix.json document on stdout")
 
@@ -31,7 +36,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     import os
 
-    from zenith_astrometry.commands import emit_json
+    from zenith_astrometry.commands import emit_json, progress
     from zenith_astrometry.exceptions import InputError
     from zenith_astrometry.reduce import reduce_cycle
 
@@ -46,7 +51,8 @@ def run(args) -> int:
         except Exception as exc:
             raise InputError(f"cannot read the catalogue table {args.catalog}: {exc}") from exc
     res = reduce_cycle(args.frames, args.out, args.config, catalog=cat,
-                       progress=not args.no_progress)
+                       progress=progress(args), workers=args.workers,
+                       overwrite=args.overwrite)
     doc = res.doc
     if args.json:
         emit_json(doc)
