@@ -76,7 +76,7 @@ EXCLUDE_FLAGS = ("saturated", "edge", "centroid", "blended")
 MIN_STARS = 6
 #: keys of the ``[solver]`` table of the instrument file (passed to ``solver.fit_cycle``)
 SOLVER_KEYS = {"mode", "clip", "robust", "frame_sigma_arcsec", "fit_distortion", "fit_axis",
-               "dbeta_constraint", "parity", "sense", "fix_pivot", "floor"}
+               "dbeta_constraint", "parity", "sense", "fix_pivot", "floor", "frame_components"}
 #: keys of the ``[reduce]`` table of the instrument file (fields of :class:`ChainOptions`)
 REDUCE_KEYS = {"method", "mag_limit", "store", "refraction", "apparent_frame", "tan",
                "sip_order", "tpv_order", "exclude_flags", "plots", "sidecars", "workers",
@@ -1028,7 +1028,8 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
     table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
     frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path}
                   for fs in frames}
-    sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info, **solver_kw)
+    sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info,
+                    budget=opts.instrument.get("budget"), **solver_kw)
     tan = None
     if opts.tan and geodetic is not None:
         from zenith_astrometry.tanfit import tan_comparison
