@@ -239,7 +239,7 @@ def observation_keywords(hdr, frame=None, *, site=None, time=None, timesys=None,
                     t = t - TimeDelta(19.0, format="sec")
                 t.precision = 6
                 value = t.isot
-                hdr[date_key] = (value, f"[{timesys}] mid-exposure used by the reduction")
+                hdr[date_key] = (value, f"[{timesys}] mid-exposure used")
             else:
                 continue
             mjd = src.get(mjd_key) if mjd_key in src else _mjd_of(value, timesys)
@@ -247,14 +247,38 @@ def observation_keywords(hdr, frame=None, *, site=None, time=None, timesys=None,
                 hdr[mjd_key] = (float(mjd), f"[d] MJD of {date_key}")
     if site is not None:
         x, y, z = (float(v.to_value("m")) for v in site.geocentric)
-        g = site.to_geodetic()
-        hdr["OBSGEO-X"] = (x, "[m] station, geocentric X (ITRS)")
-        hdr["OBSGEO-Y"] = (y, "[m] station, geocentric Y")
-        hdr["OBSGEO-Z"] = (z, "[m] station, geocentric Z")
-        hdr["OBSGEO-L"] = (float(wrap_lon(g.lon.deg)), "[deg] station longitude, east +")
-        hdr["OBSGEO-B"] = (float(g.lat.deg), "[deg] station geodetic latitude")
-        hdr["OBSGEO-H"] = (float(g.height.to_value("m")), "[m] station ellipsoidal height")
+        lon, lat, h = geodetic_iau1976(x, y, z)
+        hdr["OBSGEO-X"] = (x, "[m] station geocentric X (ITRS)")
+        hdr["OBSGEO-Y"] = (y, "[m] station geocentric Y")
+        hdr["OBSGEO-Z"] = (z, "[m] station geocentric Z")
+        hdr["OBSGEO-L"] = (float(wrap_lon(lon)), "[deg] station lon, east + (IAU 1976)")
+        hdr["OBSGEO-B"] = (lat, "[deg] station lat (IAU 1976 ellips.)")
+        hdr["OBSGEO-H"] = (h, "[m] station height (IAU 1976 ellips.)")
     return hdr
+
+
+#: the ellipsoid wcslib checks OBSGEO-B/L/H against OBSGEO-X/Y/Z with (IAU 1976)
+IAU1976_A_M, IAU1976_INV_F = 6378140.0, 298.257
+
+
+def geodetic_iau1976(x, y, z) -> tuple[float, float, float]:
+    """Geocentric (m) → geodetic (lon deg, lat deg, h m) on the IAU 1976 ellipsoid, the one
+    wcslib uses to check ``OBSGEO-B/L/H`` against ``OBSGEO-X/Y/Z`` (to 1 m): writing both
+    with it lets ``astropy.wcs.WCS`` read the header without a ``FITSFixedWarning``. (On
+    WGS84 the height differs by ≈ 3 m; the station's WGS84 coordinates are ``ZA_GLAT``/
+    ``ZA_GLON`` and the exact geocentric triple.)"""
+    a = IAU1976_A_M
+    f = 1.0 / IAU1976_INV_F
+    e2 = f * (2.0 - f)
+    p = math.hypot(x, y)
+    lon = math.degrees(math.atan2(y, x))
+    lat = math.atan2(z, p * (1.0 - e2))
+    h = 0.0
+    for _ in range(10):
+        n = a / math.sqrt(1.0 - e2 * math.sin(lat) ** 2)
+        h = p / math.cos(lat) - n
+        lat = math.atan2(z, p * (1.0 - e2 * n / (n + h)))
+    return lon, math.degrees(lat), h
 
 
 def refraction_keywords(hdr, refraction, source=None) -> fits.Header:
@@ -499,6 +523,7 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
         "error_parameters": d["error_parameters"],
         "frames": frames,
         "tan_fix": None,
+        "tan_fix_explained": None,
         "tan": None,
         "time_utc": {"mean": _mean_time(times), "frames": times},
         "covariance": {
@@ -533,6 +558,9 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
     if tan is not None:
         td = tan.to_dict()
         doc["tan_fix"] = td["fix"]
+        from zenith_astrometry.tanfit import explain_tan_fix
+
+        doc["tan_fix_explained"] = explain_tan_fix(td["fix"], solution)
         doc["tan"] = {k: td[k] for k in ("tan", "tan_sip", "tan_weighted") if k in td}
         doc["tan"]["proj_point"] = td["proj_point"]
     return doc
