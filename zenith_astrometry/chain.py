@@ -994,6 +994,7 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
     from zenith_astrometry.apparent import iers_version
     from zenith_astrometry.camera import FrameState
     from zenith_astrometry.solver import fit_cycle, fit_frame
+    from zenith_astrometry.tiltcal import budget_table
 
     opts = as_options(options)
     skipped = list(skipped)
@@ -1029,7 +1030,7 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
     frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path}
                   for fs in frames}
     sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info,
-                    budget=opts.instrument.get("budget"), **solver_kw)
+                    budget=budget_table(opts.instrument), **solver_kw)
     tan = None
     if opts.tan and geodetic is not None:
         from zenith_astrometry.tanfit import tan_comparison
