@@ -14,9 +14,6 @@ from zenith_astrometry import extraction, frames, simulate
 from zenith_astrometry.cli import main
 from zenith_astrometry.sidecars import read_scamp_head
 
-pytest.importorskip("zenith_astrometry.identify",
-                    reason="identification (zenith_astrometry.identify, issue 4) not available")
-
 
 @pytest.fixture(scope="module")
 def cycle(tmp_path_factory):

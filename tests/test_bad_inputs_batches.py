@@ -16,8 +16,6 @@ from zenith_astrometry.camera import CameraModel
 from zenith_astrometry.cli import main
 from zenith_astrometry.simstars import cycle_rotations, simulate_star_table
 
-pytest.importorskip("zenith_astrometry.identify")
-
 # small frames, few bright stars, a light identification (as tests/test_campaign.py)
 OPTIONS = {"prepare": {"keep_data": False, "identify_options": {"n_det": 15}},
            "solve": {"compare_tan": False}}

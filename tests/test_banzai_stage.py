@@ -164,9 +164,6 @@ def _need_catalogue():
 
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
-    pytest.importorskip("zenith_astrometry.identify",
-                        reason="identification (zenith_astrometry.identify, issue 4) not "
-                        "available")
     _need_catalogue()
     from zenith_astrometry import simulate
 
@@ -318,8 +315,6 @@ def test_stage_solves_a_telescope_frame_off_the_zenith(db, tmp_path):
     """BANZAI's frames come from telescopes pointing anywhere: a field 20° from the header
     site's zenith still gets a WCS within the stated error (the model's 'station' is then the
     pointing direction, and there is no deflection of the vertical to report)."""
-    pytest.importorskip("zenith_astrometry.identify",
-                        reason="identification (zenith_astrometry.identify) not available")
     _need_catalogue()
     from zenith_astrometry import simulate
 

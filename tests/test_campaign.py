@@ -21,8 +21,6 @@ pytestmark = [
     pytest.mark.filterwarnings(
         "ignore:Exception ignored in. <socket.socket:pytest.PytestUnraisableExceptionWarning"),
 ]
-pytest.importorskip("zenith_astrometry.identify",
-                    reason="identification (zenith_astrometry.identify, issue 4) not available")
 
 def _need_catalogue():
     from zenith_astrometry import catalog

@@ -7,8 +7,6 @@ import pytest
 
 from zenith_astrometry.catalog import default_store_path
 
-pytest.importorskip("zenith_astrometry.identify", reason="identification not built yet")
-
 
 def _catalog_available():
     path, _ = default_store_path()

@@ -235,7 +235,6 @@ def test_cli_bad_input(capsys):
 
 def test_catalog_field_with_a_given_star_table():
     """Real-catalogue path: apparent places of a star table around the zenith (offline)."""
-    pytest.importorskip("zenith_astrometry.apparent")
     from astropy import units as u
     from astropy.coordinates import AltAz, EarthLocation, SkyCoord
     from astropy.table import Table
@@ -282,7 +281,6 @@ def test_analyse_spread_of_tilt_type_cases_within_bound():
 def test_catalog_field_from_the_store_against_astropy_altaz():
     """The default store's stars at the paper's instant: ≈ 170 per position, and each star's
     distance from the pivot is F·tan z with z from astropy's AltAz (an independent route)."""
-    pytest.importorskip("zenith_astrometry.apparent")
     from astropy import units as u
     from astropy.coordinates import AltAz, EarthLocation, SkyCoord
     from astropy.time import Time

@@ -577,26 +577,10 @@ def _zenith_icrs(site, time):
 
 def _apparent_vectors(stars, site, time):
     """Unrefracted apparent topocentric Earth-fixed unit vectors (n, 3) at ``time``."""
-    try:
-        from zenith_astrometry import apparent
-    except ImportError:
-        apparent = None
-    if apparent is not None and hasattr(apparent, "apparent_places"):
-        tab = apparent.apparent_places(stars, site, time, **_apparent_no_refraction_kw(apparent))
-        return unit_vector(np.asarray(tab["lon"], float), np.asarray(tab["lat"], float))
-    return _astropy_apparent_vectors(stars, site, time)
+    from zenith_astrometry import apparent
 
-
-def _apparent_no_refraction_kw(apparent_module):
-    """Keyword arguments that ask ``apparent_places`` for unrefracted directions."""
-    import inspect
-
-    params = inspect.signature(apparent_module.apparent_places).parameters
-    if "pressure_hpa" in params:
-        return {"pressure_hpa": 0.0}
-    if "refraction" in params:
-        return {"refraction": None}
-    return {}
+    tab = apparent.apparent_places(stars, site, time, refraction=None)
+    return unit_vector(np.asarray(tab["lon"], float), np.asarray(tab["lat"], float))
 
 
 def _astropy_apparent_vectors(stars, site, time):
