@@ -10,6 +10,7 @@ import shutil
 import numpy as np
 import pytest
 from astropy.table import Table
+from helpers import need_catalogue
 
 from zenith_astrometry import atomic, campaign, simulate, validate
 from zenith_astrometry.camera import CameraModel
@@ -21,19 +22,9 @@ OPTIONS = {"prepare": {"keep_data": False, "identify_options": {"n_det": 15}},
            "solve": {"compare_tan": False}}
 
 
-def _need_catalogue():
-    from zenith_astrometry import catalog
-    from zenith_astrometry.exceptions import CatalogError
-
-    try:
-        catalog.open_store()
-    except CatalogError as exc:
-        pytest.skip(f"the catalogue store is not built here ({exc})")
-
-
 @pytest.fixture(scope="module")
 def night(tmp_path_factory):
-    _need_catalogue()
+    need_catalogue()
     folder = tmp_path_factory.mktemp("night")
     for k, start in enumerate(["2025-07-15T20:00:00", "2025-07-15T20:10:00"]):
         sc = simulate.scenario("two-position", size=256, mag_limit=9.0, start_utc=start)

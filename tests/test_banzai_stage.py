@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from astropy.io import fits
 from astropy.table import Table
+from helpers import need_catalogue
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "plugins", "banzai"))
@@ -152,19 +153,9 @@ def test_banzai_stage_sequence_runs_offline_with_sqlite(db, tmp_path):
 # --- solving simulated zenith-camera frames -----------------------------------------------
 
 
-def _need_catalogue():
-    from zenith_astrometry import catalog
-    from zenith_astrometry.exceptions import CatalogError
-
-    try:
-        catalog.open_store()
-    except CatalogError as exc:
-        pytest.skip(f"the catalogue store is not built here ({exc})")
-
-
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
-    _need_catalogue()
+    need_catalogue()
     from zenith_astrometry import simulate
 
     folder = tmp_path_factory.mktemp("bzsim")
@@ -315,7 +306,7 @@ def test_stage_solves_a_telescope_frame_off_the_zenith(db, tmp_path):
     """BANZAI's frames come from telescopes pointing anywhere: a field 20° from the header
     site's zenith still gets a WCS within the stated error (the model's 'station' is then the
     pointing direction, and there is no deflection of the vertical to report)."""
-    _need_catalogue()
+    need_catalogue()
     from zenith_astrometry import simulate
 
     # no refraction on either side, so that the comparison is about geometry only

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from astropy.io import fits
 from astropy.table import Table
+from helpers import need_catalogue
 
 from zenith_astrometry import campaign, simulate
 from zenith_astrometry.cli import main
@@ -22,16 +23,6 @@ pytestmark = [
         "ignore:Exception ignored in. <socket.socket:pytest.PytestUnraisableExceptionWarning"),
 ]
 
-def _need_catalogue():
-    from zenith_astrometry import catalog
-    from zenith_astrometry.exceptions import CatalogError
-
-    try:
-        catalog.open_store()
-    except CatalogError as exc:
-        pytest.skip(f"the catalogue store is not built here ({exc})")
-
-
 # small frames, few bright stars, a light identification: the whole module runs in seconds
 # (the TAN comparison fits are the annotate tests' business)
 OPTIONS = {"prepare": {"keep_data": False, "identify_options": {"n_det": 15}},
@@ -41,7 +32,7 @@ STARTS = ["2025-07-15T20:00:00", "2025-07-15T20:10:00"]
 
 @pytest.fixture(scope="module")
 def night(tmp_path_factory):
-    _need_catalogue()
+    need_catalogue()
     folder = tmp_path_factory.mktemp("night")
     truth = []
     for k, start in enumerate(STARTS):

@@ -18,15 +18,9 @@ def test_user_error_is_one_line_and_exit_2(capsys, tmp_path):
 
 
 def test_json_is_one_document(capsys):
-    import pytest
+    from helpers import need_catalogue
 
-    from zenith_astrometry import catalog
-    from zenith_astrometry.exceptions import CatalogError
-
-    try:
-        catalog.open_store()
-    except CatalogError as exc:
-        pytest.skip(f"the catalogue store is not built here ({exc})")
+    need_catalogue()
     rc = main(["stars", "--site=-33.9,-70.7,2500", "--time", "2024-03-01T03:00:00",
                "--radius", "0.3", "--json"])
     out, _ = capsys.readouterr()

@@ -20,10 +20,10 @@ import pytest
 from astropy.io import fits
 from astropy.time import Time
 from astropy.wcs import WCS
+from helpers import need_catalogue
 
 from zenith_astrometry import apparent, catalog, frames, simulate, stage
 from zenith_astrometry.cli import main
-from zenith_astrometry.exceptions import CatalogError
 
 #: bound of the true-pixel rms of every written WCS (px), over all frames of a door
 RMS_BOUND = 0.005
@@ -31,16 +31,9 @@ RMS_BOUND = 0.005
 FIX_BOUND = 0.001
 
 
-def _need_catalogue():
-    try:
-        catalog.open_store()
-    except CatalogError as exc:
-        pytest.skip(f"the catalogue store is not built here ({exc})")
-
-
 @pytest.fixture(scope="module")
 def cycle(tmp_path_factory):
-    _need_catalogue()
+    need_catalogue()
     root = tmp_path_factory.mktemp("doors")
     sc = simulate.scenario("paper", size=512, positions=8, direction="cw",
                            anomalous_refraction_arcsec=0.0, time_jitter_ms=0.0,

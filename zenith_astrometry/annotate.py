@@ -485,7 +485,8 @@ def write_json_atomic(path, doc) -> None:
     atomic.write_json(path, doc)
 
 
-def _mean_time(times):
+def mean_time(times):
+    """The mean of UTC ISO instants (TAI arithmetic), as an ISO UTC string; None if none."""
     from astropy.time import Time
 
     ok = [t for t in times if t]
@@ -525,7 +526,7 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
         "tan_fix": None,
         "tan_fix_explained": None,
         "tan": None,
-        "time_utc": {"mean": _mean_time(times), "frames": times},
+        "time_utc": {"mean": mean_time(times), "frames": times},
         "covariance": {
             "station": {"names": ["lat", "lon_sky"], "unit": "arcsec2",
                         "matrix": csky.tolist()},

@@ -860,7 +860,9 @@ class CycleResult:
     @property
     def report(self) -> dict:
         sol = self.solution
-        return {"n_frames": len(self.frames), "time_utc": _mean_time(
+        from zenith_astrometry.annotate import mean_time
+
+        return {"n_frames": len(self.frames), "time_utc": mean_time(
             [f.time.utc.isot for f in self.frames]), "notes": list(sol.notes) + self.notes,
                 "station": sol.station(), "dov": sol.dov()}
 
@@ -904,16 +906,6 @@ class CycleResult:
         doc["n_excluded_flagged"] = int(sum(f.prepared.n_excluded for f in self.frames))
         doc["excluded_flags"] = list(self.options.exclude_flags)
         return doc
-
-
-def _mean_time(times):
-    from astropy.time import Time
-
-    ok = [t for t in times if t]
-    if not ok:
-        return None
-    t = Time(ok, scale="utc")
-    return Time(np.mean(t.tai.mjd), format="mjd", scale="tai").utc.isot
 
 
 def _nominal_model(frames: list[FrameStars], opts: ChainOptions):
