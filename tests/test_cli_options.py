@@ -185,7 +185,7 @@ def test_reduce_quiet_prints_nothing_but_errors(cycle, capsys):
     bad = root / "broken.fits"
     bad.write_bytes(b"this is not FITS")                     # a warning without -q
     argv = ["reduce", *frames, str(bad), "--out", str(root / "q"), "--catalog",
-            str(root / "cat.ecsv")]
+            str(root / "cat.ecsv"), "--config", os.path.join(ROOT, "examples", "paper-dzc.toml")]
     assert main([*argv, "-q"]) == 0
     cap = capsys.readouterr()
     assert cap.out == "" and cap.err == ""

@@ -236,6 +236,10 @@ def _run(args) -> int:
     log.debug("%s %s %s; Python %s", PROG, __version__, args.command, sys.version.split()[0])
     t0 = time.perf_counter()
     try:
+        if getattr(args, "config", None):  # the instrument file, checked once before any frame
+            from zenith_astrometry.frames import load_instrument
+
+            load_instrument(args.config)
         if args.quiet and not json_out:
             with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):
                 rc = int(args._module.run(args) or 0)

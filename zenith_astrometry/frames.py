@@ -86,11 +86,8 @@ FIELDS: dict[str, tuple[str, ...]] = {
     "gain": ("GAIN", "EGAIN"),
 }
 
-_INSTRUMENT_TABLES = {"keywords", "defaults", "tiltmeter", "image"}
 _TILT_KEYS = {"sign_x", "sign_y", "scale_x", "scale_y", "rotation_deg", "rotation_x_deg",
               "rotation_y_deg", "zero_x_arcsec", "zero_y_arcsec"}
-_IMAGE_KEYS = {"hdu", "channel", "saturation", "gain"}
-_DEFAULT_KEYS = set(FIELDS) | {"time_offset_s", "site_lon_sign"}
 
 
 @dataclass
@@ -288,7 +285,8 @@ class Tiltmeter:
 
 
 def load_instrument(path) -> dict:
-    """Read and check an instrument TOML file (see ``docs/frames.md``)."""
+    """Read and check an instrument TOML file (path or dict; see ``docs/frames.md`` and
+    :mod:`zenith_astrometry.instrument`, the schema of every table and key)."""
     if path is None:
         return {}
     if isinstance(path, dict):
@@ -301,16 +299,11 @@ def load_instrument(path) -> dict:
             raise InputError(f"instrument file {path} does not exist") from None
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"instrument file {path} is not valid TOML: {exc}") from None
-    unknown = set(cfg) - _INSTRUMENT_TABLES - {"name", "camera", "extraction", "identify"}
-    if unknown:
-        raise InputError(f"instrument file {path}: unknown table(s) {sorted(unknown)}; "
-                         f"expected {sorted(_INSTRUMENT_TABLES)}")
-    for table, allowed in (("keywords", set(FIELDS)), ("defaults", _DEFAULT_KEYS),
-                           ("tiltmeter", _TILT_KEYS), ("image", _IMAGE_KEYS)):
-        bad = set(cfg.get(table, {})) - allowed
-        if bad:
-            raise InputError(f"instrument file {path}: unknown key(s) {sorted(bad)} in "
-                             f"[{table}]")
+    # Every table and key of every command ([solver] and [reduce] included): the schema
+    # of zenith_astrometry.instrument (docs/frames.md).
+    from zenith_astrometry.instrument import validate
+
+    validate(cfg, "instrument settings" if isinstance(path, dict) else f"instrument file {path}")
     try:
         Tiltmeter.from_table(cfg.get("tiltmeter", {}))
     except InputError as exc:
