@@ -306,6 +306,10 @@ def load_instrument(path) -> dict:
     validate(cfg, "instrument settings" if isinstance(path, dict) else f"instrument file {path}")
     try:
         Tiltmeter.from_table(cfg.get("tiltmeter", {}))
+        if "budget" in cfg:
+            from zenith_astrometry.budget import budget_config
+
+            budget_config(cfg["budget"])
     except InputError as exc:
         raise InputError(f"instrument file {path}: {exc}") from None
     return cfg

@@ -15,6 +15,7 @@ Tables (docs/frames.md lists every key):
 * ``[camera]`` — the nominal camera model's constants (``CameraModel`` fields);
 * ``[extraction]``, ``[identify]`` — options of ``extraction.extract`` and
   ``identify.identify_frame``;
+* ``[budget]`` — the systematic error budget's σ (``zenith_astrometry.budget``);
 * ``[solver]``, ``[reduce]`` — options of the compensator and of the reduction chain.
 
 ``python -m zenith_astrometry.instrument`` prints the schema as the Markdown table of
@@ -111,6 +112,14 @@ def _fields():
     return FIELDS
 
 
+def _budget_keys() -> dict[str, Key]:
+    from zenith_astrometry.budget import BUDGET_DEFAULTS
+
+    return {k: Key("number", unit, "from the IERS table's age" if default is None else default,
+                   "a term of the systematic budget, ≥ 0 (the [budget] table above)")
+            for k, (default, unit, _source) in BUDGET_DEFAULTS.items()}
+
+
 def _build_schema() -> dict[str, dict[str, Key]]:
     fields = _fields()
     keywords = {name: Key("string", "", " / ".join(fields[name]),
@@ -183,6 +192,8 @@ def _build_schema() -> dict[str, dict[str, Key]]:
                                    "relative tolerance of the plate scale"),
             "n_det": Key("integer", "", 30, "brightest detections used for the triangles"),
         },
+        # the systematic budget's σ (zenith_astrometry.budget checks them further)
+        "budget": _budget_keys(),
         "solver": {
             "mode": Key("choice", "", "lm", "lm (Levenberg–Marquardt) or paper",
                         ("lm", "paper")),
@@ -198,6 +209,10 @@ def _build_schema() -> dict[str, dict[str, Key]]:
             "fix_pivot": Key("boolean", "", False, "hold the pivot (only when degenerate)"),
             "floor": Key("floor", "px", "estimate",
                          "error floor added to every centroid σ (REML estimate)"),
+            "frame_components": Key("choice", "", "auto",
+                                    "per-frame common error: one isotropic component, or one "
+                                    "per direction (auto: directional from 6 frames on)",
+                                    ("auto", "isotropic", "directional")),
         },
         "reduce": {
             "method": Key("choice", "", "sep", "extraction engine", ("sep", "photutils")),
