@@ -148,6 +148,10 @@ def _build_schema() -> dict[str, dict[str, Key]]:
             "rotation_y_deg": Key("number", "deg", 0.0, "further rotation of Y's axis"),
             "zero_x_arcsec": Key("number", "arcsec", 0.0, "zero offset of X's reading"),
             "zero_y_arcsec": Key("number", "arcsec", 0.0, "zero offset of Y's reading"),
+            "sigma_scale": Key("number", "1", "none (not calibrated)",
+                               "1σ of the calibrated scale factors, relative"),
+            "sigma_rotation_deg": Key("number", "deg", "none (not calibrated)",
+                                      "1σ of the calibrated axis orientations"),
         },
         "image": {
             "hdu": Key("hdu", "", "the first image HDU", "FITS HDU (index or EXTNAME)"),
