@@ -26,9 +26,13 @@ pip_install() {
 }
 python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 # BANZAI adapter (docs/plugins.md): lco-banzai without its dependencies (they pull torch),
-# then the short list its stage and frame classes import (the `banzai` extra).
+# then the short list that its frame classes and ordered stages import (the `banzai` extra;
+# all stages but CosmicRayDetector, which needs torch).
 pip_install --no-deps 'lco-banzai==1.40.*'
 pip_install -e '.[test,dask,banzai]'
-python -c 'import zenith_astrometry' >/dev/null
+# The BANZAI stage itself (plugins/banzai: zenith_astrometry_banzai and the
+# zenith-banzai-reduce-individual-frame command).
+pip_install -e plugins/banzai
+python -c 'import zenith_astrometry, zenith_astrometry_banzai' >/dev/null
 # The embedded default catalogue (Gaia DR3 to V 10.5, docs/catalog.md) into catalog_cache/.
 zenith-astrometry catalog build --default

@@ -38,8 +38,12 @@ from zenith_astrometry.exceptions import ZenithError
 
 __all__ = [
     "BANZAI_SITE_KEYWORDS",
+    "STAGE_NAME",
+    "TORCH_STAGES",
     "ZenithWCSSolver",
     "ordered_stages",
+    "torch_stages_available",
+    "use_in_banzai_settings",
 ]
 
 logger = get_logger()
@@ -57,21 +61,59 @@ _WCS_PREFIXES = ("CTYPE", "CRPIX", "CRVAL", "CDELT", "CUNIT", "CROTA", "CD1_", "
                  "LATPOLE", "WCSAXES", "WCSNAME", "RADESYS", "EQUINOX")
 
 
-def ordered_stages(stages=None) -> list[str]:
+#: BANZAI stages that need torch (``cosmic-conn``): left out where it is not installed
+TORCH_STAGES = ("banzai.cosmic.CosmicRayDetector",)
+
+
+def torch_stages_available() -> bool:
+    """Whether BANZAI's torch-based stages can run here (``cosmic_conn`` importable)."""
+    import importlib.util
+
+    return importlib.util.find_spec("cosmic_conn") is not None
+
+
+def ordered_stages(stages=None, *, exclude=None) -> list[str]:
     """BANZAI's ordered stage list with ``banzai.astrometry.WCSSolver`` replaced by ours.
 
     Parameters
     ----------
     stages : list of dotted stage names (default: ``banzai.settings.ORDERED_STAGES``).
+    exclude : stage names to leave out. Default: :data:`TORCH_STAGES`
+        (``CosmicRayDetector``) where ``cosmic_conn`` (and so torch) is not installed,
+        nothing where it is. Pass ``exclude=()`` to keep every stage.
     """
     if stages is None:
         from banzai import settings
 
         stages = settings.ORDERED_STAGES
-    out = [STAGE_NAME if s == "banzai.astrometry.WCSSolver" else s for s in stages]
+    if exclude is None:
+        exclude = () if torch_stages_available() else TORCH_STAGES
+    out = [STAGE_NAME if s == "banzai.astrometry.WCSSolver" else s for s in stages
+           if s not in exclude]
     if STAGE_NAME not in out:
         raise ValueError("the stage list has no banzai.astrometry.WCSSolver to replace")
     return out
+
+
+def use_in_banzai_settings(settings=None, *, exclude=None) -> list[str]:
+    """Put our stage in place of ``WCSSolver`` in ``banzai.settings.ORDERED_STAGES`` itself
+    (in place, for BANZAI's own commands, which read that module), with the stages of
+    :func:`ordered_stages`'s ``exclude`` left out; returns the new list.
+
+    The runtime-context options of :class:`ZenithWCSSolver` are taken from the environment
+    where they are not set in the settings: ``ZENITH_INSTRUMENT`` (an instrument TOML file,
+    docs/frames.md) and ``ZENITH_SIP_ORDER``.
+    """
+    import os
+
+    if settings is None:
+        from banzai import settings
+    settings.ORDERED_STAGES = ordered_stages(settings.ORDERED_STAGES, exclude=exclude)
+    for name in ("ZENITH_INSTRUMENT", "ZENITH_SIP_ORDER"):
+        if not hasattr(settings, name) and os.environ.get(name):
+            value = os.environ[name]
+            setattr(settings, name, int(value) if name == "ZENITH_SIP_ORDER" else value)
+    return settings.ORDERED_STAGES
 
 
 def _merged_header(image) -> fits.Header:
