@@ -67,7 +67,7 @@ def _blank_header():
 def test_ordered_stages_replaces_wcssolver():
     from banzai import settings
 
-    stages = zb.ordered_stages()
+    stages = zb.ordered_stages(exclude=())  # every stage (CosmicRayDetector: docs/plugins.md)
     i = settings.ORDERED_STAGES.index("banzai.astrometry.WCSSolver")
     assert stages[i] == zb.STAGE_NAME
     assert stages[:i] == settings.ORDERED_STAGES[:i]
