@@ -33,9 +33,9 @@ def load_config(path) -> tuple[dict, dict, dict]:
 
     Returns (instrument config, solver options, reduce options).
     """
-    opts = chain.ChainOptions.from_config(path)
-    red = {k: getattr(opts, k) for k in REDUCE_KEYS if hasattr(opts, k)}
-    return opts.instrument, dict(opts.solver), red
+    opts = chain.ChainOptions.from_config(path)          # validates every table
+    raw = chain._read_toml(path)
+    return opts.instrument, dict(raw.get("solver", {})), dict(raw.get("reduce", {}))
 
 
 @dataclass
