@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from astropy.io import fits
 from astropy.table import Table
+from helpers import need_catalogue
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "plugins", "banzai"))
@@ -67,7 +68,7 @@ def _blank_header():
 def test_ordered_stages_replaces_wcssolver():
     from banzai import settings
 
-    stages = zb.ordered_stages()
+    stages = zb.ordered_stages(exclude=())  # every stage (CosmicRayDetector: docs/plugins.md)
     i = settings.ORDERED_STAGES.index("banzai.astrometry.WCSSolver")
     assert stages[i] == zb.STAGE_NAME
     assert stages[:i] == settings.ORDERED_STAGES[:i]
@@ -152,22 +153,9 @@ def test_banzai_stage_sequence_runs_offline_with_sqlite(db, tmp_path):
 # --- solving simulated zenith-camera frames -----------------------------------------------
 
 
-def _need_catalogue():
-    from zenith_astrometry import catalog
-    from zenith_astrometry.exceptions import CatalogError
-
-    try:
-        catalog.open_store()
-    except CatalogError as exc:
-        pytest.skip(f"the catalogue store is not built here ({exc})")
-
-
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
-    pytest.importorskip("zenith_astrometry.identify",
-                        reason="identification (zenith_astrometry.identify, issue 4) not "
-                        "available")
-    _need_catalogue()
+    need_catalogue()
     from zenith_astrometry import simulate
 
     folder = tmp_path_factory.mktemp("bzsim")
@@ -241,7 +229,8 @@ def _check_wcs_against_catalogue(image, cyc, k, scale_arcsec):
     d = np.hypot(cx[:, None] - tx[None, :], cy[:, None] - ty[None, :])
     j = np.argmin(d, axis=1)
     near = (d[np.arange(len(cx)), j] < 1.0) & np.asarray(cat["za_used"], bool)
-    assert near.sum() >= 15
+    # (deblended CAT sources are identified but left out of the fit: the flagged-star policy)
+    assert near.sum() >= 10
     assert all(cat["za_id"][near] != "")
     with warnings.catch_warnings():  # astropy's datfix/obsfix notes on the full header
         warnings.simplefilter("ignore", FITSFixedWarning)
@@ -317,9 +306,7 @@ def test_stage_solves_a_telescope_frame_off_the_zenith(db, tmp_path):
     """BANZAI's frames come from telescopes pointing anywhere: a field 20° from the header
     site's zenith still gets a WCS within the stated error (the model's 'station' is then the
     pointing direction, and there is no deflection of the vertical to report)."""
-    pytest.importorskip("zenith_astrometry.identify",
-                        reason="identification (zenith_astrometry.identify) not available")
-    _need_catalogue()
+    need_catalogue()
     from zenith_astrometry import simulate
 
     # no refraction on either side, so that the comparison is about geometry only

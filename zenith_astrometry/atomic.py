@@ -18,6 +18,7 @@ import contextlib
 import errno
 import fcntl
 import json
+import math
 import os
 import shutil
 import signal
@@ -29,8 +30,9 @@ from pathlib import Path
 from zenith_astrometry.exceptions import InputError
 
 __all__ = ["MARKER", "Interrupted", "OutputTransaction", "atomic_path", "check_output_folder",
-           "checkpoint", "folder_lock", "output_folder", "read_marker", "savefig",
-           "write_bytes", "write_text"]
+           "check_writable", "checkpoint", "folder_lock", "json_text", "jsonable",
+           "output_folder", "read_marker", "savefig", "write_bytes", "write_json",
+           "write_table", "write_text"]
 
 
 @contextlib.contextmanager
@@ -150,6 +152,34 @@ def read_marker(folder) -> dict | None:
         return None
 
 
+def check_writable(folder, *, expected_bytes: int = 0, beside: bool = False,
+                   what: str = "the output folder") -> Path:
+    """A folder that exists or can be created, where a file can be created (``beside``:
+    in its parent, where a transaction's temporary folder goes) and ``expected_bytes``
+    (+ 1 MiB) are free. Cheap: call it before any computation. Returns the absolute path;
+    raises a one-line InputError."""
+    p = Path(os.path.abspath(os.fspath(folder)))
+    if p.exists() and not p.is_dir():
+        raise _error(f"{what} {p} exists and is not a folder")
+    if beside and p == p.parent:
+        raise _error(f"{what} {p} is a file-system root; choose a sub-folder")
+    base = _nearest_existing(p.parent if beside or not p.exists() else p)
+    if not base.is_dir():
+        raise _error(f"{what} {p} cannot be created: {base} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.zenith-probe-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise _error(f"cannot write {what} {p}: {exc.strerror or exc} ({base})") from None
+    free = shutil.disk_usage(base).free
+    need = int(expected_bytes) + FREE_MARGIN
+    if free < need:
+        raise _error(f"not enough space for {what} {p}: about {need / 1e6:.1f} MB needed, "
+                     f"{free / 1e6:.1f} MB free")
+    return p
+
+
 def check_output_folder(out_dir, *, expected_bytes: int = 0, overwrite: bool = False,
                         owner: str = "zenith-astrometry", inputs=(),
                         _holding_lock: bool = False) -> Path:
@@ -165,26 +195,7 @@ def check_output_folder(out_dir, *, expected_bytes: int = 0, overwrite: bool = F
 
     Returns the absolute path.
     """
-    p = Path(os.path.abspath(os.fspath(out_dir)))
-    if p.exists() and not p.is_dir():
-        raise _error(f"the output {p} exists and is not a folder")
-    if p == p.parent:
-        raise _error(f"the output folder {p} is a file-system root; choose a sub-folder")
-    base = _nearest_existing(p.parent)
-    if not base.is_dir():
-        raise _error(f"the output folder {p} cannot be created: {base} is not a folder")
-    try:
-        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.zenith-probe-", dir=base)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise _error(f"cannot write the output folder {p}: {exc.strerror or exc} "
-                     f"({base})") from None
-    free = shutil.disk_usage(base).free
-    need = int(expected_bytes) + FREE_MARGIN
-    if free < need:
-        raise _error(f"not enough space for the output folder {p}: about "
-                     f"{need / 1e6:.1f} MB needed, {free / 1e6:.1f} MB free")
+    p = check_writable(out_dir, expected_bytes=expected_bytes, beside=True)
     for f in inputs:
         fa = Path(os.path.abspath(os.fspath(f)))
         if fa == p or p in fa.parents:
@@ -417,3 +428,44 @@ def output_folder(out_dir, *, overwrite: bool = False, expected_bytes: int = 0,
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------------------------
+# strict JSON and tables
+# --------------------------------------------------------------------------------------------
+
+def jsonable(obj):
+    """``obj`` with numpy scalars/arrays turned into Python values and non-finite floats
+    into None, so that it serialises as strict JSON (RFC 8259: no NaN, no Infinity)."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def json_text(doc, indent: int | None = 1) -> str:
+    """One strict JSON document (see :func:`jsonable`), newline-terminated."""
+    return json.dumps(jsonable(doc), allow_nan=False, indent=indent) + "\n"
+
+
+def write_json(path, doc, indent: int | None = 1) -> None:
+    """Write ``doc`` as strict JSON to ``path`` atomically."""
+    write_text(path, json_text(doc, indent=indent))
+
+
+def write_table(table, path, format: str) -> None:
+    """Write an astropy Table to ``path`` atomically in ``format`` (e.g. ``"ascii.ecsv"``)."""
+    ext = os.path.splitext(os.fspath(path))[1] or ".tmp"
+    with atomic_path(path, suffix=ext) as tmp:
+        table.write(tmp, format=format, overwrite=True)
