@@ -18,6 +18,7 @@ import contextlib
 import errno
 import fcntl
 import json
+import math
 import os
 import shutil
 import signal
@@ -29,8 +30,9 @@ from pathlib import Path
 from zenith_astrometry.exceptions import InputError
 
 __all__ = ["MARKER", "Interrupted", "OutputTransaction", "atomic_path", "check_output_folder",
-           "check_writable", "checkpoint", "folder_lock", "output_folder", "read_marker", "savefig",
-           "write_bytes", "write_text"]
+           "check_writable", "checkpoint", "folder_lock", "json_text", "jsonable",
+           "output_folder", "read_marker", "savefig", "write_bytes", "write_json",
+           "write_table", "write_text"]
 
 
 @contextlib.contextmanager
@@ -426,3 +428,44 @@ def output_folder(out_dir, *, overwrite: bool = False, expected_bytes: int = 0,
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------------------------
+# strict JSON and tables
+# --------------------------------------------------------------------------------------------
+
+def jsonable(obj):
+    """``obj`` with numpy scalars/arrays turned into Python values and non-finite floats
+    into None, so that it serialises as strict JSON (RFC 8259: no NaN, no Infinity)."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def json_text(doc, indent: int | None = 1) -> str:
+    """One strict JSON document (see :func:`jsonable`), newline-terminated."""
+    return json.dumps(jsonable(doc), allow_nan=False, indent=indent) + "\n"
+
+
+def write_json(path, doc, indent: int | None = 1) -> None:
+    """Write ``doc`` as strict JSON to ``path`` atomically."""
+    write_text(path, json_text(doc, indent=indent))
+
+
+def write_table(table, path, format: str) -> None:
+    """Write an astropy Table to ``path`` atomically in ``format`` (e.g. ``"ascii.ecsv"``)."""
+    ext = os.path.splitext(os.fspath(path))[1] or ".tmp"
+    with atomic_path(path, suffix=ext) as tmp:
+        table.write(tmp, format=format, overwrite=True)
