@@ -44,6 +44,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
                  "astrometry.net .wcs (TAN-SIP) sidecars"),
     "campaign": ("campaign", "many cycles on dask.distributed: per-cycle fixes, table, plot"),
     "calibrate-tilt": ("calibrate_tilt", "tiltmeter scale factors and orientations from a run"),
+    "watch": ("watch", "reduce frames as the camera completes them: the running fix and its σ"),
 }
 
 #: the loggers that are "ours": INFO by default, DEBUG with -v, ERROR with -q

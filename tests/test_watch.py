@@ -1,0 +1,125 @@
+"""The watch command: a folder fed frame by frame (each file written in pieces, as a camera
+does) from a small simulated cycle; the final fix is reduce's over the same frames."""
+
+import json
+import os
+import shutil
+import threading
+import time
+
+import pytest
+
+from zenith_astrometry import chain
+from zenith_astrometry.simulate import scenario, simulate_cycle, synthetic_star_field
+from zenith_astrometry.watch import frame_is_complete, watch
+
+
+@pytest.fixture(scope="module")
+def cycle(tmp_path_factory):
+    """Four frames (0°, 90°, 180°, 270°) of a small paper-like cycle with a dense synthetic
+    catalogue (no catalogue store needed)."""
+    root = tmp_path_factory.mktemp("watchsim")
+    sc = scenario("paper", size=400, keep="scale", positions=8, direction="cw")
+    cat = synthetic_star_field(sc, seed=1, density_deg2=1500, mag_min=7)
+    simulate_cycle(sc, str(root / "frames"), seed=3, stars=cat, workers=1, progress=False)
+    frames = sorted(str(p) for p in (root / "frames").glob("frame_*.fits"))[0:7:2]
+    return frames, cat
+
+
+def open_bytes(path):
+    with open(path, "rb") as fh:
+        return fh.read()
+
+
+def _feed(frames, folder, pause=0.3, pieces=4):
+    """Copy the frames into ``folder`` one by one, each written in ``pieces`` with pauses
+    (a half-written file sits in the folder for a while)."""
+    for f in frames:
+        data = open_bytes(f)
+        target = os.path.join(folder, os.path.basename(f))
+        step = len(data) // pieces + 1
+        with open(target, "wb") as fh:
+            for k in range(0, len(data), step):
+                fh.write(data[k:k + step])
+                fh.flush()
+                time.sleep(pause)
+        time.sleep(pause)
+
+
+def test_frame_is_complete(cycle, tmp_path):
+    frames, _ = cycle
+    data = open_bytes(frames[0])
+    part = tmp_path / "part.fits"
+    part.write_bytes(data[: len(data) // 2])
+    assert not frame_is_complete(part)
+    part.write_bytes(data[:2880])          # the header only
+    assert not frame_is_complete(part)
+    part.write_bytes(data)
+    assert frame_is_complete(part)
+    (tmp_path / "junk.fits").write_bytes(b"not FITS at all")
+    assert not frame_is_complete(tmp_path / "junk.fits")
+
+
+def test_watch_fed_frame_by_frame_equals_reduce(cycle, tmp_path):
+    frames, cat = cycle
+    inbox = tmp_path / "inbox"
+    inbox.mkdir()
+    opts = chain.ChainOptions(catalog=cat, workers=1, sidecars=False)
+    feeder = threading.Thread(target=_feed, args=(frames, str(inbox)))
+    feeder.start()
+    try:
+        res = watch(inbox, tmp_path / "out", opts, target_sigma_arcsec=1e3,
+                    max_frames=len(frames), poll_s=0.05, stable_s=0.15)
+    finally:
+        feeder.join()
+    # every frame taken whole (a half-read frame would fail or differ), in order
+    assert [os.path.basename(r["file"]) for r in res.frames] == [os.path.basename(f)
+                                                                 for f in frames]
+    assert all(r["status"] == "reduced" for r in res.frames)
+    ref = chain.reduce_cycle(frames, None, opts, write=False)
+    a, b = res.result.solution.station(), ref.solution.station()
+    assert a["lat_deg"] == pytest.approx(b["lat_deg"], abs=1e-12)
+    assert a["lon_deg"] == pytest.approx(b["lon_deg"], abs=1e-12)
+    assert a["sigma_lat_arcsec"] == pytest.approx(b["sigma_lat_arcsec"], rel=1e-9)
+    doc = json.loads((tmp_path / "out" / "fix.json").read_text())
+    assert doc["station"]["lat_deg"] == pytest.approx(b["lat_deg"], abs=1e-12)
+    w = doc["watch"]
+    assert w["target_reached"] and w["target_reached_at_frame"] == 1
+    assert w["n_seen"] == len(frames)
+    assert (tmp_path / "out" / "fix_per_frame.png").exists()
+    for f in frames:
+        assert (tmp_path / "out" / os.path.basename(f)).exists()
+    # nothing half-written is left behind
+    assert not [n for n in os.listdir(tmp_path / "out") if n.endswith(".tmp")]
+
+
+def test_watch_bad_input(tmp_path):
+    from zenith_astrometry.exceptions import InputError, SolveError
+
+    with pytest.raises(InputError):
+        watch(tmp_path / "missing", tmp_path / "out")
+    (tmp_path / "in").mkdir()
+    with pytest.raises(InputError):
+        watch(tmp_path / "in", tmp_path / "in")
+    with pytest.raises(SolveError):
+        watch(tmp_path / "in", tmp_path / "out", idle_timeout_s=0.2, poll_s=0.05)
+
+
+def test_watch_command_json(cycle, tmp_path, capsys):
+    from zenith_astrometry.cli import main
+
+    frames, cat = cycle
+    inbox = tmp_path / "inbox"
+    inbox.mkdir()
+    for f in frames[:2]:
+        shutil.copy(f, inbox)
+    cat_path = tmp_path / "cat.ecsv"
+    cat.write(cat_path)
+    assert main(["watch", str(inbox), "--out", str(tmp_path / "out"), "--catalog",
+                 str(cat_path), "--max-frames", "2", "--stable", "0", "--poll", "0.05",
+                 "--target-sigma", "0.000001", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["n_frames"] == 2 and doc["watch"]["target_reached"] is False
+    assert main(["watch", str(tmp_path / "nope"), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1

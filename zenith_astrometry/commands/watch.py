@@ -1,0 +1,85 @@
+"""Reduce each frame as the camera completes it: the running station fix, its σ and the
+per-frame plot in --out, and a message when --target-sigma is reached.
+
+A frame (FITS, in name order) is taken when its size has been stable for --stable seconds
+and its FITS structure is complete (a partly written file is waited for, never read half).
+fix.json and fix_per_frame.png in --out are replaced atomically after every frame; at the
+end (--max-frames frames, --idle-timeout seconds without a new frame, or Ctrl-C) the
+cycle's annotated frames, sidecars, plots and fix.json are written, as `reduce` writes
+them. Progress and the running fix go to stderr; --json prints the final fix.json document
+(with its "watch" section) on stdout. Pixels are 0-based, x = column.
+"""
+
+from __future__ import annotations
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("folder", metavar="DIR", help="the folder the camera writes into")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output folder (running fix.json, plots, annotated frames)")
+    parser.add_argument("--target-sigma", type=float, default=None, metavar="ARCSEC",
+                        help="station σ (arcsec, the larger of Φ and Λ·cos Φ) at which to "
+                        "say that the cycle is good enough")
+    parser.add_argument("--stop-at-target", action="store_true",
+                        help="stop watching when the target σ is reached")
+    parser.add_argument("--max-frames", type=int, default=None, metavar="N",
+                        help="stop after N frames (e.g. the cycle's length)")
+    parser.add_argument("--idle-timeout", type=float, default=None, metavar="S",
+                        help="stop when no new frame has completed for S seconds")
+    parser.add_argument("--poll", type=float, default=0.5, metavar="S",
+                        help="polling interval (default 0.5 s)")
+    parser.add_argument("--stable", type=float, default=1.0, metavar="S",
+                        help="a file's size must stay unchanged this long (default 1 s)")
+    parser.add_argument("--config", metavar="FILE",
+                        help="instrument TOML (docs/frames.md) with optional [solver] and "
+                        "[reduce] tables (docs/cli.md)")
+    parser.add_argument("--catalog", metavar="TABLE",
+                        help="catalogue-star table (ECSV/FITS) instead of the catalogue store")
+    parser.add_argument("--json", action="store_true",
+                        help="print the final fix.json document on stdout")
+
+
+def run(args) -> int:
+    import os
+
+    from zenith_astrometry.chain import ChainOptions
+    from zenith_astrometry.commands import emit_json
+    from zenith_astrometry.exceptions import InputError
+    from zenith_astrometry.watch import watch
+
+    for name in ("max_frames",):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise InputError(f"--max-frames must be 1 or more, not {v}")
+    for name in ("poll", "stable", "idle_timeout"):
+        v = getattr(args, name)
+        if v is not None and not v >= 0:
+            raise InputError(f"--{name.replace('_', '-')} must be ≥ 0, not {v}")
+    cat = None
+    if args.catalog:
+        from astropy.table import Table
+
+        if not os.path.isfile(args.catalog):
+            raise InputError(f"no such catalogue table: {args.catalog}")
+        try:
+            cat = Table.read(args.catalog)
+        except Exception as exc:
+            raise InputError(f"cannot read the catalogue table {args.catalog}: {exc}") from exc
+    opts = ChainOptions.from_config(args.config, catalog=cat, workers=1)
+    res = watch(args.folder, args.out, opts, target_sigma_arcsec=args.target_sigma,
+                max_frames=args.max_frames, idle_timeout_s=args.idle_timeout,
+                poll_s=args.poll, stable_s=args.stable, stop_at_target=args.stop_at_target)
+    doc = res.document
+    if args.json:
+        emit_json(doc)
+        return 0
+    st = doc["station"]
+    w = doc["watch"]
+    print(f"{doc['n_frames']} frame(s) fitted, {len(doc['skipped'])} skipped; "
+          f"Φ = {st['lat_deg']:.8f}° ± {st['sigma_lat_arcsec']:.4f}″   "
+          f"Λ = {st['lon_deg']:.8f}° ± {st['sigma_lon_arcsec']:.4f}″")
+    if w["target_sigma_arcsec"] is not None:
+        print("target σ reached after frame " + str(w["target_reached_at_frame"])
+              if w["target_reached"] else "target σ not reached")
+    print(f"wrote {len(res.written)} file(s) to {os.path.abspath(args.out)}")
+    return 0
