@@ -923,7 +923,7 @@ def _catalog_cone(ra, dec, radius, mag_limit, store):
 def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint=None,
                    site=None, time=None, camera=None, rotation_deg=0.0, catalog=None,
                    store=None, mag_limit=None, epoch=None, sip_order=None,
-                   scale_tolerance=0.03, n_det=30) -> Identification:
+                   scale_tolerance=0.03, n_det=30, predict=True) -> Identification:
     """Identify the detections of one frame against the catalogue.
 
     Exactly one start: ``radec`` (ICRS deg) with ``scale_arcsec``; or ``wcs_hint`` (an
@@ -941,6 +941,8 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         (default: ``time`` if given, else the catalogue epoch).
     sip_order : TAN-SIP order of the final fit (default: 1 below 12 matches, 2 below 40,
         else 3).
+    predict : with the site start, identify by prediction first
+        (:func:`zenith_astrometry.predict.match_predicted`); False: pattern matching only.
 
     Returns
     -------
@@ -1031,7 +1033,7 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         else:
             dsig = np.where(np.isfinite(dsig), dsig, np.nanmedian(dsig))
     res = None
-    if start == "site":
+    if start == "site" and predict:
         # the zenith-camera case: nearest neighbour to the predicted pixels, the same odds
         # and refinement (zenith_astrometry.predict); pattern matching only if it fails
         from zenith_astrometry.matching import Transform
