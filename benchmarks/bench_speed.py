@@ -2,7 +2,7 @@
 
     nice -n 10 python benchmarks/bench_speed.py [--workdir /tmp/zenith_bench_speed]
         [--frames 8 16] [--size 4096] [--seed 1] [--solve-field-frames 2]
-        [--reduce-args "--workers 2"] [--compare BEFORE_fix.json]
+        [--reduce-args "--workers 2"] [--compare BEFORE_fix.json] [--watch 8]
 
 1. Simulates (once; kept in the work folder) a 16-frame `paper` cycle (docs/simulator.md,
    4096², catalogue stars from the store; `--synthetic-stars` without one).
@@ -18,7 +18,12 @@
    header's zenith at mid-exposure, radius 2°, 2.9–3.3″/px) on the first
    ``--solve-field-frames`` frames: wall time per frame, against reduce's per frame.
 4. Linearity: the per-frame cost of reduce between N = 8 and N = 16.
-5. ``--compare``: the station fix of the 16-frame reduce against another ``fix.json`` of the
+5. ``--watch N``: ``zenith-astrometry watch`` on a folder fed with the first N frames, one
+   every ``--cadence`` seconds (each file written in 4 pieces, 0.1 s apart): per frame
+   the latency of the per-frame work (read, extraction, identification, apparent places;
+   from the frame seen complete) and of the cycle re-fit with the running outputs, and
+   the final fix against reduce's over the same frames.
+6. ``--compare``: the station fix of the 16-frame reduce against another ``fix.json`` of the
    same frames (e.g. the chain before the speed work): differences in units of σ.
 
 The goals (issue 12): reduce ≤ 1.5 × the floor; peak RSS of one process ≤ 3 frames + 300 MiB
@@ -129,6 +134,55 @@ def solve_field(path, out_dir):
     return wall, one, tot, rc == 0 and solved
 
 
+def bench_watch(frames, args, env, rows):
+    import threading
+
+    inbox = os.path.join(args.workdir, "watch_in")
+    out = os.path.join(args.workdir, "watch_out")
+    for d in (inbox, out):
+        shutil.rmtree(d, ignore_errors=True)
+    os.makedirs(inbox)
+
+    def feed():
+        for f in frames:
+            with open(f, "rb") as fh:
+                data = fh.read()
+            step = len(data) // 4 + 1
+            with open(os.path.join(inbox, os.path.basename(f)), "wb") as fh:
+                for k in range(0, len(data), step):
+                    fh.write(data[k:k + step])
+                    fh.flush()
+                    time.sleep(0.1)
+            time.sleep(args.cadence)
+
+    th = threading.Thread(target=feed)
+    th.start()
+    path = os.path.join(args.workdir, "watch.json")
+    _wall, one, _tot, rc = run_measured(
+        [sys.executable, "-m", "zenith_astrometry", "watch", inbox, "--out", out,
+         "--max-frames", str(len(frames)), "--stable", "0.2", "--poll", "0.1", "--json"],
+        env=env, cwd=args.workdir, stdout_path=path)
+    th.join()
+    with open(path) as fh:
+        doc = json.load(fh)
+    fr = doc["watch"]["frames"]
+    lat = sorted(r["frame_latency_s"] for r in fr)
+    upd = sorted(r["update_latency_s"] for r in fr)
+    print(f"\nwatch ({len(frames)} frames, one every {args.cadence:g} s; exit {rc}, peak RSS "
+          f"{one:.0f} MiB): per-frame work median {lat[len(lat) // 2]:.2f} s, max "
+          f"{lat[-1]:.2f} s; re-fit + outputs median {upd[len(upd) // 2]:.2f} s, max "
+          f"{upd[-1]:.2f} s")
+    n = len(frames)
+    ref = os.path.join(args.workdir, f"reduce_{n}.json")
+    if os.path.exists(ref):
+        with open(ref) as fh:
+            a = json.load(fh)["station"]
+        b = doc["station"]
+        dlat = (b["lat_deg"] - a["lat_deg"]) * 3600
+        dlon = (b["lon_deg"] - a["lon_deg"]) * 3600
+        print(f"  final fix − reduce's ({n} frames): ΔΦ {dlat:+.2e}″, ΔΛ {dlon:+.2e}″")
+
+
 def machine():
     import platform
 
@@ -159,6 +213,9 @@ def main(argv=None):
     ap.add_argument("--solve-field-frames", type=int, default=2)
     ap.add_argument("--reduce-args", default="", help="extra arguments for reduce")
     ap.add_argument("--compare", help="fix.json of the same 16 frames to compare with")
+    ap.add_argument("--watch", type=int, default=0, metavar="N",
+                    help="feed N frames to `watch` and measure its latencies")
+    ap.add_argument("--cadence", type=float, default=4.0, help="seconds between frames")
     args = ap.parse_args(argv)
     os.makedirs(args.workdir, exist_ok=True)
     frames = simulate(args.workdir, args.size, args.seed, args.synthetic_stars)
@@ -215,6 +272,8 @@ def main(argv=None):
         dn = (b["lon_deg"] - a["lon_deg"]) * 3600 * c
         print(f"\nfix against {args.compare}: ΔΦ {dl:+.4f}″ ({dl / a['sigma_lat_arcsec']:+.3f} σ), "
               f"ΔΛ·cos Φ {dn:+.4f}″ ({dn / a['sigma_lon_arcsec']:+.3f} σ)")
+    if args.watch:
+        bench_watch(frames[:args.watch], args, env, rows)
     print(f"\nload average at end {os.getloadavg()}")
     return 0
 
