@@ -184,6 +184,8 @@ def _build_schema() -> dict[str, dict[str, Key]]:
             "background_box": Key("integer", "px", 64, "background mesh size"),
             "deblend": Key("boolean", "", True, "deblend touching stars"),
             "max_sources": Key("integer", "", "all", "keep the brightest N detections"),
+            "detection": Key("choice", "", "auto", "sep engine's detection (docs/frames.md)",
+                             ("auto", "sep", "measured")),
         },
         "identify": {
             "mag_limit": Key("number", "mag", "the store's", "faintest catalogue magnitude"),
@@ -195,6 +197,8 @@ def _build_schema() -> dict[str, dict[str, Key]]:
             "scale_tolerance": Key("number", "", 0.03,
                                    "relative tolerance of the plate scale"),
             "n_det": Key("integer", "", 30, "brightest detections used for the triangles"),
+            "predict": Key("boolean", "", True,
+                           "identify by prediction first (site, time and nominal optics)"),
         },
         # the systematic budget's σ (zenith_astrometry.budget checks them further)
         "budget": _budget_keys(),
