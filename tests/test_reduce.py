@@ -48,11 +48,12 @@ def test_reduce_cycle_end_to_end(sim, capsys, caplog):
     with open(out / "fix.json") as fh:
         assert json.load(fh)["station"] == doc["station"]
     assert [os.path.basename(s["file"]) for s in doc["skipped"]] == ["broken.fits"]
-    assert sorted(os.listdir(out)) == ["fix.json", "fix_per_frame.png", "frame_00.fits",
+    assert sorted(os.listdir(out)) == ["dov.csv", "dov.geojson", "fix.json",
+                                       "fix_per_frame.png", "frame_00.fits",
                                        "frame_02.fits", "frame_04.fits", "frame_06.fits",
                                        "quality_hist.png", "quality_mag.png",
                                        "quality_map.png", "quality_phase.png",
-                                       "residuals.png"]
+                                       "report.html", "residuals.png"]
     st, tr = doc["station"], sim["truth"]["station"]
     assert abs(st["lat_deg"] - tr["lat_deg"]) * 3600 < 4 * st["sigma_lat_arcsec"]
     cphi = math.cos(math.radians(tr["lat_deg"]))

@@ -250,13 +250,23 @@ class FrameInputs:
         if self.tilts is not None and not isinstance(self.tilts, TiltSeries):
             self.tilts = read_tilt_series(self.tilts)
 
+    @classmethod
+    def from_options(cls, stations=None, station=None, events=None, tilts=None):
+        """From file paths (the CLI's ``--stations``, ``--station``, ``--events``,
+        ``--tilts``); None when none is given."""
+        if not any((stations, station, events, tilts)):
+            return None
+        return cls(register=stations, station=station, events=events, tilts=tilts)
+
     @property
     def empty(self) -> bool:
         return self.register is None and self.events is None and self.tilts is None
 
-    def apply(self, frame):
+    def apply(self, frame, tiltmeter=None):
         """Apply station, GNSS time and tilt (in that order) to a FrameData; returns the
-        register Station or None. Notes go to ``frame.notes``."""
+        register Station or None. Notes go to ``frame.notes``. ``tiltmeter`` (the
+        instrument's :class:`~zenith_astrometry.frames.Tiltmeter`) corrects the series'
+        raw readings when :attr:`tiltmeter` is not set."""
         station = None
         if self.register is not None:
             station = self.register.apply(frame, name=self.station)
@@ -281,7 +291,7 @@ class FrameInputs:
             if frame.time is None:
                 raise InputError(f"{frame.path}: no time to interpolate the tilt series at")
             rx, ry = self.tilts.at(frame.time)
-            tm = self.tiltmeter
+            tm = self.tiltmeter if self.tiltmeter is not None else tiltmeter
             if tm is None:
                 from zenith_astrometry.frames import Tiltmeter
 

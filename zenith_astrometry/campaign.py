@@ -354,11 +354,20 @@ def _solve_task(cycle: Cycle, extracted: list, out_dir: str, options: dict) -> d
                       wall_s=_time.perf_counter() - t0)
         return record
     try:
+        registered = {f.report["station"]["name"]: f.report["station"] for f in frames
+                      if f.report.get("station")}
+        if len(registered) > 1:
+            raise InputError(f"the frames of cycle {cycle.name} belong to different stations "
+                             f"of the register: {sorted(registered)}")
         result = stage.solve_cycle(frames, **options.get("solve", {}))
         cdir = os.path.join(out_dir, cycle.name)
         stage.write_cycle(result, cdir, skipped=skipped)
         record.update(status="ok", reason=None, summary=result.summary(),
-                      out_dir=cdir)
+                      out_dir=cdir, **_geodesy(result, frames, registered))
+        if options.get("plots", True):
+            from zenith_astrometry import plots
+
+            record["plots"] = plots.plot_cycle(result.solution, cdir, result.tan)
     except ZenithError as exc:
         record.update(status="failed", reason=str(exc))
     record["wall_s"] = _time.perf_counter() - t0
@@ -483,7 +492,12 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
     plot = None
     if any(r["status"] == "ok" for r in records):
         plot = os.path.join(out_dir, "fix_vs_time.png")
-        plot_fix_vs_time(table, plot)
+        refs = {r["station"]: r["reference_dov"] for r in records
+                if r["status"] == "ok" and r.get("reference_dov")}
+        plot_fix_vs_time(table, plot, reference=refs or None)
+    deliverables = _deliverables(records, out_dir) if any(
+        r["status"] == "ok" for r in records) else {"exchange": None, "geojson": None,
+                                                    "reports": {}}
     summary = {
         "n_cycles": len(cycles),
         "n_ok": sum(r["status"] == "ok" for r in records),
@@ -494,10 +508,55 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         "startup_s": startup,
         "table": os.path.join(out_dir, "cycles.ecsv"),
         "plot": plot,
+        "exchange": deliverables["exchange"],
+        "geojson": deliverables["geojson"],
+        "reports": deliverables["reports"],
         "cycles": [_cycle_json(r) for r in records],
     }
     _write_json(os.path.join(out_dir, "campaign.json"), summary)
     return summary
+
+
+def _geodesy(result, frames, registered) -> dict:
+    """What the exchange table and the report need beyond the summary: the register
+    station (its name replaces the campaign's station key), the geodetic coordinates the
+    DOV refers to, the height, the Φ–Λ correlation."""
+    dov = result.solution.dov() or {}
+    site = frames[0].frame.site
+    reg = next(iter(registered.values())) if registered else None
+    out = {"geodetic_lat_deg": dov.get("geodetic_lat_deg"),
+           "geodetic_lon_deg": dov.get("geodetic_lon_deg"),
+           "height_m": None if site is None else float(site.height.to_value("m")),
+           "corr_lat_lon": result.solution.station()["corr_lat_lon"],
+           "register_station": reg, "reference_dov": None if reg is None else
+           reg.get("reference_dov")}
+    if reg is not None:
+        out["station"] = reg["name"]
+    return out
+
+
+def _deliverables(records: list[dict], out_dir: str) -> dict:
+    """The exchange table ``dov.csv``, ``dov.geojson`` and one HTML report per night
+    (``report_<YYYY-MM-DD>.html``) of the solved cycles (docs/deliverables.md)."""
+    from zenith_astrometry import export, report
+
+    rows = export.campaign_rows([_cycle_json(r) for r in records])
+    entries = []
+    for r in records:
+        if r["status"] != "ok":
+            continue
+        try:
+            with open(os.path.join(r["out_dir"], "fix.json")) as fh:
+                doc = json.load(fh)
+        except (OSError, ValueError) as exc:
+            log.warning("cycle %s: no fix.json for the report: %s", r["cycle"], exc)
+            continue
+        entries.append(report.CycleEntry(r["cycle"], r.get("station"), doc,
+                                         plot_dir=r["out_dir"],
+                                         reference=r.get("reference_dov")))
+    return {"exchange": export.write_exchange_csv(rows, os.path.join(out_dir, "dov.csv")),
+            "geojson": export.write_geojson(rows, os.path.join(out_dir, "dov.geojson")),
+            "reports": report.write_night_reports(out_dir, entries)}
 
 
 def _cycle_json(r: dict) -> dict:
@@ -514,7 +573,11 @@ def _cycle_json(r: dict) -> dict:
         "sigma_xi_arcsec": s.get("sigma_xi_arcsec"),
         "sigma_eta_arcsec": s.get("sigma_eta_arcsec"),
         "n_stars": s.get("n_stars"), "n_rejected": s.get("n_rejected"),
-        "rms_px": s.get("rms_px"), "out_dir": r.get("out_dir"), "wall_s": r.get("wall_s"),
+        "rms_px": s.get("rms_px"), "corr_lat_lon": r.get("corr_lat_lon"),
+        "geodetic_lat_deg": r.get("geodetic_lat_deg"),
+        "geodetic_lon_deg": r.get("geodetic_lon_deg"), "height_m": r.get("height_m"),
+        "reference_dov": r.get("reference_dov"),
+        "out_dir": r.get("out_dir"), "wall_s": r.get("wall_s"),
         "cpu_s": (r.get("cpu_s") or 0.0) + (r.get("extract_cpu_s") or 0.0),
     }
 

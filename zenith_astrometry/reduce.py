@@ -88,6 +88,7 @@ class FrameStars:
     catalog_meta: dict = field(default_factory=dict)
     apparent_meta: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
+    station: object = None     # the register Station (stations.Station) or None
 
 
 def _nominal_camera(frame, cfg, shape=None):
@@ -124,8 +125,11 @@ def _header_wcs(header):
 
 def frame_stars(path, cfg=None, *, key=None, catalog=None, method="sep", mag_limit=None,
                 store=None, refraction="header", apparent_frame="itrs",
-                exclude_flags=EXCLUDE_FLAGS) -> FrameStars:
+                exclude_flags=EXCLUDE_FLAGS, inputs=None) -> FrameStars:
     """Read, extract, identify one frame and compute the apparent places of its stars.
+
+    ``inputs`` (:class:`zenith_astrometry.ancillary.FrameInputs`): station register, GNSS
+    event times and tilt series applied to the frame right after reading it.
 
     Raises InputError (unreadable), SolveError (no stars / not identifiable) or
     CatalogError (no catalogue).
@@ -140,6 +144,11 @@ def frame_stars(path, cfg=None, *, key=None, catalog=None, method="sep", mag_lim
         frame = read_frame(path, cfg)
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc}") from exc
+    station = None
+    if inputs is not None:
+        from zenith_astrometry.frames import Tiltmeter
+
+        station = inputs.apply(frame, Tiltmeter.from_table(cfg.get("tiltmeter", {})))
     notes = list(frame.notes)
     if frame.time is None:
         raise InputError(f"{path}: no time tag (DATE-AVG / DATE-OBS)")
@@ -255,7 +264,7 @@ def frame_stars(path, cfg=None, *, key=None, catalog=None, method="sep", mag_lim
     return FrameStars(path=str(path), key=key, stars=t, frame=frame,
                       n_detected=len(det), n_matched=len(t), shape=shape,
                       catalog_meta={k: cat.meta.get(k) for k in ("source", "release", "epoch")},
-                      apparent_meta=dict(app.meta), notes=notes)
+                      apparent_meta=dict(app.meta), notes=notes, station=station)
 
 
 @dataclass
@@ -280,7 +289,7 @@ def _out_name(path):
 
 
 def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
-                 write=True) -> ReduceResult:
+                 write=True, inputs=None) -> ReduceResult:
     """Reduce a cycle of frames: see the module docstring.
 
     Parameters
@@ -290,6 +299,8 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
     config : instrument TOML path or dict (docs/frames.md) with optional ``[solver]`` and
         ``[reduce]`` tables (docs/cli.md, section reduce).
     catalog : catalogue-star Table to use instead of the store (e.g. a simulator's field).
+    inputs : :class:`zenith_astrometry.ancillary.FrameInputs` (station register, GNSS event
+        log, tilt series; docs/deliverables.md), applied to every frame as it is read.
 
     Raises
     ------
@@ -323,7 +334,8 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
                              mag_limit=red.get("mag_limit"), store=red.get("store"),
                              refraction=red.get("refraction", "header"),
                              apparent_frame=red.get("apparent_frame", "itrs"),
-                             exclude_flags=tuple(red.get("exclude_flags", EXCLUDE_FLAGS)))
+                             exclude_flags=tuple(red.get("exclude_flags", EXCLUDE_FLAGS)),
+                             inputs=inputs)
         except (ZenithError, OSError, ValueError) as exc:
             reason = str(exc) or type(exc).__name__
             log.warning("%s skipped: %s", p, reason)
@@ -422,6 +434,13 @@ def _write_outputs(write, out_dir, fitted, sol, tan, red, provenance, iers, skip
             written.append(out)
             outputs[fs.key] = out
     doc = cycle_summary(sol, tan=tan, skipped=skipped, provenance=provenance, outputs=outputs)
+    stations = {fs.station.name: fs.station for fs in fitted if fs.station is not None}
+    doc["register_station"] = None
+    if len(stations) == 1:
+        doc["register_station"] = next(iter(stations.values())).to_dict()
+    elif len(stations) > 1:
+        raise InputError(f"the frames of one cycle belong to different stations of the "
+                         f"register: {sorted(stations)}")
     for f, fs in zip(doc["frames"], sorted(fitted, key=lambda s: s.key)):
         if str(f["frame"]) == fs.key:
             f["n_detected"] = fs.n_detected
@@ -433,7 +452,30 @@ def _write_outputs(write, out_dir, fitted, sol, tan, red, provenance, iers, skip
         path = os.path.join(out_dir, "fix.json")
         write_json_atomic(path, doc)
         written.append(path)
+        written.extend(_deliverables(out_dir, doc, fitted))
     return doc
+
+
+def _deliverables(out_dir, doc, fitted) -> list:
+    """The exchange table, GeoJSON point and HTML report of one cycle
+    (docs/deliverables.md)."""
+    from zenith_astrometry import export, report
+
+    reg = doc.get("register_station") or {}
+    height = reg.get("height_m")
+    if height is None and fitted[0].frame.site is not None:
+        height = float(fitted[0].frame.site.height.to_value("m"))
+    name = reg.get("name") or ""
+    cycle = os.path.basename(os.path.normpath(out_dir))
+    rows = [export.cycle_row(doc, station=name, cycle=cycle, height_m=height)]
+    paths = [export.write_exchange_csv(rows, os.path.join(out_dir, "dov.csv")),
+             export.write_geojson(rows, os.path.join(out_dir, "dov.geojson"))]
+    entry = report.CycleEntry(cycle, name or "station", doc, plot_dir=out_dir,
+                              reference=reg.get("reference_dov"))
+    paths.append(report.write_report(os.path.join(out_dir, "report.html"), [entry],
+                                     title=f"zenith_astrometry: cycle {cycle}"
+                                     + (f" at {name}" if name else "")))
+    return paths
 
 
 def plot_cycle(solution, out_dir, tan=None) -> list:

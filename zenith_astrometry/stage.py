@@ -341,7 +341,8 @@ class CycleResult:
 
 def prepare_frame(frame, *, header=None, sources=None, one_based=None, instrument=None,
                   name=None, radec=None, scale_arcsec=None, extract_options=None,
-                  identify_options=None, keep_data=True, **overrides) -> PreparedFrame:
+                  identify_options=None, keep_data=True, inputs=None,
+                  **overrides) -> PreparedFrame:
     """Read a frame, extract (or take) its stars and identify them.
 
     Parameters
@@ -356,6 +357,9 @@ def prepare_frame(frame, *, header=None, sources=None, one_based=None, instrumen
         ``identify.identify``.
     keep_data : keep the pixel array in the result (False for campaigns: less to move
         between workers; annotation re-reads the file).
+    inputs : :class:`zenith_astrometry.ancillary.FrameInputs` (station register, GNSS event
+        log, tilt series), applied to the frame before extraction; the register station's
+        name goes to ``report["station"]``.
 
     Raises
     ------
@@ -367,8 +371,14 @@ def prepare_frame(frame, *, header=None, sources=None, one_based=None, instrumen
 
     cfg = load_instrument(instrument)
     fd = as_frame(frame, header, instrument=cfg, name=name, **overrides)
+    station = None
+    if inputs is not None:
+        from zenith_astrometry.frames import Tiltmeter
+
+        station = inputs.apply(fd, Tiltmeter.from_table(cfg.get("tiltmeter", {})))
     det = _sources(sources, one_based)
-    report = {"file": str(fd.path), "notes": list(getattr(fd, "notes", []))}
+    report = {"file": str(fd.path), "notes": list(getattr(fd, "notes", [])),
+              "station": None if station is None else station.to_dict()}
     if det is None:
         det = extraction.extract(fd, **{**cfg.get("extraction", {}), **(extract_options or {})})
         report["source"] = "extraction"

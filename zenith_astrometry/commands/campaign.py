@@ -37,6 +37,18 @@ def add_arguments(parser):
                         help="a longer gap between frames starts a new cycle "
                              "(default: 5 x the median gap, at least 60 s)")
     parser.add_argument("--config", metavar="FILE", help="instrument TOML file")
+    parser.add_argument("--stations", metavar="FILE",
+                        help="station register (CSV or TOML, docs/deliverables.md): frames "
+                        "take their station by --station, else the STATION keyword, else "
+                        "the entry within 100 m of their OBSGEO")
+    parser.add_argument("--station", metavar="NAME",
+                        help="the register station of every frame")
+    parser.add_argument("--events", metavar="FILE",
+                        help="GNSS event log (CSV: file, utc): mid-exposure times that win "
+                        "over the headers'")
+    parser.add_argument("--tilts", metavar="FILE",
+                        help="tiltmeter series (CSV: utc, tilt_x, tilt_y arcsec), "
+                        "interpolated to each frame's mid-exposure")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true",
                         help="print the campaign summary as JSON on stdout")
@@ -59,7 +71,10 @@ def run(args) -> int:
         log.info("cycle %s: %d frames (%s)%s", c.name, len(c.files), c.station,
                  "; " + "; ".join(c.notes) if c.notes else "")
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    options = {"prepare": {"instrument": args.config, "keep_data": False}}
+    from zenith_astrometry.ancillary import FrameInputs
+
+    inputs = FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
+    options = {"prepare": {"instrument": args.config, "keep_data": False, "inputs": inputs}}
     summary = campaign.run_campaign(cycles, args.out, workers=workers,
                                     scheduler=args.scheduler, progress=not args.no_progress,
                                     options=options)

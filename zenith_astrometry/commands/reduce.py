@@ -23,6 +23,18 @@ def add_arguments(parser) -> None:
     parser.add_argument("--catalog", metavar="TABLE",
                         help="catalogue-star table (ECSV/FITS, docs/architecture.md) to use "
                         "instead of the catalogue store")
+    parser.add_argument("--stations", metavar="FILE",
+                        help="station register (CSV or TOML, docs/deliverables.md): frames "
+                        "take their station by --station, else the STATION keyword, else "
+                        "the entry within 100 m of their OBSGEO")
+    parser.add_argument("--station", metavar="NAME",
+                        help="the register station of every frame")
+    parser.add_argument("--events", metavar="FILE",
+                        help="GNSS event log (CSV: file, utc): mid-exposure times that win "
+                        "over the headers'")
+    parser.add_argument("--tilts", metavar="FILE",
+                        help="tiltmeter series (CSV: utc, tilt_x, tilt_y arcsec), "
+                        "interpolated to each frame's mid-exposure")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true",
                         help="print the fix.json document on stdout")
@@ -45,8 +57,11 @@ def run(args) -> int:
             cat = Table.read(args.catalog)
         except Exception as exc:
             raise InputError(f"cannot read the catalogue table {args.catalog}: {exc}") from exc
+    from zenith_astrometry.ancillary import FrameInputs
+
+    inputs = FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
     res = reduce_cycle(args.frames, args.out, args.config, catalog=cat,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, inputs=inputs)
     doc = res.doc
     if args.json:
         emit_json(doc)

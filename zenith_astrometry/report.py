@@ -1,0 +1,327 @@
+"""The per-night HTML report: one self-contained page per observing night.
+
+The page (docs/deliverables.md, "Report") holds, for every station observed that night:
+the cycles' fixes and DOV in a table; the night mean of ξ, η per station with its internal
+and external (√χ²ᵣ-scaled) σ; the comparison with the station register's reference DOV
+(difference, its σ, significance) when the register gives one; ξ and η against time; the
+σ budget of every cycle whose ``fix.json`` carries one; and per cycle the per-frame fix,
+the residual quiver and the quality plots. Plots are embedded as base64 PNG, so the file
+can be mailed or archived alone.
+
+The input is the cycles' ``fix.json`` documents (docs/cli.md) with the folder holding each
+cycle's plots (:func:`zenith_astrometry.plots.plot_cycle`), so ``reduce`` (one cycle) and
+``campaign`` (many) make the same report. A night is the local solar date at the station
+12 hours before the epoch: a night that runs past midnight is one night.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import html
+import math
+import os
+import tempfile
+
+import numpy as np
+
+from zenith_astrometry import __version__, atomic
+
+__all__ = ["CycleEntry", "night_key", "night_means", "write_night_reports", "write_report"]
+
+#: the cycle plots a report embeds, in this order, with their captions
+CYCLE_PLOTS = [
+    ("fix_per_frame.png", "fix per frame"),
+    ("residuals.png", "residuals at their pixels (all frames)"),
+    ("quality_map.png", "mean residual per sensor cell"),
+    ("quality_mag.png", "residuals against magnitude"),
+    ("quality_colour.png", "residuals against colour"),
+    ("quality_phase.png", "residuals against pixel phase"),
+    ("quality_hist.png", "normalised residuals against N(0, 1)"),
+]
+
+
+class CycleEntry:
+    """One cycle of a report: its name, station, ``fix.json`` document, plot folder and
+    the register's reference DOV (or None)."""
+
+    def __init__(self, name, station, doc, plot_dir=None, reference=None, notes=()):
+        self.name = str(name)
+        self.station = str(station or "")
+        self.doc = doc
+        self.plot_dir = plot_dir
+        self.reference = reference
+        self.notes = list(notes)
+
+    @property
+    def epoch(self) -> str | None:
+        return (self.doc.get("time_utc") or {}).get("mean")
+
+    @property
+    def dov(self) -> dict:
+        return self.doc.get("dov") or {}
+
+
+def night_key(epoch_utc: str, lon_deg: float) -> str:
+    """The night an epoch belongs to: the local solar date (UTC + λ/15 h) 12 h earlier,
+    ISO ``YYYY-MM-DD`` (the date on which the night began)."""
+    t = _dt.datetime.fromisoformat(str(epoch_utc).replace("Z", ""))
+    local = t + _dt.timedelta(hours=float(lon_deg) / 15.0) - _dt.timedelta(hours=12)
+    return local.date().isoformat()
+
+
+def _lon_of(entry: CycleEntry) -> float:
+    d = entry.dov
+    if d.get("geodetic_lon_deg") is not None:
+        return float(d["geodetic_lon_deg"])
+    return float(entry.doc["station"]["lon_deg"])
+
+
+def night_means(entries: list[CycleEntry]) -> list[dict]:
+    """Per station: the weighted mean ξ, η of its cycles with the internal σ (from the
+    cycles' σ) and the external σ (internal × √χ²ᵣ, when more than one cycle), and the
+    difference from the register's reference DOV with its σ and significance."""
+    out = []
+    for station in sorted({e.station for e in entries}):
+        es = [e for e in entries if e.station == station and e.dov.get("xi_arcsec") is not None]
+        if not es:
+            continue
+        row = {"station": station, "n_cycles": len(es)}
+        for comp in ("xi", "eta"):
+            v = np.array([e.dov[f"{comp}_arcsec"] for e in es], float)
+            s = np.array([e.dov[f"sigma_{comp}_arcsec"] for e in es], float)
+            w = 1.0 / s**2
+            mean = float(np.sum(w * v) / np.sum(w))
+            internal = float(1.0 / math.sqrt(np.sum(w)))
+            chi2r = float(np.sum(w * (v - mean) ** 2) / (len(v) - 1)) if len(v) > 1 else None
+            external = internal * math.sqrt(chi2r) if chi2r is not None else None
+            row[f"{comp}_arcsec"] = mean
+            row[f"sigma_{comp}_internal_arcsec"] = internal
+            row[f"sigma_{comp}_external_arcsec"] = external
+            row[f"chi2r_{comp}"] = chi2r
+            ref = es[0].reference
+            if ref and ref.get(f"{comp}_arcsec") is not None:
+                sref = ref.get(f"sigma_{comp}_arcsec") or 0.0
+                sig = max(internal, external or 0.0)
+                sd = math.sqrt(sig**2 + sref**2)
+                d = mean - float(ref[f"{comp}_arcsec"])
+                row[f"ref_{comp}_arcsec"] = float(ref[f"{comp}_arcsec"])
+                row[f"d{comp}_arcsec"] = d
+                row[f"sigma_d{comp}_arcsec"] = sd
+                row[f"z_{comp}"] = d / sd if sd > 0 else None
+        out.append(row)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# HTML
+# --------------------------------------------------------------------------------------------
+
+_CSS = """
+body { font-family: sans-serif; margin: 1.5em; max-width: 70em; color: #222 }
+table { border-collapse: collapse; margin: 0.6em 0 1.2em 0; font-size: 0.9em }
+th, td { border: 1px solid #bbb; padding: 0.2em 0.5em; text-align: right }
+th { background: #eee } td.l, th.l { text-align: left }
+figure { display: inline-block; margin: 0.4em; vertical-align: top }
+figure img { max-width: 34em; border: 1px solid #ddd }
+figcaption { font-size: 0.85em; color: #555 }
+.note { color: #555; font-size: 0.9em }
+"""
+
+
+def _e(v) -> str:
+    return html.escape(str(v))
+
+
+def _num(v, fmt="{:.3f}") -> str:
+    if v is None:
+        return ""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return _e(v)
+    return fmt.format(f) if math.isfinite(f) else ""
+
+
+def _img(path, caption) -> str:
+    with open(path, "rb") as fh:
+        b64 = base64.b64encode(fh.read()).decode("ascii")
+    return (f'<figure><img alt="{_e(caption)}" src="data:image/png;base64,{b64}">'
+            f"<figcaption>{_e(caption)}</figcaption></figure>")
+
+
+def _table(header, rows, left=()) -> str:
+    h = "".join(f'<th class="{"l" if i in left else ""}">{_e(c)}</th>'
+                for i, c in enumerate(header))
+    body = "".join("<tr>" + "".join(f'<td class="{"l" if i in left else ""}">{c}</td>'
+                                    for i, c in enumerate(r)) + "</tr>" for r in rows)
+    return f"<table><tr>{h}</tr>{body}</table>"
+
+
+def _flatten(d, prefix="") -> list[tuple[str, object]]:
+    out = []
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out += _flatten(v, name + " / ")
+        elif isinstance(v, list | tuple) and v and all(isinstance(x, dict) for x in v):
+            for i, x in enumerate(v):
+                out += _flatten(x, f"{name} [{i}] / ")
+        else:
+            out.append((name, v))
+    return out
+
+
+def _budget_html(doc) -> str:
+    """The σ budget of a cycle as a table of whatever ``error_budget`` (and a
+    ``systematic``/``budget`` entry, when the solver writes one) holds."""
+    parts = []
+    for key in ("error_budget", "budget", "systematic_budget"):
+        b = doc.get(key)
+        if isinstance(b, dict) and b:
+            rows = [[_e(k), _num(v, "{:.4g}") if isinstance(v, int | float) else _e(v)]
+                    for k, v in _flatten(b)]
+            parts.append(f"<p class='note'>{_e(key)}</p>" + _table(["term", "value"], rows,
+                                                                   left=(0,)))
+    return "".join(parts)
+
+
+def _cycle_rows(entries):
+    rows = []
+    for e in entries:
+        st, d = e.doc["station"], e.dov
+        rows.append([_e(e.station), _e(e.name), _e(e.epoch or ""),
+                     _num(st["lat_deg"], "{:.7f}"), _num(st["lon_deg"], "{:.7f}"),
+                     _num(d.get("xi_arcsec")), _num(d.get("sigma_xi_arcsec")),
+                     _num(d.get("eta_arcsec")), _num(d.get("sigma_eta_arcsec")),
+                     _e(e.doc.get("n_frames", "")), _e(e.doc.get("n_stars", "")),
+                     _num(e.doc.get("rms_px"), "{:.4f}")])
+    return _table(["station", "cycle", "epoch (UTC)", "Φ (°)", "Λ (°)", "ξ (″)", "σξ (″)",
+                   "η (″)", "ση (″)", "frames", "stars", "rms (px)"], rows, left=(0, 1, 2))
+
+
+def _means_html(means) -> str:
+    rows = []
+    for m in means:
+        for comp, sym in (("xi", "ξ"), ("eta", "η")):
+            rows.append([_e(m["station"]), sym, _e(m["n_cycles"]), _num(m[f"{comp}_arcsec"]),
+                         _num(m[f"sigma_{comp}_internal_arcsec"]),
+                         _num(m[f"sigma_{comp}_external_arcsec"]),
+                         _num(m.get(f"ref_{comp}_arcsec")), _num(m.get(f"d{comp}_arcsec")),
+                         _num(m.get(f"sigma_d{comp}_arcsec")),
+                         _num(m.get(f"z_{comp}"), "{:+.2f}")])
+    return _table(["station", "", "cycles", "mean (″)", "σ internal (″)", "σ external (″)",
+                   "reference (″)", "mean − reference (″)", "σ of the difference (″)",
+                   "difference / σ"], rows, left=(0, 1))
+
+
+def _dov_plot(entries, tmp) -> str | None:
+    from astropy.table import Table
+
+    from zenith_astrometry import plots
+
+    ok = [e for e in entries if e.epoch]
+    if not ok:
+        return None
+    t = Table({
+        "status": ["ok"] * len(ok), "station": [e.station for e in ok],
+        "time_utc": [e.epoch for e in ok],
+        **{k: [float(e.dov.get(k, np.nan)) if e.dov.get(k) is not None else np.nan
+               for e in ok]
+           for k in ("xi_arcsec", "eta_arcsec", "sigma_xi_arcsec", "sigma_eta_arcsec")},
+        "lat_deg": [e.doc["station"]["lat_deg"] for e in ok],
+        "lon_deg": [e.doc["station"]["lon_deg"] for e in ok],
+        "sigma_lat_arcsec": [e.doc["station"]["sigma_lat_arcsec"] for e in ok],
+        "sigma_lon_arcsec": [e.doc["station"]["sigma_lon_arcsec"] for e in ok],
+    })
+    ref = {e.station: e.reference for e in ok if e.reference}
+    path = os.path.join(tmp, "dov.png")
+    plots.plot_dov_time_series(t, path, reference=ref or None)
+    return path
+
+
+def write_report(path: str, entries: list[CycleEntry], *, title: str,
+                 notes=()) -> str:
+    """Write one self-contained HTML report of the given cycles (atomically)."""
+    entries = sorted(entries, key=lambda e: (e.station, e.epoch or "", e.name))
+    stations = sorted({e.station for e in entries})
+    out = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{_e(title)}"
+           f"</title><style>{_CSS}</style></head><body>", f"<h1>{_e(title)}</h1>",
+           f"<p class='note'>zenith_astrometry {_e(__version__)}; {len(entries)} cycle(s) "
+           f"at {len(stations)} station(s): {_e(', '.join(stations))}. ξ = Φ − φ, "
+           "η = (Λ − λ)·cos φ; σ are 1σ; Λ east-positive.</p>"]
+    for n in notes:
+        out.append(f"<p class='note'>{_e(n)}</p>")
+    out += ["<h2>Cycles</h2>", _cycle_rows(entries)]
+    means = night_means(entries)
+    if means:
+        out += ["<h2>Night means per station</h2>",
+                "<p class='note'>Weighted means of the cycles' ξ, η; internal σ from the "
+                "cycles' σ, external σ = internal × √χ²ᵣ of the cycles about the mean (one "
+                "cycle: none). The difference from the register's reference uses the larger "
+                "of the two and the reference's σ.</p>", _means_html(means)]
+    with tempfile.TemporaryDirectory(prefix="zenith-report-") as tmp:
+        p = _dov_plot(entries, tmp)
+        if p is not None:
+            out += ["<h2>Deflection of the vertical over the night</h2>",
+                    _img(p, "ξ and η per cycle (1σ)")]
+        budgets = [(e, _budget_html(e.doc)) for e in entries]
+        if any(b for _, b in budgets):
+            out.append("<h2>σ budget</h2>")
+            for e, b in budgets:
+                if b:
+                    out += [f"<h3>{_e(e.station)} {_e(e.name)}</h3>", b]
+        out.append("<h2>Per cycle</h2>")
+        for e in entries:
+            out.append(f"<h3>{_e(e.station)} — {_e(e.name)} ({_e(e.epoch or '')})</h3>")
+            d = e.dov
+            if d.get("xi_arcsec") is not None:
+                out.append(f"<p>ξ = {_num(d['xi_arcsec'])}″ ± {_num(d['sigma_xi_arcsec'])}″, "
+                           f"η = {_num(d['eta_arcsec'])}″ ± {_num(d['sigma_eta_arcsec'])}″ "
+                           f"(geodetic φ = {_num(d.get('geodetic_lat_deg'), '{:.7f}')}°, "
+                           f"λ = {_num(d.get('geodetic_lon_deg'), '{:.7f}')}°)</p>")
+            if e.reference:
+                r = e.reference
+                out.append(f"<p>register reference: ξ = {_num(r.get('xi_arcsec'))}″, "
+                           f"η = {_num(r.get('eta_arcsec'))}″</p>")
+            tan = e.doc.get("tan_fix")
+            if tan and tan.get("lat_deg") is not None:
+                out.append(f"<p class='note'>TAN-based fix Φ = {_num(tan['lat_deg'], '{:.7f}')}°,"
+                           f" Λ = {_num(tan['lon_deg'], '{:.7f}')}° (no tiltmeter, no "
+                           "camera model: a comparison, not a result)</p>")
+            figs = []
+            if e.plot_dir:
+                for name, caption in CYCLE_PLOTS:
+                    fp = os.path.join(e.plot_dir, name)
+                    if os.path.isfile(fp):
+                        figs.append(_img(fp, caption))
+                if not os.path.isfile(os.path.join(e.plot_dir, "quality_colour.png")):
+                    out.append("<p class='note'>residuals against colour: unavailable (the "
+                               "catalogue rows carry no B−V or BP−RP)</p>")
+            out.append("".join(figs))
+            skipped = e.doc.get("skipped") or []
+            if skipped:
+                out.append("<p class='note'>skipped: " + "; ".join(
+                    f"{_e(os.path.basename(str(s.get('file'))))}: {_e(s.get('reason'))}"
+                    for s in skipped) + "</p>")
+            for n in list(e.doc.get("notes") or []) + e.notes:
+                out.append(f"<p class='note'>{_e(n)}</p>")
+    out.append("</body></html>")
+    atomic.write_text(path, "\n".join(out) + "\n")
+    return path
+
+
+def write_night_reports(out_dir: str, entries: list[CycleEntry], *,
+                        prefix: str = "report") -> dict:
+    """One report per night (:func:`night_key`) in ``out_dir``:
+    ``<prefix>_<YYYY-MM-DD>.html``. Returns ``{night: path}``."""
+    nights: dict[str, list[CycleEntry]] = {}
+    for e in entries:
+        if not e.epoch:
+            continue
+        nights.setdefault(night_key(e.epoch, _lon_of(e)), []).append(e)
+    paths = {}
+    for night, es in sorted(nights.items()):
+        paths[night] = write_report(os.path.join(out_dir, f"{prefix}_{night}.html"), es,
+                                    title=f"zenith_astrometry: night of {night}")
+    return paths
