@@ -43,7 +43,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     import os
 
-    from zenith_astrometry.commands import emit_json
+    from zenith_astrometry.commands import emit_json, progress
     from zenith_astrometry.exceptions import InputError
     from zenith_astrometry.reduce import reduce_cycle
 
@@ -61,7 +61,7 @@ def run(args) -> int:
 
     inputs = FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
     res = reduce_cycle(args.frames, args.out, args.config, catalog=cat,
-                       progress=not args.no_progress, inputs=inputs)
+                       progress=progress(args), inputs=inputs)
     doc = res.doc
     if args.json:
         emit_json(doc)
