@@ -78,7 +78,9 @@ def test_campaign_report_and_export_of_two_stations(two_stations, tmp_path, caps
     doc = json.loads(capsys.readouterr().out)
     assert rc == 0 and doc["n_ok"] == 4, [c["reason"] for c in doc["cycles"]]
     # the header of PILLAR-A is 60 m off: warned, and the register's coordinates used
-    assert re.search(r"header's site is 60\.\d m from station PILLAR-A", caplog.text)
+    # (60 m along a sphere of the mean radius: 59.8 m on the ellipsoid at 33°)
+    m = re.search(r"header's site is (\d+\.\d) m from station PILLAR-A", caplog.text)
+    assert m and abs(float(m.group(1)) - SHIFT_M) < 1.0
     by_station = {}
     for c in doc["cycles"]:
         by_station.setdefault(c["station"], []).append(c)
@@ -171,13 +173,13 @@ def clock_off(tmp_path_factory):
     from astropy.time import Time, TimeDelta
 
     root = tmp_path_factory.mktemp("clock")
-    sc = simulate.scenario("paper", size=400, keep="scale", positions=4, direction="cw")
+    sc = simulate.scenario("paper", size=400, keep="scale", positions=8, direction="cw")
     cat = simulate.synthetic_star_field(sc, seed=2, density_deg2=1500, mag_min=7)
     simulate.simulate_cycle(sc, str(root / "frames"), seed=4, stars=cat, workers=1,
                             progress=False)
     with open(root / "frames" / "truth.json") as fh:
         truth = json.load(fh)
-    files = sorted(glob.glob(str(root / "frames" / "frame_*.fits")))
+    files = sorted(glob.glob(str(root / "frames" / "frame_*.fits")))[0:7:2]
     events, tilts = [], []
     for f in files:
         with fits.open(f, mode="update") as hdul:
