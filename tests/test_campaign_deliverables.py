@@ -70,7 +70,7 @@ def two_stations(tmp_path_factory):
 
 
 def test_campaign_report_and_export_of_two_stations(two_stations, tmp_path, capsys, caplog):
-    root, frames, reg = two_stations
+    _root, frames, reg = two_stations
     out = tmp_path / "out"
     with caplog.at_level(logging.WARNING):
         rc = main(["campaign", frames, "--out", str(out), "--workers", "0", "--stations", reg,
@@ -135,7 +135,7 @@ def test_campaign_report_and_export_of_two_stations(two_stations, tmp_path, caps
 
 
 def test_station_keyword_names_no_register_entry(two_stations, tmp_path, capsys):
-    root, frames, _ = two_stations
+    _root, frames, _ = two_stations
     reg = tmp_path / "only-a.toml"
     lon, lat, h, *_ = PILLARS["PILLAR-A"]
     reg.write_text(f"[stations.PILLAR-A]\nlat_deg = {lat}\nlon_deg = {lon}\nheight_m = {h}\n")
@@ -213,7 +213,7 @@ def _errors(doc, truth):
 
 
 def test_reduce_with_event_log_and_tilt_series(clock_off, tmp_path, capsys):
-    root, files, ev, ts, cat, truth = clock_off
+    _root, files, ev, ts, cat, truth = clock_off
     base = ["reduce", *files, "--catalog", cat, "--no-progress", "--json"]
     assert main([*base, "--out", str(tmp_path / "good"), "--events", ev, "--tilts", ts]) == 0
     good = json.loads(capsys.readouterr().out)
@@ -222,7 +222,7 @@ def test_reduce_with_event_log_and_tilt_series(clock_off, tmp_path, capsys):
     zl, zo = _errors(good, truth)
     assert abs(zl) < 4 and abs(zo) < 4
     # the headers alone: 2 s of clock error (30″ of Λ) and no tilt correction
-    zl_bad, zo_bad = _errors(bad, truth)
+    _zl_bad, zo_bad = _errors(bad, truth)
     assert abs(zo_bad) > 20
     notes = " ".join(n for f in good["frames"] for n in f["notes"])
     assert "time from the GNSS event log (-2.000 s from the header's)" in notes
