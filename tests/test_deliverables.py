@@ -130,7 +130,12 @@ def test_exchange_table_round_trip_and_units(campaign, tmp_path):
         assert b["eta_arcsec"] == pytest.approx(
             (b["Lambda_deg"] - b["lambda_deg"]) * 3600 * math.cos(math.radians(b["phi_deg"])),
             abs=2e-4)
-        assert r["sigma_total_xi_arcsec"] is None      # no systematic budget in these docs
+        # the total σ: statistical and systematic in quadrature
+        assert r["sigma_total_xi_arcsec"] == pytest.approx(math.hypot(
+            d["sigma_xi_stat_arcsec"], d["sigma_xi_sys_arcsec"]), rel=1e-6)
+        assert b["sigma_total_eta_arcsec"] == pytest.approx(d["sigma_eta_total_arcsec"],
+                                                            abs=1e-4)
+        assert r["sigma_total_eta_arcsec"] > r["sigma_eta_arcsec"]
 
 
 def test_geojson_is_rfc7946(campaign, tmp_path):
@@ -196,7 +201,13 @@ def test_night_reports_of_two_stations(campaign, tmp_path):
         sd = math.hypot(a["doc"]["dov"]["sigma_xi_arcsec"], 0.05)
         assert m["sigma_dxi_arcsec"] == pytest.approx(sd)
         assert f"{m['dxi_arcsec']:.3f}" in page and f"{m['z_xi']:+.2f}" in page
-        assert "σ budget" in page           # the solver's error_budget table
+        # the σ budget: the systematic terms and the total of each cycle
+        assert "σ budget" in page and page.count("<b>total</b>") == 2
+        for c in mine:
+            st = c["doc"]["station"]
+            assert f"{st['sigma_lat_total_arcsec']:.4f}" in page
+            terms = c["doc"]["systematic_budget"]["terms"]
+            assert all(f">{t['term']}<" in page for t in terms)
 
 
 def test_night_means_internal_and_external():

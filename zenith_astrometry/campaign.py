@@ -718,6 +718,8 @@ def _geodesy(result, frames, registered) -> dict:
     out = {"geodetic_lat_deg": dov.get("geodetic_lat_deg"),
            "geodetic_lon_deg": dov.get("geodetic_lon_deg"),
            "height_m": None if site is None else float(site.height.to_value("m")),
+           "sigma_xi_total_arcsec": dov.get("sigma_xi_total_arcsec"),
+           "sigma_eta_total_arcsec": dov.get("sigma_eta_total_arcsec"),
            "corr_lat_lon": result.solution.station()["corr_lat_lon"],
            "register_station": reg, "reference_dov": None if reg is None else
            reg.get("reference_dov")}
@@ -768,6 +770,8 @@ def _cycle_json(r: dict) -> dict:
         "rms_px": s.get("rms_px"), "corr_lat_lon": r.get("corr_lat_lon"),
         "geodetic_lat_deg": r.get("geodetic_lat_deg"),
         "geodetic_lon_deg": r.get("geodetic_lon_deg"), "height_m": r.get("height_m"),
+        "sigma_xi_total_arcsec": r.get("sigma_xi_total_arcsec"),
+        "sigma_eta_total_arcsec": r.get("sigma_eta_total_arcsec"),
         "reference_dov": r.get("reference_dov"),
         "out_dir": r.get("out_dir"), "wall_s": r.get("wall_s"),
         "cpu_s": (r.get("cpu_s") or 0.0) + (r.get("extract_cpu_s") or 0.0),

@@ -43,10 +43,9 @@ EXCHANGE_COLUMNS = [
     ("eta_arcsec", "arcsec", "η = (Λ − λ)·cos φ (east–west DOV)"),
     ("sigma_xi_arcsec", "arcsec", "1σ of ξ (statistical, within the cycle)"),
     ("sigma_eta_arcsec", "arcsec", "1σ of η (statistical, within the cycle)"),
-    ("sigma_total_xi_arcsec", "arcsec", "1σ of ξ with the systematic budget, empty "
-     "without one"),
-    ("sigma_total_eta_arcsec", "arcsec", "1σ of η with the systematic budget, empty "
-     "without one"),
+    ("sigma_total_xi_arcsec", "arcsec", "1σ of ξ, statistical and systematic budget "
+     "(empty when the solution carries no budget)"),
+    ("sigma_total_eta_arcsec", "arcsec", "1σ of η, statistical and systematic budget"),
     ("n_frames", "1", "frames used in the fit"),
     ("n_stars", "1", "stars used in the fit"),
     ("n_rejected", "1", "stars rejected by the robust step"),
@@ -67,17 +66,6 @@ def _f(v):
     except (TypeError, ValueError):
         return None
     return v if math.isfinite(v) else None
-
-
-def _total_sigma(budget) -> tuple[float | None, float | None]:
-    """Total (statistical ⊕ systematic) σ of ξ, η from a fix.json ``error_budget`` when it
-    carries one (keys ``total`` → ``sigma_lat_arcsec``/``sigma_lon_arcsec``)."""
-    if not isinstance(budget, dict):
-        return None, None
-    tot = budget.get("total")
-    if isinstance(tot, dict):
-        return _f(tot.get("sigma_lat_arcsec")), _f(tot.get("sigma_lon_arcsec"))
-    return None, None
 
 
 def _with_reference(row: dict, reference: dict | None) -> dict:
@@ -102,7 +90,7 @@ def cycle_row(doc: dict, *, station: str | None = None, cycle: str = "cycle",
     reg = doc.get("register_station") or {}
     st = doc["station"]
     dov = doc.get("dov") or {}
-    ts, te = _total_sigma(doc.get("error_budget"))
+    ts, te = _f(dov.get("sigma_xi_total_arcsec")), _f(dov.get("sigma_eta_total_arcsec"))
     row = {
         "station": station or reg.get("name") or "",
         "cycle": cycle,
@@ -131,7 +119,7 @@ def campaign_rows(cycles: list[dict]) -> list[dict]:
     for c in cycles:
         if c.get("status") != "ok":
             continue
-        ts, te = _total_sigma(c.get("error_budget"))
+        ts, te = _f(c.get("sigma_xi_total_arcsec")), _f(c.get("sigma_eta_total_arcsec"))
         row = {
             "station": c.get("station") or "", "cycle": c.get("cycle"),
             "epoch_utc": c.get("time_utc"),

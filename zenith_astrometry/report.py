@@ -173,16 +173,32 @@ def _flatten(d, prefix="") -> list[tuple[str, object]]:
 
 
 def _budget_html(doc) -> str:
-    """The σ budget of a cycle as a table of whatever ``error_budget`` (and a
-    ``systematic``/``budget`` entry, when the solver writes one) holds."""
+    """The σ budget of a cycle: the systematic terms (``systematic_budget``: term, value,
+    σ of Φ and of Λ·cos Φ, source), the statistical / systematic / total σ of the station,
+    and the solver's predicted-versus-achieved ``error_budget``."""
     parts = []
-    for key in ("error_budget", "budget", "systematic_budget"):
-        b = doc.get(key)
-        if isinstance(b, dict) and b:
-            rows = [[_e(k), _num(v, "{:.4g}") if isinstance(v, int | float) else _e(v)]
-                    for k, v in _flatten(b)]
-            parts.append(f"<p class='note'>{_e(key)}</p>" + _table(["term", "value"], rows,
-                                                                   left=(0,)))
+    sysb = doc.get("systematic_budget")
+    if isinstance(sysb, dict) and sysb.get("terms"):
+        rows = [[_e(t.get("term", "")), _e(t.get("description", "")),
+                 _num(t.get("value"), "{:.4g}"), _e(t.get("unit", "")),
+                 _num(t.get("sigma_lat_arcsec"), "{:.4f}"),
+                 _num(t.get("sigma_lon_arcsec"), "{:.4f}"), _e(t.get("source", ""))]
+                for t in sysb["terms"]]
+        st = doc.get("station") or {}
+        for part, what in (("sys", "systematic (quadrature sum)"),
+                           ("stat", "statistical (the cycle fit)"), ("total", "total")):
+            if st.get(f"sigma_lat_{part}_arcsec") is not None:
+                rows.append([f"<b>{_e(what)}</b>", "", "", "",
+                             _num(st[f"sigma_lat_{part}_arcsec"], "{:.4f}"),
+                             _num(st.get(f"sigma_lon_{part}_arcsec"), "{:.4f}"), ""])
+        parts.append(_table(["term", "what", "value", "unit", "σ Φ (″)", "σ Λ·cos Φ (″)",
+                             "source"], rows, left=(0, 1, 6)))
+    b = doc.get("error_budget")
+    if isinstance(b, dict) and b:
+        rows = [[_e(k), _num(v, "{:.4g}") if isinstance(v, int | float) else _e(v)]
+                for k, v in _flatten(b)]
+        parts.append("<p class='note'>predicted against achieved σ of the cycle fit "
+                     "(error_budget)</p>" + _table(["quantity", "value"], rows, left=(0,)))
     return "".join(parts)
 
 
