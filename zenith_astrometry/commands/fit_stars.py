@@ -76,10 +76,15 @@ def read_star_table(path):
     try:
         t = Table.read(path, format=fmt) if fmt else Table.read(path)
     except Exception as exc:
-        raise InputError(f"cannot read the star table {path}: {exc}") from exc
+        from zenith_astrometry.validate import first_line
+
+        raise InputError(f"cannot read the star table {path}: {first_line(exc)}") from None
     if len(t) == 0:
         raise InputError(f"the star table {path} has no rows")
-    return t
+    from zenith_astrometry import validate
+
+    # types, units (angles in radians converted), empty cells, duplicated stars
+    return validate.star_table(t, path)
 
 
 def run(args) -> int:
@@ -179,7 +184,14 @@ def _print_text(out, sol) -> None:
     print(f"stars used {out['n_stars']} of {out['n_input']} in {out['n_frames']} frame(s); "
           f"rejected {len(out['rejected'])}; residual RMS {out['rms_px']:.4f} px per axis")
     print(f"station  Φ = {st['lat_deg']:.8f}° ± {st['sigma_lat_arcsec']:.4f}″   "
-          f"Λ = {st['lon_deg']:.8f}° ± {st['sigma_lon_arcsec']:.4f}″ (on the sky)")
+          f"Λ = {st['lon_deg']:.8f}° ± {st['sigma_lon_arcsec']:.4f}″ (on the sky; statistical)")
+    print(f"σ (Φ / Λ on the sky): statistical {st['sigma_lat_stat_arcsec']:.4f}″ / "
+          f"{st['sigma_lon_stat_arcsec']:.4f}″, systematic {st['sigma_lat_sys_arcsec']:.4f}″ / "
+          f"{st['sigma_lon_sys_arcsec']:.4f}″, total {st['sigma_lat_total_arcsec']:.4f}″ / "
+          f"{st['sigma_lon_total_arcsec']:.4f}″")
+    for r in out["systematic_budget"].get("terms", []):
+        print(f"  {r['term']:<14} σ {r['value']:.4g} {r['unit']:<6} → {r['sigma_lat_arcsec']:.4f}″"
+              f" / {r['sigma_lon_arcsec']:.4f}″")
     if out["dov"]:
         d = out["dov"]
         print(f"deflection of the vertical  ξ = {d['xi_arcsec']:.4f}″ ± "
