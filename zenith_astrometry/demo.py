@@ -152,61 +152,19 @@ def _annotate(files, red, out_dir, progress=True):
 
 
 def _plots(red, truth, out_dir):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """The demo's figures (:mod:`zenith_astrometry.plots`): the residual quiver and each
+    frame's fix against the simulated truth (the TAN-based fix marked, never stretching the
+    axis)."""
+    from zenith_astrometry import plots
 
     sol = red["solution"]
-    res = sol.residuals
-    paths = {}
-    ok = ~np.asarray(res["rejected"], bool)
-    x, y = np.asarray(res["x"], float), np.asarray(res["y"], float)
-    dx, dy = np.asarray(res["dx"], float), np.asarray(res["dy"], float)
-    fig, ax = plt.subplots(figsize=(7, 7))
-    scale_px = max(0.05, 4 * float(np.sqrt(np.mean((dx[ok] ** 2 + dy[ok] ** 2) / 2))))
-    q = ax.quiver(x[ok], y[ok], dx[ok], dy[ok], angles="xy", scale_units="xy",
-                  scale=scale_px / 150.0, width=0.002, color="C0")
-    ax.quiverkey(q, 0.80, -0.10, scale_px, f"{scale_px:.2f} px", labelpos="E")
-    if np.any(~ok):
-        ax.plot(x[~ok], y[~ok], "rx", ms=5, label="rejected")
-        ax.legend(loc="lower right")
-    ax.set_xlim(0, sol.model.width - 1)
-    ax.set_ylim(0, sol.model.height - 1)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (px, 0-based column)")
-    ax.set_ylabel("y (px)")
-    ax.set_title(f"residuals of the cycle fit, all frames (rms {sol.rms_px:.3f} px)")
-    p = os.path.join(out_dir, "residuals_quiver.png")
-    fig.savefig(p, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    paths["residuals_quiver"] = p
-
-    st = sol.station()
-    tl, tb = truth["station"]["lon_deg"], truth["station"]["lat_deg"]
-    cphi = math.cos(math.radians(tb))
-    fr = sol.frames
-    k = np.arange(len(fr))
-    dlon = np.array([float(wrap_lon(f.lon_deg - tl)) * 3600 * cphi for f in fr])
-    dlat = np.array([(f.lat_deg - tb) * 3600 for f in fr])
-    slon = np.array([f.sigma_lon_arcsec for f in fr])
-    slat = np.array([f.sigma_lat_arcsec for f in fr])
-    fig, axs = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    cyc = [float(wrap_lon(st["lon_deg"] - tl)) * 3600 * cphi, (st["lat_deg"] - tb) * 3600]
-    sig = [st["sigma_lon_arcsec"], st["sigma_lat_arcsec"]]
-    for ax, d, s, c, sc, lab in ((axs[0], dlon, slon, cyc[0], sig[0], "Λ − truth (″ on sky)"),
-                                 (axs[1], dlat, slat, cyc[1], sig[1], "Φ − truth (″)")):
-        ax.errorbar(k, d, yerr=s, fmt="o", ms=4, capsize=2, label="per frame")
-        ax.axhline(0, color="k", lw=0.8, label="truth")
-        ax.axhspan(c - sc, c + sc, color="C1", alpha=0.3, label="cycle fix ± 1σ")
-        ax.axhline(c, color="C1")
-        ax.set_ylabel(lab)
-    axs[0].legend(fontsize=8, ncol=3)
-    axs[1].set_xlabel("frame of the cycle")
-    axs[0].set_title("station fix per frame and for the cycle")
+    paths = {"residuals_quiver": plots.plot_residual_quiver(
+        sol, os.path.join(out_dir, "residuals_quiver.png"))}
     p = os.path.join(out_dir, "fix_per_frame.png")
-    fig.savefig(p, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    plots.plot_fix_per_frame(sol, p, red.get("tan"),
+                             reference=(truth["station"]["lon_deg"],
+                                        truth["station"]["lat_deg"]),
+                             reference_label="truth")
     paths["fix_per_frame"] = p
     return paths
 

@@ -1111,55 +1111,10 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
 
 
 def plot_identification(ident, data, path, title=None, resid_scale=None):
-    """Write a PNG: the frame (asinh stretch), detections, identified stars and their
-    TAN-SIP residual vectors (magnified), and the residuals against radius.
+    """The identification plot: :func:`zenith_astrometry.plots.plot_identification` (kept
+    here as an alias for one release)."""
+    from zenith_astrometry import plots
 
-    Written atomically (a temporary file in the same folder, then ``os.replace``).
-    """
-    import os
+    return plots.plot_identification(ident, data, path, title=title, resid_scale=resid_scale)
 
-    import matplotlib
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    st = ident.stars
-    m = np.array([c is not None for c in st["catalog_id"]])
-    h, w = data.shape
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 5.5),
-                                  gridspec_kw={"width_ratios": [1.6, 1]})
-    lo, hi = np.percentile(data[:: max(1, h // 512), :: max(1, w // 512)], [5, 99.7])
-    ax.imshow(np.arcsinh((data - lo) / max(hi - lo, 1e-9) * 10), origin="lower",
-              cmap="gray", interpolation="nearest")
-    ax.scatter(st["x"][~m], st["y"][~m], s=30, facecolors="none", edgecolors="tab:orange",
-               linewidths=0.7, label=f"unmatched ({int((~m).sum())})")
-    ax.scatter(st["x"][m], st["y"][m], s=40, facecolors="none", edgecolors="tab:cyan",
-               linewidths=0.9, label=f"identified ({int(m.sum())})")
-    rx, ry = np.asarray(st["resid_x"][m], float), np.asarray(st["resid_y"][m], float)
-    if resid_scale is None:
-        rr = np.hypot(rx, ry)
-        resid_scale = 0.05 * max(w, h) / max(float(np.percentile(rr, 90)) if len(rr) else 1, 1e-3)
-    ax.quiver(st["x"][m], st["y"][m], rx * resid_scale, ry * resid_scale, angles="xy",
-              scale_units="xy", scale=1, color="tab:red", width=0.002,
-              label=f"residual × {resid_scale:.0f}")
-    ax.set_xlim(-0.5, w - 0.5)
-    ax.set_ylim(-0.5, h - 0.5)
-    ax.set_xlabel("x (px, 0-based)")
-    ax.set_ylabel("y (px, 0-based)")
-    ax.legend(loc="upper right", fontsize=8)
-    ax.set_title(title or "identification")
-    r = np.hypot(np.asarray(st["x"][m], float) - (w - 1) / 2,
-                 np.asarray(st["y"][m], float) - (h - 1) / 2)
-    ax2.plot(r, rx, ".", ms=4, label="x residual")
-    ax2.plot(r, ry, ".", ms=4, label="y residual")
-    ax2.axhline(0, color="k", lw=0.5)
-    ax2.set_xlabel("distance from the frame centre (px)")
-    ax2.set_ylabel("TAN-SIP residual (px)")
-    ax2.set_title(f"rms {ident.rms_px:.3f} px, {ident.n_matched} stars")
-    ax2.legend(fontsize=8)
-    fig.tight_layout()
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)

@@ -9,7 +9,9 @@ Two layers, so that a plot can be checked against the numbers it shows:
 * **figures** (matplotlib, Agg, written atomically through :mod:`zenith_astrometry.atomic`):
   :func:`plot_quality` (the SCAMP-style check-plots), :func:`plot_residual_quiver`,
   :func:`plot_fix_per_frame`, :func:`plot_cycle` (all plots of one cycle) and
-  :func:`plot_dov_time_series` (ξ, η per cycle over a campaign).
+  :func:`plot_dov_time_series` (ξ, η per cycle over a campaign); and the figures of the
+  other commands: :func:`plot_identification` (``identify --plot``), :func:`plot_error_field`
+  (``errors``), :func:`plot_star_chart` (``stars --plot``).
 
 Conventions: pixels 0-based with x the column, the centre of the first pixel at (0, 0), so
 a sensor of width W spans x ∈ [−0.5, W − 0.5]; residuals are observed − model (px); the
@@ -36,9 +38,12 @@ __all__ = [
     "pixel_phase",
     "plot_cycle",
     "plot_dov_time_series",
+    "plot_error_field",
     "plot_fix_per_frame",
+    "plot_identification",
     "plot_quality",
     "plot_residual_quiver",
+    "plot_star_chart",
     "quality_statistics",
 ]
 
@@ -594,3 +599,154 @@ def plot_dov_time_series(table, path: str, reference: dict | None = None) -> Non
         ax.grid(alpha=0.3)
     fig.tight_layout()
     atomic.savefig(fig, path)
+
+
+# --------------------------------------------------------------------------------------------
+# figures of the other commands (moved here from identify, commands/errors, commands/stars)
+# --------------------------------------------------------------------------------------------
+
+def plot_identification(ident, data, path, title=None, resid_scale=None) -> str:
+    """The identification of one frame: the frame (asinh stretch), detections, identified
+    stars and their TAN-SIP residual vectors (magnified), and the residuals against the
+    distance from the frame centre. ``ident`` is an
+    :class:`zenith_astrometry.identify.Identification`; pixels 0-based, x the column."""
+    plt = _plt()
+    st = ident.stars
+    m = np.array([c is not None for c in st["catalog_id"]])
+    h, w = data.shape
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 5.5),
+                                  gridspec_kw={"width_ratios": [1.6, 1]})
+    lo, hi = np.percentile(data[:: max(1, h // 512), :: max(1, w // 512)], [5, 99.7])
+    ax.imshow(np.arcsinh((data - lo) / max(hi - lo, 1e-9) * 10), origin="lower",
+              cmap="gray", interpolation="nearest")
+    ax.scatter(st["x"][~m], st["y"][~m], s=30, facecolors="none", edgecolors="tab:orange",
+               linewidths=0.7, label=f"unmatched ({int((~m).sum())})")
+    ax.scatter(st["x"][m], st["y"][m], s=40, facecolors="none", edgecolors="tab:cyan",
+               linewidths=0.9, label=f"identified ({int(m.sum())})")
+    rx, ry = np.asarray(st["resid_x"][m], float), np.asarray(st["resid_y"][m], float)
+    if resid_scale is None:
+        rr = np.hypot(rx, ry)
+        resid_scale = 0.05 * max(w, h) / max(float(np.percentile(rr, 90)) if len(rr) else 1,
+                                             1e-3)
+    ax.quiver(st["x"][m], st["y"][m], rx * resid_scale, ry * resid_scale, angles="xy",
+              scale_units="xy", scale=1, color="tab:red", width=0.002,
+              label=f"residual × {resid_scale:.0f}")
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(-0.5, h - 0.5)
+    ax.set_xlabel("x (px, 0-based)")
+    ax.set_ylabel("y (px, 0-based)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title or "identification")
+    r = np.hypot(np.asarray(st["x"][m], float) - (w - 1) / 2,
+                 np.asarray(st["y"][m], float) - (h - 1) / 2)
+    ax2.plot(r, rx, ".", ms=4, label="x residual")
+    ax2.plot(r, ry, ".", ms=4, label="y residual")
+    ax2.axhline(0, color="k", lw=0.5)
+    ax2.set_xlabel("distance from the frame centre (px)")
+    ax2.set_ylabel("TAN-SIP residual (px)")
+    ax2.set_title(f"rms {ident.rms_px:.3f} px, {ident.n_matched} stars")
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    atomic.savefig(fig, path)
+    return path
+
+
+def _nice_step(v: float) -> float:
+    """A round arrow-key length (1, 2 or 5 × 10ⁿ) not above ``v``."""
+    if not np.isfinite(v) or v <= 0:
+        return 1.0
+    e = math.floor(math.log10(v))
+    for m in (5.0, 2.0, 1.0):
+        if m * 10**e <= v:
+            return m * 10**e
+    return 10**e
+
+
+def plot_error_field(model, result, path) -> str:
+    """One PNG of an error case's displacement field over the sensor (``errors`` command;
+    ``result`` an :class:`zenith_astrometry.error_analysis` case result), arrows exaggerated.
+
+    Panels: (a) position 0; (b) all positions overlaid, colour = position; (c) all
+    positions with each position's mean displacement removed (the per-frame fluctuation).
+    Pixel axes 0-based, x the column, y up; the cross marks the pivot (x_c, y_c).
+    """
+    plt = _plt()
+    r = result
+    dxm = np.zeros_like(r.dx)
+    dym = np.zeros_like(r.dy)
+    for k in np.unique(r.position):
+        sel = r.position == k
+        dxm[sel] = r.dx[sel] - r.dx[sel].mean()
+        dym[sel] = r.dy[sel] - r.dy[sel].mean()
+    sel0 = r.position == r.position.min()
+    panels = [
+        (f"(a) position 0 (β = {r.rotation_deg[sel0][0]:.0f}°)", r.x[sel0], r.y[sel0],
+         r.dx[sel0], r.dy[sel0], "k"),
+        ("(b) all positions, colour = position", r.x, r.y, r.dx, r.dy, r.position),
+        ("(c) all positions, mean of each position removed", r.x, r.y, dxm, dym, r.position),
+    ]
+    fig, axes = plt.subplots(1, 3, figsize=(18, 6.8), constrained_layout=True)
+    for ax, (title, x, y, u, v, col) in zip(axes, panels, strict=True):
+        mag = np.hypot(u, v)
+        top = float(np.max(mag)) if mag.size else 0.0
+        ax.plot([model.xc], [model.yc], "r+", ms=14, mew=2)
+        ax.set_xlim(-0.5, model.width - 0.5)
+        ax.set_ylim(-0.5, model.height - 0.5)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (px, 0-based column)")
+        ax.set_ylabel("y (px)")
+        if top < 1e-9:
+            # nothing to draw: an exactly uniform field has no residual
+            ax.plot(x, y, ".", ms=2, color="0.6")
+            ax.text(0.5, 0.5, "|d| < 1e-9 px everywhere\n(an exactly uniform shift)",
+                    transform=ax.transAxes, ha="center", va="center", fontsize=12)
+            ax.set_title(f"{title}\nlargest |d| = {top:.1e} px", fontsize=10)
+            continue
+        key = _nice_step(top)
+        # the longest arrow spans 10 % of the sensor width
+        scale = top / (0.10 * model.width)
+        if isinstance(col, str):
+            q = ax.quiver(x, y, u, v, color=col, angles="xy", scale_units="xy", scale=scale,
+                          width=0.003)
+        else:
+            q = ax.quiver(x, y, u, v, col, cmap="viridis", angles="xy", scale_units="xy",
+                          scale=scale, width=0.003)
+        ax.quiverkey(q, 0.80, -0.11, key, f"{key:g} px", labelpos="E", coordinates="axes")
+        ax.set_title(f"{title}\nlargest |d| = {top:.3g} px, arrows ×{1 / scale:.3g}",
+                     fontsize=10)
+    st = r.stats()
+    fig.suptitle(f"{r.case.name}: {r.case.description}\nlargest |dx|, |dy| = "
+                 f"{st['max_abs_dx']:.3f}, {st['max_abs_dy']:.3f} px; fluctuation about the "
+                 f"mean {st['fluct_dx']:.3f}, {st['fluct_dy']:.3f} px; + = pivot",
+                 fontsize=11)
+    atomic.savefig(fig, path)
+    return path
+
+
+def plot_star_chart(ap, zenith, radius, path, doc) -> str:
+    """Chart of the stars about the geodetic zenith (``stars`` command), gnomonic, sky view
+    (north up, east left); ``ap`` has ``lon``, ``lat`` (deg, Earth-fixed) and ``mag``."""
+    plt = _plt()
+    lon0, lat0 = np.radians(zenith["lon_deg"]), np.radians(zenith["lat_deg"])
+    lon, lat = np.radians(np.asarray(ap["lon"])), np.radians(np.asarray(ap["lat"]))
+    cosc = np.sin(lat0) * np.sin(lat) + np.cos(lat0) * np.cos(lat) * np.cos(lon - lon0)
+    xi = np.degrees(np.cos(lat) * np.sin(lon - lon0) / cosc)
+    eta = np.degrees((np.cos(lat0) * np.sin(lat) - np.sin(lat0) * np.cos(lat)
+                      * np.cos(lon - lon0)) / cosc)
+    mag = np.asarray(ap["mag"], dtype=float)
+    size = 4.0 * np.clip(11.5 - mag, 0.3, 12.0) ** 1.6
+    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    ax.scatter(xi, eta, s=size, c="k", edgecolors="none")
+    ax.add_patch(plt.Circle((0, 0), radius, fill=False, ls="--", lw=0.8, color="0.5"))
+    ax.plot(0, 0, "+", color="tab:red", ms=12)
+    ax.set_xlim(radius * 1.05, -radius * 1.05)  # east to the left, as seen looking up
+    ax.set_ylim(-radius * 1.05, radius * 1.05)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east of the geodetic zenith (deg, gnomonic)")
+    ax.set_ylabel("north of the geodetic zenith (deg)")
+    ax.set_title(f"{len(ap)} stars, {doc['time_utc'][:19]} UTC\n"
+                 f"site {zenith['lat_deg']:+.4f}, {zenith['lon_deg']:+.4f}; "
+                 f"{doc['frame'].split(',')[0]}", fontsize=9)
+    path = os.path.abspath(path)
+    atomic.savefig(fig, path)
+    return path
