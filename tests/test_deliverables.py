@@ -198,7 +198,8 @@ def test_night_reports_of_two_stations(campaign, tmp_path):
         m = report.night_means([e for e in entries if e.name == a["name"]])[0]
         assert m["dxi_arcsec"] == pytest.approx(a["doc"]["dov"]["xi_arcsec"]
                                                 - a["reference"]["xi_arcsec"])
-        sd = math.hypot(a["doc"]["dov"]["sigma_xi_arcsec"], 0.05)
+        sd = math.sqrt(a["doc"]["dov"]["sigma_xi_arcsec"] ** 2
+                       + a["doc"]["dov"]["sigma_xi_sys_arcsec"] ** 2 + 0.05**2)
         assert m["sigma_dxi_arcsec"] == pytest.approx(sd)
         assert f"{m['dxi_arcsec']:.3f}" in page and f"{m['z_xi']:+.2f}" in page
         # the σ budget: the systematic terms and the total of each cycle
@@ -216,7 +217,9 @@ def test_night_means_internal_and_external():
         docs.append({"station": {"lat_deg": 0, "lon_deg": 0}, "time_utc": {"mean": None},
                      "dov": {"xi_arcsec": xi, "eta_arcsec": -xi, "sigma_xi_arcsec": s,
                              "sigma_eta_arcsec": s}})
+    docs[0]["dov"]["sigma_xi_sys_arcsec"] = 0.04          # not all carry a budget
     m = report.night_means([report.CycleEntry(i, "S", d) for i, d in enumerate(docs)])[0]
+    assert m["sigma_xi_sys_arcsec"] is None
     w = np.array([100.0, 100.0, 25.0])
     v = np.array([1.0, 1.4, 0.9])
     mean = np.sum(w * v) / w.sum()

@@ -99,11 +99,17 @@ def night_means(entries: list[CycleEntry]) -> list[dict]:
             row[f"sigma_{comp}_internal_arcsec"] = internal
             row[f"sigma_{comp}_external_arcsec"] = external
             row[f"chi2r_{comp}"] = chi2r
+            # the systematic budget (terms common to a cycle): taken as common to the whole
+            # night too, so it does not average down over cycles (conservative)
+            sys_ = [e.dov.get(f"sigma_{comp}_sys_arcsec") for e in es]
+            ssys = (float(np.mean([float(v) for v in sys_]))
+                    if all(v is not None for v in sys_) else 0.0)
+            row[f"sigma_{comp}_sys_arcsec"] = ssys if ssys else None
             ref = es[0].reference
             if ref and ref.get(f"{comp}_arcsec") is not None:
                 sref = ref.get(f"sigma_{comp}_arcsec") or 0.0
                 sig = max(internal, external or 0.0)
-                sd = math.sqrt(sig**2 + sref**2)
+                sd = math.sqrt(sig**2 + ssys**2 + sref**2)
                 d = mean - float(ref[f"{comp}_arcsec"])
                 row[f"ref_{comp}_arcsec"] = float(ref[f"{comp}_arcsec"])
                 row[f"d{comp}_arcsec"] = d
@@ -210,10 +216,12 @@ def _cycle_rows(entries):
                      _num(st["lat_deg"], "{:.7f}"), _num(st["lon_deg"], "{:.7f}"),
                      _num(d.get("xi_arcsec")), _num(d.get("sigma_xi_arcsec")),
                      _num(d.get("eta_arcsec")), _num(d.get("sigma_eta_arcsec")),
+                     _num(d.get("sigma_xi_total_arcsec")), _num(d.get("sigma_eta_total_arcsec")),
                      _e(e.doc.get("n_frames", "")), _e(e.doc.get("n_stars", "")),
                      _num(e.doc.get("rms_px"), "{:.4f}")])
     return _table(["station", "cycle", "epoch (UTC)", "Φ (°)", "Λ (°)", "ξ (″)", "σξ (″)",
-                   "η (″)", "ση (″)", "frames", "stars", "rms (px)"], rows, left=(0, 1, 2))
+                   "η (″)", "ση (″)", "σξ total (″)", "ση total (″)", "frames", "stars",
+                   "rms (px)"], rows, left=(0, 1, 2))
 
 
 def _means_html(means) -> str:
@@ -223,12 +231,13 @@ def _means_html(means) -> str:
             rows.append([_e(m["station"]), sym, _e(m["n_cycles"]), _num(m[f"{comp}_arcsec"]),
                          _num(m[f"sigma_{comp}_internal_arcsec"]),
                          _num(m[f"sigma_{comp}_external_arcsec"]),
+                         _num(m.get(f"sigma_{comp}_sys_arcsec")),
                          _num(m.get(f"ref_{comp}_arcsec")), _num(m.get(f"d{comp}_arcsec")),
                          _num(m.get(f"sigma_d{comp}_arcsec")),
                          _num(m.get(f"z_{comp}"), "{:+.2f}")])
     return _table(["station", "", "cycles", "mean (″)", "σ internal (″)", "σ external (″)",
-                   "reference (″)", "mean − reference (″)", "σ of the difference (″)",
-                   "difference / σ"], rows, left=(0, 1))
+                   "σ systematic (″)", "reference (″)", "mean − reference (″)",
+                   "σ of the difference (″)", "difference / σ"], rows, left=(0, 1))
 
 
 def _dov_plot(entries, tmp) -> str | None:
@@ -274,8 +283,10 @@ def write_report(path: str, entries: list[CycleEntry], *, title: str,
         out += ["<h2>Night means per station</h2>",
                 "<p class='note'>Weighted means of the cycles' ξ, η; internal σ from the "
                 "cycles' σ, external σ = internal × √χ²ᵣ of the cycles about the mean (one "
-                "cycle: none). The difference from the register's reference uses the larger "
-                "of the two and the reference's σ.</p>", _means_html(means)]
+                "cycle: none); σ systematic: the mean of the cycles' systematic budgets, "
+                "taken as common to the night (it does not average down over cycles). The "
+                "difference from the register's reference has the σ √(max(internal, "
+                "external)² + systematic² + σ_ref²).</p>", _means_html(means)]
     with tempfile.TemporaryDirectory(prefix="zenith-report-") as tmp:
         p = _dov_plot(entries, tmp)
         if p is not None:
