@@ -106,6 +106,10 @@ def run(args) -> int:
                 print(f"{c['cycle']}: FAILED: {c['reason']}")
         print(f"{summary['n_ok']} of {summary['n_cycles']} cycles solved in "
               f"{summary['wall_s']:.1f} s ({summary['mode']}); table {summary['table']}")
+        if summary.get("exchange"):
+            print(f"exchange table {summary['exchange']}, GeoJSON {summary['geojson']}")
+        for night, path in (summary.get("reports") or {}).items():
+            print(f"report of the night of {night}: {path}")
     if summary["n_ok"] == 0:
         print(failed, file=sys.stderr)
         return 2

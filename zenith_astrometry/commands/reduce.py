@@ -80,5 +80,6 @@ def run(args) -> int:
         print(f"TAN-based fix  Φ = {t['lat_deg']:.8f}°   Λ = {t['lon_deg']:.8f}°")
     for s in doc["skipped"]:
         print(f"skipped {s['file']}: {s['reason']}")
-    print(f"wrote {len(res.written)} file(s) to {os.path.abspath(args.out)}")
+    print(f"wrote {len(res.written)} file(s) to {os.path.abspath(args.out)} (report.html, "
+          "dov.csv, dov.geojson: docs/deliverables.md)")
     return 0
