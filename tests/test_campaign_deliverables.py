@@ -93,6 +93,10 @@ def test_campaign_report_and_export_of_two_stations(two_stations, tmp_path, caps
         assert abs(c["xi_arcsec"] - xi) < 4 * c["sigma_xi_arcsec"]
         assert abs(c["eta_arcsec"] - eta) < 4 * c["sigma_eta_arcsec"]
         assert (c["reference_dov"] is not None) == (c["station"] == "PILLAR-A")
+        # the cycle's plots, the quality plots against magnitude among them
+        for name in ("fix_per_frame.png", "residuals.png", "quality_map.png",
+                     "quality_mag.png", "quality_phase.png", "quality_hist.png"):
+            assert os.path.isfile(os.path.join(c["out_dir"], name)), name
     assert sorted(by_station) == ["PILLAR-A", "PILLAR-B"]
     assert all(len(v) == 2 for v in by_station.values())
     # the exchange table and the GeoJSON hold the four cycles

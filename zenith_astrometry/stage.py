@@ -633,6 +633,9 @@ def _star_table(prepared):
             "tilt_x": np.full(len(ident), float(fd.tilt_x_arcsec or 0.0)),
             "tilt_y": np.full(len(ident), float(fd.tilt_y_arcsec or 0.0)),
         })
+        for col in ("mag", "b_v", "bp_rp"):   # carried to the residuals: quality plots
+            if col in cat.colnames:
+                t[col] = np.asarray(cat[col], dtype=float)
         rows.append(t)
         frame_info[key] = {"time_utc": fd.time.utc.isot, "file": str(fd.path)}
         p.report["apparent"] = {k: app.meta[k] for k in ("frame", "time_utc", "warnings")}
