@@ -50,8 +50,12 @@ def test_binned_map_finds_a_systematic_pattern_a_quiver_hides():
     pat = plots.binned_map(x, y, px, py, W, H, nbins=6)
     dof = flat["dof"]
     assert dof == 72
-    # no pattern: χ² about its dof (t-distributed cell means of ~110 stars: ×1.02)
+    # no pattern: χ² with dof degrees of freedom (pooled σ)
     assert abs(flat["chi2"] - dof) < 4 * math.sqrt(2 * dof)
+    s2x, s2y = np.mean(dx**2), np.mean(dy**2)
+    direct = np.nansum(flat["count"] * flat["mean_dx"] ** 2) / s2x + np.nansum(
+        flat["count"] * flat["mean_dy"] ** 2) / s2y
+    assert flat["chi2"] == pytest.approx(direct, rel=1e-12)
     assert pat["chi2"] > dof + 10 * math.sqrt(2 * dof)
     # and each cell mean is the pattern's mean over the cell within 4 s.e.
     xe, ye = pat["x_edges"], pat["y_edges"]

@@ -99,9 +99,10 @@ def binned_map(x, y, dx, dy, width, height, nbins=None, min_count: int = 3) -> d
     -------
     dict with ``x_edges`` (nx + 1), ``y_edges`` (ny + 1), ``x_centres``, ``y_centres`` and
     (ny, nx) arrays ``count``, ``mean_dx``, ``mean_dy``, ``sem_dx``, ``sem_dy`` (row = y);
-    ``chi2``, ``dof``: Σ (mean/sem)² over the cells with ≥ ``min_count`` stars and its
-    number of terms (two per cell): about ``dof`` when the residuals have no pattern over
-    the sensor.
+    ``chi2``, ``dof``: Σ n·mean²/s² over the cells with ≥ ``min_count`` stars (s² the
+    per-axis variance of all the residuals about zero, pooled over the sensor, so that the
+    statistic is χ²-distributed with ``dof`` = two terms per cell when the residuals have no
+    pattern; a per-cell s would inflate it by ν/(ν − 2) for ν + 1 stars per cell).
     """
     x, y = np.asarray(x, float), np.asarray(y, float)
     dx, dy = np.asarray(dx, float), np.asarray(dy, float)
@@ -124,9 +125,12 @@ def binned_map(x, y, dx, dy, width, height, nbins=None, min_count: int = 3) -> d
         if key != "count":
             v[few] = np.nan
         out[key] = v.reshape(ny, nx)
-    good = ~few & np.isfinite(st["sem_dx"]) & (st["sem_dx"] > 0) & (st["sem_dy"] > 0)
-    chi2 = float(np.sum((st["mean_dx"][good] / st["sem_dx"][good]) ** 2
-                        + (st["mean_dy"][good] / st["sem_dy"][good]) ** 2))
+    good = ~few
+    s2x = float(np.mean(dx * dx)) if n else 1.0
+    s2y = float(np.mean(dy * dy)) if n else 1.0
+    c = st["count"][good]
+    chi2 = float(np.sum(c * st["mean_dx"][good] ** 2) / max(s2x, 1e-300)
+                 + np.sum(c * st["mean_dy"][good] ** 2) / max(s2y, 1e-300))
     out["chi2"] = chi2
     out["dof"] = int(2 * good.sum())
     return out
@@ -319,7 +323,8 @@ def plot_quality(residuals, out_dir, width, height, prefix: str = "quality_",
     ax.set_xlabel("x (px, 0-based column)")
     ax.set_ylabel("y (px)")
     ax.set_title(f"mean residual per cell ({st['n_stars']} stars; blue: count); "
-                 f"χ² = {m['chi2']:.1f} for {m['dof']} terms", fontsize=9)
+                 f"χ² = {m['chi2']:.1f} for {m['dof']} terms (no pattern: "
+                 f"{m['dof']} ± {math.sqrt(2 * max(m['dof'], 1)):.0f})", fontsize=9)
     fig.tight_layout()
     save(fig, "map")
 
