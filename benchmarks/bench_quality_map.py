@@ -27,7 +27,8 @@ for amp_px in (0.0, 0.02, 0.04):
         st = plots.quality_statistics(sol.residuals, 1024, 1024)
         m = st["map"]
         res.append((m["chi2"], m["dof"], sol.rms_px))
-    chi = np.array([c for c, _, _ in res]); dof = res[0][1]
+    chi = np.array([c for c, _, _ in res])
+    dof = res[0][1]
     print(f"pattern {amp_px:.2f} px at the edge: map chi2/dof = {np.mean(chi)/dof:.2f} "
           f"(+- {np.std(chi)/dof:.2f}, {dof} terms, {len(res)} seeds), per-star rms "
           f"{np.mean([x for *_, x in res]):.4f} px")
