@@ -251,3 +251,18 @@ def test_tilt_series_gap(tmp_path):
 def test_station_without_register_is_an_error():
     with pytest.raises(InputError, match="--station needs a station register"):
         ancillary.FrameInputs(station="XIAN-1")
+
+
+def test_frame_inputs_travel_to_workers(register, tmp_path):
+    # campaign tasks run on Dask workers: the inputs are pickled with the task
+    import pickle
+
+    ev = tmp_path / "events.csv"
+    ev.write_text("file,utc\nf1.fits,2024-03-01T18:30:00.250\n")
+    inputs = ancillary.FrameInputs(register=register, events=str(ev))
+    copy = pickle.loads(pickle.dumps(inputs))
+    a = _frame(site=_offset(34.0, 108.9, 420.0, east_m=3.0))
+    b = _frame(site=_offset(34.0, 108.9, 420.0, east_m=3.0))
+    assert inputs.apply(a).name == copy.apply(b).name == "XIAN-1"
+    assert a.time.isot == b.time.isot == "2024-03-01T18:30:00.250"
+    assert a.site.lat.deg == b.site.lat.deg
