@@ -45,7 +45,7 @@ def two_stations(tmp_path_factory):
     frames = root / "frames"
     for si, (name, (lon, lat, h, xi, eta)) in enumerate(PILLARS.items()):
         for ni, start in enumerate(NIGHTS):
-            sc = simulate.scenario("two-position", size=256, mag_limit=9.0, start_utc=start,
+            sc = simulate.scenario("two-position", size=256, mag_limit=10.0, start_utc=start,
                                    geodetic_lon_deg=lon, geodetic_lat_deg=lat, height_m=h,
                                    dov_xi_arcsec=xi, dov_eta_arcsec=eta)
             simulate.simulate_cycle(sc, str(frames), seed=20 + 2 * si + ni, workers=1,
