@@ -187,10 +187,6 @@ def print_tables(results, bounds, field_, rows, out=None) -> None:
       "paper's set-up)\n")
 
 
-def _atomic_write_text(path, text) -> None:
-    atomic.write_text(path, text)
-
-
 def quiver_plot(model, result, path) -> None:
     """One PNG of a case's displacement field: :func:`zenith_astrometry.plots.plot_error_field`
     (kept here as an alias for one release)."""
@@ -200,10 +196,9 @@ def quiver_plot(model, result, path) -> None:
 
 
 def run(args) -> int:
-    import json
-
     from zenith_astrometry import error_analysis as ea
-    from zenith_astrometry.commands import _clean, _default, emit_json, progress
+    from zenith_astrometry.atomic import json_text
+    from zenith_astrometry.commands import emit_json, progress
     from zenith_astrometry.exceptions import InputError
 
     if args.rows is not None and args.rows < 0:
@@ -244,8 +239,7 @@ def run(args) -> int:
         log.info("wrote %d quiver plots into %s", len(plots), args.out)
     doc = build_document(model, field_, results, bounds, plots)
     if args.out:
-        _atomic_write_text(os.path.join(args.out, "errors.json"),
-                           json.dumps(_clean(doc), default=_default, allow_nan=False))
+        atomic.write_text(os.path.join(args.out, "errors.json"), json_text(doc, indent=None))
     if args.json:
         emit_json(doc)
     else:

@@ -36,6 +36,11 @@ def add_arguments(parser) -> None:
                         help="tiltmeter series (CSV: utc, tilt_x, tilt_y arcsec), "
                         "interpolated to each frame's mid-exposure")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier run's results in --out (as a whole, at the "
+                        "end); without it such a folder is refused before any computation")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="processes for the per-frame work (default: one per core)")
     parser.add_argument("--json", action="store_true",
                         help="print the fix.json document on stdout")
 
@@ -61,7 +66,8 @@ def run(args) -> int:
 
     inputs = FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
     res = reduce_cycle(args.frames, args.out, args.config, catalog=cat,
-                       progress=progress(args), inputs=inputs)
+                       progress=progress(args), workers=args.workers,
+                       overwrite=args.overwrite, inputs=inputs)
     doc = res.doc
     if args.json:
         emit_json(doc)
