@@ -119,6 +119,9 @@ class ChainOptions:
     progress : progress bars on stderr.
     overwrite : replace an earlier run's results in the output folder (as a whole, at the
         end); without it such a folder is refused before any computation.
+    inputs : :class:`zenith_astrometry.ancillary.FrameInputs` — the station register, a GNSS
+        event log, a tiltmeter series (docs/deliverables.md) — applied to every frame right
+        after it is read (the register's coordinates win over the header's).
     """
 
     instrument: dict = field(default_factory=dict)
@@ -146,6 +149,7 @@ class ChainOptions:
     progress: bool = False
     overwrite: bool = False
     config_path: str | None = None
+    inputs: object = None
 
     def __post_init__(self):
         from zenith_astrometry.frames import load_instrument
@@ -291,6 +295,7 @@ class FrameStars:
     notes: list = field(default_factory=list)
     source: str = "extraction"
     instrument: dict = field(default_factory=dict)
+    station: object = None     # the register's Station (zenith_astrometry.stations) or None
 
     @property
     def name(self) -> str:
@@ -309,7 +314,8 @@ class FrameStars:
                 "n_excluded": self.n_excluded, "n_used": self.n_used,
                 "time_utc": fd.time.utc.isot if fd.time is not None else None,
                 "refraction": self.refraction, "refraction_source": self.refraction_source,
-                "identification": dict(self.identification), "notes": list(self.notes)}
+                "identification": dict(self.identification), "notes": list(self.notes),
+                "station": None if self.station is None else self.station.name}
 
 
 def load_frame(frame, options=None, *, header=None, name=None, **overrides):
@@ -599,6 +605,12 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
 
     opts = as_options(options)
     fd = load_frame(frame, opts, header=header, name=name, **overrides)
+    station = None
+    if opts.inputs is not None:
+        from zenith_astrometry.frames import Tiltmeter
+
+        station = opts.inputs.apply(fd, Tiltmeter.from_table(opts.instrument.get("tiltmeter",
+                                                                                  {})))
     path = str(fd.path)
     notes = list(fd.notes)
     if fd.time is None:
@@ -686,7 +698,7 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
                       n_matched=n_matched, n_excluded=n_excluded,
                       catalog_meta={k: cat.meta.get(k) for k in ("source", "release", "epoch")},
                       apparent_meta=dict(app.meta), identification=ident_doc, notes=notes,
-                      source=src, instrument=opts.instrument)
+                      source=src, instrument=opts.instrument, station=station)
 
 
 def _reduce_job(job):
@@ -866,11 +878,29 @@ class CycleResult:
             [f.time.utc.isot for f in self.frames]), "notes": list(sol.notes) + self.notes,
                 "station": sol.station(), "dov": sol.dov()}
 
+    @property
+    def register_station(self):
+        """The station register's entry of the cycle's frames, or None."""
+        return next((f.prepared.station for f in self.frames
+                     if f.prepared.station is not None), None)
+
     def summary(self) -> dict:
-        """A flat per-cycle summary: fix, σ, ξ, η, star counts, rms (campaign tables)."""
+        """A flat per-cycle summary: fix, σ, ξ, η, star counts, rms (campaign tables), and
+        what the exchange table needs: the geodetic coordinates the DOV refers to, the
+        height, the total σ, the register station and its reference DOV."""
         st = self.solution.station()
         dov = self.solution.dov() or {}
-        return {
+        reg = self.register_station
+        site = self.frames[0].prepared.frame.site if self.frames else None
+        geo = {"corr_lat_lon": st.get("corr_lat_lon"),
+               "sigma_xi_total_arcsec": dov.get("sigma_xi_total_arcsec"),
+               "sigma_eta_total_arcsec": dov.get("sigma_eta_total_arcsec"),
+               "geodetic_lat_deg": dov.get("geodetic_lat_deg"),
+               "geodetic_lon_deg": dov.get("geodetic_lon_deg"),
+               "height_m": None if site is None else float(site.height.to_value("m")),
+               "register_station": None if reg is None else reg.name,
+               "reference_dov": None if reg is None else reg.reference()}
+        return {**geo, **{
             "n_frames": len(self.frames), "time_utc": self.report["time_utc"],
             "lat_deg": st["lat_deg"], "lon_deg": st["lon_deg"],
             "sigma_lat_arcsec": st["sigma_lat_arcsec"],
@@ -881,7 +911,7 @@ class CycleResult:
             "n_stars": int(self.solution.n_stars),
             "n_rejected": len(self.solution.rejected),
             "rms_px": float(self.solution.rms_px),
-        }
+        }}
 
     def document(self) -> dict:
         """The ``fix.json`` document (docs/cli.md, section reduce)."""
@@ -904,6 +934,8 @@ class CycleResult:
                 f["sidecars"] = self.outputs["sidecars"][fr.key]
         doc["notes"] = list(doc.get("notes", [])) + self.notes
         doc["n_excluded_flagged"] = int(sum(f.prepared.n_excluded for f in self.frames))
+        reg = self.register_station
+        doc["register_station"] = None if reg is None else reg.to_dict()
         doc["excluded_flags"] = list(self.options.exclude_flags)
         return doc
 
@@ -995,6 +1027,10 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
         raise SolveError("no frame of the cycle could be read and identified" + (
             ": " + "; ".join(f"{os.path.basename(s['file'])}: {s['reason']}"
                              for s in skipped[:3]) if skipped else ""))
+    names = sorted({f.station.name for f in frames if f.station is not None})
+    if len(names) > 1:
+        raise InputError(f"the frames of one cycle belong to different stations of the "
+                         f"register: {names}")
     keys = [f.key for f in frames]
     if len(set(keys)) != len(keys):
         for i, f in enumerate(frames):
@@ -1195,8 +1231,10 @@ def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) ->
             written.extend(plot_cycle(result.solution, out_dir, result.tan))
         if fix_json:
             path = os.path.join(out_dir, "fix.json")
-            atomic.write_json(path, outputs_document(result))
+            doc = outputs_document(result)
+            atomic.write_json(path, doc)
             written.append(path)
+            written.extend(write_deliverables(result, out_dir, doc))
     except BaseException:
         for p in written:      # no half-written cycle
             if os.path.exists(p):
@@ -1204,6 +1242,27 @@ def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) ->
         raise
     result.written = list(written)
     return written
+
+
+def write_deliverables(result: CycleResult, out_dir, doc=None) -> list[str]:
+    """A cycle's exchange table ``dov.csv``, ``dov.geojson`` (one row / point) and HTML
+    report ``report.html`` (docs/deliverables.md) in ``out_dir``; the cycle is named by its
+    mean epoch. Returns the files written."""
+    from zenith_astrometry import export, report
+
+    doc = doc if doc is not None else outputs_document(result)
+    summ = result.summary()
+    reg = result.register_station
+    name = reg.name if reg is not None else ""
+    cycle = str(summ.get("time_utc") or "cycle")[:19]
+    rows = [export.cycle_row(doc, station=name, cycle=cycle, height_m=summ["height_m"])]
+    entry = report.CycleEntry(cycle, name or "station", doc, plot_dir=out_dir,
+                              reference=None if reg is None else reg.reference())
+    return [export.write_exchange_csv(rows, os.path.join(out_dir, "dov.csv")),
+            export.write_geojson(rows, os.path.join(out_dir, "dov.geojson")),
+            report.write_report(os.path.join(out_dir, "report.html"), [entry],
+                                title=f"zenith_astrometry: cycle of {cycle} UTC"
+                                + (f" at {name}" if name else ""))]
 
 
 def outputs_document(result: CycleResult) -> dict:
