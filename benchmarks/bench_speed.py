@@ -15,7 +15,9 @@
    and their wall time, the peak RSS of the largest process of the tree and the peak of the
    summed RSS of the tree (psutil, sampled every 20 ms), and the ratio reduce / floor.
 3. ``solve-field`` (astrometry.net, where installed) with position and scale hints (the
-   header's zenith at mid-exposure, radius 2°, 2.9–3.3″/px) on the first
+   header's zenith at mid-exposure, radius 2°, 2.9–3.3″/px; ``--downsample 2``: without
+   it solve-field's own source list of these frames, with their hot pixels and 1-px stars,
+   forms no quads within 300 s) on the first
    ``--solve-field-frames`` frames: wall time per frame, against reduce's per frame.
 4. Linearity: the per-frame cost of reduce between N = 8 and N = 16.
 5. ``--watch N``: ``zenith-astrometry watch`` on a folder fed with the first N frames, one
@@ -127,7 +129,7 @@ def solve_field(path, out_dir):
     cmd = ["solve-field", path, "--overwrite", "--no-plots", "--dir", out_dir,
            "--scale-units", "arcsecperpix", "--scale-low", "2.9", "--scale-high", "3.3",
            "--ra", f"{ra:.6f}", "--dec", f"{dec:.6f}", "--radius", "2", "--cpulimit", "300",
-           "--new-fits", "none"]
+           "--downsample", "2", "--new-fits", "none"]
     wall, one, tot, rc = run_measured(cmd)
     solved = os.path.exists(os.path.join(out_dir, os.path.splitext(os.path.basename(path))[0]
                                          + ".solved"))
