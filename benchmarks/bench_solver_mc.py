@@ -6,8 +6,9 @@ Four configurations (issue 5): one frame and a 16-frame cycle (8 positions CW + 
 without and with a per-frame common error (σ_f = 0.1″ per axis on the sky). Star tables are
 simulated by unprojecting random pixels with a truth camera (paper set-up: f = 600 mm,
 9 µm, 4096², 108° E / 33° N, here with θ₀ = 12°, s = −1, p = −1, pivot off-centre,
-f = 600.3 mm); centroid noise 0.1 px. One frame: pivot held at the truth, σ_f given (it
-cannot be estimated there); cycle: σ_f estimated by REML. Prints the mean and scatter of
+f = 600.3 mm); centroid noise 0.1 px. One frame: pivot held at the truth (prior σ 0), σ_f
+given (it cannot be estimated there); cycle: σ_f estimated by REML (by direction when the
+likelihood ratio asks for it). Prints the mean and scatter of
 the pulls (Φ̂ − Φ)/σ_Φ and (Λ̂ − Λ)cos Φ/σ_Λcos Φ with their standard errors, the criterion
 |mean| < 0.1 and |scatter − 1| < 0.1, and the time per fit.
 """
@@ -40,8 +41,9 @@ def run(rotations, n, frame_sigma, stars, seed0):
         t = simulate_star_table(TRUTH, rotations, n_per_frame=stars, sigma_px=0.1,
                                 frame_sigma_arcsec=frame_sigma, seed=seed)
         t0 = time.perf_counter()
+        # one frame: the pivot is held at the truth, so its prior σ is 0 (docs/solver.md)
         sol = fit_cycle(t, m0, frame_sigma_arcsec=frame_sigma if one else None,
-                        per_frame=False)
+                        per_frame=False, budget={"pivot_sigma_px": 0.0} if one else None)
         t_fit += time.perf_counter() - t0
         st = sol.station()
         cphi = math.cos(math.radians(st["lat_deg"]))
