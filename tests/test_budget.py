@@ -267,3 +267,15 @@ def test_report_lines_show_the_three_sigmas_and_the_pivot_prior():
     assert f"| **total** | | {st['sigma_lat_total_arcsec']:.4f} |" in text
     assert "prior uncertainty of 2.5 px per axis" in text
     assert text.count("\n| ") == 2 + 7 + 3 - 1   # header, rule, 7 terms, 3 sums
+
+
+def test_frame_sigma_pair_given_and_bad_values():
+    t = simulate_star_table(TRUTH, cycle_rotations(2), n_per_frame=20, sigma_px=0.1, seed=6)
+    sol = fit_cycle(t, NOMINAL, per_frame=False, frame_sigma_arcsec=(0.2, 0.05))
+    assert (sol.frame_sigma_east_arcsec, sol.frame_sigma_north_arcsec) == (0.2, 0.05)
+    assert sol.frame_components == "given"
+    for bad in ((0.1, 0.2, 0.3), -0.1, "x", (0.1, float("nan"))):
+        with pytest.raises(InputError):
+            fit_cycle(t, NOMINAL, per_frame=False, frame_sigma_arcsec=bad)
+    with pytest.raises(InputError):
+        fit_cycle(t, NOMINAL, per_frame=False, frame_components="both")

@@ -1095,9 +1095,13 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
         raise InputError("frame_components must be 'auto', 'isotropic' or 'directional', not "
                          f"{frame_components!r}")
     if frame_sigma_arcsec is not None:
-        fs_pair = _var_pair(np.asarray(frame_sigma_arcsec, dtype=float))
-        if not np.all(np.isfinite(fs_pair)):
-            raise InputError("frame_sigma_arcsec must be one number or an (east, north) pair")
+        try:
+            fs_pair = _var_pair(np.asarray(frame_sigma_arcsec, dtype=float))
+        except (TypeError, ValueError):
+            fs_pair = np.array([np.nan])
+        if fs_pair.shape != (2,) or not np.all(np.isfinite(fs_pair)) or np.any(fs_pair < 0):
+            raise InputError("frame_sigma_arcsec must be one non-negative number or an "
+                             "(east, north) pair")
         var_f, estimate_f, frame_how = fs_pair**2, False, "given"
         notes.append("per-frame error component fixed at "
                      + (f"{fs_pair[0]:.4g} arcsec" if fs_pair[0] == fs_pair[1] else
