@@ -543,9 +543,12 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
     from zenith_astrometry.tanfit import tan_comparison
 
     stars, frame_info, model0, geodetic = _star_table(prepared)
+    from zenith_astrometry.tiltcal import budget_table
+
     opts = dict(solver_options or {})
-    # the instrument file's [budget] (systematic terms, priors: docs/solver.md)
-    opts.setdefault("budget", prepared[0].instrument.get("budget"))
+    # the instrument file's [budget] (systematic terms, priors: docs/solver.md), with the
+    # tiltmeter terms of its calibration (docs/tilt-calibration.md)
+    opts.setdefault("budget", budget_table(prepared[0].instrument))
     sol = solver.fit_cycle(stars, model0, geodetic=geodetic, frame_info=frame_info, **opts)
     rejected = np.asarray(sol.residuals["rejected"], bool)
     tan = None
