@@ -222,3 +222,33 @@ def test_site_time_camera_start():
 
 
 # the real frames: tests/test_identify_real.py
+
+
+def test_wide_start_tiles_the_search_and_scale_range():
+    """A hint 0.55 field diagonals off (beyond one tile) and the scale 8 % off with a ±10 %
+    range, 14 stars: the tiled search finds the field, no false identification, and the
+    threshold counts every tile's hypotheses."""
+    rng = np.random.default_rng(31)
+    ra0, dec0 = 200.0, 35.0
+    cat = sky_catalog(ra0, dec0, 12.0, 9000, rng)
+    w = true_wcs(ra0, dec0, 20.0, 57.0, -1)
+    x, y = w.wcs_world2pix(cat["ra"], cat["dec"], 0)
+    on = np.flatnonzero((x > 2) & (x < SHAPE[1] - 3) & (y > 2) & (y < SHAPE[0] - 3))[:14]
+    det = Table({"x": x[on] + rng.normal(0, 0.15, len(on)),
+                 "y": y[on] + rng.normal(0, 0.15, len(on)),
+                 "flux": 10 ** (-0.4 * (np.asarray(cat["mag"][on]) - 12)),
+                 "sigma_x": np.full(len(on), 0.15), "sigma_y": np.full(len(on), 0.15),
+                 "truth": np.asarray(cat["id"][on])})
+    diag_deg = math.hypot(*SHAPE) * 20.0 / 3600.0
+    hra, hdec = _offset_centre(ra0, dec0, 0.55 * diag_deg * 3600 / 20.0 / SHAPE[1], 200.0,
+                               20.0)
+    res = identify_frame(det, SHAPE, radec=(hra, hdec), scale_arcsec=20.0 * 1.08,
+                         catalog=cat, search_radius_deg=0.6 * diag_deg,
+                         scale_range=(0.9, 1.1))
+    _check(res, det, w)
+    assert res.decision["n_planes"] > 1
+    assert res.decision["threshold"] == pytest.approx(
+        math.log(1e9) + math.log(res.decision["trials"]))
+    # without the wider start the field is not found (and nothing false is accepted)
+    with pytest.raises(SolveError):
+        identify_frame(det, SHAPE, radec=(hra, hdec), scale_arcsec=20.0 * 1.08, catalog=cat)

@@ -403,6 +403,7 @@ class MatchResult:
     notes: list = field(default_factory=list)
     verification: Verification | None = None
     decision: dict = field(default_factory=dict)
+    plane: int = 0             # which reference plane (search tile) matched
 
 
 def _choose_order(P, R, W, cx, cy, s, max_order):
@@ -575,7 +576,9 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     Parameters
     ----------
     det_xy : (N, 2) detections, brightest first (0-based px).
-    ref_xy : (M, 2) reference stars in the reference plane (nominal px), brightest first.
+    ref_xy : (M, 2) reference stars in the reference plane (nominal px), brightest first;
+        or a list of such planes (search tiles): every plane's candidates count as trials,
+        the best hypothesis over all is decided on (``MatchResult.plane`` says which).
     shape : (height, width) of the frame.
     scale_tolerance : relative uncertainty of the nominal plate scale (default 3 %);
         or ``scale_range`` = (lo, hi) factors.
@@ -589,22 +592,34 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         When the best hypothesis does not reach the odds (the message gives them).
     """
     det_xy = np.asarray(det_xy, float)
-    ref_xy = np.asarray(ref_xy, float)
     if det_sigma is None and det_weights is not None:
         with np.errstate(divide="ignore", invalid="ignore"):
             det_sigma = 1.0 / np.sqrt(np.asarray(det_weights, float))
     if scale_range is None:
         scale_range = (1.0 / (1.0 + scale_tolerance), 1.0 + scale_tolerance)
-    hyps, n_cand = hypotheses(det_xy, ref_xy, shape, scale_range=scale_range,
-                              max_offset=max_offset, n_det=n_det, n_ref=n_ref,
-                              max_hypotheses=max_hypotheses)
+    planes = ref_xy if isinstance(ref_xy, (list, tuple)) else [ref_xy]
+    planes = [np.asarray(p, float) for p in planes]
     scored = []
-    for hy in hyps:
-        v = verify_match(det_xy, ref_xy, shape, hy.transform, det_sigma=det_sigma,
-                         hyp_det=hy.det_index, hyp_ref=hy.ref_index)
-        scored.append((v.log_odds, hy, v))
+    n_cand = 0
+    errors = []
+    for k, plane in enumerate(planes):
+        try:
+            hyps, nc = hypotheses(det_xy, plane, shape, scale_range=scale_range,
+                                  max_offset=max_offset, n_det=n_det, n_ref=n_ref,
+                                  max_hypotheses=max_hypotheses)
+        except SolveError as exc:
+            errors.append(exc)
+            continue
+        n_cand += nc
+        for hy in hyps:
+            v = verify_match(det_xy, plane, shape, hy.transform, det_sigma=det_sigma,
+                             hyp_det=hy.det_index, hyp_ref=hy.ref_index)
+            scored.append((v.log_odds, hy, v, k))
+    if not scored:
+        raise errors[0]
     scored.sort(key=lambda t: -t[0])
-    best_L, best_h, best_v = scored[0]
+    best_L, best_h, best_v, best_k = scored[0]
+    ref_xy = planes[best_k]
     second = next((s for s in scored[1:] if _distinct(s[2], best_v, shape)), None)
     trials = max(n_cand, len(scored))
     threshold = math.log(odds_to_accept) + math.log(trials)
@@ -622,6 +637,7 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         "q": float(best_v.q),
         "n_reference": int(best_v.n_reference),
         "votes": int(best_h.votes),
+        "n_planes": len(planes),
     }
     if not accepted:
         why = ("" if best_v.n_matched >= 3 else
@@ -639,6 +655,7 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     res.n_verify = best_v.n_scored
     res.verification = best_v
     res.decision = decision
+    res.plane = best_k
     return res
 
 
@@ -923,7 +940,8 @@ def _catalog_cone(ra, dec, radius, mag_limit, store):
 def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint=None,
                    site=None, time=None, camera=None, rotation_deg=0.0, catalog=None,
                    store=None, mag_limit=None, epoch=None, sip_order=None,
-                   scale_tolerance=0.03, n_det=30) -> Identification:
+                   scale_tolerance=0.03, n_det=30, search_radius_deg=None,
+                   scale_range=None) -> Identification:
     """Identify the detections of one frame against the catalogue.
 
     Exactly one start: ``radec`` (ICRS deg) with ``scale_arcsec``; or ``wcs_hint`` (an
@@ -939,8 +957,14 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     catalog : catalogue-star Table to use instead of a cone query of the store.
     epoch : Julian year the catalogue positions are propagated to for starts (a) and (b)
         (default: ``time`` if given, else the catalogue epoch).
-    sip_order : TAN-SIP order of the final fit (default: 1 below 12 matches, 2 below 40,
-        else 3).
+    sip_order : TAN-SIP order of the final fit (default: chosen by held-out residuals,
+        :func:`choose_sip_order`).
+    scale_tolerance : relative uncertainty of the plate scale (default 3 %); or
+        ``scale_range`` = (lo, hi) factors on ``scale_arcsec`` (e.g. (0.9, 1.1)).
+    search_radius_deg : for the ``radec`` start, how far (deg) the true centre may be from
+        the hint (default a quarter of the field width); beyond half the field diagonal
+        the search is tiled (gnomonic projections about a grid of centres, every tile's
+        candidates counted as trials).
 
     Returns
     -------
@@ -960,20 +984,46 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     if epoch is None and time is not None:
         epoch = float(time.jyear)
     # --- the reference plane ----------------------------------------------------------
+    if scale_range is None:
+        scale_range = (1.0 / (1.0 + scale_tolerance), 1.0 + scale_tolerance)
+    scale_range = (float(scale_range[0]), float(scale_range[1]))
+    tiles = None
     if radec is not None:
         start = "radec"
         if scale_arcsec is None or not scale_arcsec > 0:
             raise InputError("--radec needs an approximate plate scale (--scale ARCSEC_PER_PX)")
         ra0, dec0 = float(radec[0]), float(radec[1])
-        half_diag = 0.5 * math.hypot(w, h) * scale_arcsec / 3600.0
-        radius = half_diag * (1.0 + scale_tolerance) + 0.25 * max(w, h) * scale_arcsec / 3600
-        cat = catalog if catalog is not None else _catalog_cone(ra0, dec0, radius + 0.05,
-                                                                mag_limit, store)
-        ra, dec = propagate(cat, epoch)
-        xi, eta = gnomonic(ra, dec, ra0, dec0)
+        diag = math.hypot(w, h)
+        half_diag = 0.5 * diag * scale_arcsec * scale_range[1] / 3600.0
         F = 1.0 / math.radians(scale_arcsec / 3600.0)
-        rxy = np.column_stack([xi * F, eta * F])
-        max_offset = 0.25 * math.hypot(w, h) + 0.05 * math.hypot(w, h)
+        r_search = (0.25 * max(w, h) * scale_arcsec / 3600.0 if search_radius_deg is None
+                    else float(search_radius_deg))
+        if r_search <= half_diag:
+            centres = [(ra0, dec0)]
+            tile_r = r_search
+        else:
+            # search tiles: a square grid (spacing half the field diagonal) of gnomonic
+            # projection centres covering the search disc, each searched ±spacing/√2
+            sp = half_diag
+            tile_r = sp / math.sqrt(2.0) * 1.05
+            n = math.ceil(r_search / sp)
+            centres = []
+            for i in range(-n, n + 1):
+                for j in range(-n, n + 1):
+                    if math.hypot(i, j) * sp <= r_search + tile_r:
+                        centres.append(tuple(float(v) for v in inverse_gnomonic(
+                            math.radians(i * sp), math.radians(j * sp), ra0, dec0)))
+            notes.append(f"search radius {r_search:.2f}°: {len(centres)} search tiles")
+        cat = catalog if catalog is not None else _catalog_cone(
+            ra0, dec0, r_search + half_diag * 1.05 + 0.05, mag_limit, store)
+        ra, dec = propagate(cat, epoch)
+        tiles = []
+        for tra, tdec in centres:
+            xi, eta = gnomonic(ra, dec, tra, tdec)
+            rho = np.degrees(np.hypot(xi, eta))
+            rows = np.flatnonzero(np.isfinite(rho) & (rho <= tile_r + half_diag * 1.05 + 0.05))
+            tiles.append((np.column_stack([xi[rows] * F, eta[rows] * F]), rows))
+        max_offset = tile_r * 3600.0 / scale_arcsec + 0.05 * diag
     elif wcs_hint is not None:
         start = "wcs"
         cra, cdec = (float(v) for v in wcs_hint.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
@@ -1006,21 +1056,27 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     else:
         raise InputError("identification needs a start: --radec with --scale, a WCS hint, "
                          "or site + time + focal length and pixel size")
-    good = np.all(np.isfinite(rxy), axis=1)
-    mag = np.asarray(cat["mag"], float) if "mag" in cat.colnames else np.zeros(len(cat))
-    ids = np.asarray(cat["id"]).astype(str)
-    ordr = np.flatnonzero(good)[np.argsort(mag[good], kind="stable")]
-    rxy, ra, dec, mag, ids = rxy[ordr], ra[ordr], dec[ordr], mag[ordr], ids[ordr]
-    if len(rxy) < 3:
-        raise SolveError(f"only {len(rxy)} catalogue stars near the field centre; check the "
-                         "start position or the catalogue store")
-    # reference stars as seen from the frame centre (in pixels about the centre)
+    if tiles is None:
+        tiles = [(rxy, np.arange(len(rxy)))]
+    ra_all, dec_all = np.asarray(ra, float), np.asarray(dec, float)
+    mag_all = np.asarray(cat["mag"], float) if "mag" in cat.colnames else np.zeros(len(cat))
+    ids_all = np.asarray(cat["id"]).astype(str)
+    planes, plane_rows = [], []
+    for txy, rows in tiles:
+        good = np.all(np.isfinite(txy), axis=1)
+        o = np.flatnonzero(good)[np.argsort(mag_all[rows][good], kind="stable")]
+        planes.append(txy[o])
+        plane_rows.append(rows[o])
+    if max(len(p) for p in planes) < 3:
+        raise SolveError(f"only {max(len(p) for p in planes)} catalogue stars near the field "
+                         "centre; check the start position or the catalogue store")
     # n_ref: the reference stars that fall in a disc like the search region, in proportion
     # to the detections used
     field_area = w * h
     search_area = math.pi * (0.5 * math.hypot(w, h) + max_offset) ** 2
     nd = min(n_det, len(dxy))
-    n_ref = int(min(len(rxy), max(3 * nd, 1.5 * nd * search_area / field_area), 150))
+    n_ref = int(min(max(len(p) for p in planes),
+                    max(3 * nd, 1.5 * nd * search_area / field_area), 150))
     dsig = None
     if "sigma_x" in det.colnames and "sigma_y" in det.colnames:
         sx = np.asarray(det["sigma_x"], float)
@@ -1030,9 +1086,12 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
             dsig = None  # a source list without uncertainties
         else:
             dsig = np.where(np.isfinite(dsig), dsig, np.nanmedian(dsig))
-    res = match_reference(dxy, rxy, shape,
-                          scale_tolerance=scale_tolerance, max_offset=max_offset,
+    res = match_reference(dxy, planes if len(planes) > 1 else planes[0], shape,
+                          scale_range=scale_range, max_offset=max_offset,
                           n_det=n_det, n_ref=n_ref, det_sigma=dsig)
+    ordr = plane_rows[res.plane]
+    rxy = planes[res.plane]
+    ra, dec, mag, ids = ra_all[ordr], dec_all[ordr], mag_all[ordr], ids_all[ordr]
     di, ri = res.det_index, res.ref_index
     if "flags" in det.colnames:
         from zenith_astrometry.extraction import FLAGS

@@ -50,7 +50,7 @@ __all__ = [
 ]
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=32)
 def _combinations3(n):
     """All index triples i < j < k < n as an (C, 3) int32 array (cached, read-only)."""
     c = math.comb(n, 3)
@@ -72,15 +72,45 @@ def inside_convex(poly, pts):
     poly = np.asarray(poly, float)
     pts = np.asarray(pts, float)
     n = len(poly)
-    area = sum(poly[i][0] * poly[(i + 1) % n][1] - poly[(i + 1) % n][0] * poly[i][1]
-               for i in range(n))
+    x, y = poly[:, 0], poly[:, 1]
+    area = float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
     sgn = 1.0 if area > 0 else -1.0
-    inside = np.ones(len(pts), dtype=bool)
+    # the bounding box first (most catalogue stars of a cone are far outside)
+    inside = ((pts[:, 0] >= x.min()) & (pts[:, 0] <= x.max()) & (pts[:, 1] >= y.min())
+              & (pts[:, 1] <= y.max()))
+    idx = np.flatnonzero(inside)
+    p = pts[idx]
+    ok = np.ones(len(idx), dtype=bool)
     for k in range(n):
         a, b = poly[k], poly[(k + 1) % n]
-        cr = (b[0] - a[0]) * (pts[:, 1] - a[1]) - (b[1] - a[1]) * (pts[:, 0] - a[0])
-        inside &= cr * sgn >= 0
+        cr = (b[0] - a[0]) * (p[:, 1] - a[1]) - (b[1] - a[1]) * (p[:, 0] - a[0])
+        ok &= cr * sgn >= 0
+    inside[idx] = ok
     return inside
+
+
+_REF_INDEX_CACHE: dict = {}
+#: reference stars the cached triangle index is built on
+REF_INDEX_STARS = 150
+
+
+def _ref_index(R, min_side, max_side, tol_inv, tol_logl):
+    """Triangles of the reference stars and the k-d tree of their (invariants, log size)
+    features, cached on the points (the reference stars of a field are the same for every
+    frame of it)."""
+    R = np.ascontiguousarray(R, float)
+    key = (R.shape, R.tobytes(), float(min_side), float(max_side), float(tol_inv),
+           float(tol_logl))
+    hit = _REF_INDEX_CACHE.get(key)
+    if hit is None:
+        tri, inv, L = _triangles(R, min_side, max_side)
+        tree = cKDTree(np.column_stack([inv / tol_inv, np.log(L) / tol_logl])) if len(
+            tri) else None
+        hit = (tri, inv, L, tree)
+        if len(_REF_INDEX_CACHE) >= 4:
+            _REF_INDEX_CACHE.pop(next(iter(_REF_INDEX_CACHE)))
+        _REF_INDEX_CACHE[key] = hit
+    return hit
 
 
 def _triangles(xy, min_side, max_side):
@@ -90,16 +120,20 @@ def _triangles(xy, min_side, max_side):
     if n < 3:
         return np.empty((0, 3), int), np.empty((0, 2)), np.empty(0)
     tri = _combinations3(n)
-    p = xy[tri]  # (T, 3, 2)
-    # side opposite vertex k joins the other two
-    opp = np.stack([np.linalg.norm(p[:, 1] - p[:, 2], axis=1),
-                    np.linalg.norm(p[:, 0] - p[:, 2], axis=1),
-                    np.linalg.norm(p[:, 0] - p[:, 1], axis=1)], axis=1)
+    xy32 = np.asarray(xy, np.float32)
+    x, y = xy32[:, 0], xy32[:, 1]
+    i0, i1, i2 = tri[:, 0], tri[:, 1], tri[:, 2]
+    # the side opposite vertex k joins the other two
+    d0 = np.hypot(x[i1] - x[i2], y[i1] - y[i2])
+    d1 = np.hypot(x[i0] - x[i2], y[i0] - y[i2])
+    d2 = np.hypot(x[i0] - x[i1], y[i0] - y[i1])
+    smin = np.minimum(np.minimum(d0, d1), d2)
+    smax = np.maximum(np.maximum(d0, d1), d2)
+    keep = np.flatnonzero((smin >= min_side) & (smax <= max_side))
+    opp = np.stack([d0[keep], d1[keep], d2[keep]], axis=1).astype(float)
     order = np.argsort(opp, axis=1)
     s = np.take_along_axis(opp, order, axis=1)
-    keep = (s[:, 0] >= min_side) & (s[:, 2] <= max_side)
-    tri = np.take_along_axis(tri, order, axis=1)[keep]
-    s = s[keep]
+    tri = np.take_along_axis(tri[keep], order, axis=1)
     inv = np.stack([s[:, 1] / s[:, 2], s[:, 0] / s[:, 2]], axis=1)
     return tri, inv, s[:, 2]
 
@@ -109,13 +143,20 @@ def _similarity(P, Q):
 
     Returns a, b, rms residual (each shape (T,)).
     """
-    pm = P.mean(axis=1, keepdims=True)
-    qm = Q.mean(axis=1, keepdims=True)
-    dp, dq = P - pm, Q - qm
-    a = (dq * np.conj(dp)).sum(axis=1) / np.maximum((np.abs(dp) ** 2).sum(axis=1), 1e-300)
-    b = qm[:, 0] - a * pm[:, 0]
-    res = Q - (a[:, None] * P + b[:, None])
-    return a, b, np.sqrt((np.abs(res) ** 2).mean(axis=1))
+    p0, p1, p2 = P[:, 0], P[:, 1], P[:, 2]
+    q0, q1, q2 = Q[:, 0], Q[:, 1], Q[:, 2]
+    pm = (p0 + p1 + p2) / 3.0
+    qm = (q0 + q1 + q2) / 3.0
+    d0, d1, d2 = p0 - pm, p1 - pm, p2 - pm
+    e0, e1, e2 = q0 - qm, q1 - qm, q2 - qm
+    num = e0 * np.conj(d0) + e1 * np.conj(d1) + e2 * np.conj(d2)
+    den = (d0.real**2 + d0.imag**2) + (d1.real**2 + d1.imag**2) + (d2.real**2 + d2.imag**2)
+    a = num / np.maximum(den, 1e-300)
+    b = qm - a * pm
+    r0, r1, r2 = e0 - a * d0, e1 - a * d1, e2 - a * d2
+    res = np.sqrt(((r0.real**2 + r0.imag**2) + (r1.real**2 + r1.imag**2)
+                   + (r2.real**2 + r2.imag**2)) / 3.0)
+    return a, b, res
 
 
 @dataclass
@@ -320,20 +361,21 @@ def hypotheses(det_xy, ref_xy, shape, *, scale_range=(0.97, 1.03), max_offset=No
     if n_ref is None:
         n_ref = 3 * nd
     nr = min(n_ref, len(ref_xy))
-    R = ref_xy[:nr]
+    # the triangle index is built (and cached) on the nr reference stars rounded up to a
+    # multiple of 30 (at most REF_INDEX_STARS); triangles with a vertex fainter than the
+    # nr-th are not used here
+    R = ref_xy[:max(nr, min(30 * math.ceil(nr / 30), REF_INDEX_STARS, len(ref_xy)))]
     lo, hi = float(scale_range[0]) / 1.01, float(scale_range[1]) * 1.01
     min_side = 0.04 * min(w, h)
-    tri_d, inv_d, L_d = _triangles(D, min_side, diag)
-    tri_r, inv_r, L_r = _triangles(R, min_side * lo, diag * hi)
-    if len(tri_d) == 0 or len(tri_r) == 0:
-        raise SolveError("no usable star triangles (too few stars spread over the frame)")
     tol_inv = 0.012
     # the triangle size is matched within the scale range (centred on its log midpoint)
     lmid = 0.5 * (math.log(lo) + math.log(hi))
     tol_logl = max(0.5 * (math.log(hi) - math.log(lo)), 0.01)
+    tri_d, inv_d, L_d = _triangles(D, min_side, diag)
+    tri_r, _inv_r, _L_r, tree = _ref_index(R, min_side * lo, diag * hi, tol_inv, tol_logl)
+    if len(tri_d) == 0 or tree is None:
+        raise SolveError("no usable star triangles (too few stars spread over the frame)")
     fd = np.column_stack([inv_d / tol_inv, (np.log(L_d) + lmid) / tol_logl])
-    fr = np.column_stack([inv_r / tol_inv, np.log(L_r) / tol_logl])
-    tree = cKDTree(fr)
     lists = tree.query_ball_point(fd, r=math.sqrt(2.0))
     counts = np.fromiter((len(x) for x in lists), int, len(lists))
     if counts.sum() == 0:
@@ -341,6 +383,12 @@ def hypotheses(det_xy, ref_xy, shape, *, scale_range=(0.97, 1.03), max_offset=No
                          "(wrong field centre or plate scale?)")
     di = np.repeat(np.arange(len(lists)), counts)
     ri = np.fromiter(itertools.chain.from_iterable(lists), int, counts.sum())
+    if len(R) > nr:
+        use = tri_r[ri].max(axis=1) < nr
+        di, ri = di[use], ri[use]
+        if len(ri) == 0:
+            raise SolveError("no star triangle of the frame matches the catalogue "
+                             "(wrong field centre or plate scale?)")
     P0 = D[tri_d[di]]
     Q0 = R[tri_r[ri]]
     Q = Q0[..., 0] + 1j * Q0[..., 1]
@@ -353,12 +401,14 @@ def hypotheses(det_xy, ref_xy, shape, *, scale_range=(0.97, 1.03), max_offset=No
         if not ok.any():
             continue
         a, b = a[ok], b[ok]
-        keys.append(np.column_stack([
-            np.full(len(a), parity),
-            np.floor(np.degrees(np.angle(a)) / 2.0),
-            np.floor(np.log(np.abs(a)) / 0.005),
-            np.floor(b.real / (0.02 * diag)),
-            np.floor(b.imag / (0.02 * diag))]).astype(np.int64))
+        # one int64 per bin: (parity, rotation 2°, log scale 0.5 %, shift 2 % of the
+        # diagonal × 2), each field offset to be non-negative
+        krot = np.floor(np.degrees(np.angle(a)) / 2.0).astype(np.int64) + 128
+        ksc = np.floor(np.log(np.abs(a)) / 0.005).astype(np.int64) + 1024
+        kx = np.floor(b.real / (0.02 * diag)).astype(np.int64) + 2048
+        ky = np.floor(b.imag / (0.02 * diag)).astype(np.int64) + 2048
+        keys.append(((((parity + 1) // 2 * 256 + krot) * 2048 + ksc) * 4096 + kx) * 4096
+                    + ky)
         trans.append(np.column_stack([np.full(len(a), parity), a.real, a.imag, b.real,
                                       b.imag]))
         members.append(np.flatnonzero(ok))
@@ -370,7 +420,7 @@ def hypotheses(det_xy, ref_xy, shape, *, scale_range=(0.97, 1.03), max_offset=No
     trans = np.concatenate(trans)
     members = np.concatenate(members)
     n_candidates = len(keys)
-    _uniq, inverse, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    _uniq, inverse, cnt = np.unique(keys, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     top = np.argsort(-cnt, kind="stable")[:max_hypotheses]
     out = []

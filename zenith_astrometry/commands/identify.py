@@ -1,7 +1,8 @@
 """Identify the stars of one frame: extraction (or a source list) and catalogue matching.
 
-  zenith-astrometry identify FRAME [--config FILE] [--wcs-hint FILE | --radec RA,DEC]
-      [--scale ARCSEC_PER_PX] [--method sep|photutils] [--sources FILE] [--plot PNG] --json
+  zenith-astrometry identify FRAME [--config FILE] [--wcs-hint FILE | --radec RA,DEC
+      [--radius DEG]] [--scale ARCSEC_PER_PX] [--scale-tolerance FRAC]
+      [--method sep|photutils] [--sources FILE] [--plot PNG] --json
 
 Starts, in this order: ``--radec`` (approximate field centre, ICRS deg) with ``--scale``
 (approximate plate scale, ±3 %; default from FOCALLEN and XPIXSZ) — rotation and parity
@@ -30,7 +31,14 @@ def add_arguments(parser) -> None:
     g.add_argument("--wcs-hint", metavar="FILE", help="FITS header with an approximate WCS")
     g.add_argument("--radec", metavar="RA,DEC", help="approximate field centre, ICRS deg")
     parser.add_argument("--scale", type=float, metavar="ARCSEC_PER_PX",
-                        help="approximate plate scale (±3 %%)")
+                        help="approximate plate scale (±3 %%, or --scale-tolerance)")
+    parser.add_argument("--scale-tolerance", type=float, metavar="FRAC", default=0.03,
+                        help="relative uncertainty of the plate scale (default 0.03; "
+                             "e.g. 0.1 for ±10 %%)")
+    parser.add_argument("--radius", type=float, metavar="DEG",
+                        help="with --radec: how far the true centre may be from it (deg; "
+                             "default a quarter of the field width); a search wider than "
+                             "half the field diagonal is tiled")
     parser.add_argument("--time", metavar="ISO",
                         help="mid-exposure time, UTC (overrides the header/instrument file)")
     parser.add_argument("--site", metavar="LAT,LON,HEIGHT",
@@ -170,15 +178,22 @@ def run(args) -> int:
         det = extract(frame, method=args.method, **opts)
         method = args.method
     log.info("%s: %d sources (%s)", args.frame, len(det), method)
+    if not 0.0 < args.scale_tolerance < 0.5:
+        raise InputError(f"--scale-tolerance {args.scale_tolerance} is not in (0, 0.5)")
+    if args.radius is not None and not 0.0 < args.radius <= 90.0:
+        raise InputError(f"--radius {args.radius} is not in (0, 90] degrees")
+    if args.radius is not None and not args.radec:
+        raise InputError("--radius needs --radec (the centre it is measured from)")
     kw = dict(mag_limit=args.mag_limit, store=args.store, sip_order=args.sip_order,
-              epoch=args.epoch)
+              epoch=args.epoch, scale_tolerance=args.scale_tolerance)
     kw.update(cfg.get("identify", {}))
     scale = args.scale if args.scale is not None else frame.scale_arcsec
     if args.radec:
         if scale is None:
             raise InputError("--radec needs --scale (or FOCALLEN and XPIXSZ in the header)")
         res = identify_frame(det, frame.shape, radec=_parse_radec(args.radec),
-                             scale_arcsec=scale, time=frame.time, **kw)
+                             scale_arcsec=scale, time=frame.time,
+                             search_radius_deg=args.radius, **kw)
     elif args.wcs_hint:
         res = identify_frame(det, frame.shape, wcs_hint=_read_wcs(args.wcs_hint),
                              time=frame.time, **kw)
