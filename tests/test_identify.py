@@ -252,3 +252,85 @@ def test_wide_start_tiles_the_search_and_scale_range():
     # without the wider start the field is not found (and nothing false is accepted)
     with pytest.raises(SolveError):
         identify_frame(det, SHAPE, radec=(hra, hdec), scale_arcsec=20.0 * 1.08, catalog=cat)
+
+
+def _frame_at(rng, ra0, dec0, n_real=40, rot=20.0, parity=1):
+    """Detections (with shape columns) of a synthetic field at (ra0, dec0), 20″/px."""
+    cat = sky_catalog(ra0, dec0, 9.0, 5000, rng)
+    w = true_wcs(ra0, dec0, 20.0, rot, parity)
+    x, y = w.wcs_world2pix(cat["ra"], cat["dec"], 0)
+    on = np.flatnonzero((x > 5) & (x < SHAPE[1] - 6) & (y > 5) & (y < SHAPE[0] - 6))
+    idx = on[:n_real]
+    n = len(idx)
+    det = Table({"x": x[idx] + rng.normal(0, 0.1, n), "y": y[idx] + rng.normal(0, 0.1, n),
+                 "flux": 10 ** (-0.4 * (np.asarray(cat["mag"][idx]) - 12.0)),
+                 "sigma_x": np.full(n, 0.1), "sigma_y": np.full(n, 0.1),
+                 "snr": np.full(n, 50.0), "fwhm": rng.normal(2.5, 0.1, n),
+                 "elongation": rng.normal(1.1, 0.03, n), "flags": np.zeros(n, np.int32),
+                 "truth": np.asarray(cat["id"][idx])})
+    return det, cat, w, x, y, on
+
+
+def _add(det, x, y, flux, **cols):
+    row = {c: det[c][0] for c in det.colnames}
+    row.update(x=x, y=y, flux=flux, truth="", **cols)
+    det.add_row([row[c] for c in det.colnames])
+
+
+def test_trails_hot_pixels_and_doubles_are_never_paired():
+    rng = np.random.default_rng(41)
+    det, cat, w, x, y, on = _frame_at(rng, 150.0, 20.0)
+    spare = on[60:63]  # catalogue stars on the frame that were not detected
+    # a satellite trail and a hot pixel right on two of them
+    _add(det, x[spare[0]] + 0.2, y[spare[0]], 500.0, elongation=25.0)
+    _add(det, x[spare[1]] - 0.1, y[spare[1]], 500.0, fwhm=0.8)
+    # an unresolved double: a catalogue neighbour 1.2 px from a detected star, 0.3 mag fainter
+    k = 5
+    r2, d2 = w.wcs_pix2world(x[on[k]] + 1.2, y[on[k]], 0)
+    cat.add_row({"id": "DBL", "ra": float(r2), "dec": float(d2), "pmra": 0.0, "pmdec": 0.0,
+                 "parallax": 0.0, "rv": 0.0, "mag": float(cat["mag"][on[k]]) + 0.3})
+    cat.sort("mag")
+    res = identify_frame(det, SHAPE, radec=(150.0, 20.0), scale_arcsec=20.0, catalog=cat)
+    st = res.stars
+    why = dict(zip(np.round(np.asarray(st["x"], float), 6), np.asarray(st["rejected_as"])))
+    cid = dict(zip(np.round(np.asarray(st["x"], float), 6), st["catalog_id"]))
+    for xx, what in ((x[spare[0]] + 0.2, "trail"), (x[spare[1]] - 0.1, "hot_pixel")):
+        key = round(float(xx), 6)
+        assert why[key] == what and cid[key] is None
+    kx = round(float(det["x"][k]), 6)
+    assert why[kx] == "double" and cid[kx] is None
+    # everything else as before: all identified, none falsely
+    got = np.array(["" if c is None else c for c in st["catalog_id"]])
+    truth = {round(float(a), 6): t for a, t in zip(det["x"], det["truth"])}
+    tr = np.array([truth[round(float(a), 6)] for a in st["x"]])
+    assert np.all(got[got != ""] == tr[got != ""])
+    assert (got != "").sum() >= 0.9 * (len(det) - 3) - 1
+
+
+def test_a_planet_is_not_paired_with_a_catalogue_star():
+    """Jupiter on the frame (astropy get_body at the frame time), a catalogue star 1 px from
+    it: the bright detection at Jupiter is rejected as a planet, not identified."""
+    import astropy.units as u
+    from astropy.coordinates import ICRS, EarthLocation, get_body
+    from astropy.time import Time
+
+    t = Time("2024-03-01T20:00:00", scale="utc")
+    site = EarthLocation.from_geodetic(9.7 * u.deg, 52.4 * u.deg, 100 * u.m)
+    jup = get_body("jupiter", t, location=site).transform_to(ICRS())
+    ra0, dec0 = float(jup.ra.deg) + 0.8, float(jup.dec.deg) - 0.5
+    rng = np.random.default_rng(43)
+    det, cat, w, _x, _y, _on = _frame_at(rng, ra0, dec0)
+    jx, jy = (float(v) for v in w.wcs_world2pix(jup.ra.deg, jup.dec.deg, 0))
+    assert 10 < jx < SHAPE[1] - 10 and 10 < jy < SHAPE[0] - 10
+    r2, d2 = w.wcs_pix2world(jx + 1.0, jy, 0)
+    cat.add_row({"id": "NEAR_JUPITER", "ra": float(r2), "dec": float(d2), "pmra": 0.0,
+                 "pmdec": 0.0, "parallax": 0.0, "rv": 0.0, "mag": 9.0})
+    cat.sort("mag")
+    _add(det, jx, jy, 1e4)
+    res = identify_frame(det, SHAPE, radec=(ra0, dec0), scale_arcsec=20.0, catalog=cat,
+                         time=t, site=site, epoch=2016.0)
+    st = res.stars
+    j = int(np.argmin(np.hypot(np.asarray(st["x"]) - jx, np.asarray(st["y"]) - jy)))
+    assert st["rejected_as"][j] == "planet" and st["catalog_id"][j] is None
+    assert "NEAR_JUPITER" not in [c for c in st["catalog_id"] if c is not None]
+    assert res.n_matched >= 30

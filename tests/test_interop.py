@@ -111,3 +111,42 @@ def test_real_corr_matches_our_extraction(real_data):
                                 for x, y in zip(corr["x"], corr["y"])])
         assert np.median(d) < 0.3, d
         assert np.median(d_unshifted) > 1.0
+
+
+def _ldac_pair(header_cards, xs, ys):
+    imhead = fits.Header(header_cards)
+    hcol = fits.Column(name="Field Header Card", format=f"{len(imhead.tostring())}A",
+                       array=np.array([imhead.tostring()]))
+    cols = [fits.Column(name="XWIN_IMAGE", format="D", array=np.asarray(xs, float)),
+            fits.Column(name="YWIN_IMAGE", format="D", array=np.asarray(ys, float)),
+            fits.Column(name="FLUX_AUTO", format="D", array=np.arange(len(xs), 0, -1.0))]
+    return [fits.BinTableHDU.from_columns([hcol], name="LDAC_IMHEAD"),
+            fits.BinTableHDU.from_columns(cols, name="LDAC_OBJECTS")]
+
+
+def test_ldac_with_several_tables_uses_the_frames_own(tmp_path):
+    """One LDAC_OBJECTS per image extension: the frame's (by EXTNAME and size) is read,
+    --sources-hdu picks one, and without a way to tell them apart: one line listing them."""
+    path = tmp_path / "multi.ldac"
+    a = _ldac_pair({"EXTNAME": "CCD1", "NAXIS1": 128, "NAXIS2": 72}, [11.0, 21.0], [5.0, 6.0])
+    b = _ldac_pair({"EXTNAME": "CCD2", "NAXIS1": 128, "NAXIS2": 72}, [31.0, 41.0, 51.0],
+                   [7.0, 8.0, 9.0])
+    fits.HDUList([fits.PrimaryHDU(), *a, *b]).writeto(path)
+    frame_hdr = fits.Header({"EXTNAME": "CCD2", "NAXIS1": 128, "NAXIS2": 72})
+    t = read_sources(path, image_header=frame_hdr)
+    assert len(t) == 3 and np.allclose(sorted(t["x"]), [30.0, 40.0, 50.0])  # 1-based → 0
+    t1 = read_sources(path, hdu=2)
+    assert len(t1) == 2
+    with pytest.raises(InputError) as exc:
+        read_sources(path)
+    msg = str(exc.value)
+    assert "\n" not in msg and "--sources-hdu" in msg
+    assert "HDU 2" in msg and "HDU 4" in msg and "EXTNAME=CCD1" in msg
+    # a frame HDU that matches neither (another size) is not guessed
+    with pytest.raises(InputError, match="none is known to belong"):
+        read_sources(path, image_header=fits.Header({"EXTNAME": "CCD2", "NAXIS1": 64,
+                                                     "NAXIS2": 72}))
+    with pytest.raises(InputError, match="not a table"):
+        read_sources(path, hdu=0)
+    with pytest.raises(InputError, match="no HDU"):
+        read_sources(path, hdu=9)

@@ -931,6 +931,97 @@ class Identification:
         return self.decision.get("second_log_odds")
 
 
+def not_stars(det) -> np.ndarray:
+    """Detections that are not star images, by their shape against the frame's own stars:
+    'trail' (elongation above max(2 × the median, median + 6 robust σ): satellites, aircraft,
+    meteors; stars trailed by the exposure all share the median) and 'hot_pixel' (FWHM
+    below half the median FWHM at SNR > 10: narrower than the optics allow); '' otherwise.
+    Columns a source list lacks are not used."""
+    n = len(det)
+    out = np.full(n, "", dtype=object)
+    if n < 5:
+        return out
+    if "elongation" in det.colnames:
+        el = np.asarray(det["elongation"], float)
+        ok = np.isfinite(el)
+        if ok.sum() >= 5:
+            med = float(np.median(el[ok]))
+            mad = 1.4826 * float(np.median(np.abs(el[ok] - med)))
+            out[ok & (el > max(2.0 * med, med + 6.0 * mad))] = "trail"
+    if "fwhm" in det.colnames and "snr" in det.colnames:
+        fw = np.asarray(det["fwhm"], float)
+        snr = np.asarray(det["snr"], float)
+        ok = np.isfinite(fw) & np.isfinite(snr) & (snr > 10)
+        if ok.sum() >= 5:
+            med = float(np.median(fw[ok]))
+            out[(out == "") & ok & (fw < 0.5 * med)] = "hot_pixel"
+    return out
+
+
+def unresolved_doubles(det, di, ri, rxy, mag, mapping, sigma=None):
+    """Matched detections that are unresolved catalogue doubles: a catalogue neighbour
+    within one FWHM (the frame's median, at least 1.5 px) that pulls the centroid by more
+    than its σ — the flux-weighted shift d·f₂/(f₁ + f₂), f from the catalogue magnitudes.
+    Such a detection is the blend of both stars: flagged and kept out of the fits."""
+    out = np.zeros(len(di), dtype=bool)
+    if len(di) == 0 or mapping is None:
+        return out
+    fw = np.asarray(det["fwhm"], float) if "fwhm" in det.colnames else np.array([np.nan])
+    fwhm = float(np.nanmedian(fw)) if np.isfinite(fw).any() else 3.0
+    scale = _model_scale(mapping)
+    r = max(fwhm, 1.5) * scale
+    sig = np.full(len(det), SIGMA_FLOOR_PX) if sigma is None else np.maximum(
+        np.asarray(sigma, float), SIGMA_FLOOR_PX)
+    tree = cKDTree(rxy)
+    for k, (i, j) in enumerate(zip(di, ri)):
+        for jj in tree.query_ball_point(rxy[j], r):
+            if jj == j:
+                continue
+            d_px = float(np.hypot(*(rxy[jj] - rxy[j]))) / scale
+            f2 = 10.0 ** (-0.4 * (mag[jj] - mag[j]))
+            if d_px * f2 / (1.0 + f2) > sig[i]:
+                out[k] = True
+                break
+    return out
+
+
+#: solar-system bodies looked for on a frame (astropy ``get_body`` names)
+BODIES = ("mercury", "venus", "mars", "jupiter", "saturn", "uranus", "neptune", "moon")
+
+
+def planet_detections(det, wcs, time, site=None, shape=None, radius_px=None):
+    """Detections at the predicted place of a planet or the Moon (astropy ``get_body``,
+    topocentric where the site is known; the Moon only then, its parallax reaching 1°),
+    within max(3 × the frame's median FWHM, 5 px) — or ``radius_px``."""
+    import warnings
+
+    from astropy.coordinates import ICRS, get_body
+
+    n = len(det)
+    out = np.zeros(n, dtype=bool)
+    if time is None or n == 0:
+        return out
+    h, w = shape if shape is not None else (wcs.pixel_shape[1], wcs.pixel_shape[0])
+    fw = np.asarray(det["fwhm"], float) if "fwhm" in det.colnames else np.array([np.nan])
+    fwhm = float(np.nanmedian(fw)) if np.isfinite(fw).any() else 3.0
+    rad = radius_px if radius_px is not None else max(3.0 * fwhm, 5.0)
+    x = np.asarray(det["x"], float)
+    y = np.asarray(det["y"], float)
+    for body in BODIES:
+        if body == "moon" and site is None:
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            c = get_body(body, time, location=site).transform_to(ICRS())
+            with np.errstate(invalid="ignore"):
+                px, py = wcs.all_world2pix(c.ra.deg, c.dec.deg, 0, quiet=True)
+        px, py = float(px), float(py)
+        if not (np.isfinite(px) and -rad <= px <= w - 1 + rad and -rad <= py <= h - 1 + rad):
+            continue
+        out |= np.hypot(x - px, y - py) <= rad
+    return out
+
+
 def _catalog_cone(ra, dec, radius, mag_limit, store):
     from zenith_astrometry import catalog
 
@@ -1086,13 +1177,26 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
             dsig = None  # a source list without uncertainties
         else:
             dsig = np.where(np.isfinite(dsig), dsig, np.nanmedian(dsig))
-    res = match_reference(dxy, planes if len(planes) > 1 else planes[0], shape,
+    # objects that are not catalogue stars, by their shape on the frame: never paired
+    rejected = not_stars(det)
+    use = np.flatnonzero(rejected == "")
+    if len(use) < 3:
+        raise SolveError(f"only {len(use)} star-like detection(s) "
+                         f"({int((rejected != '').sum())} rejected as hot pixels or trails)")
+    for what in ("trail", "hot_pixel"):
+        k = int((rejected == what).sum())
+        if k:
+            notes.append(f"{k} detection(s) rejected as {what.replace('_', ' ')}s "
+                         "(not paired)")
+    res = match_reference(dxy[use], planes if len(planes) > 1 else planes[0], shape,
                           scale_range=scale_range, max_offset=max_offset,
-                          n_det=n_det, n_ref=n_ref, det_sigma=dsig)
+                          n_det=n_det, n_ref=n_ref,
+                          det_sigma=None if dsig is None else dsig[use])
     ordr = plane_rows[res.plane]
     rxy = planes[res.plane]
     ra, dec, mag, ids = ra_all[ordr], dec_all[ordr], mag_all[ordr], ids_all[ordr]
-    di, ri = res.det_index, res.ref_index
+    di, ri = use[res.det_index], res.ref_index
+    res.ambiguous = use[res.ambiguous]
     if "flags" in det.colnames:
         from zenith_astrometry.extraction import FLAGS
 
@@ -1102,7 +1206,16 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         if badc.any() and (~badc).sum() >= 6:
             notes.append(f"{int(badc.sum())} identified detection(s) with a failed centroid "
                          "left unmatched")
+            rejected[di[badc]] = "centroid"
             di, ri = di[~badc], ri[~badc]
+    # unresolved doubles: a catalogue neighbour bright enough to pull the centroid
+    dbl = unresolved_doubles(det, di, ri, rxy, mag, res.mapping,
+                             sigma=_det_sigma(dsig, len(dxy)))
+    if dbl.any() and (~dbl).sum() >= 6:
+        notes.append(f"{int(dbl.sum())} identified detection(s) are unresolved doubles: "
+                     "flagged, not paired (kept out of the fits)")
+        rejected[di[dbl]] = "double"
+        di, ri = di[~dbl], ri[~dbl]
     sig_all = _det_sigma(dsig, len(dxy))
     # photometric plausibility: mag ≈ zp − 2.5 log10(flux); a match more than
     # max(2 mag, 4 robust σ) off the frame's relation (bandpass and colour scatter are
@@ -1124,6 +1237,21 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         keep = np.isfinite(resid[:, 0])
         notes.append(f"{n_rej} match(es) rejected by the TAN-SIP fit (beyond 5σ)")
         di, ri, resid = di[keep], ri[keep], resid[keep]
+    if time is not None:
+        near = planet_detections(det, wcs, time, site=site, shape=shape)
+        if near.any():
+            for i in np.flatnonzero(near):
+                rejected[i] = "planet"
+            inpair = near[di]
+            notes.append(f"{int(near.sum())} detection(s) at the place of a planet or the "
+                         "Moon: not paired")
+            if inpair.any() and (~inpair).sum() >= 6:
+                di, ri = di[~inpair], ri[~inpair]
+                wcs, resid, sip_order, _excess, _n = fit_sky(
+                    dxy[di, 0], dxy[di, 1], ra[ri], dec[ri], shape, sig_all[di],
+                    order=sip_order)
+                keep = np.isfinite(resid[:, 0])
+                di, ri, resid = di[keep], ri[keep], resid[keep]
     rms_px = float(np.sqrt(np.mean(np.sum(resid**2, axis=1))))
     # chance coincidences expected among the matches. Detections without a catalogue
     # counterpart (N0: spurious or fainter than the catalogue) land within the tolerance of
@@ -1159,6 +1287,10 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     amb[res.ambiguous] = True
     amb[di] = False
     out["ambiguous"] = amb
+    #: why a detection was not paired although it might have been: '' (a star, or simply
+    #: unmatched), 'planet', 'trail', 'hot_pixel', 'double' (unresolved catalogue double),
+    #: 'centroid' (failed centroid)
+    out["rejected_as"] = rejected.astype(str)
     n_amb = int(amb.sum())
     return Identification(stars=out, n_detected=nrow, n_matched=len(di),
                           n_unmatched=nrow - len(di) - n_amb, n_ambiguous=n_amb,

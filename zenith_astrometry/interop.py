@@ -109,8 +109,93 @@ def _sextractor_table(t, path):
                    extra)
 
 
-def read_sextractor(path) -> Table:
-    """Read a SExtractor FITS_LDAC or ASCII_HEAD catalogue (1-based → 0-based pixels)."""
+#: keywords that tell the image HDUs of one file apart (compared where both headers have them)
+_HDU_KEYS = ("EXTNAME", "EXTVER", "CCDNAME", "CCDNUM", "CCD_ID", "DETSEC", "IMAGEID",
+             "DETECTOR")
+
+
+def _imhead(hdul, k):
+    """The image header SExtractor stored before the LDAC_OBJECTS table at index k."""
+    if k < 1 or hdul[k - 1].name != "LDAC_IMHEAD":
+        return None
+    try:
+        card = hdul[k - 1].data[0][0]
+        text = card if isinstance(card, str) else "".join(np.asarray(card).astype(str))
+        return fits.Header.fromstring(text)
+    except Exception:
+        return None
+
+
+def _describe(hdul, k):
+    head = _imhead(hdul, k)
+    bits = []
+    if head is not None:
+        for key in _HDU_KEYS:
+            if key in head:
+                bits.append(f"{key}={head[key]}")
+        if "NAXIS1" in head and "NAXIS2" in head:
+            bits.append(f"{head['NAXIS1']}×{head['NAXIS2']}")
+    return f"HDU {k} {hdul[k].name}" + (f" ({', '.join(bits)})" if bits else "")
+
+
+def _belongs(head, image_header):
+    """Whether an LDAC_IMHEAD header describes the frame's image HDU: every identifying
+    keyword both have agrees, at least one is shared, and the image size agrees."""
+    if head is None:
+        return False
+    shared = [k for k in _HDU_KEYS if k in head and k in image_header]
+    if not shared:
+        return False
+    if any(str(head[k]).strip() != str(image_header[k]).strip() for k in shared):
+        return False
+    for k in ("NAXIS1", "NAXIS2"):
+        if k in head and k in image_header and int(head[k]) != int(image_header[k]):
+            return False
+    return True
+
+
+def _select_table(hdul, path, hdu, image_header):
+    """The catalogue table of a FITS source list: ``hdu`` (index or EXTNAME) if given; the
+    only LDAC_OBJECTS (or the only table); the LDAC_OBJECTS whose LDAC_IMHEAD belongs to
+    the frame's image HDU; else InputError listing the tables."""
+    if hdu is not None:
+        try:
+            h = hdul[int(hdu)] if str(hdu).lstrip("-").isdigit() else hdul[str(hdu)]
+        except (KeyError, IndexError):
+            raise InputError(f"{path}: no HDU {hdu!r} (--sources-hdu)") from None
+        if not isinstance(h, fits.BinTableHDU):
+            raise InputError(f"{path}: HDU {hdu!r} is not a table (--sources-hdu)")
+        return h
+    ldac = [k for k, h in enumerate(hdul) if h.name == "LDAC_OBJECTS"]
+    if len(ldac) == 1:
+        return hdul[ldac[0]]
+    if len(ldac) > 1:
+        if image_header is not None:
+            own = [k for k in ldac if _belongs(_imhead(hdul, k), image_header)]
+            if len(own) == 1:
+                return hdul[own[0]]
+        listing = "; ".join(_describe(hdul, k) for k in ldac)
+        raise InputError(f"{path}: {len(ldac)} catalogue tables and none is known to belong "
+                         f"to the frame's image HDU ({listing}): pick one with "
+                         "--sources-hdu N")
+    tables = [k for k, h in enumerate(hdul) if isinstance(h, fits.BinTableHDU)]
+    if not tables:
+        raise InputError(f"{path}: no LDAC_OBJECTS (or any) table")
+    if len(tables) > 1:
+        listing = "; ".join(f"HDU {k} {hdul[k].name or '(no name)'}" for k in tables)
+        raise InputError(f"{path}: {len(tables)} tables ({listing}): pick one with "
+                         "--sources-hdu N")
+    return hdul[tables[0]]
+
+
+def read_sextractor(path, hdu=None, image_header=None) -> Table:
+    """Read a SExtractor FITS_LDAC or ASCII_HEAD catalogue (1-based → 0-based pixels).
+
+    A FITS_LDAC file with several catalogue tables (one per image extension) gives the one
+    whose ``LDAC_IMHEAD`` belongs to ``image_header`` (the frame's image HDU: EXTNAME,
+    EXTVER, CCDNAME, … and the image size agree), or ``hdu`` (index or EXTNAME) picks one;
+    otherwise :class:`InputError` lists the tables.
+    """
     path = os.fspath(path)
     if not os.path.exists(path):
         raise InputError(f"source file {path} does not exist")
@@ -118,17 +203,10 @@ def read_sextractor(path) -> Table:
         head = fh.read(80)
     if head.startswith(b"SIMPLE"):
         with fits.open(path) as hdul:
-            hdu = None
-            for h in hdul:
-                if h.name == "LDAC_OBJECTS":
-                    hdu = h
-            if hdu is None:
-                tables = [h for h in hdul if isinstance(h, fits.BinTableHDU)]
-                if not tables:
-                    raise InputError(f"{path}: no LDAC_OBJECTS (or any) table")
-                hdu = tables[-1]
-            t = Table(hdu.data)
+            t = Table(_select_table(hdul, path, hdu, image_header).data)
     else:
+        if hdu is not None:
+            raise InputError(f"{path}: --sources-hdu applies to FITS source lists only")
         try:
             t = Table.read(path, format="ascii.sextractor")
         except Exception as exc:
@@ -178,7 +256,7 @@ def read_astrometry_net(path) -> Table:
                    nan.copy(), np.zeros(n), meta, extra)
 
 
-def read_sources(path, format=None) -> Table:
+def read_sources(path, format=None, hdu=None, image_header=None) -> Table:
     """Read a source list, detecting its kind from the extension and content.
 
     Parameters
@@ -186,6 +264,11 @@ def read_sources(path, format=None) -> Table:
     path : str or path-like
     format : {'sextractor', 'astrometry.net'}, optional
         Force the reader.
+    hdu : int or str, optional
+        The FITS table to read (``--sources-hdu``), for a file with several.
+    image_header : astropy Header, optional
+        The frame's image HDU header: picks its catalogue table in a multi-extension
+        FITS_LDAC file (:func:`read_sextractor`).
 
     Returns
     -------
@@ -194,7 +277,7 @@ def read_sources(path, format=None) -> Table:
     """
     path = os.fspath(path)
     if format == "sextractor":
-        return read_sextractor(path)
+        return read_sextractor(path, hdu=hdu, image_header=image_header)
     if format in ("astrometry.net", "astrometry_net", "axy", "xyls", "corr"):
         return read_astrometry_net(path)
     if format is not None:
@@ -216,5 +299,5 @@ def read_sources(path, format=None) -> Table:
                 cols = [c.lower() for c in h.columns.names]
                 break
     if "LDAC_OBJECTS" in names or any(c.endswith("_image") for c in cols):
-        return read_sextractor(path)
+        return read_sextractor(path, hdu=hdu, image_header=image_header)
     return read_astrometry_net(path)

@@ -52,6 +52,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--sources", metavar="FILE",
                         help="use this source list (SExtractor FITS_LDAC/ASCII_HEAD, "
                              "astrometry.net .axy/.xyls/.corr) instead of extracting")
+    parser.add_argument("--sources-hdu", metavar="N",
+                        help="the table of --sources to read (HDU index or EXTNAME) when the "
+                             "file has several (default: the FITS_LDAC table of the frame's "
+                             "image HDU)")
     parser.add_argument("--threshold", type=float, default=5.0,
                         help="detection threshold in σ of the frame's filtered noise (5)")
     parser.add_argument("--epoch", type=float, metavar="YEAR",
@@ -169,8 +173,10 @@ def run(args) -> int:
     if args.rotation is not None:
         over["rotation_deg"] = args.rotation
     frame = read_frame(args.frame, cfg, **over)
+    if args.sources_hdu is not None and not args.sources:
+        raise InputError("--sources-hdu needs --sources")
     if args.sources:
-        det = read_sources(args.sources)
+        det = read_sources(args.sources, hdu=args.sources_hdu, image_header=frame.header)
         method = det.meta.get("source", "file")
     else:
         opts = dict(cfg.get("extraction", {}))
@@ -229,6 +235,7 @@ def run(args) -> int:
             "flag_names": flag_names(int(r["flags"])),
             "mag": float(r["mag"]), "resid_x": float(r["resid_x"]),
             "resid_y": float(r["resid_y"]), "ambiguous": bool(r["ambiguous"]),
+            "rejected_as": str(r["rejected_as"]) or None,
         })
     doc = {
         "frame": os.path.abspath(args.frame),
