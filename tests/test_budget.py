@@ -206,3 +206,64 @@ def test_excluded_counts_are_reported():
     assert sol.to_dict()["excluded"] == {"blended": 3, "saturated": 1}
     with pytest.raises(InputError):
         fit_cycle(t, NOMINAL, per_frame=False, frame_info={0: {"excluded": {"blended": -1}}})
+
+
+def test_tan_fix_with_and_without_the_tiltmeter_correction():
+    """A 3″ axis tilt: the plain TAN-based fix is off by the tilt, the tilt-corrected one
+    agrees with the model fix within their σ, and the explanation says so."""
+    from zenith_astrometry.tanfit import explain_tan_fix, tan_comparison
+
+    rot = cycle_rotations()
+    tilt = ground_tilt_readings(TRUTH, rot, 1.9, 2.3)
+    t = simulate_star_table(TRUTH, rot, n_per_frame=40, sigma_px=0.05, tilt_arcsec=tilt,
+                            seed=3)
+    sol = fit_cycle(t, NOMINAL, per_frame=False)
+    tan = tan_comparison(t, (108.0, 33.0), width=4096, height=4096)
+    ex = explain_tan_fix(tan.fix, sol)
+    d0, d1, tp = (ex["difference_arcsec"], ex["difference_tilt_corrected_arcsec"],
+                  ex["tilt_part_arcsec"])
+    # the axis leans 2.3″ north and 1.9″ east: the plain TAN fix is the axis direction
+    assert d0["lat"] == pytest.approx(2.3, abs=0.03) and d0["lon_sky"] == pytest.approx(1.9,
+                                                                                      abs=0.03)
+    assert tp["lat"] == pytest.approx(2.3, abs=0.01) and tp["lon_sky"] == pytest.approx(1.9,
+                                                                                      abs=0.01)
+    st = sol.station()
+    for k, s_model in (("lat", st["sigma_lat_arcsec"]), ("lon_sky", st["sigma_lon_arcsec"])):
+        s_tan = ex["tan_sigma_arcsec"][k]
+        assert abs(d1[k]) < 4 * math.hypot(s_tan, s_model)
+    assert ex["axis_tilt_arcsec"] == pytest.approx(math.hypot(1.9, 2.3), rel=1e-6)
+    assert "rotation-axis tilt the tiltmeters read" in ex["summary"]
+    # without readings there is nothing to correct and the text says so
+    t0 = simulate_star_table(TRUTH, rot, n_per_frame=40, sigma_px=0.05, seed=3)
+    sol0 = fit_cycle(t0, NOMINAL, per_frame=False)
+    tan0 = tan_comparison(t0, (108.0, 33.0), width=4096, height=4096)
+    assert tan0.fix["tilt_corrected"] is None
+    assert "no tiltmeter readings" in explain_tan_fix(tan0.fix, sol0)["summary"]
+
+
+def test_composite_pixel_size_error_is_a_focal_length_error():
+    """The composite case's 0.01 µm pixel-size error: the compensator sees Δf ≈ +0.67 mm."""
+    from zenith_astrometry.simulate import scenario
+
+    sc = scenario("composite")
+    cam = sc.camera()
+    assert cam.pixel_um == pytest.approx(8.99)
+    # F = f / pixel: (600 + 1) mm / 8.99 µm read with the header's 9 µm
+    assert cam.focal_px * 9.0 / 1000.0 - 600.0 == pytest.approx(601.0 * 9.0 / 8.99 - 600.0)
+    truth = TRUTH.replace(pixel_um=8.99, focal_mm=600.0)
+    t = simulate_star_table(truth, cycle_rotations(), n_per_frame=30, sigma_px=0.05, seed=8)
+    sol = fit_cycle(t, NOMINAL, per_frame=False)
+    row = {r["key"]: (r["value"], r["sigma"]) for r in sol.error_table()}["dfocal"]
+    assert abs(row[0] - 600.0 * 0.01 / 8.99) < 4 * row[1] + 1e-3
+
+
+def test_report_lines_show_the_three_sigmas_and_the_pivot_prior():
+    from zenith_astrometry.budget import report_lines
+
+    t = simulate_star_table(TRUTH, [30.0], n_per_frame=30, sigma_px=0.1, seed=12)
+    sol = fit_frame(t, NOMINAL)
+    text = "\n".join(report_lines(sol))
+    st = sol.station()
+    assert f"| **total** | | {st['sigma_lat_total_arcsec']:.4f} |" in text
+    assert "prior uncertainty of 2.5 px per axis" in text
+    assert text.count("\n| ") == 2 + 7 + 3 - 1   # header, rule, 7 terms, 3 sums

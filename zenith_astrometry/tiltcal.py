@@ -37,6 +37,7 @@ cycle's tilt, and the residuals. Angles in degrees unless a name says ``_arcsec`
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -54,8 +55,8 @@ from zenith_astrometry.camera import (
 from zenith_astrometry.exceptions import InputError, SolveError
 from zenith_astrometry.frames import Tiltmeter
 
-__all__ = ["CycleAxis", "TiltCalibration", "calibrate", "compose", "cycle_axis",
-           "fragment_toml"]
+__all__ = ["CycleAxis", "TiltCalibration", "budget_table", "calibrate", "compose",
+           "cycle_axis", "fragment_toml"]
 
 #: names of the calibration parameters, in the order of the covariance matrix
 PARAMETERS = ("g_x", "phi_x", "g_y", "phi_y", "zero_x", "zero_y", "station_e", "station_n")
@@ -430,7 +431,13 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
     ro = obs - oo
     sig = np.sqrt(np.diag(cov))
     cov8 = cov[:8, :8]
-    new = compose(current, p[:6])
+    # what moves a station: the mean relative scale error and the mean orientation error
+    wsc = np.array([0.5 / p[0], 0.0, 0.5 / p[2], 0.0])
+    wrot = np.array([0.0, 0.5, 0.0, 0.5])
+    sig_scale = float(math.sqrt(wsc @ cov8[:4, :4] @ wsc))
+    sig_rot = float(math.degrees(math.sqrt(wrot @ cov8[:4, :4] @ wrot)))
+    new = dataclasses.replace(compose(current, p[:6]), sigma_scale=sig_scale,
+                              sigma_rotation_deg=sig_rot)
     tsig = _tiltmeter_sigma(current, p[:6], cov8[:6, :6])
     if reading_sigma_arcsec is None:
         notes.append(f"tiltmeter noise estimated: σ_t = {math.sqrt(var_m):.4g} arcsec per "
@@ -486,11 +493,31 @@ def fragment_toml(cal: TiltCalibration) -> str:
     s = cal.tiltmeter_sigma
     lines = ["# [tiltmeter] from zenith-astrometry calibrate-tilt "
              f"({len(cal.cycles)} cycles, {cal.n_frames} frames); replaces the table of the",
-             "# instrument file the readings were corrected with. 1σ in the comments.",
+             "# instrument file the readings were corrected with. 1σ in the comments;",
+             "# sigma_scale, sigma_rotation_deg: 1σ of the mean scale and orientation (what",
+             "# moves a station; the systematic error budget uses them).",
              "[tiltmeter]"]
     for k, v in t.items():
-        val = f"{int(v):d}" if k.startswith("sign_") else repr(float(v))
+        val = f"{int(v):d}" if k.startswith("sign_") else f"{float(v)!r}"
         com = f"  # ± {s[k]:.3g}" if k in s else ""
         lines.append(f"{k} = {val}{com}")
     return "\n".join(lines) + "\n"
 
+
+
+def budget_table(instrument) -> dict:
+    """The instrument file's ``[budget]`` table with the tiltmeter terms from its calibration.
+
+    Where ``[tiltmeter]`` states ``sigma_scale`` / ``sigma_rotation_deg`` (written by
+    ``calibrate-tilt``) and ``[budget]`` does not set ``tilt_scale`` / ``tilt_rotation_deg``,
+    those become the systematic budget's tiltmeter terms (instead of the uncalibrated
+    defaults of :mod:`zenith_astrometry.budget`). ``instrument``: a parsed instrument dict.
+    """
+    cfg = instrument or {}
+    out = dict(cfg.get("budget", {}) or {})
+    tm = Tiltmeter.from_table(cfg.get("tiltmeter", {}))
+    if tm.sigma_scale is not None:
+        out.setdefault("tilt_scale", float(tm.sigma_scale))
+    if tm.sigma_rotation_deg is not None:
+        out.setdefault("tilt_rotation_deg", float(tm.sigma_rotation_deg))
+    return out
