@@ -334,3 +334,37 @@ def test_a_planet_is_not_paired_with_a_catalogue_star():
     assert st["rejected_as"][j] == "planet" and st["catalog_id"][j] is None
     assert "NEAR_JUPITER" not in [c for c in st["catalog_id"] if c is not None]
     assert res.n_matched >= 30
+
+
+def test_prediction_path_uses_the_same_decision_and_refinement():
+    """The identification-by-prediction path (site + time + nominal optics → predicted
+    pixels): verify_match with the identity transform and the prediction's σ, no
+    hypothesis stars; accepted for the right prediction (3 px and 0.3° off), refused for a
+    wrong field; refine_match then pairs the stars, none falsely."""
+    from zenith_astrometry.identify import ODDS_TO_ACCEPT, refine_match, verify_match
+    from zenith_astrometry.matching import Transform
+
+    rng = np.random.default_rng(51)
+    det, cat, _w, x, y, _on = _frame_at(rng, 80.0, 45.0, n_real=30)
+    dxy = np.column_stack([det["x"], det["y"]])
+    a = np.radians(0.3)
+    cx, cy = (SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2
+    px = cx + (x - cx) * np.cos(a) - (y - cy) * np.sin(a) + 3.0
+    py = cy + (x - cx) * np.sin(a) + (y - cy) * np.cos(a) - 2.0
+    order = np.argsort(np.asarray(cat["mag"]))
+    pred = np.column_stack([px, py])[order]
+    T = Transform(1 + 0j, 0j, 1)
+    v = verify_match(dxy, pred, SHAPE, T, det_sigma=np.full(len(dxy), 0.1), prior_sigma=6.0)
+    assert v.log_odds - math.log(1) >= math.log(ODDS_TO_ACCEPT)
+    res = refine_match(dxy, pred, SHAPE, v.det_index, v.ref_index,
+                       det_sigma=np.full(len(dxy), 0.1), transform=T)
+    ids = np.asarray(cat["id"])[order][res.ref_index]
+    assert np.all(ids == np.asarray(det["truth"])[res.det_index])
+    assert len(res.det_index) >= 28
+    # a wrong field: the same detections against another field's predictions
+    other = sky_catalog(200.0, -30.0, 9.0, 5000, rng)
+    w2 = true_wcs(200.0, -30.0, 20.0, 0.0, 1)
+    qx, qy = w2.wcs_world2pix(other["ra"], other["dec"], 0)
+    v2 = verify_match(dxy, np.column_stack([qx, qy]), SHAPE, T,
+                      det_sigma=np.full(len(dxy), 0.1), prior_sigma=6.0)
+    assert v2.log_odds < math.log(ODDS_TO_ACCEPT)

@@ -28,12 +28,13 @@ def _rel(p):
 
 
 ANET = realcheck.astrometry_net_frames(SHARED_REAL) if SHARED_REAL else []
-#: frames that do not meet the must-show yet (strict: a pass turns into a failure, so the
-#: list cannot go stale)
+#: frames where sep's windowed centroids do not meet the must-show (strict: a pass turns
+#: into a failure, so the list cannot go stale); photutils PSF-fit centroids meet it there
+#: (test_real_frame_with_psf_fit_centroids)
 KNOWN_FAILING = {
     "openstartracker-more/feb16/2.png":
         "wide lens, 32-px blobs: TAN-SIP rms of our 67 stars 3.6 px > astrometry.net's "
-        "2.4 px on its 20 (sep centroids; photutils PSF fits reach 2.3 px)",
+        "2.4 px on its 20 (sep centroids of 32-px elongated blobs; photutils: 2.41 px)",
     "openstartracker-more/science_cam_may8_0.1sec_gain40/img9.png":
         "TAN-SIP rms of our 20 stars 0.703 px > 0.7 px (astrometry.net: 0.29 px on 16): "
         "the faint (SNR 6-9) matches scatter by up to 1.7 px",
@@ -67,3 +68,13 @@ def test_real_frame_against_cedar_solve(item, real_data):
     assert realcheck.failures(row) == [], row
     assert row["parity"] == -1
     assert row["log_odds"] >= row["threshold"]
+
+
+@pytest.mark.parametrize("path", [p for p in ANET if _rel(p) in KNOWN_FAILING],
+                         ids=[_rel(p) for p in ANET if _rel(p) in KNOWN_FAILING])
+def test_real_frame_with_psf_fit_centroids(path, real_data):
+    """Where sep's windowed centroids fall short, the photutils PSF fits meet every
+    must-show figure (the identification is the same code; the centroids differ)."""
+    _store_or_skip()
+    row = realcheck.check_astrometry_net(path, method="photutils")
+    assert realcheck.failures(row) == [], row

@@ -89,7 +89,7 @@ FIELDS: dict[str, tuple[str, ...]] = {
 _INSTRUMENT_TABLES = {"keywords", "defaults", "tiltmeter", "image", "budget"}
 _TILT_KEYS = {"sign_x", "sign_y", "scale_x", "scale_y", "rotation_deg", "rotation_x_deg",
               "rotation_y_deg", "zero_x_arcsec", "zero_y_arcsec"}
-_IMAGE_KEYS = {"hdu", "channel", "saturation", "gain"}
+_IMAGE_KEYS = {"hdu", "channel", "saturation", "gain", "bad_pixel_mask", "dark"}
 _DEFAULT_KEYS = set(FIELDS) | {"time_offset_s", "site_lon_sign"}
 
 
@@ -139,6 +139,8 @@ class FrameData:
     gain: float | None = None
     timesys: str = "UTC"
     notes: list[str] = field(default_factory=list)
+    #: bad pixels of the instrument file's mask (already filled in ``data``), or None
+    bad_pixels: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -319,7 +321,79 @@ def load_instrument(path) -> dict:
             budget_config(cfg["budget"])
     except InputError as exc:
         raise InputError(f"instrument file {path}: {exc}") from None
+    if not isinstance(path, dict):
+        # calibration files named in [image] are relative to the instrument file
+        img = cfg.get("image", {})
+        for key in ("bad_pixel_mask", "dark"):
+            if key in img and not os.path.isabs(str(img[key])):
+                img[key] = os.path.join(os.path.dirname(os.path.abspath(path)), str(img[key]))
     return cfg
+
+
+def _calibration_image(path, shape, what):
+    """A bad-pixel mask or dark frame (FITS, PNG or TIFF) of the frame's shape, and its
+    EXPTIME (None if unknown)."""
+    if not os.path.exists(path):
+        raise InputError(f"{what} {path} (instrument file [image]) does not exist")
+    low = path.lower()
+    is_fits = low.endswith((".fits", ".fit", ".fts", ".fits.gz", ".fit.gz", ".fz"))
+    if not is_fits:
+        with open(path, "rb") as fh:
+            is_fits = fh.read(9) == b"SIMPLE  ="
+    if is_fits:
+        data, hdr, _level, _sat = _read_fits(path, None, "sum")
+        exptime = hdr.get("EXPTIME", hdr.get("EXPOSURE"))
+    else:
+        data, _hdr, _level, _sat = _read_raster(path, "sum")
+        exptime = None
+    if data.shape != tuple(shape):
+        raise InputError(f"{what} {path} is {data.shape[1]}×{data.shape[0]} px, the frame "
+                         f"{shape[1]}×{shape[0]}")
+    return data, None if exptime is None else float(exptime)
+
+
+def fill_bad_pixels(data, bad, half=2):
+    """Bad pixels replaced by the median of the good ones in their (2·half + 1)² box (the
+    frame median where a box has none), so no extraction sees them."""
+    if not bad.any():
+        return data
+    pad = np.pad(np.where(bad, np.nan, data), half, constant_values=np.nan)
+    yy, xx = np.nonzero(bad)
+    off = np.arange(-half, half + 1)
+    win = pad[(yy[:, None, None] + half + off[None, :, None]),
+              (xx[:, None, None] + half + off[None, None, :])].reshape(len(yy), -1)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-bad box
+        med = np.nanmedian(win, axis=1)
+    fallback = float(np.median(data[~bad])) if (~bad).any() else 0.0
+    out = data.copy()
+    out[yy, xx] = np.where(np.isfinite(med), med, fallback)
+    return out
+
+
+def apply_calibration(data, img_cfg, exptime, notes):
+    """The dark frame (scaled by the exposure times when both are known) subtracted and
+    the bad pixels of the mask (non-zero = bad) filled (:func:`fill_bad_pixels`), as named
+    in the instrument file's [image] table. Returns (data, bad-pixel mask or None)."""
+    bad = None
+    if img_cfg.get("dark"):
+        dark, dexp = _calibration_image(str(img_cfg["dark"]), data.shape, "dark frame")
+        k = 1.0
+        if dexp and exptime:
+            k = float(exptime) / dexp
+            notes.append(f"dark frame subtracted (scaled by {k:.3g}: exposure times)")
+        else:
+            notes.append("dark frame subtracted (unscaled: an exposure time is unknown)")
+        data = data - k * dark
+    if img_cfg.get("bad_pixel_mask"):
+        m, _e = _calibration_image(str(img_cfg["bad_pixel_mask"]), data.shape,
+                                   "bad-pixel mask")
+        bad = m != 0
+        data = fill_bad_pixels(data, bad)
+        notes.append(f"{int(bad.sum())} bad pixel(s) of the mask filled")
+    return data, bad
 
 
 # --- pixel data ------------------------------------------------------------------------
@@ -641,6 +715,9 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
         gain = float(img_cfg["gain"])
     if gain is not None and gain <= 0:
         gain = None
+    data, bad = apply_calibration(data, img_cfg, exptime, notes)
+    if bad is not None and sat is not None:
+        sat = sat & ~bad
 
     frame = FrameData(
         data=np.ascontiguousarray(data, dtype=np.float64), header=hdr, path=path, time=time,
@@ -648,7 +725,7 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
         rotation_deg=rot if rot is not None else 0.0, tilt_x_arcsec=tx, tilt_y_arcsec=ty,
         pressure_hpa=pres, temperature_c=temp,
         humidity=None if hum is None else hum / 100.0, saturation=level, saturated=sat,
-        gain=gain, timesys=timesys, notes=notes,
+        gain=gain, timesys=timesys, notes=notes, bad_pixels=bad,
     )
     for key, value in overrides.items():
         if not hasattr(frame, key):

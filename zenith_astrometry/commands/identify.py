@@ -181,6 +181,8 @@ def run(args) -> int:
     else:
         opts = dict(cfg.get("extraction", {}))
         opts.setdefault("threshold", args.threshold)
+        if frame.bad_pixels is not None:
+            opts.setdefault("mask", frame.bad_pixels)
         det = extract(frame, method=args.method, **opts)
         method = args.method
     log.info("%s: %d sources (%s)", args.frame, len(det), method)
