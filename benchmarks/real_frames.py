@@ -1,111 +1,33 @@
-"""Identification of the real frames against the reference solutions.
+"""Identification of every real frame against the reference solutions (issue 11 must-show).
 
   python benchmarks/real_frames.py [--data DIR] [--method sep|photutils] [--store PATH]
+      [--markdown]
 
-openstartracker (astrometry.net 0.67 blind solutions): start from ``--radec`` at the centre
-of the reference WCS and ``--scale`` 15.78″/px only; per frame our matched count against
-the ``.corr`` count, our TAN-SIP (order 2) residual RMS against theirs (both the 2-D RMS
-sqrt(mean(dx² + dy²)) of catalogue positions through the WCS against the measured
-centroids), and the largest difference between the two solutions inside the convex hull
-of their matched stars (4-px grid), plus the same restricted to the bright stars both
-matched.
-
-tetra3 (cedar-solve 0.5.1 reference): start from ``--radec`` at the reference centre and
-``--scale`` = FOV / width; our matches, residual RMS (″) and centre/roll against the
-reference's, and the expected number of chance matches.
+Every frame under the real-data folder (globbed; tests/realcheck.py): from ``--radec`` at
+the reference centre and ``--scale`` (the reference's) only. astrometry.net frames: our
+matched count against the ``.corr`` count, the largest deviation of our identified stars
+inside the hull of the ``.corr`` stars from the reference WCS (bound max(3 px, 4 × their
+rms)), the TAN-SIP rms of our stars against theirs (the 2-D rms of their ``.corr`` stars
+through their WCS; bound max(theirs, 0.7 px)); tetra3 frames (cedar-solve 0.5.1): centre
+and roll differences, the largest residual (≤ 1 px), rms against theirs (RMSE/scale). The
+decision: ln odds against chance, the threshold (ln 1e9 + ln trials) and the second-best
+hypothesis. ``--markdown`` prints the table of docs/frames.md.
 """
 
 import argparse
-import json
-import math
 import os
 import sys
-import time
 import warnings
-
-import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 
-from zenith_astrometry.extraction import extract  # noqa: E402
-from zenith_astrometry.frames import read_frame  # noqa: E402
-from zenith_astrometry.identify import gnomonic, identify_frame, wcs_summary  # noqa: E402
-from zenith_astrometry.interop import read_sources  # noqa: E402
+import realcheck  # noqa: E402
 
 
-def _hull_max_diff(ours, theirs, pts, shape):
-    from scipy.spatial import Delaunay
-
-    h, w = shape
-    hull = Delaunay(pts)
-    gx, gy = np.meshgrid(np.arange(0, w, 4.0), np.arange(0, h, 4.0))
-    g = np.column_stack([gx.ravel(), gy.ravel()])
-    g = g[hull.find_simplex(g) >= 0]
-    ra, dec = ours.all_pix2world(g[:, 0], g[:, 1], 0)
-    qx, qy = theirs.all_world2pix(ra, dec, 0)
-    return float(np.hypot(qx - g[:, 0], qy - g[:, 1]).max())
-
-
-def openstartracker(data, method, store):
-    from astropy.io import fits
-    from astropy.wcs import WCS
-
-    print(f"\nopenstartracker ({method}): --radec at the reference centre, --scale 15.78")
-    print(f"{'frame':6} {'det':>4} {'ours':>5} {'corr':>5} {'amb':>4} {'rms ours':>9} "
-          f"{'rms theirs':>10} {'max diff hull':>13} {'bound':>6} {'max diff common':>15} "
-          f"{'t s':>5}")
-    for name in ("img0", "img2", "img3"):
-        fr = read_frame(f"{data}/openstartracker/{name}.png")
-        h, w = fr.shape
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            ref = WCS(fits.getheader(f"{data}/openstartracker/{name}.wcs"))
-        cra, cdec = (float(v) for v in ref.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
-        t0 = time.perf_counter()
-        det = extract(fr, method=method)
-        res = identify_frame(det, fr.shape, radec=(cra, cdec), scale_arcsec=15.78,
-                             sip_order=2, store=store)
-        dt = time.perf_counter() - t0
-        corr = read_sources(f"{data}/openstartracker/{name}.corr")
-        px, py = ref.all_world2pix(corr["ra"], corr["dec"], 0)
-        their = float(np.sqrt(np.mean((px - corr["x"]) ** 2 + (py - corr["y"]) ** 2)))
-        dmax = _hull_max_diff(res.wcs, ref, np.column_stack([corr["x"], corr["y"]]), fr.shape)
-        m = res.stars[[c is not None for c in res.stars["catalog_id"]]]
-        both = [k for k in range(len(corr))
-                if np.min(np.hypot(m["x"] - corr["x"][k], m["y"] - corr["y"][k])) < 1.5]
-        dcommon = _hull_max_diff(res.wcs, ref, np.column_stack(
-            [corr["x"][both], corr["y"][both]]), fr.shape) if len(both) >= 3 else float("nan")
-        print(f"{name:6} {len(det):4d} {res.n_matched:5d} {len(corr):5d} {res.n_ambiguous:4d} "
-              f"{res.rms_px:9.3f} {their:10.3f} {dmax:13.3f} {max(0.5, their):6.2f} "
-              f"{dcommon:15.3f} {dt:5.1f}")
-        print(f"       TAN-SIP order {wcs_summary(res.wcs)['sip_order']}; "
-              f"both matched {len(both)} stars; notes: {res.notes}")
-
-
-def tetra3(data, method, store):
-    with open(f"{data}/tetra3/reference_solutions.json") as fh:
-        ref = json.load(fh)
-    print(f"\ntetra3 ({method}): --radec at the reference centre, --scale = FOV/width, "
-          "epoch 2019.58")
-    print(f"{'frame':32} {'det':>4} {'ours':>5} {'ref':>4} {'amb':>4} {'rms″':>6} "
-          f"{'ref rms″':>8} {'Δcentre″':>9} {'Δroll°':>7} {'E[false]':>8} {'t s':>5}")
-    for fn, r in sorted(ref.items()):
-        fr = read_frame(f"{data}/tetra3/{fn}")
-        _h, w = fr.shape
-        t0 = time.perf_counter()
-        det = extract(fr, method=method)
-        res = identify_frame(det, fr.shape, radec=(r["RA"], r["Dec"]),
-                             scale_arcsec=r["FOV"] * 3600 / w, epoch=2019.58, store=store)
-        dt = time.perf_counter() - t0
-        s = wcs_summary(res.wcs)
-        xi, eta = gnomonic(s["center_ra"], s["center_dec"], r["RA"], r["Dec"])
-        dc = math.degrees(math.hypot(float(xi), float(eta))) * 3600
-        # cedar-solve's roll = 180° − our position angle of +y for these mirrored frames
-        droll = (r["Roll"] + s["rotation_deg"] - 180.0 + 180.0) % 360.0 - 180.0
-        print(f"{fn:32} {len(det):4d} {res.n_matched:5d} {int(r['Matches']):4d} "
-              f"{res.n_ambiguous:4d} {res.rms_px * s['scale_arcsec']:6.2f} {r['RMSE']:8.2f} "
-              f"{dc:9.2f} {droll:7.3f} {res.expected_false:8.2f} {dt:5.1f}")
+def _f(v, fmt):
+    return "—" if v is None else format(v, fmt)
 
 
 def main():
@@ -114,9 +36,42 @@ def main():
                                                     "/work/shared/data/real"))
     p.add_argument("--method", choices=("sep", "photutils"), default="sep")
     p.add_argument("--store", help="catalogue store (default location otherwise)")
+    p.add_argument("--markdown", action="store_true")
     args = p.parse_args()
-    openstartracker(args.data, args.method, args.store)
-    tetra3(args.data, args.method, args.store)
+    warnings.simplefilter("ignore")
+    rows = []
+    for path in realcheck.astrometry_net_frames(args.data):
+        rows.append(realcheck.check_astrometry_net(path, method=args.method,
+                                                   store=args.store))
+    for path, ref in realcheck.tetra3_frames(args.data):
+        rows.append(realcheck.check_tetra3(path, ref, method=args.method, store=args.store))
+    if args.markdown:
+        print(f"| frame ({args.method}) | matched ours / ref | max dev. in hull (px) / bound "
+              "| rms ours / ref (px) | Δcentre ″ / Δroll ° / max resid px | ln odds / "
+              "threshold (trials) | 2nd best | t identify s | must-show |")
+        print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        name = os.path.relpath(r["frame"], args.data)
+        bad = realcheck.failures(r)
+        if r["kind"] == "astrometry.net":
+            dev = f"{r['max_dev_px']:.2f} / {r['dev_bound_px']:.2f}"
+            t3 = "—"
+        else:
+            dev = "—"
+            t3 = (f"{r['d_centre_arcsec']:.2f} / {r['d_roll_deg']:+.3f} / "
+                  f"{r['max_resid_px']:.2f}")
+        if args.markdown:
+            print(f"| {name} | {r['n_ours']} / {r['n_ref']} | {dev} | "
+                  f"{r['rms_ours']:.3f} / {r['rms_ref']:.3f} | {t3} | "
+                  f"{r['log_odds']:.1f} / {r['threshold']:.1f} ({r['trials']}) | "
+                  f"{_f(r['second_log_odds'], '.1f')} | {r['t_identify_s']:.2f} | "
+                  f"{'pass' if not bad else 'FAIL: ' + '; '.join(bad)} |")
+        else:
+            print(f"{name:60} ours {r['n_ours']:4d} ref {r['n_ref']:3d}  dev {dev:>13}  "
+                  f"rms {r['rms_ours']:.3f}/{r['rms_ref']:.3f}  {t3:>24}  "
+                  f"lnL {r['log_odds']:7.1f} thr {r['threshold']:5.1f} "
+                  f"2nd {_f(r['second_log_odds'], '.1f'):>6}  t {r['t_identify_s']:.2f}s  "
+                  f"{'ok' if not bad else bad}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """The identify command: one JSON document, documented keys, one-line errors."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -135,3 +136,47 @@ def test_identify_zenith_camera_frame_from_its_header(tmp_path, capsys):
         if s["catalog_id"] is not None:
             tx, ty = truth_ids[s["catalog_id"]]
             assert abs(s["x"] - tx) < 0.5 and abs(s["y"] - ty) < 0.5
+
+
+def test_identify_uses_the_frames_own_wcs_and_reports_the_decision(tmp_path, capsys):
+    """A frame carrying a (rough) celestial WCS identifies with no start option; the JSON
+    holds the decision; a wrong field is refused with one line (and the JSON error)."""
+    from starfield import render
+    from test_identify import SHAPE, sky_catalog, true_wcs
+
+    import zenith_astrometry.identify as ident
+
+    rng = np.random.default_rng(22)
+    cat = sky_catalog(60.0, -20.0, 8.0, 4000, rng)
+    w = true_wcs(60.0, -20.0, 20.0, 120.0, 1)
+    x, y = w.wcs_world2pix(cat["ra"], cat["dec"], 0)
+    on = np.flatnonzero((x > 3) & (x < SHAPE[1] - 4) & (y > 3) & (y < SHAPE[0] - 4))[:40]
+    img = render(SHAPE, x[on], y[on], 10 ** (-0.4 * (np.asarray(cat["mag"][on]) - 17.0)),
+                 sigma=1.2, rng=rng)
+    rough = true_wcs(60.2, -20.1, 20.0 * 1.02, 121.5, 1)
+    hdu = fits.PrimaryHDU(img.astype(np.float32), header=rough.to_header())
+    frame = tmp_path / "wcs.fits"
+    hdu.writeto(frame)
+    orig = ident._catalog_cone
+    ident._catalog_cone = lambda *a, **k: cat
+    try:
+        assert main(["identify", str(frame), "--json"]) == 0
+        doc = json.loads(capsys.readouterr().out)
+        assert doc["start"] == "wcs"
+        d = doc["decision"]
+        assert d["accepted"] is True and d["log_odds"] >= d["threshold"]
+        assert d["threshold"] == pytest.approx(math.log(1e9) + math.log(d["trials"]))
+        assert set(doc) <= _documented_keys()
+        other = sky_catalog(250.0, 50.0, 8.0, 4000, rng)
+        ident._catalog_cone = lambda *a, **k: other
+        rc = main(["identify", str(frame), "--radec", "250,50", "--scale", "20", "--json"])
+    finally:
+        ident._catalog_cone = orig
+    assert rc == 2
+    err = capsys.readouterr()
+    line = err.err.strip().splitlines()[-1]
+    assert "no identification" in line or "no star triangle" in line or \
+        "no consistent" in line
+    assert json.loads(err.out)["command"] == "identify"
+    assert main(["identify", str(frame), "--radius", "5"]) == 2
+    assert "--radius needs --radec" in capsys.readouterr().err
