@@ -110,6 +110,9 @@ def _write_ldac(path, det, shape):
         fits.Column(name="FLUXERR_AUTO", format="D",
                     array=np.asarray(det["flux"]) / np.asarray(det["snr"])),
         fits.Column(name="FLAGS", format="J", array=np.zeros(len(det), np.int32)),
+        fits.Column(name="FWHM_IMAGE", format="D", array=np.asarray(det["fwhm"])),
+        fits.Column(name="A_IMAGE", format="D", array=np.asarray(det["a"])),
+        fits.Column(name="B_IMAGE", format="D", array=np.asarray(det["b"])),
     ]
     fits.HDUList([fits.PrimaryHDU(), fits.BinTableHDU.from_columns([hcol], name="LDAC_IMHEAD"),
                   fits.BinTableHDU.from_columns(cols, name="LDAC_OBJECTS")]).writeto(path)

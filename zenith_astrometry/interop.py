@@ -96,13 +96,16 @@ def _sextractor_table(t, path):
     flags[(sflags & 4) != 0] |= FLAGS["saturated"]
     flags[(sflags & 24) != 0] |= FLAGS["edge"]
     ca, cb = _col(t, "A_IMAGE"), _col(t, "B_IMAGE")
+    extra = {}
     if ca and cb:
         with np.errstate(divide="ignore", invalid="ignore"):
             el = _arr(t, ca, n) / _arr(t, cb, n)
         flags[np.nan_to_num(el, nan=1.0) > ELONGATED_RATIO] |= FLAGS["elongated"]
+        # the PSF axes and their ratio, as our extraction gives them (identify uses the
+        # elongation to tell trails from stars)
+        extra.update(a=_arr(t, ca, n), b=_arr(t, cb, n), elongation=el)
     meta = {"source": "sextractor", "path": os.fspath(path), "position_columns": [cx, cy],
             "sigma_known": bool(ex2 and ey2)}
-    extra = {}
     if _col(t, "NUMBER"):
         extra["number"] = np.asarray(t[_col(t, "NUMBER")])
     return _finish(_arr(t, cx, n), _arr(t, cy, n), sx, sy, flux, snr, fwhm, flags, meta,
