@@ -368,3 +368,27 @@ def test_prediction_path_uses_the_same_decision_and_refinement():
     v2 = verify_match(dxy, np.column_stack([qx, qy]), SHAPE, T,
                       det_sigma=np.full(len(dxy), 0.1), prior_sigma=6.0)
     assert v2.log_odds < math.log(ODDS_TO_ACCEPT)
+
+
+@pytest.mark.parametrize("n_stars", [5, 6, 7])
+def test_sparse_frames_are_identified_from_a_few_stars(n_stars):
+    """5–7 stars (centroids to 0.1 px, no other detections) are enough for the odds: the
+    decision accepts them, none falsely (the fixed count rule needed 10)."""
+    accepted = 0
+    for seed in range(2):
+        rng = np.random.default_rng(100 + seed)
+        det, cat, w, _x, _y, _on = _frame_at(rng, rng.uniform(0, 360), rng.uniform(-60, 60),
+                                             n_real=n_stars)
+        ra0, dec0 = (float(v) for v in w.wcs.crval)
+        try:
+            res = identify_frame(det, SHAPE, radec=(ra0, dec0), scale_arcsec=20.0,
+                                 catalog=cat)
+        except SolveError:
+            continue
+        accepted += 1
+        got = np.array(["" if c is None else c for c in res.stars["catalog_id"]])
+        truth = dict(zip(np.round(np.asarray(det["x"], float), 6), det["truth"]))
+        tr = np.array([truth[round(float(v), 6)] for v in res.stars["x"]])
+        assert np.all(got[got != ""] == tr[got != ""])
+        assert res.decision["log_odds"] >= res.decision["threshold"]
+    assert accepted >= (1 if n_stars == 5 else 2)

@@ -124,6 +124,9 @@ ODDS_TO_ACCEPT = 1e9
 Q_GRID = (0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.9)
 #: reference depths of the mixture: the brightest d·N_det catalogue stars on the footprint
 DEPTH_FACTORS = (1.0, 2.0, 4.0)
+#: stars a hypothesis must match beyond its own 3 (a guard besides the odds: never accept
+#: on a single coincident star, however precise)
+MIN_VERIFIED = 2
 #: centroid σ assumed where a source list gives none (astrometry.net's default pixel error)
 DEFAULT_SIGMA_PX = 1.0
 #: floor of a centroid σ (px): catalogue positions, proper motions, unmodelled optics
@@ -570,7 +573,7 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     scored by :func:`verify_match`; the best is accepted iff
     ln Λ − ln(trials) ≥ ln ``odds_to_accept`` (trials = every candidate hypothesis that
     passed the search filters: both parities, the scale range, the search region) and
-    it matches at least 3 stars beyond its own; it is then grown by
+    it matches at least ``MIN_VERIFIED`` (2) stars beyond its own; it is then grown by
     :func:`refine_match`.
 
     Parameters
@@ -623,7 +626,7 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     second = next((s for s in scored[1:] if _distinct(s[2], best_v, shape)), None)
     trials = max(n_cand, len(scored))
     threshold = math.log(odds_to_accept) + math.log(trials)
-    accepted = best_L >= threshold and best_v.n_matched >= 3
+    accepted = best_L >= threshold and best_v.n_matched >= MIN_VERIFIED
     decision = {
         "accepted": bool(accepted),
         "log_odds": float(best_L),
@@ -640,7 +643,7 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         "n_planes": len(planes),
     }
     if not accepted:
-        why = ("" if best_v.n_matched >= 3 else
+        why = ("" if best_v.n_matched >= MIN_VERIFIED else
                f"; only {best_v.n_matched} star(s) beyond the hypothesis")
         err = SolveError(f"no identification: the best hypothesis has ln odds "
                          f"{best_L:.1f} against chance, {threshold:.1f} needed "
