@@ -392,3 +392,40 @@ def test_sparse_frames_are_identified_from_a_few_stars(n_stars):
         assert np.all(got[got != ""] == tr[got != ""])
         assert res.decision["log_odds"] >= res.decision["threshold"]
     assert accepted >= (1 if n_stars == 5 else 2)
+
+
+def test_wide_lens_distortion_is_followed_and_edge_stars_never_go_to_a_neighbour():
+    """A wide lens: radial distortion moving the corners by ~25 px (barrel), 150 stars: the
+    match grows from the centre out with a model the data choose, the edge stars are
+    identified right or left unmatched, and the TAN-SIP fit (order chosen by held-out
+    residuals) follows the distortion to the centroid noise."""
+    rng = np.random.default_rng(61)
+    ra0, dec0 = 30.0, 50.0
+    scale = 60.0  # ″/px: a 17° × 13° field
+    cat = sky_catalog(ra0, dec0, 16.0, 9000, rng)
+    w = true_wcs(ra0, dec0, scale, 10.0, 1)
+    x0, y0 = w.wcs_world2pix(cat["ra"], cat["dec"], 0)
+    cx, cy = (SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2
+    r2 = ((x0 - cx) ** 2 + (y0 - cy) ** 2) / (0.5 * math.hypot(*SHAPE)) ** 2
+    k = -25.0 / (0.5 * math.hypot(*SHAPE))  # fractional shift at the corner
+    x = cx + (x0 - cx) * (1 + k * r2)
+    y = cy + (y0 - cy) * (1 + k * r2)
+    on = np.flatnonzero((x > 3) & (x < SHAPE[1] - 4) & (y > 3) & (y < SHAPE[0] - 4))[:150]
+    n = len(on)
+    det = Table({"x": x[on] + rng.normal(0, 0.15, n), "y": y[on] + rng.normal(0, 0.15, n),
+                 "flux": 10 ** (-0.4 * (np.asarray(cat["mag"][on]) - 12)),
+                 "sigma_x": np.full(n, 0.15), "sigma_y": np.full(n, 0.15),
+                 "truth": np.asarray(cat["id"][on])})
+    res = identify_frame(det, SHAPE, radec=(ra0, dec0), scale_arcsec=scale, catalog=cat)
+    got = np.array(["" if c is None else c for c in res.stars["catalog_id"]])
+    truth = dict(zip(np.round(np.asarray(det["x"], float), 6), det["truth"]))
+    tr = np.array([truth[round(float(v), 6)] for v in res.stars["x"]])
+    m = got != ""
+    assert np.all(got[m] == tr[m]), "a star matched to a neighbour"
+    assert m.sum() >= 0.9 * n
+    # the edge: stars beyond 80 % of the half-diagonal are identified too
+    rad = np.hypot(np.asarray(res.stars["x"]) - cx, np.asarray(res.stars["y"]) - cy)
+    edge = rad > 0.8 * 0.5 * math.hypot(*SHAPE)
+    assert edge.sum() >= 5 and m[edge].mean() >= 0.8
+    assert res.sip_order >= 3
+    assert res.rms_px < 3 * 0.15 * math.sqrt(2)
