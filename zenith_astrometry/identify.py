@@ -961,27 +961,34 @@ def not_stars(det) -> np.ndarray:
     return out
 
 
-def unresolved_doubles(det, di, ri, rxy, mag, mapping, sigma=None):
+def unresolved_doubles(det, di, ri, rxy, mag, mapping, sigma=None, scatter=0.0):
     """Matched detections that are unresolved catalogue doubles: a catalogue neighbour
-    within one FWHM (the frame's median, at least 1.5 px) that pulls the centroid by more
-    than its σ — the flux-weighted shift d·f₂/(f₁ + f₂), f from the catalogue magnitudes.
-    Such a detection is the blend of both stars: flagged and kept out of the fits."""
+    within 1.5 FWHM (the frame's median, at least 1.5 px) that pulls the centroid by more
+    than max(its σ, ``scatter``: the frame's robust residual σ, px) — a pull below the
+    frame's own scatter is harmless. The pull is that of a centroid weighted by a Gaussian
+    window of the PSF's
+    σ_w = FWHM/2.355: d·f₂w/(f₁ + f₂w), w = exp(−d²/2σ_w²), f from the catalogue
+    magnitudes. Such a detection is the blend of both stars: flagged, kept out of the
+    fits."""
     out = np.zeros(len(di), dtype=bool)
     if len(di) == 0 or mapping is None:
         return out
     fw = np.asarray(det["fwhm"], float) if "fwhm" in det.colnames else np.array([np.nan])
     fwhm = float(np.nanmedian(fw)) if np.isfinite(fw).any() else 3.0
     scale = _model_scale(mapping)
-    r = max(fwhm, 1.5) * scale
+    fwhm = max(fwhm, 1.5)
+    sw2 = (fwhm / 2.355) ** 2
+    r = 1.5 * fwhm * scale
     sig = np.full(len(det), SIGMA_FLOOR_PX) if sigma is None else np.maximum(
         np.asarray(sigma, float), SIGMA_FLOOR_PX)
+    sig = np.maximum(sig, float(scatter) if np.isfinite(scatter) else 0.0)
     tree = cKDTree(rxy)
     for k, (i, j) in enumerate(zip(di, ri)):
         for jj in tree.query_ball_point(rxy[j], r):
             if jj == j:
                 continue
             d_px = float(np.hypot(*(rxy[jj] - rxy[j]))) / scale
-            f2 = 10.0 ** (-0.4 * (mag[jj] - mag[j]))
+            f2 = 10.0 ** (-0.4 * (mag[jj] - mag[j])) * math.exp(-0.5 * d_px**2 / sw2)
             if d_px * f2 / (1.0 + f2) > sig[i]:
                 out[k] = True
                 break
@@ -1213,7 +1220,8 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
             di, ri = di[~badc], ri[~badc]
     # unresolved doubles: a catalogue neighbour bright enough to pull the centroid
     dbl = unresolved_doubles(det, di, ri, rxy, mag, res.mapping,
-                             sigma=_det_sigma(dsig, len(dxy)))
+                             sigma=_det_sigma(dsig, len(dxy)),
+                             scatter=res.rms / max(_model_scale(res.mapping), 1e-12))
     if dbl.any() and (~dbl).sum() >= 6:
         notes.append(f"{int(dbl.sum())} identified detection(s) are unresolved doubles: "
                      "flagged, not paired (kept out of the fits)")
