@@ -149,7 +149,7 @@ def _decision_json(d):
     """The accept/reject decision for JSON (docs/cli.md, ``decision``)."""
     keys = ("accepted", "log_odds", "threshold", "log_odds_to_accept", "trials",
             "n_hypotheses_scored", "second_log_odds", "n_verified", "n_scored", "q",
-            "n_reference")
+            "n_reference", "n_planes")
     return {k: d.get(k) for k in keys}
 
 
