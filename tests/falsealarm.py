@@ -4,10 +4,10 @@ tests/test_false_alarms.py (CI-sized) and benchmarks/bench_false_alarms.py (≥ 
 Every trial is a case where the right answer is "not identified": whatever the pipeline
 accepts is a false alarm.
 
-* ``verify_trial``: the decision statistic alone (:func:`identify.verify_match`) on a
-  hypothesis whose 3 stars agree exactly (a coincident triangle) while every other
-  detection and reference star is independent and uniform: chance exactly, so
-  P(ln Λ ≥ t) ≤ e^(−t) must hold (Ville's inequality).
+* ``verify_trial``: the decision statistic alone (:func:`identify.verify_match`, with the
+  brightness term) on a hypothesis whose 3 stars agree exactly (a coincident triangle)
+  while every other detection and reference star is independent and uniform, fluxes and
+  magnitudes unrelated: chance exactly, so P(ln Λ ≥ t) ≤ e^(−t) must hold (Ville).
 * ``source_list_trial``: the whole pipeline (:func:`identify.identify_frame`) on a
   synthetic detection list (true stars + spurious ones) against a wrong field, at a wrong
   plate scale (outside the searched ±3 %), or against the catalogue "shuffled" (each star
@@ -50,7 +50,12 @@ def verify_trial(rng, shape=(768, 1024)):
     hr = rng.choice(n_ref, 3, replace=False)
     ref[hr] = T.apply(det[hd]) + rng.normal(0, 0.2, (3, 2))
     sig = rng.uniform(0.05, 1.0, n_det)
-    v = verify_match(det, ref, shape, T, det_sigma=sig, hyp_det=hd, hyp_ref=hr)
+    # fluxes in flux order and catalogue magnitudes in magnitude order (a count law),
+    # unrelated to each other but for the hypothesis's three
+    flux = np.sort(10 ** rng.uniform(2, 5, n_det))[::-1]
+    mag = np.sort(10.5 - np.log10(rng.uniform(0, 1, n_ref) ** -1) / 0.45 * 0.9)
+    v = verify_match(det, ref, shape, T, det_sigma=sig, hyp_det=hd, hyp_ref=hr,
+                     det_flux=flux, ref_mag=mag)
     return v.log_odds
 
 

@@ -226,9 +226,28 @@ def _det_sigma(det_sigma, n):
     return np.sqrt(s**2 + SIGMA_FLOOR_PX**2)
 
 
+def _brightness_ratio(m, flux, zp_list, kern_m, bw):
+    """p(m | flux) / p(m) for candidate magnitudes m: the numerator 0.8 N(m; zp − 2.5 log f,
+    s²) + 0.2 p(m), zp the median and s the robust scatter (≥ 0.3 mag, widened for few
+    pairs) of the pairs so far; p(m) the kernel density of the footprint's magnitudes."""
+    zp = np.asarray(zp_list, float)
+    z0 = float(np.median(zp))
+    s = max(1.4826 * float(np.median(np.abs(zp - z0))), 0.3)
+    s = math.sqrt(s**2 * (1.0 + 1.0 / len(zp)) + 0.25 / len(zp))
+    m = np.asarray(m, float)
+    pred = z0 - 2.5 * math.log10(flux)
+    p1 = np.exp(-0.5 * ((m - pred) / s) ** 2) / (s * math.sqrt(2 * math.pi))
+    p0 = np.exp(-0.5 * ((m[:, None] - kern_m[None, :]) / bw) ** 2).sum(axis=1) / (
+        len(kern_m) * bw * math.sqrt(2 * math.pi))
+    p0 = np.maximum(p0, 1e-12)
+    r = 0.8 * p1 / p0 + 0.2
+    return np.where(np.isfinite(m), r, 1.0)
+
+
 def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=(),
                  hyp_ref=(), prior_sigma=None, ref_sigma=0.0, max_det=200,
-                 q_grid=Q_GRID, depth_factors=DEPTH_FACTORS) -> Verification:
+                 q_grid=Q_GRID, depth_factors=DEPTH_FACTORS, det_flux=None,
+                 ref_mag=None) -> Verification:
     """ln odds of a proposed match against chance (docs/frames.md, "The decision").
 
     The detections are scored one by one in flux order; each is predicted by a model
@@ -241,7 +260,8 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
 
     over the unclaimed reference stars within 5σ (A the frame's footprint in the
     reference plane, N_R the reference stars on it, cut to a depth of d × the detections);
-    the best candidate is claimed (one-to-one) when its posterior at q = ½ exceeds ½.
+    the best candidate is claimed (one-to-one) when its positional posterior at q = ½
+    exceeds ½.
     Under chance E[λ_i] ≤ 1, so the running product is a non-negative supermartingale and
     P(max_k Π_{i≤k} λ_i ≥ K) ≤ 1/K (Ville). The returned ln Λ is the best prefix of the
     equal-weight mixture over ``q_grid`` × ``depth_factors`` — still a supermartingale, so
@@ -262,6 +282,13 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
         fitted (needed when no hypothesis stars are given).
     ref_sigma : extra σ of the reference positions (reference-plane units).
     max_det : detections scored at most.
+    det_flux, ref_mag : the detections' fluxes and the reference stars' magnitudes: with
+        both, each candidate's density also carries the brightness ordering, the ratio
+        p(m_j | f_i) / p(m_j) of its magnitude under the frame's magnitude–flux relation
+        (m ≈ zp − 2.5 log f, zp and its scatter from the pairs matched before, a fifth of
+        the weight kept on p(m_j) against saturation and colour outliers) to the
+        magnitude distribution of the reference stars on the footprint (its mean under
+        chance is 1, so the bound is unchanged).
 
     Returns
     -------
@@ -299,6 +326,8 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
     n_det_all = n_scored + len(hyp_det)
     var_ref = float(ref_sigma) ** 2
     prior_var = None if prior_sigma is None else (float(prior_sigma) * scale) ** 2
+    mags = None if ref_mag is None else np.asarray(ref_mag, float)
+    fl = None if det_flux is None else np.asarray(det_flux, float)
     passes = []
     seen_depth = set()
     for dfac in depth_factors:
@@ -315,6 +344,15 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
             continue
         tree = cKDTree(ref_xy[rows])
         dens_norm = area / n_free
+        use_mag = mags is not None and fl is not None
+        if use_mag:
+            mk = mags[rows]
+            okm = np.isfinite(mk)
+            # p(m | chance): the footprint's reference magnitudes, Gaussian kernel 0.25 mag
+            kern_m = mk[okm]
+            bw = 0.25
+            zp_list = [mags[j] + 2.5 * math.log10(fl[i]) for i, j in zip(hyp_det, hyp_ref)
+                       if np.isfinite(mags[j]) and np.isfinite(fl[i]) and fl[i] > 0]
         P = [det_xy[i] for i in hyp_det]
         R = [ref_xy[j] for j in hyp_ref]
         Wt = [1.0 / ((sig[i] * scale) ** 2 + var_ref) for i in hyp_det]
@@ -347,14 +385,23 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
                 v = var[t]
                 d2 = np.sum((ref_xy[rows[cand]] - pred[t]) ** 2, axis=1)
                 rj = dens_norm * np.exp(-0.5 * d2 / v) / (2.0 * math.pi * v)
+                # the claim is decided on the positions alone; the score also weighs
+                # the brightness ordering
+                k = int(np.argmax(rj))
+                claim = rj[k] > 0.5 * (1.0 + float(rj.sum()))
+                if use_mag and len(zp_list) >= 3 and np.isfinite(fl[idx[t]]) and \
+                        fl[idx[t]] > 0 and len(kern_m):
+                    rj = rj * _brightness_ratio(mags[rows[cand]], fl[idx[t]], zp_list,
+                                                kern_m, bw)
                 ratio = float(rj.sum())
                 ratios[pos + t] = ratio
-                k = int(np.argmax(rj))
-                if rj[k] > 0.5 * (1.0 + ratio):
+                if claim:
                     i = int(idx[t])
                     j = int(rows[cand[k]])
                     claimed[j] = True
                     claims.append((pos + t, i, j))
+                    if use_mag and np.isfinite(mags[j]) and np.isfinite(fl[i]) and fl[i] > 0:
+                        zp_list.append(mags[j] + 2.5 * math.log10(fl[i]))
                     P.append(det_xy[i])
                     R.append(ref_xy[j])
                     Wt.append(1.0 / ((sig[i] * scale) ** 2 + var_ref))
@@ -566,7 +613,8 @@ def _distinct(v1, v2, shape):
 def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=None,
                     max_offset=None, n_det=30, n_ref=None, det_weights=None,
                     det_sigma=None, max_hypotheses=12, odds_to_accept=ODDS_TO_ACCEPT,
-                    max_order=4, min_matches=None) -> MatchResult:
+                    max_order=4, min_matches=None, det_flux=None,
+                    ref_mag=None) -> MatchResult:
     """Match detections (pixels) to reference stars (nominal pixels), robustly.
 
     Hypotheses from star triangles (:func:`zenith_astrometry.matching.hypotheses`), each
@@ -588,6 +636,8 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     max_offset : largest shift (px) of the frame centre in the reference plane.
     det_sigma : per-axis centroid σ per detection (px); ``det_weights`` (1/σ²) is the
         older spelling.
+    det_flux, ref_mag : detection fluxes and reference magnitudes (one array per plane)
+        for the brightness term of :func:`verify_match`.
 
     Raises
     ------
@@ -602,6 +652,10 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         scale_range = (1.0 / (1.0 + scale_tolerance), 1.0 + scale_tolerance)
     planes = ref_xy if isinstance(ref_xy, (list, tuple)) else [ref_xy]
     planes = [np.asarray(p, float) for p in planes]
+    ref_mags = None
+    if ref_mag is not None and det_flux is not None:
+        ref_mags = ref_mag if isinstance(ref_mag, (list, tuple)) else [ref_mag]
+        ref_mags = [np.asarray(m, float) for m in ref_mags]
     scored = []
     n_cand = 0
     errors = []
@@ -616,7 +670,9 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         n_cand += nc
         for hy in hyps:
             v = verify_match(det_xy, plane, shape, hy.transform, det_sigma=det_sigma,
-                             hyp_det=hy.det_index, hyp_ref=hy.ref_index)
+                             hyp_det=hy.det_index, hyp_ref=hy.ref_index,
+                             det_flux=det_flux, ref_mag=None if ref_mags is None else
+                             ref_mags[k])
             scored.append((v.log_odds, hy, v, k))
     if not scored:
         raise errors[0]
@@ -1201,7 +1257,10 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     res = match_reference(dxy[use], planes if len(planes) > 1 else planes[0], shape,
                           scale_range=scale_range, max_offset=max_offset,
                           n_det=n_det, n_ref=n_ref,
-                          det_sigma=None if dsig is None else dsig[use])
+                          det_sigma=None if dsig is None else dsig[use],
+                          det_flux=np.asarray(det["flux"], float)[use],
+                          ref_mag=[mag_all[r] for r in plane_rows] if len(planes) > 1
+                          else mag_all[plane_rows[0]])
     ordr = plane_rows[res.plane]
     rxy = planes[res.plane]
     ra, dec, mag, ids = ra_all[ordr], dec_all[ordr], mag_all[ordr], ids_all[ordr]
