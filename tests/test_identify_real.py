@@ -70,7 +70,7 @@ def test_real_frame_against_cedar_solve(item, real_data):
 #: frames where photutils' PSF-fit centroids do not meet the must-show either (strict)
 KNOWN_FAILING_PSF = {
     "openstartracker-more/feb16/2.png":
-        "TAN-SIP rms of our 74 stars 2.424 px > astrometry.net's 2.422 px on its 20: the "
+        "TAN-SIP rms of our 60 stars 2.424 px > astrometry.net's 2.422 px on its 20: the "
         "centroids of the 32-px blobs scatter by 1-4.5 px (on the 15 stars both matched ours "
         "refit to 2.0 px, theirs to 2.5 px)",
 }
