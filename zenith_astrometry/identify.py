@@ -986,6 +986,11 @@ class Identification:
         return int(self.decision.get("trials", 0))
 
     @property
+    def n_trials(self) -> int:
+        """The same as :attr:`trials` (the name the reduction chain reports)."""
+        return self.trials
+
+    @property
     def second_log_odds(self):
         return self.decision.get("second_log_odds")
 
