@@ -109,11 +109,23 @@ def huge_naxis(d):
     return ["identify", str(p)]
 
 
-def table_only(d):
-    p = d / "cat.fits"
+def table_only(d, ldac=True):
+    p = d / ("cat.ldac" if ldac else "cat.fits")
     t = Table({"X_IMAGE": [1.0, 2.0], "Y_IMAGE": [3.0, 4.0]})
-    fits.HDUList([fits.PrimaryHDU(), fits.BinTableHDU(t, name="LDAC_OBJECTS")]).writeto(p)
+    fits.HDUList([fits.PrimaryHDU(), fits.BinTableHDU(
+        t, name="LDAC_OBJECTS" if ldac else None)]).writeto(p, output_verify="silentfix")
     return ["identify", str(p)]
+
+
+def _header_only(d, name):
+    """A header-only FITS file (as astrometry.net's .wcs)."""
+    hdr = fits.Header()
+    for k, v in (("CTYPE1", "RA---TAN"), ("CTYPE2", "DEC--TAN"), ("CRVAL1", 10.0),
+                 ("CRVAL2", 20.0), ("CRPIX1", 16.0), ("CRPIX2", 16.0), ("CD1_1", 1e-4),
+                 ("CD2_2", 1e-4), ("CD1_2", 0.0), ("CD2_1", 0.0)):
+        hdr[k] = v
+    fits.PrimaryHDU(header=hdr).writeto(d / name)
+    return d / name
 
 
 def one_d(d):
@@ -200,6 +212,15 @@ SEX_ASCII = ("#   1 NUMBER                 Running object number\n"
              "#   4 FLUX_AUTO              Flux within a Kron-like elliptical aperture [count]\n"
              "         1    10.000    12.000    1000.0\n"
              "         2    20.000    22.000     900.0\n")
+
+
+def _corr(d):
+    """An astrometry.net .corr file: field_x/field_y, index_ra/index_dec, no lon/lat."""
+    p = d / "field.corr"
+    fits.HDUList([fits.PrimaryHDU(), fits.BinTableHDU(Table(
+        {"field_x": [1.0, 5.0], "field_y": [2.0, 6.0], "index_ra": [10.0, 10.1],
+         "index_dec": [20.0, 20.1]}))]).writeto(p)
+    return p
 
 
 def sources(name, content):
@@ -435,10 +456,15 @@ CASES = [
     ("truncated-png", raw_file("t.png", _png_bytes()[:40]), "not a readable image"),
     ("folder-as-frame", folder_as_frame, "is a folder"),
     ("missing-frame", missing_frame, "does not exist"),
-    ("table-only-fits", table_only, "no image"),
+    ("table-only-fits", lambda d: table_only(d, ldac=False), "no image"),
     ("one-dimensional-image", one_d, "no image"),
     ("cube-of-5", cube, "cube"),
     ("all-nan-image", all_nan, "no pixel"),
+    ("ds9-region-as-frame", raw_file("f.reg", "# Region file format: DS9\ncircle(10,10,3)\n"),
+     "not a readable image"),
+    ("anet-wcs-as-frame", lambda d: ["identify", str(_header_only(d, "field.wcs"))],
+     "no image"),
+    ("sextractor-ldac-as-frame", table_only, "no image"),
     # --- instrument files --------------------------------------------------------------
     ("instrument-not-toml", with_config("this is = = not toml"), "not valid TOML"),
     ("instrument-unknown-table", with_config("[optics]\nf = 1\n"), "unknown table"),
@@ -449,6 +475,15 @@ CASES = [
     ("instrument-default-zero-focal", with_config("[defaults]\nfocal_mm = 0\n", FOCALLEN=None),
      "physical range"),
     ("instrument-missing", missing_config, "does not exist"),
+    ("instrument-keyword-number", with_config("[keywords]\nexptime = 5\n"), "FITS keyword"),
+    ("instrument-keyword-list", with_config('[keywords]\nexptime = ["A"]\n'), "FITS keyword"),
+    ("instrument-hdu-float", with_config("[image]\nhdu = 1.5\n"), "hdu"),
+    ("instrument-channel-red", with_config('[image]\nchannel = "red"\n'), "channel"),
+    ("instrument-lon-sign-west", with_config('[defaults]\nsite_lon_sign = "west"\n'),
+     "site_lon_sign"),
+    ("instrument-time-offset-text", with_config('[defaults]\ntime_offset_s = "x"\n'),
+     "time_offset_s"),
+    ("instrument-table-is-value", with_config("keywords = 5\n"), "must be a table"),
     # --- star tables (fit-stars) -------------------------------------------------------
     ("stars-text-value", fit_stars("s.csv", GOOD_STARS.replace("30.0,40.0", "30.0,abc")),
      "row 2"),
@@ -471,6 +506,9 @@ CASES = [
     ("stars-json", fit_stars("s.json", '{"x": [1, 2]}'), "cannot read"),
     ("stars-binary-ecsv", fit_stars("s.ecsv", os.urandom(200)), "cannot read"),
     ("stars-missing-file", lambda d: ["fit-stars", str(d / "none.csv")], "no such"),
+    ("stars-scamp-head", fit_stars("f.head", "CTYPE1  = 'RA---TPV'\nEND\n"), "cannot read"),
+    ("stars-anet-corr", lambda d: ["fit-stars", str(_corr(d))], "lacks the column"),
+    ("stars-fits-image", lambda d: ["fit-stars", str(frame(d))], "cannot read"),
     # --- other tools' source lists (identify --sources) ----------------------------------
     ("sources-sextractor-no-xy", sources("s.cat", SEX_ASCII.replace("X_IMAGE", "A_WORLD")
                                          .replace("Y_IMAGE", "B_WORLD")), "X_IMAGE"),
@@ -494,6 +532,8 @@ CASES = [
      "outside"),
     ("manifest-file-not-string", campaign_manifest("m.json", {"cycles": {"c": [1, 2]}}),
      "not a file name"),
+    ("manifest-cycle-null", campaign_manifest("m.json", {"cycles": {"c": None}}),
+     "list of file names"),
     ("manifest-empty-cycle", campaign_manifest("m.json", {"cycles": {"c": []}}),
      "names no file"),
     ("manifest-station-list", campaign_manifest("m.json", {"cycles": {"c": ["a.fits"]},
@@ -525,6 +565,7 @@ CASES = [
         lambda m: m["files"]["tiles"].update(name="/etc/hostname"))), "outside the store"),
     ("store-wrong-version", store_case(_manifest_edit(
         lambda m: m.update(format_version=99))), "version"),
+    ("store-files-a-list", store_case(_manifest_edit(lambda m: m.update(files=[]))), "files"),
     ("store-bytes-text", store_case(_manifest_edit(
         lambda m: m["files"]["stars"].update(bytes="many"))), "files"),
     ("store-truncated-stars", store_case(_truncate_stars), "truncated"),

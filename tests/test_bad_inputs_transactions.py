@@ -198,3 +198,11 @@ def test_full_disk_check_and_enospc_while_writing(tiny_disk):
     assert exc.value.errno == 28  # ENOSPC
     assert _tree(out) == before
     assert sorted(os.listdir(tiny_disk)) == [".out.zenith-lock", "out"]
+
+
+def test_unwritable_file_names_the_file_not_a_temporary(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(InputError, match=r"cannot write .*file/out\.png") as exc:
+        atomic.write_bytes(f / "out.png", b"png")
+    assert ".tmp" not in str(exc.value)

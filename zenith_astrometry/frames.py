@@ -324,6 +324,9 @@ def load_instrument(path) -> dict:
             raise InputError(f"instrument file {path} does not exist") from None
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"instrument file {path} is not valid TOML: {exc}") from None
+    from zenith_astrometry import validate
+
+    validate.instrument(cfg, path if not isinstance(path, dict) else "(given as a table)")
     unknown = set(cfg) - _INSTRUMENT_TABLES - {"name", "camera", "extraction", "identify"}
     if unknown:
         raise InputError(f"instrument file {path}: unknown table(s) {sorted(unknown)}; "

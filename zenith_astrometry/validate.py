@@ -468,3 +468,50 @@ def check_geocentric(x, y, z, where) -> None:
     if not lo <= r <= hi:
         raise InputError(f"{where}: OBSGEO-X/Y/Z are {r:.0f} m from the geocentre, not a "
                          f"place on the Earth ({lo:.3g}–{hi:.3g} m); are they in metres?")
+
+
+# --------------------------------------------------------------------------- instrument files
+_KEYWORD = re.compile(r"^[A-Z0-9_-]{1,8}$|^HIERARCH [ -~]{1,60}$", re.IGNORECASE)
+
+
+def instrument(cfg: dict, where) -> dict:
+    """Types of an instrument file's tables (the names are checked by
+    :func:`zenith_astrometry.frames.load_instrument`): ``[keywords]`` values FITS keyword
+    names, ``[defaults]`` numbers (times and angles may be strings), ``site_lon_sign`` ±1,
+    ``time_offset_s`` a number, ``[image]`` ``hdu`` an index or a name, ``channel`` ``"sum"``,
+    ``"mean"`` or an index, ``saturation`` and ``gain`` numbers."""
+    if not isinstance(cfg, dict):
+        raise InputError(f"instrument file {where}: not a table of tables")
+    for table in ("keywords", "defaults", "tiltmeter", "image", "extraction", "identify",
+                  "camera", "budget"):
+        if table in cfg and not isinstance(cfg[table], dict):
+            raise InputError(f"instrument file {where}: [{table}] must be a table, not "
+                             f"{cfg[table]!r}")
+    for name, key in cfg.get("keywords", {}).items():
+        if not isinstance(key, str) or not _KEYWORD.match(key.strip()):
+            raise InputError(f"instrument file {where}: [keywords] {name} = {key!r} is not a "
+                             "FITS keyword name")
+    strings_ok = {"date_avg", "date_obs", "time_obs", "timesys", "site_lat", "site_lon"}
+    for name, v in cfg.get("defaults", {}).items():
+        if name == "site_lon_sign":
+            if isinstance(v, bool) or v not in (1, -1):
+                raise InputError(f"instrument file {where}: [defaults] site_lon_sign must be "
+                                 f"+1 or -1, not {v!r}")
+        elif isinstance(v, str) and name in strings_ok:
+            continue
+        elif isinstance(v, bool) or not isinstance(v, int | float):
+            raise InputError(f"instrument file {where}: [defaults] {name} = {v!r} is not a "
+                             "number")
+    img = cfg.get("image", {})
+    if "hdu" in img and (isinstance(img["hdu"], bool) or not isinstance(img["hdu"], int | str)):
+        raise InputError(f"instrument file {where}: [image] hdu = {img['hdu']!r} is not an "
+                         "index or an EXTNAME")
+    if "channel" in img:
+        c = img["channel"]
+        if not (c in ("sum", "mean") or (isinstance(c, int) and not isinstance(c, bool))):
+            raise InputError(f"instrument file {where}: [image] channel = {c!r}; expected "
+                             "'sum', 'mean' or a channel index")
+    for name in ("saturation", "gain"):
+        if name in img:
+            check_number(img[name], f"[image] {name}", f"instrument file {where}", None)
+    return cfg
