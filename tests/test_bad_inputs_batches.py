@@ -188,3 +188,23 @@ def test_star_table_in_radians_gives_the_fix_in_degrees(tmp_path, capsys):
     assert abs(a["lon_deg"] - b["lon_deg"]) * 3600 < 1e-6
     # and the fix is the truth's within its 3 sigma (the radians were not read as degrees)
     assert abs(b["lat_deg"] - truth.lat_deg) * 3600 < 3 * b["sigma_lat_arcsec"] + 1e-6
+
+
+@pytest.mark.filterwarnings("ignore:unclosed <socket.socket:ResourceWarning")
+@pytest.mark.filterwarnings(
+    "ignore:Exception ignored in. <socket.socket:pytest.PytestUnraisableExceptionWarning")
+def test_on_dask_a_bad_frame_fails_only_itself(hostile, tmp_path):
+    """On workers (before: any error but a ZenithError failed the frame's whole cycle):
+    the same skips and the same fix as serially."""
+    pytest.importorskip("dask.distributed")
+    d, _ = hostile
+    cycles = campaign.read_manifest(str(d / "m.json"))[:1]
+    serial = campaign.run_campaign(cycles, str(tmp_path / "serial"), workers=0,
+                                   progress=False, options=OPTIONS)
+    cycles = campaign.read_manifest(str(d / "m.json"))[:1]
+    dask = campaign.run_campaign(cycles, str(tmp_path / "dask"), workers=1, progress=False,
+                                 options=OPTIONS)
+    a, b = serial["cycles"][0], dask["cycles"][0]
+    assert a["status"] == b["status"] == "ok"
+    assert [k["file"] for k in a["skipped"]] == [k["file"] for k in b["skipped"]]
+    assert a["lat_deg"] == b["lat_deg"] and a["lon_deg"] == b["lon_deg"]

@@ -242,3 +242,14 @@ def test_store_build_checks_space_before_work(tmp_path, monkeypatch):
     with pytest.raises(InputError, match="not enough space for the catalogue store"):
         stellarium.build_default(tmp_path / "store", sdist=tmp_path / "never-read.tar.gz")
     assert not (tmp_path / "store").exists()
+
+
+def test_unique_frames_by_pixels():
+    from types import SimpleNamespace as NS
+
+    a = NS(path="a.fits", data=np.arange(16.0).reshape(4, 4))
+    b = NS(path="b.fits", data=np.arange(16.0).reshape(4, 4))  # same pixels, other name
+    c = NS(path="c.fits", data=np.arange(16.0).reshape(4, 4) + 1e-9)
+    kept, skipped = validate.unique_frames([a, b, c])
+    assert [f.path for f in kept] == ["a.fits", "c.fits"]
+    assert skipped[0]["file"] == "b.fits" and "a.fits" in skipped[0]["reason"]

@@ -27,14 +27,23 @@ import numpy as np
 from zenith_astrometry.exceptions import InputError, ZenithWarning
 
 __all__ = [
+    "DETECTION_COLUMNS",
     "HEADER_RANGES",
+    "MAX_PIXELS",
+    "SOLVER_COLUMNS",
     "ConfinementError",
+    "check_geocentric",
     "check_number",
+    "check_time",
     "content_digest",
     "duplicate_groups",
+    "first_line",
+    "fits_images",
     "inside",
+    "instrument",
     "safe_name",
     "star_table",
+    "unique_frames",
     "unique_names",
 ]
 
@@ -515,3 +524,27 @@ def instrument(cfg: dict, where) -> dict:
         if name in img:
             check_number(img[name], f"[image] {name}", f"instrument file {where}", None)
     return cfg
+
+
+def unique_frames(frames, *, name=lambda f: getattr(f, "path", str(f))):
+    """Frames with identical pixels (the same frame under two names) counted once.
+
+    ``frames`` are objects with a ``data`` array (:class:`~zenith_astrometry.frames.FrameData`)
+    in cycle order. Returns ``(kept, skipped)``, ``skipped`` a list of ``{"file",
+    "reason"}``: counted twice a frame would shrink the σ of the fix.
+    """
+    kept, skipped, seen = [], [], {}
+    for f in frames:
+        data = getattr(f, "data", None)
+        if data is None or not getattr(data, "size", 0):
+            kept.append(f)
+            continue
+        d = content_digest(np.asarray(data))
+        if d in seen:
+            skipped.append({"file": name(f), "reason": f"the same frame as {name(seen[d])} "
+                            "(identical pixels): used once, counted twice it would shrink "
+                            "the σ"})
+            continue
+        seen[d] = f
+        kept.append(f)
+    return kept, skipped
