@@ -197,3 +197,17 @@ def test_on_dask_a_bad_frame_fails_only_itself(hostile, tmp_path):
     assert a["status"] == b["status"] == "ok"
     assert [k["file"] for k in a["skipped"]] == [k["file"] for k in b["skipped"]]
     assert a["lat_deg"] == b["lat_deg"] and a["lon_deg"] == b["lon_deg"]
+
+
+def test_reduce_uses_a_duplicated_frame_once(hostile):
+    """The chain behind reduce/annotate: the same frame under two names is skipped with its
+    reason (counted twice it would shrink the σ)."""
+    from zenith_astrometry import chain
+
+    d, _ = hostile
+    opts = chain.ChainOptions(workers=1, progress=False, identify={"n_det": 15})
+    good, skipped = chain.reduce_frames([str(d / "c0_00.fits"), str(d / "c0_00_copy.fits"),
+                                         str(d / "c0_01.fits")], opts)
+    assert len(good) == 2
+    assert [os.path.basename(k["file"]) for k in skipped] == ["c0_00_copy.fits"]
+    assert "same frame as c0_00.fits" in skipped[0]["reason"]

@@ -710,6 +710,27 @@ def _in_dask_worker() -> bool:
         return False
 
 
+def _duplicate_paths(paths) -> dict[int, dict]:
+    """Index -> skip record of every file whose bytes equal an earlier file's."""
+    from zenith_astrometry import validate
+
+    seen, dups = {}, {}
+    for i, p in enumerate(paths):
+        try:
+            d = validate.content_digest(p) if os.path.isfile(p) else None
+        except OSError:
+            d = None
+        if d is None:
+            continue
+        if d in seen:
+            dups[i] = {"file": os.fspath(p), "reason": f"the same frame as "
+                       f"{os.path.basename(os.fspath(seen[d]))} (identical content): used "
+                       "once, counted twice it would shrink the σ"}
+        else:
+            seen[d] = p
+    return dups
+
+
 def reduce_frames(frames, options=None, *, sources=None, one_based=None):
     """:func:`reduce_frame` over many frames, in parallel processes where it pays.
 
@@ -726,11 +747,14 @@ def reduce_frames(frames, options=None, *, sources=None, one_based=None):
     if sources is not None and len(sources) != len(frames):
         raise InputError(f"{len(sources)} source lists for {len(frames)} frames "
                          "(one per frame, in the same order)")
-    jobs = [(i, f, opts, None if sources is None else sources[i], one_based)
-            for i, f in enumerate(frames)]
-    workers = opts.workers or (os.cpu_count() or 1)
-    workers = min(int(workers), len(jobs))
     paths_only = all(isinstance(f, str | os.PathLike) for f in frames)
+    # the same frame under two names (identical bytes) is used once: counted twice it
+    # would shrink the σ (validate.content_digest; docs/reliability.md)
+    dups = _duplicate_paths(frames) if paths_only else {}
+    jobs = [(i, f, opts, None if sources is None else sources[i], one_based)
+            for i, f in enumerate(frames) if i not in dups]
+    workers = opts.workers or (os.cpu_count() or 1)
+    workers = max(1, min(int(workers), len(jobs)))
     from tqdm.auto import tqdm
 
     bar = dict(desc="frames", unit="frame", file=sys.stderr, disable=not opts.progress,
@@ -747,6 +771,7 @@ def reduce_frames(frames, options=None, *, sources=None, one_based=None):
             results = list(tqdm(ex.map(_reduce_job, jobs), **bar))
     else:
         results = [_reduce_job(j) for j in tqdm(jobs, **bar)]
+    results = list(results) + [(i, None, skip) for i, skip in dups.items()]
     good, skipped = [], []
     for _, fs, skip in sorted(results, key=lambda r: r[0]):
         if fs is None:
