@@ -177,3 +177,37 @@ def test_star_table_in_radians_gives_the_fix_in_degrees(tmp_path, capsys):
     assert abs(a["lon_deg"] - b["lon_deg"]) * 3600 < 1e-6
     # and the fix is the truth's within its 3 sigma (the radians were not read as degrees)
     assert abs(b["lat_deg"] - truth.lat_deg) * 3600 < 3 * b["sigma_lat_arcsec"] + 1e-6
+
+
+@pytest.mark.filterwarnings("ignore:unclosed <socket.socket:ResourceWarning")
+@pytest.mark.filterwarnings(
+    "ignore:Exception ignored in. <socket.socket:pytest.PytestUnraisableExceptionWarning")
+def test_on_dask_a_bad_frame_fails_only_itself(hostile, tmp_path):
+    """On workers (before: any error but a ZenithError failed the frame's whole cycle):
+    the same skips and the same fix as serially."""
+    pytest.importorskip("dask.distributed")
+    d, _ = hostile
+    cycles = campaign.read_manifest(str(d / "m.json"))[:1]
+    serial = campaign.run_campaign(cycles, str(tmp_path / "serial"), workers=0,
+                                   progress=False, options=OPTIONS)
+    cycles = campaign.read_manifest(str(d / "m.json"))[:1]
+    dask = campaign.run_campaign(cycles, str(tmp_path / "dask"), workers=1, progress=False,
+                                 options=OPTIONS)
+    a, b = serial["cycles"][0], dask["cycles"][0]
+    assert a["status"] == b["status"] == "ok"
+    assert [k["file"] for k in a["skipped"]] == [k["file"] for k in b["skipped"]]
+    assert a["lat_deg"] == b["lat_deg"] and a["lon_deg"] == b["lon_deg"]
+
+
+def test_reduce_uses_a_duplicated_frame_once(hostile):
+    """The chain behind reduce/annotate: the same frame under two names is skipped with its
+    reason (counted twice it would shrink the σ)."""
+    from zenith_astrometry import chain
+
+    d, _ = hostile
+    opts = chain.ChainOptions(workers=1, progress=False, identify={"n_det": 15})
+    good, skipped = chain.reduce_frames([str(d / "c0_00.fits"), str(d / "c0_00_copy.fits"),
+                                         str(d / "c0_01.fits")], opts)
+    assert len(good) == 2
+    assert [os.path.basename(k["file"]) for k in skipped] == ["c0_00_copy.fits"]
+    assert "same frame as c0_00.fits" in skipped[0]["reason"]

@@ -431,8 +431,11 @@ def _solve_task(cycle: Cycle, extracted: list, out_dir: str, opts) -> dict:
         # one transaction per cycle folder: complete or absent, never half-written
         with atomic.output_folder(cdir, overwrite=True, lock=False, owner="campaign") as tx:
             chain.write_cycle(result, str(tx.path), opts)
-        record.update(status="ok", reason=None, summary=result.summary(),
-                      out_dir=cdir, skipped=result.skipped)
+        summ = result.summary()
+        record.update(status="ok", reason=None, summary=summ, out_dir=cdir,
+                      skipped=result.skipped)
+        if summ.get("register_station"):     # the register's name replaces the station key
+            record["station"] = summ["register_station"]
     except ZenithError as exc:
         record.update(status="failed", reason=str(exc))
     record["wall_s"] = _time.perf_counter() - t0
@@ -687,6 +690,11 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
             client.close()
             if cluster is not None:
                 cluster.close()
+    # the exchange table, GeoJSON and night reports, from the cycles' folders (still in the
+    # transaction's working folder)
+    deliverables = _deliverables(records, out_dir) if any(
+        r["status"] == "ok" for r in records) else {"exchange": None, "geojson": None,
+                                                    "reports": {}}
     for r in records:
         if r.get("out_dir"):
             r["out_dir"] = tx.final_path(r["out_dir"])
@@ -696,7 +704,9 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
     plot = None
     if any(r["status"] == "ok" for r in records):
         plot = os.path.join(out_dir, "fix_vs_time.png")
-        plot_fix_vs_time(table, plot)
+        refs = {r["station"]: r["summary"]["reference_dov"] for r in records
+                if r["status"] == "ok" and r["summary"].get("reference_dov")}
+        plot_fix_vs_time(table, plot, reference=refs or None)
     return {
         "n_cycles": len(cycles),
         "n_ok": sum(r["status"] == "ok" for r in records),
@@ -708,8 +718,35 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
         "out_dir": str(tx.final),
         "table": os.path.join(tx.final, "cycles.ecsv"),
         "plot": tx.final_path(plot) if plot else None,
+        "exchange": deliverables["exchange"] and tx.final_path(deliverables["exchange"]),
+        "geojson": deliverables["geojson"] and tx.final_path(deliverables["geojson"]),
+        "reports": {k: tx.final_path(v) for k, v in deliverables["reports"].items()},
         "cycles": [_cycle_json(r) for r in records],
     }
+
+
+def _deliverables(records: list[dict], out_dir: str) -> dict:
+    """The exchange table ``dov.csv``, ``dov.geojson`` and one HTML report per night
+    (``report_<YYYY-MM-DD>.html``) of the solved cycles (docs/deliverables.md)."""
+    from zenith_astrometry import export, report
+
+    rows = export.campaign_rows([_cycle_json(r) for r in records])
+    entries = []
+    for r in records:
+        if r["status"] != "ok":
+            continue
+        try:
+            with open(os.path.join(r["out_dir"], "fix.json")) as fh:
+                doc = json.load(fh)
+        except (OSError, ValueError) as exc:
+            log.warning("cycle %s: no fix.json for the report: %s", r["cycle"], exc)
+            continue
+        entries.append(report.CycleEntry(r["cycle"], r.get("station"), doc,
+                                         plot_dir=r["out_dir"],
+                                         reference=r["summary"].get("reference_dov")))
+    return {"exchange": export.write_exchange_csv(rows, os.path.join(out_dir, "dov.csv")),
+            "geojson": export.write_geojson(rows, os.path.join(out_dir, "dov.geojson")),
+            "reports": report.write_night_reports(out_dir, entries)}
 
 
 def _cycle_json(r: dict) -> dict:
@@ -727,7 +764,13 @@ def _cycle_json(r: dict) -> dict:
         "sigma_xi_arcsec": s.get("sigma_xi_arcsec"),
         "sigma_eta_arcsec": s.get("sigma_eta_arcsec"),
         "n_stars": s.get("n_stars"), "n_rejected": s.get("n_rejected"),
-        "rms_px": s.get("rms_px"), "out_dir": r.get("out_dir"), "wall_s": r.get("wall_s"),
+        "rms_px": s.get("rms_px"), "corr_lat_lon": s.get("corr_lat_lon"),
+        "sigma_xi_total_arcsec": s.get("sigma_xi_total_arcsec"),
+        "sigma_eta_total_arcsec": s.get("sigma_eta_total_arcsec"),
+        "geodetic_lat_deg": s.get("geodetic_lat_deg"),
+        "geodetic_lon_deg": s.get("geodetic_lon_deg"), "height_m": s.get("height_m"),
+        "reference_dov": s.get("reference_dov"),
+        "out_dir": r.get("out_dir"), "wall_s": r.get("wall_s"),
         "cpu_s": (r.get("cpu_s") or 0.0) + (r.get("extract_cpu_s") or 0.0),
     }
 
