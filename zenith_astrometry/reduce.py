@@ -59,7 +59,8 @@ def frame_stars(path, cfg=None, *, key=None, catalog=None, **kwargs):
 
 
 def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
-                 write=True, workers=None, overwrite=False, options=None) -> ReduceResult:
+                 write=True, workers=None, overwrite=False, options=None,
+                 inputs=None) -> ReduceResult:
     """Reduce a cycle of frames through the one chain.
 
     Parameters
@@ -72,6 +73,8 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
     workers : processes for the per-frame work (default: one per core).
     overwrite : replace an earlier run's results in ``out_dir`` (refused otherwise).
     options : ready :class:`~zenith_astrometry.chain.ChainOptions` (instead of ``config``).
+    inputs : :class:`zenith_astrometry.ancillary.FrameInputs` (station register, GNSS event
+        log, tilt series; docs/deliverables.md), applied to every frame as it is read.
 
     Raises
     ------
@@ -80,7 +83,7 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
     """
     opts = options or chain.ChainOptions.from_config(config, catalog=catalog,
                                                      progress=progress, workers=workers,
-                                                     overwrite=overwrite)
+                                                     overwrite=overwrite, inputs=inputs)
     paths = [os.fspath(p) for p in paths]
     res = chain.reduce_cycle(paths, out_dir if write else None, opts, write=write)
     doc = chain.outputs_document(res) if write else res.document()
