@@ -124,6 +124,9 @@ ODDS_TO_ACCEPT = 1e9
 Q_GRID = (0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.9)
 #: reference depths of the mixture: the brightest d·N_det catalogue stars on the footprint
 DEPTH_FACTORS = (1.0, 2.0, 4.0)
+#: stars a hypothesis must match beyond its own 3 (a guard besides the odds: never accept
+#: on a single coincident star, however precise)
+MIN_VERIFIED = 2
 #: centroid σ assumed where a source list gives none (astrometry.net's default pixel error)
 DEFAULT_SIGMA_PX = 1.0
 #: floor of a centroid σ (px): catalogue positions, proper motions, unmodelled optics
@@ -223,9 +226,28 @@ def _det_sigma(det_sigma, n):
     return np.sqrt(s**2 + SIGMA_FLOOR_PX**2)
 
 
+def _brightness_ratio(m, flux, zp_list, kern_m, bw):
+    """p(m | flux) / p(m) for candidate magnitudes m: the numerator 0.8 N(m; zp − 2.5 log f,
+    s²) + 0.2 p(m), zp the median and s the robust scatter (≥ 0.3 mag, widened for few
+    pairs) of the pairs so far; p(m) the kernel density of the footprint's magnitudes."""
+    zp = np.asarray(zp_list, float)
+    z0 = float(np.median(zp))
+    s = max(1.4826 * float(np.median(np.abs(zp - z0))), 0.3)
+    s = math.sqrt(s**2 * (1.0 + 1.0 / len(zp)) + 0.25 / len(zp))
+    m = np.asarray(m, float)
+    pred = z0 - 2.5 * math.log10(flux)
+    p1 = np.exp(-0.5 * ((m - pred) / s) ** 2) / (s * math.sqrt(2 * math.pi))
+    p0 = np.exp(-0.5 * ((m[:, None] - kern_m[None, :]) / bw) ** 2).sum(axis=1) / (
+        len(kern_m) * bw * math.sqrt(2 * math.pi))
+    p0 = np.maximum(p0, 1e-12)
+    r = 0.8 * p1 / p0 + 0.2
+    return np.where(np.isfinite(m), r, 1.0)
+
+
 def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=(),
                  hyp_ref=(), prior_sigma=None, ref_sigma=0.0, max_det=200,
-                 q_grid=Q_GRID, depth_factors=DEPTH_FACTORS) -> Verification:
+                 q_grid=Q_GRID, depth_factors=DEPTH_FACTORS, det_flux=None,
+                 ref_mag=None) -> Verification:
     """ln odds of a proposed match against chance (docs/frames.md, "The decision").
 
     The detections are scored one by one in flux order; each is predicted by a model
@@ -238,7 +260,8 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
 
     over the unclaimed reference stars within 5σ (A the frame's footprint in the
     reference plane, N_R the reference stars on it, cut to a depth of d × the detections);
-    the best candidate is claimed (one-to-one) when its posterior at q = ½ exceeds ½.
+    the best candidate is claimed (one-to-one) when its positional posterior at q = ½
+    exceeds ½.
     Under chance E[λ_i] ≤ 1, so the running product is a non-negative supermartingale and
     P(max_k Π_{i≤k} λ_i ≥ K) ≤ 1/K (Ville). The returned ln Λ is the best prefix of the
     equal-weight mixture over ``q_grid`` × ``depth_factors`` — still a supermartingale, so
@@ -259,6 +282,13 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
         fitted (needed when no hypothesis stars are given).
     ref_sigma : extra σ of the reference positions (reference-plane units).
     max_det : detections scored at most.
+    det_flux, ref_mag : the detections' fluxes and the reference stars' magnitudes: with
+        both, each candidate's density also carries the brightness ordering, the ratio
+        p(m_j | f_i) / p(m_j) of its magnitude under the frame's magnitude–flux relation
+        (m ≈ zp − 2.5 log f, zp and its scatter from the pairs matched before, a fifth of
+        the weight kept on p(m_j) against saturation and colour outliers) to the
+        magnitude distribution of the reference stars on the footprint (its mean under
+        chance is 1, so the bound is unchanged).
 
     Returns
     -------
@@ -296,6 +326,8 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
     n_det_all = n_scored + len(hyp_det)
     var_ref = float(ref_sigma) ** 2
     prior_var = None if prior_sigma is None else (float(prior_sigma) * scale) ** 2
+    mags = None if ref_mag is None else np.asarray(ref_mag, float)
+    fl = None if det_flux is None else np.asarray(det_flux, float)
     passes = []
     seen_depth = set()
     for dfac in depth_factors:
@@ -312,6 +344,15 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
             continue
         tree = cKDTree(ref_xy[rows])
         dens_norm = area / n_free
+        use_mag = mags is not None and fl is not None
+        if use_mag:
+            mk = mags[rows]
+            okm = np.isfinite(mk)
+            # p(m | chance): the footprint's reference magnitudes, Gaussian kernel 0.25 mag
+            kern_m = mk[okm]
+            bw = 0.25
+            zp_list = [mags[j] + 2.5 * math.log10(fl[i]) for i, j in zip(hyp_det, hyp_ref)
+                       if np.isfinite(mags[j]) and np.isfinite(fl[i]) and fl[i] > 0]
         P = [det_xy[i] for i in hyp_det]
         R = [ref_xy[j] for j in hyp_ref]
         Wt = [1.0 / ((sig[i] * scale) ** 2 + var_ref) for i in hyp_det]
@@ -344,14 +385,23 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
                 v = var[t]
                 d2 = np.sum((ref_xy[rows[cand]] - pred[t]) ** 2, axis=1)
                 rj = dens_norm * np.exp(-0.5 * d2 / v) / (2.0 * math.pi * v)
+                # the claim is decided on the positions alone; the score also weighs
+                # the brightness ordering
+                k = int(np.argmax(rj))
+                claim = rj[k] > 0.5 * (1.0 + float(rj.sum()))
+                if use_mag and len(zp_list) >= 3 and np.isfinite(fl[idx[t]]) and \
+                        fl[idx[t]] > 0 and len(kern_m):
+                    rj = rj * _brightness_ratio(mags[rows[cand]], fl[idx[t]], zp_list,
+                                                kern_m, bw)
                 ratio = float(rj.sum())
                 ratios[pos + t] = ratio
-                k = int(np.argmax(rj))
-                if rj[k] > 0.5 * (1.0 + ratio):
+                if claim:
                     i = int(idx[t])
                     j = int(rows[cand[k]])
                     claimed[j] = True
                     claims.append((pos + t, i, j))
+                    if use_mag and np.isfinite(mags[j]) and np.isfinite(fl[i]) and fl[i] > 0:
+                        zp_list.append(mags[j] + 2.5 * math.log10(fl[i]))
                     P.append(det_xy[i])
                     R.append(ref_xy[j])
                     Wt.append(1.0 / ((sig[i] * scale) ** 2 + var_ref))
@@ -403,6 +453,7 @@ class MatchResult:
     notes: list = field(default_factory=list)
     verification: Verification | None = None
     decision: dict = field(default_factory=dict)
+    plane: int = 0             # which reference plane (search tile) matched
 
 
 def _choose_order(P, R, W, cx, cy, s, max_order):
@@ -562,26 +613,31 @@ def _distinct(v1, v2, shape):
 def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=None,
                     max_offset=None, n_det=30, n_ref=None, det_weights=None,
                     det_sigma=None, max_hypotheses=12, odds_to_accept=ODDS_TO_ACCEPT,
-                    max_order=4, min_matches=None) -> MatchResult:
+                    max_order=4, min_matches=None, det_flux=None,
+                    ref_mag=None) -> MatchResult:
     """Match detections (pixels) to reference stars (nominal pixels), robustly.
 
     Hypotheses from star triangles (:func:`zenith_astrometry.matching.hypotheses`), each
     scored by :func:`verify_match`; the best is accepted iff
     ln Λ − ln(trials) ≥ ln ``odds_to_accept`` (trials = every candidate hypothesis that
     passed the search filters: both parities, the scale range, the search region) and
-    it matches at least 3 stars beyond its own; it is then grown by
+    it matches at least ``MIN_VERIFIED`` (2) stars beyond its own; it is then grown by
     :func:`refine_match`.
 
     Parameters
     ----------
     det_xy : (N, 2) detections, brightest first (0-based px).
-    ref_xy : (M, 2) reference stars in the reference plane (nominal px), brightest first.
+    ref_xy : (M, 2) reference stars in the reference plane (nominal px), brightest first;
+        or a list of such planes (search tiles): every plane's candidates count as trials,
+        the best hypothesis over all is decided on (``MatchResult.plane`` says which).
     shape : (height, width) of the frame.
     scale_tolerance : relative uncertainty of the nominal plate scale (default 3 %);
         or ``scale_range`` = (lo, hi) factors.
     max_offset : largest shift (px) of the frame centre in the reference plane.
     det_sigma : per-axis centroid σ per detection (px); ``det_weights`` (1/σ²) is the
         older spelling.
+    det_flux, ref_mag : detection fluxes and reference magnitudes (one array per plane)
+        for the brightness term of :func:`verify_match`.
 
     Raises
     ------
@@ -589,26 +645,44 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         When the best hypothesis does not reach the odds (the message gives them).
     """
     det_xy = np.asarray(det_xy, float)
-    ref_xy = np.asarray(ref_xy, float)
     if det_sigma is None and det_weights is not None:
         with np.errstate(divide="ignore", invalid="ignore"):
             det_sigma = 1.0 / np.sqrt(np.asarray(det_weights, float))
     if scale_range is None:
         scale_range = (1.0 / (1.0 + scale_tolerance), 1.0 + scale_tolerance)
-    hyps, n_cand = hypotheses(det_xy, ref_xy, shape, scale_range=scale_range,
-                              max_offset=max_offset, n_det=n_det, n_ref=n_ref,
-                              max_hypotheses=max_hypotheses)
+    planes = ref_xy if isinstance(ref_xy, (list, tuple)) else [ref_xy]
+    planes = [np.asarray(p, float) for p in planes]
+    ref_mags = None
+    if ref_mag is not None and det_flux is not None:
+        ref_mags = ref_mag if isinstance(ref_mag, (list, tuple)) else [ref_mag]
+        ref_mags = [np.asarray(m, float) for m in ref_mags]
     scored = []
-    for hy in hyps:
-        v = verify_match(det_xy, ref_xy, shape, hy.transform, det_sigma=det_sigma,
-                         hyp_det=hy.det_index, hyp_ref=hy.ref_index)
-        scored.append((v.log_odds, hy, v))
+    n_cand = 0
+    errors = []
+    for k, plane in enumerate(planes):
+        try:
+            hyps, nc = hypotheses(det_xy, plane, shape, scale_range=scale_range,
+                                  max_offset=max_offset, n_det=n_det, n_ref=n_ref,
+                                  max_hypotheses=max_hypotheses)
+        except SolveError as exc:
+            errors.append(exc)
+            continue
+        n_cand += nc
+        for hy in hyps:
+            v = verify_match(det_xy, plane, shape, hy.transform, det_sigma=det_sigma,
+                             hyp_det=hy.det_index, hyp_ref=hy.ref_index,
+                             det_flux=det_flux, ref_mag=None if ref_mags is None else
+                             ref_mags[k])
+            scored.append((v.log_odds, hy, v, k))
+    if not scored:
+        raise errors[0]
     scored.sort(key=lambda t: -t[0])
-    best_L, best_h, best_v = scored[0]
+    best_L, best_h, best_v, best_k = scored[0]
+    ref_xy = planes[best_k]
     second = next((s for s in scored[1:] if _distinct(s[2], best_v, shape)), None)
     trials = max(n_cand, len(scored))
     threshold = math.log(odds_to_accept) + math.log(trials)
-    accepted = best_L >= threshold and best_v.n_matched >= 3
+    accepted = best_L >= threshold and best_v.n_matched >= MIN_VERIFIED
     decision = {
         "accepted": bool(accepted),
         "log_odds": float(best_L),
@@ -622,9 +696,10 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         "q": float(best_v.q),
         "n_reference": int(best_v.n_reference),
         "votes": int(best_h.votes),
+        "n_planes": len(planes),
     }
     if not accepted:
-        why = ("" if best_v.n_matched >= 3 else
+        why = ("" if best_v.n_matched >= MIN_VERIFIED else
                f"; only {best_v.n_matched} star(s) beyond the hypothesis")
         err = SolveError(f"no identification: the best hypothesis has ln odds "
                          f"{best_L:.1f} against chance, {threshold:.1f} needed "
@@ -639,6 +714,7 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     res.n_verify = best_v.n_scored
     res.verification = best_v
     res.decision = decision
+    res.plane = best_k
     return res
 
 
@@ -910,8 +986,111 @@ class Identification:
         return int(self.decision.get("trials", 0))
 
     @property
+    def n_trials(self) -> int:
+        """The same as :attr:`trials` (the name the reduction chain reports)."""
+        return self.trials
+
+    @property
     def second_log_odds(self):
         return self.decision.get("second_log_odds")
+
+
+def not_stars(det) -> np.ndarray:
+    """Detections that are not star images, by their shape against the frame's own stars:
+    'trail' (elongation above max(2 × the median, median + 6 robust σ): satellites, aircraft,
+    meteors; stars trailed by the exposure all share the median) and 'hot_pixel' (FWHM
+    below half the median FWHM at SNR > 10: narrower than the optics allow); '' otherwise.
+    Columns a source list lacks are not used."""
+    n = len(det)
+    out = np.full(n, "", dtype=object)
+    if n < 5:
+        return out
+    if "elongation" in det.colnames:
+        el = np.asarray(det["elongation"], float)
+        ok = np.isfinite(el)
+        if ok.sum() >= 5:
+            med = float(np.median(el[ok]))
+            mad = 1.4826 * float(np.median(np.abs(el[ok] - med)))
+            out[ok & (el > max(2.0 * med, med + 6.0 * mad))] = "trail"
+    if "fwhm" in det.colnames and "snr" in det.colnames:
+        fw = np.asarray(det["fwhm"], float)
+        snr = np.asarray(det["snr"], float)
+        ok = np.isfinite(fw) & np.isfinite(snr) & (snr > 10)
+        if ok.sum() >= 5:
+            med = float(np.median(fw[ok]))
+            out[(out == "") & ok & (fw < 0.5 * med)] = "hot_pixel"
+    return out
+
+
+def unresolved_doubles(det, di, ri, rxy, mag, mapping, sigma=None, scatter=0.0):
+    """Matched detections that are unresolved catalogue doubles: a catalogue neighbour
+    within 1.5 FWHM (the frame's median, at least 1.5 px) that pulls the centroid by more
+    than max(its σ, ``scatter``: the frame's robust residual σ, px) — a pull below the
+    frame's own scatter is harmless. The pull is that of a centroid weighted by a Gaussian
+    window of the PSF's
+    σ_w = FWHM/2.355: d·f₂w/(f₁ + f₂w), w = exp(−d²/2σ_w²), f from the catalogue
+    magnitudes. Such a detection is the blend of both stars: flagged, kept out of the
+    fits."""
+    out = np.zeros(len(di), dtype=bool)
+    if len(di) == 0 or mapping is None:
+        return out
+    fw = np.asarray(det["fwhm"], float) if "fwhm" in det.colnames else np.array([np.nan])
+    fwhm = float(np.nanmedian(fw)) if np.isfinite(fw).any() else 3.0
+    scale = _model_scale(mapping)
+    fwhm = max(fwhm, 1.5)
+    sw2 = (fwhm / 2.355) ** 2
+    r = 1.5 * fwhm * scale
+    sig = np.full(len(det), SIGMA_FLOOR_PX) if sigma is None else np.maximum(
+        np.asarray(sigma, float), SIGMA_FLOOR_PX)
+    sig = np.maximum(sig, float(scatter) if np.isfinite(scatter) else 0.0)
+    tree = cKDTree(rxy)
+    for k, (i, j) in enumerate(zip(di, ri)):
+        for jj in tree.query_ball_point(rxy[j], r):
+            if jj == j:
+                continue
+            d_px = float(np.hypot(*(rxy[jj] - rxy[j]))) / scale
+            f2 = 10.0 ** (-0.4 * (mag[jj] - mag[j])) * math.exp(-0.5 * d_px**2 / sw2)
+            if d_px * f2 / (1.0 + f2) > sig[i]:
+                out[k] = True
+                break
+    return out
+
+
+#: solar-system bodies looked for on a frame (astropy ``get_body`` names)
+BODIES = ("mercury", "venus", "mars", "jupiter", "saturn", "uranus", "neptune", "moon")
+
+
+def planet_detections(det, wcs, time, site=None, shape=None, radius_px=None):
+    """Detections at the predicted place of a planet or the Moon (astropy ``get_body``,
+    topocentric where the site is known; the Moon only then, its parallax reaching 1°),
+    within max(3 × the frame's median FWHM, 5 px) — or ``radius_px``."""
+    import warnings
+
+    from astropy.coordinates import ICRS, get_body
+
+    n = len(det)
+    out = np.zeros(n, dtype=bool)
+    if time is None or n == 0:
+        return out
+    h, w = shape if shape is not None else (wcs.pixel_shape[1], wcs.pixel_shape[0])
+    fw = np.asarray(det["fwhm"], float) if "fwhm" in det.colnames else np.array([np.nan])
+    fwhm = float(np.nanmedian(fw)) if np.isfinite(fw).any() else 3.0
+    rad = radius_px if radius_px is not None else max(3.0 * fwhm, 5.0)
+    x = np.asarray(det["x"], float)
+    y = np.asarray(det["y"], float)
+    for body in BODIES:
+        if body == "moon" and site is None:
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            c = get_body(body, time, location=site).transform_to(ICRS())
+            with np.errstate(invalid="ignore"):
+                px, py = wcs.all_world2pix(c.ra.deg, c.dec.deg, 0, quiet=True)
+        px, py = float(px), float(py)
+        if not (np.isfinite(px) and -rad <= px <= w - 1 + rad and -rad <= py <= h - 1 + rad):
+            continue
+        out |= np.hypot(x - px, y - py) <= rad
+    return out
 
 
 def _catalog_cone(ra, dec, radius, mag_limit, store):
@@ -923,7 +1102,8 @@ def _catalog_cone(ra, dec, radius, mag_limit, store):
 def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint=None,
                    site=None, time=None, camera=None, rotation_deg=0.0, catalog=None,
                    store=None, mag_limit=None, epoch=None, sip_order=None,
-                   scale_tolerance=0.03, n_det=30, predict=True) -> Identification:
+                   scale_tolerance=0.03, n_det=30, search_radius_deg=None,
+                   scale_range=None, predict=True) -> Identification:
     """Identify the detections of one frame against the catalogue.
 
     Exactly one start: ``radec`` (ICRS deg) with ``scale_arcsec``; or ``wcs_hint`` (an
@@ -939,8 +1119,14 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     catalog : catalogue-star Table to use instead of a cone query of the store.
     epoch : Julian year the catalogue positions are propagated to for starts (a) and (b)
         (default: ``time`` if given, else the catalogue epoch).
-    sip_order : TAN-SIP order of the final fit (default: 1 below 12 matches, 2 below 40,
-        else 3).
+    sip_order : TAN-SIP order of the final fit (default: chosen by held-out residuals,
+        :func:`choose_sip_order`).
+    scale_tolerance : relative uncertainty of the plate scale (default 3 %); or
+        ``scale_range`` = (lo, hi) factors on ``scale_arcsec`` (e.g. (0.9, 1.1)).
+    search_radius_deg : for the ``radec`` start, how far (deg) the true centre may be from
+        the hint (default a quarter of the field width); beyond half the field diagonal
+        the search is tiled (gnomonic projections about a grid of centres, every tile's
+        candidates counted as trials).
     predict : with the site start, identify by prediction first
         (:func:`zenith_astrometry.predict.match_predicted`); False: pattern matching only.
 
@@ -962,20 +1148,46 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     if epoch is None and time is not None:
         epoch = float(time.jyear)
     # --- the reference plane ----------------------------------------------------------
+    if scale_range is None:
+        scale_range = (1.0 / (1.0 + scale_tolerance), 1.0 + scale_tolerance)
+    scale_range = (float(scale_range[0]), float(scale_range[1]))
+    tiles = None
     if radec is not None:
         start = "radec"
         if scale_arcsec is None or not scale_arcsec > 0:
             raise InputError("--radec needs an approximate plate scale (--scale ARCSEC_PER_PX)")
         ra0, dec0 = float(radec[0]), float(radec[1])
-        half_diag = 0.5 * math.hypot(w, h) * scale_arcsec / 3600.0
-        radius = half_diag * (1.0 + scale_tolerance) + 0.25 * max(w, h) * scale_arcsec / 3600
-        cat = catalog if catalog is not None else _catalog_cone(ra0, dec0, radius + 0.05,
-                                                                mag_limit, store)
-        ra, dec = propagate(cat, epoch)
-        xi, eta = gnomonic(ra, dec, ra0, dec0)
+        diag = math.hypot(w, h)
+        half_diag = 0.5 * diag * scale_arcsec * scale_range[1] / 3600.0
         F = 1.0 / math.radians(scale_arcsec / 3600.0)
-        rxy = np.column_stack([xi * F, eta * F])
-        max_offset = 0.25 * math.hypot(w, h) + 0.05 * math.hypot(w, h)
+        r_search = (0.25 * max(w, h) * scale_arcsec / 3600.0 if search_radius_deg is None
+                    else float(search_radius_deg))
+        if r_search <= half_diag:
+            centres = [(ra0, dec0)]
+            tile_r = r_search
+        else:
+            # search tiles: a square grid (spacing half the field diagonal) of gnomonic
+            # projection centres covering the search disc, each searched ±spacing/√2
+            sp = half_diag
+            tile_r = sp / math.sqrt(2.0) * 1.05
+            n = math.ceil(r_search / sp)
+            centres = []
+            for i in range(-n, n + 1):
+                for j in range(-n, n + 1):
+                    if math.hypot(i, j) * sp <= r_search + tile_r:
+                        centres.append(tuple(float(v) for v in inverse_gnomonic(
+                            math.radians(i * sp), math.radians(j * sp), ra0, dec0)))
+            notes.append(f"search radius {r_search:.2f}°: {len(centres)} search tiles")
+        cat = catalog if catalog is not None else _catalog_cone(
+            ra0, dec0, r_search + half_diag * 1.05 + 0.05, mag_limit, store)
+        ra, dec = propagate(cat, epoch)
+        tiles = []
+        for tra, tdec in centres:
+            xi, eta = gnomonic(ra, dec, tra, tdec)
+            rho = np.degrees(np.hypot(xi, eta))
+            rows = np.flatnonzero(np.isfinite(rho) & (rho <= tile_r + half_diag * 1.05 + 0.05))
+            tiles.append((np.column_stack([xi[rows] * F, eta[rows] * F]), rows))
+        max_offset = tile_r * 3600.0 / scale_arcsec + 0.05 * diag
     elif wcs_hint is not None:
         start = "wcs"
         cra, cdec = (float(v) for v in wcs_hint.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
@@ -1008,21 +1220,27 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     else:
         raise InputError("identification needs a start: --radec with --scale, a WCS hint, "
                          "or site + time + focal length and pixel size")
-    good = np.all(np.isfinite(rxy), axis=1)
-    mag = np.asarray(cat["mag"], float) if "mag" in cat.colnames else np.zeros(len(cat))
-    ids = np.asarray(cat["id"]).astype(str)
-    ordr = np.flatnonzero(good)[np.argsort(mag[good], kind="stable")]
-    rxy, ra, dec, mag, ids = rxy[ordr], ra[ordr], dec[ordr], mag[ordr], ids[ordr]
-    if len(rxy) < 3:
-        raise SolveError(f"only {len(rxy)} catalogue stars near the field centre; check the "
-                         "start position or the catalogue store")
-    # reference stars as seen from the frame centre (in pixels about the centre)
+    if tiles is None:
+        tiles = [(rxy, np.arange(len(rxy)))]
+    ra_all, dec_all = np.asarray(ra, float), np.asarray(dec, float)
+    mag_all = np.asarray(cat["mag"], float) if "mag" in cat.colnames else np.zeros(len(cat))
+    ids_all = np.asarray(cat["id"]).astype(str)
+    planes, plane_rows = [], []
+    for txy, rows in tiles:
+        good = np.all(np.isfinite(txy), axis=1)
+        o = np.flatnonzero(good)[np.argsort(mag_all[rows][good], kind="stable")]
+        planes.append(txy[o])
+        plane_rows.append(rows[o])
+    if max(len(p) for p in planes) < 3:
+        raise SolveError(f"only {max(len(p) for p in planes)} catalogue stars near the field "
+                         "centre; check the start position or the catalogue store")
     # n_ref: the reference stars that fall in a disc like the search region, in proportion
     # to the detections used
     field_area = w * h
     search_area = math.pi * (0.5 * math.hypot(w, h) + max_offset) ** 2
     nd = min(n_det, len(dxy))
-    n_ref = int(min(len(rxy), max(3 * nd, 1.5 * nd * search_area / field_area), 150))
+    n_ref = int(min(max(len(p) for p in planes),
+                    max(3 * nd, 1.5 * nd * search_area / field_area), 150))
     dsig = None
     if "sigma_x" in det.colnames and "sigma_y" in det.colnames:
         sx = np.asarray(det["sigma_x"], float)
@@ -1032,6 +1250,17 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
             dsig = None  # a source list without uncertainties
         else:
             dsig = np.where(np.isfinite(dsig), dsig, np.nanmedian(dsig))
+    # objects that are not catalogue stars, by their shape on the frame: never paired
+    rejected = not_stars(det)
+    use = np.flatnonzero(rejected == "")
+    if len(use) < 3:
+        raise SolveError(f"only {len(use)} star-like detection(s) "
+                         f"({int((rejected != '').sum())} rejected as hot pixels or trails)")
+    for what in ("trail", "hot_pixel"):
+        k = int((rejected == what).sum())
+        if k:
+            notes.append(f"{k} detection(s) rejected as {what.replace('_', ' ')}s "
+                         "(not paired)")
     res = None
     if start == "site" and predict:
         # the zenith-camera case: nearest neighbour to the predicted pixels, the same odds
@@ -1040,16 +1269,27 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         from zenith_astrometry.predict import match_predicted
 
         try:
-            res = match_predicted(dxy, rxy, shape, det_sigma=dsig,
-                                  transform=Transform(1.0 + 0j, -((w - 1) / 2 + 1j * (h - 1) / 2),
-                                                      1))
+            res = match_predicted(dxy[use], planes[0], shape,
+                                  det_sigma=None if dsig is None else dsig[use],
+                                  det_flux=np.asarray(det["flux"], float)[use],
+                                  ref_mag=mag_all[plane_rows[0]],
+                                  transform=Transform(1.0 + 0j,
+                                                      -((w - 1) / 2 + 1j * (h - 1) / 2), 1))
         except SolveError as exc:
             notes.append(f"{exc}; pattern matching instead")
     if res is None:
-        res = match_reference(dxy, rxy, shape,
-                              scale_tolerance=scale_tolerance, max_offset=max_offset,
-                              n_det=n_det, n_ref=n_ref, det_sigma=dsig)
-    di, ri = res.det_index, res.ref_index
+        res = match_reference(dxy[use], planes if len(planes) > 1 else planes[0], shape,
+                              scale_range=scale_range, max_offset=max_offset,
+                              n_det=n_det, n_ref=n_ref,
+                              det_sigma=None if dsig is None else dsig[use],
+                              det_flux=np.asarray(det["flux"], float)[use],
+                              ref_mag=[mag_all[r] for r in plane_rows] if len(planes) > 1
+                              else mag_all[plane_rows[0]])
+    ordr = plane_rows[res.plane]
+    rxy = planes[res.plane]
+    ra, dec, mag, ids = ra_all[ordr], dec_all[ordr], mag_all[ordr], ids_all[ordr]
+    di, ri = use[res.det_index], res.ref_index
+    res.ambiguous = use[res.ambiguous]
     if "flags" in det.colnames:
         from zenith_astrometry.extraction import FLAGS
 
@@ -1059,7 +1299,17 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         if badc.any() and (~badc).sum() >= 6:
             notes.append(f"{int(badc.sum())} identified detection(s) with a failed centroid "
                          "left unmatched")
+            rejected[di[badc]] = "centroid"
             di, ri = di[~badc], ri[~badc]
+    # unresolved doubles: a catalogue neighbour bright enough to pull the centroid
+    dbl = unresolved_doubles(det, di, ri, rxy, mag, res.mapping,
+                             sigma=_det_sigma(dsig, len(dxy)),
+                             scatter=res.rms / max(_model_scale(res.mapping), 1e-12))
+    if dbl.any() and (~dbl).sum() >= 6:
+        notes.append(f"{int(dbl.sum())} identified detection(s) are unresolved doubles: "
+                     "flagged, not paired (kept out of the fits)")
+        rejected[di[dbl]] = "double"
+        di, ri = di[~dbl], ri[~dbl]
     sig_all = _det_sigma(dsig, len(dxy))
     # photometric plausibility: mag ≈ zp − 2.5 log10(flux); a match more than
     # max(2 mag, 4 robust σ) off the frame's relation (bandpass and colour scatter are
@@ -1081,6 +1331,21 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         keep = np.isfinite(resid[:, 0])
         notes.append(f"{n_rej} match(es) rejected by the TAN-SIP fit (beyond 5σ)")
         di, ri, resid = di[keep], ri[keep], resid[keep]
+    if time is not None:
+        near = planet_detections(det, wcs, time, site=site, shape=shape)
+        if near.any():
+            for i in np.flatnonzero(near):
+                rejected[i] = "planet"
+            inpair = near[di]
+            notes.append(f"{int(near.sum())} detection(s) at the place of a planet or the "
+                         "Moon: not paired")
+            if inpair.any() and (~inpair).sum() >= 6:
+                di, ri = di[~inpair], ri[~inpair]
+                wcs, resid, sip_order, _excess, _n = fit_sky(
+                    dxy[di, 0], dxy[di, 1], ra[ri], dec[ri], shape, sig_all[di],
+                    order=sip_order)
+                keep = np.isfinite(resid[:, 0])
+                di, ri, resid = di[keep], ri[keep], resid[keep]
     rms_px = float(np.sqrt(np.mean(np.sum(resid**2, axis=1))))
     # chance coincidences expected among the matches. Detections without a catalogue
     # counterpart (N0: spurious or fainter than the catalogue) land within the tolerance of
@@ -1116,6 +1381,10 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     amb[res.ambiguous] = True
     amb[di] = False
     out["ambiguous"] = amb
+    #: why a detection was not paired although it might have been: '' (a star, or simply
+    #: unmatched), 'planet', 'trail', 'hot_pixel', 'double' (unresolved catalogue double),
+    #: 'centroid' (failed centroid)
+    out["rejected_as"] = rejected.astype(str)
     n_amb = int(amb.sum())
     return Identification(stars=out, n_detected=nrow, n_matched=len(di),
                           n_unmatched=nrow - len(di) - n_amb, n_ambiguous=n_amb,

@@ -9,7 +9,8 @@ hypothesis: "the nominal prediction, good to σ = tolerance", scored by the same
 chance as the pattern-matching hypotheses (:func:`zenith_astrometry.identify.verify_match`:
 the prediction is the identity map from frame pixels to the predicted-pixel plane, with
 ``prior_sigma`` = the tolerance until three pairs are fitted) and accepted by the same rule
-(ln Λ − ln trials ≥ ln odds, trials = the tolerances tried, and at least 3 matched stars);
+(ln Λ − ln trials ≥ ln odds, trials = the tolerances tried, and at least
+``identify.MIN_VERIFIED`` stars matched);
 the accepted match is grown by the same refinement
 (:func:`zenith_astrometry.identify.refine_match`). When no tolerance is accepted (a wrong
 nominal θ₀ or parity, a wrong clock), :class:`~zenith_astrometry.exceptions.SolveError` is
@@ -35,8 +36,9 @@ __all__ = ["TOLERANCES_PX", "match_predicted"]
 TOLERANCES_PX = (3.0, 10.0, 30.0, 80.0)
 
 
-def match_predicted(det_xy, ref_xy, shape, *, det_sigma=None, transform=None,
-                    tolerances=TOLERANCES_PX, odds_to_accept=None, max_order=4):
+def match_predicted(det_xy, ref_xy, shape, *, det_sigma=None, det_flux=None, ref_mag=None,
+                    transform=None, tolerances=TOLERANCES_PX, odds_to_accept=None,
+                    max_order=4):
     """Match detections to predicted catalogue pixels (see the module docstring).
 
     Parameters
@@ -45,6 +47,8 @@ def match_predicted(det_xy, ref_xy, shape, *, det_sigma=None, transform=None,
     ref_xy : (M, 2) predicted catalogue positions in the reference plane, brightest first.
     shape : (height, width) of the frame.
     det_sigma : per-axis centroid σ per detection (px).
+    det_flux, ref_mag : the detections' fluxes and the predicted stars' magnitudes (the
+        brightness term of the odds, as for pattern matching).
     transform : frame pixels → reference plane for the nominal prediction (default the
         identity: ``ref_xy`` are predicted frame pixels); e.g. a shift by minus the frame
         centre when ``ref_xy`` are centred.
@@ -60,7 +64,7 @@ def match_predicted(det_xy, ref_xy, shape, *, det_sigma=None, transform=None,
     SolveError
         No tolerance reaches the odds; ``decision`` attached as in ``match_reference``.
     """
-    from zenith_astrometry.identify import ODDS_TO_ACCEPT, refine_match, verify_match
+    from zenith_astrometry.identify import MIN_VERIFIED, ODDS_TO_ACCEPT, refine_match, verify_match
     from zenith_astrometry.matching import Transform
 
     det_xy = np.asarray(det_xy, float)
@@ -77,12 +81,12 @@ def match_predicted(det_xy, ref_xy, shape, *, det_sigma=None, transform=None,
     best = None
     for k, tol in enumerate(tolerances):  # noqa: B007  (k is read after the loop)
         v = verify_match(det_xy, ref_xy, shape, transform, det_sigma=det_sigma,
-                         prior_sigma=float(tol))
+                         prior_sigma=float(tol), det_flux=det_flux, ref_mag=ref_mag)
         log.debug("prediction σ %.0f px: ln odds %.1f, %d matched", tol, v.log_odds,
                   v.n_matched)
         if best is None or v.log_odds > best[1].log_odds:
             best = (tol, v)
-        if v.log_odds >= threshold and v.n_matched >= 3:
+        if v.log_odds >= threshold and v.n_matched >= MIN_VERIFIED:
             break
     else:
         k = None
@@ -102,6 +106,7 @@ def match_predicted(det_xy, ref_xy, shape, *, det_sigma=None, transform=None,
         "n_reference": int(v.n_reference),
         "votes": 0,
         "tolerance_px": float(tol),
+        "n_planes": 1,
     }
     if k is None:
         err = SolveError(f"no identification by prediction: the best tolerance ({tol:g} px) "
@@ -116,4 +121,5 @@ def match_predicted(det_xy, ref_xy, shape, *, det_sigma=None, transform=None,
     res.n_verify = v.n_scored
     res.verification = v
     res.decision = decision
+    res.plane = 0
     return res
