@@ -209,6 +209,15 @@ def test_simulated_frames_carry_the_true_tiltmeters_readings(tmp_path):
             assert abs(good.tilt_y_arcsec - t[1]) < 5 * noise * 1.01
             raw = read_frame(path)
             assert raw.tilt_x_arcsec == pytest.approx(fr["tiltx_reading_arcsec"])
+    # re-levelling takes time: the cycles follow each other and group as two cycles
+    from zenith_astrometry import campaign
+
+    t0 = [c.truth["frames"][-1]["time_utc_mid"] for c in cycles]
+    t1 = [c.truth["frames"][0]["time_utc_mid"] for c in cycles]
+    assert t1[1] > t0[0]
+    files = [f for c in cycles for f in c.files]
+    groups = campaign.group_cycles([campaign.header_info(f) for f in files])
+    assert [sorted(g.files) for g in groups] == [sorted(c.files) for c in cycles]
     # the 30″ tilt read 1 % low by X shows in the raw readings (up to 0.3″ ≫ the noise)
     fr = cycles[1].truth["frames"]
     dx = [abs(f["tiltx_reading_arcsec"] * 1.01 - f["tilt_x_arcsec"]) for f in fr]

@@ -31,6 +31,12 @@ from zenith_astrometry import atomic
 from zenith_astrometry.camera import CameraModel, FrameState
 from zenith_astrometry.frames import Tiltmeter
 from zenith_astrometry.simulate import axis_tilt_components
+from zenith_astrometry.simulate import cycle_rotations as _scenario_rotations
+
+
+def cycle_rotations_of(sc) -> np.ndarray:
+    """The turntable angles of one cycle of a scenario."""
+    return _scenario_rotations(sc.positions, sc.direction)
 
 __all__ = ["calibration_star_tables", "calibration_tilts", "simulate_calibration_run"]
 
@@ -107,12 +113,13 @@ def calibration_star_tables(truth: CameraModel, tilts_en, true_tiltmeter: Tiltme
 
 
 def simulate_calibration_run(sc, out_dir, tilts_en, true_tiltmeter: Tiltmeter, *,
-                             seed: int = 0, stars=None, workers=None,
-                             progress: bool = False) -> list:
+                             seed: int = 0, stars=None, workers=None, progress: bool = False,
+                             relevel_s: float = 600.0) -> list:
     """FITS frames of a calibration run: ``out_dir/cycle_NN/`` per tilt setting.
 
     Each cycle is :func:`zenith_astrometry.simulate.simulate_cycle` of the scenario ``sc``
-    with its axis tilt set to the setting (seed ``seed + c``); then every frame's ``TILTX``,
+    with its axis tilt set to the setting (seed ``seed + c``), starting ``relevel_s`` (the
+    time to re-tilt the axis) after the previous cycle ended; then every frame's ``TILTX``,
     ``TILTY`` are replaced by what the true tiltmeters read (``true.readings(t) + noise``,
     the noise the simulator drew) and ``truth.json`` gains ``true_tiltmeter`` and the new
     readings. Files are rewritten atomically. Returns the list of ``SimulatedCycle``.
@@ -128,7 +135,13 @@ def simulate_calibration_run(sc, out_dir, tilts_en, true_tiltmeter: Tiltmeter, *
     for c, (te, tn) in enumerate(tilts_en):
         mag = math.hypot(te, tn)
         az = math.degrees(math.atan2(te, tn)) % 360.0
-        scc = dataclasses.replace(sc, axis_tilt_arcsec=float(mag), axis_tilt_azimuth_deg=az)
+        from astropy.time import Time, TimeDelta
+
+        n_frames = len(cycle_rotations_of(sc))
+        start = Time(sc.start_utc, scale="utc") + TimeDelta(
+            c * (n_frames * sc.frame_interval_s + relevel_s), format="sec")
+        scc = dataclasses.replace(sc, axis_tilt_arcsec=float(mag), axis_tilt_azimuth_deg=az,
+                                  start_utc=start.isot)
         folder = os.path.join(out_dir, f"cycle_{c:02d}")
         cyc = simulate_cycle(scc, folder, seed=int(seed) + c, stars=stars, workers=workers,
                              progress=progress)
