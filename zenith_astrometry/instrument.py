@@ -11,7 +11,7 @@ Tables (docs/frames.md lists every key):
 * ``[keywords]`` — our field name → the header keyword that holds it;
 * ``[defaults]`` — values used where the header lacks one;
 * ``[tiltmeter]`` — the tiltmeter's signs, rotation and zero offsets;
-* ``[image]`` — which HDU / colour channel, saturation level, gain;
+* ``[image]`` — which HDU / colour channel, saturation level, gain, bad-pixel mask, dark;
 * ``[camera]`` — the nominal camera model's constants (``CameraModel`` fields);
 * ``[extraction]``, ``[identify]`` — options of ``extraction.extract`` and
   ``identify.identify_frame``;
@@ -160,6 +160,12 @@ def _build_schema() -> dict[str, dict[str, Key]]:
                               "saturation level (over the header)"),
             "gain": Key("number", "e⁻/data unit", "GAIN / EGAIN, else unknown",
                         "detector gain (over the header)"),
+            "bad_pixel_mask": Key("string", "", "none",
+                                  "bad-pixel mask file (non-zero = bad; relative to the "
+                                  "instrument file): filled before extraction"),
+            "dark": Key("string", "", "none",
+                        "dark frame file (relative to the instrument file): subtracted, "
+                        "× EXPTIME ratio when both are known"),
         },
         "camera": {
             "theta0_deg": Key("number", "deg", 0.0, "image rotation θ₀ at turntable angle 0"),

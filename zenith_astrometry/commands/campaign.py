@@ -37,6 +37,18 @@ def add_arguments(parser):
                         help="a longer gap between frames starts a new cycle "
                              "(default: 5 x the median gap, at least 60 s)")
     parser.add_argument("--config", metavar="FILE", help="instrument TOML file")
+    parser.add_argument("--stations", metavar="FILE",
+                        help="station register (CSV or TOML, docs/deliverables.md): frames "
+                        "take their station by --station, else the STATION keyword, else "
+                        "the entry within 100 m of their OBSGEO")
+    parser.add_argument("--station", metavar="NAME",
+                        help="the register station of every frame")
+    parser.add_argument("--events", metavar="FILE",
+                        help="GNSS event log (CSV: file, utc): mid-exposure times that win "
+                        "over the headers'")
+    parser.add_argument("--tilts", metavar="FILE",
+                        help="tiltmeter series (CSV: utc, tilt_x, tilt_y arcsec), "
+                        "interpolated to each frame's mid-exposure")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
                              "end)")
@@ -71,7 +83,10 @@ def run(args) -> int:
         log.info("cycle %s: %d frames (%s)%s", c.name, len(c.files), c.station,
                  "; " + "; ".join(c.notes) if c.notes else "")
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    options = {"prepare": {"instrument": args.config, "keep_data": False}}
+    from zenith_astrometry.ancillary import FrameInputs
+
+    inputs = FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
+    options = {"prepare": {"instrument": args.config, "keep_data": False, "inputs": inputs}}
     summary = campaign.run_campaign(cycles, args.out, workers=workers,
                                     scheduler=args.scheduler, progress=progress(args),
                                     options=options, overwrite=args.overwrite,
@@ -91,6 +106,10 @@ def run(args) -> int:
                 print(f"{c['cycle']}: FAILED: {c['reason']}")
         print(f"{summary['n_ok']} of {summary['n_cycles']} cycles solved in "
               f"{summary['wall_s']:.1f} s ({summary['mode']}); table {summary['table']}")
+        if summary.get("exchange"):
+            print(f"exchange table {summary['exchange']}, GeoJSON {summary['geojson']}")
+        for night, path in (summary.get("reports") or {}).items():
+            print(f"report of the night of {night}: {path}")
     if summary["n_ok"] == 0:
         print(failed, file=sys.stderr)
         return 2
