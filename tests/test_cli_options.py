@@ -80,6 +80,7 @@ def _failing_argv(name, tmp_path):
         "campaign": ["campaign", str(tmp_path / "no-such-folder"), "--out", out,
                      "--workers", "0"],
         "calibrate-tilt": ["calibrate-tilt", str(bad_table)],
+        "watch": ["watch", str(tmp_path / "no-such-folder"), "--out", out],
     }[name]
 
 
