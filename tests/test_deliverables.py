@@ -162,11 +162,13 @@ def test_geojson_is_rfc7946(campaign, tmp_path):
         jsonschema.validate(bad, GEOJSON_SCHEMA)
 
 
-def test_night_key():
+def test_night_of():
+    from zenith_astrometry.combine import night_of
+
     # 20:30 UTC at λ = 108.9° is 03:46 local the next morning: the night began on the 15th
-    assert report.night_key("2025-07-15T20:30:00", 108.9) == "2025-07-15"
-    assert report.night_key("2025-07-16T02:00:00", 9.7) == "2025-07-15"
-    assert report.night_key("2025-07-16T12:30:00", 9.7) == "2025-07-16"
+    assert night_of("2025-07-15T20:30:00", 108.9) == "2025-07-15"
+    assert night_of("2025-07-16T02:00:00", 9.7) == "2025-07-15"
+    assert night_of("2025-07-16T12:30:00", 9.7) == "2025-07-16"
 
 
 def test_night_reports_of_two_stations(campaign, tmp_path):

@@ -10,14 +10,13 @@ can be mailed or archived alone.
 
 The input is the cycles' ``fix.json`` documents (docs/cli.md) with the folder holding each
 cycle's plots (:func:`zenith_astrometry.plots.plot_cycle`), so ``reduce`` (one cycle) and
-``campaign`` (many) make the same report. A night is the local solar date at the station
-12 hours before the epoch: a night that runs past midnight is one night.
+``campaign`` (many) make the same report. A night is the local evening date
+(:func:`zenith_astrometry.combine.night_of`): a night that runs past midnight is one night.
 """
 
 from __future__ import annotations
 
 import base64
-import datetime as _dt
 import html
 import math
 import os
@@ -27,7 +26,7 @@ import numpy as np
 
 from zenith_astrometry import __version__, atomic
 
-__all__ = ["CycleEntry", "night_key", "night_means", "write_night_reports", "write_report"]
+__all__ = ["CycleEntry", "night_means", "write_night_reports", "write_report"]
 
 #: the cycle plots a report embeds, in this order, with their captions
 CYCLE_PLOTS = [
@@ -62,14 +61,6 @@ class CycleEntry:
         return self.doc.get("dov") or {}
 
 
-def night_key(epoch_utc: str, lon_deg: float) -> str:
-    """The night an epoch belongs to: the local solar date (UTC + λ/15 h) 12 h earlier,
-    ISO ``YYYY-MM-DD`` (the date on which the night began)."""
-    t = _dt.datetime.fromisoformat(str(epoch_utc).replace("Z", ""))
-    local = t + _dt.timedelta(hours=float(lon_deg) / 15.0) - _dt.timedelta(hours=12)
-    return local.date().isoformat()
-
-
 def _lon_of(entry: CycleEntry) -> float:
     d = entry.dov
     if d.get("geodetic_lon_deg") is not None:
@@ -79,8 +70,11 @@ def _lon_of(entry: CycleEntry) -> float:
 
 def night_means(entries: list[CycleEntry]) -> list[dict]:
     """Per station: the weighted mean ξ, η of its cycles with the internal σ (from the
-    cycles' σ) and the external σ (internal × √χ²ᵣ, when more than one cycle), and the
-    difference from the register's reference DOV with its σ and significance."""
+    cycles' σ) and the external σ (internal × √χ²ᵣ, when more than one cycle;
+    :func:`zenith_astrometry.combine.weighted_mean`), the systematic σ, and the difference
+    from the register's reference DOV with its σ and significance."""
+    from zenith_astrometry.combine import weighted_mean
+
     out = []
     for station in sorted({e.station for e in entries}):
         es = [e for e in entries if e.station == station and e.dov.get("xi_arcsec") is not None]
@@ -88,13 +82,10 @@ def night_means(entries: list[CycleEntry]) -> list[dict]:
             continue
         row = {"station": station, "n_cycles": len(es)}
         for comp in ("xi", "eta"):
-            v = np.array([e.dov[f"{comp}_arcsec"] for e in es], float)
-            s = np.array([e.dov[f"sigma_{comp}_arcsec"] for e in es], float)
-            w = 1.0 / s**2
-            mean = float(np.sum(w * v) / np.sum(w))
-            internal = float(1.0 / math.sqrt(np.sum(w)))
-            chi2r = float(np.sum(w * (v - mean) ** 2) / (len(v) - 1)) if len(v) > 1 else None
-            external = internal * math.sqrt(chi2r) if chi2r is not None else None
+            m = weighted_mean([e.dov[f"{comp}_arcsec"] for e in es],
+                              [e.dov[f"sigma_{comp}_arcsec"] for e in es])
+            mean, internal, external = m["mean"], m["sigma_internal"], m["sigma_external"]
+            chi2r = m["birge_ratio"] ** 2 if m["birge_ratio"] is not None else None
             row[f"{comp}_arcsec"] = mean
             row[f"sigma_{comp}_internal_arcsec"] = internal
             row[f"sigma_{comp}_external_arcsec"] = external
@@ -340,13 +331,15 @@ def write_report(path: str, entries: list[CycleEntry], *, title: str,
 
 def write_night_reports(out_dir: str, entries: list[CycleEntry], *,
                         prefix: str = "report") -> dict:
-    """One report per night (:func:`night_key`) in ``out_dir``:
-    ``<prefix>_<YYYY-MM-DD>.html``. Returns ``{night: path}``."""
+    """One report per night (:func:`zenith_astrometry.combine.night_of`: the local evening
+    date) in ``out_dir``: ``<prefix>_<YYYY-MM-DD>.html``. Returns ``{night: path}``."""
+    from zenith_astrometry.combine import night_of
+
     nights: dict[str, list[CycleEntry]] = {}
     for e in entries:
         if not e.epoch:
             continue
-        nights.setdefault(night_key(e.epoch, _lon_of(e)), []).append(e)
+        nights.setdefault(night_of(e.epoch, _lon_of(e)), []).append(e)
     paths = {}
     for night, es in sorted(nights.items()):
         paths[night] = write_report(os.path.join(out_dir, f"{prefix}_{night}.html"), es,
