@@ -29,7 +29,7 @@ python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 # then the short list that its frame classes and ordered stages import (the `banzai` extra;
 # all stages but CosmicRayDetector, which needs torch).
 pip_install --no-deps 'lco-banzai==1.40.*'
-pip_install -e '.[test,dask,banzai]'
+pip_install -e '.[test,dask,banzai,docs]'
 # The BANZAI stage itself (plugins/banzai: zenith_astrometry_banzai and the
 # zenith-banzai-reduce-individual-frame command).
 pip_install -e plugins/banzai

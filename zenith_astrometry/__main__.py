@@ -1,3 +1,6 @@
+"""``python -m zenith_astrometry``: the command line (zenith_astrometry.cli)."""
+
 from zenith_astrometry.cli import main
 
-raise SystemExit(main())
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -105,7 +105,7 @@ def _frame_index(solution, frame_key) -> int:
 
 
 def primary_keywords(hdr, solution, i, provenance, tan_fix):
-    """Set the ZA_ keywords of frame ``i`` of ``solution`` in the header ``hdr`` (in place).
+    """Set the ``ZA_`` keywords of frame ``i`` of ``solution`` in the header ``hdr`` (in place).
 
     ``provenance``: dict with ``catalog_release``, ``iers_table_version``, ``apparent_frame``;
     ``tan_fix``: the TAN-based fix (dict with ``lat_deg``/``lon_deg``) or None.

@@ -19,7 +19,7 @@ rotations and a gnomonic projection:
 5. Gnomonic projection: ``X = c₀/c₂, Y = c₁/c₂`` of the camera-frame vector c, shifted so that
    the rotation axis is imaged exactly at the pivot (x_c, y_c), scaled by F = f / pixel size.
 6. Radial distortion about the principal point (x_p, y_p):
-   ``d = u·(1 + k₁ρ² + k₂ρ⁴)``, u the pixel offset from the principal point, ρ = |u| / F.
+   ``d = u·(1 + k₁ρ² + k₂ρ⁴)``, u the pixel offset from the principal point, ρ = ‖u‖ / F.
 
 With no tilt, no optical-axis offset and no distortion this is exactly the design note's
 ``[x, y] = [x_c, y_c] + F·R(θ)·diag(1, p)·[ξ, η]`` with ξ, η the standard coordinates about

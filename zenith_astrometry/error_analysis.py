@@ -444,7 +444,7 @@ class CaseResult:
         return self.dx_exact - self.dx, self.dy_exact - self.dy
 
     def stats(self) -> dict:
-        """Largest |d| and largest fluctuation about the mean, per axis (px)."""
+        """Largest ``|d|`` and largest fluctuation about the mean, per axis (px)."""
         rx, ry = self.remainder
         out = {
             "n_stars": len(self.dx),

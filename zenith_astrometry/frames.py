@@ -286,7 +286,7 @@ class Tiltmeter:
     def station_sigma_arcsec(self, tilt_arcsec: float) -> tuple[float, float] | None:
         """1σ of the station shift (arcsec on the sky) that the calibration uncertainty of
         the scale and orientation gives with an axis tilt of ``tilt_arcsec``: (along the
-        tilt, across it), i.e. |τ|·σ_scale and |τ|·σ_rotation (rad). None when the table
+        tilt, across it), i.e. ‖τ‖·σ_scale and ‖τ‖·σ_rotation (rad). None when the table
         states no calibration uncertainty (``sigma_scale``/``sigma_rotation_deg``).
 
         Over a symmetric cycle only the mean of the two tiltmeters' scale errors and the

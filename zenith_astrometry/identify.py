@@ -231,7 +231,7 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
     The detections are scored one by one in flux order; each is predicted by a model
     fitted only to the pairs matched before it (the hypothesis stars first; similarity →
     affine → quadratic → cubic as pairs accrue), with the variance of that prediction
-    (its centroid σ², the fit's leverage × max(1, reduced χ²), ``ref_sigma``²). Its ratio
+    (its centroid σ², the fit's leverage × max(1, reduced χ²), ``ref_sigma**2``). Its ratio
     of densities, match against chance, is
 
         λ_i = (1 − q) + q · (A / N_R) · Σ_j N₂(p_i; r_j, σ_i²)

@@ -269,7 +269,7 @@ def plot_quality(residuals, out_dir, width, height, prefix: str = "quality_",
                  stats: dict | None = None) -> dict:
     """The SCAMP-style check-plots of one cycle fit; returns ``{name: path}``.
 
-    ``<prefix>map.png`` (mean residual vector per sensor cell, arrows and |mean| shading,
+    ``<prefix>map.png`` (mean residual vector per sensor cell, arrows and ``|mean|`` shading,
     star counts), ``<prefix>mag.png`` (against catalogue magnitude), ``<prefix>colour.png``
     (against B−V or BP−RP: chromatic refraction; not written when no colour is carried),
     ``<prefix>phase.png`` (against the pixel phase of x and y: pixel-locking of the

@@ -518,7 +518,8 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
     sources : None, or one source file / table per frame.
     compare_tan : run the standard TAN / TAN-SIP comparison fits and the TAN-based fix
         (:func:`zenith_astrometry.tanfit.tan_comparison`; written as ``ZA_TAN``).
-    Other parameters as in :func:`solve_frame`.
+    header, one_based, instrument, name, radec, scale_arcsec, sip_order, solver_options
+        As in :func:`solve_frame` (and the further keyword arguments).
 
     Returns
     -------
