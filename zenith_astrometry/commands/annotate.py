@@ -11,11 +11,10 @@ the frames).
 from __future__ import annotations
 
 import logging
-import os
 import sys
 
 from zenith_astrometry.commands import emit_json, progress
-from zenith_astrometry.exceptions import InputError, ZenithError
+from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +38,11 @@ def add_arguments(parser):
     parser.add_argument("--tpv-order", type=int, default=3, metavar="N",
                         help="TPV polynomial order of the .head sidecar (default 3)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an earlier run's results in --out (as a whole, at the "
+                        "end); without it such a folder is refused before any computation")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="processes for the per-frame work (default: one per core)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -53,49 +57,18 @@ def _radec(text):
 
 
 def run(args) -> int:
-    from tqdm import tqdm
-
-    from zenith_astrometry import stage
+    from zenith_astrometry import chain
 
     if args.sources is not None and len(args.sources) != len(args.frames):
         raise InputError(f"--sources names {len(args.sources)} files for "
                          f"{len(args.frames)} frames (one per frame, in the same order)")
-    radec = _radec(args.radec)
-    common = {"instrument": args.config, "radec": radec, "scale_arcsec": args.scale}
-    os.makedirs(args.out, exist_ok=True)
-    frames_out, skipped = [], []
-    groups = ([list(range(len(args.frames)))] if args.cycle
-              else [[i] for i in range(len(args.frames))])
-    bar = tqdm(total=len(args.frames), desc="annotate", unit="frame", file=sys.stderr,
-               disable=not progress(args))
-    for group in groups:
-        prepared = []
-        for i in group:
-            try:
-                prepared.append(stage.prepare_frame(
-                    args.frames[i], sources=None if args.sources is None else args.sources[i],
-                    **common))
-            except ZenithError as exc:
-                log.warning("%s skipped: %s", args.frames[i], exc)
-                skipped.append({"file": args.frames[i], "reason": str(exc)})
-        if not prepared:
-            bar.update(len(group))
-            continue
-        try:
-            result = stage.solve_cycle(prepared, sip_order=args.sip_order)
-            written = stage.write_cycle(result, args.out, skipped=None,
-                                        tpv_order=args.tpv_order, fix_json=args.cycle)
-        except ZenithError as exc:
-            for p in prepared:
-                log.warning("%s skipped: %s", p.name, exc)
-                skipped.append({"file": p.name, "reason": str(exc)})
-            continue
-        finally:
-            bar.update(len(group))
-        frames_out.extend(written)
-    bar.close()
-    doc = {"out": os.path.abspath(args.out), "mode": "cycle" if args.cycle else "per-frame",
-           "frames": frames_out, "skipped": skipped}
+    opts = chain.ChainOptions.from_config(args.config, radec=_radec(args.radec),
+                                          scale_arcsec=args.scale, sip_order=args.sip_order,
+                                          tpv_order=args.tpv_order, progress=progress(args),
+                                          overwrite=args.overwrite, workers=args.workers)
+    doc = chain.annotate_frames(args.frames, args.out, opts, sources=args.sources,
+                                cycle=args.cycle)
+    frames_out, skipped = doc["frames"], doc["skipped"]
     failed = "zenith-astrometry annotate: error: no frame could be solved"
     if not frames_out:  # the failure's error object, within the one JSON document
         doc.update(error=failed, command="annotate")
