@@ -95,9 +95,9 @@ class ChainOptions:
 
     Attributes
     ----------
-    instrument : the instrument file's content (:func:`zenith_astrometry.frames.
-        load_instrument`: ``[keywords]``, ``[defaults]``, ``[tiltmeter]``, ``[image]``,
-        ``[camera]``, ``[extraction]``, ``[identify]``).
+    instrument : the instrument file's content
+        (:func:`zenith_astrometry.frames.load_instrument`: ``[keywords]``, ``[defaults]``,
+        ``[tiltmeter]``, ``[image]``, ``[camera]``, ``[extraction]``, ``[identify]``).
     solver : keyword arguments of :func:`zenith_astrometry.solver.fit_cycle`.
     method : extraction engine (``"sep"`` or ``"photutils"``).
     extract, identify : keyword arguments of ``extraction.extract`` and
