@@ -23,6 +23,18 @@ def add_arguments(parser) -> None:
     parser.add_argument("--catalog", metavar="TABLE",
                         help="catalogue-star table (ECSV/FITS, docs/architecture.md) to use "
                         "instead of the catalogue store")
+    parser.add_argument("--stations", metavar="FILE",
+                        help="station register (CSV or TOML, docs/deliverables.md): frames "
+                        "take their station by --station, else the STATION keyword, else "
+                        "the entry within 100 m of their OBSGEO")
+    parser.add_argument("--station", metavar="NAME",
+                        help="the register station of every frame")
+    parser.add_argument("--events", metavar="FILE",
+                        help="GNSS event log (CSV: file, utc): mid-exposure times that win "
+                        "over the headers'")
+    parser.add_argument("--tilts", metavar="FILE",
+                        help="tiltmeter series (CSV: utc, tilt_x, tilt_y arcsec), "
+                        "interpolated to each frame's mid-exposure")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
@@ -50,9 +62,12 @@ def run(args) -> int:
             cat = Table.read(args.catalog)
         except Exception as exc:
             raise InputError(f"cannot read the catalogue table {args.catalog}: {exc}") from exc
+    from zenith_astrometry.ancillary import FrameInputs
+
+    inputs = FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
     res = reduce_cycle(args.frames, args.out, args.config, catalog=cat,
                        progress=progress(args), workers=args.workers,
-                       overwrite=args.overwrite)
+                       overwrite=args.overwrite, inputs=inputs)
     doc = res.doc
     if args.json:
         emit_json(doc)
@@ -71,5 +86,6 @@ def run(args) -> int:
         print(f"TAN-based fix  Φ = {t['lat_deg']:.8f}°   Λ = {t['lon_deg']:.8f}°")
     for s in doc["skipped"]:
         print(f"skipped {s['file']}: {s['reason']}")
-    print(f"wrote {len(res.written)} file(s) to {os.path.abspath(args.out)}")
+    print(f"wrote {len(res.written)} file(s) to {os.path.abspath(args.out)} (report.html, "
+          "dov.csv, dov.geojson: docs/deliverables.md)")
     return 0
