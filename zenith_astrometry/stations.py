@@ -102,7 +102,7 @@ def _ecef(location) -> np.ndarray:
 
 
 def distance_m(a, b) -> float:
-    """Straight-line (ECEF) distance in metres between two ``EarthLocation``s (or
+    """Straight-line (ECEF) distance in metres between two ``EarthLocation`` objects (or
     Stations). Below 100 km it differs from the geodesic by less than 1 part in 10⁴."""
     a = a.location if isinstance(a, Station) else a
     b = b.location if isinstance(b, Station) else b
