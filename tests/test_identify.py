@@ -222,3 +222,210 @@ def test_site_time_camera_start():
 
 
 # the real frames: tests/test_identify_real.py
+
+
+def test_wide_start_tiles_the_search_and_scale_range():
+    """A hint 0.55 field diagonals off (beyond one tile) and the scale 8 % off with a ±10 %
+    range, 14 stars: the tiled search finds the field, no false identification, and the
+    threshold counts every tile's hypotheses."""
+    rng = np.random.default_rng(31)
+    ra0, dec0 = 200.0, 35.0
+    cat = sky_catalog(ra0, dec0, 12.0, 9000, rng)
+    w = true_wcs(ra0, dec0, 20.0, 57.0, -1)
+    x, y = w.wcs_world2pix(cat["ra"], cat["dec"], 0)
+    on = np.flatnonzero((x > 2) & (x < SHAPE[1] - 3) & (y > 2) & (y < SHAPE[0] - 3))[:14]
+    det = Table({"x": x[on] + rng.normal(0, 0.15, len(on)),
+                 "y": y[on] + rng.normal(0, 0.15, len(on)),
+                 "flux": 10 ** (-0.4 * (np.asarray(cat["mag"][on]) - 12)),
+                 "sigma_x": np.full(len(on), 0.15), "sigma_y": np.full(len(on), 0.15),
+                 "truth": np.asarray(cat["id"][on])})
+    diag_deg = math.hypot(*SHAPE) * 20.0 / 3600.0
+    hra, hdec = _offset_centre(ra0, dec0, 0.55 * diag_deg * 3600 / 20.0 / SHAPE[1], 200.0,
+                               20.0)
+    res = identify_frame(det, SHAPE, radec=(hra, hdec), scale_arcsec=20.0 * 1.08,
+                         catalog=cat, search_radius_deg=0.6 * diag_deg,
+                         scale_range=(0.9, 1.1))
+    _check(res, det, w)
+    assert res.decision["n_planes"] > 1
+    assert res.decision["threshold"] == pytest.approx(
+        math.log(1e9) + math.log(res.decision["trials"]))
+    # without the wider start the field is not found (and nothing false is accepted)
+    with pytest.raises(SolveError):
+        identify_frame(det, SHAPE, radec=(hra, hdec), scale_arcsec=20.0 * 1.08, catalog=cat)
+
+
+def _frame_at(rng, ra0, dec0, n_real=40, rot=20.0, parity=1):
+    """Detections (with shape columns) of a synthetic field at (ra0, dec0), 20″/px."""
+    cat = sky_catalog(ra0, dec0, 9.0, 5000, rng)
+    w = true_wcs(ra0, dec0, 20.0, rot, parity)
+    x, y = w.wcs_world2pix(cat["ra"], cat["dec"], 0)
+    on = np.flatnonzero((x > 5) & (x < SHAPE[1] - 6) & (y > 5) & (y < SHAPE[0] - 6))
+    idx = on[:n_real]
+    n = len(idx)
+    det = Table({"x": x[idx] + rng.normal(0, 0.1, n), "y": y[idx] + rng.normal(0, 0.1, n),
+                 "flux": 10 ** (-0.4 * (np.asarray(cat["mag"][idx]) - 12.0)),
+                 "sigma_x": np.full(n, 0.1), "sigma_y": np.full(n, 0.1),
+                 "snr": np.full(n, 50.0), "fwhm": rng.normal(2.5, 0.1, n),
+                 "elongation": rng.normal(1.1, 0.03, n), "flags": np.zeros(n, np.int32),
+                 "truth": np.asarray(cat["id"][idx])})
+    return det, cat, w, x, y, on
+
+
+def _add(det, x, y, flux, **cols):
+    row = {c: det[c][0] for c in det.colnames}
+    row.update(x=x, y=y, flux=flux, truth="", **cols)
+    det.add_row([row[c] for c in det.colnames])
+
+
+def test_trails_hot_pixels_and_doubles_are_never_paired():
+    rng = np.random.default_rng(41)
+    det, cat, w, x, y, on = _frame_at(rng, 150.0, 20.0)
+    spare = on[60:63]  # catalogue stars on the frame that were not detected
+    # a satellite trail and a hot pixel right on two of them
+    _add(det, x[spare[0]] + 0.2, y[spare[0]], 500.0, elongation=25.0)
+    _add(det, x[spare[1]] - 0.1, y[spare[1]], 500.0, fwhm=0.8)
+    # an unresolved double: a catalogue neighbour 1.2 px from a detected star, 0.3 mag fainter
+    k = 5
+    r2, d2 = w.wcs_pix2world(x[on[k]] + 1.2, y[on[k]], 0)
+    cat.add_row({"id": "DBL", "ra": float(r2), "dec": float(d2), "pmra": 0.0, "pmdec": 0.0,
+                 "parallax": 0.0, "rv": 0.0, "mag": float(cat["mag"][on[k]]) + 0.3})
+    cat.sort("mag")
+    res = identify_frame(det, SHAPE, radec=(150.0, 20.0), scale_arcsec=20.0, catalog=cat)
+    st = res.stars
+    why = dict(zip(np.round(np.asarray(st["x"], float), 6), np.asarray(st["rejected_as"])))
+    cid = dict(zip(np.round(np.asarray(st["x"], float), 6), st["catalog_id"]))
+    for xx, what in ((x[spare[0]] + 0.2, "trail"), (x[spare[1]] - 0.1, "hot_pixel")):
+        key = round(float(xx), 6)
+        assert why[key] == what and cid[key] is None
+    kx = round(float(det["x"][k]), 6)
+    assert why[kx] == "double" and cid[kx] is None
+    # everything else as before: all identified, none falsely
+    got = np.array(["" if c is None else c for c in st["catalog_id"]])
+    truth = {round(float(a), 6): t for a, t in zip(det["x"], det["truth"])}
+    tr = np.array([truth[round(float(a), 6)] for a in st["x"]])
+    assert np.all(got[got != ""] == tr[got != ""])
+    assert (got != "").sum() >= 0.9 * (len(det) - 3) - 1
+
+
+def test_a_planet_is_not_paired_with_a_catalogue_star():
+    """Jupiter on the frame (astropy get_body at the frame time), a catalogue star 1 px from
+    it: the bright detection at Jupiter is rejected as a planet, not identified."""
+    import astropy.units as u
+    from astropy.coordinates import ICRS, EarthLocation, get_body
+    from astropy.time import Time
+
+    t = Time("2024-03-01T20:00:00", scale="utc")
+    site = EarthLocation.from_geodetic(9.7 * u.deg, 52.4 * u.deg, 100 * u.m)
+    jup = get_body("jupiter", t, location=site).transform_to(ICRS())
+    ra0, dec0 = float(jup.ra.deg) + 0.8, float(jup.dec.deg) - 0.5
+    rng = np.random.default_rng(43)
+    det, cat, w, _x, _y, _on = _frame_at(rng, ra0, dec0)
+    jx, jy = (float(v) for v in w.wcs_world2pix(jup.ra.deg, jup.dec.deg, 0))
+    assert 10 < jx < SHAPE[1] - 10 and 10 < jy < SHAPE[0] - 10
+    r2, d2 = w.wcs_pix2world(jx + 1.0, jy, 0)
+    cat.add_row({"id": "NEAR_JUPITER", "ra": float(r2), "dec": float(d2), "pmra": 0.0,
+                 "pmdec": 0.0, "parallax": 0.0, "rv": 0.0, "mag": 9.0})
+    cat.sort("mag")
+    _add(det, jx, jy, 1e4)
+    res = identify_frame(det, SHAPE, radec=(ra0, dec0), scale_arcsec=20.0, catalog=cat,
+                         time=t, site=site, epoch=2016.0)
+    st = res.stars
+    j = int(np.argmin(np.hypot(np.asarray(st["x"]) - jx, np.asarray(st["y"]) - jy)))
+    assert st["rejected_as"][j] == "planet" and st["catalog_id"][j] is None
+    assert "NEAR_JUPITER" not in [c for c in st["catalog_id"] if c is not None]
+    assert res.n_matched >= 30
+
+
+def test_prediction_path_uses_the_same_decision_and_refinement():
+    """The identification-by-prediction path (site + time + nominal optics → predicted
+    pixels): verify_match with the identity transform and the prediction's σ, no
+    hypothesis stars; accepted for the right prediction (3 px and 0.3° off), refused for a
+    wrong field; refine_match then pairs the stars, none falsely."""
+    from zenith_astrometry.identify import ODDS_TO_ACCEPT, refine_match, verify_match
+    from zenith_astrometry.matching import Transform
+
+    rng = np.random.default_rng(51)
+    det, cat, _w, x, y, _on = _frame_at(rng, 80.0, 45.0, n_real=30)
+    dxy = np.column_stack([det["x"], det["y"]])
+    a = np.radians(0.3)
+    cx, cy = (SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2
+    px = cx + (x - cx) * np.cos(a) - (y - cy) * np.sin(a) + 3.0
+    py = cy + (x - cx) * np.sin(a) + (y - cy) * np.cos(a) - 2.0
+    order = np.argsort(np.asarray(cat["mag"]))
+    pred = np.column_stack([px, py])[order]
+    T = Transform(1 + 0j, 0j, 1)
+    v = verify_match(dxy, pred, SHAPE, T, det_sigma=np.full(len(dxy), 0.1), prior_sigma=6.0)
+    assert v.log_odds - math.log(1) >= math.log(ODDS_TO_ACCEPT)
+    res = refine_match(dxy, pred, SHAPE, v.det_index, v.ref_index,
+                       det_sigma=np.full(len(dxy), 0.1), transform=T)
+    ids = np.asarray(cat["id"])[order][res.ref_index]
+    assert np.all(ids == np.asarray(det["truth"])[res.det_index])
+    assert len(res.det_index) >= 28
+    # a wrong field: the same detections against another field's predictions
+    other = sky_catalog(200.0, -30.0, 9.0, 5000, rng)
+    w2 = true_wcs(200.0, -30.0, 20.0, 0.0, 1)
+    qx, qy = w2.wcs_world2pix(other["ra"], other["dec"], 0)
+    v2 = verify_match(dxy, np.column_stack([qx, qy]), SHAPE, T,
+                      det_sigma=np.full(len(dxy), 0.1), prior_sigma=6.0)
+    assert v2.log_odds < math.log(ODDS_TO_ACCEPT)
+
+
+@pytest.mark.parametrize("n_stars", [5, 6, 7])
+def test_sparse_frames_are_identified_from_a_few_stars(n_stars):
+    """5–7 stars (centroids to 0.1 px, no other detections) are enough for the odds: the
+    decision accepts them, none falsely (the fixed count rule needed 10)."""
+    accepted = 0
+    for seed in range(2):
+        rng = np.random.default_rng(100 + seed)
+        det, cat, w, _x, _y, _on = _frame_at(rng, rng.uniform(0, 360), rng.uniform(-60, 60),
+                                             n_real=n_stars)
+        ra0, dec0 = (float(v) for v in w.wcs.crval)
+        try:
+            res = identify_frame(det, SHAPE, radec=(ra0, dec0), scale_arcsec=20.0,
+                                 catalog=cat)
+        except SolveError:
+            continue
+        accepted += 1
+        got = np.array(["" if c is None else c for c in res.stars["catalog_id"]])
+        truth = dict(zip(np.round(np.asarray(det["x"], float), 6), det["truth"]))
+        tr = np.array([truth[round(float(v), 6)] for v in res.stars["x"]])
+        assert np.all(got[got != ""] == tr[got != ""])
+        assert res.decision["log_odds"] >= res.decision["threshold"]
+    assert accepted >= (1 if n_stars == 5 else 2)
+
+
+def test_wide_lens_distortion_is_followed_and_edge_stars_never_go_to_a_neighbour():
+    """A wide lens: radial distortion moving the corners by ~25 px (barrel), 150 stars: the
+    match grows from the centre out with a model the data choose, the edge stars are
+    identified right or left unmatched, and the TAN-SIP fit (order chosen by held-out
+    residuals) follows the distortion to the centroid noise."""
+    rng = np.random.default_rng(61)
+    ra0, dec0 = 30.0, 50.0
+    scale = 60.0  # ″/px: a 17° × 13° field
+    cat = sky_catalog(ra0, dec0, 16.0, 9000, rng)
+    w = true_wcs(ra0, dec0, scale, 10.0, 1)
+    x0, y0 = w.wcs_world2pix(cat["ra"], cat["dec"], 0)
+    cx, cy = (SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2
+    r2 = ((x0 - cx) ** 2 + (y0 - cy) ** 2) / (0.5 * math.hypot(*SHAPE)) ** 2
+    k = -25.0 / (0.5 * math.hypot(*SHAPE))  # fractional shift at the corner
+    x = cx + (x0 - cx) * (1 + k * r2)
+    y = cy + (y0 - cy) * (1 + k * r2)
+    on = np.flatnonzero((x > 3) & (x < SHAPE[1] - 4) & (y > 3) & (y < SHAPE[0] - 4))[:150]
+    n = len(on)
+    det = Table({"x": x[on] + rng.normal(0, 0.15, n), "y": y[on] + rng.normal(0, 0.15, n),
+                 "flux": 10 ** (-0.4 * (np.asarray(cat["mag"][on]) - 12)),
+                 "sigma_x": np.full(n, 0.15), "sigma_y": np.full(n, 0.15),
+                 "truth": np.asarray(cat["id"][on])})
+    res = identify_frame(det, SHAPE, radec=(ra0, dec0), scale_arcsec=scale, catalog=cat)
+    got = np.array(["" if c is None else c for c in res.stars["catalog_id"]])
+    truth = dict(zip(np.round(np.asarray(det["x"], float), 6), det["truth"]))
+    tr = np.array([truth[round(float(v), 6)] for v in res.stars["x"]])
+    m = got != ""
+    assert np.all(got[m] == tr[m]), "a star matched to a neighbour"
+    assert m.sum() >= 0.9 * n
+    # the edge: stars beyond 80 % of the half-diagonal are identified too
+    rad = np.hypot(np.asarray(res.stars["x"]) - cx, np.asarray(res.stars["y"]) - cy)
+    edge = rad > 0.8 * 0.5 * math.hypot(*SHAPE)
+    assert edge.sum() >= 5 and m[edge].mean() >= 0.8
+    assert res.sip_order >= 3
+    assert res.rms_px < 3 * 0.15 * math.sqrt(2)
