@@ -13,8 +13,9 @@ to a temporary file in the output folder, then renamed) holding:
 - a BINTABLE ``ZA_STARS``: per star the catalogue id, observed and corrected x/y (0-based
   px), model position, residuals, catalogue and apparent coordinates, weight, rejected flag;
 - the standard TAN comparison fit of this frame in an HDU of its own, ``ZA_TAN``
-  (header-only image HDU whose WCS is astropy's ``fit_wcs_from_points`` TAN; alternate WCS
-  ``W`` our weighted TAN; RMS of every comparison fit as keywords).
+  (header-only image HDU whose WCS is the TAN with a fitted tangent point, as astrometry.net
+  and SCAMP fit it (:mod:`zenith_astrometry.wcsfit`); alternate WCS ``W`` the TAN with the
+  tangent point held at the zenith; RMS of every comparison fit as keywords).
 
 Annotating an annotated file again replaces our keywords and HDUs, never duplicates them.
 Pixel coordinates in tables are 0-based (x = column); FITS WCS keywords follow the FITS
@@ -367,8 +368,8 @@ def _tan_hdu(tan, frame_key) -> fits.BinTableHDU | None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             h.update(f.wcs["tan_weighted"].to_header(key="W"))
-    h["ZA_TMETH"] = ("astropy fit_wcs_from_points TAN", "header WCS of this HDU")
-    h["ZA_WMETH"] = ("weighted linear TAN (ours)", "alternate WCS W")
+    h["ZA_TMETH"] = ("TAN, tangent point fitted (wcsfit)", "header WCS of this HDU")
+    h["ZA_WMETH"] = ("TAN, tangent point held at zenith", "alternate WCS W")
     for name, key in (("tan", "ZA_TRMS"), ("tan_sip2", "ZA_S2RMS"), ("tan_sip3", "ZA_S3RMS"),
                       ("tan_weighted", "ZA_WRMS")):
         if name in f.rms:

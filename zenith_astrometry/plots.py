@@ -36,9 +36,11 @@ __all__ = [
     "pixel_phase",
     "plot_cycle",
     "plot_dov_time_series",
+    "plot_error_quiver",
     "plot_fix_per_frame",
     "plot_quality",
     "plot_residual_quiver",
+    "plot_zenith_stars",
     "quality_statistics",
 ]
 
@@ -594,3 +596,113 @@ def plot_dov_time_series(table, path: str, reference: dict | None = None) -> Non
         ax.grid(alpha=0.3)
     fig.tight_layout()
     atomic.savefig(fig, path)
+
+
+# --------------------------------------------------------------------------------------------
+# error analysis and zenith star charts
+# --------------------------------------------------------------------------------------------
+
+def _nice(v):
+    """A round arrow length near v (1, 2, 5 × 10ⁿ)."""
+    if not np.isfinite(v) or v <= 0:
+        return 1.0
+    e = np.floor(np.log10(v))
+    for m in (5.0, 2.0, 1.0):
+        if m * 10**e <= v:
+            return m * 10**e
+    return 10**e
+
+
+def plot_error_quiver(model, result, path) -> str:
+    """One PNG of a case's displacement field over the sensor (arrows exaggerated).
+
+    Panels: (a) position 0; (b) all positions overlaid, colour = position; (c) all
+    positions with each position's mean displacement removed (the per-frame fluctuation).
+    Pixel axes 0-based, x the column, y up; the cross marks the pivot (x_c, y_c).
+    """
+    plt = _plt()
+    r = result
+    dxm = np.zeros_like(r.dx)
+    dym = np.zeros_like(r.dy)
+    for k in np.unique(r.position):
+        sel = r.position == k
+        dxm[sel] = r.dx[sel] - r.dx[sel].mean()
+        dym[sel] = r.dy[sel] - r.dy[sel].mean()
+    sel0 = r.position == r.position.min()
+    panels = [
+        (f"(a) position 0 (β = {r.rotation_deg[sel0][0]:.0f}°)", r.x[sel0], r.y[sel0],
+         r.dx[sel0], r.dy[sel0], "k"),
+        ("(b) all positions, colour = position", r.x, r.y, r.dx, r.dy, r.position),
+        ("(c) all positions, mean of each position removed", r.x, r.y, dxm, dym, r.position),
+    ]
+    fig, axes = plt.subplots(1, 3, figsize=(18, 6.8), constrained_layout=True)
+    for ax, (title, x, y, u, v, col) in zip(axes, panels):
+        mag = np.hypot(u, v)
+        top = float(np.max(mag)) if mag.size else 0.0
+        if top < 1e-9:
+            # Nothing to draw: an exactly uniform field has no residual.
+            ax.plot(x, y, ".", ms=2, color="0.6")
+            ax.text(0.5, 0.5, "|d| < 1e-9 px everywhere\n(an exactly uniform shift)",
+                    transform=ax.transAxes, ha="center", va="center", fontsize=12)
+            ax.plot([model.xc], [model.yc], "r+", ms=14, mew=2)
+            ax.set_xlim(-0.5, model.width - 0.5)
+            ax.set_ylim(-0.5, model.height - 0.5)
+            ax.set_aspect("equal")
+            ax.set_xlabel("x (px, 0-based column)")
+            ax.set_ylabel("y (px)")
+            ax.set_title(f"{title}\nlargest |d| = {top:.1e} px", fontsize=10)
+            continue
+        key = _nice(top)
+        # The longest arrow spans 10 % of the sensor width.
+        scale = top / (0.10 * model.width) if top > 0 else 1.0
+        if isinstance(col, str):
+            q = ax.quiver(x, y, u, v, color=col, angles="xy", scale_units="xy", scale=scale,
+                          width=0.003)
+        else:
+            q = ax.quiver(x, y, u, v, col, cmap="viridis", angles="xy", scale_units="xy",
+                          scale=scale, width=0.003)
+        ax.quiverkey(q, 0.80, -0.11, key, f"{key:g} px", labelpos="E", coordinates="axes")
+        ax.plot([model.xc], [model.yc], "r+", ms=14, mew=2)
+        ax.set_xlim(-0.5, model.width - 0.5)
+        ax.set_ylim(-0.5, model.height - 0.5)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (px, 0-based column)")
+        ax.set_ylabel("y (px)")
+        ax.set_title(f"{title}\nlargest |d| = {top:.3g} px, arrows ×{1 / scale:.3g}",
+                     fontsize=10)
+    st = r.stats()
+    fig.suptitle(f"{r.case.name}: {r.case.description}\nlargest |dx|, |dy| = "
+                 f"{st['max_abs_dx']:.3f}, {st['max_abs_dy']:.3f} px; fluctuation about the "
+                 f"mean {st['fluct_dx']:.3f}, {st['fluct_dy']:.3f} px; + = pivot",
+                 fontsize=11)
+    atomic.savefig(fig, path)
+    return path
+
+
+def plot_zenith_stars(ap, zenith, radius, path, doc) -> str:
+    """Chart of the stars about the geodetic zenith, gnomonic, sky view (north up, east
+    left), written atomically as PNG; returns the path. ``ap``: apparent places (``lon``,
+    ``lat``, ``mag``); ``zenith``: ``lon_deg``, ``lat_deg``; ``radius`` deg."""
+    from zenith_astrometry.camera import gnomonic_standard
+
+    plt = _plt()
+    xi, eta = gnomonic_standard(np.asarray(ap["lon"], float), np.asarray(ap["lat"], float),
+                                zenith["lon_deg"], zenith["lat_deg"])
+    xi, eta = np.degrees(xi), np.degrees(eta)
+    mag = np.asarray(ap["mag"], dtype=float)
+    size = 4.0 * np.clip(11.5 - mag, 0.3, 12.0) ** 1.6
+    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    ax.scatter(xi, eta, s=size, c="k", edgecolors="none")
+    ax.add_patch(plt.Circle((0, 0), radius, fill=False, ls="--", lw=0.8, color="0.5"))
+    ax.plot(0, 0, "+", color="tab:red", ms=12)
+    ax.set_xlim(radius * 1.05, -radius * 1.05)  # east to the left, as seen looking up
+    ax.set_ylim(-radius * 1.05, radius * 1.05)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east of the geodetic zenith (deg, gnomonic)")
+    ax.set_ylabel("north of the geodetic zenith (deg)")
+    ax.set_title(f"{len(ap)} stars, {doc['time_utc'][:19]} UTC\n"
+                 f"site {zenith['lat_deg']:+.4f}, {zenith['lon_deg']:+.4f}; "
+                 f"{doc['frame'].split(',')[0]}", fontsize=9)
+    path = os.path.abspath(path)
+    atomic.savefig(fig, path)
+    return path

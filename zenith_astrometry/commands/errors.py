@@ -14,8 +14,6 @@ import logging
 import os
 import sys
 
-import numpy as np
-
 from zenith_astrometry import atomic
 
 log = logging.getLogger(__name__)
@@ -189,87 +187,6 @@ def print_tables(results, bounds, field_, rows, out=None) -> None:
       "paper's set-up)\n")
 
 
-def _nice(v):
-    """A round arrow length near v (1, 2, 5 × 10ⁿ)."""
-    if not np.isfinite(v) or v <= 0:
-        return 1.0
-    e = np.floor(np.log10(v))
-    for m in (5.0, 2.0, 1.0):
-        if m * 10**e <= v:
-            return m * 10**e
-    return 10**e
-
-
-def quiver_plot(model, result, path) -> None:
-    """One PNG of a case's displacement field over the sensor (arrows exaggerated).
-
-    Panels: (a) position 0; (b) all positions overlaid, colour = position; (c) all
-    positions with each position's mean displacement removed (the per-frame fluctuation).
-    Pixel axes 0-based, x the column, y up; the cross marks the pivot (x_c, y_c).
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    r = result
-    dxm = np.zeros_like(r.dx)
-    dym = np.zeros_like(r.dy)
-    for k in np.unique(r.position):
-        sel = r.position == k
-        dxm[sel] = r.dx[sel] - r.dx[sel].mean()
-        dym[sel] = r.dy[sel] - r.dy[sel].mean()
-    sel0 = r.position == r.position.min()
-    panels = [
-        (f"(a) position 0 (β = {r.rotation_deg[sel0][0]:.0f}°)", r.x[sel0], r.y[sel0],
-         r.dx[sel0], r.dy[sel0], "k"),
-        ("(b) all positions, colour = position", r.x, r.y, r.dx, r.dy, r.position),
-        ("(c) all positions, mean of each position removed", r.x, r.y, dxm, dym, r.position),
-    ]
-    fig, axes = plt.subplots(1, 3, figsize=(18, 6.8), constrained_layout=True)
-    for ax, (title, x, y, u, v, col) in zip(axes, panels):
-        mag = np.hypot(u, v)
-        top = float(np.max(mag)) if mag.size else 0.0
-        if top < 1e-9:
-            # Nothing to draw: an exactly uniform field has no residual.
-            ax.plot(x, y, ".", ms=2, color="0.6")
-            ax.text(0.5, 0.5, "|d| < 1e-9 px everywhere\n(an exactly uniform shift)",
-                    transform=ax.transAxes, ha="center", va="center", fontsize=12)
-            ax.plot([model.xc], [model.yc], "r+", ms=14, mew=2)
-            ax.set_xlim(-0.5, model.width - 0.5)
-            ax.set_ylim(-0.5, model.height - 0.5)
-            ax.set_aspect("equal")
-            ax.set_xlabel("x (px, 0-based column)")
-            ax.set_ylabel("y (px)")
-            ax.set_title(f"{title}\nlargest |d| = {top:.1e} px", fontsize=10)
-            continue
-        key = _nice(top)
-        # The longest arrow spans 10 % of the sensor width.
-        scale = top / (0.10 * model.width) if top > 0 else 1.0
-        if isinstance(col, str):
-            q = ax.quiver(x, y, u, v, color=col, angles="xy", scale_units="xy", scale=scale,
-                          width=0.003)
-        else:
-            q = ax.quiver(x, y, u, v, col, cmap="viridis", angles="xy", scale_units="xy",
-                          scale=scale, width=0.003)
-        ax.quiverkey(q, 0.80, -0.11, key, f"{key:g} px", labelpos="E", coordinates="axes")
-        ax.plot([model.xc], [model.yc], "r+", ms=14, mew=2)
-        ax.set_xlim(-0.5, model.width - 0.5)
-        ax.set_ylim(-0.5, model.height - 0.5)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x (px, 0-based column)")
-        ax.set_ylabel("y (px)")
-        ax.set_title(f"{title}\nlargest |d| = {top:.3g} px, arrows ×{1 / scale:.3g}",
-                     fontsize=10)
-    st = r.stats()
-    fig.suptitle(f"{r.case.name}: {r.case.description}\nlargest |dx|, |dy| = "
-                 f"{st['max_abs_dx']:.3f}, {st['max_abs_dy']:.3f} px; fluctuation about the "
-                 f"mean {st['fluct_dx']:.3f}, {st['fluct_dy']:.3f} px; + = pivot",
-                 fontsize=11)
-    atomic.savefig(fig, path)
-    plt.close(fig)
-
-
 def run(args) -> int:
     from zenith_astrometry import error_analysis as ea
     from zenith_astrometry.atomic import json_text
@@ -309,7 +226,7 @@ def run(args) -> int:
         os.makedirs(args.out, exist_ok=True)
         for r in results:
             path = os.path.join(args.out, f"errors_{r.case.name}.png")
-            quiver_plot(model, r, path)
+            plots.plot_error_quiver(model, r, path)
             plots.append(path)
         log.info("wrote %d quiver plots into %s", len(plots), args.out)
     doc = build_document(model, field_, results, bounds, plots)

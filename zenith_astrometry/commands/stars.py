@@ -73,6 +73,7 @@ def run(args) -> int:
     site = parse_site(args.site)
     time = parse_time(args.time)
     refr = parse_refraction(args.refraction)
+    from zenith_astrometry import plots
     from zenith_astrometry.apparent import zenith_stars
 
     ap = zenith_stars(site, time, args.radius, args.mag_limit, args.frame, refr, args.store)
@@ -98,7 +99,7 @@ def run(args) -> int:
                                                "mag_limit", "store")},
     }
     if args.plot:
-        doc["plot"] = plot_stars(ap, zenith, args.radius, args.plot, doc)
+        doc["plot"] = plots.plot_zenith_stars(ap, zenith, args.radius, args.plot, doc)
     if args.json:
         emit_json(doc)
         return 0
@@ -111,48 +112,3 @@ def run(args) -> int:
         print(f"{s['id']:>20s} {s['mag']:6.2f} ra {s['ra_deg']:11.6f} dec {s['dec_deg']:+10.6f}"
               f"  L {s['lon_deg']:+11.6f} B {s['lat_deg']:+10.6f}")
     return 0
-
-
-def plot_stars(ap, zenith, radius, path, doc) -> str:
-    """Chart of the stars about the geodetic zenith, gnomonic, sky view (north up, east
-    left), written atomically as PNG; returns the path."""
-    import os
-    import tempfile
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    lon0, lat0 = np.radians(zenith["lon_deg"]), np.radians(zenith["lat_deg"])
-    lon, lat = np.radians(np.asarray(ap["lon"])), np.radians(np.asarray(ap["lat"]))
-    cosc = np.sin(lat0) * np.sin(lat) + np.cos(lat0) * np.cos(lat) * np.cos(lon - lon0)
-    xi = np.degrees(np.cos(lat) * np.sin(lon - lon0) / cosc)
-    eta = np.degrees((np.cos(lat0) * np.sin(lat) - np.sin(lat0) * np.cos(lat)
-                      * np.cos(lon - lon0)) / cosc)
-    mag = np.asarray(ap["mag"], dtype=float)
-    size = 4.0 * np.clip(11.5 - mag, 0.3, 12.0) ** 1.6
-    fig, ax = plt.subplots(figsize=(6.5, 6.5))
-    ax.scatter(xi, eta, s=size, c="k", edgecolors="none")
-    ax.add_patch(plt.Circle((0, 0), radius, fill=False, ls="--", lw=0.8, color="0.5"))
-    ax.plot(0, 0, "+", color="tab:red", ms=12)
-    ax.set_xlim(radius * 1.05, -radius * 1.05)  # east to the left, as seen looking up
-    ax.set_ylim(-radius * 1.05, radius * 1.05)
-    ax.set_aspect("equal")
-    ax.set_xlabel("east of the geodetic zenith (deg, gnomonic)")
-    ax.set_ylabel("north of the geodetic zenith (deg)")
-    ax.set_title(f"{len(ap)} stars, {doc['time_utc'][:19]} UTC\n"
-                 f"site {zenith['lat_deg']:+.4f}, {zenith['lon_deg']:+.4f}; "
-                 f"{doc['frame'].split(',')[0]}", fontsize=9)
-    path = os.path.abspath(path)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".png.tmp")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
