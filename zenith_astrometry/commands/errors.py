@@ -226,7 +226,7 @@ def run(args) -> int:
         os.makedirs(args.out, exist_ok=True)
         for r in results:
             path = os.path.join(args.out, f"errors_{r.case.name}.png")
-            plots.plot_error_quiver(model, r, path)
+            plotting.plot_error_quiver(model, r, path)
             plots.append(path)
         log.info("wrote %d quiver plots into %s", len(plots), args.out)
     doc = build_document(model, field_, results, bounds, plots)
