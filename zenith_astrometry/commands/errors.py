@@ -56,6 +56,7 @@ def add_arguments(parser) -> None:
 
 def _field(args, model):
     from zenith_astrometry import error_analysis as ea
+    from zenith_astrometry import plots as plotting
     from zenith_astrometry.exceptions import CatalogError
 
     if args.stars in ("auto", "catalog"):
@@ -189,6 +190,7 @@ def print_tables(results, bounds, field_, rows, out=None) -> None:
 
 def run(args) -> int:
     from zenith_astrometry import error_analysis as ea
+    from zenith_astrometry import plots as plotting
     from zenith_astrometry.atomic import json_text
     from zenith_astrometry.commands import emit_json, progress
     from zenith_astrometry.exceptions import InputError
