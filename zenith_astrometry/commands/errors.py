@@ -56,7 +56,6 @@ def add_arguments(parser) -> None:
 
 def _field(args, model):
     from zenith_astrometry import error_analysis as ea
-    from zenith_astrometry import plots as plotting
     from zenith_astrometry.exceptions import CatalogError
 
     if args.stars in ("auto", "catalog"):
