@@ -570,6 +570,57 @@ def _star_sigma(st):
     return sig, note
 
 
+def _usable_stars(st, exclude_flags):
+    """The identified, unambiguous detections, and those of them the fit uses (the
+    flagged-star policy): (identified, used, n_excluded, notes)."""
+    use = np.asarray(st["catalog_row"], int) >= 0
+    if "ambiguous" in st.colnames:
+        use &= ~np.asarray(st["ambiguous"], bool)
+    identified = st[use]
+    n_excluded, notes = 0, []
+    if exclude_flags and "flags" in st.colnames:
+        from zenith_astrometry.extraction import FLAGS
+
+        mask = sum(FLAGS[f] for f in exclude_flags)
+        flagged = (np.asarray(st["flags"], int) & mask) > 0
+        n_excluded = int((flagged & use).sum())
+        use &= ~flagged
+    if n_excluded:
+        notes.append(f"{n_excluded} identified star(s) left out of the fit for the flags "
+                     f"{'/'.join(exclude_flags)}")
+    return identified, st[use], n_excluded, notes
+
+
+def _star_table(st, sub, app, fd, key, sig):
+    """The solver's star table of one frame: detections ``st``, their catalogue rows
+    ``sub`` and apparent places ``app`` (docs/architecture.md, star tables)."""
+    from astropy.table import Table
+
+    n = len(st)
+    t = Table()
+    t["id"] = np.asarray(sub["id"]).astype(str)
+    t["frame"] = np.full(n, key)
+    t["rotation"] = np.full(n, float(fd.rotation_deg))
+    t["x"] = np.asarray(st["x"], float)
+    t["y"] = np.asarray(st["y"], float)
+    t["sigma"] = sig
+    for c in ("sigma_x", "sigma_y", "flux", "snr"):
+        if c in st.colnames:
+            t[c] = np.asarray(st[c], float)
+    for c in ("lon", "lat", "ra", "dec"):
+        t[c] = np.asarray(app[c], float)
+    t["ra_cat"] = np.asarray(sub["ra"], float)
+    t["dec_cat"] = np.asarray(sub["dec"], float)
+    for c in ("pmra", "pmdec", "mag", "b_v", "bp_rp"):   # colours: the quality plots
+        if c in sub.colnames:
+            t[c] = np.asarray(sub[c], float)
+    t["tilt_x"] = np.full(n, float(fd.tilt_x_arcsec) if fd.has_tiltmeter else 0.0)
+    t["tilt_y"] = np.full(n, float(fd.tilt_y_arcsec) if fd.has_tiltmeter else 0.0)
+    t["source_index"] = np.asarray(st["source_index"], int) if "source_index" in st.colnames \
+        else np.arange(n)
+    return t
+
+
 def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None, header=None,
                  name=None, radec=None, scale_arcsec=None, keep_data=None,
                  **overrides) -> FrameStars:
@@ -593,8 +644,6 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
     SolveError : too few stars detected or identified.
     CatalogError : no catalogue.
     """
-    from astropy.table import Table
-
     from zenith_astrometry import apparent
 
     opts = as_options(options)
@@ -613,25 +662,9 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
     start = _identification_start(fd, opts, radec, scale_arcsec)
     ident = _identify(fd, det, opts, start)
     notes += list(ident.notes)
-    st = ident.stars
-    rows = np.asarray(st["catalog_row"], int)
-    use = rows >= 0
-    if "ambiguous" in st.colnames:
-        use &= ~np.asarray(st["ambiguous"], bool)
-    identified = st[use]
-    n_matched = int(use.sum())
-    n_excluded = 0
-    if opts.exclude_flags and "flags" in st.colnames:
-        from zenith_astrometry.extraction import FLAGS
-
-        mask = sum(FLAGS[f] for f in opts.exclude_flags)
-        flagged = (np.asarray(st["flags"], int) & mask) > 0
-        n_excluded = int((flagged & use).sum())
-        use &= ~flagged
-    if n_excluded:
-        notes.append(f"{n_excluded} identified star(s) left out of the fit for the flags "
-                     f"{'/'.join(opts.exclude_flags)}")
-    st = st[use]
+    identified, st, n_excluded, more = _usable_stars(ident.stars, opts.exclude_flags)
+    notes += more
+    n_matched = len(identified)
     if len(st) < MIN_STARS:
         raise SolveError(f"{path}: only {len(st)} usable star(s) identified "
                          f"({n_matched} matched, {n_excluded} flagged)")
@@ -644,30 +677,7 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
     sig, note = _star_sigma(st)
     if note:
         notes.append(note)
-    n = len(st)
-    t = Table()
-    t["id"] = np.asarray(sub["id"]).astype(str)
-    t["frame"] = np.full(n, key)
-    t["rotation"] = np.full(n, float(fd.rotation_deg))
-    t["x"] = np.asarray(st["x"], float)
-    t["y"] = np.asarray(st["y"], float)
-    t["sigma"] = sig
-    for c in ("sigma_x", "sigma_y", "flux", "snr"):
-        if c in st.colnames:
-            t[c] = np.asarray(st[c], float)
-    t["lon"] = np.asarray(app["lon"], float)
-    t["lat"] = np.asarray(app["lat"], float)
-    t["ra"] = np.asarray(app["ra"], float)
-    t["dec"] = np.asarray(app["dec"], float)
-    t["ra_cat"] = np.asarray(sub["ra"], float)
-    t["dec_cat"] = np.asarray(sub["dec"], float)
-    for c in ("pmra", "pmdec", "mag", "b_v", "bp_rp"):   # colours: the quality plots
-        if c in sub.colnames:
-            t[c] = np.asarray(sub[c], float)
-    t["tilt_x"] = np.full(n, float(fd.tilt_x_arcsec) if fd.has_tiltmeter else 0.0)
-    t["tilt_y"] = np.full(n, float(fd.tilt_y_arcsec) if fd.has_tiltmeter else 0.0)
-    t["source_index"] = np.asarray(st["source_index"], int) if "source_index" in st.colnames \
-        else np.arange(n)
+    t = _star_table(st, sub, app, fd, key, sig)
     shape = tuple(int(v) for v in fd.shape)
     if keep_data is None:
         keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
@@ -676,10 +686,8 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
         fd.saturated = None
     ident_doc = {"start": ident.start, "n_reference": int(ident.n_reference),
                  "rms_px": float(ident.rms_px), "n_unmatched": int(ident.n_unmatched),
-                 "n_ambiguous": int(ident.n_ambiguous)}
-    for k in ("log_odds", "log_odds_threshold", "decision", "n_trials"):
-        if hasattr(ident, k):
-            ident_doc[k] = getattr(ident, k)
+                 "n_ambiguous": int(ident.n_ambiguous),
+                 "decision": dict(getattr(ident, "decision", {}) or {})}
     return FrameStars(path=path, key=key, stars=t, frame=fd, detections=det,
                       identified=identified, shape=shape, refraction=refr,
                       refraction_source=refr_source, n_detected=len(det),
@@ -983,41 +991,20 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
     """
     from astropy.table import vstack
 
-    from zenith_astrometry.apparent import iers_version
-    from zenith_astrometry.camera import FrameState
-    from zenith_astrometry.solver import fit_cycle, fit_frame
+    from zenith_astrometry.solver import fit_cycle
     from zenith_astrometry.tiltcal import budget_table
 
     opts = as_options(options)
     skipped = list(skipped)
-    frames = list(frames)
+    frames = _unique_keys(list(frames))
     if not frames:
         raise SolveError("no frame of the cycle could be read and identified" + (
             ": " + "; ".join(f"{os.path.basename(s['file'])}: {s['reason']}"
                              for s in skipped[:3]) if skipped else ""))
-    keys = [f.key for f in frames]
-    if len(set(keys)) != len(keys):
-        for i, f in enumerate(frames):
-            if keys.count(f.key) > 1:
-                f.key = f"{i}:{f.key}"
-                f.stars["frame"] = f.key
-    model0, geodetic, notes = _nominal_model(frames, opts)
     solver_kw = {"floor": opts.floor, **opts.solver}
     if opts.screen and len(frames) > 1:
-        kept = []
-        for fs in frames:
-            try:
-                fit_frame(fs.stars, model0, per_frame=False,
-                          **{k: v for k, v in solver_kw.items() if k != "floor"})
-            except ZenithError as exc:
-                log.warning("%s skipped: cannot be fitted: %s", fs.path, exc)
-                skipped.append({"file": fs.path, "reason": f"cannot be fitted: {exc}"})
-                continue
-            kept.append(fs)
-        frames = kept
-        if not frames:
-            raise SolveError("no frame of the cycle could be fitted")
-        model0, geodetic, notes = _nominal_model(frames, opts)
+        frames = _screen(frames, opts, solver_kw, skipped)
+    model0, geodetic, notes = _nominal_model(frames, opts)
     table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
     frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path}
                   for fs in frames}
@@ -1033,32 +1020,78 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
         except ZenithError as exc:
             log.warning("TAN comparison not available: %s", exc)
             notes.append(f"TAN comparison not available: {exc}")
+    result = CycleResult(solution=sol, frames=[], tan=tan, stars=table, skipped=skipped,
+                         provenance=_provenance(frames, opts), options=opts, notes=notes)
+    result.frames = _frame_results(result, frames)
+    return result
+
+
+def _unique_keys(frames):
+    """Frames of one cycle with the same key (file name) get their index as a prefix."""
+    keys = [f.key for f in frames]
+    if len(set(keys)) != len(keys):
+        for i, f in enumerate(frames):
+            if keys.count(f.key) > 1:
+                f.key = f"{i}:{f.key}"
+                f.stars["frame"] = f.key
+    return frames
+
+
+def _screen(frames, opts, solver_kw, skipped):
+    """Fit every frame on its own; those that cannot be fitted (a misidentification, too
+    few stars) are skipped with the reason (appended to ``skipped``)."""
+    from zenith_astrometry.solver import fit_frame
+
+    model0, _, _ = _nominal_model(frames, opts)
+    kept = []
+    for fs in frames:
+        try:
+            fit_frame(fs.stars, model0, per_frame=False,
+                      **{k: v for k, v in solver_kw.items() if k != "floor"})
+        except ZenithError as exc:
+            log.warning("%s skipped: cannot be fitted: %s", fs.path, exc)
+            skipped.append({"file": fs.path, "reason": f"cannot be fitted: {exc}"})
+            continue
+        kept.append(fs)
+    if not kept:
+        raise SolveError("no frame of the cycle could be fitted")
+    return kept
+
+
+def _provenance(frames, opts) -> dict:
+    from zenith_astrometry.apparent import iers_version
+
     c0, a0 = frames[0].catalog_meta, frames[0].apparent_meta
     iers = iers_version()
-    provenance = {
+    return {
         "catalog_source": c0.get("source"), "catalog_release": c0.get("release"),
         "catalog_epoch": c0.get("epoch"),
         "iers_table_version": f"{iers.get('package')}; {iers.get('table')}", "iers": iers,
         "apparent_frame": a0.get("frame"), "config": opts.config_path,
         "refraction_sources": sorted({fs.refraction_source for fs in frames}),
     }
-    result = CycleResult(solution=sol, frames=[], tan=tan, stars=table, skipped=skipped,
-                         provenance=provenance, options=opts, notes=notes)
+
+
+def _frame_results(result: CycleResult, frames) -> list:
+    """One :class:`FrameResult` per frame: its rows of the residual table (in the input
+    order of the star table), its FrameState, its report."""
+    from zenith_astrometry.camera import FrameState
+
+    sol = result.solution
     res = sol.residuals
-    start = 0
-    by_key = {str(f.key): f for f in sol.frames}
+    index = {str(f.key): k for k, f in enumerate(sol.frames)}
+    out, start = [], 0
     for fs in frames:
         n = len(fs.stars)
-        rows = res[start:start + n]
+        stars = res[start:start + n].copy()
         start += n
-        fsol = by_key[str(fs.key)]
-        idx = next(k for k, f in enumerate(sol.frames) if str(f.key) == str(fs.key))
+        idx = index[str(fs.key)]
+        fsol = sol.frames[idx]
         fd = fs.frame
         state = FrameState(rotation_deg=float(fd.rotation_deg),
                            dbeta_arcsec=float(fsol.dbeta_arcsec),
                            tilt_x_arcsec=float(fd.tilt_x_arcsec or 0.0),
                            tilt_y_arcsec=float(fd.tilt_y_arcsec or 0.0))
-        stars = rows.copy()
         stars["source_index"] = np.asarray(fs.stars["source_index"], int)
         stars["catalog_id"] = np.asarray(fs.stars["id"]).astype(str)
         stars["ra_deg"] = np.asarray(fs.stars["ra"], float)
@@ -1068,11 +1101,11 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
                        "rms_px": float(fsol.rms_px), "lat_deg": fsol.lat_deg,
                        "lon_deg": fsol.lon_deg, "sigma_lat_arcsec": fsol.sigma_lat_arcsec,
                        "sigma_lon_arcsec": fsol.sigma_lon_arcsec,
-                       "notes": list(fs.notes) + notes})
-        result.frames.append(FrameResult(name=fs.path, key=fs.key, stars=stars, model=sol.model,
-                                         frame_state=state, refraction=fs.refraction,
-                                         report=report, prepared=fs, index=idx, cycle=result))
-    return result
+                       "notes": list(fs.notes) + list(result.notes)})
+        out.append(FrameResult(name=fs.path, key=fs.key, stars=stars, model=sol.model,
+                               frame_state=state, refraction=fs.refraction, report=report,
+                               prepared=fs, index=idx, cycle=result))
+    return out
 
 
 # ============================================================================================
