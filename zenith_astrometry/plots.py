@@ -9,7 +9,9 @@ Two layers, so that a plot can be checked against the numbers it shows:
 * **figures** (matplotlib, Agg, written atomically through :mod:`zenith_astrometry.atomic`):
   :func:`plot_quality` (the SCAMP-style check-plots), :func:`plot_residual_quiver`,
   :func:`plot_fix_per_frame`, :func:`plot_cycle` (all plots of one cycle) and
-  :func:`plot_dov_time_series` (ξ, η per cycle over a campaign).
+  :func:`plot_dov_time_series` (ξ, η per cycle over a campaign); and the figures of the
+  other commands: :func:`plot_identification` (``identify --plot``), :func:`plot_error_field`
+  (``errors``), :func:`plot_star_chart` (``stars --plot``).
 
 Conventions: pixels 0-based with x the column, the centre of the first pixel at (0, 0), so
 a sensor of width W spans x ∈ [−0.5, W − 0.5]; residuals are observed − model (px); the
@@ -36,11 +38,12 @@ __all__ = [
     "pixel_phase",
     "plot_cycle",
     "plot_dov_time_series",
-    "plot_error_quiver",
+    "plot_error_field",
     "plot_fix_per_frame",
+    "plot_identification",
     "plot_quality",
     "plot_residual_quiver",
-    "plot_zenith_stars",
+    "plot_star_chart",
     "quality_statistics",
 ]
 
@@ -96,9 +99,10 @@ def binned_map(x, y, dx, dy, width, height, nbins=None, min_count: int = 3) -> d
     -------
     dict with ``x_edges`` (nx + 1), ``y_edges`` (ny + 1), ``x_centres``, ``y_centres`` and
     (ny, nx) arrays ``count``, ``mean_dx``, ``mean_dy``, ``sem_dx``, ``sem_dy`` (row = y);
-    ``chi2``, ``dof``: Σ (mean/sem)² over the cells with ≥ ``min_count`` stars and its
-    number of terms (two per cell): about ``dof`` when the residuals have no pattern over
-    the sensor.
+    ``chi2``, ``dof``: Σ n·mean²/s² over the cells with ≥ ``min_count`` stars (s² the
+    per-axis variance of all the residuals about zero, pooled over the sensor, so that the
+    statistic is χ²-distributed with ``dof`` = two terms per cell when the residuals have no
+    pattern; a per-cell s would inflate it by ν/(ν − 2) for ν + 1 stars per cell).
     """
     x, y = np.asarray(x, float), np.asarray(y, float)
     dx, dy = np.asarray(dx, float), np.asarray(dy, float)
@@ -121,9 +125,12 @@ def binned_map(x, y, dx, dy, width, height, nbins=None, min_count: int = 3) -> d
         if key != "count":
             v[few] = np.nan
         out[key] = v.reshape(ny, nx)
-    good = ~few & np.isfinite(st["sem_dx"]) & (st["sem_dx"] > 0) & (st["sem_dy"] > 0)
-    chi2 = float(np.sum((st["mean_dx"][good] / st["sem_dx"][good]) ** 2
-                        + (st["mean_dy"][good] / st["sem_dy"][good]) ** 2))
+    good = ~few
+    s2x = float(np.mean(dx * dx)) if n else 1.0
+    s2y = float(np.mean(dy * dy)) if n else 1.0
+    c = st["count"][good]
+    chi2 = float(np.sum(c * st["mean_dx"][good] ** 2) / max(s2x, 1e-300)
+                 + np.sum(c * st["mean_dy"][good] ** 2) / max(s2y, 1e-300))
     out["chi2"] = chi2
     out["dof"] = int(2 * good.sum())
     return out
@@ -316,7 +323,8 @@ def plot_quality(residuals, out_dir, width, height, prefix: str = "quality_",
     ax.set_xlabel("x (px, 0-based column)")
     ax.set_ylabel("y (px)")
     ax.set_title(f"mean residual per cell ({st['n_stars']} stars; blue: count); "
-                 f"χ² = {m['chi2']:.1f} for {m['dof']} terms", fontsize=9)
+                 f"χ² = {m['chi2']:.1f} for {m['dof']} terms (no pattern: "
+                 f"{m['dof']} ± {math.sqrt(2 * max(m['dof'], 1)):.0f})", fontsize=9)
     fig.tight_layout()
     save(fig, "map")
 
@@ -599,22 +607,69 @@ def plot_dov_time_series(table, path: str, reference: dict | None = None) -> Non
 
 
 # --------------------------------------------------------------------------------------------
-# error analysis and zenith star charts
+# figures of the other commands (moved here from identify, commands/errors, commands/stars)
 # --------------------------------------------------------------------------------------------
 
-def _nice(v):
-    """A round arrow length near v (1, 2, 5 × 10ⁿ)."""
+def plot_identification(ident, data, path, title=None, resid_scale=None) -> str:
+    """The identification of one frame: the frame (asinh stretch), detections, identified
+    stars and their TAN-SIP residual vectors (magnified), and the residuals against the
+    distance from the frame centre. ``ident`` is an
+    :class:`zenith_astrometry.identify.Identification`; pixels 0-based, x the column."""
+    plt = _plt()
+    st = ident.stars
+    m = np.array([c is not None for c in st["catalog_id"]])
+    h, w = data.shape
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 5.5),
+                                  gridspec_kw={"width_ratios": [1.6, 1]})
+    lo, hi = np.percentile(data[:: max(1, h // 512), :: max(1, w // 512)], [5, 99.7])
+    ax.imshow(np.arcsinh((data - lo) / max(hi - lo, 1e-9) * 10), origin="lower",
+              cmap="gray", interpolation="nearest")
+    ax.scatter(st["x"][~m], st["y"][~m], s=30, facecolors="none", edgecolors="tab:orange",
+               linewidths=0.7, label=f"unmatched ({int((~m).sum())})")
+    ax.scatter(st["x"][m], st["y"][m], s=40, facecolors="none", edgecolors="tab:cyan",
+               linewidths=0.9, label=f"identified ({int(m.sum())})")
+    rx, ry = np.asarray(st["resid_x"][m], float), np.asarray(st["resid_y"][m], float)
+    if resid_scale is None:
+        rr = np.hypot(rx, ry)
+        resid_scale = 0.05 * max(w, h) / max(float(np.percentile(rr, 90)) if len(rr) else 1,
+                                             1e-3)
+    ax.quiver(st["x"][m], st["y"][m], rx * resid_scale, ry * resid_scale, angles="xy",
+              scale_units="xy", scale=1, color="tab:red", width=0.002,
+              label=f"residual × {resid_scale:.0f}")
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(-0.5, h - 0.5)
+    ax.set_xlabel("x (px, 0-based)")
+    ax.set_ylabel("y (px, 0-based)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title or "identification")
+    r = np.hypot(np.asarray(st["x"][m], float) - (w - 1) / 2,
+                 np.asarray(st["y"][m], float) - (h - 1) / 2)
+    ax2.plot(r, rx, ".", ms=4, label="x residual")
+    ax2.plot(r, ry, ".", ms=4, label="y residual")
+    ax2.axhline(0, color="k", lw=0.5)
+    ax2.set_xlabel("distance from the frame centre (px)")
+    ax2.set_ylabel("TAN-SIP residual (px)")
+    ax2.set_title(f"rms {ident.rms_px:.3f} px, {ident.n_matched} stars")
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    atomic.savefig(fig, path)
+    return path
+
+
+def _nice_step(v: float) -> float:
+    """A round arrow-key length (1, 2 or 5 × 10ⁿ) not above ``v``."""
     if not np.isfinite(v) or v <= 0:
         return 1.0
-    e = np.floor(np.log10(v))
+    e = math.floor(math.log10(v))
     for m in (5.0, 2.0, 1.0):
         if m * 10**e <= v:
             return m * 10**e
     return 10**e
 
 
-def plot_error_quiver(model, result, path) -> str:
-    """One PNG of a case's displacement field over the sensor (arrows exaggerated).
+def plot_error_field(model, result, path) -> str:
+    """One PNG of an error case's displacement field over the sensor (``errors`` command;
+    ``result`` an :class:`zenith_astrometry.error_analysis` case result), arrows exaggerated.
 
     Panels: (a) position 0; (b) all positions overlaid, colour = position; (c) all
     positions with each position's mean displacement removed (the per-frame fluctuation).
@@ -636,25 +691,25 @@ def plot_error_quiver(model, result, path) -> str:
         ("(c) all positions, mean of each position removed", r.x, r.y, dxm, dym, r.position),
     ]
     fig, axes = plt.subplots(1, 3, figsize=(18, 6.8), constrained_layout=True)
-    for ax, (title, x, y, u, v, col) in zip(axes, panels):
+    for ax, (title, x, y, u, v, col) in zip(axes, panels, strict=True):
         mag = np.hypot(u, v)
         top = float(np.max(mag)) if mag.size else 0.0
+        ax.plot([model.xc], [model.yc], "r+", ms=14, mew=2)
+        ax.set_xlim(-0.5, model.width - 0.5)
+        ax.set_ylim(-0.5, model.height - 0.5)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (px, 0-based column)")
+        ax.set_ylabel("y (px)")
         if top < 1e-9:
-            # Nothing to draw: an exactly uniform field has no residual.
+            # nothing to draw: an exactly uniform field has no residual
             ax.plot(x, y, ".", ms=2, color="0.6")
             ax.text(0.5, 0.5, "|d| < 1e-9 px everywhere\n(an exactly uniform shift)",
                     transform=ax.transAxes, ha="center", va="center", fontsize=12)
-            ax.plot([model.xc], [model.yc], "r+", ms=14, mew=2)
-            ax.set_xlim(-0.5, model.width - 0.5)
-            ax.set_ylim(-0.5, model.height - 0.5)
-            ax.set_aspect("equal")
-            ax.set_xlabel("x (px, 0-based column)")
-            ax.set_ylabel("y (px)")
             ax.set_title(f"{title}\nlargest |d| = {top:.1e} px", fontsize=10)
             continue
-        key = _nice(top)
-        # The longest arrow spans 10 % of the sensor width.
-        scale = top / (0.10 * model.width) if top > 0 else 1.0
+        key = _nice_step(top)
+        # the longest arrow spans 10 % of the sensor width
+        scale = top / (0.10 * model.width)
         if isinstance(col, str):
             q = ax.quiver(x, y, u, v, color=col, angles="xy", scale_units="xy", scale=scale,
                           width=0.003)
@@ -662,12 +717,6 @@ def plot_error_quiver(model, result, path) -> str:
             q = ax.quiver(x, y, u, v, col, cmap="viridis", angles="xy", scale_units="xy",
                           scale=scale, width=0.003)
         ax.quiverkey(q, 0.80, -0.11, key, f"{key:g} px", labelpos="E", coordinates="axes")
-        ax.plot([model.xc], [model.yc], "r+", ms=14, mew=2)
-        ax.set_xlim(-0.5, model.width - 0.5)
-        ax.set_ylim(-0.5, model.height - 0.5)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x (px, 0-based column)")
-        ax.set_ylabel("y (px)")
         ax.set_title(f"{title}\nlargest |d| = {top:.3g} px, arrows ×{1 / scale:.3g}",
                      fontsize=10)
     st = r.stats()
@@ -679,16 +728,16 @@ def plot_error_quiver(model, result, path) -> str:
     return path
 
 
-def plot_zenith_stars(ap, zenith, radius, path, doc) -> str:
-    """Chart of the stars about the geodetic zenith, gnomonic, sky view (north up, east
-    left), written atomically as PNG; returns the path. ``ap``: apparent places (``lon``,
-    ``lat``, ``mag``); ``zenith``: ``lon_deg``, ``lat_deg``; ``radius`` deg."""
-    from zenith_astrometry.camera import gnomonic_standard
-
+def plot_star_chart(ap, zenith, radius, path, doc) -> str:
+    """Chart of the stars about the geodetic zenith (``stars`` command), gnomonic, sky view
+    (north up, east left); ``ap`` has ``lon``, ``lat`` (deg, Earth-fixed) and ``mag``."""
     plt = _plt()
-    xi, eta = gnomonic_standard(np.asarray(ap["lon"], float), np.asarray(ap["lat"], float),
-                                zenith["lon_deg"], zenith["lat_deg"])
-    xi, eta = np.degrees(xi), np.degrees(eta)
+    lon0, lat0 = np.radians(zenith["lon_deg"]), np.radians(zenith["lat_deg"])
+    lon, lat = np.radians(np.asarray(ap["lon"])), np.radians(np.asarray(ap["lat"]))
+    cosc = np.sin(lat0) * np.sin(lat) + np.cos(lat0) * np.cos(lat) * np.cos(lon - lon0)
+    xi = np.degrees(np.cos(lat) * np.sin(lon - lon0) / cosc)
+    eta = np.degrees((np.cos(lat0) * np.sin(lat) - np.sin(lat0) * np.cos(lat)
+                      * np.cos(lon - lon0)) / cosc)
     mag = np.asarray(ap["mag"], dtype=float)
     size = 4.0 * np.clip(11.5 - mag, 0.3, 12.0) ** 1.6
     fig, ax = plt.subplots(figsize=(6.5, 6.5))

@@ -187,9 +187,16 @@ def print_tables(results, bounds, field_, rows, out=None) -> None:
       "paper's set-up)\n")
 
 
+def quiver_plot(model, result, path) -> None:
+    """One PNG of a case's displacement field: :func:`zenith_astrometry.plots.plot_error_field`
+    (kept here as an alias for one release)."""
+    from zenith_astrometry import plots
+
+    plots.plot_error_field(model, result, path)
+
+
 def run(args) -> int:
     from zenith_astrometry import error_analysis as ea
-    from zenith_astrometry import plots as plotting
     from zenith_astrometry.atomic import json_text
     from zenith_astrometry.commands import emit_json, progress
     from zenith_astrometry.exceptions import InputError
@@ -227,7 +234,7 @@ def run(args) -> int:
         os.makedirs(args.out, exist_ok=True)
         for r in results:
             path = os.path.join(args.out, f"errors_{r.case.name}.png")
-            plotting.plot_error_quiver(model, r, path)
+            quiver_plot(model, r, path)
             plots.append(path)
         log.info("wrote %d quiver plots into %s", len(plots), args.out)
     doc = build_document(model, field_, results, bounds, plots)

@@ -73,7 +73,6 @@ def run(args) -> int:
     site = parse_site(args.site)
     time = parse_time(args.time)
     refr = parse_refraction(args.refraction)
-    from zenith_astrometry import plots
     from zenith_astrometry.apparent import zenith_stars
 
     ap = zenith_stars(site, time, args.radius, args.mag_limit, args.frame, refr, args.store)
@@ -99,7 +98,7 @@ def run(args) -> int:
                                                "mag_limit", "store")},
     }
     if args.plot:
-        doc["plot"] = plots.plot_zenith_stars(ap, zenith, args.radius, args.plot, doc)
+        doc["plot"] = plot_stars(ap, zenith, args.radius, args.plot, doc)
     if args.json:
         emit_json(doc)
         return 0
@@ -112,3 +111,11 @@ def run(args) -> int:
         print(f"{s['id']:>20s} {s['mag']:6.2f} ra {s['ra_deg']:11.6f} dec {s['dec_deg']:+10.6f}"
               f"  L {s['lon_deg']:+11.6f} B {s['lat_deg']:+10.6f}")
     return 0
+
+
+def plot_stars(ap, zenith, radius, path, doc) -> str:
+    """Chart of the stars about the geodetic zenith: :func:`zenith_astrometry.plots.
+    plot_star_chart` (kept here as an alias for one release)."""
+    from zenith_astrometry import plots
+
+    return plots.plot_star_chart(ap, zenith, radius, path, doc)
