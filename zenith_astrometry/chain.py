@@ -296,6 +296,7 @@ class FrameStars:
     source: str = "extraction"
     instrument: dict = field(default_factory=dict)
     station: object = None     # the register's Station (zenith_astrometry.stations) or None
+    excluded: dict = field(default_factory=dict)   # stars left out of the fit, by flag
 
     @property
     def name(self) -> str:
@@ -583,18 +584,25 @@ def _usable_stars(st, exclude_flags):
     if "ambiguous" in st.colnames:
         use &= ~np.asarray(st["ambiguous"], bool)
     identified = st[use]
-    n_excluded, notes = 0, []
+    n_excluded, notes, by_reason = 0, [], {}
     if exclude_flags and "flags" in st.colnames:
         from zenith_astrometry.extraction import FLAGS
 
+        flags = np.asarray(st["flags"], int)
         mask = sum(FLAGS[f] for f in exclude_flags)
-        flagged = (np.asarray(st["flags"], int) & mask) > 0
+        flagged = (flags & mask) > 0
         n_excluded = int((flagged & use).sum())
+        left = flagged & use
+        for name in exclude_flags:          # each star counted under its first reason
+            hit = left & ((flags & FLAGS[name]) > 0)
+            if hit.any():
+                by_reason[name] = int(hit.sum())
+            left &= ~hit
         use &= ~flagged
     if n_excluded:
         notes.append(f"{n_excluded} identified star(s) left out of the fit for the flags "
                      f"{'/'.join(exclude_flags)}")
-    return identified, st[use], n_excluded, notes
+    return identified, st[use], n_excluded, notes, by_reason
 
 
 def _star_table(st, sub, app, fd, key, sig):
@@ -674,7 +682,8 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
     start = _identification_start(fd, opts, radec, scale_arcsec)
     ident = _identify(fd, det, opts, start)
     notes += list(ident.notes)
-    identified, st, n_excluded, more = _usable_stars(ident.stars, opts.exclude_flags)
+    identified, st, n_excluded, more, by_reason = _usable_stars(ident.stars,
+                                                                 opts.exclude_flags)
     notes += more
     n_matched = len(identified)
     if len(st) < MIN_STARS:
@@ -706,7 +715,8 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
                       n_matched=n_matched, n_excluded=n_excluded,
                       catalog_meta={k: cat.meta.get(k) for k in ("source", "release", "epoch")},
                       apparent_meta=dict(app.meta), identification=ident_doc, notes=notes,
-                      source=src, instrument=opts.instrument, station=station)
+                      source=src, instrument=opts.instrument, station=station,
+                      excluded=by_reason)
 
 
 def _reduce_job(job):
@@ -1042,8 +1052,8 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
         frames = _screen(frames, opts, solver_kw, skipped)
     model0, geodetic, notes = _nominal_model(frames, opts)
     table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
-    frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path}
-                  for fs in frames}
+    frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path,
+                           "excluded": dict(fs.excluded)} for fs in frames}
     sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info,
                     budget=budget_table(opts.instrument), **solver_kw)
     tan = None
