@@ -129,7 +129,8 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
     frames : list of frames (anything :func:`as_frame` takes) or :class:`PreparedFrame`.
     sources : None, or one source file / table per frame.
     compare_tan : run the standard TAN / TAN-SIP comparison fits and the TAN-based fix.
-    Other parameters as in :func:`solve_frame`.
+    header, one_based, instrument, name, radec, scale_arcsec, sip_order, solver_options
+        As in :func:`solve_frame` (and the further keyword arguments).
 
     Returns
     -------
