@@ -228,9 +228,9 @@ def _build_schema() -> dict[str, dict[str, Key]]:
             "method": Key("choice", "", "sep", "extraction engine", ("sep", "photutils")),
             "mag_limit": Key("number", "mag", "the store's", "catalogue magnitude limit"),
             "store": Key("string", "", "the default store", "catalogue store folder"),
-            "refraction": Key("refraction", "", "header",
-                              "normal refraction from the header's meteorology, none, or "
-                              "given values"),
+            "refraction": Key("refraction", "", "auto",
+                              "auto: header weather, else [defaults], else a standard "
+                              "atmosphere; off; or given values"),
             "apparent_frame": Key("choice", "", "itrs", "itrs or gast", ("itrs", "gast")),
             "tan": Key("boolean", "", True, "run the TAN comparison"),
             "sip_order": Key("integer", "", 3, "order of the TAN-SIP primary WCS"),
