@@ -1103,7 +1103,7 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
                    site=None, time=None, camera=None, rotation_deg=0.0, catalog=None,
                    store=None, mag_limit=None, epoch=None, sip_order=None,
                    scale_tolerance=0.03, n_det=30, search_radius_deg=None,
-                   scale_range=None) -> Identification:
+                   scale_range=None, predict=True) -> Identification:
     """Identify the detections of one frame against the catalogue.
 
     Exactly one start: ``radec`` (ICRS deg) with ``scale_arcsec``; or ``wcs_hint`` (an
@@ -1127,6 +1127,8 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         the hint (default a quarter of the field width); beyond half the field diagonal
         the search is tiled (gnomonic projections about a grid of centres, every tile's
         candidates counted as trials).
+    predict : with the site start, identify by prediction first
+        (:func:`zenith_astrometry.predict.match_predicted`); False: pattern matching only.
 
     Returns
     -------
@@ -1259,13 +1261,30 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         if k:
             notes.append(f"{k} detection(s) rejected as {what.replace('_', ' ')}s "
                          "(not paired)")
-    res = match_reference(dxy[use], planes if len(planes) > 1 else planes[0], shape,
-                          scale_range=scale_range, max_offset=max_offset,
-                          n_det=n_det, n_ref=n_ref,
-                          det_sigma=None if dsig is None else dsig[use],
-                          det_flux=np.asarray(det["flux"], float)[use],
-                          ref_mag=[mag_all[r] for r in plane_rows] if len(planes) > 1
-                          else mag_all[plane_rows[0]])
+    res = None
+    if start == "site" and predict:
+        # the zenith-camera case: nearest neighbour to the predicted pixels, the same odds
+        # and refinement (zenith_astrometry.predict); pattern matching only if it fails
+        from zenith_astrometry.matching import Transform
+        from zenith_astrometry.predict import match_predicted
+
+        try:
+            res = match_predicted(dxy[use], planes[0], shape,
+                                  det_sigma=None if dsig is None else dsig[use],
+                                  det_flux=np.asarray(det["flux"], float)[use],
+                                  ref_mag=mag_all[plane_rows[0]],
+                                  transform=Transform(1.0 + 0j,
+                                                      -((w - 1) / 2 + 1j * (h - 1) / 2), 1))
+        except SolveError as exc:
+            notes.append(f"{exc}; pattern matching instead")
+    if res is None:
+        res = match_reference(dxy[use], planes if len(planes) > 1 else planes[0], shape,
+                              scale_range=scale_range, max_offset=max_offset,
+                              n_det=n_det, n_ref=n_ref,
+                              det_sigma=None if dsig is None else dsig[use],
+                              det_flux=np.asarray(det["flux"], float)[use],
+                              ref_mag=[mag_all[r] for r in plane_rows] if len(planes) > 1
+                              else mag_all[plane_rows[0]])
     ordr = plane_rows[res.plane]
     rxy = planes[res.plane]
     ra, dec, mag, ids = ra_all[ordr], dec_all[ordr], mag_all[ordr], ids_all[ordr]

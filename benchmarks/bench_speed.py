@@ -1,0 +1,284 @@
+"""A cycle at the pixel floor: `reduce` against a floor process and `solve-field`, one run.
+
+    nice -n 10 python benchmarks/bench_speed.py [--workdir /tmp/zenith_bench_speed]
+        [--frames 8 16] [--size 4096] [--seed 1] [--solve-field-frames 2]
+        [--reduce-args "--workers 2"] [--compare BEFORE_fix.json] [--watch 8]
+
+1. Simulates (once; kept in the work folder) a 16-frame `paper` cycle (docs/simulator.md,
+   4096², catalogue stars from the store; `--synthetic-stars` without one).
+2. For each N of ``--frames``, the first N frames (N = 8: the clockwise positions):
+   * ``reduce``: ``python -m zenith_astrometry reduce FRAMES --out DIR --no-progress --json``
+     in a subprocess (all its outputs written);
+   * the floor: a subprocess that only reads the same frames (astropy.io.fits) and runs
+     sep's background (``sep.Background``, subtracted) and ``sep.extract`` (its default
+     3×3 filter, 1.5 σ of the global rms) on each, serially;
+   and their wall time, the peak RSS of the largest process of the tree and the peak of the
+   summed RSS of the tree (psutil, sampled every 20 ms), and the ratio reduce / floor.
+3. ``solve-field`` (astrometry.net, where installed) with position and scale hints (the
+   header's zenith at mid-exposure, radius 2°, 2.9–3.3″/px; ``--downsample 2``: without
+   it solve-field's own source list of these frames, with their hot pixels and 1-px stars,
+   forms no quads within 300 s) on the first
+   ``--solve-field-frames`` frames: wall time per frame, against reduce's per frame.
+4. Linearity: the per-frame cost of reduce between N = 8 and N = 16.
+5. ``--watch N``: ``zenith-astrometry watch`` on a folder fed with the first N frames, one
+   every ``--cadence`` seconds (each file written in 4 pieces, 0.1 s apart): per frame
+   the latency of the per-frame work (read, extraction, identification, apparent places;
+   from the frame seen complete) and of the cycle re-fit with the running outputs, and
+   the final fix against reduce's over the same frames.
+6. ``--compare``: the station fix of the 16-frame reduce against another ``fix.json`` of the
+   same frames (e.g. the chain before the speed work): differences in units of σ.
+
+The goals (issue 12): reduce ≤ 1.5 × the floor; peak RSS of one process ≤ 3 frames + 300 MiB
+(≈ 490 MiB for 4096² 16-bit frames read as float64); ≥ 5 × faster than solve-field per
+frame; cost linear in frames. Figures go into docs/benchmarks.md with the machine and the
+load average (printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import math
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.abspath(os.path.join(HERE, ".."))
+
+FLOOR = r"""
+import sys, numpy as np, sep
+from astropy.io import fits
+sep.set_extract_pixstack(2_000_000)
+n = 0
+for path in sys.argv[1:]:
+    data = fits.getdata(path).astype(np.float32)
+    bkg = sep.Background(data)
+    bkg.subfrom(data)
+    obj = sep.extract(data, 1.5, err=bkg.globalrms)
+    n += len(obj)
+    del data, bkg
+print(n)
+"""
+
+
+def run_measured(cmd, env=None, cwd=None, stdout_path=None):
+    """Run ``cmd``; return (wall s, peak RSS of one process MiB, peak summed RSS MiB, rc)."""
+    import psutil
+
+    out = open(stdout_path, "w") if stdout_path else subprocess.DEVNULL
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=out, stderr=subprocess.DEVNULL)
+    root = psutil.Process(p.pid)
+    peak_one = peak_sum = 0
+    while p.poll() is None:
+        try:
+            procs = [root, *root.children(recursive=True)]
+            rss = []
+            for q in procs:
+                try:
+                    rss.append(q.memory_info().rss)
+                except (psutil.NoSuchProcess, psutil.AccessDenied):
+                    pass
+            if rss:
+                peak_one = max(peak_one, max(rss))
+                peak_sum = max(peak_sum, sum(rss))
+        except psutil.NoSuchProcess:
+            pass
+        time.sleep(0.02)
+    wall = time.perf_counter() - t0
+    if stdout_path:
+        out.close()
+    mib = 1024.0 * 1024.0
+    return wall, peak_one / mib, peak_sum / mib, p.returncode
+
+
+def simulate(workdir, size, seed, synthetic):
+    sim = os.path.join(workdir, f"sim_{size}_{seed}{'_syn' if synthetic else ''}")
+    frames = sorted(glob.glob(os.path.join(sim, "frame_*.fits")))
+    if len(frames) >= 16:
+        return frames
+    cmd = [sys.executable, "-m", "zenith_astrometry", "simulate", "--scenario", "paper",
+           "--out", sim, "--seed", str(seed), "--positions", "16"]
+    if size != 4096:
+        cmd += ["--size", str(size)]
+    if synthetic:
+        cmd += ["--synthetic-stars"]
+    print(f"simulating the cycle into {sim} ...", file=sys.stderr)
+    subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+    return sorted(glob.glob(os.path.join(sim, "frame_*.fits")))
+
+
+def zenith_hint(path):
+    """(ra, dec) deg of the header's geodetic zenith at mid-exposure (the solve-field hint)."""
+    sys.path.insert(0, ROOT)
+    from zenith_astrometry.apparent import zenith_icrs
+    from zenith_astrometry.frames import read_frame
+
+    fr = read_frame(path)
+    return zenith_icrs(fr.site, fr.time)
+
+
+def solve_field(path, out_dir):
+    ra, dec = zenith_hint(path)
+    cmd = ["solve-field", path, "--overwrite", "--no-plots", "--dir", out_dir,
+           "--scale-units", "arcsecperpix", "--scale-low", "2.9", "--scale-high", "3.3",
+           "--ra", f"{ra:.6f}", "--dec", f"{dec:.6f}", "--radius", "2", "--cpulimit", "300",
+           "--downsample", "2", "--new-fits", "none"]
+    wall, one, tot, rc = run_measured(cmd)
+    solved = os.path.exists(os.path.join(out_dir, os.path.splitext(os.path.basename(path))[0]
+                                         + ".solved"))
+    return wall, one, tot, rc == 0 and solved
+
+
+def bench_watch(frames, args, env, rows):
+    import threading
+
+    inbox = os.path.join(args.workdir, "watch_in")
+    out = os.path.join(args.workdir, "watch_out")
+    for d in (inbox, out):
+        shutil.rmtree(d, ignore_errors=True)
+    os.makedirs(inbox)
+
+    def feed():
+        for f in frames:
+            with open(f, "rb") as fh:
+                data = fh.read()
+            step = len(data) // 4 + 1
+            with open(os.path.join(inbox, os.path.basename(f)), "wb") as fh:
+                for k in range(0, len(data), step):
+                    fh.write(data[k:k + step])
+                    fh.flush()
+                    time.sleep(0.1)
+            time.sleep(args.cadence)
+
+    th = threading.Thread(target=feed)
+    th.start()
+    path = os.path.join(args.workdir, "watch.json")
+    _wall, one, _tot, rc = run_measured(
+        [sys.executable, "-m", "zenith_astrometry", "watch", inbox, "--out", out,
+         "--max-frames", str(len(frames)), "--stable", "0.2", "--poll", "0.1", "--json"],
+        env=env, cwd=args.workdir, stdout_path=path)
+    th.join()
+    with open(path) as fh:
+        doc = json.load(fh)
+    fr = doc["watch"]["frames"]
+    lat = sorted(r["frame_latency_s"] for r in fr)
+    upd = sorted(r["update_latency_s"] for r in fr)
+    print(f"\nwatch ({len(frames)} frames, one every {args.cadence:g} s; exit {rc}, peak RSS "
+          f"{one:.0f} MiB): per-frame work median {lat[len(lat) // 2]:.2f} s, max "
+          f"{lat[-1]:.2f} s; re-fit + outputs median {upd[len(upd) // 2]:.2f} s, max "
+          f"{upd[-1]:.2f} s")
+    n = len(frames)
+    ref = os.path.join(args.workdir, f"reduce_{n}.json")
+    if os.path.exists(ref):
+        with open(ref) as fh:
+            a = json.load(fh)["station"]
+        b = doc["station"]
+        dlat = (b["lat_deg"] - a["lat_deg"]) * 3600
+        dlon = (b["lon_deg"] - a["lon_deg"]) * 3600
+        print(f"  final fix − reduce's ({n} frames): ΔΦ {dlat:+.2e}″, ΔΛ {dlon:+.2e}″")
+
+
+def machine():
+    import platform
+
+    import psutil
+
+    info = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+            "memory_gib": psutil.virtual_memory().total / 2**30,
+            "python": platform.python_version()}
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    info["cpu"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return info
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workdir", default=os.path.join(tempfile.gettempdir(),
+                                                      "zenith_bench_speed"))
+    ap.add_argument("--frames", type=int, nargs="+", default=[8, 16])
+    ap.add_argument("--size", type=int, default=4096)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--synthetic-stars", action="store_true")
+    ap.add_argument("--solve-field-frames", type=int, default=2)
+    ap.add_argument("--reduce-args", default="", help="extra arguments for reduce")
+    ap.add_argument("--compare", help="fix.json of the same 16 frames to compare with")
+    ap.add_argument("--watch", type=int, default=0, metavar="N",
+                    help="feed N frames to `watch` and measure its latencies")
+    ap.add_argument("--cadence", type=float, default=4.0, help="seconds between frames")
+    args = ap.parse_args(argv)
+    os.makedirs(args.workdir, exist_ok=True)
+    frames = simulate(args.workdir, args.size, args.seed, args.synthetic_stars)
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    m = machine()
+    print(f"machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']:.1f} GiB, Python "
+          f"{m['python']}; load average at start {os.getloadavg()}")
+    print(f"frames: {args.size}² paper scenario, seed {args.seed}, {len(frames)} simulated")
+    rows = {}
+    for n in args.frames:
+        sel = frames[:n]
+        out = os.path.join(args.workdir, f"reduce_{n}")
+        shutil.rmtree(out, ignore_errors=True)
+        red = run_measured([sys.executable, "-m", "zenith_astrometry", "reduce", *sel,
+                            "--out", out, "--no-progress", "--json",
+                            *shlex.split(args.reduce_args)], env=env, cwd=args.workdir,
+                           stdout_path=os.path.join(args.workdir, f"reduce_{n}.json"))
+        flo = run_measured([sys.executable, "-c", FLOOR, *sel], env=env, cwd=args.workdir)
+        rows[n] = (red, flo)
+        print(f"\n{n} frames")
+        print(f"  reduce : {red[0]:7.1f} s  {red[0] / n:6.2f} s/frame  peak RSS one process "
+              f"{red[1]:6.0f} MiB, summed {red[2]:6.0f} MiB  (exit {red[3]})")
+        print(f"  floor  : {flo[0]:7.1f} s  {flo[0] / n:6.2f} s/frame  peak RSS one process "
+              f"{flo[1]:6.0f} MiB, summed {flo[2]:6.0f} MiB")
+        print(f"  reduce / floor = {red[0] / flo[0]:.2f} (goal ≤ 1.5)")
+    if len(rows) >= 2:
+        (n1, (r1, _)), (n2, (r2, _)) = sorted(rows.items())[:2]
+        print(f"\nlinearity: {(r2[0] - r1[0]) / (n2 - n1):.2f} s per added frame "
+              f"({n1} → {n2}), {r1[0] / n1:.2f} s/frame at {n1}, {r2[0] / n2:.2f} at {n2}")
+    if args.solve_field_frames and shutil.which("solve-field"):
+        sf_dir = os.path.join(args.workdir, "solve_field")
+        os.makedirs(sf_dir, exist_ok=True)
+        walls = []
+        for path in frames[:args.solve_field_frames]:
+            w, one, _tot, ok = solve_field(path, sf_dir)
+            walls.append(w)
+            print(f"\nsolve-field {os.path.basename(path)}: {w:.1f} s, peak RSS {one:.0f} MiB"
+                  f" ({'solved' if ok else 'NOT solved'})")
+        per = sum(walls) / len(walls)
+        nmax = max(rows)
+        ours = rows[nmax][0][0] / nmax
+        print(f"solve-field {per:.1f} s per frame; reduce {ours:.2f} s per frame "
+              f"({nmax}-frame cycle): {per / ours:.1f}× faster (goal ≥ 5)")
+    elif args.solve_field_frames:
+        print("\nsolve-field: not installed (Debian packages astrometry.net, "
+              "astrometry-data-tycho2-*)")
+    if args.compare and 16 in rows:
+        with open(args.compare) as fh:
+            a = json.load(fh)["station"]
+        with open(os.path.join(args.workdir, "reduce_16.json")) as fh:
+            b = json.load(fh)["station"]
+        c = math.cos(math.radians(a["lat_deg"]))
+        dl = (b["lat_deg"] - a["lat_deg"]) * 3600
+        dn = (b["lon_deg"] - a["lon_deg"]) * 3600 * c
+        print(f"\nfix against {args.compare}: ΔΦ {dl:+.4f}″ ({dl / a['sigma_lat_arcsec']:+.3f} σ), "
+              f"ΔΛ·cos Φ {dn:+.4f}″ ({dn / a['sigma_lon_arcsec']:+.3f} σ)")
+    if args.watch:
+        bench_watch(frames[:args.watch], args, env, rows)
+    print(f"\nload average at end {os.getloadavg()}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
