@@ -123,3 +123,38 @@ def test_watch_command_json(cycle, tmp_path, capsys):
     assert main(["watch", str(tmp_path / "nope"), "--out", str(tmp_path / "o2")]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_watch_takes_the_station_register(cycle, tmp_path, capsys):
+    """`watch --stations` reaches the chain: the frames find their register station (by
+    position), and the fix document names it."""
+    import csv
+
+    from zenith_astrometry import frames as frames_mod
+    from zenith_astrometry.cli import main
+
+    frames, cat = cycle
+    inbox = tmp_path / "inbox"
+    inbox.mkdir()
+    for f in frames[:2]:
+        shutil.copy(f, inbox)
+    cat_path = tmp_path / "cat.ecsv"
+    cat.write(cat_path)
+    site = frames_mod.read_frame(frames[0]).site
+    reg = tmp_path / "stations.csv"
+    with open(reg, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["name", "lat_deg", "lon_deg", "height_m"])
+        w.writerow(["ZEN-1", float(site.lat.deg), float(site.lon.deg),
+                    float(site.height.to_value("m"))])
+    assert main(["watch", str(inbox), "--out", str(tmp_path / "out"), "--catalog",
+                 str(cat_path), "--max-frames", "2", "--stable", "0", "--poll", "0.05",
+                 "--stations", str(reg), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["register_station"]["name"] == "ZEN-1"
+    bad = tmp_path / "bad.csv"
+    bad.write_text("name,lat_deg\nX,95\n")
+    assert main(["watch", str(inbox), "--out", str(tmp_path / "o2"), "--catalog",
+                 str(cat_path), "--max-frames", "2", "--stable", "0", "--poll", "0.05",
+                 "--stations", str(bad)]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

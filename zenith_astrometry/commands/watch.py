@@ -35,6 +35,18 @@ def add_arguments(parser) -> None:
                         "[reduce] tables (docs/cli.md)")
     parser.add_argument("--catalog", metavar="TABLE",
                         help="catalogue-star table (ECSV/FITS) instead of the catalogue store")
+    parser.add_argument("--stations", metavar="FILE",
+                        help="station register (CSV or TOML, docs/deliverables.md): frames "
+                        "take their station by --station, else the STATION keyword, else "
+                        "the entry within 100 m of their OBSGEO")
+    parser.add_argument("--station", metavar="NAME",
+                        help="the register station of every frame")
+    parser.add_argument("--events", metavar="FILE",
+                        help="GNSS event log (CSV: file, utc): mid-exposure times that win "
+                        "over the headers'")
+    parser.add_argument("--tilts", metavar="FILE",
+                        help="tiltmeter series (CSV: utc, tilt_x, tilt_y arcsec), "
+                        "interpolated to each frame's mid-exposure")
     parser.add_argument("--json", action="store_true",
                         help="print the final fix.json document on stdout")
 
@@ -65,7 +77,10 @@ def run(args) -> int:
             cat = Table.read(args.catalog)
         except Exception as exc:
             raise InputError(f"cannot read the catalogue table {args.catalog}: {exc}") from exc
-    opts = ChainOptions.from_config(args.config, catalog=cat, workers=1)
+    from zenith_astrometry.ancillary import FrameInputs
+
+    inputs = FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
+    opts = ChainOptions.from_config(args.config, catalog=cat, workers=1, inputs=inputs)
     res = watch(args.folder, args.out, opts, target_sigma_arcsec=args.target_sigma,
                 max_frames=args.max_frames, idle_timeout_s=args.idle_timeout,
                 poll_s=args.poll, stable_s=args.stable, stop_at_target=args.stop_at_target)
