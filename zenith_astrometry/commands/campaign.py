@@ -13,7 +13,12 @@ import logging
 import os
 import sys
 
-from zenith_astrometry.commands import emit_json, progress
+from zenith_astrometry.commands import (
+    add_frame_input_arguments,
+    emit_json,
+    frame_inputs,
+    progress,
+)
 from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
@@ -37,18 +42,7 @@ def add_arguments(parser):
                         help="a longer gap between frames starts a new cycle "
                              "(default: 5 x the median gap, at least 60 s)")
     parser.add_argument("--config", metavar="FILE", help="instrument TOML file")
-    parser.add_argument("--stations", metavar="FILE",
-                        help="station register (CSV or TOML, docs/deliverables.md): frames "
-                        "take their station by --station, else the STATION keyword, else "
-                        "the entry within 100 m of their OBSGEO")
-    parser.add_argument("--station", metavar="NAME",
-                        help="the register station of every frame")
-    parser.add_argument("--events", metavar="FILE",
-                        help="GNSS event log (CSV: file, utc): mid-exposure times that win "
-                        "over the headers'")
-    parser.add_argument("--tilts", metavar="FILE",
-                        help="tiltmeter series (CSV: utc, tilt_x, tilt_y arcsec), "
-                        "interpolated to each frame's mid-exposure")
+    add_frame_input_arguments(parser)
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
                              "end)")
@@ -83,9 +77,7 @@ def run(args) -> int:
         log.info("cycle %s: %d frames (%s)%s", c.name, len(c.files), c.station,
                  "; " + "; ".join(c.notes) if c.notes else "")
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    from zenith_astrometry.ancillary import FrameInputs
-
-    inputs = FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
+    inputs = frame_inputs(args)
     options = {"prepare": {"instrument": args.config, "keep_data": False, "inputs": inputs}}
     summary = campaign.run_campaign(cycles, args.out, workers=workers,
                                     scheduler=args.scheduler, progress=progress(args),

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import logging
 
+from zenith_astrometry.commands import add_frame_input_arguments
+
 log = logging.getLogger(__name__)
 
 
@@ -23,18 +25,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--catalog", metavar="TABLE",
                         help="catalogue-star table (ECSV/FITS, docs/architecture.md) to use "
                         "instead of the catalogue store")
-    parser.add_argument("--stations", metavar="FILE",
-                        help="station register (CSV or TOML, docs/deliverables.md): frames "
-                        "take their station by --station, else the STATION keyword, else "
-                        "the entry within 100 m of their OBSGEO")
-    parser.add_argument("--station", metavar="NAME",
-                        help="the register station of every frame")
-    parser.add_argument("--events", metavar="FILE",
-                        help="GNSS event log (CSV: file, utc): mid-exposure times that win "
-                        "over the headers'")
-    parser.add_argument("--tilts", metavar="FILE",
-                        help="tiltmeter series (CSV: utc, tilt_x, tilt_y arcsec), "
-                        "interpolated to each frame's mid-exposure")
+    add_frame_input_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
@@ -48,23 +39,16 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     import os
 
-    from zenith_astrometry.commands import emit_json, progress
-    from zenith_astrometry.exceptions import InputError
+    from zenith_astrometry.commands import (
+        emit_json,
+        frame_inputs,
+        progress,
+        read_catalog_table,
+    )
     from zenith_astrometry.reduce import reduce_cycle
 
-    cat = None
-    if args.catalog:
-        from astropy.table import Table
-
-        if not os.path.isfile(args.catalog):
-            raise InputError(f"no such catalogue table: {args.catalog}")
-        try:
-            cat = Table.read(args.catalog)
-        except Exception as exc:
-            raise InputError(f"cannot read the catalogue table {args.catalog}: {exc}") from exc
-    from zenith_astrometry.ancillary import FrameInputs
-
-    inputs = FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
+    cat = read_catalog_table(args.catalog)
+    inputs = frame_inputs(args)
     res = reduce_cycle(args.frames, args.out, args.config, catalog=cat,
                        progress=progress(args), workers=args.workers,
                        overwrite=args.overwrite, inputs=inputs)

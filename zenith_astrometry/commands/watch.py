@@ -12,6 +12,8 @@ them. Progress and the running fix go to stderr; --json prints the final fix.jso
 
 from __future__ import annotations
 
+from zenith_astrometry.commands import add_frame_input_arguments
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("folder", metavar="DIR", help="the folder the camera writes into")
@@ -35,18 +37,7 @@ def add_arguments(parser) -> None:
                         "[reduce] tables (docs/cli.md)")
     parser.add_argument("--catalog", metavar="TABLE",
                         help="catalogue-star table (ECSV/FITS) instead of the catalogue store")
-    parser.add_argument("--stations", metavar="FILE",
-                        help="station register (CSV or TOML, docs/deliverables.md): frames "
-                        "take their station by --station, else the STATION keyword, else "
-                        "the entry within 100 m of their OBSGEO")
-    parser.add_argument("--station", metavar="NAME",
-                        help="the register station of every frame")
-    parser.add_argument("--events", metavar="FILE",
-                        help="GNSS event log (CSV: file, utc): mid-exposure times that win "
-                        "over the headers'")
-    parser.add_argument("--tilts", metavar="FILE",
-                        help="tiltmeter series (CSV: utc, tilt_x, tilt_y arcsec), "
-                        "interpolated to each frame's mid-exposure")
+    add_frame_input_arguments(parser)
     parser.add_argument("--json", action="store_true",
                         help="print the final fix.json document on stdout")
 
@@ -55,7 +46,7 @@ def run(args) -> int:
     import os
 
     from zenith_astrometry.chain import ChainOptions
-    from zenith_astrometry.commands import emit_json
+    from zenith_astrometry.commands import emit_json, frame_inputs, read_catalog_table
     from zenith_astrometry.exceptions import InputError
     from zenith_astrometry.watch import watch
 
@@ -67,19 +58,8 @@ def run(args) -> int:
         v = getattr(args, name)
         if v is not None and not v >= 0:
             raise InputError(f"--{name.replace('_', '-')} must be ≥ 0, not {v}")
-    cat = None
-    if args.catalog:
-        from astropy.table import Table
-
-        if not os.path.isfile(args.catalog):
-            raise InputError(f"no such catalogue table: {args.catalog}")
-        try:
-            cat = Table.read(args.catalog)
-        except Exception as exc:
-            raise InputError(f"cannot read the catalogue table {args.catalog}: {exc}") from exc
-    from zenith_astrometry.ancillary import FrameInputs
-
-    inputs = FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
+    cat = read_catalog_table(args.catalog)
+    inputs = frame_inputs(args)
     opts = ChainOptions.from_config(args.config, catalog=cat, workers=1, inputs=inputs)
     res = watch(args.folder, args.out, opts, target_sigma_arcsec=args.target_sigma,
                 max_frames=args.max_frames, idle_timeout_s=args.idle_timeout,
