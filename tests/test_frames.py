@@ -43,9 +43,13 @@ def test_bitpix_with_bzero_bscale(tmp_path, bitpix):
     path = _write(tmp_path, f"b{bitpix}.fits", [hdu])
     assert fits.getheader(path)["BITPIX"] == bitpix
     fr = read_frame(path)
-    assert fr.data.dtype == np.float64
+    # float32 where it holds the values exactly (≤ 16-bit integers, float32 files)
+    assert fr.data.dtype == (np.float32 if bitpix in (8, 16, -32) else np.float64)
     assert fr.data.shape == PIX.shape
-    np.testing.assert_allclose(fr.data, phys, rtol=1e-6)
+    if bitpix in (8, 16, -32, -64):
+        np.testing.assert_array_equal(fr.data, phys)
+    else:
+        np.testing.assert_allclose(fr.data, phys, rtol=1e-6)
     if bitpix == 16:
         assert fits.getheader(path)["BZERO"] == 32768
         assert fr.saturation == 65535.0

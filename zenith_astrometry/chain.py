@@ -387,13 +387,15 @@ def _header_of(obj):
     return hdr
 
 
-def _detections(fd, opts: ChainOptions, sources, one_based):
-    """Extract (or take) the detections of a frame; returns (table, source description)."""
+def _detections(fd, opts: ChainOptions, sources, one_based, keep_data=True):
+    """Extract (or take) the detections of a frame; returns (table, source description).
+    Without ``keep_data`` the pixels are given up to the extraction (background-subtracted
+    in place, no copy) and dropped after it."""
     from zenith_astrometry import extraction, interop
 
     if sources is None:
         kw = {**opts.instrument.get("extraction", {}), **opts.extract}
-        det = extraction.extract(fd, method=opts.method, **kw)
+        det = extraction.extract(fd, method=opts.method, overwrite=not keep_data, **kw)
         src = "extraction"
     elif isinstance(sources, str | os.PathLike):
         det = interop.read_sources(sources)
@@ -675,7 +677,12 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
     if fd.site is None:
         raise InputError(f"{path}: no station coordinates (OBSGEO-B/L/H, OBSGEO-X/Y/Z or "
                          "SITELAT/SITELONG)")
-    det, src = _detections(fd, opts, sources, one_based)
+    shape = tuple(int(v) for v in fd.shape)
+    if keep_data is None:
+        keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
+    det, src = _detections(fd, opts, sources, one_based, keep_data)
+    if not keep_data:      # the pixels are not needed past the extraction: freed here
+        fd.drop_pixels()
     if len(det) < MIN_STARS:
         raise SolveError(f"{path}: no star detected" if len(det) == 0 else
                          f"{path}: only {len(det)} star(s) detected, {MIN_STARS} needed")
@@ -699,12 +706,6 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
     if note:
         notes.append(note)
     t = _star_table(st, sub, app, fd, key, sig)
-    shape = tuple(int(v) for v in fd.shape)
-    if keep_data is None:
-        keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
-    if not keep_data:
-        fd.data = np.empty((0, 0), dtype=np.float32)
-        fd.saturated = None
     ident_doc = {"start": ident.start, "n_reference": int(ident.n_reference),
                  "rms_px": float(ident.rms_px), "n_unmatched": int(ident.n_unmatched),
                  "n_ambiguous": int(ident.n_ambiguous),

@@ -331,7 +331,7 @@ def _flags_common(n, x, y, sw, shape, seg, sat_mask, nlabels_idx, elong, blended
 
 def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=None,
             saturation=None, saturated=None, gain=None, background_box=64,
-            deblend=True, max_sources=None, detection="auto") -> Table:
+            deblend=True, max_sources=None, detection="auto", overwrite=False) -> Table:
     """Detect stars and measure centroids, fluxes and centroid uncertainties.
 
     Parameters
@@ -365,6 +365,10 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
     detection : {'auto', 'sep', 'measured'}
         sep engine: how the matched-filtered frame is thresholded (module docstring,
         "Detection threshold"); ``meta["detection"]`` says which ran.
+    overwrite : bool
+        The caller gives the pixels up (the chain drops them after extraction): a
+        C-contiguous float32 array is background-subtracted in place, without a copy
+        (sep engine). Otherwise the caller's array is never modified.
 
     Returns
     -------
@@ -398,7 +402,11 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
     if method == "sep":
         # float32 is what sep computes in; one copy, background-subtracted in place (the
         # caller's array is never modified)
-        work = np.array(data, dtype=np.float32, order="C", copy=True)
+        if overwrite and data.dtype == np.float32 and data.flags.c_contiguous and \
+                data.flags.writeable:
+            work = data
+        else:
+            work = np.array(data, dtype=np.float32, order="C", copy=True)
         table, fwhm_f = _extract_sep(work, threshold, fwhm_f, minarea, mask, saturated, gain,
                                      background_box, deblend, est, detection)
         del work
@@ -676,6 +684,11 @@ def _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea, deble
         sub, rms = sub[rows], rms[rows]
         mask = None if mask is None else mask[rows]
         saturated = None if saturated is None else saturated[rows]
+        # only the bright stars' FWHM is read from a band's pilot: sep's own matched
+        # filter finds them whatever the filtered background's offset at the guessed
+        # FWHM (the costlier measured detection is for the table that is kept)
+        if detection == "auto":
+            detection = "sep"
     obj, seg, det_meta = _detect(sub, rms, mask, fwhm, threshold, minarea, deblend,
                                  saturated is not None and bool(np.any(saturated)), box,
                                  detection)

@@ -2,8 +2,10 @@
 
 Conventions (full list in ``docs/frames.md``):
 
-* Pixel arrays are ``float64``, indexed ``data[y, x]``; pixel coordinates are 0-based with x
-  the column and the centre of the first pixel at (0, 0).
+* Pixel arrays are ``float32`` where that holds the values exactly (8- and 16-bit integer
+  images, their sum over colour channels, ``float32`` files: half the memory of a 4096²
+  frame), else ``float64`` (:func:`pixel_dtype`); indexed ``data[y, x]``; pixel
+  coordinates are 0-based with x the column and the centre of the first pixel at (0, 0).
 * FITS: the first HDU holding an image (primary, image extension or tile-compressed), or
   the one named by ``hdu=``. BITPIX 8/16/32/64/−32/−64 with BZERO/BSCALE are applied by
   astropy (unsigned 16-bit images come out as their true values).
@@ -54,7 +56,7 @@ from zenith_astrometry.exceptions import InputError
 log = logging.getLogger(__name__)
 
 __all__ = ["FIELDS", "FrameData", "Tiltmeter", "frame_from_image", "inherit_primary",
-           "load_instrument", "read_frame"]
+           "load_instrument", "pixel_dtype", "read_frame"]
 
 #: GPS time runs behind TAI by a constant 19 s.
 GPS_MINUS_TAI_S = -19.0
@@ -98,7 +100,8 @@ class FrameData:
 
     Attributes
     ----------
-    data : (H, W) float64 array, ``data[y, x]``; 0-based pixels, x the column.
+    data : (H, W) float32 or float64 array (:func:`pixel_dtype`), ``data[y, x]``; 0-based
+        pixels, x the column.
     header : the FITS header (a synthetic one for PNG/TIFF).
     path : the file read.
     time : mid-exposure instant, astropy ``Time`` in the UTC scale, or ``None``.
@@ -144,10 +147,23 @@ class FrameData:
     #: bad pixels of the instrument file's mask (already filled in ``data``), or None
     bad_pixels: np.ndarray | None = field(default=None, repr=False)
 
+    #: (height, width) of pixels given up by :meth:`drop_pixels`
+    dropped_shape: tuple | None = field(default=None, repr=False)
+
     @property
     def shape(self) -> tuple[int, int]:
-        """(height, width) in pixels."""
+        """(height, width) in pixels (also after :meth:`drop_pixels`)."""
+        if self.dropped_shape is not None and self.data.size == 0:
+            return self.dropped_shape
         return self.data.shape
+
+    def drop_pixels(self) -> None:
+        """Free the pixel array and the saturation mask (the metadata and ``shape`` stay):
+        what the chain does after extraction for frames it can re-read."""
+        if self.data.size:
+            self.dropped_shape = tuple(int(v) for v in self.data.shape)
+        self.data = np.empty((0, 0), dtype=np.float32)
+        self.saturated = None
 
     @property
     def has_tiltmeter(self) -> bool:
@@ -418,10 +434,23 @@ def apply_calibration(data, img_cfg, exptime, notes):
 
 # --- pixel data ------------------------------------------------------------------------
 
+def pixel_dtype(dtype, n_summed=1):
+    """The float type a frame's pixels are held in: ``float32`` where it represents the
+    values exactly — integers of at most 16 bits (also summed over up to 3 colour
+    channels: < 2²⁴), floats of at most 32 bits — else ``float64``."""
+    dtype = np.dtype(dtype)
+    if dtype.kind in "uib" and dtype.itemsize <= 2 and n_summed <= 3:
+        return np.float32
+    if dtype.kind == "f" and dtype.itemsize <= 4 and n_summed == 1:
+        return np.float32
+    return np.float64
+
+
 def _combine_channels(arr, channel, path):
-    """(H, W, C) colour image → (H, W) float; alpha dropped. channel: 'sum', 'mean' or int."""
+    """(H, W, C) colour image → (H, W) float (:func:`pixel_dtype`); alpha dropped.
+    channel: 'sum', 'mean' or int."""
     if arr.ndim == 2:
-        return arr.astype(np.float64)
+        return arr.astype(pixel_dtype(arr.dtype))
     if arr.ndim != 3:
         raise InputError(f"{path}: image has {arr.ndim} dimensions, expected 2 or 3")
     nch = arr.shape[2]
@@ -430,9 +459,10 @@ def _combine_channels(arr, channel, path):
         if not 0 <= channel < colour.shape[2]:
             raise InputError(f"{path}: channel {channel} does not exist "
                              f"({colour.shape[2]} colour channels)")
-        return colour[..., channel].astype(np.float64)
+        return colour[..., channel].astype(pixel_dtype(colour.dtype))
     if channel in (None, "sum"):
-        return colour.astype(np.float64).sum(axis=2)
+        dt = pixel_dtype(colour.dtype, colour.shape[2])
+        return colour.astype(dt).sum(axis=2, dtype=dt)
     if channel == "mean":
         return colour.astype(np.float64).mean(axis=2)
     raise InputError(f"channel must be 'sum', 'mean' or a channel index, not {channel!r}")
@@ -786,8 +816,8 @@ def frame_from_image(data, header=None, instrument=None, *, path="frame",
         raise InputError(f"{path}: a frame must be a 2-D image, not {data.ndim}-D")
     if data.dtype.kind not in "fiub":
         raise InputError(f"{path}: the image has a non-numeric type {data.dtype}")
-    if data.dtype.kind != "f":
-        data = data.astype(np.float64)
+    if data.dtype.kind != "f" or data.dtype.itemsize < 4:
+        data = data.astype(pixel_dtype(data.dtype))
     if data.size == 0 or min(data.shape) < 2:
         raise InputError(f"{path}: the image is {' × '.join(map(str, data.shape[::-1]))} "
                          "pixels, too small to be a frame")
@@ -854,7 +884,8 @@ def frame_from_image(data, header=None, instrument=None, *, path="frame",
     if bad is not None and sat is not None:
         sat = sat & ~bad
     frame = FrameData(
-        data=np.ascontiguousarray(data, dtype=np.float64), header=hdr, path=path, time=time,
+        data=np.ascontiguousarray(data, dtype=pixel_dtype(data.dtype)), header=hdr,
+        path=path, time=time,
         exptime=exptime, site=site, focal_mm=focal, pixel_um=pixel,
         rotation_deg=rot if rot is not None else 0.0, tilt_x_arcsec=tx, tilt_y_arcsec=ty,
         pressure_hpa=pres, temperature_c=temp,
