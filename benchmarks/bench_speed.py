@@ -29,9 +29,9 @@
    same frames (e.g. the chain before the speed work): differences in units of σ.
 
 The goals (issue 12): reduce ≤ 1.5 × the floor; peak RSS of one process ≤ 3 frames + 300 MiB
-(≈ 490 MiB for 4096² 16-bit frames read as float64); ≥ 5 × faster than solve-field per
-frame; cost linear in frames. Figures go into docs/benchmarks.md with the machine and the
-load average (printed).
+(≈ 490 MiB for 4096² 16-bit frames as float64), and the sum over the process tree (RSS and
+PSS) reported; ≥ 5 × faster than solve-field per frame; cost linear in frames. Figures go
+into docs/benchmarks.md with the machine and the load average (printed).
 """
 
 from __future__ import annotations
@@ -67,34 +67,50 @@ print(n)
 """
 
 
+#: peak PSS (proportional set size: shared pages divided among the processes sharing
+#: them) summed over the process tree of the last :func:`run_measured`, MiB
+LAST_PSS = {"sum": float("nan")}
+
+
 def run_measured(cmd, env=None, cwd=None, stdout_path=None):
-    """Run ``cmd``; return (wall s, peak RSS of one process MiB, peak summed RSS MiB, rc)."""
+    """Run ``cmd``; return (wall s, peak RSS of one process MiB, peak summed RSS MiB, rc).
+
+    RSS every 20 ms; every 5th sample also the PSS of each process (Linux smaps_rollup),
+    whose summed peak is left in ``LAST_PSS["sum"]``: forked workers share the parent's
+    pages, which the summed RSS counts once per process."""
     import psutil
 
     out = open(stdout_path, "w") if stdout_path else subprocess.DEVNULL
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=out, stderr=subprocess.DEVNULL)
     root = psutil.Process(p.pid)
-    peak_one = peak_sum = 0
+    peak_one = peak_sum = peak_pss = 0
+    k = 0
     while p.poll() is None:
         try:
             procs = [root, *root.children(recursive=True)]
-            rss = []
+            rss, pss = [], []
             for q in procs:
                 try:
                     rss.append(q.memory_info().rss)
+                    if k % 5 == 0:
+                        pss.append(getattr(q.memory_full_info(), "pss", 0))
                 except (psutil.NoSuchProcess, psutil.AccessDenied):
                     pass
             if rss:
                 peak_one = max(peak_one, max(rss))
                 peak_sum = max(peak_sum, sum(rss))
+            if pss:
+                peak_pss = max(peak_pss, sum(pss))
         except psutil.NoSuchProcess:
             pass
+        k += 1
         time.sleep(0.02)
     wall = time.perf_counter() - t0
     if stdout_path:
         out.close()
     mib = 1024.0 * 1024.0
+    LAST_PSS["sum"] = peak_pss / mib if peak_pss else float("nan")
     return wall, peak_one / mib, peak_sum / mib, p.returncode
 
 
@@ -222,6 +238,10 @@ def main(argv=None):
     os.makedirs(args.workdir, exist_ok=True)
     frames = simulate(args.workdir, args.size, args.seed, args.synthetic_stars)
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    # the pre-parsed Earth-orientation table is made once per installation (its first
+    # run); made here, so that every measured run finds it
+    subprocess.run([sys.executable, "-c", "from zenith_astrometry import apparent; "
+                    "apparent.parsed_iers_table()"], env=env, cwd=args.workdir, check=True)
     m = machine()
     print(f"machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']:.1f} GiB, Python "
           f"{m['python']}; load average at start {os.getloadavg()}")
@@ -235,11 +255,13 @@ def main(argv=None):
                             "--out", out, "--no-progress", "--json",
                             *shlex.split(args.reduce_args)], env=env, cwd=args.workdir,
                            stdout_path=os.path.join(args.workdir, f"reduce_{n}.json"))
+        red_pss = LAST_PSS["sum"]
         flo = run_measured([sys.executable, "-c", FLOOR, *sel], env=env, cwd=args.workdir)
         rows[n] = (red, flo)
         print(f"\n{n} frames")
         print(f"  reduce : {red[0]:7.1f} s  {red[0] / n:6.2f} s/frame  peak RSS one process "
-              f"{red[1]:6.0f} MiB, summed {red[2]:6.0f} MiB  (exit {red[3]})")
+              f"{red[1]:6.0f} MiB, summed {red[2]:6.0f} MiB (PSS summed {red_pss:6.0f} MiB)"
+              f"  (exit {red[3]})")
         print(f"  floor  : {flo[0]:7.1f} s  {flo[0] / n:6.2f} s/frame  peak RSS one process "
               f"{flo[1]:6.0f} MiB, summed {flo[2]:6.0f} MiB")
         print(f"  reduce / floor = {red[0] / flo[0]:.2f} (goal ≤ 1.5)")

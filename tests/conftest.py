@@ -12,6 +12,21 @@ iers.conf.auto_max_age = None
 import pytest  # noqa: E402
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _parsed_iers_in_tmp(tmp_path_factory):
+    """The parsed Earth-orientation table (apparent.parsed_iers_table) of the suite and of
+    the commands it runs goes to a tmp folder, not astropy's cache folder."""
+    from zenith_astrometry.apparent import IERS_CACHE_ENV
+
+    old = os.environ.get(IERS_CACHE_ENV)
+    os.environ[IERS_CACHE_ENV] = str(tmp_path_factory.mktemp("iers"))
+    yield
+    if old is None:
+        os.environ.pop(IERS_CACHE_ENV, None)
+    else:
+        os.environ[IERS_CACHE_ENV] = old
+
+
 def _real_data_dir():
     """The real camera frames: $ZENITH_REAL_DATA, <repo>/../shared/data/real, /work/shared."""
     here = os.path.dirname(os.path.abspath(__file__))

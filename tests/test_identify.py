@@ -308,15 +308,18 @@ def test_trails_hot_pixels_and_doubles_are_never_paired():
 
 
 def test_a_planet_is_not_paired_with_a_catalogue_star():
-    """Jupiter on the frame (astropy get_body at the frame time), a catalogue star 1 px from
-    it: the bright detection at Jupiter is rejected as a planet, not identified."""
+    """Jupiter on the frame (astropy get_body at the frame time: its direction from the
+    station in ICRS axes), a catalogue star 1 px from it: the bright detection at Jupiter is
+    rejected as a planet, not identified."""
     import astropy.units as u
-    from astropy.coordinates import ICRS, EarthLocation, get_body
+    from astropy.coordinates import ICRS, EarthLocation, UnitSphericalRepresentation, get_body
     from astropy.time import Time
 
     t = Time("2024-03-01T20:00:00", scale="utc")
     site = EarthLocation.from_geodetic(9.7 * u.deg, 52.4 * u.deg, 100 * u.m)
-    jup = get_body("jupiter", t, location=site).transform_to(ICRS())
+    jup = get_body("jupiter", t, location=site)
+    jup = jup.frame.realize_frame(jup.frame.data.represent_as(
+        UnitSphericalRepresentation)).transform_to(ICRS())
     ra0, dec0 = float(jup.ra.deg) + 0.8, float(jup.dec.deg) - 0.5
     rng = np.random.default_rng(43)
     det, cat, w, _x, _y, _on = _frame_at(rng, ra0, dec0)
@@ -429,3 +432,51 @@ def test_wide_lens_distortion_is_followed_and_edge_stars_never_go_to_a_neighbour
     assert edge.sum() >= 5 and m[edge].mean() >= 0.8
     assert res.sip_order >= 3
     assert res.rms_px < 3 * 0.15 * math.sqrt(2)
+
+
+def test_planet_preselection_covers_every_body_near_the_field():
+    """The cheap pre-selection of bodies near a frame (ERFA plan94 / moon98 geocentric
+    places) agrees with astropy's get_body direction (geocentric, ICRS axes) to well
+    inside its margins at instants over four decades; a field centred on each body keeps
+    that body (and a field 90° away keeps none of the planets)."""
+    import warnings
+
+    import erfa
+    from astropy.coordinates import ICRS, UnitSphericalRepresentation, get_body
+    from astropy.time import Time
+    from astropy.wcs import WCS
+
+    from zenith_astrometry import identify as ident
+
+    def wcs_at(ra, dec):
+        w = WCS(naxis=2)
+        w.wcs.ctype = ["RA---TAN", "DEC--TAN"]
+        w.wcs.crval = [ra, dec]
+        w.wcs.crpix = [256.5, 256.5]
+        w.wcs.cdelt = [-20.0 / 3600, 20.0 / 3600]
+        return w
+
+    for mjd in (46000.0, 51544.5, 56000.0, 60500.0, 61000.0):
+        t = Time(mjd, format="mjd", scale="utc")
+        tdb = t.tdb
+        earth = erfa.epv00(tdb.jd1, tdb.jd2)[0]["p"]
+        for k, body in enumerate(ident.BODIES):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                c = get_body(body, t)
+                c = c.frame.realize_frame(c.frame.data.represent_as(
+                    UnitSphericalRepresentation)).transform_to(ICRS())
+            ra, dec = float(c.ra.deg), float(c.dec.deg)
+            u = ident._unit(ra, dec)
+            if body == "moon":
+                approx = erfa.moon98(tdb.jd1, tdb.jd2)["p"]
+            else:
+                n = {"mercury": 1, "venus": 2, "mars": 4, "jupiter": 5, "saturn": 6,
+                     "uranus": 7, "neptune": 8}[body]
+                approx = erfa.plan94(tdb.jd1, tdb.jd2, n)["p"] - earth
+            margin = ident.BODY_MARGIN_DEG["moon" if body == "moon" else "planet"]
+            assert ident._angle_deg(approx, u) < 0.1 * margin, (body, mjd)
+            assert body in ident._bodies_near(t, wcs_at(ra, dec), 512, 512)
+            if k == 0:
+                far = ident._bodies_near(t, wcs_at((ra + 90.0) % 360.0, 0.0), 512, 512)
+                assert "mercury" not in far

@@ -417,24 +417,38 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
     -------
     dict with ``path``, ``sip_max_error_px``, ``sip_max_error_inverse_px``.
     """
-    from zenith_astrometry.wcs import tan_sip_header
-
     out_path = os.path.abspath(out_path)
     if src is not None and os.path.exists(out_path) and os.path.exists(src) and \
             os.path.samefile(out_path, src):
         raise InputError(f"the annotated frame would overwrite its input {src}")
     i = _frame_index(solution, frame_key)
-    fr = solution.frames[i]
     if data is not None:
         hdul = fits.HDUList([fits.PrimaryHDU(np.asarray(data), header=header)])
     else:
         if src is None:
             raise InputError("annotate_frame needs a FITS input or the image data")
         try:
-            with fits.open(src, memmap=False) as h_in:
-                hdul = fits.HDUList([h.copy() for h in h_in])
+            # the stored pixels are copied as they are (memory-mapped, unscaled: BZERO and
+            # BSCALE stay), read and written once; the input is opened read-only
+            hdul = fits.open(src, memmap=True, do_not_scale_image_data=True)
         except OSError as exc:
             raise InputError(f"cannot read {src} as FITS: {exc}") from exc
+    with hdul:
+        approx = _annotate_hdul(hdul, out_path, solution, i, tan=tan, site=site, time=time,
+                                sip_order=sip_order, provenance=provenance,
+                                refraction=refraction, approx=approx, frame=frame,
+                                refraction_source=refraction_source)
+    return {"path": out_path, "sip_max_error_px": approx.max_error_px,
+            "sip_max_error_inverse_px": approx.max_error_inverse_px}
+
+
+def _annotate_hdul(hdul, out_path, solution, i, *, tan, site, time, sip_order, provenance,
+                   refraction, approx, frame, refraction_source):
+    """Annotate the HDUs of one frame (in place) and write them to ``out_path``; returns
+    the TAN-SIP approximation used."""
+    from zenith_astrometry.wcs import tan_sip_header
+
+    fr = solution.frames[i]
     strip_annotation(hdul)
     k_img = _image_hdu_index(hdul)
     state = FrameState(rotation_deg=fr.rotation_deg, dbeta_arcsec=fr.dbeta_arcsec,
@@ -470,8 +484,7 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
     if th is not None:
         hdul.append(th)
     _atomic_write_hdul(out_path, hdul)
-    return {"path": out_path, "sip_max_error_px": approx.max_error_px,
-            "sip_max_error_inverse_px": approx.max_error_inverse_px}
+    return approx
 
 
 def _atomic_write_hdul(path, hdul):

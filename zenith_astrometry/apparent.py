@@ -63,10 +63,106 @@ REFRACTION_DEFAULTS = {"pressure": 1013.25, "temperature": 10.0, "humidity": 0.5
 
 
 # --------------------------------------------------------------------------- IERS
+#: environment variable: the folder of the parsed Earth-orientation table
+#: (:func:`parsed_iers_table`; default astropy's cache folder), or ``off``
+IERS_CACHE_ENV = "ZENITH_ASTROMETRY_IERS_CACHE"
+
+
 def _iers_table():
     from astropy.utils import iers
 
+    if iers.IERS_Auto.iers_table is None:
+        parsed_iers_table()
     return iers.earth_orientation_table.get()
+
+
+def _iers_cache_path():
+    """The cache file of astropy's default Earth-orientation table (IERS_Auto: the
+    IERS-A and IERS-B files of astropy-iers-data), named by a digest of the astropy
+    version and the files' names, sizes and times; None when switched off or when
+    astropy would read another file (a ``finals2000A.all`` in the working folder)."""
+    import hashlib
+    import os
+
+    import astropy
+    from astropy.utils import iers
+
+    where = os.environ.get(IERS_CACHE_ENV, "")
+    if where.lower() == "off" or os.path.exists("finals2000A.all"):
+        return None
+    stamp = [astropy.__version__, np.__version__]
+    for f in (iers.IERS_A_FILE, iers.IERS_A_README, iers.IERS_B_FILE, iers.IERS_B_README):
+        try:
+            st = os.stat(f)
+        except OSError:
+            return None
+        stamp.append((os.fspath(f), st.st_size, st.st_mtime_ns))
+    key = hashlib.sha256(repr(stamp).encode()).hexdigest()[:20]
+    if not where:
+        from astropy.config import get_cache_dir
+
+        where = os.path.join(get_cache_dir(), "zenith_astrometry")
+    return os.path.join(where, f"iers_auto_{key}.npz")
+
+
+def parsed_iers_table():
+    """astropy's default Earth-orientation table (``IERS_Auto``), read from a pre-parsed
+    copy when there is one.
+
+    Parsing the IERS files with astropy's CDS reader takes 1–4 s in every process; the
+    parsed columns are kept (numpy ``.npz``, no pickle) in astropy's cache folder — or
+    the folder of ``$ZENITH_ASTROMETRY_IERS_CACHE``; ``off`` switches the copy off — under
+    a name that changes with astropy and with the files, and loaded in ≈ 0.05 s. The
+    table is the one astropy would read (same columns, values, units and meta); it becomes
+    ``IERS_Auto``'s table, so astropy's own look-ups (``Time.ut1``, ``ITRS``) use it.
+    """
+    import json
+    import os
+
+    from astropy.utils import iers
+
+    if iers.IERS_Auto.iers_table is not None:
+        return iers.IERS_Auto.iers_table
+    path = _iers_cache_path()
+    if path is not None and os.path.isfile(path):
+        try:
+            table = _table_from_npz(path, iers.IERS_Auto)
+        except Exception:  # a damaged or foreign file: parsed again below
+            table = None
+        if table is not None:
+            iers.IERS_Auto.iers_table = table
+            return table
+    table = iers.IERS_Auto.open()
+    if path is not None:
+        try:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            cols = {f"c{i}": np.asarray(table[c].value if hasattr(table[c], "unit")
+                                        else table[c]) for i, c in enumerate(table.colnames)}
+            meta = {"names": list(table.colnames),
+                    "units": [str(table[c].unit) if getattr(table[c], "unit", None)
+                              is not None else None for c in table.colnames],
+                    "meta": {k: (v.item() if isinstance(v, np.generic) else v)
+                             for k, v in table.meta.items()}}
+            tmp = f"{path}.{os.getpid()}.tmp.npz"
+            np.savez(tmp, _meta=np.array(json.dumps(meta)), **cols)
+            os.replace(tmp, path)
+        except (OSError, TypeError, ValueError):  # an unwritable cache: parse every time
+            pass
+    return table
+
+
+def _table_from_npz(path, cls):
+    import json
+
+    import astropy.units as u
+
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["_meta"]))
+        cols = [z[f"c{i}"] for i in range(len(meta["names"]))]
+    data = [c if unit is None else u.Quantity(c, unit) for c, unit in
+            zip(cols, meta["units"], strict=True)]
+    table = cls(data, names=meta["names"], meta=meta["meta"])
+    return table
 
 
 def load_eop_file(path):

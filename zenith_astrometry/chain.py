@@ -1243,9 +1243,12 @@ def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) ->
     and ``<stem>.wcs`` (astrometry.net-style TAN-SIP); per cycle ``fix.json`` and, with
     ``plots``, ``residuals.png`` and ``fix_per_frame.png``. Every file is written
     atomically; on an error the files of this call are removed again.
+
+    The frames and the plots are written in parallel processes (``options.workers``, as
+    :func:`reduce_frames`; forked, so they share the solved cycle without copying it),
+    serially for one job, where processes cannot be forked and inside a Dask worker.
     """
-    from zenith_astrometry import annotate, atomic
-    from zenith_astrometry import sidecars as sc
+    from zenith_astrometry import atomic
 
     opts = as_options(options) if options is not None else result.options
     fix_json = opts.fix_json if fix_json is None else fix_json
@@ -1256,48 +1259,21 @@ def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) ->
     os.makedirs(out_dir, exist_ok=True)
     written = []
     outputs = {"sidecars": {}}
-    from tqdm.auto import tqdm
-
+    jobs = ([("plots", None)] if opts.plots else []) + \
+        [("frame", j) for j in range(len(result.frames))]
     try:
-        for fr in tqdm(result.frames, desc="write", unit="frame", file=sys.stderr,
-                       disable=not opts.progress, leave=False):
-            fs = fr.prepared
-            fd = fs.frame
-            stem = output_stem(fs.path)
-            target = os.path.join(out_dir, stem + ".fits")
-            src = fs.path if (os.path.exists(fs.path) and _is_fits_path(fs.path)) else None
-            data = header = None
-            if src is None:
-                if fd.data is None or fd.data.size == 0:
-                    raise InputError(f"{fs.path}: the pixel data were dropped; cannot annotate")
-                data, header = fd.data, fd.header
-            annotate.annotate_frame(src, target, result.solution, fr.key, tan=result.tan,
-                                    site=fd.site, time=fd.time, sip_order=opts.sip_order,
-                                    provenance=result.provenance, data=data, header=header,
-                                    refraction=fr.refraction, approx=fr.sip, frame=fd,
-                                    refraction_source=fs.refraction_source)
-            written.append(target)
-            outputs[fr.key] = target
-            if opts.sidecars:
-                h, w = fr.model.height, fr.model.width
-                tpv = sc.tpv_header(fr.model, fr.frame_state, order=opts.tpv_order,
-                                    site=fd.site, time=fd.time, refraction=fr.refraction)
-                head = os.path.join(out_dir, stem + ".head")
-                sc.write_scamp_head(head, tpv, image_shape=(h, w))
-                written.append(head)
-                wcsf = os.path.join(out_dir, stem + ".wcs")
-                sc.write_anet_wcs(wcsf, fr.sip.header, fr.sip.max_error_px, image_shape=(h, w))
-                written.append(wcsf)
-                outputs["sidecars"][fr.key] = {
-                    "head": head, "wcs": wcsf, "tpv_max_error_px": tpv.max_error_px,
-                    "tpv_rms_error_px": tpv.rms_error_px,
-                    "sip_max_error_px": fr.sip.max_error_px}
-        result.outputs = {k: v for k, v in outputs.items() if k != "sidecars"}
-        result.outputs["sidecars"] = outputs["sidecars"]
-        if opts.plots:
-            from zenith_astrometry.plots import plot_cycle
-
-            written.extend(plot_cycle(result.solution, out_dir, result.tan))
+        for kind, j, got in _run_write_jobs(result, out_dir, opts, jobs):
+            written.extend(got["written"])
+            if kind == "frame":
+                fr = result.frames[j]
+                outputs[fr.key] = got["out"]
+                if got.get("sidecars"):
+                    outputs["sidecars"][fr.key] = got["sidecars"]
+                if got.get("sip") is not None:
+                    fr.__dict__["sip"] = got["sip"]   # the cached TAN-SIP of the worker
+        result.outputs = {fr.key: outputs[fr.key] for fr in result.frames}
+        result.outputs["sidecars"] = {fr.key: outputs["sidecars"][fr.key]
+                                      for fr in result.frames if fr.key in outputs["sidecars"]}
         if fix_json:
             path = os.path.join(out_dir, "fix.json")
             doc = outputs_document(result)
@@ -1311,6 +1287,120 @@ def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) ->
         raise
     result.written = list(written)
     return written
+
+
+#: (result, out_dir, options) of the write jobs, for forked workers (:func:`_write_job`)
+_WRITE_STATE: tuple | None = None
+
+
+def _run_write_jobs(result, out_dir, opts, jobs):
+    """Yield (kind, index, {"written", ...}) of every write job, in the jobs' order; in
+    forked worker processes where that pays (see :func:`write_cycle`)."""
+    global _WRITE_STATE
+    import multiprocessing as mp
+
+    from tqdm.auto import tqdm
+
+    workers = max(1, min(int(opts.workers or (os.cpu_count() or 1)), len(jobs)))
+    bar = dict(desc="write", unit="file", file=sys.stderr, disable=not opts.progress,
+               total=len(jobs), leave=False)
+    _WRITE_STATE = (result, out_dir, opts)
+    try:
+        if workers > 1 and "fork" in mp.get_all_start_methods() and not _in_dask_worker():
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(max_workers=workers,
+                                     mp_context=mp.get_context("fork")) as ex:
+                futures = [ex.submit(_write_job, job) for job in jobs]
+                done = []
+                try:
+                    for (kind, j), fut in tqdm(zip(jobs, futures), **bar):
+                        done.append((kind, j, fut.result()))
+                except BaseException:
+                    for fut in futures:
+                        fut.cancel()
+                    ex.shutdown(wait=True)
+                    # what the other workers finished is removed with the rest
+                    for fut in futures:
+                        if fut.done() and not fut.cancelled() and fut.exception() is None:
+                            for p in fut.result()["written"]:
+                                if os.path.exists(p):
+                                    os.unlink(p)
+                    raise
+            yield from done
+        else:
+            for kind, j in tqdm(jobs, **bar):
+                yield kind, j, _write_job((kind, j))
+    finally:
+        _WRITE_STATE = None
+
+
+def _write_job(job) -> dict:
+    """One write job (the plots, or frame ``j``'s annotated copy and sidecars); the files
+    it wrote are removed again when it fails."""
+    kind, j = job
+    result, out_dir, opts = _WRITE_STATE
+    if kind == "plots":
+        from zenith_astrometry.plots import plot_cycle
+
+        names = ("residuals.png", "fix_per_frame.png")
+        before = {n for n in os.listdir(out_dir) if n in names or n.startswith("quality_")}
+        try:
+            return {"written": plot_cycle(result.solution, out_dir, result.tan)}
+        except BaseException:
+            for n in os.listdir(out_dir):
+                if (n in names or (n.startswith("quality_") and n.endswith(".png"))) and \
+                        n not in before:
+                    os.unlink(os.path.join(out_dir, n))
+            raise
+    written = []
+    try:
+        return _write_frame(result.frames[j], result, out_dir, opts, written)
+    except BaseException:
+        for p in written:
+            if os.path.exists(p):
+                os.unlink(p)
+        raise
+
+
+def _write_frame(fr, result, out_dir, opts, written) -> dict:
+    """Frame ``fr``'s annotated copy and (with ``sidecars``) its ``.head``/``.wcs``; the
+    paths are appended to ``written`` as they are written."""
+    from zenith_astrometry import annotate
+    from zenith_astrometry import sidecars as sc
+
+    fs = fr.prepared
+    fd = fs.frame
+    stem = output_stem(fs.path)
+    target = os.path.join(out_dir, stem + ".fits")
+    src = fs.path if (os.path.exists(fs.path) and _is_fits_path(fs.path)) else None
+    data = header = None
+    if src is None:
+        if fd.data is None or fd.data.size == 0:
+            raise InputError(f"{fs.path}: the pixel data were dropped; cannot annotate")
+        data, header = fd.data, fd.header
+    annotate.annotate_frame(src, target, result.solution, fr.key, tan=result.tan,
+                            site=fd.site, time=fd.time, sip_order=opts.sip_order,
+                            provenance=result.provenance, data=data, header=header,
+                            refraction=fr.refraction, approx=fr.sip, frame=fd,
+                            refraction_source=fs.refraction_source)
+    written.append(target)
+    got = {"out": target, "sip": fr.sip, "sidecars": None}
+    if opts.sidecars:
+        h, w = fr.model.height, fr.model.width
+        tpv = sc.tpv_header(fr.model, fr.frame_state, order=opts.tpv_order,
+                            site=fd.site, time=fd.time, refraction=fr.refraction)
+        head = os.path.join(out_dir, stem + ".head")
+        sc.write_scamp_head(head, tpv, image_shape=(h, w))
+        written.append(head)
+        wcsf = os.path.join(out_dir, stem + ".wcs")
+        sc.write_anet_wcs(wcsf, fr.sip.header, fr.sip.max_error_px, image_shape=(h, w))
+        written.append(wcsf)
+        got["sidecars"] = {"head": head, "wcs": wcsf, "tpv_max_error_px": tpv.max_error_px,
+                           "tpv_rms_error_px": tpv.rms_error_px,
+                           "sip_max_error_px": fr.sip.max_error_px}
+    got["written"] = list(written)
+    return got
 
 
 def write_deliverables(result: CycleResult, out_dir, doc=None) -> list[str]:

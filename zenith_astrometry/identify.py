@@ -1066,7 +1066,7 @@ def planet_detections(det, wcs, time, site=None, shape=None, radius_px=None):
     within max(3 × the frame's median FWHM, 5 px) — or ``radius_px``."""
     import warnings
 
-    from astropy.coordinates import ICRS, get_body
+    from astropy.coordinates import ICRS, UnitSphericalRepresentation, get_body
 
     n = len(det)
     out = np.zeros(n, dtype=bool)
@@ -1078,12 +1078,17 @@ def planet_detections(det, wcs, time, site=None, shape=None, radius_px=None):
     rad = radius_px if radius_px is not None else max(3.0 * fwhm, 5.0)
     x = np.asarray(det["x"], float)
     y = np.asarray(det["y"], float)
+    near = _bodies_near(time, wcs, h, w)
     for body in BODIES:
-        if body == "moon" and site is None:
+        if (body == "moon" and site is None) or body not in near:
             continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            c = get_body(body, time, location=site).transform_to(ICRS())
+            c = get_body(body, time, location=site)
+            # the body's direction as seen from the station, in ICRS axes (a direction:
+            # transformed with its distance it would be the barycentric direction)
+            c = c.frame.realize_frame(c.frame.data.represent_as(
+                UnitSphericalRepresentation)).transform_to(ICRS())
             with np.errstate(invalid="ignore"):
                 px, py = wcs.all_world2pix(c.ra.deg, c.dec.deg, 0, quiet=True)
         px, py = float(px), float(py)
@@ -1091,6 +1096,63 @@ def planet_detections(det, wcs, time, site=None, shape=None, radius_px=None):
             continue
         out |= np.hypot(x - px, y - py) <= rad
     return out
+
+
+#: margins (deg) of the pre-selection of :func:`_bodies_near` beyond the field's radius:
+#: the planets' approximate geocentric places (ERFA ``plan94``: arcminutes at worst;
+#: aberration, light time and parallax below 0.01°), the Moon's (``moon98``) and its
+#: topocentric parallax (≤ 1.0°)
+BODY_MARGIN_DEG = {"planet": 0.5, "moon": 2.0}
+
+
+def _bodies_near(time, wcs, h, w):
+    """The names of :data:`BODIES` that may lie on a frame (within its radius plus
+    :data:`BODY_MARGIN_DEG`): a cheap pre-selection by approximate geocentric places
+    (ERFA ``plan94``, ``epv00``, ``moon98``; ICRS axes), so that astropy's exact
+    ``get_body`` runs only for them. All bodies where the field or the time is out of
+    the approximations' reach."""
+    import erfa
+
+    try:
+        cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+        px = np.array([cx, -0.5, w - 0.5, -0.5, w - 0.5])
+        py = np.array([cy, -0.5, -0.5, h - 0.5, h - 0.5])
+        with np.errstate(invalid="ignore"):
+            ra, dec = wcs.all_pix2world(px, py, 0)
+        v = _unit(np.asarray(ra, float), np.asarray(dec, float))
+        if not np.all(np.isfinite(v)):
+            return set(BODIES)
+        radius = float(np.degrees(np.arccos(np.clip(v[1:] @ v[0], -1.0, 1.0))).max())
+        tdb = time.tdb
+        if not 1000 < time.utc.jyear < 3000:
+            return set(BODIES)
+        earth_h = np.asarray(erfa.epv00(tdb.jd1, tdb.jd2)[0]["p"], float)  # heliocentric
+    except Exception:  # an unusual WCS or time: no pre-selection
+        return set(BODIES)
+    out = set()
+    for k, body in enumerate(("mercury", "venus", None, "mars", "jupiter", "saturn",
+                              "uranus", "neptune"), start=1):
+        if body is None:
+            continue
+        pv = erfa.plan94(tdb.jd1, tdb.jd2, k)
+        g = np.asarray(pv["p"], float) - earth_h
+        if _angle_deg(g, v[0]) <= radius + BODY_MARGIN_DEG["planet"]:
+            out.add(body)
+    moon = np.asarray(erfa.moon98(tdb.jd1, tdb.jd2)["p"], float)
+    if _angle_deg(moon, v[0]) <= radius + BODY_MARGIN_DEG["moon"]:
+        out.add("moon")
+    return out
+
+
+def _unit(ra_deg, dec_deg):
+    ra, dec = np.radians(ra_deg), np.radians(dec_deg)
+    return np.stack([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)],
+                    axis=-1)
+
+
+def _angle_deg(a, u):
+    a = np.asarray(a, float)
+    return float(np.degrees(np.arccos(np.clip(a @ u / np.linalg.norm(a), -1.0, 1.0))))
 
 
 def _catalog_cone(ra, dec, radius, mag_limit, store):

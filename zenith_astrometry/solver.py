@@ -596,7 +596,7 @@ def _variance_components(jmat, umat, r, st, active, var_s, var_f, estimate_s, es
         estimate_f = "isotropic"
     lo, hi = math.log(lam_scale) - 18.0, math.log(lam_scale) + 10.0
 
-    def profile(tau):
+    def profile(tau, estimate_f=estimate_f):
         """(loglik, var_s, var_f) maximised over λ at floor² = tau."""
         gls = _GLS(jmat, umat, r, np.sqrt(sig2 + tau), active, st.fidx, st.starts, 1.0, 0.0)
 
@@ -655,14 +655,25 @@ def _variance_components(jmat, umat, r, st, active, var_s, var_f, estimate_s, es
         return vs, vf, floor2, choice
     med = float(np.median(sig2[active]))
     flo, fhi = math.log(med) - 12.0, math.log(med) + 6.0
-    res = minimize_scalar(lambda t: -profile(math.exp(t))[0], bounds=(flo, fhi),
-                          method="bounded", options={"xatol": 1e-2})
-    l_in, vs_in, vf_in = profile(math.exp(res.x))
-    c_in = dict(choice)
-    l0, vs0, vf0 = profile(0.0)
-    if l0 >= l_in:
-        return vs0, vf0, 0.0, choice
-    return vs_in, vf_in, math.exp(res.x), c_in
+
+    def search(model):
+        """(floor², loglik) maximising the profile under the per-frame ``model``."""
+        res = minimize_scalar(lambda t: -profile(math.exp(t), model)[0], bounds=(flo, fhi),
+                              method="bounded", options={"xatol": 1e-2})
+        tau = math.exp(res.x)
+        if profile(0.0, model)[0] >= -res.fun:
+            tau = 0.0
+        return tau
+
+    # the floor is searched with the shared (isotropic) per-frame component, a third of the
+    # cost of the directional search at every step; the directional pair is then judged at
+    # that floor, and only where it wins is the floor searched again with it
+    tau = search("isotropic" if estimate_f in ("auto", "directional") else estimate_f)
+    _, vs, vf = profile(tau)
+    if estimate_f in ("auto", "directional") and choice["model"] == "directional":
+        tau = search(estimate_f)
+        _, vs, vf = profile(tau)
+    return vs, vf, tau, dict(choice)
 
 
 @dataclass

@@ -33,7 +33,7 @@ from zenith_astrometry.exceptions import InputError, SolveError, ZenithError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FRAME_PATTERNS", "WatchResult", "frame_is_complete", "watch"]
+__all__ = ["FRAME_PATTERNS", "WatchResult", "frame_is_complete", "warm_up", "watch"]
 
 #: file names taken as frames
 FRAME_PATTERNS = ("*.fits", "*.fit", "*.fts", "*.fits.fz", "*.fz")
@@ -122,6 +122,7 @@ def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames
     if target_sigma_arcsec is not None and not target_sigma_arcsec > 0:
         raise InputError(f"--target-sigma must be positive, not {target_sigma_arcsec}")
     os.makedirs(out_dir, exist_ok=True)
+    warm_up(opts)
     seen: dict[str, _Seen] = {}
     done: set[str] = set()
     good, skipped, records = [], [], []
@@ -229,6 +230,34 @@ def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames
         written.append(path)
     return WatchResult(result=result, document=doc, frames=records, skipped=skipped,
                        written=written, target_reached_at=reached)
+
+
+def warm_up(options=None) -> None:
+    """Load what the per-frame work needs before the first frame arrives — the modules
+    (extraction, identification, the solver, the plots), the Earth-orientation table and
+    the catalogue store — so that a frame's latency is its own work alone."""
+    import importlib
+
+    from zenith_astrometry import apparent, chain
+
+    opts = chain.as_options(options)
+    for name in ("sep", "scipy.optimize", "zenith_astrometry.extraction",
+                 "zenith_astrometry.identify", "zenith_astrometry.predict",
+                 "zenith_astrometry.solver", "zenith_astrometry.tanfit",
+                 "zenith_astrometry.annotate", "zenith_astrometry.plots"):
+        importlib.import_module(name)
+    if opts.plots:
+        from zenith_astrometry.plots import _plt
+
+        _plt()
+    apparent.iers_version()
+    if opts.catalog is None:
+        from zenith_astrometry import catalog
+
+        try:   # opens (memory-maps) the store; a missing store is reported per frame
+            catalog.cone(0.0, 89.9, 0.05, mag_limit=opts.mag_limit, store=opts.store)
+        except ZenithError:
+            pass
 
 
 def _watch_doc(in_dir, records, target, reached, sig, kind) -> dict:
