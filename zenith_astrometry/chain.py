@@ -741,14 +741,39 @@ def _in_dask_worker() -> bool:
         return False
 
 
+def _sample_digest(path) -> str:
+    """SHA-256 of a file's size and of its first, middle and last 64 KiB: files whose
+    samples differ differ; equal samples are compared by their full digest."""
+    import hashlib
+
+    size = os.path.getsize(path)
+    h = hashlib.sha256(str(size).encode())
+    with open(path, "rb") as fh:
+        for at in (0, max(0, size // 2 - 32768), max(0, size - 65536)):
+            fh.seek(at)
+            h.update(fh.read(65536))
+    return h.hexdigest()
+
+
 def _duplicate_paths(paths) -> dict[int, dict]:
-    """Index -> skip record of every file whose bytes equal an earlier file's."""
+    """Index -> skip record of every file whose bytes equal an earlier file's (full
+    digests only for files whose sampled digests agree)."""
     from zenith_astrometry import validate
 
-    seen, dups = {}, {}
+    samples = {}
     for i, p in enumerate(paths):
         try:
-            d = validate.content_digest(p) if os.path.isfile(p) else None
+            samples[i] = _sample_digest(p) if os.path.isfile(p) else None
+        except OSError:
+            samples[i] = None
+    shared = {d for d in samples.values() if d is not None
+              and sum(v == d for v in samples.values()) > 1}
+    seen, dups = {}, {}
+    for i, p in enumerate(paths):
+        if samples[i] not in shared:
+            continue
+        try:
+            d = validate.content_digest(p)
         except OSError:
             d = None
         if d is None:

@@ -31,7 +31,8 @@ def add_arguments(parser) -> None:
                         help="replace an earlier run's results in --out (as a whole, at the "
                         "end); without it such a folder is refused before any computation")
     parser.add_argument("--workers", type=int, default=None, metavar="N",
-                        help="processes for the per-frame work (default: one per core)")
+                        help="processes for the per-frame work and the writing "
+                        "(default: one per core)")
     parser.add_argument("--json", action="store_true",
                         help="print the fix.json document on stdout")
 
