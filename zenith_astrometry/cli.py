@@ -203,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit
     status."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    _one_blas_thread()
     _Parser.json_requested = "--json" in argv
     parser = build_parser(_command_in(argv))
     args = parser.parse_args(argv)
@@ -217,6 +218,26 @@ def main(argv: list[str] | None = None) -> int:
             return _run(args)
         finally:
             logging.captureWarnings(False)
+
+
+#: BLAS / OpenMP thread variables set to 1 for a command's process (:func:`_one_blas_thread`)
+BLAS_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                    "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+def _one_blas_thread() -> None:
+    """One BLAS / OpenMP thread per process unless the environment says otherwise.
+
+    The commands parallelise over processes (frames and writing: one per core; Dask
+    workers); BLAS threads on top oversubscribe the cores, and the chain's small
+    least-squares problems then take tens of times longer on a busy machine (a 1089 × 20
+    ``lstsq``: 0.4 ms with one thread, 17 ms with two under load). Only in a fresh process
+    (before numpy is loaded: the thread pools are sized then), so a caller's process
+    (tests, a notebook) keeps its settings; worker processes inherit the variables."""
+    if "numpy" in sys.modules:
+        return
+    for name in BLAS_THREAD_VARS:
+        os.environ.setdefault(name, "1")
 
 
 def _one_line(exc: BaseException) -> str:
