@@ -1,0 +1,81 @@
+"""write_cycle in forked worker processes: the same files as the serial writer, and a
+failing job leaves none of the cycle's files behind."""
+
+import glob
+import json
+import os
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from zenith_astrometry import chain
+from zenith_astrometry.simulate import scenario, simulate_cycle, synthetic_star_field
+
+
+@pytest.fixture(scope="module")
+def solved(tmp_path_factory):
+    root = tmp_path_factory.mktemp("wsim")
+    sc = scenario("paper", size=400, keep="scale", positions=8, direction="cw")
+    cat = synthetic_star_field(sc, seed=2, density_deg2=1500, mag_min=7)
+    simulate_cycle(sc, str(root / "frames"), seed=5, stars=cat, workers=1, progress=False)
+    frames = sorted(glob.glob(str(root / "frames" / "frame_*.fits")))[0:7:2]
+    opts = chain.ChainOptions(catalog=cat, workers=1)
+    good, skipped = chain.reduce_frames(frames, opts)
+    assert not skipped
+    return root, chain.solve_cycle(good, opts), opts
+
+
+def _content(path):
+    if path.endswith(".fits"):
+        with fits.open(path) as h:
+            return [({k: v for k, v in x.header.items() if k not in ("DATE", "COMMENT")},
+                     None if x.data is None else
+                     [np.asarray(x.data[c]).tolist() for c in x.data.names]
+                     if hasattr(x.data, "names") else np.asarray(x.data).tobytes())
+                    for x in h]
+    if path.endswith(".json"):
+        with open(path) as fh:
+            doc = json.load(fh)
+        return json.dumps(doc, sort_keys=True).replace(os.path.dirname(path), "OUT")
+    if path.endswith(".png"):
+        return os.path.getsize(path) > 0
+    with open(path, "rb") as fh:
+        return fh.read().replace(os.path.dirname(path).encode(), b"OUT")
+
+
+def test_parallel_writer_writes_what_the_serial_one_does(solved, tmp_path):
+    _root, result, opts = solved
+    serial = chain.write_cycle(result, tmp_path / "serial", opts.but(workers=1))
+    forked = chain.write_cycle(result, tmp_path / "forked", opts.but(workers=2))
+    names = sorted(os.path.basename(p) for p in serial)
+    assert names == sorted(os.path.basename(p) for p in forked)
+    assert {"residuals.png", "fix_per_frame.png", "fix.json", "frame_02.fits",
+            "frame_02.head", "frame_02.wcs"} <= set(names)
+    assert result.written == forked
+    for n in names:
+        if n == "report.html":
+            continue
+        assert _content(str(tmp_path / "serial" / n)) == _content(
+            str(tmp_path / "forked" / n)), n
+    # the workers' TAN-SIP is the frame's (sip_max_error_px in the sidecar records)
+    for fr in result.frames:
+        assert result.outputs["sidecars"][fr.key]["sip_max_error_px"] == fr.sip.max_error_px
+
+
+def test_a_failing_write_job_leaves_no_file(solved, tmp_path, monkeypatch):
+    from zenith_astrometry import sidecars
+
+    _root, result, opts = solved
+    real = sidecars.write_anet_wcs
+
+    def fail_on_frame_04(path, *a, **k):
+        if os.path.basename(str(path)).startswith("frame_04"):
+            raise OSError("disk full (test)")
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(sidecars, "write_anet_wcs", fail_on_frame_04)
+    out = tmp_path / "out"
+    with pytest.raises(OSError, match="disk full"):
+        chain.write_cycle(result, out, opts.but(workers=2))
+    assert os.listdir(out) == []
