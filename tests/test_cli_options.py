@@ -84,10 +84,19 @@ def _failing_argv(name, tmp_path):
     }[name]
 
 
+def _status(argv):
+    """main's exit status; an option refused by argparse (e.g. ``--seed -1``, checked by
+    its type) exits through SystemExit with the same one-line rule."""
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return exc.code
+
+
 @pytest.mark.parametrize("name", list(COMMANDS))
 def test_every_command_failure_is_one_line_and_a_json_error(name, tmp_path, capsys):
     argv = _failing_argv(name, tmp_path)
-    assert main(argv) == 2
+    assert _status(argv) == 2
     cap = capsys.readouterr()
     assert cap.out == ""                                    # text mode: nothing on stdout
     # the error is the last line, and the only one (warnings and progress may come before)
@@ -95,7 +104,7 @@ def test_every_command_failure_is_one_line_and_a_json_error(name, tmp_path, caps
     assert len(lines) == 1 and lines[0].startswith(f"zenith-astrometry {name}: error: ")
     assert cap.err.endswith(lines[0] + "\n")
     assert "Traceback" not in cap.err
-    assert main([*argv, "--json"]) == 2
+    assert _status([*argv, "--json"]) == 2
     cap = capsys.readouterr()
     assert json.loads(cap.out) == {"error": lines[0], "command": name}
     assert cap.err.endswith(lines[0] + "\n")

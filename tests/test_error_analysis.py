@@ -226,7 +226,9 @@ def test_cli_text_tables(capsys):
 def test_cli_bad_input(capsys):
     from zenith_astrometry.cli import main
 
-    assert main(["errors", "--stars", "synthetic", "--rows", "-1"]) == 2
+    with pytest.raises(SystemExit) as exc:  # refused by the option's type (argparse)
+        main(["errors", "--stars", "synthetic", "--rows", "-1"])
+    assert exc.value.code == 2
     assert "error:" in capsys.readouterr().err
     assert main(["errors", "--stars", "synthetic", "--cases", "focal_2mm"]) == 2
     err = capsys.readouterr().err

@@ -61,3 +61,86 @@ def read_catalog_table(path):
         return Table.read(path)
     except Exception as exc:
         raise InputError(f"cannot read the catalogue table {path}: {exc}") from exc
+
+
+def number(low=None, high=None, *, integer: bool = False, open_low: bool = False,
+           open_high: bool = False, unit: str = "", field: str | None = None):
+    """An argparse ``type`` for a numeric option: a finite number (an integer with
+    ``integer``) inside ``[low, high]`` (``open_low``/``open_high``: the bound itself is
+    refused; ``None``: unbounded). ``field`` takes the range of a header quantity from
+    :data:`zenith_astrometry.validate.HEADER_RANGES` (the same bounds as the headers', one
+    validation layer). A value outside is refused by argparse: one line, exit status 2,
+    before any work (``--max-gap -1``, ``--workers nan``, ``--scale 0``).
+
+    Returns
+    -------
+    callable : text → int or float, raising :class:`argparse.ArgumentTypeError`.
+    """
+    import argparse
+    import math
+
+    def bounds():
+        if field is None:
+            return low, high, open_low, open_high, unit
+        from zenith_astrometry.validate import _OPEN_LOW, HEADER_RANGES
+
+        (lo, hi), _, u = HEADER_RANGES[field]
+        return lo, hi, field in _OPEN_LOW, False, u
+
+    def describe():
+        lo, hi, olo, ohi, u = bounds()
+        kind = "an integer" if integer else "a number"
+        if lo is not None and hi is not None:
+            rng = f"in {'(' if olo else '['}{lo:g}, {hi:g}{')' if ohi else ']'}"
+        elif lo is not None:
+            rng = f"{'>' if olo else '≥'} {lo:g}"
+        elif hi is not None:
+            rng = f"{'<' if ohi else '≤'} {hi:g}"
+        else:
+            rng = "(finite)"
+        return f"{kind} {rng}" + (f" {u}" if u else "")
+
+    def convert(text):
+        lo, hi, olo, ohi, _ = bounds()
+        try:
+            value = int(text, 10) if integer else float(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {describe()}") from None
+        bad = not math.isfinite(value)
+        if lo is not None:
+            bad = bad or (value <= lo if olo else value < lo)
+        if hi is not None:
+            bad = bad or (value >= hi if ohi else value > hi)
+        if bad:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {describe()}")
+        return value
+
+    convert.__name__ = "integer" if integer else "number"
+    return convert
+
+
+def parse_numbers(text, option: str, names, ranges=None) -> tuple:
+    """A comma-separated option (``--radec RA,DEC``, ``--site LAT,LON,HEIGHT``): exactly
+    ``len(names)`` finite numbers, each inside its ``ranges[name]`` = ``(low, high)``
+    (inclusive; a missing entry: any finite number). One-line ``InputError`` otherwise."""
+    import math
+
+    from zenith_astrometry.exceptions import InputError
+
+    ranges = ranges or {}
+    parts = str(text).split(",")
+    want = ",".join(n.upper() for n in names)
+    try:
+        if len(parts) != len(names):
+            raise ValueError
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise InputError(f"{option} {text!r} is not {want} ({len(names)} numbers); write a "
+                         f"negative first value as {option}=…") from None
+    for name, v in zip(names, values, strict=True):
+        if not math.isfinite(v):
+            raise InputError(f"{option} {name} = {v} is not a finite number")
+        lo, hi = ranges.get(name, (None, None))
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise InputError(f"{option} {name} = {v:g} is not in [{lo:g}, {hi:g}]")
+    return values

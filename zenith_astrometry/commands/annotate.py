@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import sys
 
-from zenith_astrometry.commands import emit_json, progress
+from zenith_astrometry.commands import emit_json, number, parse_numbers, progress
 from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
@@ -31,17 +31,18 @@ def add_arguments(parser):
                              "frame on its own)")
     parser.add_argument("--radec", metavar="RA,DEC",
                         help="approximate field centre (ICRS deg) for identification")
-    parser.add_argument("--scale", type=float, metavar="ARCSEC_PER_PX",
+    parser.add_argument("--scale", type=number(0, 3600, open_low=True, unit="arcsec/px"),
+                        metavar="ARCSEC_PER_PX",
                         help="approximate plate scale (±3 %%)")
-    parser.add_argument("--sip-order", type=int, default=3, metavar="N",
+    parser.add_argument("--sip-order", type=number(1, 7, integer=True), default=3, metavar="N",
                         help="TAN-SIP order of the written WCS and .wcs sidecar (default 3)")
-    parser.add_argument("--tpv-order", type=int, default=3, metavar="N",
+    parser.add_argument("--tpv-order", type=number(1, 7, integer=True), default=3, metavar="N",
                         help="TPV polynomial order of the .head sidecar (default 3)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
                         "end); without it such a folder is refused before any computation")
-    parser.add_argument("--workers", type=int, default=None, metavar="N",
+    parser.add_argument("--workers", type=number(1, 1024, integer=True), default=None, metavar="N",
                         help="processes for the per-frame work (default: one per core)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -49,11 +50,8 @@ def add_arguments(parser):
 def _radec(text):
     if text is None:
         return None
-    try:
-        ra, dec = (float(v) for v in text.split(","))
-    except ValueError:
-        raise InputError(f"--radec wants RA,DEC in degrees, not {text!r}") from None
-    return ra, dec
+    return parse_numbers(text, "--radec", ("ra", "dec"),
+                         {"ra": (-360.0, 360.0), "dec": (-90.0, 90.0)})
 
 
 def run(args) -> int:

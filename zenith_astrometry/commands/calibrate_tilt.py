@@ -21,6 +21,8 @@ import logging
 import math
 import os
 
+from zenith_astrometry.commands import number
+
 log = logging.getLogger(__name__)
 
 TABLE_EXT = (".ecsv", ".csv")
@@ -36,18 +38,21 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", metavar="FILE",
                         help="write the instrument-file fragment (the new [tiltmeter] table, "
                         "TOML) here")
-    parser.add_argument("--width", type=int, default=None,
+    parser.add_argument("--width", type=number(1, integer=True), default=None,
                         help="sensor width (px) for star tables (default: from the stars)")
-    parser.add_argument("--height", type=int, default=None, help="sensor height (px)")
-    parser.add_argument("--focal-mm", type=float, default=None,
+    parser.add_argument("--height", type=number(1, integer=True),
+                        default=None, help="sensor height (px)")
+    parser.add_argument("--focal-mm", type=number(field="focal_mm"), default=None,
                         help="nominal focal length for star tables (mm; default: the "
                         "--config file's, else from the data)")
-    parser.add_argument("--pixel-um", type=float, default=None,
+    parser.add_argument("--pixel-um", type=number(field="pixel_x_um"), default=None,
                         help="pixel size for star tables (µm; default: the --config file's, "
                         "else 9)")
-    parser.add_argument("--reading-sigma", type=float, default=None, metavar="ARCSEC",
+    parser.add_argument("--reading-sigma", type=number(0, 3600, open_low=True, unit="arcsec"),
+                        default=None, metavar="ARCSEC",
                         help="tiltmeter noise per reading (arcsec); default: estimated")
-    parser.add_argument("--max-gap", type=float, default=None, metavar="SECONDS",
+    parser.add_argument("--max-gap", type=number(0, 1e7, open_low=True, unit="s"),
+                        default=None, metavar="SECONDS",
                         help="frames: a longer gap starts a new cycle (default: 5 x the "
                         "median gap, at least 60 s)")
     parser.add_argument("--eop", metavar="FILE",

@@ -17,6 +17,7 @@ from zenith_astrometry.commands import (
     add_frame_input_arguments,
     emit_json,
     frame_inputs,
+    number,
     progress,
 )
 from zenith_astrometry.exceptions import InputError
@@ -29,7 +30,7 @@ def add_arguments(parser):
                         help="folders (or files) holding the frames (FITS)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     where = parser.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int, default=None, metavar="N",
+    where.add_argument("--workers", type=number(0, 1024, integer=True), default=None, metavar="N",
                        help="worker processes of a local Dask cluster (default: the number "
                             "of cores); 0 runs serially without Dask")
     where.add_argument("--scheduler", metavar="ADDRESS",
@@ -38,7 +39,8 @@ def add_arguments(parser):
     parser.add_argument("--manifest", metavar="FILE",
                         help="CSV/ECSV (columns file, cycle[, station]) or JSON "
                              "{\"cycles\": {name: [files]}} naming the cycles")
-    parser.add_argument("--max-gap", type=float, default=None, metavar="SECONDS",
+    parser.add_argument("--max-gap", type=number(0, 1e7, open_low=True, unit="s"),
+                        default=None, metavar="SECONDS",
                         help="a longer gap between frames starts a new cycle "
                              "(default: 5 x the median gap, at least 60 s)")
     parser.add_argument("--config", metavar="FILE", help="instrument TOML file")
@@ -57,8 +59,6 @@ def add_arguments(parser):
 def run(args) -> int:
     from zenith_astrometry import atomic, campaign
 
-    if args.workers is not None and args.workers < 0:
-        raise InputError("--workers must be 0 (serial) or positive")
     # the output folder first: a read-only or occupied --out fails before any work
     atomic.check_output_folder(args.out, overwrite=args.overwrite, owner="campaign")
     skipped = []

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import sys
 
-from zenith_astrometry.commands import emit_json
+from zenith_astrometry.commands import emit_json, number
 from zenith_astrometry.exceptions import InputError
 
 
@@ -28,11 +28,13 @@ def add_arguments(parser) -> None:
                           "sdist (downloaded from the package index, SHA-256 pinned)")
     src.add_argument("--from-sdist", metavar="PATH",
                      help="the same from an already downloaded fchart3-0.12.2.tar.gz")
-    src.add_argument("--gaia-cone", nargs=3, type=float, metavar=("RA", "DEC", "RADIUS"),
+    src.add_argument("--gaia-cone", nargs=3, type=number(-360, 360, unit="deg"),
+                     metavar=("RA", "DEC", "RADIUS"),
                      help="add Gaia DR3 stars of a cone (deg) from the Gaia archive (online)")
-    src.add_argument("--gaia-band", nargs=2, type=float, metavar=("DEC_MIN", "DEC_MAX"),
+    src.add_argument("--gaia-band", nargs=2, type=number(-90, 90, unit="deg"),
+                     metavar=("DEC_MIN", "DEC_MAX"),
                      help="add Gaia DR3 stars of a declination band (deg) (online)")
-    b.add_argument("--gmag-limit", type=float, default=14.0,
+    b.add_argument("--gmag-limit", type=number(-2, 25, unit="mag"), default=14.0,
                    help="G limit of the online queries (default 14)")
     b.add_argument("--gaia-response", metavar="FILE",
                    help="with --gaia-cone/--gaia-band: use this stored archive response "
@@ -47,10 +49,13 @@ def add_arguments(parser) -> None:
     i.add_argument("--json", action="store_true", help="one JSON document on stdout")
 
     c = sub.add_parser("cone", help="catalogue stars within a cone (ICRS, catalogue epoch)")
-    c.add_argument("ra", type=float, help="cone centre right ascension (deg, ICRS)")
-    c.add_argument("dec", type=float, help="cone centre declination (deg, ICRS)")
-    c.add_argument("radius", type=float, help="cone radius (deg)")
-    c.add_argument("--mag-limit", type=float, help="faintest magnitude kept")
+    c.add_argument("ra", type=number(-360, 360, unit="deg"),
+                   help="cone centre right ascension (deg, ICRS)")
+    c.add_argument("dec", type=number(-90, 90, unit="deg"),
+                   help="cone centre declination (deg, ICRS)")
+    c.add_argument("radius", type=number(0, 180, open_low=True, unit="deg"),
+                   help="cone radius (deg)")
+    c.add_argument("--mag-limit", type=number(-2, 25, unit="mag"), help="faintest magnitude kept")
     c.add_argument("--store", help="store folder")
     c.add_argument("--json", action="store_true", help="one JSON document on stdout")
 

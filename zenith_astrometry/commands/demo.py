@@ -8,12 +8,14 @@ plots (residual quiver, fix per frame), report.md and demo.json into the output 
 
 from __future__ import annotations
 
+from zenith_astrometry.commands import number
+
 
 def add_arguments(parser):
     parser.add_argument("--out", required=True, help="output folder (created)")
-    parser.add_argument("--seed", type=int, default=None,
+    parser.add_argument("--seed", type=number(0, 2**32 - 1, integer=True), default=None,
                         help="simulation seed (default: the README's)")
-    parser.add_argument("--size", type=int, default=None,
+    parser.add_argument("--size", type=number(64, 16384, integer=True, unit="px"), default=None,
                         help="sensor size N instead of 4096 (same field; for quick looks)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true",

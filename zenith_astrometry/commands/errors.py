@@ -15,6 +15,7 @@ import os
 import sys
 
 from zenith_astrometry import atomic
+from zenith_astrometry.commands import number
 
 log = logging.getLogger(__name__)
 
@@ -37,17 +38,18 @@ def add_arguments(parser) -> None:
     parser.add_argument("--time", default=None,
                         help="instant of the catalogue field (ISO, UTC; default "
                         "2017-07-15T15:00:00, a night of the paper's July 2017 observations)")
-    parser.add_argument("--mag-limit", type=float, default=None,
+    parser.add_argument("--mag-limit", type=number(-2, 25, unit="mag"), default=None,
                         help="faintest catalogue magnitude (default: the store's own limit)")
-    parser.add_argument("--seed", type=int, default=2017, help="seed of the synthetic field")
-    parser.add_argument("--n-synthetic", type=int, default=267,
+    parser.add_argument("--seed", type=number(0, 2**32 - 1, integer=True),
+                        default=2017, help="seed of the synthetic field")
+    parser.add_argument("--n-synthetic", type=number(1, 10**6, integer=True), default=267,
                         help="directions of the synthetic field (267 ≈ 170 on the sensor)")
     parser.add_argument("--cases", default=None,
                         help="comma-separated case names to run (default all; see docs/cli.md)")
     parser.add_argument("--out", default=None,
                         help="folder for the quiver plots (one PNG per case) and errors.json; "
                         "nothing is written without it")
-    parser.add_argument("--rows", type=int, default=None,
+    parser.add_argument("--rows", type=number(0, integer=True), default=None,
                         help="per-star rows printed per case (default all; 0: summaries only)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true",

@@ -15,25 +15,32 @@ import logging
 import math
 import os
 
+from zenith_astrometry.commands import number
+
 log = logging.getLogger(__name__)
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("table", metavar="TABLE", help="star table, CSV or ECSV")
-    parser.add_argument("--width", type=int, default=None, help="sensor width (px)")
-    parser.add_argument("--height", type=int, default=None, help="sensor height (px)")
-    parser.add_argument("--xc", type=float, default=None,
+    parser.add_argument("--width", type=number(1, integer=True),
+                        default=None, help="sensor width (px)")
+    parser.add_argument("--height", type=number(1, integer=True),
+                        default=None, help="sensor height (px)")
+    parser.add_argument("--xc", type=number(-1e5, 1e5, unit="px"), default=None,
                         help="pivot x (px, 0-based); held fixed in one frame")
-    parser.add_argument("--yc", type=float, default=None, help="pivot y (px, 0-based)")
-    parser.add_argument("--lon", type=float, default=None,
+    parser.add_argument("--yc", type=number(-1e5, 1e5, unit="px"), default=None,
+                        help="pivot y (px, 0-based)")
+    parser.add_argument("--lon", type=number(field="site_lon"), default=None,
                         help="nominal station longitude (deg, east positive; the start and "
                         "the TAN projection point; default: the mean star direction)")
-    parser.add_argument("--lat", type=float, default=None, help="nominal station latitude (deg)")
-    parser.add_argument("--focal-mm", type=float, default=None,
+    parser.add_argument("--lat", type=number(field="site_lat"),
+                        default=None, help="nominal station latitude (deg)")
+    parser.add_argument("--focal-mm", type=number(field="focal_mm"), default=None,
                         help="nominal focal length (mm; default: from the data)")
-    parser.add_argument("--pixel-um", type=float, default=9.0,
+    parser.add_argument("--pixel-um", type=number(field="pixel_x_um"), default=9.0,
                         help="pixel size (µm; only converts F to mm, default 9)")
-    parser.add_argument("--geodetic", nargs=2, type=float, metavar=("LON", "LAT"),
+    parser.add_argument("--geodetic", nargs=2, type=number(-180, 360, unit="deg"),
+                        metavar=("LON", "LAT"),
                         default=None,
                         help="geodetic longitude and latitude (deg) for the deflection of "
                         "the vertical")
@@ -44,10 +51,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--mode", choices=["lm", "paper"], default="lm",
                         help="lm: weighted Gauss-Newton/Levenberg-Marquardt with variance "
                         "components and σ-clipping (default); paper: the paper's iteration")
-    parser.add_argument("--clip", type=float, default=4.0,
+    parser.add_argument("--clip", type=number(0, 100, open_low=True), default=4.0,
                         help="σ-clipping threshold (robust 2-D scale units, default 4)")
     parser.add_argument("--no-robust", action="store_true", help="no outlier rejection")
-    parser.add_argument("--frame-sigma", type=float, default=None,
+    parser.add_argument("--frame-sigma", type=number(0, 3600, unit="arcsec"), default=None,
                         help="per-frame common error (arcsec on the sky); default: estimated "
                         "in a cycle of >= 4 frames, 0 otherwise")
     parser.add_argument("--floor", default=None, metavar="PX|estimate",
@@ -62,7 +69,8 @@ def add_arguments(parser) -> None:
                         help="the instrument's calibration from an earlier cycle as priors: "
                         "its fix.json (or fit-stars --json output) or a TOML prior file "
                         "(docs/solver.md, Priors)")
-    parser.add_argument("--prior-scale", type=float, default=1.0, metavar="K",
+    parser.add_argument("--prior-scale", type=number(0, 1e6, open_low=True),
+                        default=1.0, metavar="K",
                         help="multiply every prior σ by K (drift between cycles; default 1)")
     parser.add_argument("--no-tan", action="store_true", help="skip the TAN comparison fits")
     parser.add_argument("--json", action="store_true",

@@ -18,7 +18,7 @@ import logging
 import os
 import sys
 
-from zenith_astrometry.commands import emit_json
+from zenith_astrometry.commands import emit_json, number, parse_numbers
 from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
@@ -30,12 +30,14 @@ def add_arguments(parser) -> None:
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--wcs-hint", metavar="FILE", help="FITS header with an approximate WCS")
     g.add_argument("--radec", metavar="RA,DEC", help="approximate field centre, ICRS deg")
-    parser.add_argument("--scale", type=float, metavar="ARCSEC_PER_PX",
+    parser.add_argument("--scale", type=number(0, 3600, open_low=True, unit="arcsec/px"),
+                        metavar="ARCSEC_PER_PX",
                         help="approximate plate scale (±3 %%, or --scale-tolerance)")
-    parser.add_argument("--scale-tolerance", type=float, metavar="FRAC", default=0.03,
+    parser.add_argument("--scale-tolerance", type=number(0, 1, open_low=True, open_high=True),
+                        metavar="FRAC", default=0.03,
                         help="relative uncertainty of the plate scale (default 0.03; "
                              "e.g. 0.1 for ±10 %%)")
-    parser.add_argument("--radius", type=float, metavar="DEG",
+    parser.add_argument("--radius", type=number(0, 180, open_low=True, unit="deg"), metavar="DEG",
                         help="with --radec: how far the true centre may be from it (deg; "
                              "default a quarter of the field width); a search wider than "
                              "half the field diagonal is tiled")
@@ -43,9 +45,11 @@ def add_arguments(parser) -> None:
                         help="mid-exposure time, UTC (overrides the header/instrument file)")
     parser.add_argument("--site", metavar="LAT,LON,HEIGHT",
                         help="station: geodetic deg, deg east, m (write --site=-33.9,-70.7,2500)")
-    parser.add_argument("--focal-mm", type=float, metavar="MM", help="nominal focal length")
-    parser.add_argument("--pixel-um", type=float, metavar="UM", help="pixel size (µm)")
-    parser.add_argument("--rotation", type=float, metavar="DEG",
+    parser.add_argument("--focal-mm", type=number(field="focal_mm"),
+                        metavar="MM", help="nominal focal length")
+    parser.add_argument("--pixel-um", type=number(field="pixel_x_um"),
+                        metavar="UM", help="pixel size (µm)")
+    parser.add_argument("--rotation", type=number(field="rotation_deg"), metavar="DEG",
                         help="nominal turntable angle β (deg; ROTANGLE)")
     parser.add_argument("--method", choices=("sep", "photutils"), default="sep",
                         help="extraction engine (default sep)")
@@ -56,13 +60,14 @@ def add_arguments(parser) -> None:
                         help="the table of --sources to read (HDU index or EXTNAME) when the "
                              "file has several (default: the FITS_LDAC table of the frame's "
                              "image HDU)")
-    parser.add_argument("--threshold", type=float, default=5.0,
+    parser.add_argument("--threshold", type=number(0, 1000, open_low=True), default=5.0,
                         help="detection threshold in σ of the frame's filtered noise (5)")
-    parser.add_argument("--epoch", type=float, metavar="YEAR",
+    parser.add_argument("--epoch", type=number(1900, 2100, unit="yr"), metavar="YEAR",
                         help="epoch (Julian year) for catalogue proper motions when the frame "
                              "has no time (default: the catalogue epoch)")
-    parser.add_argument("--mag-limit", type=float, metavar="M", help="faintest catalogue mag")
-    parser.add_argument("--sip-order", type=int, metavar="N",
+    parser.add_argument("--mag-limit", type=number(-2, 25, unit="mag"),
+                        metavar="M", help="faintest catalogue mag")
+    parser.add_argument("--sip-order", type=number(1, 7, integer=True), metavar="N",
                         help="TAN-SIP order of the final fit (default: from the match count)")
     parser.add_argument("--store", metavar="DIR", help="catalogue store folder")
     parser.add_argument("--wcs-out", metavar="FILE", help="write the fitted WCS (FITS header)")
@@ -72,13 +77,8 @@ def add_arguments(parser) -> None:
 
 
 def _parse_radec(text):
-    try:
-        ra, dec = (float(v) for v in text.split(","))
-    except ValueError:
-        raise InputError(f"--radec {text!r} is not RA,DEC in degrees (two numbers); write "
-                         "negative declinations as --radec=RA,-DEC") from None
-    if not -90.0 <= dec <= 90.0:
-        raise InputError(f"--radec declination {dec} is not in [-90, 90]")
+    ra, dec = parse_numbers(text, "--radec", ("ra", "dec"),
+                            {"ra": (-360.0, 360.0), "dec": (-90.0, 90.0)})
     return ra % 360.0, dec
 
 

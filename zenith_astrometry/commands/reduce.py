@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 
-from zenith_astrometry.commands import add_frame_input_arguments
+from zenith_astrometry.commands import add_frame_input_arguments, number
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +30,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
                         "end); without it such a folder is refused before any computation")
-    parser.add_argument("--workers", type=int, default=None, metavar="N",
+    parser.add_argument("--workers", type=number(1, 1024, integer=True), default=None, metavar="N",
                         help="processes for the per-frame work (default: one per core)")
     parser.add_argument("--json", action="store_true",
                         help="print the fix.json document on stdout")

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import time
 
+from zenith_astrometry.commands import number
+
 
 def add_arguments(parser):
     from zenith_astrometry.simulate import SCENARIOS
@@ -17,8 +19,9 @@ def add_arguments(parser):
     parser.add_argument("--scenario", default="paper", choices=sorted(SCENARIOS),
                         help="named set-up (default: paper); see docs/simulator.md")
     parser.add_argument("--out", required=True, help="output folder (created)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--size", type=int, default=None,
+    parser.add_argument("--seed", type=number(0, 2**32 - 1, integer=True),
+                        default=0, help="random seed (default 0)")
+    parser.add_argument("--size", type=number(64, 16384, integer=True, unit="px"), default=None,
                         help="sensor size N (N x N px) instead of the scenario's")
     parser.add_argument("--keep", choices=("field", "scale"), default="field",
                         help="with --size: keep the field of view (shorter focal length, "
@@ -34,7 +37,7 @@ def add_arguments(parser):
                         "scenario's")
     parser.add_argument("--synthetic-stars", action="store_true",
                         help="random stars instead of the catalogue (no catalogue needed)")
-    parser.add_argument("--workers", type=int, default=None,
+    parser.add_argument("--workers", type=number(1, 1024, integer=True), default=None,
                         help="rendering processes (default: up to 2)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")

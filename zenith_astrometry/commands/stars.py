@@ -10,7 +10,7 @@ is UTC (ISO 8601). A star is listed when its apparent topocentric direction lies
 
 from __future__ import annotations
 
-from zenith_astrometry.commands import emit_json
+from zenith_astrometry.commands import emit_json, number, parse_numbers
 from zenith_astrometry.exceptions import InputError
 
 
@@ -19,9 +19,11 @@ def add_arguments(parser) -> None:
                         help="geodetic latitude, longitude (deg, east +) and height (m); "
                              "use --site=-33.9,-70.7,2500 for negative values")
     parser.add_argument("--time", required=True, metavar="ISO", help="instant, UTC (ISO 8601)")
-    parser.add_argument("--radius", required=True, type=float, metavar="DEG",
+    parser.add_argument("--radius", required=True, type=number(0, 180, open_low=True, unit="deg"),
+                        metavar="DEG",
                         help="radius about the geodetic zenith (deg)")
-    parser.add_argument("--mag-limit", type=float, metavar="M", help="faintest magnitude")
+    parser.add_argument("--mag-limit", type=number(-2, 25, unit="mag"),
+                        metavar="M", help="faintest magnitude")
     parser.add_argument("--frame", choices=("itrs", "gast"), default="itrs",
                         help="itrs: topocentric ITRS (default); gast: L = α_app − GAST")
     parser.add_argument("--refraction", metavar="P,T,RH,WL",
@@ -39,14 +41,9 @@ def parse_site(text: str):
     import astropy.units as u
     from astropy.coordinates import EarthLocation
 
-    try:
-        lat, lon, h = (float(v) for v in text.split(","))
-    except ValueError as exc:
-        raise InputError(f"--site {text!r} is not LAT,LON,HEIGHT (three numbers).") from exc
-    if not -90.0 <= lat <= 90.0:
-        raise InputError(f"--site latitude {lat} is not in [-90, 90] degrees.")
-    if not -360.0 <= lon <= 360.0:
-        raise InputError(f"--site longitude {lon} is not a longitude in degrees.")
+    lat, lon, h = parse_numbers(text, "--site", ("lat", "lon", "height"),
+                                {"lat": (-90.0, 90.0), "lon": (-360.0, 360.0),
+                                 "height": (-11000.0, 100000.0)})
     return EarthLocation.from_geodetic(lon * u.deg, lat * u.deg, h * u.m, ellipsoid="WGS84")
 
 
@@ -62,10 +59,9 @@ def parse_time(text: str):
 def parse_refraction(text):
     if not text:
         return None
-    try:
-        p, t, rh, wl = (float(v) for v in text.split(","))
-    except ValueError as exc:
-        raise InputError("--refraction needs four numbers P,T,RH,WL.") from exc
+    p, t, rh, wl = parse_numbers(text, "--refraction", ("p", "t", "rh", "wl"),
+                                 {"p": (0.0, 1200.0), "t": (-100.0, 80.0), "rh": (0.0, 1.0),
+                                  "wl": (0.1, 30.0)})
     return {"pressure": p, "temperature": t, "humidity": rh, "wavelength": wl}
 
 

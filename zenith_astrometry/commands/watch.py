@@ -12,25 +12,27 @@ them. Progress and the running fix go to stderr; --json prints the final fix.jso
 
 from __future__ import annotations
 
-from zenith_astrometry.commands import add_frame_input_arguments
+from zenith_astrometry.commands import add_frame_input_arguments, number
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("folder", metavar="DIR", help="the folder the camera writes into")
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="output folder (running fix.json, plots, annotated frames)")
-    parser.add_argument("--target-sigma", type=float, default=None, metavar="ARCSEC",
+    parser.add_argument("--target-sigma", type=number(0, 3600, open_low=True, unit="arcsec"),
+                        default=None, metavar="ARCSEC",
                         help="station σ (arcsec, the larger of Φ and Λ·cos Φ) at which to "
                         "say that the cycle is good enough")
     parser.add_argument("--stop-at-target", action="store_true",
                         help="stop watching when the target σ is reached")
-    parser.add_argument("--max-frames", type=int, default=None, metavar="N",
+    parser.add_argument("--max-frames", type=number(1, integer=True), default=None, metavar="N",
                         help="stop after N frames (e.g. the cycle's length)")
-    parser.add_argument("--idle-timeout", type=float, default=None, metavar="S",
+    parser.add_argument("--idle-timeout", type=number(0, 1e7, unit="s"), default=None, metavar="S",
                         help="stop when no new frame has completed for S seconds")
-    parser.add_argument("--poll", type=float, default=0.5, metavar="S",
+    parser.add_argument("--poll", type=number(0, 3600, open_low=True, unit="s"),
+                        default=0.5, metavar="S",
                         help="polling interval (default 0.5 s)")
-    parser.add_argument("--stable", type=float, default=1.0, metavar="S",
+    parser.add_argument("--stable", type=number(0, 3600, unit="s"), default=1.0, metavar="S",
                         help="a file's size must stay unchanged this long (default 1 s)")
     parser.add_argument("--config", metavar="FILE",
                         help="instrument TOML (docs/frames.md) with optional [solver] and "
@@ -47,17 +49,9 @@ def run(args) -> int:
 
     from zenith_astrometry.chain import ChainOptions
     from zenith_astrometry.commands import emit_json, frame_inputs, read_catalog_table
-    from zenith_astrometry.exceptions import InputError
     from zenith_astrometry.watch import watch
 
-    for name in ("max_frames",):
-        v = getattr(args, name)
-        if v is not None and v < 1:
-            raise InputError(f"--max-frames must be 1 or more, not {v}")
-    for name in ("poll", "stable", "idle_timeout"):
-        v = getattr(args, name)
-        if v is not None and not v >= 0:
-            raise InputError(f"--{name.replace('_', '-')} must be ≥ 0, not {v}")
+    # numeric options are checked by their argparse types (commands.number)
     cat = read_catalog_table(args.catalog)
     inputs = frame_inputs(args)
     opts = ChainOptions.from_config(args.config, catalog=cat, workers=1, inputs=inputs)
