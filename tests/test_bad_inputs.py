@@ -601,7 +601,10 @@ def test_bad_input(tmp_path, capsys, case, build, expected, json_out):
             argv = ["campaign", str(d / "f.fits"), "--out", argv[1], "--workers", "0"]
         if json_out:
             argv = [*argv, "--json"]
-        rc = main(argv)
+        try:
+            rc = main(argv)
+        except SystemExit as exc:  # an option refused by argparse: the same one-line rule
+            rc = exc.code
         out, err = capsys.readouterr()
         after = _tree(tmp_path)
     finally:
