@@ -130,9 +130,9 @@ def test_nonsensical_options_named(argv, needle, capsys):
     (["stars", "--site", "52,9", "--time", "2024-01-01", "--radius", "1"], "LAT,LON,HEIGHT"),
     (["stars", "--site", "52,9,1e9", "--time", "2024-01-01", "--radius", "1"], "height"),
     (["stars", "--site", "52,9,50", "--time", "2024-01-01", "--radius", "1",
-      "--refraction", "1010,10,60,0.55"], "rh = 60 is not in [0, 1]"),
+      "--refraction", "1010,10,60,0.55"], "humidity = 60 is not in [0, 1]"),
     (["stars", "--site", "52,9,50", "--time", "2024-01-01", "--radius", "1",
-      "--refraction=-5,10,0.5,0.55"], "--refraction p"),
+      "--refraction=-5,10,0.5,0.55"], "--refraction pressure"),
 ])
 def test_comma_separated_options_are_checked(argv, needle, capsys):
     assert main(argv) == 2

@@ -119,17 +119,18 @@ def number(low=None, high=None, *, integer: bool = False, open_low: bool = False
     return convert
 
 
-def parse_numbers(text, option: str, names, ranges=None) -> tuple:
+def parse_numbers(text, option: str, names, ranges=None, form: str | None = None) -> tuple:
     """A comma-separated option (``--radec RA,DEC``, ``--site LAT,LON,HEIGHT``): exactly
     ``len(names)`` finite numbers, each inside its ``ranges[name]`` = ``(low, high)``
-    (inclusive; a missing entry: any finite number). One-line ``InputError`` otherwise."""
+    (inclusive; a missing entry: any finite number). ``form`` is the option's value as the
+    help writes it (default: the names upper-cased). One-line ``InputError`` otherwise."""
     import math
 
     from zenith_astrometry.exceptions import InputError
 
     ranges = ranges or {}
     parts = str(text).split(",")
-    want = ",".join(n.upper() for n in names)
+    want = form or ",".join(n.upper() for n in names)
     try:
         if len(parts) != len(names):
             raise ValueError

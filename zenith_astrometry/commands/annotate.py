@@ -50,8 +50,9 @@ def add_arguments(parser):
 def _radec(text):
     if text is None:
         return None
-    return parse_numbers(text, "--radec", ("ra", "dec"),
-                         {"ra": (-360.0, 360.0), "dec": (-90.0, 90.0)})
+    return parse_numbers(text, "--radec", ("RA", "declination"),
+                         {"RA": (-360.0, 360.0), "declination": (-90.0, 90.0)},
+                         form="RA,DEC")
 
 
 def run(args) -> int:

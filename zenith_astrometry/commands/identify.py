@@ -77,8 +77,9 @@ def add_arguments(parser) -> None:
 
 
 def _parse_radec(text):
-    ra, dec = parse_numbers(text, "--radec", ("ra", "dec"),
-                            {"ra": (-360.0, 360.0), "dec": (-90.0, 90.0)})
+    ra, dec = parse_numbers(text, "--radec", ("RA", "declination"),
+                            {"RA": (-360.0, 360.0), "declination": (-90.0, 90.0)},
+                            form="RA,DEC")
     return ra % 360.0, dec
 
 

@@ -41,9 +41,9 @@ def parse_site(text: str):
     import astropy.units as u
     from astropy.coordinates import EarthLocation
 
-    lat, lon, h = parse_numbers(text, "--site", ("lat", "lon", "height"),
-                                {"lat": (-90.0, 90.0), "lon": (-360.0, 360.0),
-                                 "height": (-11000.0, 100000.0)})
+    lat, lon, h = parse_numbers(text, "--site", ("latitude", "longitude", "height"),
+                                {"latitude": (-90.0, 90.0), "longitude": (-360.0, 360.0),
+                                 "height": (-11000.0, 100000.0)}, form="LAT,LON,HEIGHT")
     return EarthLocation.from_geodetic(lon * u.deg, lat * u.deg, h * u.m, ellipsoid="WGS84")
 
 
@@ -59,9 +59,10 @@ def parse_time(text: str):
 def parse_refraction(text):
     if not text:
         return None
-    p, t, rh, wl = parse_numbers(text, "--refraction", ("p", "t", "rh", "wl"),
-                                 {"p": (0.0, 1200.0), "t": (-100.0, 80.0), "rh": (0.0, 1.0),
-                                  "wl": (0.1, 30.0)})
+    p, t, rh, wl = parse_numbers(
+        text, "--refraction", ("pressure", "temperature", "humidity", "wavelength"),
+        {"pressure": (0.0, 1200.0), "temperature": (-100.0, 80.0), "humidity": (0.0, 1.0),
+         "wavelength": (0.1, 30.0)}, form="P,T,RH,WL")
     return {"pressure": p, "temperature": t, "humidity": rh, "wavelength": wl}
 
 
