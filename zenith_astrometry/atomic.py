@@ -130,8 +130,17 @@ def checkpoint(step: str) -> None:
         return
     if not sig:
         raise KeyboardInterrupt(f"{INTERRUPT_ENV}={want}")
-    os.kill(os.getpid(), getattr(signal, sig.upper()))
-    if sig.upper() != "SIGKILL":
+    import threading
+
+    signum = getattr(signal, sig.upper())
+    if threading.current_thread() is threading.main_thread() and signum != signal.SIGKILL:
+        # raised in this thread, its handler runs before raise_signal returns (a signal
+        # sent to the process may be taken by another thread and handled later, e.g.
+        # inside a finaliser that swallows the KeyboardInterrupt)
+        signal.raise_signal(signum)
+        return
+    os.kill(os.getpid(), signum)
+    if signum != signal.SIGKILL:
         time.sleep(0.05)  # let the handler run before the next statement
 
 
