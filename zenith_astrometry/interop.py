@@ -55,6 +55,45 @@ def _arr(t, name, n):
     return v
 
 
+def _validated(t, where, positions, measures=(), flags=(), labels=()):
+    """The columns of another tool's source list that we use, checked by the one
+    validation layer (:func:`zenith_astrometry.validate.star_table`): positions numbers,
+    finite, in pixels (no unit or ``pix``); measurements numbers (missing ones NaN); flag
+    bits whole numbers; no row repeating another's position (a star counted twice shrinks
+    the σ); one line naming the file, the column and the row otherwise. A vector column
+    (``FLUX_APER``) gives its first element; a vector position is refused."""
+    from zenith_astrometry import validate
+
+    sub = Table()
+    spec = {}
+    for names, kind in ((positions, "pixel"), (measures, "measure"), (flags, "integer"),
+                        (labels, "label")):
+        for c in names:
+            if c is None or c in spec:
+                continue
+            col = t[c]
+            if getattr(col, "ndim", 1) > 1:
+                if kind == "pixel":
+                    raise InputError(f"{where}: column {c!r} holds vectors of "
+                                     f"{col.shape[1:]}, not one position per row")
+                col = col[:, 0] if col.shape[1:] and col.shape[1] else col
+            sub[c] = col
+            spec[c] = (kind, kind == "pixel")
+    return validate.star_table(sub, where, spec, key=tuple(positions), what="source list")
+
+
+def _read_fits_table(h):
+    """A FITS table HDU as an astropy Table with its units (TUNIT) kept."""
+    import warnings
+
+    from astropy.units import UnitsWarning
+
+    with warnings.catch_warnings():
+        # other tools' units ('pixels', 'degrees', 'count'): checked where they matter
+        warnings.simplefilter("ignore", UnitsWarning)
+        return Table.read(h)
+
+
 def _finish(x, y, sx, sy, flux, snr, fwhm, flags, meta, extra=None):
     t = Table({"x": x + FITS_TO_ZERO_BASED, "y": y + FITS_TO_ZERO_BASED, "sigma_x": sx,
                "sigma_y": sy, "flux": flux, "snr": snr, "fwhm": fwhm,
@@ -77,6 +116,14 @@ def _sextractor_table(t, path):
     win = cx.upper().startswith("XWIN")
     ex2 = _col(t, "ERRX2WIN_IMAGE" if win else "ERRX2_IMAGE", "ERRX2WIN_IMAGE", "ERRX2_IMAGE")
     ey2 = _col(t, "ERRY2WIN_IMAGE" if win else "ERRY2_IMAGE", "ERRY2WIN_IMAGE", "ERRY2_IMAGE")
+    fcols = [_col(t, c) for c in ("FLUX_AUTO", "FLUX_ISO", "FLUX_APER", "FLUX_BEST",
+                                  "FLUX_PSF")]
+    fcols += [_col(t, c.replace("FLUX_", "FLUXERR_")) for c in fcols if c]
+    t = _validated(t, path, (cx, cy),
+                   measures=[ex2, ey2, *fcols, _col(t, "FWHM_IMAGE"), _col(t, "A_IMAGE"),
+                             _col(t, "B_IMAGE")],
+                   flags=[_col(t, "FLAGS")], labels=[_col(t, "NUMBER")])
+    n = len(t)
     sx = np.sqrt(_arr(t, ex2, n))
     sy = np.sqrt(_arr(t, ey2, n))
     fname = None
@@ -205,15 +252,24 @@ def read_sextractor(path, hdu=None, image_header=None) -> Table:
     with open(path, "rb") as fh:
         head = fh.read(80)
     if head.startswith(b"SIMPLE"):
-        with fits.open(path) as hdul:
-            t = Table(_select_table(hdul, path, hdu, image_header).data)
+        try:
+            with fits.open(path) as hdul:
+                t = _read_fits_table(_select_table(hdul, path, hdu, image_header))
+        except (OSError, ValueError, TypeError, KeyError, IndexError) as exc:
+            from zenith_astrometry.validate import first_line
+
+            raise InputError(f"{path}: not a readable FITS source list "
+                             f"({first_line(exc)})") from None
     else:
         if hdu is not None:
             raise InputError(f"{path}: --sources-hdu applies to FITS source lists only")
         try:
             t = Table.read(path, format="ascii.sextractor")
         except Exception as exc:
-            raise InputError(f"{path}: not a SExtractor ASCII_HEAD catalogue ({exc})") from None
+            from zenith_astrometry.validate import first_line
+
+            raise InputError(f"{path}: not a SExtractor ASCII_HEAD catalogue "
+                             f"({first_line(exc)})") from None
     return _sextractor_table(t, path)
 
 
@@ -234,14 +290,19 @@ def read_astrometry_net(path) -> Table:
                 tabs = [h for h in hdul if isinstance(h, fits.BinTableHDU)]
                 if not tabs:
                     raise InputError(f"{path}: no table extension")
-                t = Table(tabs[0].data)
-    except OSError as exc:
-        raise InputError(f"{path}: not a FITS file ({exc})") from None
-    n = len(t)
+                t = _read_fits_table(tabs[0])
+    except (OSError, ValueError, TypeError, KeyError, IndexError) as exc:
+        from zenith_astrometry.validate import first_line
+
+        raise InputError(f"{path}: not a FITS file ({first_line(exc)})") from None
     cx = _col(t, "field_x", "X")
     cy = _col(t, "field_y", "Y")
     if cx is None or cy is None:
         raise InputError(f"{path}: no X/Y (or field_x/field_y) columns")
+    t = _validated(t, path, (cx, cy), measures=[_col(t, "FLUX"), _col(t, "BACKGROUND")],
+                   labels=[_col(t, c) for c in ("index_ra", "index_dec", "index_id",
+                                                "field_id", "match_weight")])
+    n = len(t)
     flux = _arr(t, _col(t, "FLUX"), n)
     extra = {}
     corr = cx.lower() == "field_x"
@@ -335,10 +396,19 @@ def detections_from_table(table, *, one_based: bool, flags_map=None) -> Table:
     or ``a``/``b``; SNR = flux / fluxerr); the solver rescales the weights by its variance
     components, so only their ratios matter.
     """
-    t = Table(table, copy=False)
+    try:
+        t = Table(table, copy=False)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"the source table is not a table ({exc})") from None
     for col in ("x", "y"):
         if col not in t.colnames:
             raise InputError(f"the source table has no column {col!r}")
+    where = t.meta.get("path") or "the source table"
+    # the one validation layer: types, units, finite positions, flag bits, duplicates
+    t = _validated(t, where, ("x", "y"),
+                   measures=[c for c in ("flux", "fluxerr", "snr", "sigma_x", "sigma_y",
+                                         "x2", "y2", "a", "b", "fwhm") if c in t.colnames],
+                   flags=[c for c in ("flags", "flag", "FLAGS") if c in t.colnames])
     n = len(t)
     off = -1.0 if one_based else 0.0
 

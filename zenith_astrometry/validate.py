@@ -272,10 +272,18 @@ _PIXEL_UNITS = {"", "pix", "pixel", "pixels", "px"}
 _KIND_UNIT = {"deg": "deg", "arcsec": "arcsec"}
 
 
-def _numeric_column(col, name, where):
+_DEGREE_NAMES = {"deg", "degree", "degrees"}
+
+
+def _numeric_column(col, name, where, finite: bool = True):
     """A column as float64: text values, masked (empty) cells and non-finite values
-    refused with the first offending row (1-based)."""
+    refused with the first offending row (1-based); ``finite=False``: empty cells and
+    non-finite values become NaN (a measurement that may be missing)."""
     mask = np.ma.getmaskarray(col) if hasattr(col, "mask") else np.zeros(len(col), bool)
+    if mask.any() and not finite:
+        col = np.ma.filled(np.ma.asarray(col).astype(float), np.nan) \
+            if np.asarray(col).dtype.kind in "iuf" else col
+        mask = np.zeros(len(col), bool)
     if mask.any():
         i = int(np.flatnonzero(mask)[0])
         raise InputError(f"{where}: column {name!r} row {i + 1} is empty")
@@ -297,6 +305,9 @@ def _numeric_column(col, name, where):
         data = out
     data = data.astype(np.float64)
     bad = ~np.isfinite(data)
+    if not finite:
+        data[bad] = np.nan
+        return data
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise InputError(f"{where}: column {name!r} row {i + 1} is {float(data[i])!r}, not "
@@ -304,7 +315,8 @@ def _numeric_column(col, name, where):
     return data
 
 
-def star_table(table, where, columns=None, *, duplicates: str = "error"):
+def star_table(table, where, columns=None, *, duplicates: str = "error", key=None,
+               what: str = "star table"):
     """A star table checked and converted for the reduction.
 
     Parameters
@@ -316,11 +328,14 @@ def star_table(table, where, columns=None, *, duplicates: str = "error"):
     columns : dict, optional
         ``{name: (kind, required)}``, kind ``pixel`` (unit none or pix), ``deg`` or
         ``arcsec`` (an angle: any angular unit is converted, ``rad`` included; a non-angle
-        unit is refused; no unit means the kind's unit), ``number`` or ``label`` (kept).
-        Default :data:`SOLVER_COLUMNS`.
+        unit is refused; no unit means the kind's unit), ``number`` (finite), ``measure``
+        (a number that may be missing: NaN and ±inf become NaN), ``integer`` (finite whole
+        numbers, e.g. flag bits) or ``label`` (kept). Default :data:`SOLVER_COLUMNS`.
     duplicates : ``"error"`` (default) or ``"drop"``
-        Rows repeating an earlier row's position (``frame``, ``x``, ``y``) are refused (or
-        dropped with a warning): a star counted twice shrinks the σ.
+        Rows repeating an earlier row's position (``key``, default ``frame``, ``x``, ``y``)
+        are refused (or dropped with a warning): a star counted twice shrinks the σ.
+    key : the columns that identify a star (for the duplicates).
+    what : what the table is, for the messages (``"source list"``).
 
     Returns
     -------
@@ -337,10 +352,10 @@ def star_table(table, where, columns=None, *, duplicates: str = "error"):
     if not isinstance(table, Table):
         raise InputError(f"{where}: not a table")
     if len(table) == 0:
-        raise InputError(f"{where}: the star table has no rows")
+        raise InputError(f"{where}: the {what} has no rows")
     missing = [c for c, (_, req) in columns.items() if req and c not in table.colnames]
     if missing:
-        raise InputError(f"{where}: the star table lacks the column(s) {', '.join(missing)} "
+        raise InputError(f"{where}: the {what} lacks the column(s) {', '.join(missing)} "
                          f"(it has {', '.join(table.colnames[:12]) or 'none'}"
                          f"{', …' if len(table.colnames) > 12 else ''})")
     out = Table(table, copy=True, masked=False) if not table.masked else table.copy()
@@ -351,7 +366,16 @@ def star_table(table, where, columns=None, *, duplicates: str = "error"):
         if getattr(col, "ndim", 1) != 1:
             raise InputError(f"{where}: column {name!r} is not a plain column")
         unit = getattr(col, "unit", None)
-        data = _numeric_column(col, name, where)
+        if isinstance(unit, u.UnrecognizedUnit) and unit.name.lower() in _DEGREE_NAMES:
+            unit = u.deg  # astrometry.net's 'degrees'
+        if kind == "measure":
+            data = _numeric_column(col, name, where, finite=False)
+        else:
+            data = _numeric_column(col, name, where)
+        if kind == "integer" and np.any(data != np.round(data)):
+            i = int(np.flatnonzero(data != np.round(data))[0])
+            raise InputError(f"{where}: column {name!r} row {i + 1} is {float(data[i])!r}, not "
+                             "a whole number (flag bits)")
         ustr = "" if unit is None else unit.to_string()
         if kind == "pixel":
             if ustr.lower() not in _PIXEL_UNITS:
@@ -374,8 +398,9 @@ def star_table(table, where, columns=None, *, duplicates: str = "error"):
             out[name].unit = newunit
     if duplicates not in ("error", "drop"):
         raise ValueError(f"duplicates must be 'error' or 'drop', not {duplicates!r}")
-    keys = [c for c in ("frame", "x", "y") if c in out.colnames]
-    if {"x", "y"} <= set(keys):
+    key = ("frame", "x", "y") if key is None else tuple(key)
+    keys = [c for c in key if c in out.colnames]
+    if set(key[-2:]) <= set(keys):
         seen: dict = {}
         dup = []
         for i, row in enumerate(zip(*(np.asarray(out[c]).tolist() for c in keys),
