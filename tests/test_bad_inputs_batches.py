@@ -211,3 +211,61 @@ def test_reduce_uses_a_duplicated_frame_once(hostile):
     assert len(good) == 2
     assert [os.path.basename(k["file"]) for k in skipped] == ["c0_00_copy.fits"]
     assert "same frame as c0_00.fits" in skipped[0]["reason"]
+
+
+def _raising_for(name, real):
+    """chain.reduce_frame, but the frame called ``name`` raises a KeyError (a stand-in for a
+    bug or a library failing on odd data: not an input error)."""
+    def reduce_frame(frame, *a, **kw):
+        if os.path.basename(os.fspath(getattr(frame, "path", frame))) == name:
+            raise KeyError("no such column 'FLUX_WEIRD'")
+        return real(frame, *a, **kw)
+    return reduce_frame
+
+
+def test_reduce_skips_a_frame_whatever_it_raises(night, tmp_path, monkeypatch, capsys):
+    from zenith_astrometry import chain
+
+    monkeypatch.setattr(chain, "reduce_frame", _raising_for("c1_00.fits", chain.reduce_frame))
+    files = [str(night / n) for n in ("c0_00.fits", "c0_01.fits", "c1_00.fits")]
+    out = tmp_path / "out"
+    rc = main(["reduce", *files, "--out", str(out), "--workers", "1", "--no-progress",
+               "--json", "-v"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    doc = json.loads(cap.out)
+    assert doc["n_frames"] == 2 and doc["n_skipped"] == 1 and doc["n_skipped_unexpected"] == 1
+    (skip,) = doc["skipped"]
+    assert skip["file"] == files[2] and skip["unexpected"] is True
+    assert skip["reason"].startswith("unexpected KeyError") and "traceback" not in skip
+    # the bug stays visible: a WARNING naming the frame, the traceback under -v
+    assert f"{files[2]} skipped: unexpected KeyError" in cap.err
+    assert "Traceback (most recent call last)" in cap.err and "FLUX_WEIRD" in cap.err
+    with open(out / "fix.json") as fh:
+        assert json.load(fh)["n_skipped_unexpected"] == 1
+
+
+def test_stage_cycle_and_watch_skip_a_frame_whatever_it_raises(night, tmp_path, monkeypatch):
+    from zenith_astrometry import chain, stage
+    from zenith_astrometry.watch import watch
+
+    monkeypatch.setattr(chain, "reduce_frame", _raising_for("c1_00.fits", chain.reduce_frame))
+    files = [str(night / n) for n in ("c0_00.fits", "c0_01.fits", "c1_00.fits")]
+    res = stage.solve_cycle(files, compare_tan=False, identify_options={"n_det": 15},
+                            keep_data=False)
+    assert len(res.frames) == 2
+    assert [(s["file"], s.get("unexpected")) for s in res.skipped] == [(files[2], True)]
+    # one frame given alone still raises: there is no cycle to go on with
+    with pytest.raises(KeyError):
+        stage.solve_cycle([files[2]])
+    # watch: the frame is skipped and named, the others reduced
+    d = tmp_path / "camera"
+    d.mkdir()
+    for f in files:
+        shutil.copyfile(f, d / os.path.basename(f))
+    w = watch(str(d), str(tmp_path / "wout"), chain.ChainOptions(workers=1, progress=False),
+              max_frames=3, idle_timeout_s=0.5, poll_s=0.05, stable_s=0.0)
+    status = {os.path.basename(r["file"]): r["status"] for r in w.frames}
+    assert status == {"c0_00.fits": "reduced", "c0_01.fits": "reduced",
+                      "c1_00.fits": "skipped"}
+    assert w.skipped[0]["unexpected"] is True

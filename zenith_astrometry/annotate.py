@@ -538,6 +538,9 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
         "rms_px": d["rms_px"],
         "rejected": d["rejected"],
         "skipped": list(skipped),
+        "n_skipped": len(skipped),
+        "n_skipped_unexpected": sum(1 for s in skipped if isinstance(s, dict)
+                                    and s.get("unexpected")),
         "rotation_sense": d["rotation_sense"],
         "pivot_fixed": d["pivot_fixed"],
         "dbeta_constraint": d["dbeta_constraint"],

@@ -64,6 +64,7 @@ __all__ = [
     "reduce_frame",
     "reduce_frames",
     "refraction_for",
+    "skip_record",
     "solve_cycle",
     "write_cycle",
 ]
@@ -719,13 +720,49 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
                       excluded=by_reason)
 
 
+def skip_record(frame, exc: BaseException) -> dict:
+    """The ``skipped`` record of a frame whose reduction raised ``exc``: ``{"file",
+    "reason"}``. An exception that is not an input error (``ZenithError``, ``OSError``,
+    ``ValueError``) is a bug or an input no check foresaw: the record also says
+    ``"unexpected": true`` and carries the ``traceback`` (text), which the batch logs under
+    ``-v`` and leaves out of the JSON documents; the batch goes on either way."""
+    import traceback
+
+    from zenith_astrometry.validate import first_line
+
+    name = frame if isinstance(frame, str | os.PathLike) else getattr(frame, "path", None)
+    rec = {"file": str(name if name is not None else frame)}
+    if isinstance(exc, ZenithError | OSError | ValueError):
+        rec["reason"] = str(exc) or type(exc).__name__
+        return rec
+    rec["reason"] = (f"unexpected {type(exc).__name__}: {first_line(exc)} (a bug or an input "
+                     "no check foresaw; -v logs its traceback)")
+    rec["unexpected"] = True
+    rec["traceback"] = "".join(traceback.format_exception(exc))
+    return rec
+
+
+def log_skip(rec: dict, logger=None) -> dict:
+    """Log a skip record (a WARNING; an unexpected error's traceback at DEBUG, i.e. under
+    ``-v``) and return it without the traceback, ready for ``skipped``."""
+    logger = logger or log
+    rec = dict(rec)
+    tb = rec.pop("traceback", None)
+    logger.warning("%s skipped: %s", rec["file"], rec["reason"])
+    if tb:
+        logger.debug("traceback of the skip above:\n%s", tb.rstrip())
+    return rec
+
+
 def _reduce_job(job):
-    """One frame in a worker process: (index, FrameStars | None, skipped record | None)."""
+    """One frame in a worker process: (index, FrameStars | None, skipped record | None).
+    Whatever a frame raises, the frame is skipped and named (:func:`skip_record`); only
+    an interrupt (``KeyboardInterrupt``) or ``SystemExit`` stops the batch."""
     i, frame, opts, sources, one_based = job
     try:
         return i, reduce_frame(frame, opts, sources=sources, one_based=one_based), None
-    except (ZenithError, OSError, ValueError) as exc:
-        return i, None, {"file": str(frame), "reason": str(exc) or type(exc).__name__}
+    except Exception as exc:  # a bad frame never stops the cycle
+        return i, None, skip_record(frame, exc)
 
 
 def _in_dask_worker() -> bool:
@@ -805,8 +842,7 @@ def reduce_frames(frames, options=None, *, sources=None, one_based=None):
     good, skipped = [], []
     for _, fs, skip in sorted(results, key=lambda r: r[0]):
         if fs is None:
-            log.warning("%s skipped: %s", skip["file"], skip["reason"])
-            skipped.append(skip)
+            skipped.append(log_skip(skip))
         else:
             good.append(fs)
     return good, skipped

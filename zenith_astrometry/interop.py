@@ -91,7 +91,7 @@ def _read_fits_table(h):
     with warnings.catch_warnings():
         # other tools' units ('pixels', 'degrees', 'count'): checked where they matter
         warnings.simplefilter("ignore", UnitsWarning)
-        return Table.read(h)
+        return Table.read(h, mask_invalid=False)
 
 
 def _finish(x, y, sx, sy, flux, snr, fwhm, flags, meta, extra=None):

@@ -24,6 +24,7 @@ with the normal refraction and aberration of the apparent places undone. Errors 
 from __future__ import annotations
 
 import logging
+import os
 
 from zenith_astrometry import chain
 from zenith_astrometry.annotate import frame_keywords
@@ -145,17 +146,26 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
                    extract_options=extract_options, identify_options=identify_options,
                    solver_options=solver_options, sip_order=sip_order,
                    compare_tan=compare_tan)
-    prepared = []
+    prepared, skipped = [], []
+    one = len(frames) == 1
     for i, f in enumerate(frames):
         if isinstance(f, PreparedFrame):
             prepared.append(f)
             continue
-        one = len(frames) == 1
-        prepared.append(chain.reduce_frame(
-            f, opts, sources=None if sources is None else sources[i], one_based=one_based,
-            header=header if one else None, name=name if one else None,
-            keep_data=keep_data, **overrides))
-    return chain.solve_cycle(prepared, opts)
+        try:
+            prepared.append(chain.reduce_frame(
+                f, opts, sources=None if sources is None else sources[i],
+                one_based=one_based, header=header if one else None,
+                name=name if one else None, keep_data=keep_data, **overrides))
+        except Exception as exc:  # one bad frame of a cycle is skipped
+            if one:
+                raise
+            # named in the result's ``skipped`` (an unexpected error as such, its
+            # traceback logged at DEBUG), as the command line's reduce does
+            label = f if isinstance(f, str | os.PathLike) else \
+                getattr(f, "path", None) or f"frame {i}"
+            skipped.append(chain.log_skip(chain.skip_record(label, exc)))
+    return chain.solve_cycle(prepared, opts, skipped=skipped)
 
 
 def write_cycle(result: CycleResult, out_dir: str, *, skipped=None, tpv_order=3,

@@ -187,11 +187,10 @@ def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames
                     fs = chain.reduce_frame(p, opts)
                     good.append(fs)
                     rec["n_used"] = len(fs.stars)
-                except (ZenithError, OSError, ValueError) as exc:
-                    reason = str(exc) or type(exc).__name__
-                    log.warning("%s skipped: %s", p, reason)
-                    skipped.append({"file": p, "reason": reason})
-                    rec.update(status="skipped", reason=reason)
+                except Exception as exc:  # a bad frame never stops the watch
+                    skip = chain.log_skip(chain.skip_record(p, exc), log)
+                    skipped.append(skip)
+                    rec.update(status="skipped", reason=skip["reason"])
                 t1 = clock()
                 rec["frame_latency_s"] = t1 - t0
                 records.append(rec)
