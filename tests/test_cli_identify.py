@@ -180,3 +180,37 @@ def test_identify_uses_the_frames_own_wcs_and_reports_the_decision(tmp_path, cap
     assert json.loads(err.out)["command"] == "identify"
     assert main(["identify", str(frame), "--radius", "5"]) == 2
     assert "--radius needs --radec" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag,target,words", [
+    ("--wcs-out", "folder", "is a folder"),
+    ("--wcs-out", "missing/fit.wcs", "does not exist"),
+    ("--plot", "folder", "is a folder"),
+    ("--plot", "missing/id.png", "does not exist"),
+    ("--wcs-out", "f.fits", "is an input"),
+])
+def test_identify_output_paths_checked_before_any_computation(tmp_path, capsys, monkeypatch,
+                                                              flag, target, words):
+    """A bad --wcs-out / --plot path: one error line, exit 2, the JSON error object, and
+    nothing computed (the frame is not even read) and nothing written."""
+    import zenith_astrometry.frames as frames
+
+    frame = tmp_path / "f.fits"
+    fits.PrimaryHDU(np.zeros((16, 16), np.float32)).writeto(frame)
+    (tmp_path / "folder").mkdir()
+    before = frame.read_bytes()
+
+    def no_read(*a, **k):
+        raise AssertionError("the frame was read before the output path was checked")
+
+    monkeypatch.setattr(frames, "read_frame", no_read)
+    rc = main(["identify", str(frame), "--radec", "10,20", "--scale", "20", flag,
+               str(tmp_path / target), "--json"])
+    assert rc == 2
+    err = capsys.readouterr()
+    assert err.err.count(": error:") == 1 and "Traceback" not in err.err
+    line = err.err.strip().splitlines()[-1]
+    assert flag in line and words in line
+    assert json.loads(err.out) == {"error": line, "command": "identify"}
+    assert frame.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.fits", "folder"]

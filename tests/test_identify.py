@@ -10,7 +10,7 @@ from astropy.wcs import WCS
 
 from zenith_astrometry.exceptions import SolveError
 from zenith_astrometry.identify import (
-    fit_tan_sip,
+    fit_sky,
     gnomonic,
     identify_frame,
     inverse_gnomonic,
@@ -160,8 +160,9 @@ def test_wrong_field_is_a_solve_error():
         identify_frame(det[:2], SHAPE, radec=(ra0, dec0), scale_arcsec=20.0, catalog=cat)
 
 
-def test_fit_tan_sip_recovers_a_sip_wcs():
-    """Stars generated through a TAN-SIP WCS are fitted back to 1e-3 px."""
+def test_fit_sky_recovers_a_sip_wcs():
+    """Stars generated through a TAN-SIP WCS are fitted back to 1e-3 px (the sky fit of
+    identification, through zenith_astrometry.wcsfit)."""
     rng = np.random.default_rng(6)
     w = true_wcs(150.0, 30.0, 20.0, 25.0, -1)
     from astropy.wcs import Sip
@@ -174,7 +175,9 @@ def test_fit_tan_sip_recovers_a_sip_wcs():
     x = rng.uniform(0, SHAPE[1] - 1, 80)
     y = rng.uniform(0, SHAPE[0] - 1, 80)
     ra, dec = w.all_pix2world(x, y, 0)
-    fit, resid = fit_tan_sip(x, y, ra, dec, SHAPE, order=2)
+    fit, resid, order, _noise, n_rej = fit_sky(x, y, ra, dec, SHAPE, np.full(80, 0.1),
+                                               order=2)
+    assert order == 2 and n_rej == 0
     assert np.abs(resid).max() < 1e-3
     gx, gy = np.meshgrid(np.linspace(0, SHAPE[1] - 1, 9), np.linspace(0, SHAPE[0] - 1, 9))
     r2, d2 = fit.all_pix2world(gx.ravel(), gy.ravel(), 0)
@@ -429,3 +432,20 @@ def test_wide_lens_distortion_is_followed_and_edge_stars_never_go_to_a_neighbour
     assert edge.sum() >= 5 and m[edge].mean() >= 0.8
     assert res.sip_order >= 3
     assert res.rms_px < 3 * 0.15 * math.sqrt(2)
+
+
+def test_noise_model_finds_misstated_centroid_sigmas():
+    """The sky fit's per-star variance e + k²·σ²: a frame whose stated σ are 2× too small,
+    with 0.1 px² beyond them, is recognised (k² = 4, e = 0.1; bounds 3 standard errors of
+    40 simulated frames: 0.27 and 0.023); accurate σ keep k = 1 and e ≈ 0."""
+    from zenith_astrometry.identify import noise_model
+
+    rng = np.random.default_rng(0)
+    n = 300
+    s = rng.uniform(0.05, 1.0, n)
+    r2 = (0.1 + 4.0 * s**2) * (rng.normal(size=n) ** 2 + rng.normal(size=n) ** 2)
+    e, k2 = noise_model(r2, s**2, 2 * n)
+    assert abs(k2 - 4.0) < 0.8 and abs(e - 0.1) < 0.07
+    r2 = s**2 * (rng.normal(size=n) ** 2 + rng.normal(size=n) ** 2)
+    e, k2 = noise_model(r2, s**2, 2 * n)
+    assert abs(k2 - 1.0) < 0.3 and e < 0.03

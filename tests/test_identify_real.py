@@ -33,8 +33,12 @@ ANET = realcheck.astrometry_net_frames(SHARED_REAL) if SHARED_REAL else []
 #: tries photutils' PSF-fit centroids there
 KNOWN_FAILING = {
     "openstartracker-more/feb16/2.png":
-        "wide lens, 32-px blobs: TAN-SIP rms of our 85 stars 2.43 px > astrometry.net's "
-        "2.42 px on its 20 (sep centroids)",
+        "wide lens, 32-px blobs on a sky clipped to 0: TAN-SIP rms of our 85 stars 2.49 px > "
+        "astrometry.net's 2.42 px on its 20 (sep centroids). Not a fit defect: the scatter is "
+        "isotropic, not spatially correlated (held-out residuals choose order 1; order 4 "
+        "would fit 2.29 px in-sample but predicts worse), no star beyond 3 sigma of its own "
+        "variance, no blend pull; 1.0 px per axis at SNR > 60, 2.0 px at SNR < 16. On the 12 "
+        "stars both matched: ours 1.59 px, astrometry.net's 2.50 px (docs/frames.md)",
 }
 TETRA3 = realcheck.tetra3_frames(SHARED_REAL) if SHARED_REAL else []
 
@@ -70,9 +74,8 @@ def test_real_frame_against_cedar_solve(item, real_data):
 #: frames where photutils' PSF-fit centroids do not meet the must-show either (strict)
 KNOWN_FAILING_PSF = {
     "openstartracker-more/feb16/2.png":
-        "TAN-SIP rms of our 60 stars 2.424 px > astrometry.net's 2.422 px on its 20: the "
-        "centroids of the 32-px blobs scatter by 1-4.5 px (on the 15 stars both matched ours "
-        "refit to 2.0 px, theirs to 2.5 px)",
+        "TAN-SIP rms of our 60 stars 2.52 px > astrometry.net's 2.42 px on its 20: the "
+        "centroids of the 32-px blobs scatter by 1-4.5 px (see KNOWN_FAILING)",
 }
 
 

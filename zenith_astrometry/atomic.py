@@ -183,6 +183,26 @@ def check_writable(folder, *, expected_bytes: int = 0, beside: bool = False,
     return p
 
 
+def check_output_file(path, *, what: str = "the output file", inputs=(),
+                      expected_bytes: int = 0) -> Path:
+    """Check an output file's path before any computation (cheap; one-line InputError):
+    not a folder, its parent folder exists, a file can be created there (and
+    ``expected_bytes`` + 1 MiB are free: :func:`check_writable`), and it is none of
+    ``inputs`` (writing it would replace an input). Returns the absolute path."""
+    p = Path(os.path.abspath(os.fspath(path)))
+    if p.is_dir():
+        raise _error(f"{what} {p} is a folder, not a file")
+    if not p.parent.is_dir():
+        raise _error(f"{what} {p} cannot be written: its folder {p.parent} does not exist")
+    for i in inputs:
+        if i is not None and os.path.exists(i) and p.exists() and os.path.samefile(p, i):
+            raise _error(f"{what} {p} is an input; choose another name")
+    check_writable(p.parent, expected_bytes=expected_bytes, what=what)
+    if p.exists() and not os.access(p, os.W_OK):
+        raise _error(f"cannot write {what} {p}: permission denied")
+    return p
+
+
 def check_output_folder(out_dir, *, expected_bytes: int = 0, overwrite: bool = False,
                         owner: str = "zenith-astrometry", inputs=(),
                         _holding_lock: bool = False) -> Path:

@@ -22,8 +22,9 @@ How it works
    polynomial map whose order the data choose (BIC), pairing a detection only when the
    posterior of its nearest catalogue star is ≥ 0.95 (loose predictions far from the
    matched stars, and two candidates, stay unmatched).
-5. **Sky solution** (:func:`fit_sky`): a robust weighted TAN-SIP fit (:func:`fit_tan_sip`,
-   order by held-out residuals, excess variance from its own residuals) of the matched
+5. **Sky solution** (:func:`fit_sky`): a robust weighted TAN-SIP fit
+   (:func:`zenith_astrometry.wcsfit.fit_wcs`; order by held-out residuals, each star's
+   variance from its stated σ and the fit's own residuals, :func:`noise_model`) of the matched
    stars' ICRS positions gives a FITS WCS and the per-star residuals.
 
 docs/frames.md ("Identification") states the rules and the figures on real frames.
@@ -50,6 +51,8 @@ from zenith_astrometry.matching import (
     poly_terms,
     polygon_area,
 )
+from zenith_astrometry.wcsfit import gnomonic as _wcsfit_gnomonic
+from zenith_astrometry.wcsfit import inverse_gnomonic as _wcsfit_inverse_gnomonic
 
 log = logging.getLogger(__name__)
 
@@ -58,10 +61,11 @@ __all__ = [
     "MatchResult",
     "Verification",
     "choose_sip_order",
-    "fit_tan_sip",
+    "fit_sky",
     "gnomonic",
     "identify_frame",
     "match_reference",
+    "noise_model",
     "plot_identification",
     "propagate",
     "refine_match",
@@ -71,30 +75,14 @@ __all__ = [
 
 # --- small geometry helpers ------------------------------------------------------------
 
-def gnomonic(ra_deg, dec_deg, ra0_deg, dec0_deg):
-    """Standard coordinates (ξ, η) in radians (east, north) about (ra0, dec0)."""
-    ra, dec = np.radians(ra_deg), np.radians(dec_deg)
-    a0, d0 = math.radians(ra0_deg), math.radians(dec0_deg)
-    cosc = math.sin(d0) * np.sin(dec) + math.cos(d0) * np.cos(dec) * np.cos(ra - a0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xi = np.cos(dec) * np.sin(ra - a0) / cosc
-        eta = (math.cos(d0) * np.sin(dec) - math.sin(d0) * np.cos(dec) * np.cos(ra - a0)) / cosc
-    bad = cosc <= 0
-    return np.where(bad, np.nan, xi), np.where(bad, np.nan, eta)
+gnomonic = _wcsfit_gnomonic  # one home: zenith_astrometry.wcsfit
 
 
 def inverse_gnomonic(xi, eta, ra0_deg, dec0_deg):
-    """(ra, dec) in degrees of standard coordinates (ξ, η) (radians) about (ra0, dec0)."""
-    a0, d0 = math.radians(ra0_deg), math.radians(dec0_deg)
-    xi, eta = np.asarray(xi, float), np.asarray(eta, float)
-    rho = np.hypot(xi, eta)
-    c = np.arctan(rho)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        dec = np.arcsin(np.cos(c) * math.sin(d0) + np.where(
-            rho > 0, eta * np.sin(c) * math.cos(d0) / rho, 0.0))
-    ra = a0 + np.arctan2(xi * np.sin(c), rho * math.cos(d0) * np.cos(c)
-                         - eta * math.sin(d0) * np.sin(c))
-    return np.degrees(ra) % 360.0, np.degrees(dec)
+    """(ra, dec) in degrees, RA in [0, 360), of standard coordinates (ξ, η) (radians) about
+    (ra0, dec0) (:func:`zenith_astrometry.wcsfit.inverse_gnomonic`)."""
+    ra, dec = _wcsfit_inverse_gnomonic(xi, eta, ra0_deg, dec0_deg)
+    return np.asarray(ra) % 360.0, dec
 
 
 def propagate(stars, epoch):
@@ -718,97 +706,17 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     return res
 
 
-# --- TAN-SIP fit -----------------------------------------------------------------------
+# --- the sky fit (TAN-SIP through zenith_astrometry.wcsfit) ------------------------------
 
-def fit_tan_sip(x, y, ra, dec, shape, order=2, weights=None, crpix=None, n_iter=4):
-    """Weighted TAN(-SIP) fit of pixel positions to ICRS directions.
+def _tan_sip(x, y, ra, dec, shape, order, var):
+    """One TAN(-SIP) fit of order ``order`` (:func:`zenith_astrometry.wcsfit.fit_wcs`,
+    weights 1/var, no clipping: :func:`fit_sky` rejects by the noise model); (WCS,
+    residuals (N, 2) observed − WCS(star) in px)."""
+    from zenith_astrometry.wcsfit import fit_wcs, n_terms
 
-    The standard coordinates (ξ, η) about a tangent point are fitted as polynomials of
-    (u, v) = pixel − CRPIX (linear least squares, weights 1/σ²); the tangent point is moved
-    to the sky position of CRPIX until the constant terms vanish. The linear part is the CD
-    matrix, the higher terms become SIP ``A``/``B`` (``CD⁻¹`` × polynomial); inverse
-    ``AP``/``BP`` are fitted on a grid.
-
-    Parameters
-    ----------
-    x, y : 0-based pixel positions.
-    ra, dec : ICRS degrees.
-    shape : (height, width).
-    order : SIP order (1 = pure TAN).
-    crpix : 0-based reference pixel (default: the frame centre).
-
-    Returns
-    -------
-    (astropy.wcs.WCS, residuals (N, 2) in px: observed − predicted)
-    """
-    from astropy.wcs import WCS, Sip
-
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    ra, dec = np.asarray(ra, float), np.asarray(dec, float)
-    h, w = shape
-    if crpix is None:
-        crpix = ((w - 1) / 2.0, (h - 1) / 2.0)
-    wts = np.ones(len(x)) if weights is None else np.asarray(weights, float)
-    nterm = (order + 1) * (order + 2) // 2
-    if len(x) < max(3, nterm):
-        raise SolveError(f"{len(x)} matched stars are too few for a TAN-SIP fit of order "
-                         f"{order}")
-    # tangent point: mean direction
-    v = np.stack([np.cos(np.radians(dec)) * np.cos(np.radians(ra)),
-                  np.cos(np.radians(dec)) * np.sin(np.radians(ra)),
-                  np.sin(np.radians(dec))], 1).mean(0)
-    ra0 = math.degrees(math.atan2(v[1], v[0])) % 360.0
-    dec0 = math.degrees(math.atan2(v[2], math.hypot(v[0], v[1])))
-    u_, v_ = x - crpix[0], y - crpix[1]
-    A = poly_terms(u_, v_, order)
-    sw = np.sqrt(wts)[:, None]
-    for _ in range(n_iter):
-        xi, eta = gnomonic(ra, dec, ra0, dec0)
-        cxi = np.linalg.lstsq(A * sw, np.degrees(xi) * sw[:, 0], rcond=None)[0]
-        ceta = np.linalg.lstsq(A * sw, np.degrees(eta) * sw[:, 0], rcond=None)[0]
-        ra0, dec0 = (float(v) for v in inverse_gnomonic(math.radians(cxi[0]),
-                                                       math.radians(ceta[0]), ra0, dec0))
-    cd = np.array([[cxi[1], cxi[2]], [ceta[1], ceta[2]]])
-    wcs = WCS(naxis=2)
-    wcs.wcs.ctype = ["RA---TAN-SIP", "DEC--TAN-SIP"] if order >= 2 else ["RA---TAN", "DEC--TAN"]
-    wcs.wcs.crval = [ra0, dec0]
-    wcs.wcs.crpix = [crpix[0] + 1.0, crpix[1] + 1.0]
-    wcs.wcs.cd = cd
-    wcs.pixel_shape = (w, h)
-    if order >= 2:
-        cdi = np.linalg.inv(cd)
-        a = np.zeros((order + 1, order + 1))
-        b = np.zeros((order + 1, order + 1))
-        k = 0
-        for n in range(order + 1):
-            for i in range(n, -1, -1):
-                j = n - i
-                if n >= 2:
-                    pa, pb = cdi @ np.array([cxi[k], ceta[k]])
-                    a[i, j], b[i, j] = pa, pb
-                k += 1
-        # inverse polynomials on a grid over the frame
-        gx, gy = np.meshgrid(np.linspace(0, w - 1, 25), np.linspace(0, h - 1, 25))
-        gu, gv = gx.ravel() - crpix[0], gy.ravel() - crpix[1]
-        fu = gu + sum(a[i, j] * gu**i * gv**j for i in range(order + 1)
-                      for j in range(order + 1))
-        fv = gv + sum(b[i, j] * gu**i * gv**j for i in range(order + 1)
-                      for j in range(order + 1))
-        inv_order = order + 1
-        G = poly_terms(fu, fv, inv_order)
-        cap = np.linalg.lstsq(G, gu - fu, rcond=None)[0]
-        cbp = np.linalg.lstsq(G, gv - fv, rcond=None)[0]
-        ap = np.zeros((inv_order + 1, inv_order + 1))
-        bp = np.zeros((inv_order + 1, inv_order + 1))
-        k = 0
-        for n in range(inv_order + 1):
-            for i in range(n, -1, -1):
-                ap[i, n - i], bp[i, n - i] = cap[k], cbp[k]
-                k += 1
-        wcs.sip = Sip(a, b, ap, bp, wcs.wcs.crpix)
-    wcs.wcs.set()
-    px, py = wcs.all_world2pix(ra, dec, 0, quiet=True)
-    return wcs, np.stack([x - px, y - py], 1)
+    f = fit_wcs(x, y, ra, dec, order=order, sigma=np.sqrt(var), shape=shape, clip=None,
+                min_stars=n_terms(order) + 1)
+    return f.wcs, np.column_stack([f.dx, f.dy])
 
 
 def choose_sip_order(x, y, ra, dec, shape, weights=None, max_order=4):
@@ -817,17 +725,20 @@ def choose_sip_order(x, y, ra, dec, shape, weights=None, max_order=4):
     with at least twice as many stars as terms per axis.
 
     The held-out residual of star i is its fitted residual / (1 − h_ii) (h the hat
-    matrix), so an order that fits noise (large leverage) loses.
+    matrix), so an order that fits noise (large leverage) loses. The standard coordinates
+    are about the tangent point of the TAN fit (:func:`zenith_astrometry.wcsfit.fit_wcs`).
     """
+    from zenith_astrometry.wcsfit import fit_wcs
+
     x, y = np.asarray(x, float), np.asarray(y, float)
     n = len(x)
     h, w = shape
     wts = np.ones(n) if weights is None else np.asarray(weights, float)
     if n < 6:
         return 1
-    wcs1, _r = fit_tan_sip(x, y, ra, dec, shape, order=1, weights=wts)
-    ra0, dec0 = wcs1.wcs.crval
-    xi, eta = gnomonic(ra, dec, ra0, dec0)
+    t = fit_wcs(x, y, ra, dec, order=1, sigma=1.0 / np.sqrt(wts), shape=shape,
+                clip=None).tangent
+    xi, eta = gnomonic(ra, dec, t[0], t[1])
     crx, cry = (w - 1) / 2.0, (h - 1) / 2.0
     s = 0.5 * max(w, h)
     best = (np.inf, 1)
@@ -851,6 +762,51 @@ def choose_sip_order(x, y, ra, dec, shape, weights=None, max_order=4):
     return best[1]
 
 
+def noise_model(r2, s2, dof):
+    """The centroid variance per axis of every matched star, from the fit's own residuals:
+    vᵢ = e + k²·s²ᵢ (s²ᵢ the stated per-axis σ², r²ᵢ the 2-D residual), by maximum
+    likelihood (the residuals scaled by 2n/dof for the fitted parameters).
+
+    e ≥ 0 is the scatter beyond the stated σ that no star's photon noise explains
+    (unmodelled optics, PSF changes across a wide lens, catalogue errors); k the factor by
+    which the stated σ are off (a frame whose noise the extraction misjudged: a sky clipped
+    to 0, 8-bit quantisation, correlated noise). k is kept at 1 (e alone) unless freeing it
+    raises the likelihood by more than ½·ln(2n) (BIC), so the stated σ stand when they
+    explain the scatter. Returns (e, k²).
+    """
+    from scipy.optimize import minimize
+
+    r2 = np.asarray(r2, float)
+    s2 = np.maximum(np.asarray(s2, float), 1e-12)
+    n = len(r2)
+    if dof <= 0 or n < 2:
+        return 0.0, 1.0
+    c = 2.0 * n / dof
+
+    def nll(e, k2):
+        v = e + k2 * s2
+        return float(np.sum(c * r2 / (2.0 * v) + np.log(v)))
+
+    e1 = _excess_variance(r2, s2, dof)
+    best1 = nll(max(e1, 1e-12), 1.0)
+    if n < 6:
+        return e1, 1.0
+    scale = float(np.median(r2)) + 1e-12
+
+    def f(p):
+        return nll(np.exp(p[0]) * scale, np.exp(p[1]))
+
+    out = None
+    for p0 in ([math.log(max(e1, 1e-6 * scale) / scale), 0.0],
+               [math.log(1e-3), math.log(max(np.sum(r2 / s2) / (2.0 * n), 1e-6))]):
+        r = minimize(f, p0, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-6})
+        if out is None or r.fun < out.fun:
+            out = r
+    if best1 - out.fun > 0.5 * math.log(2 * n):
+        return float(np.exp(out.x[0]) * scale), float(np.exp(out.x[1]))
+    return e1, 1.0
+
+
 def _excess_variance(r2, s2, dof):
     """e ≥ 0 with Σ r²ᵢ/(s²ᵢ + e) = dof (r² 2-D, s² per axis): the scatter beyond the
     stated centroid σ (unmodelled optics, catalogue errors, σ too small for saturated
@@ -870,37 +826,39 @@ def _excess_variance(r2, s2, dof):
 
 
 def fit_sky(x, y, ra, dec, shape, sigma, order=None, max_order=4, clip=5.0):
-    """Robust weighted TAN-SIP fit of matched stars.
+    """Robust weighted TAN-SIP fit of matched stars (:func:`zenith_astrometry.wcsfit.fit_wcs`).
 
-    Weights 1/(σ² + e), e the excess variance (:func:`_excess_variance`) of the fit's own
-    residuals; the order chosen by held-out residuals (:func:`choose_sip_order`) unless
-    given; matches beyond ``clip`` σ (2-D, σ² = σᵢ² + e) are rejected and the fit is
-    repeated (at most a fifth of the stars, at least 6 kept).
+    Weights 1/vᵢ, vᵢ = e + k²·σᵢ² the noise model of the fit's own residuals
+    (:func:`noise_model`); the order chosen by held-out residuals
+    (:func:`choose_sip_order`) unless given; matches beyond ``clip`` √vᵢ (2-D) are
+    rejected and the fit is repeated (at most a fifth of the stars, at least 6 kept).
 
     Returns
     -------
-    (wcs, residuals (N, 2) with NaN rows for rejected stars, order, e (px²), n_rejected)
+    (wcs, residuals (N, 2) with NaN rows for rejected stars, order, (e px², k²),
+    n_rejected)
     """
     x, y = np.asarray(x, float), np.asarray(y, float)
     ra, dec = np.asarray(ra, float), np.asarray(dec, float)
-    s2 = np.asarray(sigma, float) ** 2
+    s2 = np.maximum(np.asarray(sigma, float) ** 2, SIGMA_FLOOR_PX**2)
     n = len(x)
     keep = np.ones(n, dtype=bool)
-    e = 0.0
+    e, k2 = 0.0, 1.0
     for _ in range(8):
         k = np.flatnonzero(keep)
-        wts = 1.0 / (s2[k] + e)
+        var = e + k2 * s2[k]
         o = order if order is not None else choose_sip_order(
-            x[k], y[k], ra[k], dec[k], shape, weights=wts, max_order=max_order)
+            x[k], y[k], ra[k], dec[k], shape, weights=1.0 / var, max_order=max_order)
         while (o + 1) * (o + 2) // 2 + 2 > len(k) and o > 1:
             o -= 1
-        wcs, r = fit_tan_sip(x[k], y[k], ra[k], dec[k], shape, order=o, weights=wts)
+        wcs, r = _tan_sip(x[k], y[k], ra[k], dec[k], shape, o, var)
         nt = (o + 1) * (o + 2) // 2
         r2 = np.sum(r**2, axis=1)
-        e_new = _excess_variance(r2, s2[k], 2 * (len(k) - nt))
-        bad = r2 > clip**2 * (s2[k] + e_new)
-        converged = abs(e_new - e) <= 0.05 * max(e, 1e-6)
-        e = e_new
+        e_new, k2_new = noise_model(r2, s2[k], 2 * (len(k) - nt))
+        var_new = e_new + k2_new * s2[k]
+        bad = r2 > clip**2 * var_new
+        converged = np.all(np.abs(var_new - var) <= 0.05 * var)
+        e, k2 = e_new, k2_new
         # never more than a fifth of the stars, never below 6
         if bad.any() and keep.sum() - bad.sum() >= 6 and (~keep).sum() + bad.sum() <= n / 5:
             keep[k[bad]] = False
@@ -909,24 +867,33 @@ def fit_sky(x, y, ra, dec, shape, sigma, order=None, max_order=4, clip=5.0):
             break
     resid = np.full((n, 2), np.nan)
     resid[k] = r
-    order_used = o
-    return wcs, resid, order_used, e, int((~keep).sum())
+    return wcs, resid, o, (e, k2), int((~keep).sum())
 
 
 def wcs_summary(wcs) -> dict:
     """Centre, scale, rotation and parity of a celestial WCS (for reports and JSON).
 
     ``rotation_deg`` is the position angle of the frame's +y axis, east of north
-    (astrometry.net's "up is … degrees E of N"); ``parity`` is +1 when the image shows the
-    sky as seen (north up → east left) and −1 when mirrored.
+    (astrometry.net's "up is … degrees E of N"), ``scale_arcsec`` the plate scale, both at
+    the frame centre (the local Jacobian of the WCS there, not the CD matrix at CRPIX: the
+    north direction turns by Δα·sin δ between the two); ``parity`` is +1 when the image
+    shows the sky as seen (north up → east left) and −1 when mirrored.
     """
     cd = wcs.pixel_scale_matrix
-    det = float(np.linalg.det(cd))
-    scale = math.sqrt(abs(det)) * 3600.0
     h, w = (wcs.pixel_shape[1], wcs.pixel_shape[0]) if wcs.pixel_shape else (0, 0)
-    cra, cdec = (float(v) for v in wcs.all_pix2world((w - 1) / 2.0, (h - 1) / 2.0, 0))
-    # direction of +y on the sky: (dξ, dη) = CD · (0, 1)
-    rot = math.degrees(math.atan2(cd[0, 1], cd[1, 1])) % 360.0
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    cra, cdec = (float(v) for v in wcs.all_pix2world(cx, cy, 0))
+    # the Jacobian d(ξ, η)/d(x, y) at the centre, by central differences of ±0.5 px
+    px = np.array([cx + 0.5, cx - 0.5, cx, cx])
+    py = np.array([cy, cy, cy + 0.5, cy - 0.5])
+    r, d = wcs.all_pix2world(px, py, 0)
+    xi, eta = gnomonic(r, d, cra, cdec)
+    jac = np.degrees(np.array([[xi[0] - xi[1], xi[2] - xi[3]],
+                               [eta[0] - eta[1], eta[2] - eta[3]]]))
+    det = float(np.linalg.det(jac))
+    scale = math.sqrt(abs(det)) * 3600.0
+    # direction of +y on the sky: (dξ, dη) = J · (0, 1)
+    rot = math.degrees(math.atan2(jac[0, 1], jac[1, 1])) % 360.0
     parity = 1 if det < 0 else -1
     header = wcs.to_header(relax=True)
     return {

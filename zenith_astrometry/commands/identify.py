@@ -102,47 +102,16 @@ def _read_wcs(path):
     return w.celestial
 
 
-def _header_wcs(header):
-    import warnings
-
-    from astropy.wcs import WCS, FITSFixedWarning
-
-    if "CTYPE1" not in header:
-        return None
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            warnings.simplefilter("ignore", FITSFixedWarning)
-            w = WCS(header)
-    except Exception:
-        return None
-    return w.celestial if w.has_celestial else None
-
-
-def camera_from_frame(frame, cfg):
-    """Nominal CameraModel from a frame's metadata and the instrument file's [camera]."""
-    from zenith_astrometry.camera import CameraModel
-
-    if frame.site is None or frame.time is None or frame.focal_mm is None or \
-            frame.pixel_um is None:
-        return None
-    cam = dict(cfg.get("camera", {}))
-    h, w = frame.shape
-    return CameraModel(lon_deg=float(frame.site.lon.deg), lat_deg=float(frame.site.lat.deg),
-                       focal_mm=frame.focal_mm,
-                       pixel_um=0.5 * (frame.pixel_um[0] + frame.pixel_um[1]),
-                       width=w, height=h, **cam)
-
-
 def _write_wcs(wcs, path):
     hdr = wcs.to_header(relax=True)
     if wcs.pixel_shape:  # the image size, as astrometry.net writes it
         hdr["IMAGEW"], hdr["IMAGEH"] = wcs.pixel_shape
-    tmp = f"{path}.tmp{os.getpid()}"
     from astropy.io import fits
 
-    fits.PrimaryHDU(header=hdr).writeto(tmp, overwrite=True)
-    os.replace(tmp, path)
+    from zenith_astrometry.atomic import atomic_path
+
+    with atomic_path(path, suffix=".fits") as tmp:
+        fits.PrimaryHDU(header=hdr).writeto(tmp, overwrite=True)
 
 
 def _decision_json(d):
@@ -153,13 +122,26 @@ def _decision_json(d):
     return {k: d.get(k) for k in keys}
 
 
+def check_outputs(args) -> None:
+    """Every output path of the command checked before any computation (one line, exit 2):
+    a file (not a folder) in an existing, writable folder, and not the input frame."""
+    from zenith_astrometry.atomic import check_output_file
+
+    inputs = (args.frame, args.sources, args.wcs_hint, args.config)
+    for flag, path in (("--wcs-out", args.wcs_out), ("--plot", args.plot)):
+        if path:
+            check_output_file(path, what=f"{flag} file", inputs=inputs)
+
+
 def run(args) -> int:
+    from zenith_astrometry.chain import ChainOptions, _header_wcs, nominal_camera
     from zenith_astrometry.commands.stars import parse_site, parse_time
     from zenith_astrometry.extraction import extract, flag_names
     from zenith_astrometry.frames import load_instrument, read_frame
     from zenith_astrometry.identify import identify_frame, wcs_summary
     from zenith_astrometry.interop import read_sources
 
+    check_outputs(args)
     cfg = load_instrument(args.config)
     over = {}
     if args.time:
@@ -207,7 +189,8 @@ def run(args) -> int:
                              time=frame.time, **kw)
     else:
         hw = _header_wcs(frame.header)
-        cam = camera_from_frame(frame, cfg)
+        cam = None if frame.time is None else nominal_camera(
+            frame, ChainOptions(instrument=cfg))
         if hw is not None:
             res = identify_frame(det, frame.shape, wcs_hint=hw, time=frame.time, **kw)
         elif cam is not None:

@@ -1,0 +1,288 @@
+"""Degradation study: new frames made from the real ones, solved by astrometry.net's
+``solve-field`` and by our ``identify`` (issue 11, "unseen data decides").
+
+  nice -n 10 python benchmarks/degradation.py [--data DIR] [--frames GLOB ...]
+      [--variants noise2,rot90,...] [--cpulimit 60] [--markdown] [--json OUT]
+
+For every real frame with an astrometry.net reference (``.wcs`` + ``.corr`` beside it) and
+every variant of tests/degrade.py (added noise at 2× and 4× the frame's own noise, 8-bit
+requantisation, the central half, 90° rotation, mirror, 2 × 2 binning, a saturated bright
+object, a planet-like blob, a hot column): the variant is written as a FITS file (with
+SATURATE), then
+
+- ``solve-field`` (astrometry.net, the Tycho-2 indexes installed) with the same hints we get:
+  ``--ra/--dec`` the reference's sky position of the variant's centre, ``--radius`` the
+  field diagonal, ``--scale-low/high`` ±10 % of the reference scale, ``--cpulimit``;
+  ``--no-plots``. Solved = a WCS whose sky position of the variant's centre agrees with the
+  reference within the frame's bound max(3 px, 4 × the reference rms); its matched count and
+  rms from its ``.corr``.
+- ours: extraction (sep) + ``identify_frame`` from ``--radec`` (the same centre) and
+  ``--scale`` (the reference's). Right = identified and no identified star inside the hull
+  of the reference's matched stars off the reference (mapped onto the variant) by more
+  than the bound, the planet and the saturated object never paired.
+
+A variant astrometry.net solves that we refuse or get wrong is a defect of ours
+(``verdict`` "BUG"). Prints one row per (frame, variant); ``--markdown`` the table of
+docs/frames.md.
+"""
+
+import argparse
+import glob
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, ".."))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+
+import degrade  # noqa: E402
+import realcheck  # noqa: E402
+
+
+def _wcs(path):
+    from astropy.io import fits
+    from astropy.wcs import WCS
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return WCS(fits.getheader(path))
+
+
+def reference(path):
+    """The original frame, its reference WCS, rms, bound and the hull of its stars."""
+    from zenith_astrometry.frames import read_frame
+    from zenith_astrometry.interop import read_sources
+
+    fr = read_frame(path)
+    ref = _wcs(path[:-4] + ".wcs")
+    corr = read_sources(path[:-4] + ".corr")
+    px, py = ref.all_world2pix(corr["ra"], corr["dec"], 0)
+    rms = float(np.sqrt(np.mean((px - corr["x"]) ** 2 + (py - corr["y"]) ** 2)))
+    scale = math.sqrt(abs(np.linalg.det(ref.pixel_scale_matrix))) * 3600.0
+    return fr, ref, rms, scale, np.column_stack([np.asarray(corr["x"], float),
+                                                 np.asarray(corr["y"], float)])
+
+
+def frame_facts(fr):
+    """PSF σ, brightest flux and source positions of the original (for the planet)."""
+    from zenith_astrometry.extraction import extract
+
+    det = extract(fr)
+    good = np.asarray(det["snr"]) > 20
+    fwhm = float(np.median(np.asarray(det["fwhm"])[good])) if good.sum() >= 3 else 3.0
+    xy = np.column_stack([np.asarray(det["x"], float), np.asarray(det["y"], float)])
+    return fwhm / 2.3548, float(np.max(det["flux"])), xy
+
+
+def write_fits(arr, saturation, path):
+    from astropy.io import fits
+
+    hdr = fits.Header()
+    if saturation is not None:
+        hdr["SATURATE"] = float(saturation)
+    fits.PrimaryHDU(arr.astype(np.float32), header=hdr).writeto(path, overwrite=True)
+
+
+def run_solve_field(path, ra, dec, scale, radius, cpulimit, workdir):
+    """solve-field with hints; (solved, wcs or None, n matched, rms px, wall s)."""
+    base = os.path.join(workdir, "an")
+    cmd = ["solve-field", path, "--overwrite", "--no-plots", "--dir", workdir,
+           "--temp-dir", workdir, "--out", "an",
+           "--scale-units", "arcsecperpix", "--scale-low", f"{scale / 1.1:.4f}",
+           "--scale-high", f"{scale * 1.1:.4f}", "--ra", f"{ra:.6f}", "--dec", f"{dec:.6f}",
+           "--radius", f"{radius:.3f}", "--cpulimit", str(cpulimit),
+           "--new-fits", "none", "--rdls", "none", "--index-xyls", "none",
+           "--match", "none", "--corr", base + ".corr", "--wcs", base + ".wcs",
+           "--solved", base + ".solved"]
+    t0 = time.perf_counter()
+    try:
+        subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                       timeout=cpulimit * 4 + 60, check=False)
+    except subprocess.TimeoutExpired:
+        return False, None, 0, None, time.perf_counter() - t0
+    dt = time.perf_counter() - t0
+    if not os.path.exists(base + ".solved") or not os.path.exists(base + ".wcs"):
+        return False, None, 0, None, dt
+    from zenith_astrometry.interop import read_sources
+
+    w = _wcs(base + ".wcs")
+    try:
+        corr = read_sources(base + ".corr")
+        px, py = w.all_world2pix(corr["ra"], corr["dec"], 0)
+        rms = float(np.sqrt(np.mean((px - corr["x"]) ** 2 + (py - corr["y"]) ** 2)))
+        n = len(corr)
+    except Exception:  # a solve without a readable .corr
+        n, rms = 0, None
+    return True, w, n, rms, dt
+
+
+def run_ours(path, ra, dec, scale):
+    """Our extraction + identification; (Identification or the SolveError, wall s)."""
+    from zenith_astrometry.exceptions import SolveError
+    from zenith_astrometry.extraction import extract
+    from zenith_astrometry.frames import read_frame
+    from zenith_astrometry.identify import identify_frame
+
+    t0 = time.perf_counter()
+    fr = read_frame(path)
+    det = extract(fr)
+    try:
+        res = identify_frame(det, fr.shape, radec=(ra, dec), scale_arcsec=scale)
+    except SolveError as exc:
+        return exc, time.perf_counter() - t0
+    return res, time.perf_counter() - t0
+
+
+def check_ours(res, name, ref, shape0, hull_xy, bound, extra, psf_sigma):
+    """How many identified stars are wrong (off the reference beyond the bound inside the
+    hull, or the planet / the saturated object paired)."""
+    from scipy.spatial import Delaunay
+
+    m = res.stars[np.asarray(res.stars["catalog_row"]) >= 0]
+    mx, my = np.asarray(m["x"], float), np.asarray(m["y"], float)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ox, oy = ref.all_world2pix(np.asarray(m["ra_deg"], float),
+                                   np.asarray(m["dec_deg"], float), 0, quiet=True)
+    qx, qy = degrade.to_variant(name, ox, oy, shape0)
+    dev = np.hypot(mx - qx, my - qy)
+    hx, hy = degrade.to_variant(name, hull_xy[:, 0], hull_xy[:, 1], shape0)
+    inside = Delaunay(np.column_stack([hx, hy])).find_simplex(np.column_stack([mx, my])) >= 0
+    wrong = int((dev[inside] > bound).sum())
+    for key, rad in (("planet_xy", 3 * psf_sigma), ("object_xy", 9 * psf_sigma)):
+        if key in extra:
+            px, py = extra[key]
+            wrong += int((np.hypot(mx - px, my - py) <= rad).sum())
+    return wrong, float(dev[inside].max()) if inside.any() else 0.0
+
+
+def study(path, variants, cpulimit, log=print):
+    fr, ref, rms_ref, scale0, hull = reference(path)
+    h0, w0 = fr.shape
+    psf_sigma, fmax, xy = frame_facts(fr)
+    rows = []
+    work = tempfile.mkdtemp(prefix="zenith-degrade-")
+    try:
+        for name in variants:
+            arr, sat, extra = degrade.make_variant(name, fr.data, saturation=fr.saturation,
+                                                   psf_sigma=psf_sigma, star_flux_max=fmax,
+                                                   stars_xy=xy)
+            f = degrade.scale_factor(name)
+            if name in ("planet", "saturated"):
+                extra = {k: v for k, v in extra.items()}
+            h, w = arr.shape
+            fx, fy = degrade.from_variant(name, (w - 1) / 2, (h - 1) / 2, (h0, w0))
+            ra, dec = (float(v) for v in ref.all_pix2world(fx, fy, 0))
+            scale = scale0 * f
+            bound = max(3.0, 4.0 * rms_ref) / f
+            vdir = os.path.join(work, name)
+            os.makedirs(vdir)
+            fits_path = os.path.join(vdir, "frame.fits")
+            write_fits(arr, sat, fits_path)
+            radius = math.hypot(w, h) * scale / 3600.0
+            ok, wan, n_an, rms_an, t_an = run_solve_field(fits_path, ra, dec, scale, radius,
+                                                          cpulimit, vdir)
+            an_right = None
+            if ok:
+                cra, cdec = (float(v) for v in wan.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
+                ox, oy = ref.all_world2pix(cra, cdec, 0)
+                qx, qy = degrade.to_variant(name, ox, oy, (h0, w0))
+                an_right = bool(math.hypot(float(qx) - (w - 1) / 2,
+                                           float(qy) - (h - 1) / 2) <= bound)
+            res, t_ours = run_ours(fits_path, ra, dec, scale)
+            row = {"frame": path, "variant": name, "an_solved": ok, "an_right": an_right,
+                   "an_matched": n_an, "an_rms_px": rms_an, "t_an_s": t_an,
+                   "t_ours_s": t_ours, "bound_px": bound}
+            if isinstance(res, Exception):
+                row.update(ours="refused", ours_matched=0, ours_rms_px=None, ours_wrong=0,
+                           ours_reason=str(res), log_odds=None, threshold=None)
+            else:
+                wrong, maxdev = check_ours(res, name, ref, (h0, w0), hull, bound, extra,
+                                           psf_sigma)
+                row.update(ours="wrong" if wrong else "identified",
+                           ours_matched=int(res.n_matched), ours_rms_px=float(res.rms_px),
+                           ours_wrong=wrong, ours_max_dev_px=maxdev,
+                           log_odds=res.log_odds, threshold=res.log_odds_threshold)
+            an_ok = ok and an_right
+            row["verdict"] = ("BUG" if an_ok and row["ours"] != "identified" else
+                              "ok" if row["ours"] == "identified" or not an_ok else "?")
+            rows.append(row)
+            log(_line(row))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return rows
+
+
+def _f(v, fmt):
+    return "—" if v is None else format(v, fmt)
+
+
+def _line(r):
+    an = ("solved" if r["an_solved"] and r["an_right"] else
+          "WRONG" if r["an_solved"] else "no")
+    return (f"{os.path.basename(os.path.dirname(r['frame']))}/"
+            f"{os.path.basename(r['frame']):10} {r['variant']:11} an {an:6} "
+            f"n {r['an_matched']:3d} rms {_f(r['an_rms_px'], '.2f'):>5} "
+            f"({r['t_an_s']:.0f} s) | ours {r['ours']:10} n {r['ours_matched']:3d} rms "
+            f"{_f(r['ours_rms_px'], '.2f'):>5} wrong {r['ours_wrong']} lnL "
+            f"{_f(r['log_odds'], '.1f'):>6}/{_f(r['threshold'], '.1f')} "
+            f"({r['t_ours_s']:.0f} s) {r['verdict']}")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default=os.environ.get("ZENITH_REAL_DATA",
+                                                    "/work/shared/data/real"))
+    p.add_argument("--frames", nargs="*", help="glob(s) below --data (default: all)")
+    p.add_argument("--variants", default=",".join(degrade.VARIANTS))
+    p.add_argument("--cpulimit", type=int, default=60)
+    p.add_argument("--markdown", action="store_true")
+    p.add_argument("--json", metavar="OUT")
+    args = p.parse_args()
+    warnings.simplefilter("ignore")
+    if shutil.which("solve-field") is None:
+        sys.exit("solve-field (astrometry.net) is not installed")
+    frames = realcheck.astrometry_net_frames(args.data)
+    if args.frames:
+        want = set()
+        for g in args.frames:
+            want |= set(glob.glob(os.path.join(args.data, g)))
+        frames = [f for f in frames if f in want]
+    variants = [v for v in args.variants.split(",") if v]
+    rows = []
+    for path in frames:
+        rows += study(path, variants, args.cpulimit,
+                      log=lambda s: print(s, file=sys.stderr, flush=True))
+    if args.markdown:
+        print("| frame | variant | astrometry.net | an matched | an rms px | ours | matched "
+              "| rms px | wrong | ln odds / threshold | verdict |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            an = ("solved" if r["an_solved"] and r["an_right"] else
+                  "wrong solution" if r["an_solved"] else "not solved")
+            print(f"| {os.path.relpath(r['frame'], args.data)} | {r['variant']} | {an} | "
+                  f"{r['an_matched'] if r['an_solved'] else '—'} | "
+                  f"{_f(r['an_rms_px'], '.2f')} | {r['ours']} | {r['ours_matched']} | "
+                  f"{_f(r['ours_rms_px'], '.2f')} | {r['ours_wrong']} | "
+                  f"{_f(r['log_odds'], '.1f')} / {_f(r['threshold'], '.1f')} | "
+                  f"{r['verdict']} |")
+    n_bug = sum(r["verdict"] == "BUG" for r in rows)
+    print(f"{len(rows)} variants; astrometry.net solved {sum(bool(r['an_right']) for r in rows)}"
+          f", ours identified {sum(r['ours'] == 'identified' for r in rows)}, wrong "
+          f"{sum(r['ours'] == 'wrong' for r in rows)}; BUG rows {n_bug}", file=sys.stderr)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=1, default=str)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,159 @@
+"""New frames made from the real ones (issue 11, "unseen data decides"): the degradation
+study of benchmarks/degradation.py and tests/test_degradation.py.
+
+Every variant is a frame neither engine was developed on, with a known pixel mapping from
+the original, so the original's reference solution (astrometry.net's ``.wcs``) says where
+every catalogue star must be on it:
+
+- ``noise2`` / ``noise4``: Gaussian noise of 2× / 4× the frame's own noise added (σ of the
+  frame: the robust scatter of neighbouring-pixel differences / √2, of the pixels above
+  the frame's minimum; at least a quantisation step / √12);
+- ``8bit``: requantised to 256 levels spanning the frame's minimum…maximum (no change to
+  an 8-bit frame);
+- ``crop``: the central half in each axis;
+- ``rot90``: turned by 90° (``numpy.rot90``); ``mirror``: flipped left–right (parity);
+- ``bin2``: 2 × 2 binned (sums; scale doubles);
+- ``saturated``: a bright extended object (Gaussian σ = 3 × the PSF's, peak 50 × the frame's
+  maximum) clipped at the saturation level;
+- ``planet``: a star-like blob 3 × as bright as the brightest star, where no catalogue star
+  is (it must never be paired);
+- ``hot_column``: one column at the saturation level.
+
+Pixels are 0-based, x the column. ``to_variant(name, x, y, shape)`` maps original pixels to
+the variant's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+VARIANTS = ("original", "noise2", "noise4", "8bit", "crop", "rot90", "mirror", "bin2",
+            "saturated", "planet", "hot_column")
+
+
+def frame_noise(data):
+    """The frame's own pixel noise: robust σ of horizontal neighbour differences / √2,
+    over pixel pairs both above the frame's minimum (a sky clipped to 0 has no noise to
+    measure there), at least one quantisation step / √12 for integer-valued data."""
+    d = np.asarray(data, float)
+    lo = float(d.min())
+    a, b = d[:, 1:], d[:, :-1]
+    ok = (a > lo) & (b > lo)
+    diff = (a - b)[ok] if ok.sum() > 100 else (a - b).ravel()
+    med = np.median(diff)
+    s = 1.4826 * float(np.median(np.abs(diff - med))) / math.sqrt(2.0)
+    if np.all(d == np.round(d)):
+        s = max(s, 1.0 / math.sqrt(12.0))
+    return s
+
+
+def _gauss(shape, x0, y0, sigma, peak):
+    h, w = shape
+    r = math.ceil(6 * sigma)
+    xa, xb = max(int(x0) - r, 0), min(int(x0) + r + 1, w)
+    ya, yb = max(int(y0) - r, 0), min(int(y0) + r + 1, h)
+    out = np.zeros(shape)
+    yy, xx = np.mgrid[ya:yb, xa:xb]
+    out[ya:yb, xa:xb] = peak * np.exp(-0.5 * ((xx - x0) ** 2 + (yy - y0) ** 2) / sigma**2)
+    return out
+
+
+def _empty_place(shape, stars_xy, frac, min_sep):
+    """The point of a coarse grid farthest from every star (≥ ``min_sep``), near ``frac``."""
+    h, w = shape
+    best, far = None, -1.0
+    for fx in np.linspace(0.15, 0.85, 15):
+        for fy in np.linspace(0.15, 0.85, 15):
+            x, y = fx * (w - 1), fy * (h - 1)
+            d = np.min(np.hypot(stars_xy[:, 0] - x, stars_xy[:, 1] - y)) if len(
+                stars_xy) else np.inf
+            score = min(d, 3 * min_sep) - 0.1 * math.hypot(fx - frac[0], fy - frac[1]) * w
+            if score > far:
+                best, far = (x, y), score
+    return best
+
+
+def make_variant(name, data, *, saturation, psf_sigma, star_flux_max, stars_xy, seed=0):
+    """The variant ``name`` of ``data`` (float array) and its saturation level.
+
+    ``stars_xy``: pixel positions of the catalogue stars the reference puts on the frame
+    (the planet goes where none is); ``psf_sigma``: the frame's PSF σ (px);
+    ``star_flux_max``: the brightest star's flux (data units).
+    Returns (array, saturation level, extra) where ``extra`` holds the planet's position.
+    """
+    d = np.asarray(data, float)
+    rng = np.random.default_rng(seed)
+    extra = {}
+    if name == "original":
+        return d.copy(), saturation, extra
+    if name in ("noise2", "noise4"):
+        f = 2.0 if name == "noise2" else 4.0
+        return d + rng.normal(0.0, f * frame_noise(d), d.shape), saturation, extra
+    if name == "8bit":
+        lo, hi = float(d.min()), float(d.max())
+        q = np.round((d - lo) / max(hi - lo, 1e-30) * 255.0)
+        return q, 255.0 if saturation is not None else None, extra
+    if name == "crop":
+        h, w = d.shape
+        return d[h // 4: h // 4 + h // 2, w // 4: w // 4 + w // 2].copy(), saturation, extra
+    if name == "rot90":
+        return np.rot90(d).copy(), saturation, extra
+    if name == "mirror":
+        return d[:, ::-1].copy(), saturation, extra
+    if name == "bin2":
+        h, w = (d.shape[0] // 2) * 2, (d.shape[1] // 2) * 2
+        b = d[:h, :w].reshape(h // 2, 2, w // 2, 2).sum(axis=(1, 3))
+        return b, None if saturation is None else 4.0 * saturation, extra
+    level = saturation if saturation is not None else float(d.max())
+    if name == "saturated":
+        x0, y0 = _empty_place(d.shape, stars_xy, (0.3, 0.6), 8 * psf_sigma)
+        out = np.minimum(d + _gauss(d.shape, x0, y0, 3.0 * psf_sigma, 50.0 * level), level)
+        extra["object_xy"] = (x0, y0)
+        return out, level, extra
+    if name == "planet":
+        x0, y0 = _empty_place(d.shape, stars_xy, (0.7, 0.35), 8 * psf_sigma)
+        peak = 3.0 * star_flux_max / (2 * math.pi * psf_sigma**2)
+        out = np.minimum(d + _gauss(d.shape, x0, y0, psf_sigma, peak), level)
+        extra["planet_xy"] = (x0, y0)
+        return out, level, extra
+    if name == "hot_column":
+        out = d.copy()
+        out[:, int(0.55 * d.shape[1])] = level
+        return out, level, extra
+    raise ValueError(f"unknown variant {name!r}")
+
+
+def to_variant(name, x, y, shape):
+    """Original pixel positions → the variant's (0-based; ``shape`` the original's)."""
+    h, w = shape
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if name == "crop":
+        return x - w // 4, y - h // 4
+    if name == "rot90":   # new[i, j] = old[j, w − 1 − i]
+        return y, (w - 1) - x
+    if name == "mirror":
+        return (w - 1) - x, y
+    if name == "bin2":
+        return (x - 0.5) / 2.0, (y - 0.5) / 2.0
+    return x, y
+
+
+def from_variant(name, x, y, shape):
+    """The inverse of :func:`to_variant`."""
+    h, w = shape
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if name == "crop":
+        return x + w // 4, y + h // 4
+    if name == "rot90":
+        return (w - 1) - y, x
+    if name == "mirror":
+        return (w - 1) - x, y
+    if name == "bin2":
+        return 2.0 * x + 0.5, 2.0 * y + 0.5
+    return x, y
+
+
+def scale_factor(name):
+    return 2.0 if name == "bin2" else 1.0
