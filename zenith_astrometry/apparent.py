@@ -644,6 +644,35 @@ def _gast_lonlat(ra, dec, px_mas, inst, eff):
 
 
 # --------------------------------------------------------------------------- directions
+#: the last :class:`_Instant` objects of :func:`_cached_instant` (key → instance)
+_INSTANTS: dict = {}
+
+
+def _cached_instant(site, time, refraction, iers_table=None):
+    """The :class:`_Instant` (all effects on) of a site, instant, refraction and IERS
+    table, kept for the next call with the same inputs: a frame's WCS fits
+    (:mod:`zenith_astrometry.wcs`) turn grids of directions into ICRS several times for
+    one instant, and the instant's quantities (ERFA ``apco13``, Earth orientation) cost
+    ≈ 10 ms each time. Falls back to a new one for inputs that cannot be keyed."""
+    table = _iers_table() if iers_table is None else iers_table
+    try:
+        utc = time.utc
+        g = site.geocentric
+        key = (tuple(float(v.to_value("m")) for v in g), float(utc.jd1), float(utc.jd2),
+               None if not refraction or refraction is True else
+               tuple(sorted((k, float(v)) for k, v in dict(refraction).items())),
+               refraction is True, id(table), len(table))
+    except (AttributeError, TypeError, ValueError):
+        return _Instant(site, time, resolve_effects(), refraction, iers_table)
+    inst = _INSTANTS.get(key)
+    if inst is None:
+        inst = _Instant(site, time, resolve_effects(), refraction, iers_table)
+        if len(_INSTANTS) >= 64:
+            _INSTANTS.pop(next(iter(_INSTANTS)))
+        _INSTANTS[key] = inst
+    return inst
+
+
 def _refraction_inputs(refraction):
     """The caller's refraction dict without the derived constants (``refa``/``refb``)."""
     if not refraction or refraction is True:
@@ -715,7 +744,7 @@ def earth_fixed_to_icrs(lon, lat, site, time, iers_table=None, refraction=None):
         ICRS, degrees (ra in [0, 360)).
     """
     time = _check_time(time)
-    inst = _Instant(site, time, resolve_effects(), _refraction_inputs(refraction), iers_table)
+    inst = _cached_instant(site, time, _refraction_inputs(refraction), iers_table)
     lon_r = np.radians(np.asarray(lon, dtype=float))
     lat_r = np.radians(np.asarray(lat, dtype=float))
     shape = np.broadcast(lon_r, lat_r).shape
