@@ -409,6 +409,163 @@ def _nonempty_store(d):
     return ["catalog", "info", "--store", str(d / "store")]
 
 
+# ------------------------------------------------------------------------ new kinds (other
+# tools' files, odd headers and paths): docs/reliability.md, "Bad inputs not seen before"
+def _ldac(d, **cols):
+    """A FITS_LDAC catalogue (SExtractor) with the given columns, optionally with units
+    (``X_IMAGE=(values, "deg")``)."""
+    t = Table()
+    for k, v in cols.items():
+        values, unit = v if isinstance(v, tuple) else (v, None)
+        t[k] = values
+        if unit:
+            t[k].unit = unit
+    p = d / "c.ldac"
+    fits.HDUList([fits.PrimaryHDU(), fits.BinTableHDU(t, name="LDAC_OBJECTS")]).writeto(p)
+    return ["identify", str(frame(d)), "--sources", str(p)]
+
+
+def ldac(**cols):
+    return lambda d: _ldac(d, **cols)
+
+
+def axy(**cols):
+    def build(d):
+        p = d / "field.axy"
+        fits.HDUList([fits.PrimaryHDU(), fits.BinTableHDU(Table(cols))]).writeto(p)
+        return ["identify", str(frame(d)), "--sources", str(p)]
+    return build
+
+
+def _fz(d, cut, img=None):
+    p = d / "f.fits.fz"
+    img = (100 + np.random.default_rng(0).normal(0, 3, (64, 64))).astype(np.float32) \
+        if img is None else img
+    hdr = fits.Header()
+    for k, v in GOOD_HEADER.items():
+        hdr[k] = v
+    fits.HDUList([fits.PrimaryHDU(), fits.CompImageHDU(img, header=hdr)]).writeto(p)
+    b = p.read_bytes()
+    p.write_bytes(cut(b))
+    return ["identify", str(p)]
+
+
+def _zeroed_tail(b):
+    return b[:-2000] + b"\0" * 2000
+
+
+def zero_size(d):
+    hdr = fits.Header()
+    hdr["SIMPLE"], hdr["BITPIX"], hdr["NAXIS"], hdr["NAXIS1"], hdr["NAXIS2"] = True, 16, 2, 0, 32
+    p = d / "z.fits"
+    p.write_bytes(hdr.tostring().encode())
+    return ["identify", str(p)]
+
+
+def symlink(kind):
+    def build(d):
+        if kind == "folder":
+            (d / "real").mkdir()
+            os.symlink(d / "real", d / "f.fits")
+        elif kind == "dangling":
+            os.symlink(d / "gone.fits", d / "f.fits")
+        else:  # a loop
+            os.symlink(d / "g.fits", d / "f.fits")
+            os.symlink(d / "f.fits", d / "g.fits")
+        return ["identify", str(d / "f.fits")]
+    return build
+
+
+def unicode_path(d):
+    q = d / "Ünïcödé dir ☃"
+    q.mkdir()
+    return ["identify", str(frame(q, "frame one.fits", EXPTIME=-1.0))]
+
+
+def long_out(d):
+    return ["reduce", str(frame(d)), "--out", str(d / ("o" * 300))]
+
+
+def raw_card(old, new):
+    """A frame whose header card ``old`` is replaced byte for byte (values astropy would
+    not write, e.g. NaN)."""
+    def build(d):
+        p = frame(d)
+        b = p.read_bytes()
+        assert old.encode() in b
+        p.write_bytes(b.replace(old.encode(), new.encode().ljust(len(old))))
+        return ["identify", str(p)]
+    return build
+
+
+def duplicated(key, value):
+    def build(d):
+        p = frame(d)
+        with fits.open(p) as hdul:
+            data, hdr = hdul[0].data.copy(), hdul[0].header.copy()
+        hdr.append((key, value), bottom=True)
+        fits.PrimaryHDU(data, header=hdr).writeto(p, overwrite=True)
+        return ["identify", str(p)]
+    return build
+
+
+def with_reduce_config(text):
+    def build(d):
+        cfg = d / "instrument.toml"
+        cfg.write_text(text)
+        return ["reduce", str(frame(d)), "--out", str(d / "out"), "--config", str(cfg)]
+    return build
+
+
+def reduce_with(option, name, content):
+    def build(d):
+        p = d / name
+        p.write_text(content)
+        return ["reduce", str(frame(d)), "--out", str(d / "out"), option, str(p)]
+    return build
+
+
+def output_is_input(option):
+    def build(d):
+        p = frame(d)
+        return ["identify", str(p), option, str(p)]
+    return build
+
+
+def calibrate_out_is_input(d):
+    p = d / "s.csv"
+    p.write_text(GOOD_STARS)
+    return ["calibrate-tilt", str(p), "--out", str(p)]
+
+
+def out_read_only_for(command):
+    def build(d):
+        argv = out_read_only(d)
+        return [command, argv[1], "--out", argv[3]]
+    return build
+
+
+def watch_case(kind):
+    def build(d):
+        p = frame(d)
+        if kind == "file":
+            return ["watch", str(p), "--out", str(d / "out"), "--idle-timeout", "0"]
+        return ["watch", str(d), "--out", str(d), "--idle-timeout", "0"]
+    return build
+
+
+def store_is_list(d):
+    (d / "store").mkdir()
+    (d / "store" / st.MANIFEST).write_text("[1, 2]")
+    return ["catalog", "cone", "10", "20", "1", "--store", str(d / "store")]
+
+
+SEX_TEXT_X = SEX_ASCII.replace("    10.000    12.000", "       abc    12.000")
+SEX_NAN_X = SEX_ASCII.replace("    10.000    12.000", "       nan    12.000")
+SEX_FLAGS = SEX_ASCII.replace("#   4 FLUX_AUTO  ", "#   4 FLAGS      ").replace(
+    "1000.0", "   1.5")
+
+
 CASES = [
     # --- frame headers (range, type) ---------------------------------------------------
     ("exptime-negative", identify(EXPTIME=-1.0), "EXPTIME"),
@@ -573,19 +730,142 @@ CASES = [
     ("store-corrupted-rows", store_case(_corrupt_star_rows, action="verify"), "SHA-256"),
     ("store-data-missing", store_case(lambda r: _data_file(r, "stars").unlink()),
      "do not exist"),
+    # === bad inputs of new kinds (other tools' files, odd headers and paths) ===========
+    # --- SExtractor catalogues as source lists (the one validation layer) ---------------
+    ("sources-sextractor-text-position", sources("s.cat", SEX_TEXT_X), "'X_IMAGE' row 1"),
+    ("sources-sextractor-nan-position", sources("s.cat", SEX_NAN_X), "not a finite"),
+    ("sources-sextractor-duplicated-rows",
+     sources("s.cat", SEX_ASCII + "         3    20.000    22.000     900.0\n"), "twice"),
+    ("sources-sextractor-header-only",
+     sources("s.cat", "".join(ln + "\n" for ln in SEX_ASCII.splitlines()[:4])), "no rows"),
+    ("sources-sextractor-ragged-row", sources("s.cat", SEX_ASCII + "  4 5\n"),
+     "not a SExtractor"),
+    ("sources-sextractor-fractional-flags", sources("s.cat", SEX_FLAGS), "whole number"),
+    ("sources-ldac-text-position", ldac(X_IMAGE=["a", "b"], Y_IMAGE=[3.0, 4.0]),
+     "'X_IMAGE' row 1 holds 'a'"),
+    ("sources-ldac-inf-position", ldac(X_IMAGE=[1.0, 2.0], Y_IMAGE=[np.inf, 4.0]),
+     "'Y_IMAGE' row 1 is inf"),
+    ("sources-ldac-vector-position", ldac(X_IMAGE=np.ones((2, 3)), Y_IMAGE=[3.0, 4.0]),
+     "vectors"),
+    ("sources-ldac-no-rows", ldac(X_IMAGE=np.zeros(0), Y_IMAGE=np.zeros(0)), "no rows"),
+    ("sources-ldac-position-in-degrees",
+     ldac(X_IMAGE=([1.0, 2.0], "deg"), Y_IMAGE=[3.0, 4.0]), "unit 'deg'"),
+    # --- astrometry.net and SCAMP files where they do not belong ------------------------
+    ("sources-axy-nan-position", axy(X=[np.nan, 5.0], Y=[2.0, 6.0]), "'X' row 1 is nan"),
+    ("sources-axy-duplicated-rows", axy(X=[1.0, 1.0], Y=[2.0, 2.0]), "twice"),
+    ("sources-anet-wcs", lambda d: ["identify", str(frame(d)), "--sources",
+                                    str(_header_only(d, "field.wcs"))], "no table"),
+    ("sources-scamp-head", sources("f.head", "CTYPE1  = 'RA---TPV'\nEND\n"),
+     "not a SExtractor"),
+    ("anet-axy-as-frame", lambda d: ["identify", axy(X=[1.0], Y=[2.0])(d)[-1]], "no image"),
+    ("anet-corr-as-frame", lambda d: ["identify", str(_corr(d))], "no image"),
+    ("stars-anet-wcs", lambda d: ["fit-stars", str(_header_only(d, "field.wcs"))],
+     "no table"),
+    ("scamp-head-as-frame", raw_file("f.head", "CTYPE1  = 'RA---TPV'\nEND\n"),
+     "not a readable image"),
+    # --- frame files ---------------------------------------------------------------------
+    ("fz-corrupted-tiles", lambda d: _fz(d, _zeroed_tail, np.ones((32, 32), np.float32)),
+     "cannot be read"),
+    ("fz-truncated", lambda d: _fz(d, lambda b: b[:-3000]), "f.fits.fz"),
+    ("zero-size-image", zero_size, "too small"),
+    ("one-row-image", lambda d: ["identify", str(frame(d, data=np.ones((1, 32), np.int16)))],
+     "32 × 1 pixels"),
+    ("four-dimensional-image",
+     lambda d: ["identify", str(frame(d, data=np.zeros((2, 2, 16, 16), np.float32)))],
+     "4 dimensions"),
+    ("empty-gzip", raw_file("e.fits.gz", gzip.compress(b"")), "not a readable fits"),
+    ("symlink-to-a-folder", symlink("folder"), "is a folder"),
+    ("symlink-dangling", symlink("dangling"), "does not exist"),
+    ("symlink-loop", symlink("loop"), "does not exist"),
+    ("unicode-and-spaces-in-path", unicode_path, "Ünïcödé dir ☃/frame one.fits: EXPTIME"),
+    ("name-too-long", lambda d: ["identify", str(d / ("x" * 300 + ".fits"))],
+     "does not exist"),
+    ("out-name-too-long", long_out, "File name too long"),
+    # --- headers ---------------------------------------------------------------------------
+    ("header-nan-value", raw_card("EXPTIME =                  1.0",
+                                  "EXPTIME =                  NaN"), "not a finite"),
+    ("header-complex-exptime", identify(EXPTIME=complex(1, 2)), "not a number"),
+    ("header-complex-latitude", identify(**{"OBSGEO-B": complex(52, 1)}), "not an angle"),
+    ("header-duplicated-exptime", duplicated("EXPTIME", 30.0), "appears 2 times"),
+    ("header-duplicated-date-obs", duplicated("DATE-OBS", "2025-07-16T20:00:00"),
+     "appears 2 times"),
+    ("date-obs-slashes", identify(**{"DATE-OBS": "2025/07/15 20:00:00"}), "not a valid time"),
+    ("date-obs-dd-mm-yy", identify(**{"DATE-OBS": "15/07/25"}), "not a valid time"),
+    ("date-obs-hour-24", identify(**{"DATE-OBS": "2025-07-15T24:00:01"}), "not a valid time"),
+    ("date-obs-date-only", identify(**{"DATE-OBS": "2025-07-15"}), "no time of day"),
+    ("mjd-obs-text", identify(**{"DATE-OBS": None, "MJD-OBS": "soon"}), "not a valid time"),
+    ("timesys-tdb", identify(TIMESYS="TDB"), "TIMESYS"),
+    ("timesys-ut1", identify(TIMESYS="UT1"), "TIMESYS"),
+    # --- instrument files: misspelt keys, wrong types, ranges -----------------------------
+    ("instrument-misspelt-default", with_config("[defaults]\nfocal_mn = 1000\n"),
+     "did you mean 'focal_mm'"),
+    ("instrument-misspelt-keyword", with_config("[keywords]\nexptme = 'EXPOSURE'\n"),
+     "did you mean 'exptime'"),
+    ("instrument-reduce-order-text", with_reduce_config("[reduce]\nsip_order = 'three'\n"),
+     "not an integer"),
+    ("instrument-solver-unknown-key", with_reduce_config("[solver]\nclipp = 3\n"),
+     "did you mean 'clip'"),
+    ("instrument-solver-clip-text", with_reduce_config("[solver]\nclip = 'x'\n"),
+     "not a number"),
+    ("instrument-tiltmeter-boolean", with_config("[tiltmeter]\nscale_x = true\n"),
+     "scale_x = True"),
+    ("instrument-negative-threshold", with_config("[extraction]\nthreshold = -3\n"),
+     "outside (0, 1000]"),
+    ("instrument-reduce-workers-zero", with_reduce_config("[reduce]\nworkers = 0\n"),
+     "workers"),
+    # --- ancillary tables of reduce -------------------------------------------------------
+    ("catalog-table-text-ra", reduce_with("--catalog", "cat.csv", "ra,dec,mag,id\nabc,2,3,x\n"),
+     "'ra' row 1"),
+    ("catalog-table-bad-ecsv", reduce_with("--catalog", "cat.ecsv", "# %ECSV 1.0\nbad"),
+     "cannot read the catalogue table"),
+    ("catalog-table-dec-100", reduce_with("--catalog", "cat.csv", "ra,dec,mag\n10,100,3\n"),
+     "outside [-90, 90]"),
+    ("stations-register-without-units",
+     reduce_with("--stations", "st.csv", "name,lat,lon,height\nH,0.9142,0.1695,50\n"),
+     "lat_deg"),
+    ("events-bad-time", reduce_with("--events", "ev.csv", "file,utc\nf.fits,notatime\n"),
+     "notatime"),
+    ("tilts-text-value",
+     reduce_with("--tilts", "t.csv", "utc,tilt_x,tilt_y\n2025-07-15T20:00:00,abc,1\n"),
+     "must be numbers"),
+    # --- outputs that are inputs, unwritable or odd ----------------------------------------
+    ("wcs-out-is-the-frame", output_is_input("--wcs-out"), "is an input"),
+    ("plot-is-the-frame", output_is_input("--plot"), "is an input"),
+    ("calibrate-out-is-its-input", calibrate_out_is_input, "is an input"),
+    ("reduce-out-read-only", out_read_only_for("reduce"), "cannot write"),
+    ("annotate-out-read-only", out_read_only_for("annotate"), "cannot write"),
+    ("watch-folder-is-a-file", watch_case("file"), "is not a folder"),
+    ("watch-out-is-the-watched-folder", watch_case("same"), "must not be the watched"),
+    ("store-manifest-a-list", store_is_list, "not a version-1"),
+    # --- numeric options (argparse types, docs/reliability.md "Options") ------------------
+    ("campaign-max-gap-negative",
+     lambda d: ["campaign", str(frame(d)), "--out", str(d / "out"), "--max-gap", "-1"],
+     "--max-gap"),
+    ("reduce-workers-nan",
+     lambda d: ["reduce", str(frame(d)), "--out", str(d / "out"), "--workers", "nan"],
+     "--workers"),
+    ("identify-scale-zero", lambda d: ["identify", str(frame(d)), "--scale", "0"], "--scale"),
+    ("watch-target-sigma-nan",
+     lambda d: ["watch", str(d), "--out", str(d / "out"), "--target-sigma", "nan"],
+     "--target-sigma"),
 ]
 
 
 def _tree(root):
-    """Every path under ``root``: files with their checksum, folders as such."""
+    """Every path under ``root``: files with their checksum, folders as such, symbolic
+    links with their target (not followed)."""
     out = {}
     for d, dirs, names in os.walk(root):
-        for n in dirs:
-            out[os.path.relpath(os.path.join(d, n), root)] = "dir"
-        for n in names:
+        for n in dirs + names:
             p = os.path.join(d, n)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, root)] = hashlib.sha256(fh.read()).hexdigest()
+            rel = os.path.relpath(p, root)
+            if os.path.islink(p):
+                out[rel] = "link:" + os.readlink(p)
+            elif os.path.isdir(p):
+                out[rel] = "dir"
+            else:
+                with open(p, "rb") as fh:
+                    out[rel] = hashlib.sha256(fh.read()).hexdigest()
     return out
 
 
@@ -628,7 +908,7 @@ def test_bad_input(tmp_path, capsys, case, build, expected, json_out):
 
 
 def test_corpus_is_large_and_documented():
-    assert len(CASES) >= 60
+    assert len(CASES) >= 180
     assert len({c[0] for c in CASES}) == len(CASES)
     with open(os.path.join(HERE, "..", "docs", "reliability.md"), encoding="utf-8") as fh:
         doc = fh.read()

@@ -90,8 +90,7 @@ def test_bad_frames_skipped_duplicates_once_names_confined(hostile, tmp_path):
             fix = json.load(fh)
         assert str(tmp_path / "out") in json.dumps(fix) and ".zenith-tmp-" not in json.dumps(fix)
     assert not (tmp_path / "ABS").exists() and not (tmp_path.parent / "x").exists()
-    lock = str(tmp_path / ".out.zenith-lock")
-    assert _tree(tmp_path, skip={str(out), lock}) == before
+    assert _tree(tmp_path, skip={str(out)}) == before  # nothing else, no lock file left
     assert json.loads((out / "campaign.json").read_text())["n_ok"] == 2
 
 

@@ -45,8 +45,8 @@ def test_a_run_writes_its_marker_and_only_its_folder(tmp_path):
     out = _write_run(tmp_path / "new" / "out", "first")
     assert sorted(os.listdir(out)) == [atomic.MARKER, "f0.txt", "f1.txt", "f2.txt"]
     assert atomic.read_marker(out)["command"] == "test"
-    # beside it: the (empty) lock file only, no temporary folder
-    assert sorted(os.listdir(out.parent)) == [".out.zenith-lock", "out"]
+    # beside it: nothing (the lock file is removed with the lock), no temporary folder
+    assert sorted(os.listdir(out.parent)) == ["out"]
 
 
 def test_occupied_folder_needs_overwrite_then_is_replaced_as_a_whole(previous):
@@ -85,7 +85,7 @@ def test_interrupt_at_every_step_keeps_the_previous_results(previous, monkeypatc
         _write_run(out, "second", overwrite=True)
     monkeypatch.delenv(atomic.INTERRUPT_ENV)
     assert _tree(out.parent) == before
-    assert sorted(os.listdir(out.parent)) == [".out.zenith-lock", "out"]
+    assert sorted(os.listdir(out.parent)) == ["out"]
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handler restored
 
 
@@ -130,7 +130,7 @@ def test_sigkill_leaves_nothing_stale(previous):
     assert _tree(out) == before  # the folder itself untouched
     assert any(".zenith-tmp-" in n for n in os.listdir(out.parent))  # the killed run's
     _write_run(out, "next", overwrite=True)  # lock free; leftovers removed under it
-    assert sorted(os.listdir(out.parent)) == [".out.zenith-lock", "out"]
+    assert sorted(os.listdir(out.parent)) == ["out"]
 
 
 def test_checks_before_any_work(tmp_path):
@@ -197,7 +197,7 @@ def test_full_disk_check_and_enospc_while_writing(tiny_disk):
                 atomic.write_bytes(tx.path / f"big{i}", b"\0" * 65536)
     assert exc.value.errno == 28  # ENOSPC
     assert _tree(out) == before
-    assert sorted(os.listdir(tiny_disk)) == [".out.zenith-lock", "out"]
+    assert sorted(os.listdir(tiny_disk)) == ["out"]
 
 
 def test_unwritable_file_names_the_file_not_a_temporary(tmp_path):

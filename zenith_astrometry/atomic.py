@@ -29,10 +29,26 @@ from pathlib import Path
 
 from zenith_astrometry.exceptions import InputError
 
-__all__ = ["MARKER", "Interrupted", "OutputTransaction", "atomic_path", "check_output_folder",
-           "check_writable", "checkpoint", "folder_lock", "json_text", "jsonable",
-           "output_folder", "read_marker", "savefig", "write_bytes", "write_json",
-           "write_table", "write_text"]
+__all__ = [
+    "MARKER",
+    "Interrupted",
+    "OutputTransaction",
+    "atomic_path",
+    "check_output_file",
+    "check_output_folder",
+    "check_writable",
+    "checkpoint",
+    "folder_lock",
+    "json_text",
+    "jsonable",
+    "output_folder",
+    "read_marker",
+    "savefig",
+    "write_bytes",
+    "write_json",
+    "write_table",
+    "write_text",
+]
 
 
 @contextlib.contextmanager
@@ -183,6 +199,27 @@ def check_writable(folder, *, expected_bytes: int = 0, beside: bool = False,
     return p
 
 
+def check_output_file(path, inputs=(), *, what: str = "the output file") -> Path:
+    """An output file, checked before any computation: not a folder, not one of the
+    ``inputs`` (the same file by any name: inputs are never modified), its folder
+    writable. Returns the absolute path; raises a one-line InputError."""
+    p = Path(os.path.abspath(os.fspath(path)))
+    if p.is_dir():
+        raise _error(f"{what} {p} is a folder")
+    for src in inputs:
+        if src is None:
+            continue
+        try:
+            same = os.path.samefile(p, src) if p.exists() else False
+        except OSError:
+            same = False
+        if same or os.path.realpath(p) == os.path.realpath(os.fspath(src)):
+            raise _error(f"{what} {p} is an input ({src}); inputs are never overwritten: "
+                         "choose another name")
+    check_writable(p.parent, what=f"the folder of {what}")
+    return p
+
+
 def check_output_folder(out_dir, *, expected_bytes: int = 0, overwrite: bool = False,
                         owner: str = "zenith-astrometry", inputs=(),
                         _holding_lock: bool = False) -> Path:
@@ -255,8 +292,8 @@ def folder_lock(out_dir, owner: str = "zenith-astrometry"):
     p = Path(os.path.abspath(os.fspath(out_dir)))
     p.parent.mkdir(parents=True, exist_ok=True)
     lp = _lock_path(p)
-    fd = os.open(lp, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
+    for _ in range(10):
+        fd = os.open(lp, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -264,11 +301,32 @@ def folder_lock(out_dir, owner: str = "zenith-astrometry"):
                 who = os.pread(fd, 200, 0).decode("utf-8", "replace").strip()
             except OSError:
                 who = ""
+            os.close(fd)
             raise _busy(p, who) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        # the file may have been removed by the run that held it just before we locked
+        # it: then the lock is on a name nobody else sees, and we take the new file
+        try:
+            same = os.stat(lp).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    else:  # pragma: no cover - ten races in a row
+        raise _busy(p, "")
+    try:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{owner}, pid {os.getpid()}".encode(), 0)
         yield lp
     finally:
+        # nothing left beside the folder: the lock file is removed while still held (a
+        # run waiting on the old file sees it gone and retries on a new one, above)
+        with contextlib.suppress(OSError):
+            if os.stat(lp).st_ino == os.fstat(fd).st_ino:
+                os.unlink(lp)
         with contextlib.suppress(OSError):
             os.ftruncate(fd, 0)
         os.close(fd)

@@ -213,10 +213,21 @@ def main(argv: list[str] | None = None) -> int:
         logging.captureWarnings(True)
         if not sys.warnoptions:
             warnings.simplefilter("default")
+        saved_format = warnings.formatwarning
+        if not args.verbose:  # one line per warning (with -v: where it came from, too)
+            warnings.formatwarning = _one_line_warning
         try:
             return _run(args)
         finally:
+            warnings.formatwarning = saved_format
             logging.captureWarnings(False)
+
+
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """A warning as one log line: its category and the first line of its message (a
+    library's warning would otherwise bring its file, line and source text along)."""
+    text = str(message).strip().splitlines()
+    return f"{category.__name__}: {text[0] if text else ''}"
 
 
 def _one_line(exc: BaseException) -> str:

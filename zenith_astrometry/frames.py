@@ -40,6 +40,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 
@@ -519,8 +520,8 @@ def _read_fits(path, hdu, channel):
                 h = _find_image_hdu(hdul, hdu, path)
                 raw = h.data
             except (OSError, ValueError, TypeError, IndexError, KeyError, MemoryError) as exc:
-                raise InputError(f"{path}: the image data cannot be read "
-                                 f"({validate.first_line(exc)})") from None
+                raise InputError(f"{path}: the image data cannot be read, the file is "
+                                 f"truncated or corrupted ({validate.first_line(exc)})") from None
             hdr, arr, bitpix = _fits_parts(hdul, h, raw)
     for w in caught:
         if "truncated" in str(w.message):
@@ -535,7 +536,11 @@ def _fits_parts(hdul, h, raw):
     hdr = h.header.copy()
     if h is not hdul[0]:
         inherit_primary(hdr, hdul[0].header)
-    arr = np.squeeze(np.asarray(raw))
+    arr = np.asarray(raw)
+    while arr.ndim > 2 and arr.shape[0] == 1:  # a one-plane cube is its plane
+        arr = arr[0]
+    if arr.ndim == 3 and arr.shape[-1] == 1:
+        arr = arr[..., 0]
     bitpix = h.header.get("BITPIX", hdr.get("ZBITPIX"))
     return hdr, arr, bitpix
 
@@ -607,6 +612,8 @@ def _angle_deg(value, key, path):
         raise InputError(f"{path}: {key} = {value!r} is a boolean, not an angle")
     if isinstance(value, int | float):
         return _float(value, key, path)
+    if not isinstance(value, str):  # a complex or other non-angle header value
+        raise InputError(f"{path}: {key} = {value!r} is not an angle")
     try:
         return float(value)
     except ValueError:
@@ -655,6 +662,10 @@ def _time_from_header(hdr, cfg, path, exptime, notes):
                 tobs, _ = _lookup(hdr, cfg, "time_obs")
                 if tobs is not None:
                     s = f"{s}T{str(tobs).strip()}"
+                elif re.fullmatch(r"\d{4}-\d{2}-\d{2}", s):
+                    # a date alone would be read as midnight: a wrong time, silently
+                    raise InputError(f"{path}: {k_start} = {start!r} has no time of day and "
+                                     "there is no TIME-OBS")
             t = parse(s, k_start)
         else:
             mobs, k_start = _lookup(hdr, cfg, "mjd_obs")
@@ -798,11 +809,15 @@ def frame_from_image(data, header=None, instrument=None, *, path="frame",
         log.warning("%s: %d non-finite pixels set to the median", path, nbad)
         data = np.where(np.isfinite(data), data, np.nanmedian(data))
     notes: list[str] = []
-
-    exptime = _float(*_lookup(hdr, cfg, "exptime"), path, "exptime")
     import warnings
 
     from zenith_astrometry import validate
+
+    # a keyword we read given twice with different values: refused, not the first taken
+    validate.duplicate_keywords(
+        hdr, [*(k for ks in FIELDS.values() for k in ks),
+              *(v for v in cfg.get("keywords", {}).values() if isinstance(v, str))], path)
+    exptime = _float(*_lookup(hdr, cfg, "exptime"), path, "exptime")
 
     with warnings.catch_warnings():
         # ERFA's "dubious year" for an instant outside its tables: the instant is

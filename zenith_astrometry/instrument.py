@@ -25,6 +25,7 @@ docs/frames.md; ``python -m zenith_astrometry.instrument FILE`` checks a file.
 from __future__ import annotations
 
 import difflib
+import math
 from dataclasses import dataclass
 
 from zenith_astrometry.exceptions import InputError
@@ -266,6 +267,32 @@ def _suggest(word, known) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
+#: (table, key) -> (low, high, low refused): the range of a number of the [extraction],
+#: [identify], [solver] and [reduce] tables (the command line's options take the same,
+#: zenith_astrometry.commands.number); the [defaults] header values are range-checked
+#: where a frame is read (validate.HEADER_RANGES)
+RANGES = {
+    ("extraction", "threshold"): (0.0, 1000.0, True),
+    ("extraction", "fwhm"): (0.0, 1000.0, True),
+    ("extraction", "minarea"): (1, 10**6, False),
+    ("extraction", "background_box"): (4, 10**5, False),
+    ("extraction", "max_sources"): (1, 10**9, False),
+    ("identify", "mag_limit"): (-2.0, 25.0, False),
+    ("identify", "epoch"): (1900.0, 2100.0, False),
+    ("identify", "sip_order"): (1, 7, False),
+    ("identify", "scale_tolerance"): (0.0, 0.999, True),
+    ("identify", "n_det"): (3, 10**5, False),
+    ("solver", "clip"): (0.0, 100.0, True),
+    ("solver", "frame_sigma_arcsec"): (0.0, 3600.0, False),
+    ("solver", "floor"): (0.0, 100.0, False),
+    ("reduce", "mag_limit"): (-2.0, 25.0, False),
+    ("reduce", "sip_order"): (1, 7, False),
+    ("reduce", "tpv_order"): (1, 7, False),
+    ("reduce", "workers"): (1, 1024, False),
+    ("reduce", "floor"): (0.0, 100.0, False),
+}
+
+
 def _check(where: str, table: str, key: str, value, spec: Key) -> None:
     test, wording = KINDS[spec.kind]
     if spec.kind == "choice":
@@ -277,6 +304,14 @@ def _check(where: str, table: str, key: str, value, spec: Key) -> None:
         unit = f" ({spec.unit})" if spec.unit else ""
         name = f"[{table}] {key}" if table else key
         raise InputError(f"{where}: {name} = {value!r} is not {wording}{unit}")
+    rng = RANGES.get((table, key))
+    if rng is not None and _is_num(value):
+        lo, hi, open_low = rng
+        if not math.isfinite(value) or (value <= lo if open_low else value < lo) or \
+                value > hi:
+            unit = f" {spec.unit}" if spec.unit else ""
+            raise InputError(f"{where}: [{table}] {key} = {value!r} is outside "
+                             f"{'(' if open_low else '['}{lo:g}, {hi:g}]{unit}")
 
 
 def validate(cfg: dict, where="instrument file") -> dict:

@@ -37,6 +37,7 @@ __all__ = [
     "check_time",
     "content_digest",
     "duplicate_groups",
+    "duplicate_keywords",
     "first_line",
     "fits_images",
     "inside",
@@ -488,6 +489,24 @@ def check_time(t, where, key: str = "DATE-OBS/DATE-AVG") -> None:
     if not lo <= year <= hi:
         raise InputError(f"{where}: the time {t.utc.isot} ({key}) is outside {lo:.0f}–"
                          f"{hi:.0f}")
+
+
+def duplicate_keywords(header, keys, where) -> None:
+    """Refuse a header that gives one of ``keys`` more than once with different values
+    (which one holds is not known: astropy would silently take the first). Repeats with
+    the same value pass."""
+    for k in dict.fromkeys(k for k in keys if k):
+        try:
+            n = header.count(k)
+        except (KeyError, ValueError):
+            continue
+        if n < 2:
+            continue
+        values = [c.value for c in header.cards if c.keyword == k.upper()]
+        if len({repr(v) for v in values}) > 1:
+            shown = ", ".join(repr(v) for v in values[:3]) + (", …" if n > 3 else "")
+            raise InputError(f"{where}: {k} appears {n} times with different values "
+                             f"({shown}); which one holds is not known")
 
 
 #: geocentric distance of a station (m): from the Dead Sea shore to 100 km altitude

@@ -22,6 +22,7 @@ and to the re-fit and outputs done) are recorded in the document; they are measu
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
 import logging
 import math
@@ -113,15 +114,36 @@ def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames
 
     opts = chain.as_options(options)
     in_dir, out_dir = os.path.abspath(in_dir), os.path.abspath(out_dir)
-    if not os.path.isdir(in_dir):
+    if not os.path.exists(in_dir):
         raise InputError(f"the folder to watch {in_dir} does not exist")
+    if not os.path.isdir(in_dir):
+        raise InputError(f"the folder to watch {in_dir} is not a folder")
     if out_dir == in_dir:
         raise InputError("the output folder must not be the watched folder")
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise InputError(f"the output {out_dir} exists and is not a folder")
     if target_sigma_arcsec is not None and not target_sigma_arcsec > 0:
         raise InputError(f"--target-sigma must be positive, not {target_sigma_arcsec}")
+    # writable (and room for a cycle) before any frame is reduced; a folder this run
+    # creates is removed again if nothing is written into it
+    atomic.check_writable(out_dir)
+    created = not os.path.exists(out_dir)
     os.makedirs(out_dir, exist_ok=True)
+    try:
+        return _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames,
+                      idle_timeout_s, poll_s, stable_s, patterns, stop_at_target, clock,
+                      sleep)
+    except BaseException:
+        if created:
+            with contextlib.suppress(OSError):
+                os.rmdir(out_dir)  # only when empty
+        raise
+
+
+def _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_s, poll_s,
+           stable_s, patterns, stop_at_target, clock, sleep) -> WatchResult:
+    from zenith_astrometry import atomic, chain
+
     seen: dict[str, _Seen] = {}
     done: set[str] = set()
     good, skipped, records = [], [], []

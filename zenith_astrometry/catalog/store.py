@@ -259,7 +259,8 @@ class TileStore:
         except (OSError, ValueError) as exc:
             raise CatalogError(f"the catalogue manifest {mpath} is unreadable: {exc}.") from exc
         m = self.manifest
-        if m.get("format") != FORMAT or m.get("format_version") != FORMAT_VERSION:
+        if not isinstance(m, dict) or m.get("format") != FORMAT or \
+                m.get("format_version") != FORMAT_VERSION:
             raise CatalogError(f"{mpath} is not a version-{FORMAT_VERSION} tile-store manifest.")
         files = _manifest_files(m, mpath)
         spath = _data_path(self.root, files["stars"]["name"], mpath)

@@ -53,14 +53,31 @@ def read_catalog_table(path):
 
     from astropy.table import Table
 
+    from zenith_astrometry import validate
     from zenith_astrometry.exceptions import InputError
 
     if not os.path.isfile(path):
         raise InputError(f"no such catalogue table: {path}")
     try:
-        return Table.read(path)
+        t = Table.read(path)
     except Exception as exc:
-        raise InputError(f"cannot read the catalogue table {path}: {exc}") from exc
+        raise InputError(f"cannot read the catalogue table {path}: "
+                         f"{validate.first_line(exc)}") from None
+    # the one validation layer, before any frame is read: numbers, angles in degrees (a
+    # unit converted), no star twice, directions on the sky
+    t = validate.star_table(t, path, {"ra": ("deg", True), "dec": ("deg", True),
+                                      "mag": ("measure", False), "pmra": ("measure", False),
+                                      "pmdec": ("measure", False),
+                                      "parallax": ("measure", False),
+                                      "rv": ("measure", False), "id": ("label", False)},
+                            key=("ra", "dec"), what="catalogue table")
+    import numpy as np
+
+    bad = np.flatnonzero(np.abs(np.asarray(t["dec"])) > 90.0)
+    if bad.size:
+        raise InputError(f"{path}: column 'dec' row {bad[0] + 1} is {t['dec'][bad[0]]:g}°, "
+                         "outside [-90, 90]")
+    return t
 
 
 def number(low=None, high=None, *, integer: bool = False, open_low: bool = False,

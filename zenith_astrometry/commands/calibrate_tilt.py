@@ -139,6 +139,11 @@ def run(args) -> int:
     if args.out and args.config and os.path.abspath(args.out) == os.path.abspath(args.config):
         raise InputError("--out must not overwrite the --config file (inputs are never "
                          "modified): write the fragment elsewhere and merge it")
+    if args.out:
+        from zenith_astrometry import atomic
+
+        atomic.check_output_file(args.out, [*args.inputs, args.config, args.eop],
+                                 what="--out")
     if args.reading_sigma is not None and not args.reading_sigma > 0:
         raise InputError("--reading-sigma must be positive (arcsec)")
     tables = [p for p in args.inputs if _is_table(p)]

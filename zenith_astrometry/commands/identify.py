@@ -162,6 +162,15 @@ def run(args) -> int:
     from zenith_astrometry.interop import read_sources
 
     cfg = load_instrument(args.config)
+    from zenith_astrometry import atomic
+
+    ins = [args.frame, args.config, args.sources, args.wcs_hint]
+    for opt, out in (("--wcs-out", args.wcs_out), ("--plot", args.plot)):
+        if out:  # before any work: never an input, and a writable folder
+            atomic.check_output_file(out, ins, what=opt)
+    if args.wcs_out and args.plot and os.path.abspath(args.wcs_out) == \
+            os.path.abspath(args.plot):
+        raise InputError("--wcs-out and --plot name the same file")
     over = {}
     if args.time:
         over["time"] = parse_time(args.time)

@@ -67,6 +67,10 @@ def parse_refraction(text):
 
 
 def run(args) -> int:
+    if args.plot:
+        from zenith_astrometry import atomic
+
+        atomic.check_output_file(args.plot, what="--plot")
     site = parse_site(args.site)
     time = parse_time(args.time)
     refr = parse_refraction(args.refraction)
