@@ -268,3 +268,27 @@ def test_stage_cycle_and_watch_skip_a_frame_whatever_it_raises(night, tmp_path, 
     assert status == {"c0_00.fits": "reduced", "c0_01.fits": "reduced",
                       "c1_00.fits": "skipped"}
     assert w.skipped[0]["unexpected"] is True
+
+
+def test_a_campaign_solving_nothing_leaves_the_earlier_results(night, tmp_path, capsys):
+    """--overwrite over a good campaign with frames none of which solves: a failed run, its
+    transaction dropped; the earlier results stay byte for byte."""
+    from test_bad_inputs import frame
+
+    out = tmp_path / "out"
+    assert main(["campaign", str(night / "c0_00.fits"), str(night / "c0_01.fits"), "--out",
+                 str(out), "--workers", "0", "--no-progress", "-q"]) == 0
+    bad = tmp_path / "dark"
+    bad.mkdir()
+    frame(bad, "d0.fits")
+    frame(bad, "d1.fits", **{"DATE-OBS": "2025-07-15T20:00:30.000"})
+    before = _tree(tmp_path)
+    capsys.readouterr()
+    rc = main(["campaign", str(bad), "--out", str(out), "--overwrite", "--workers", "0",
+               "--no-progress", "--json"])
+    cap = capsys.readouterr()
+    assert rc == 2 and cap.err.rstrip().endswith("no cycle could be solved")
+    doc = json.loads(cap.out)
+    assert doc["n_ok"] == 0 and doc["written"] is False and doc["table"] is None
+    assert doc["cycles"][0]["status"] == "failed" and doc["cycles"][0]["reason"]
+    assert _tree(tmp_path) == before  # the earlier run, the inputs: all as they were

@@ -122,7 +122,8 @@ def test_campaign_cli_json_when_no_cycle_solves(night, tmp_path, capsys):
     assert doc["n_cycles"] == 1 and doc["n_ok"] == 0
     assert doc["cycles"][0]["cycle"] == "dark" and doc["cycles"][0]["status"] == "failed"
     assert "no cycle could be solved" in captured.err
-    assert (tmp_path / "o" / "cycles.ecsv").exists()
+    # a failed run writes nothing (an earlier run's results would stay as they were)
+    assert not (tmp_path / "o").exists() and doc["written"] is False
     # every JSON key is documented in docs/cli.md, section campaign
     here = os.path.dirname(os.path.abspath(__file__))
     with open(os.path.join(here, "..", "docs", "cli.md")) as fh:

@@ -633,13 +633,33 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
     options = campaign_options(options)
     prepare_cycles(cycles)
     files = sorted({f for c in cycles for f in c.files})
-    with atomic.output_folder(out_dir, overwrite=overwrite, owner="campaign",
-                              expected_bytes=expected_bytes(cycles), inputs=files) as tx:
-        summary = _run(cycles, files, str(tx.path), workers, scheduler, progress, options,
-                       dashboard, tx)
-        summary["skipped_files"] = list(skipped_files or [])
-        _write_json(os.path.join(tx.path, "campaign.json"), summary)
+    try:
+        with atomic.output_folder(out_dir, overwrite=overwrite, owner="campaign",
+                                  expected_bytes=expected_bytes(cycles), inputs=files) as tx:
+            summary = _run(cycles, files, str(tx.path), workers, scheduler, progress,
+                           options, dashboard, tx)
+            summary["skipped_files"] = list(skipped_files or [])
+            if summary["n_ok"] == 0:
+                # a failed run: the transaction is dropped, an earlier run's results in
+                # --out stay exactly as they were (the summary still names every failure)
+                raise _NothingSolved(summary)
+            _write_json(os.path.join(tx.path, "campaign.json"), summary)
+    except _NothingSolved as exc:
+        summary = exc.summary
+        summary.update(table=None, plot=None, exchange=None, geojson=None, reports={},
+                       written=False)
+        for r in summary["cycles"]:
+            if "out_dir" in r:
+                r["out_dir"] = None
+        return summary
+    summary["written"] = True
     return summary
+
+
+class _NothingSolved(Exception):
+    def __init__(self, summary):
+        super().__init__("no cycle could be solved")
+        self.summary = summary
 
 
 def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboard, tx):

@@ -97,7 +97,9 @@ def run(args) -> int:
             else:
                 print(f"{c['cycle']}: FAILED: {c['reason']}")
         print(f"{summary['n_ok']} of {summary['n_cycles']} cycles solved in "
-              f"{summary['wall_s']:.1f} s ({summary['mode']}); table {summary['table']}")
+              f"{summary['wall_s']:.1f} s ({summary['mode']}); " +
+              (f"table {summary['table']}" if summary.get("written") else
+               f"nothing written ({summary['out_dir']} as it was)"))
         if summary.get("exchange"):
             print(f"exchange table {summary['exchange']}, GeoJSON {summary['geojson']}")
         for night, path in (summary.get("reports") or {}).items():
