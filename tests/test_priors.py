@@ -134,8 +134,12 @@ def test_fit_stars_prior_option(two_cycles, tmp_path, capsys):
             "--focal-mm", "150", "--frame-sigma", "0", "--no-robust", "--prior", str(fix)]
     assert main([*argv, "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert {p["parameter"] for p in doc["priors"]} == {"focal_px", "theta0", "xc", "yc"}
-    assert all(abs(p["moved_sigma"]) < 3 for p in doc["priors"])
+    block = doc["priors"]
+    assert block["source"] == str(fix) and block["scale"] == 1.0 and block["n"] == 4
+    assert {p["parameter"] for p in block["parameters"]} == {"focal_px", "theta0", "xc", "yc"}
+    assert all(abs(p["moved_sigma"]) < 3 for p in block["parameters"])
+    assert block["chi2"] == pytest.approx(sum(p["moved_sigma"] ** 2
+                                              for p in block["parameters"]))
     assert main(argv) == 0
     assert "priors (the instrument's calibration" in capsys.readouterr().out
     assert main([*argv[:-1], str(tmp_path / "none.json")]) == 2

@@ -36,7 +36,7 @@ import tomllib
 
 from zenith_astrometry.exceptions import InputError
 
-__all__ = ["PRIOR_KEYS", "load_priors"]
+__all__ = ["PRIOR_KEYS", "chain_priors", "load_priors", "prior_block", "solver_priors"]
 
 #: prior-file key -> (solver parameter, factor from the file's unit to the solver's)
 PRIOR_KEYS = {
@@ -82,7 +82,7 @@ def _from_fix(doc):
     return out, parity, sense, None
 
 
-def _from_toml(cfg, pixel_um):
+def _from_toml(cfg, pixel_um, defer_focal=False):
     bad = set(cfg) - {"parity", "sense", "priors", "tiltmeter", "name"}
     if bad:
         raise InputError(f"unknown key(s) or table(s) {sorted(bad)} in the prior file "
@@ -90,6 +90,15 @@ def _from_toml(cfg, pixel_um):
     table = cfg.get("priors", {})
     out = {}
     for key, entry in table.items():
+        if key == "focal_mm" and pixel_um is None and defer_focal:
+            if not isinstance(entry, dict) or set(entry) != {"value", "sigma"}:
+                raise InputError(f"prior {key} must be {{ value = …, sigma = … }}")
+            val, sig = _num(entry["value"], "focal_mm.value"), _num(entry["sigma"],
+                                                                     "focal_mm.sigma")
+            if sig <= 0:
+                raise InputError("prior focal_mm: sigma must be positive")
+            out["focal_mm"] = (val, sig)          # converted with the frames' pixel size
+            continue
         if key == "focal_mm":
             if pixel_um is None:
                 raise InputError("a focal_mm prior needs the pixel size (give focal_px, or "
@@ -110,7 +119,7 @@ def _from_toml(cfg, pixel_um):
 
 
 def load_priors(source, *, scale: float = 1.0, pixel_um: float | None = None,
-                parameters=None) -> dict:
+                parameters=None, defer_focal: bool = False) -> dict:
     """Priors for :func:`solver.fit_cycle` from a previous fix or a TOML prior file.
 
     Parameters
@@ -120,11 +129,13 @@ def load_priors(source, *, scale: float = 1.0, pixel_um: float | None = None,
     pixel_um : pixel size (µm), to convert a ``focal_mm`` prior to px.
     parameters : keep only these solver parameters (e.g. ``("focal_px", "theta0")``);
         default all the file gives.
+    defer_focal : a TOML ``focal_mm`` prior without ``pixel_um`` stays in mm (``priors``
+        key ``focal_mm``) for :func:`solver_priors` to convert with the frames' pixel size.
 
     Returns
     -------
     dict with ``priors`` (solver name → (value, σ)), ``parity``, ``sense`` (±1 or None),
-    ``tiltmeter`` (a ``[tiltmeter]`` table or None) and ``source``.
+    ``tiltmeter`` (a ``[tiltmeter]`` table or None), ``source`` and ``scale``.
     """
     if not (isinstance(scale, int | float) and scale > 0):
         raise InputError(f"the prior scale must be positive, not {scale!r}")
@@ -139,7 +150,7 @@ def load_priors(source, *, scale: float = 1.0, pixel_um: float | None = None,
         try:
             if path.lower().endswith(".toml"):
                 with open(path, "rb") as fh:
-                    got = _from_toml(tomllib.load(fh), pixel_um)
+                    got = _from_toml(tomllib.load(fh), pixel_um, defer_focal)
             else:
                 with open(path, encoding="utf-8") as fh:
                     got = _from_fix(json.load(fh))
@@ -153,9 +164,77 @@ def load_priors(source, *, scale: float = 1.0, pixel_um: float | None = None,
         unknown = set(parameters) - {n for n, _ in PRIOR_KEYS.values()}
         if unknown:
             raise InputError(f"unknown prior parameter(s) {sorted(unknown)}")
-        priors = {k: v for k, v in priors.items() if k in set(parameters)}
+        keep = set(parameters) | ({"focal_mm"} if "focal_px" in parameters else set())
+        priors = {k: v for k, v in priors.items() if k in keep}
     priors = {k: (v, s * float(scale)) for k, (v, s) in priors.items()}
     return {"priors": priors, "parity": None if parity is None else int(parity),
             "sense": None if sense is None else int(sense), "tiltmeter": tilt,
-            "source": where}
+            "source": where, "scale": float(scale)}
+
+
+def _is_loaded(value) -> bool:
+    return isinstance(value, dict) and {"priors", "parity", "sense", "source"} <= set(value)
+
+
+def chain_priors(value, *, scale=None, base_dir=None) -> dict | None:
+    """The priors of :class:`zenith_astrometry.chain.ChainOptions` (``priors=``) read once.
+
+    ``value``: None (no priors), a prior-file path (relative paths against ``base_dir``,
+    the instrument file's folder when it comes from its ``[reduce]`` table), a fix dict, or
+    the result of :func:`load_priors` (kept as it is: reading is idempotent). ``scale``
+    multiplies every σ (default 1). A TOML ``focal_mm`` prior waits for the frames' pixel
+    size (:func:`solver_priors`).
+    """
+    if value is None or value is False:
+        return None
+    if _is_loaded(value):
+        return value
+    if scale is not None and not (isinstance(scale, int | float) and not isinstance(scale, bool)
+                                  and scale > 0 and math.isfinite(scale)):
+        raise InputError(f"prior_scale must be a positive number, not {scale!r}")
+    if isinstance(value, dict):
+        return load_priors(value, scale=scale or 1.0)
+    if not isinstance(value, str | os.PathLike):
+        raise InputError(f"priors must be a prior-file path or a fix, not {value!r}")
+    path = os.fspath(value)
+    if base_dir and not os.path.isabs(path):
+        path = os.path.join(base_dir, path)
+    return load_priors(path, scale=scale or 1.0, defer_focal=True)
+
+
+def solver_priors(loaded: dict | None, pixel_um: float | None) -> dict:
+    """``fit_cycle`` keyword arguments (``priors``, and ``parity``/``sense`` when the prior
+    file states them) of :func:`chain_priors`' result; a deferred ``focal_mm`` prior is
+    converted with ``pixel_um`` (µm)."""
+    if not loaded:
+        return {}
+    pri = dict(loaded["priors"])
+    if "focal_mm" in pri:
+        if not pixel_um:
+            raise InputError("a focal_mm prior needs the pixel size (give focal_px, or the "
+                             "pixel size in the frames or the instrument file)")
+        v, s = pri.pop("focal_mm")
+        pri["focal_px"] = (v * 1000.0 / float(pixel_um), s * 1000.0 / float(pixel_um))
+    out = {"priors": pri}
+    for k in ("parity", "sense"):
+        if loaded.get(k) is not None:
+            out[k] = int(loaded[k])
+    return out
+
+
+def prior_block(report: list, loaded: dict | None = None) -> dict | None:
+    """The ``priors`` block of a fix (docs/cli.md): where the priors came from, their σ
+    scale, the parity/sense they imposed and per parameter the prior, the fitted value and
+    how far the fit moved it (``moved_sigma``), with χ² = Σ moved_sigma² over ``n``
+    parameters (≫ n: the instrument changed). None without priors."""
+    if not report and not loaded:
+        return None
+    report = list(report or [])
+    ms = [float(r["moved_sigma"]) for r in report if r.get("moved_sigma") is not None]
+    loaded = loaded or {}
+    return {"source": loaded.get("source"), "scale": loaded.get("scale"),
+            "parity": loaded.get("parity"), "sense": loaded.get("sense"),
+            "n": len(report), "chi2": float(sum(m * m for m in ms)),
+            "max_abs_moved_sigma": max((abs(m) for m in ms), default=None),
+            "parameters": report}
 

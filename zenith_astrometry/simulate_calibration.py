@@ -61,7 +61,8 @@ def calibration_star_tables(truth: CameraModel, tilts_en, true_tiltmeter: Tiltme
                             current: Tiltmeter | None = None, rotations=None,
                             n_per_frame: int = 30, sigma_px: float = 0.1,
                             frame_sigma_arcsec: float = 0.08, dbeta_rms_arcsec: float = 5.0,
-                            reading_noise_arcsec: float = 0.05, seed: int = 0) -> list:
+                            reading_noise_arcsec: float = 0.05,
+                            cycle_sigma_arcsec: float = 0.0, seed: int = 0) -> list:
     """Star tables of a calibration run, one per tilt setting.
 
     Parameters
@@ -75,6 +76,9 @@ def calibration_star_tables(truth: CameraModel, tilts_en, true_tiltmeter: Tiltme
     n_per_frame, sigma_px, frame_sigma_arcsec : as :func:`simstars.simulate_star_table`.
     dbeta_rms_arcsec : σ of the per-frame turntable error Δβ.
     reading_noise_arcsec : σ of each raw tiltmeter reading.
+    cycle_sigma_arcsec : σ (per axis, on the sky) of a shift of the apparent zenith common
+        to all frames of a cycle and drawn anew for every cycle (anomalous refraction common
+        to the cycle, a station that wanders during the run); ``meta["cycle_shift_arcsec"]``.
     seed : seeds every draw.
 
     Returns
@@ -95,9 +99,13 @@ def calibration_star_tables(truth: CameraModel, tilts_en, true_tiltmeter: Tiltme
         dbeta = rng.normal(0.0, dbeta_rms_arcsec, len(rot)) if dbeta_rms_arcsec > 0 else \
             np.zeros(len(rot))
         t_true = _true_tilts(truth, rot, dbeta, ten)
+        shift = (rng.normal(0.0, cycle_sigma_arcsec, 2) if cycle_sigma_arcsec > 0 else
+                 np.zeros(2))
         tab = simulate_star_table(truth, rot, n_per_frame=n_per_frame, sigma_px=sigma_px,
                                   frame_sigma_arcsec=frame_sigma_arcsec, dbeta_arcsec=dbeta,
-                                  tilt_arcsec=t_true, rng=rng)
+                                  tilt_arcsec=t_true, rng=rng,
+                                  common={"shift_arcsec": shift} if cycle_sigma_arcsec > 0
+                                  else None)
         raw = np.stack(true_tiltmeter.readings(t_true[:, 0], t_true[:, 1]), axis=1)
         raw = raw + rng.normal(0.0, reading_noise_arcsec, raw.shape)
         rx, ry = current.correct(raw[:, 0], raw[:, 1])
@@ -108,6 +116,7 @@ def calibration_star_tables(truth: CameraModel, tilts_en, true_tiltmeter: Tiltme
         tab.meta["tilt_en_arcsec"] = [float(v) for v in ten]
         tab.meta["true_tilt_arcsec"] = t_true.tolist()
         tab.meta["raw_readings_arcsec"] = raw.tolist()
+        tab.meta["cycle_shift_arcsec"] = shift.tolist()
         out.append(tab)
     return out
 

@@ -837,6 +837,7 @@ class CycleSolution:
     systematic: dict = field(default_factory=dict)
     excluded: dict = field(default_factory=dict)
     prior_report: list = field(default_factory=list)
+    prior_source: dict | None = None   # load_priors' result (source, scale, parity, sense)
 
     # -- station -----------------------------------------------------------------------------
     @property
@@ -988,7 +989,7 @@ class CycleSolution:
             "systematic_budget": self.systematic,
             "excluded": dict(self.excluded),
             "rejected": self.rejected,
-            "priors": list(self.prior_report),
+            "priors": _prior_block(self.prior_report, self.prior_source),
         }
 
 
@@ -1050,6 +1051,12 @@ def _check_priors(priors) -> dict:
         if (a in out) != (b in out):
             raise InputError(f"priors on {a} and {b} go together")
     return out
+
+
+def _prior_block(report, source):
+    from zenith_astrometry.priors import prior_block
+
+    return prior_block(report, source)
 
 
 def _prior_report(spec: _Spec, model: CameraModel, cov) -> list:

@@ -56,7 +56,7 @@ from zenith_astrometry.exceptions import InputError, SolveError
 from zenith_astrometry.frames import Tiltmeter
 
 __all__ = ["CycleAxis", "TiltCalibration", "budget_table", "calibrate", "compose",
-           "cycle_axis", "fragment_toml"]
+           "cycle_axes", "cycle_axis", "fragment_toml"]
 
 #: names of the calibration parameters, in the order of the covariance matrix
 PARAMETERS = ("g_x", "phi_x", "g_y", "phi_y", "zero_x", "zero_y", "station_e", "station_n")
@@ -92,6 +92,9 @@ class CycleAxis:
     n_stars: int = 0
     rms_px: float = float("nan")
     frame_sigma_arcsec: float = float("nan")
+    frame_sigma_east_arcsec: float = float("nan")
+    frame_sigma_north_arcsec: float = float("nan")
+    frame_sigma_estimated: bool = False
     parity: int = 1
     sense: int = 1
     notes: list = field(default_factory=list)
@@ -148,8 +151,54 @@ def cycle_axis(stars, model0: CameraModel | None = None, *, name: str = "cycle",
                      sensor_axes=np.asarray(mats)[:, :2, :], readings=readings,
                      frames=list(st.frame_keys), rotation_deg=np.asarray(st.rotation),
                      n_stars=sol.n_stars, rms_px=sol.rms_px,
-                     frame_sigma_arcsec=sol.frame_sigma_arcsec, parity=sol.model.parity,
+                     frame_sigma_arcsec=sol.frame_sigma_arcsec,
+                     frame_sigma_east_arcsec=sol.frame_sigma_east_arcsec,
+                     frame_sigma_north_arcsec=sol.frame_sigma_north_arcsec,
+                     frame_sigma_estimated=bool(sol.frame_sigma_estimated),
+                     parity=sol.model.parity,
                      sense=sol.model.sense, notes=list(sol.notes))
+
+
+def cycle_axes(cycles, *, pool: bool = True, **fit_kwargs) -> list[CycleAxis]:
+    """The axis directions of a whole run, the per-frame error components pooled.
+
+    ``cycles``: (name, star table, model0) or (name, star table, model0, fit options) per
+    cycle. Each cycle is fitted (:func:`cycle_axis`); with ``pool`` (default) and at least
+    two cycles whose per-frame error components were estimated, the components (east,
+    north) are pooled over the run — the frames' variance weighted by their number, the
+    run being one instrument under one sky — and every cycle is fitted again with the
+    pooled values held. One cycle's REML estimate rests on a few tens of frame degrees of
+    freedom (half that per direction), and an axis covariance scaled by a noisy estimate
+    makes the calibration's σ too small by ≈ 5 % (docs/tilt-calibration.md, "Honest σ");
+    the pooled estimate rests on the whole run's frames.
+    """
+    items = []
+    for c in cycles:
+        name, table, model0, *rest = c
+        opts = dict(rest[0]) if rest else {}
+        opts.update(fit_kwargs)
+        items.append((name, table, model0, opts))
+    axes = [cycle_axis(t, m, name=n, **o) for n, t, m, o in items]
+    est = [a for a in axes if a.frame_sigma_estimated]
+    if not pool or len(est) < 2 or any("frame_sigma_arcsec" in o for *_, o in items):
+        return axes
+    kk = np.array([a.n_frames for a in est], dtype=float)
+    ve = float(np.sum(kk * np.array([a.frame_sigma_east_arcsec for a in est]) ** 2) / kk.sum())
+    vn = float(np.sum(kk * np.array([a.frame_sigma_north_arcsec for a in est]) ** 2)
+               / kk.sum())
+    pooled = (math.sqrt(ve), math.sqrt(vn))
+    out = []
+    for (n, t, m, o), a in zip(items, axes):
+        if not a.frame_sigma_estimated:
+            out.append(a)
+            continue
+        b = cycle_axis(t, m, name=n, frame_sigma_arcsec=pooled, **o)
+        b.notes.append(f"per-frame error components pooled over the run's {len(est)} cycles: "
+                       f"{pooled[0]:.4g}″ east, {pooled[1]:.4g}″ north (this cycle alone: "
+                       f"{a.frame_sigma_east_arcsec:.4g}″, {a.frame_sigma_north_arcsec:.4g}″)")
+        b.frame_sigma_estimated = True
+        out.append(b)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -199,6 +248,8 @@ class TiltCalibration:
     n_frames: int
     n_iter: int
     notes: list = field(default_factory=list)
+    cycle_sigma_arcsec: float = 0.0
+    cycle_sigma_estimated: bool = False
 
     def to_dict(self) -> dict:
         return {
@@ -213,6 +264,8 @@ class TiltCalibration:
             "cycles": self.cycles,
             "reading_sigma_arcsec": self.reading_sigma_arcsec,
             "axis_sigma_scale": self.axis_sigma_scale,
+            "cycle_sigma_arcsec": self.cycle_sigma_arcsec,
+            "cycle_sigma_estimated": self.cycle_sigma_estimated,
             "redundancy": self.redundancy,
             "covariance": {"names": list(PARAMETERS), "units": list(PARAMETER_UNITS),
                            "matrix": self.covariance.tolist()},
@@ -280,18 +333,25 @@ def _tiltmeter_sigma(current, p, cov6):
 
 
 def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
-              reading_sigma_arcsec: float | None = None, estimate_axis_scale: bool = True,
-              max_iter: int = 30) -> TiltCalibration:
+              reading_sigma_arcsec: float | None = None,
+              cycle_sigma_arcsec: float | None = None, estimate_axis_scale: bool = False,
+              max_iter: int = 50) -> TiltCalibration:
     """Estimate the tiltmeters' scale factors, orientations and zero offsets from a run.
 
     Parameters
     ----------
-    cycles : the run's cycles (:func:`cycle_axis`), at least two with different tilts.
+    cycles : the run's cycles (:func:`cycle_axes`), at least two with different tilts.
     current : the instrument file's ``[tiltmeter]`` table the readings were corrected with
         (default: none, the readings as they are).
     reading_sigma_arcsec : the tiltmeter noise per reading (arcsec); None estimates it.
-    estimate_axis_scale : also estimate a variance factor of the image fits' covariances
-        (when the run has the redundancy for it), else take them as they are.
+    cycle_sigma_arcsec : σ (arcsec, per axis on the sky) of an error common to all frames
+        of a cycle and independent between cycles — anomalous refraction common to the
+        cycle, a station that wanders during the run — which no cycle fit sees (its pivot
+        and station absorb it) and which adds to every axis direction; None (default)
+        estimates it from the run (REML, ≥ 0), a number holds it.
+    estimate_axis_scale : also estimate a factor on the image fits' covariances
+        (multiplicative variance component; off by default: with a run's few cycles it
+        adds the noise of a few-degree-of-freedom estimate to σ, docs/tilt-calibration.md).
 
     Returns
     -------
@@ -334,11 +394,17 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
     cov_o = np.array([c.cov_arcsec2 for c in cycles])
     if np.any(~np.isfinite(cov_o)) or np.any(np.linalg.det(cov_o) <= 0):
         raise InputError("a cycle of the run has no valid axis covariance")
-    wo_given = np.linalg.inv(cov_o)                               # (nc, 2, 2)
     var_m = (float(reading_sigma_arcsec) ** 2 if reading_sigma_arcsec is not None
              else max(float(np.median(np.sqrt(cov_o[:, [0, 1], [0, 1]]))), 0.01) ** 2)
     var_o = 1.0
+    estimate_c = cycle_sigma_arcsec is None
+    if not estimate_c and not (float(cycle_sigma_arcsec) >= 0):
+        raise InputError("cycle_sigma_arcsec must be a non-negative number (arcsec)")
+    var_c = 0.0 if estimate_c else float(cycle_sigma_arcsec) ** 2
     notes = []
+
+    def axis_weights(var_o, var_c):
+        return np.linalg.inv(cov_o * var_o + var_c * np.eye(2))     # (nc, 2, 2)
 
     def model(p, tk):
         g = _gmat(p)
@@ -377,7 +443,7 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
         rm = m_all - mm
         ro = obs - oo
         jm, jo = design(p, tk)
-        wo = wo_given / var_o
+        wo = axis_weights(var_o, var_c)
         jm2 = jm.reshape(2 * nk, npar)
         nmat = jm2.T @ jm2 / var_m + np.einsum("cai,cab,cbj->ij", jo, wo, jo)
         bvec = jm2.T @ rm.reshape(-1) / var_m + np.einsum("cai,cab,cb->i", jo, wo, ro)
@@ -406,14 +472,18 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
         new_var_o = var_o
         if estimate_axis_scale and red_o >= 2.0:
             new_var_o = var_o * chi_o / red_o
+        new_var_c = var_c
+        if estimate_c and red_o >= 1.0:
+            new_var_c = _cycle_component(var_c, wo, jo, cov, ro)
         # re-centre the tangent plane on the estimated plumb line
         if np.hypot(*p[6:8]) > 1e-7:
             n_ll = _offset(n_ll, p[6], p[7])
             tk, obs = geometry(n_ll)
             p[6:8] = 0.0
         small = np.all(np.abs(step) <= 1e-6 * np.sqrt(np.diag(cov)))
-        vc_done = (abs(new_var_m / var_m - 1) < 1e-4 and abs(new_var_o / var_o - 1) < 1e-4)
-        var_m, var_o = new_var_m, new_var_o
+        vc_done = (abs(new_var_m / var_m - 1) < 1e-4 and abs(new_var_o / var_o - 1) < 1e-4
+                   and abs(new_var_c - var_c) <= 1e-4 * var_c + 1e-10)
+        var_m, var_o, var_c = new_var_m, new_var_o, new_var_c
         if small and vc_done:
             converged = True
             break
@@ -422,7 +492,7 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
     # final covariance at the solution
     jm, jo = design(p, tk)
     jm2 = jm.reshape(2 * nk, npar)
-    wo = wo_given / var_o
+    wo = axis_weights(var_o, var_c)
     nmat = jm2.T @ jm2 / var_m + np.einsum("cai,cab,cbj->ij", jo, wo, jo)
     d = np.sqrt(np.diag(nmat))
     cov = np.linalg.inv(nmat / d[:, None] / d[None, :]) / d[:, None] / d[None, :]
@@ -444,9 +514,14 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
                      "reading")
     if estimate_axis_scale and red_o >= 2.0:
         notes.append(f"image-fit covariances scaled by {var_o:.4g} (variance component)")
+    if estimate_c and red_o >= 1.0:
+        notes.append(f"error common to a cycle (independent between cycles) estimated: "
+                     f"{math.sqrt(var_c):.4g} arcsec per axis, added to every axis direction")
+    elif estimate_c:
+        notes.append("too little redundancy to estimate an error common to a cycle: the axis "
+                     "directions carry their image fits' σ only")
     else:
-        notes.append("image-fit covariances taken as given (too little redundancy to scale "
-                     "them)")
+        notes.append(f"error common to a cycle held at {math.sqrt(var_c):.4g} arcsec per axis")
     cphi = math.cos(math.radians(n_ll[1]))
     params = {"g_x": float(p[0]), "g_y": float(p[2]), "phi_x_deg": math.degrees(p[1]),
               "phi_y_deg": math.degrees(p[3]), "zero_x_arcsec": float(p[4]),
@@ -484,7 +559,30 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
         parameters=params, sigma=sigma, covariance=cov8, tiltmeter=new,
         tiltmeter_sigma=tsig, current=current, station=station, cycles=out_cycles,
         reading_sigma_arcsec=math.sqrt(var_m), axis_sigma_scale=math.sqrt(var_o),
+        cycle_sigma_arcsec=math.sqrt(var_c), cycle_sigma_estimated=bool(estimate_c),
         redundancy={"readings": red_m, "axes": red_o}, n_frames=nk, n_iter=it, notes=notes)
+
+
+def _cycle_component(var_c, wo, jo, cov, ro):
+    """One REML (Fisher-scoring) step for the variance of an error common to a cycle.
+
+    The axis directions' covariance is C_c + s²·I; ``wo`` its inverse per cycle, ``jo`` the
+    axis rows of the design, ``cov`` the parameters' covariance, ``ro`` the axis residuals.
+    With R the residual projector of the axis block (W − W·A·N⁻¹·Aᵀ·W), the score of s² is
+    ½(vᵀW·Wv − tr R) and its information ½ tr(R·R); the step is clipped at s² ≥ 0.
+    """
+    nc = len(wo)
+    w = np.zeros((2 * nc, 2 * nc))
+    for c in range(nc):
+        w[2 * c:2 * c + 2, 2 * c:2 * c + 2] = wo[c]
+    a = jo.reshape(2 * nc, -1)
+    wa = w @ a
+    r = w - wa @ cov @ wa.T
+    wv = w @ ro.reshape(-1)
+    info = float(np.sum(r * r))
+    if not info > 0:
+        return var_c
+    return max(0.0, var_c + (float(wv @ wv) - float(np.trace(r))) / info)
 
 
 def fragment_toml(cal: TiltCalibration) -> str:

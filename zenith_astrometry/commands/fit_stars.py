@@ -58,7 +58,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--dbeta-constraint", choices=["sum", "first"], default="sum",
                         help="how Δβ is separated from θ₀: sum of Δβ = 0 (default) or Δβ of "
                         "the first frame = 0")
-    parser.add_argument("--prior", metavar="FILE",
+    parser.add_argument("--priors", "--prior", dest="prior", metavar="FILE",
                         help="the instrument's calibration from an earlier cycle as priors: "
                         "its fix.json (or fit-stars --json output) or a TOML prior file "
                         "(docs/solver.md, Priors)")
@@ -141,6 +141,8 @@ def run(args) -> int:
                     robust=not args.no_robust, frame_sigma_arcsec=args.frame_sigma,
                     fit_distortion=args.distortion, dbeta_constraint=args.dbeta_constraint,
                     priors=priors)
+    if args.prior:
+        sol.prior_source = pr
     tan = None
     if not args.no_tan:
         rej = np.asarray(sol.residuals["rejected"])
@@ -250,8 +252,9 @@ def _print_text(out, sol) -> None:
             print(f"TAN-based fix ({tf['n_pairs']} opposite pairs): Φ = {tf['lat_deg']:.8f}°  "
                   f"Λ = {tf['lon_deg']:.8f}°")
     if out["priors"]:
-        print("priors (the instrument's calibration carried from an earlier cycle):")
-        for p in out["priors"]:
+        print("priors (the instrument's calibration carried from an earlier cycle, "
+              f"{out['priors']['source']}):")
+        for p in out["priors"]["parameters"]:
             print(f"  {p['parameter']:<9} prior {p['prior']:.6g} ± {p['sigma_prior']:.3g} → "
                   f"fitted {p['fitted']:.6g} ± {p['sigma_fitted']:.3g} {p['unit']}, moved "
                   f"{p['moved']:+.4g} ({p['moved_sigma']:+.2f}σ)")
