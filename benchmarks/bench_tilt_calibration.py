@@ -3,14 +3,18 @@
 N calibration runs (seeds 1..N) of star tables without images
 (:func:`zenith_astrometry.simulate_calibration.calibration_star_tables`, the ``paper``
 camera, 16 frames per cycle, 30 stars per frame, 0.1 px centroids, 0.08″ per-frame common
-error, Δβ 5″ RMS, 0.05″ tiltmeter noise): a levelled cycle plus ``--settings`` deliberate
-tilts of ``--tilt`` arcsec at evenly spaced azimuths, read by tiltmeters with a scale error
-and misaligned axes. For each run: the estimated scale factors and axis orientations against
-the truth (errors and pulls), then a ``paper``-like cycle with a 3″ axis tilt (azimuth 40°)
-read by the same tiltmeters is fitted twice — readings as they are, and through the
-calibrated ``[tiltmeter]`` table — and the station error of both is reported.
+error, Δβ 5″ RMS, 0.05″ tiltmeter noise, and ``--cycle-sigma`` of error common to each
+cycle, drawn anew per cycle): a levelled cycle plus ``--settings`` deliberate tilts of
+``--tilt`` arcsec at evenly spaced azimuths, read by tiltmeters with a scale error and
+misaligned axes. The cycles are fitted with their per-frame error components pooled over the
+run (``tiltcal.cycle_axes``); the calibration estimates the error common to a cycle unless
+``--hold-cycle-sigma`` holds it. For each run: the estimated scale factors and axis
+orientations against the truth (errors and pulls), then a ``paper``-like cycle with a 3″
+axis tilt (azimuth 40°) read by the same tiltmeters is fitted twice — readings as they are,
+and through the calibrated ``[tiltmeter]`` table — and the station error of both is reported.
 
     python benchmarks/bench_tilt_calibration.py [--n 30] [--settings 6] [--tilt 40]
+        [--cycle-sigma 0.04] [--hold-cycle-sigma 0] [--no-pool] [--seed0 1]
 """
 
 import argparse
@@ -26,8 +30,15 @@ def main(argv=None):
     ap.add_argument("--tilt", type=float, default=40.0, help="deliberate tilt (arcsec)")
     ap.add_argument("--scale-error", type=float, default=0.01,
                     help="true scale − 1 of both tiltmeters (default 0.01: 1 %% low)")
-    ap.add_argument("--no-axis-scale", action="store_true",
-                    help="take the image fits' covariances as given (no variance factor)")
+    ap.add_argument("--axis-scale", action="store_true",
+                    help="also estimate a factor on the image fits' covariances")
+    ap.add_argument("--cycle-sigma", type=float, default=0.0,
+                    help="inject an error common to each cycle (arcsec per axis)")
+    ap.add_argument("--hold-cycle-sigma", type=float, default=None,
+                    help="hold the calibration's cycle-common σ (default: estimate it)")
+    ap.add_argument("--no-pool", action="store_true",
+                    help="each cycle's own per-frame error components (not pooled)")
+    ap.add_argument("--seed0", type=int, default=1, help="first seed")
     a = ap.parse_args(argv)
 
     from zenith_astrometry import simulate as S
@@ -37,7 +48,7 @@ def main(argv=None):
         calibration_tilts,
     )
     from zenith_astrometry.solver import fit_cycle
-    from zenith_astrometry.tiltcal import calibrate, cycle_axis
+    from zenith_astrometry.tiltcal import calibrate, cycle_axes
 
     sc = S.scenario("paper")
     cam = sc.camera()
@@ -47,13 +58,16 @@ def main(argv=None):
     keys = ("scale_x", "scale_y", "rotation_x_deg", "rotation_y_deg")
     err = {k: [] for k in keys}
     pull = {k: [] for k in keys}
-    fix_raw, fix_cal, fix_sig = [], [], []
+    fix_raw, fix_cal, fix_sig, csig = [], [], [], []
     cphi = math.cos(math.radians(cam.lat_deg))
-    for seed in range(1, a.n + 1):
+    for seed in range(a.seed0, a.seed0 + a.n):
         tabs = calibration_star_tables(cam, calibration_tilts(a.settings, a.tilt), true,
-                                       seed=seed)
-        cal = calibrate([cycle_axis(t, model0, name=str(i)) for i, t in enumerate(tabs)],
-                        estimate_axis_scale=not a.no_axis_scale)
+                                       cycle_sigma_arcsec=a.cycle_sigma, seed=seed)
+        axes = cycle_axes([(str(i), t, model0) for i, t in enumerate(tabs)],
+                          pool=not a.no_pool)
+        cal = calibrate(axes, estimate_axis_scale=a.axis_scale,
+                        cycle_sigma_arcsec=a.hold_cycle_sigma)
+        csig.append(cal.cycle_sigma_arcsec)
         for k in keys:
             e = getattr(cal.tiltmeter, k) - getattr(true, k)
             err[k].append(e)
@@ -81,9 +95,13 @@ def main(argv=None):
               f"{cal.tiltmeter.rotation_x_deg - true.rotation_x_deg:+.4f}° ± "
               f"{cal.tiltmeter_sigma['rotation_x_deg']:.4f}°; fix error raw "
               f"({out[0][0]:+.4f}, {out[0][1]:+.4f})″, calibrated ({out[1][0]:+.4f}, "
-              f"{out[1][1]:+.4f})″", flush=True)
+              f"{out[1][1]:+.4f})″; cycle σ {cal.cycle_sigma_arcsec:.4f}″", flush=True)
     n = a.n
-    print(f"\n{n} runs, {a.settings} tilts of {a.tilt}″ + a levelled cycle, 16 frames each")
+    print(f"\n{n} runs (seeds {a.seed0}..{a.seed0 + n - 1}), {a.settings} tilts of {a.tilt}″ + "
+          f"a levelled cycle, 16 frames each; injected cycle-common error {a.cycle_sigma}″, "
+          f"calibration's cycle σ "
+          + ("estimated" if a.hold_cycle_sigma is None else f"held at {a.hold_cycle_sigma}″")
+          + f": median {np.median(csig):.4f}″, mean {np.mean(csig):.4f}″")
     for k in keys:
         e = np.array(err[k])
         p = np.array(pull[k])

@@ -251,3 +251,72 @@ def _banzai_wcs(path, sc, tmp_path):
     out = zb.ZenithWCSSolver(ctx).run([image])
     assert out[0].meta["WCSERR"] == 0
     return WCS(fits.Header(out[0].meta), relax=True)
+
+
+def test_the_same_priors_give_the_same_fix_through_every_door(doors, cycle, tmp_path):
+    """The instrument's calibration carried as priors: a TOML prior file (values off the
+    8-frame fix by 2σ) through ``reduce --priors``, ``campaign`` with the instrument file's
+    ``[reduce] priors`` (relative to it) and the stage API's ``priors=`` gives one fix and
+    one ``priors`` block (4 frames, 90° apart: the priors carry weight)."""
+    import shutil
+
+    ref, _ = doors["reduce"]
+    p, s = ref["parameters"], ref["sigma"]
+    pri = tmp_path / "calib" / "priors.toml"
+    pri.parent.mkdir()
+    pri.write_text(
+        "[priors]\n"
+        f"focal_px = {{ value = {p['focal_px'] + 2 * s['focal_px']!r}, "
+        f"sigma = {s['focal_px']!r} }}\n"
+        f"theta0_deg = {{ value = {p['theta_deg'] - 2 * s['theta_deg']!r}, "
+        f"sigma = {s['theta_deg']!r} }}\n"
+        f"xc = {{ value = {p['xc'] + 1.0!r}, sigma = 0.5 }}\n"
+        f"yc = {{ value = {p['yc'] - 1.0!r}, sigma = 0.5 }}\n")
+    cfg = tmp_path / "calib" / "instrument.toml"
+    quick = "plots = false\nsidecars = false\n"          # the fix is what is compared
+    cfg.write_text(f'[reduce]\n{quick}priors = "priors.toml"\nprior_scale = 2.0\n')
+    plain = tmp_path / "plain.toml"
+    plain.write_text(f"[reduce]\n{quick}")
+    folder = tmp_path / "four"
+    folder.mkdir()
+    files = []
+    for f in cycle["files"][::2]:
+        files.append(str(folder / os.path.basename(f)))
+        shutil.copy(f, files[-1])
+    got = {}
+    assert main(["reduce", *files, "--out", str(tmp_path / "r"), "--priors", str(pri),
+                 "--prior-scale", "2", "--config", str(plain), "--no-progress", "-q"]) == 0
+    with open(tmp_path / "r" / "fix.json") as fh:
+        got["reduce"] = json.load(fh)
+    assert main(["campaign", str(folder), "--out", str(tmp_path / "c"), "--config", str(cfg),
+                 "--workers", "0", "--no-progress", "-q"]) == 0
+    with open(tmp_path / "c" / "campaign.json") as fh:
+        camp = json.load(fh)
+    assert camp["n_ok"] == 1
+    with open(os.path.join(camp["cycles"][0]["out_dir"], "fix.json")) as fh:
+        got["campaign"] = json.load(fh)
+    res = stage.solve_cycle(files, priors=str(pri), prior_scale=2.0, compare_tan=False)
+    got["stage"] = res.document()
+    base = got["reduce"]
+    block = base["priors"]
+    assert block["source"] == str(pri) and block["scale"] == 2.0 and block["n"] == 4
+    assert {q["parameter"] for q in block["parameters"]} == {"focal_px", "theta0", "xc", "yc"}
+    for q in block["parameters"]:
+        assert q["sigma_fitted"] < q["sigma_prior"] and q["moved"] != 0
+    assert block["chi2"] == pytest.approx(sum(q["moved_sigma"] ** 2
+                                              for q in block["parameters"]))
+    for name in ("campaign", "stage"):
+        doc = got[name]
+        assert _arcsec_apart(_station(doc), _station(base)) <= FIX_BOUND, name
+        for k in ("focal_px", "theta_deg", "xc", "yc"):
+            assert doc["parameters"][k] == pytest.approx(base["parameters"][k], rel=1e-7,
+                                                         abs=1e-6), (name, k)
+        b = doc["priors"]
+        assert os.path.samefile(b["source"], block["source"]) and b["scale"] == 2.0
+        for q, r in zip(b["parameters"], block["parameters"]):
+            assert q["parameter"] == r["parameter"]
+            assert q["moved_sigma"] == pytest.approx(r["moved_sigma"], abs=1e-4), name
+    # the report shows the block
+    with open(tmp_path / "r" / "report.html", encoding="utf-8") as fh:
+        html = fh.read()
+    assert "priors from" in html and "moved/σ" in html

@@ -8,6 +8,7 @@ paper's 3″ axis tilt (≈ 0.03″) is there with the readings as they are and 
 the calibrated table; the command writes a valid instrument-file fragment.
 """
 
+import dataclasses
 import json
 import math
 
@@ -20,7 +21,7 @@ from zenith_astrometry.exceptions import InputError, SolveError
 from zenith_astrometry.frames import Tiltmeter, load_instrument
 from zenith_astrometry.simulate_calibration import calibration_star_tables, calibration_tilts
 from zenith_astrometry.solver import fit_cycle
-from zenith_astrometry.tiltcal import calibrate, compose, cycle_axis
+from zenith_astrometry.tiltcal import _gmat, _offset, calibrate, compose, cycle_axes, cycle_axis
 
 KEYS = ("scale_x", "scale_y", "rotation_x_deg", "rotation_y_deg")
 ROT = np.arange(8) * 45.0          # 8 positions (fast); the calibration works per frame
@@ -39,7 +40,7 @@ def run(camera):
     cam, model0 = camera
     tabs = calibration_star_tables(cam, calibration_tilts(8, 60.0), TRUE, rotations=ROT,
                                    n_per_frame=25, seed=11)
-    axes = [cycle_axis(t, model0, name=f"c{i}") for i, t in enumerate(tabs)]
+    axes = cycle_axes([(f"c{i}", t, model0) for i, t in enumerate(tabs)])
     return tabs, axes, calibrate(axes)
 
 
@@ -289,3 +290,90 @@ def test_calibrated_sigma_feeds_the_systematic_budget(camera):
     assert terms["tilt_scale"]["sigma_lat_arcsec"] == pytest.approx(9e-4, rel=0.05)
     assert terms["tilt_rotation"]["sigma_lon_arcsec"] == pytest.approx(
         3 * math.radians(0.02), rel=0.05)
+
+
+def test_per_frame_components_pooled_over_the_run(run):
+    """Every cycle of the run is fitted with the same (pooled) per-frame components."""
+    _, axes, _ = run
+    e = {round(a.frame_sigma_east_arcsec, 12) for a in axes}
+    n = {round(a.frame_sigma_north_arcsec, 12) for a in axes}
+    assert len(e) == 1 and len(n) == 1
+    # the run's per-frame error is 0.08″ per axis; 9 cycles of 8 frames leave ≈ 5 degrees
+    # of freedom per cycle and direction: σ to ≈ 1/√(2·45) ≈ 11 %, ±32 % at 3 se
+    assert e.pop() == pytest.approx(0.08, rel=0.32) and n.pop() == pytest.approx(0.08, rel=0.32)
+    assert all(any("pooled over the run" in x for x in a.notes) for a in axes)
+
+
+def _synthetic_run(axes, p_true, tilts, rng, cycle_sigma, reading_sigma=0.05):
+    """The run's geometry with axis directions and readings drawn from the model itself:
+    axis = truth + N(0, image-fit covariance) + N(0, cycle_sigma²·I), m = G·T·τ + z + noise."""
+    from zenith_astrometry.camera import enu_matrix
+
+    n_ll = (axes[0].lon_deg, axes[0].lat_deg)
+    enu = enu_matrix(*n_ll)
+    g = _gmat(p_true)
+    out = []
+    for ax, tau in zip(axes, tilts):
+        tk = np.einsum("kai,bi->kab", ax.sensor_axes, enu[:2])
+        m = tk @ tau @ g.T + p_true[4:6] + rng.normal(0, reading_sigma, (ax.n_frames, 2))
+        d = rng.multivariate_normal([0, 0], ax.cov_arcsec2) + rng.normal(0, cycle_sigma, 2)
+        lon, lat = _offset(n_ll, tau[0] + d[0], tau[1] + d[1])
+        out.append(dataclasses.replace(ax, lon_deg=lon, lat_deg=lat, readings=m))
+    return out
+
+
+def test_error_common_to_a_cycle_is_in_sigma(run):
+    """An error common to each cycle (independent between cycles) is invisible to the cycle
+    fits; estimated as a variance component it makes the calibration's σ honest (pull
+    scatter 1 within 3 standard errors), held at zero the σ are too small."""
+    _, axes, _ = run
+    tilts = np.array([[0.0, 0.0], *calibration_tilts(8, 60.0)[1:]])
+    p_true = np.array([1.01, math.radians(0.4), 0.996, math.radians(-0.25), 0.3, -0.2])
+    rng = np.random.default_rng(7)
+    n = 120
+    pulls = {"estimated": [], "held at 0": []}
+    got_sigma = []
+    for _ in range(n):
+        syn = _synthetic_run(axes, p_true, tilts, rng, cycle_sigma=0.06)
+        for label, kw in (("estimated", {}), ("held at 0", {"cycle_sigma_arcsec": 0.0})):
+            cal = calibrate(syn, **kw)
+            est = [cal.parameters["g_x"], math.radians(cal.parameters["phi_x_deg"]),
+                   cal.parameters["g_y"], math.radians(cal.parameters["phi_y_deg"])]
+            sig = [cal.sigma["g_x"], math.radians(cal.sigma["phi_x_deg"]), cal.sigma["g_y"],
+                   math.radians(cal.sigma["phi_y_deg"])]
+            pulls[label].append((np.array(est) - p_true[:4]) / np.array(sig))
+            if label == "estimated":
+                got_sigma.append(cal.cycle_sigma_arcsec)
+    se_scatter = 1 / math.sqrt(2 * (n - 1))
+    p = np.array(pulls["estimated"])
+    np.testing.assert_array_less(np.abs(p.std(axis=0, ddof=1) - 1), 3 * se_scatter + 0.03)
+    np.testing.assert_array_less(np.abs(p.mean(axis=0)), 3 / math.sqrt(n))
+    # the component itself: its mean over the runs near the injected 0.06″
+    assert np.sqrt(np.mean(np.square(got_sigma))) == pytest.approx(0.06, rel=0.15)
+    # held at zero the scatter is that of σ² + 0.06² against σ² alone: far above 1
+    q = np.array(pulls["held at 0"])
+    assert np.all(q.std(axis=0, ddof=1) > 1 + 5 * se_scatter)
+
+
+def test_cycle_common_error_from_star_tables(camera):
+    """Star tables with 0.05″ common to each cycle: the estimate lies in the χ² interval
+    of its ≈ 2·(cycles) − 6 degrees of freedom, and the values stay within 3σ."""
+    cam, model0 = camera
+    tabs = calibration_star_tables(cam, calibration_tilts(8, 60.0), TRUE, rotations=ROT,
+                                   n_per_frame=25, cycle_sigma_arcsec=0.05, seed=21)
+    assert all(np.hypot(*t.meta["cycle_shift_arcsec"]) > 0 for t in tabs)
+    cal = calibrate(cycle_axes([(str(i), t, model0) for i, t in enumerate(tabs)]))
+    # ν ≈ 12: the 99.7 % interval of χ²_12/12 is [0.24, 2.5]; the cycle fits' own σ adds
+    assert 0.05 * math.sqrt(0.24) < cal.cycle_sigma_arcsec < 0.05 * math.sqrt(2.5) + 0.01
+    assert cal.to_dict()["cycle_sigma_estimated"] is True
+    for k in KEYS:
+        assert abs(getattr(cal.tiltmeter, k) - getattr(TRUE, k)) < 3 * cal.tiltmeter_sigma[k]
+    held = calibrate(cycle_axes([(str(i), t, model0) for i, t in enumerate(tabs)]),
+                     cycle_sigma_arcsec=0.05)
+    assert held.cycle_sigma_arcsec == pytest.approx(0.05)
+    assert not held.cycle_sigma_estimated
+    with pytest.raises(InputError, match="non-negative"):
+        calibrate(cal_axes_stub := cycle_axes([(str(i), t, model0)
+                                               for i, t in enumerate(tabs[:2])]),
+                  cycle_sigma_arcsec=-1.0)
+    del cal_axes_stub

@@ -554,6 +554,7 @@ def cycle_summary(solution, *, tan=None, skipped=(), provenance=None, outputs=No
         "frame_sigma_east_arcsec": d["frame_sigma_east_arcsec"],
         "frame_sigma_north_arcsec": d["frame_sigma_north_arcsec"],
         "frame_components": d["frame_components"],
+        "priors": d["priors"],
         "excluded": d["excluded"],
         "provenance": {"software_version": __version__, **(provenance or {})},
     }

@@ -80,7 +80,7 @@ SOLVER_KEYS = {"mode", "clip", "robust", "frame_sigma_arcsec", "fit_distortion",
 #: keys of the ``[reduce]`` table of the instrument file (fields of :class:`ChainOptions`)
 REDUCE_KEYS = {"method", "mag_limit", "store", "refraction", "apparent_frame", "tan",
                "sip_order", "tpv_order", "exclude_flags", "plots", "sidecars", "workers",
-               "floor", "screen"}
+               "floor", "screen", "priors", "prior_scale"}
 FITS_SUFFIXES = (".fits.fz", ".fits.gz", ".fit.gz", ".fits", ".fit", ".fts", ".fz", ".new")
 RASTER_SUFFIXES = (".png", ".tiff", ".tif", ".jpg", ".jpeg")
 
@@ -122,6 +122,12 @@ class ChainOptions:
     inputs : :class:`zenith_astrometry.ancillary.FrameInputs` — the station register, a GNSS
         event log, a tiltmeter series (docs/deliverables.md) — applied to every frame right
         after it is read (the register's coordinates win over the header's).
+    priors, prior_scale : the instrument's calibration from earlier cycles as priors of the
+        cycle fit (docs/solver.md, Priors): a prior file (an earlier fix.json or a TOML
+        prior file; in the instrument file's ``[reduce]`` table relative to that file), a
+        fix dict, or :func:`zenith_astrometry.priors.load_priors`' result; read once here
+        (:func:`zenith_astrometry.priors.chain_priors`), ``prior_scale`` multiplying every
+        σ. fix.json's ``priors`` block says how far each parameter moved.
     """
 
     instrument: dict = field(default_factory=dict)
@@ -150,11 +156,15 @@ class ChainOptions:
     overwrite: bool = False
     config_path: str | None = None
     inputs: object = None
+    priors: object = None
+    prior_scale: float | None = None
 
     def __post_init__(self):
         from zenith_astrometry.frames import load_instrument
+        from zenith_astrometry.priors import chain_priors
 
         self.instrument = load_instrument(self.instrument or None)
+        self.priors = chain_priors(self.priors, scale=self.prior_scale)
         self.exclude_flags = tuple(self.exclude_flags or ())
         if self.exclude_flags:
             from zenith_astrometry.extraction import FLAGS
@@ -194,6 +204,10 @@ class ChainOptions:
         kw = {"instrument": raw, "solver": solver, **red}
         if config is not None and not isinstance(config, dict):
             kw["config_path"] = os.fspath(config)
+            if isinstance(red.get("priors"), str) and not os.path.isabs(red["priors"]):
+                # the instrument file's prior file is relative to the instrument file
+                kw["priors"] = os.path.join(os.path.dirname(os.path.abspath(config)),
+                                            red["priors"])
         given_solver = overrides.pop("solver", None)
         kw.update({k: v for k, v in overrides.items() if v is not None})
         if given_solver:
@@ -1076,11 +1090,18 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
     if opts.screen and len(frames) > 1:
         frames = _screen(frames, opts, solver_kw, skipped)
     model0, geodetic, notes = _nominal_model(frames, opts)
+    if opts.priors:
+        from zenith_astrometry.priors import solver_priors
+
+        for k, v in solver_priors(opts.priors, model0.pixel_um).items():
+            solver_kw.setdefault(k, v)       # an explicit [solver] parity/sense wins
     table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
     frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path,
                            "excluded": dict(fs.excluded)} for fs in frames}
     sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info,
                     budget=budget_table(opts.instrument), **solver_kw)
+    if opts.priors:
+        sol.prior_source = opts.priors
     tan = None
     if opts.tan and geodetic is not None:
         from zenith_astrometry.tanfit import tan_comparison

@@ -246,6 +246,10 @@ def _build_schema() -> dict[str, dict[str, Key]]:
             "workers": Key("integer", "", "one per core", "processes for per-frame work"),
             "floor": Key("floor", "px", "estimate", "the solver's centroid error floor"),
             "screen": Key("boolean", "", True, "fit each frame alone first, skip the unfit"),
+            "priors": Key("string", "", "none",
+                          "prior file (earlier fix.json or TOML, relative to this file): the "
+                          "calibration carried as priors of the cycle fit"),
+            "prior_scale": Key("number", "", 1.0, "factor on every prior σ"),
         },
     }
 

@@ -199,6 +199,26 @@ def _budget_html(doc) -> str:
     return "".join(parts)
 
 
+def _priors_html(doc) -> str:
+    """The instrument's calibration carried as priors (fix.json ``priors``): per parameter
+    the prior, the fitted value and how far the cycle moved it, in σ of that move."""
+    pb = doc.get("priors")
+    if not isinstance(pb, dict) or not pb.get("parameters"):
+        return ""
+    rows = [[_e(p.get("parameter", "")), _e(p.get("unit", "")),
+             _num(p.get("prior"), "{:.7g}"), _num(p.get("sigma_prior"), "{:.3g}"),
+             _num(p.get("fitted"), "{:.7g}"), _num(p.get("sigma_fitted"), "{:.3g}"),
+             _num(p.get("moved"), "{:+.4g}"), _num(p.get("moved_sigma"), "{:+.2f}")]
+            for p in pb["parameters"]]
+    scale = pb.get("scale")
+    head = (f"<p class='note'>priors from {_e(pb.get('source') or '?')}"
+            + (f" (σ × {_num(scale, '{:.3g}')})" if scale not in (None, 1, 1.0) else "")
+            + f": χ² = {_num(pb.get('chi2'), '{:.2f}')} for {int(pb.get('n') or 0)} "
+            "parameter(s) — |moved/σ| ≫ 3 says the instrument changed</p>")
+    return head + _table(["parameter", "unit", "prior", "σ prior", "fitted", "σ fitted",
+                          "moved", "moved/σ"], rows, left=(0, 1))
+
+
 def _cycle_rows(entries):
     rows = []
     for e in entries:
@@ -283,7 +303,7 @@ def write_report(path: str, entries: list[CycleEntry], *, title: str,
         if p is not None:
             out += ["<h2>Deflection of the vertical over the night</h2>",
                     _img(p, "ξ and η per cycle (1σ)")]
-        budgets = [(e, _budget_html(e.doc)) for e in entries]
+        budgets = [(e, _budget_html(e.doc) + _priors_html(e.doc)) for e in entries]
         if any(b for _, b in budgets):
             out.append("<h2>σ budget</h2>")
             for e, b in budgets:

@@ -121,7 +121,7 @@ def solve_frame(frame, *, header=None, sources=None, one_based=None, instrument=
 def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument=None,
                 name=None, radec=None, scale_arcsec=None, sip_order=3, solver_options=None,
                 compare_tan=True, extract_options=None, identify_options=None,
-                keep_data=True, **overrides) -> CycleResult:
+                keep_data=True, priors=None, prior_scale=None, **overrides) -> CycleResult:
     """Solve a whole turntable cycle (or one frame) with one shared camera model.
 
     Parameters
@@ -131,6 +131,9 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
     compare_tan : run the standard TAN / TAN-SIP comparison fits and the TAN-based fix.
     header, one_based, instrument, name, radec, scale_arcsec, sip_order, solver_options
         As in :func:`solve_frame` (and the further keyword arguments).
+    priors, prior_scale : the instrument's calibration from earlier cycles as priors of the
+        fit (a prior file or a fix; :class:`~zenith_astrometry.chain.ChainOptions`,
+        docs/solver.md, Priors); the instrument file's ``[reduce]`` ``priors`` otherwise.
 
     Returns
     -------
@@ -144,7 +147,9 @@ def solve_cycle(frames, *, header=None, sources=None, one_based=None, instrument
     opts = options(instrument=instrument, radec=radec, scale_arcsec=scale_arcsec,
                    extract_options=extract_options, identify_options=identify_options,
                    solver_options=solver_options, sip_order=sip_order,
-                   compare_tan=compare_tan)
+                   compare_tan=compare_tan,
+                   **{k: v for k, v in (("priors", priors), ("prior_scale", prior_scale))
+                      if v is not None})
     prepared = []
     for i, f in enumerate(frames):
         if isinstance(f, PreparedFrame):

@@ -178,7 +178,14 @@ def cycle_axes(cycles, *, pool: bool = True, **fit_kwargs) -> list[CycleAxis]:
         opts = dict(rest[0]) if rest else {}
         opts.update(fit_kwargs)
         items.append((name, table, model0, opts))
-    axes = [cycle_axis(t, m, name=n, **o) for n, t, m, o in items]
+    def fit(n, t, m, **o):
+        try:
+            return cycle_axis(t, m, name=n, **o)
+        except InputError as exc:
+            msg = str(exc)
+            raise InputError(msg if msg.startswith(f"cycle {n}") else f"{n}: {msg}") from None
+
+    axes = [fit(n, t, m, **o) for n, t, m, o in items]
     est = [a for a in axes if a.frame_sigma_estimated]
     if not pool or len(est) < 2 or any("frame_sigma_arcsec" in o for *_, o in items):
         return axes
@@ -192,7 +199,7 @@ def cycle_axes(cycles, *, pool: bool = True, **fit_kwargs) -> list[CycleAxis]:
         if not a.frame_sigma_estimated:
             out.append(a)
             continue
-        b = cycle_axis(t, m, name=n, frame_sigma_arcsec=pooled, **o)
+        b = fit(n, t, m, frame_sigma_arcsec=pooled, **o)
         b.notes.append(f"per-frame error components pooled over the run's {len(est)} cycles: "
                        f"{pooled[0]:.4g}″ east, {pooled[1]:.4g}″ north (this cycle alone: "
                        f"{a.frame_sigma_east_arcsec:.4g}″, {a.frame_sigma_north_arcsec:.4g}″)")

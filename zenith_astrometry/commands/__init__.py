@@ -45,6 +45,28 @@ def frame_inputs(args):
     return FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
 
 
+def add_prior_arguments(parser) -> None:
+    """``--priors FILE``, ``--prior-scale K``: the instrument's calibration from earlier
+    cycles as priors of the cycle fit (docs/solver.md, Priors), read by
+    :func:`prior_options`."""
+    parser.add_argument("--priors", metavar="FILE",
+                        help="the instrument's calibration from an earlier cycle as priors of "
+                        "the cycle fit: its fix.json or a TOML prior file (docs/solver.md, "
+                        "Priors); default: the --config file's [reduce] priors, else none")
+    parser.add_argument("--prior-scale", type=float, default=None, metavar="K",
+                        help="multiply every prior σ by K (drift between cycles; default 1)")
+
+
+def prior_options(args) -> dict:
+    """The ``ChainOptions`` keywords of ``--priors``/``--prior-scale`` (only those given)."""
+    out = {}
+    if getattr(args, "priors", None):
+        out["priors"] = args.priors
+    if getattr(args, "prior_scale", None) is not None:
+        out["prior_scale"] = args.prior_scale
+    return out
+
+
 def read_catalog_table(path):
     """A ``--catalog`` star table (ECSV/FITS) or None; one-line error when unreadable."""
     if not path:

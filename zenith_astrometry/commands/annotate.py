@@ -13,7 +13,12 @@ from __future__ import annotations
 import logging
 import sys
 
-from zenith_astrometry.commands import emit_json, progress
+from zenith_astrometry.commands import (
+    add_prior_arguments,
+    emit_json,
+    prior_options,
+    progress,
+)
 from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
@@ -29,6 +34,7 @@ def add_arguments(parser):
     parser.add_argument("--cycle", action="store_true",
                         help="solve all frames jointly as one turntable cycle (default: each "
                              "frame on its own)")
+    add_prior_arguments(parser)
     parser.add_argument("--radec", metavar="RA,DEC",
                         help="approximate field centre (ICRS deg) for identification")
     parser.add_argument("--scale", type=float, metavar="ARCSEC_PER_PX",
@@ -65,7 +71,8 @@ def run(args) -> int:
     opts = chain.ChainOptions.from_config(args.config, radec=_radec(args.radec),
                                           scale_arcsec=args.scale, sip_order=args.sip_order,
                                           tpv_order=args.tpv_order, progress=progress(args),
-                                          overwrite=args.overwrite, workers=args.workers)
+                                          overwrite=args.overwrite, workers=args.workers,
+                                          **prior_options(args))
     doc = chain.annotate_frames(args.frames, args.out, opts, sources=args.sources,
                                 cycle=args.cycle)
     frames_out, skipped = doc["frames"], doc["skipped"]

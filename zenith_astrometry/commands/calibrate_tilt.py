@@ -47,6 +47,10 @@ def add_arguments(parser) -> None:
                         "else 9)")
     parser.add_argument("--reading-sigma", type=float, default=None, metavar="ARCSEC",
                         help="tiltmeter noise per reading (arcsec); default: estimated")
+    parser.add_argument("--cycle-sigma", type=float, default=None, metavar="ARCSEC",
+                        help="σ of an error common to a cycle and independent between cycles "
+                        "(anomalous refraction common to a cycle, a wandering station), added "
+                        "to every axis direction; default: estimated from the run")
     parser.add_argument("--max-gap", type=float, default=None, metavar="SECONDS",
                         help="frames: a longer gap starts a new cycle (default: 5 x the "
                         "median gap, at least 60 s)")
@@ -127,7 +131,7 @@ def run(args) -> int:
     from zenith_astrometry.exceptions import InputError
     from zenith_astrometry.frames import Tiltmeter
     from zenith_astrometry.reduce import load_config
-    from zenith_astrometry.tiltcal import calibrate, cycle_axis
+    from zenith_astrometry.tiltcal import calibrate, cycle_axes
 
     cfg, _, _ = load_config(args.config)
     current = Tiltmeter.from_table(cfg.get("tiltmeter", {}))
@@ -136,6 +140,8 @@ def run(args) -> int:
                          "modified): write the fragment elsewhere and merge it")
     if args.reading_sigma is not None and not args.reading_sigma > 0:
         raise InputError("--reading-sigma must be positive (arcsec)")
+    if args.cycle_sigma is not None and not args.cycle_sigma >= 0:
+        raise InputError("--cycle-sigma must be 0 or positive (arcsec)")
     tables = [p for p in args.inputs if _is_table(p)]
     frames = [p for p in args.inputs if not _is_table(p)]
     if tables and frames:
@@ -150,15 +156,12 @@ def run(args) -> int:
 
         with use_eop_file(args.eop):
             runs = _frame_cycles(frames, args)
-    axes = []
-    for name, table, model0, opts in runs:
-        try:
-            axes.append(cycle_axis(table, model0, name=name, **opts))
-        except InputError as exc:
-            raise InputError(f"{name}: {exc}") from None
-        log.info("cycle %s: axis at Λ = %.7f°, Φ = %.7f° (%d stars)", name, axes[-1].lon_deg,
-                 axes[-1].lat_deg, axes[-1].n_stars)
-    cal = calibrate(axes, current, reading_sigma_arcsec=args.reading_sigma)
+    axes = cycle_axes(runs)
+    for a in axes:
+        log.info("cycle %s: axis at Λ = %.7f°, Φ = %.7f° (%d stars)", a.name, a.lon_deg,
+                 a.lat_deg, a.n_stars)
+    cal = calibrate(axes, current, reading_sigma_arcsec=args.reading_sigma,
+                    cycle_sigma_arcsec=args.cycle_sigma)
     fragment = cal.fragment()
     if args.out:
         from zenith_astrometry import atomic
@@ -192,8 +195,8 @@ def _print_text(cal, out) -> None:
     st = cal.station
     print(f"plumb line of the run: Φ = {st['lat_deg']:.8f}° ± {st['sigma_lat_arcsec']:.4f}″, "
           f"Λ = {st['lon_deg']:.8f}° ± {st['sigma_lon_arcsec']:.4f}″ (on the sky)")
-    print(f"tiltmeter noise σ_t = {cal.reading_sigma_arcsec:.4f}″ per reading; image-fit σ "
-          f"scale {cal.axis_sigma_scale:.3f}")
+    print(f"tiltmeter noise σ_t = {cal.reading_sigma_arcsec:.4f}″ per reading; error common "
+          f"to a cycle {cal.cycle_sigma_arcsec:.4f}″ per axis")
     print(cal.fragment().rstrip())
     if out:
         print(f"fragment written to {out}")
