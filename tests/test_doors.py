@@ -255,9 +255,10 @@ def _banzai_wcs(path, sc, tmp_path):
 
 def test_the_same_priors_give_the_same_fix_through_every_door(doors, cycle, tmp_path):
     """The instrument's calibration carried as priors: a TOML prior file (values off the
-    8-frame fix by 2σ) through ``reduce --priors``, ``campaign`` with the instrument file's
-    ``[reduce] priors`` (relative to it) and the stage API's ``priors=`` gives one fix and
-    one ``priors`` block (4 frames, 90° apart: the priors carry weight)."""
+    8-frame fix by 2σ) through ``reduce --priors``, ``annotate --cycle --priors``,
+    ``campaign`` with the instrument file's ``[reduce] priors`` (relative to it) and the
+    stage API's ``priors=`` gives one fix and one ``priors`` block (4 frames, 90° apart: the
+    priors carry weight)."""
     import shutil
 
     ref, _ = doors["reduce"]
@@ -288,6 +289,11 @@ def test_the_same_priors_give_the_same_fix_through_every_door(doors, cycle, tmp_
                  "--prior-scale", "2", "--config", str(plain), "--no-progress", "-q"]) == 0
     with open(tmp_path / "r" / "fix.json") as fh:
         got["reduce"] = json.load(fh)
+    assert main(["annotate", *files, "--out", str(tmp_path / "a"), "--cycle", "--priors",
+                 str(pri), "--prior-scale", "2", "--config", str(plain), "--no-progress",
+                 "-q"]) == 0
+    with open(tmp_path / "a" / "fix.json") as fh:
+        got["annotate"] = json.load(fh)
     assert main(["campaign", str(folder), "--out", str(tmp_path / "c"), "--config", str(cfg),
                  "--workers", "0", "--no-progress", "-q"]) == 0
     with open(tmp_path / "c" / "campaign.json") as fh:
@@ -305,7 +311,7 @@ def test_the_same_priors_give_the_same_fix_through_every_door(doors, cycle, tmp_
         assert q["sigma_fitted"] < q["sigma_prior"] and q["moved"] != 0
     assert block["chi2"] == pytest.approx(sum(q["moved_sigma"] ** 2
                                               for q in block["parameters"]))
-    for name in ("campaign", "stage"):
+    for name in ("annotate", "campaign", "stage"):
         doc = got[name]
         assert _arcsec_apart(_station(doc), _station(base)) <= FIX_BOUND, name
         for k in ("focal_px", "theta_deg", "xc", "yc"):

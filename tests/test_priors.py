@@ -143,3 +143,43 @@ def test_fit_stars_prior_option(two_cycles, tmp_path, capsys):
     assert main(argv) == 0
     assert "priors (the instrument's calibration" in capsys.readouterr().out
     assert main([*argv[:-1], str(tmp_path / "none.json")]) == 2
+
+
+def test_chain_priors_are_read_once_and_checked(tmp_path, capsys):
+    """ChainOptions(priors=…): read at construction (a bad prior file fails before any
+    frame is read: one line, exit 2, nothing written); the instrument file's [reduce]
+    priors is relative to that file; a [tiltmeter] table in a prior file is refused."""
+    from zenith_astrometry.chain import ChainOptions
+    from zenith_astrometry.cli import main
+    from zenith_astrometry.priors import solver_priors
+
+    pri = tmp_path / "cal" / "priors.toml"
+    pri.parent.mkdir()
+    pri.write_text("sense = -1\n[priors]\nfocal_mm = { value = 600.0, sigma = 0.1 }\n"
+                   "theta0_deg = { value = 0.5, sigma = 0.01 }\n")
+    cfg = tmp_path / "cal" / "inst.toml"
+    cfg.write_text('[reduce]\npriors = "priors.toml"\nprior_scale = 3\n')
+    opts = ChainOptions.from_config(str(cfg))
+    assert opts.priors["source"] == str(pri) and opts.priors["scale"] == 3
+    # read once: a copy keeps the loaded priors; focal_mm waits for the pixel size
+    assert opts.but(workers=1).priors is opts.priors
+    kw = solver_priors(opts.priors, 9.0)
+    assert kw["sense"] == -1 and "parity" not in kw
+    assert kw["priors"]["focal_px"] == pytest.approx((600.0e3 / 9, 3 * 0.1e3 / 9))
+    assert kw["priors"]["theta0"] == pytest.approx((1800.0, 3 * 36.0))
+    with pytest.raises(InputError, match="pixel size"):
+        solver_priors(opts.priors, None)
+    with pytest.raises(InputError, match="no such prior file"):
+        ChainOptions(priors=str(tmp_path / "nope.toml"))
+    with pytest.raises(InputError, match="prior_scale"):
+        ChainOptions(priors=str(pri), prior_scale=0)
+    tilt = tmp_path / "tilt.toml"
+    tilt.write_text("[tiltmeter]\nscale_x = 1.01\n")
+    with pytest.raises(InputError, match="instrument file"):
+        ChainOptions(priors=str(tilt))
+    out = tmp_path / "out"
+    assert main(["reduce", str(tmp_path / "frame.fits"), "--out", str(out), "--priors",
+                 str(tmp_path / "nope.toml")]) == 2
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln]
+    assert len(err) == 1 and "no such prior file" in err[0]
+    assert not out.exists()

@@ -322,37 +322,54 @@ def _synthetic_run(axes, p_true, tilts, rng, cycle_sigma, reading_sigma=0.05):
     return out
 
 
-def test_error_common_to_a_cycle_is_in_sigma(run):
+def _pulls(cal, p_true):
+    est = [cal.parameters["g_x"], math.radians(cal.parameters["phi_x_deg"]),
+           cal.parameters["g_y"], math.radians(cal.parameters["phi_y_deg"])]
+    sig = [cal.sigma["g_x"], math.radians(cal.sigma["phi_x_deg"]), cal.sigma["g_y"],
+           math.radians(cal.sigma["phi_y_deg"])]
+    return (np.array(est) - p_true[:4]) / np.array(sig)
+
+
+P_TRUE = np.array([1.01, math.radians(0.4), 0.996, math.radians(-0.25), 0.3, -0.2])
+
+
+@pytest.mark.parametrize("cycle_sigma", [0.0, 0.06])
+def test_error_common_to_a_cycle_is_in_sigma(run, cycle_sigma):
     """An error common to each cycle (independent between cycles) is invisible to the cycle
-    fits; estimated as a variance component it makes the calibration's σ honest (pull
-    scatter 1 within 3 standard errors), held at zero the σ are too small."""
+    fits. The calibration tests the run for it (the axis directions' χ² against its 84 %
+    quantile), estimates it when shown and widens σ for that estimate (Satterthwaite):
+    pull scatter 1 within 3 standard errors (+0.1 for the test's conservative side: a run
+    without the error keeps ≈ 0.92, docs/tilt-calibration.md) with and without the error;
+    held at zero with the error there, σ is far too small."""
     _, axes, _ = run
     tilts = np.array([[0.0, 0.0], *calibration_tilts(8, 60.0)[1:]])
-    p_true = np.array([1.01, math.radians(0.4), 0.996, math.radians(-0.25), 0.3, -0.2])
     rng = np.random.default_rng(7)
     n = 120
-    pulls = {"estimated": [], "held at 0": []}
-    got_sigma = []
+    pulls, held, shown, got_sigma = [], [], [], []
     for _ in range(n):
-        syn = _synthetic_run(axes, p_true, tilts, rng, cycle_sigma=0.06)
-        for label, kw in (("estimated", {}), ("held at 0", {"cycle_sigma_arcsec": 0.0})):
-            cal = calibrate(syn, **kw)
-            est = [cal.parameters["g_x"], math.radians(cal.parameters["phi_x_deg"]),
-                   cal.parameters["g_y"], math.radians(cal.parameters["phi_y_deg"])]
-            sig = [cal.sigma["g_x"], math.radians(cal.sigma["phi_x_deg"]), cal.sigma["g_y"],
-                   math.radians(cal.sigma["phi_y_deg"])]
-            pulls[label].append((np.array(est) - p_true[:4]) / np.array(sig))
-            if label == "estimated":
-                got_sigma.append(cal.cycle_sigma_arcsec)
-    se_scatter = 1 / math.sqrt(2 * (n - 1))
-    p = np.array(pulls["estimated"])
-    np.testing.assert_array_less(np.abs(p.std(axis=0, ddof=1) - 1), 3 * se_scatter + 0.03)
+        syn = _synthetic_run(axes, P_TRUE, tilts, rng, cycle_sigma=cycle_sigma)
+        cal = calibrate(syn)
+        pulls.append(_pulls(cal, P_TRUE))
+        shown.append(cal.cycle_test["significant"])
+        got_sigma.append(cal.cycle_sigma_arcsec)
+        if cycle_sigma > 0:
+            held.append(_pulls(calibrate(syn, cycle_sigma_arcsec=0.0), P_TRUE))
+    se = 1 / math.sqrt(2 * (n - 1))
+    p = np.array(pulls)
+    assert np.all(p.std(axis=0, ddof=1) < 1 + 3 * se)
+    assert np.all(p.std(axis=0, ddof=1) > 1 - 3 * se - 0.1)
     np.testing.assert_array_less(np.abs(p.mean(axis=0)), 3 / math.sqrt(n))
-    # the component itself: its mean over the runs near the injected 0.06″
-    assert np.sqrt(np.mean(np.square(got_sigma))) == pytest.approx(0.06, rel=0.15)
-    # held at zero the scatter is that of σ² + 0.06² against σ² alone: far above 1
-    q = np.array(pulls["held at 0"])
-    assert np.all(q.std(axis=0, ddof=1) > 1 + 5 * se_scatter)
+    frac = float(np.mean(shown))
+    if cycle_sigma == 0:
+        # the test's level: 16 % of the runs show an error that is not there
+        assert frac < 0.16 + 3 * math.sqrt(0.16 * 0.84 / n)
+    else:
+        assert frac > 0.9
+        # the component itself: its mean over the runs near the injected 0.06″
+        assert np.sqrt(np.mean(np.square(got_sigma))) == pytest.approx(0.06, rel=0.15)
+        # held at zero the scatter is that of σ² + 0.06² against σ² alone: far above 1
+        q = np.array(held)
+        assert np.all(q.std(axis=0, ddof=1) > 1 + 5 * se)
 
 
 def test_cycle_common_error_from_star_tables(camera):
@@ -365,7 +382,10 @@ def test_cycle_common_error_from_star_tables(camera):
     cal = calibrate(cycle_axes([(str(i), t, model0) for i, t in enumerate(tabs)]))
     # ν ≈ 12: the 99.7 % interval of χ²_12/12 is [0.24, 2.5]; the cycle fits' own σ adds
     assert 0.05 * math.sqrt(0.24) < cal.cycle_sigma_arcsec < 0.05 * math.sqrt(2.5) + 0.01
-    assert cal.to_dict()["cycle_sigma_estimated"] is True
+    doc = cal.to_dict()
+    assert doc["cycle_sigma_estimated"] is True and doc["cycle_sigma_test"]["significant"]
+    # σ widened for the estimate's uncertainty: ν of the tiltmeter terms ≈ a run's cycles
+    assert all(3 < doc["sigma_dof"][k] < 100 for k in ("g_x", "phi_x", "g_y", "phi_y"))
     for k in KEYS:
         assert abs(getattr(cal.tiltmeter, k) - getattr(TRUE, k)) < 3 * cal.tiltmeter_sigma[k]
     held = calibrate(cycle_axes([(str(i), t, model0) for i, t in enumerate(tabs)]),

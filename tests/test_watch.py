@@ -158,3 +158,34 @@ def test_watch_takes_the_station_register(cycle, tmp_path, capsys):
                  str(cat_path), "--max-frames", "2", "--stable", "0", "--poll", "0.05",
                  "--stations", str(bad)]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_watch_takes_priors_as_reduce_does(cycle, tmp_path, capsys):
+    """``watch --priors`` fits with the same priors as ``reduce --priors``: one fix, one
+    ``priors`` block (a weak pivot prior at the sensor centre)."""
+    from zenith_astrometry.cli import main
+
+    frames, cat = cycle
+    inbox = tmp_path / "inbox"
+    inbox.mkdir()
+    for f in frames[:2]:
+        shutil.copy(f, inbox)
+    cat_path = tmp_path / "cat.ecsv"
+    cat.write(cat_path)
+    pri = tmp_path / "priors.toml"
+    pri.write_text("[priors]\nxc = { value = 199.5, sigma = 20.0 }\n"
+                   "yc = { value = 199.5, sigma = 20.0 }\n")
+    assert main(["watch", str(inbox), "--out", str(tmp_path / "w"), "--catalog",
+                 str(cat_path), "--max-frames", "2", "--stable", "0", "--poll", "0.05",
+                 "--priors", str(pri), "--json"]) == 0
+    w = json.loads(capsys.readouterr().out)
+    assert main(["reduce", *(str(inbox / os.path.basename(f)) for f in frames[:2]),
+                 "--out", str(tmp_path / "r"), "--catalog", str(cat_path), "--priors",
+                 str(pri), "--no-progress", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    for doc in (w, r):
+        assert doc["priors"]["source"] == str(pri) and doc["priors"]["n"] == 2
+    assert [q["moved_sigma"] for q in w["priors"]["parameters"]] == pytest.approx(
+        [q["moved_sigma"] for q in r["priors"]["parameters"]], abs=1e-6)
+    for k in ("lat_deg", "lon_deg"):
+        assert w["station"][k] == pytest.approx(r["station"][k], abs=1e-9)

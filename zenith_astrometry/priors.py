@@ -199,7 +199,12 @@ def chain_priors(value, *, scale=None, base_dir=None) -> dict | None:
     path = os.fspath(value)
     if base_dir and not os.path.isabs(path):
         path = os.path.join(base_dir, path)
-    return load_priors(path, scale=scale or 1.0, defer_focal=True)
+    got = load_priors(path, scale=scale or 1.0, defer_focal=True)
+    if got["tiltmeter"] is not None:
+        raise InputError(f"{path}: a [tiltmeter] table in a prior file is not applied to the "
+                         "frames' readings: put it in the instrument file (calibrate-tilt "
+                         "writes it there, docs/tilt-calibration.md)")
+    return got
 
 
 def solver_priors(loaded: dict | None, pixel_um: float | None) -> dict:

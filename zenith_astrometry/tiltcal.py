@@ -257,6 +257,9 @@ class TiltCalibration:
     notes: list = field(default_factory=list)
     cycle_sigma_arcsec: float = 0.0
     cycle_sigma_estimated: bool = False
+    axis_chi2: float = float("nan")
+    cycle_test: dict | None = None
+    sigma_dof: dict | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -273,6 +276,8 @@ class TiltCalibration:
             "axis_sigma_scale": self.axis_sigma_scale,
             "cycle_sigma_arcsec": self.cycle_sigma_arcsec,
             "cycle_sigma_estimated": self.cycle_sigma_estimated,
+            "cycle_sigma_test": self.cycle_test,
+            "sigma_dof": self.sigma_dof,
             "redundancy": self.redundancy,
             "covariance": {"names": list(PARAMETERS), "units": list(PARAMETER_UNITS),
                            "matrix": self.covariance.tolist()},
@@ -354,8 +359,12 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
     cycle_sigma_arcsec : σ (arcsec, per axis on the sky) of an error common to all frames
         of a cycle and independent between cycles — anomalous refraction common to the
         cycle, a station that wanders during the run — which no cycle fit sees (its pivot
-        and station absorb it) and which adds to every axis direction; None (default)
-        estimates it from the run (REML, ≥ 0), a number holds it.
+        and station absorb it) and which adds to every axis direction. None (default)
+        estimates it from the run when the run shows it: the axis directions' χ² without
+        it above its 84 % quantile (:data:`CYCLE_TEST_LEVEL`); then REML (≥ 0), and every σ
+        widened for the uncertainty of that estimate (Satterthwaite degrees of freedom ν,
+        σ·√(ν/(ν − 2)): a σ estimated from a run's few cycles makes the errors t-distributed;
+        docs/tilt-calibration.md, "Honest σ"). A number holds it.
     estimate_axis_scale : also estimate a factor on the image fits' covariances
         (multiplicative variance component; off by default: with a run's few cycles it
         adds the noise of a few-degree-of-freedom estimate to σ, docs/tilt-calibration.md).
@@ -364,6 +373,48 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
     -------
     TiltCalibration
     """
+    if cycle_sigma_arcsec is None:
+        return _calibrate_tested(cycles, current, reading_sigma_arcsec=reading_sigma_arcsec,
+                                 estimate_axis_scale=estimate_axis_scale, max_iter=max_iter)
+    return _calibrate(cycles, current, reading_sigma_arcsec=reading_sigma_arcsec,
+                      cycle_sigma_arcsec=cycle_sigma_arcsec,
+                      estimate_axis_scale=estimate_axis_scale, max_iter=max_iter)
+
+
+#: significance level of the test for an error common to a cycle (:func:`calibrate`): with
+#: it, a run without such an error keeps pull scatter ≥ 0.91 and one with 0.04″ ≤ 1.06
+#: (docs/tilt-calibration.md, "Honest σ")
+CYCLE_TEST_LEVEL = 0.16
+
+
+def _calibrate_tested(cycles, current, **kw):
+    """The calibration with the error common to a cycle estimated when the run shows it."""
+    from scipy.stats import chi2
+
+    held = _calibrate(cycles, current, cycle_sigma_arcsec=0.0, **kw)
+    c2, dof = held.axis_chi2, held.redundancy["axes"]
+    if dof < 1.0:
+        held.notes[-1] = ("too little redundancy to test for an error common to a cycle: the "
+                          "axis directions carry their image fits' σ only")
+        held.cycle_sigma_estimated = True
+        held.cycle_test = {"chi2": c2, "dof": dof, "threshold": None, "significant": False}
+        return held
+    thr = float(chi2.ppf(1.0 - CYCLE_TEST_LEVEL, dof))
+    test = {"chi2": c2, "dof": dof, "threshold": thr, "significant": bool(c2 > thr)}
+    if c2 <= thr:
+        held.notes[-1] = (f"no error common to a cycle shown by the run (axis directions χ² "
+                          f"{c2:.3g} for {dof:.3g} degrees of freedom, ≤ {thr:.3g}, the "
+                          f"{100 * (1 - CYCLE_TEST_LEVEL):.0f} % quantile): none added")
+        held.cycle_sigma_estimated = True
+        held.cycle_test = test
+        return held
+    cal = _calibrate(cycles, current, cycle_sigma_arcsec=None, **kw)
+    cal.cycle_test = test
+    return cal
+
+
+def _calibrate(cycles, current, *, reading_sigma_arcsec=None, cycle_sigma_arcsec=None,
+               estimate_axis_scale=False, max_iter=50) -> TiltCalibration:
     current = current or Tiltmeter()
     nc = len(cycles)
     if nc < 2:
@@ -506,6 +557,10 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
     mm, oo, _ = model(p, tk)
     rm = m_all - mm
     ro = obs - oo
+    axis_chi2 = float(np.einsum("ca,cab,cb->", ro, wo, ro))
+    dof_p = None
+    if estimate_c and red_o >= 1.0 and var_c > 0:
+        cov, dof_p = _satterthwaite(cov, wo, jo)
     sig = np.sqrt(np.diag(cov))
     cov8 = cov[:8, :8]
     # what moves a station: the mean relative scale error and the mean orientation error
@@ -523,7 +578,10 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
         notes.append(f"image-fit covariances scaled by {var_o:.4g} (variance component)")
     if estimate_c and red_o >= 1.0:
         notes.append(f"error common to a cycle (independent between cycles) estimated: "
-                     f"{math.sqrt(var_c):.4g} arcsec per axis, added to every axis direction")
+                     f"{math.sqrt(var_c):.4g} arcsec per axis, added to every axis direction"
+                     + ("" if dof_p is None else
+                        f"; σ widened for its uncertainty (Satterthwaite ν ≈ "
+                        f"{float(np.median(dof_p[:4])):.3g})"))
     elif estimate_c:
         notes.append("too little redundancy to estimate an error common to a cycle: the axis "
                      "directions carry their image fits' σ only")
@@ -567,6 +625,8 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
         tiltmeter_sigma=tsig, current=current, station=station, cycles=out_cycles,
         reading_sigma_arcsec=math.sqrt(var_m), axis_sigma_scale=math.sqrt(var_o),
         cycle_sigma_arcsec=math.sqrt(var_c), cycle_sigma_estimated=bool(estimate_c),
+        axis_chi2=axis_chi2,
+        sigma_dof=None if dof_p is None else {k: float(v) for k, v in zip(PARAMETERS, dof_p)},
         redundancy={"readings": red_m, "axes": red_o}, n_frames=nk, n_iter=it, notes=notes)
 
 
@@ -590,6 +650,30 @@ def _cycle_component(var_c, wo, jo, cov, ro):
     if not info > 0:
         return var_c
     return max(0.0, var_c + (float(wv @ wv) - float(np.trace(r))) / info)
+
+
+def _satterthwaite(cov, wo, jo):
+    """The covariance widened for the uncertainty of an estimated error common to a cycle.
+
+    With θ = s_c² estimated by REML, Var(θ̂) = 2 / tr(R·R) (R the axis block's residual
+    projector) and ∂cov/∂θ = cov·AᵀW·WA·cov; each parameter's variance σ² then rests on
+    ν = 2σ⁴ / ((∂σ²/∂θ)²·Var(θ̂)) degrees of freedom (Satterthwaite) and its error over σ
+    follows Student's t with ν: σ·√(ν/(ν − 2)) has the pull scatter 1. Returns the widened
+    covariance (correlations kept) and ν per parameter.
+    """
+    nc = len(wo)
+    w = np.zeros((2 * nc, 2 * nc))
+    for c in range(nc):
+        w[2 * c:2 * c + 2, 2 * c:2 * c + 2] = wo[c]
+    wa = w @ jo.reshape(2 * nc, -1)
+    r = w - wa @ cov @ wa.T
+    var_theta = 2.0 / float(np.sum(r * r))
+    dcov = cov @ (wa.T @ wa) @ cov
+    d = np.diag(dcov)
+    v = np.diag(cov)
+    nu = 2.0 * v * v / np.maximum(d * d * var_theta, 1e-300)
+    f = np.sqrt(np.where(nu > 3.0, nu / np.maximum(nu - 2.0, 1e-300), 3.0))
+    return cov * f[:, None] * f[None, :], nu
 
 
 def fragment_toml(cal: TiltCalibration) -> str:

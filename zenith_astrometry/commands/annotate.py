@@ -84,9 +84,10 @@ def run(args) -> int:
         emit_json(doc)
     else:
         for f in frames_out:
+            tpv = f.get("tpv_max_error_px")     # none without the sidecars
             print(f"{f['file']} -> {f['out']}: {f['n_stars']} stars, rms {f['rms_px']:.3f} px; "
-                  f"TAN-SIP err {f['sip_max_error_px']:.3g} px, TPV err "
-                  f"{f['tpv_max_error_px']:.3g} px")
+                  f"TAN-SIP err {f['sip_max_error_px']:.3g} px"
+                  + ("" if tpv is None else f", TPV err {tpv:.3g} px"))
         for s in skipped:
             print(f"{s['file']}: skipped: {s['reason']}")
     if not frames_out:
