@@ -29,10 +29,26 @@ from pathlib import Path
 
 from zenith_astrometry.exceptions import InputError
 
-__all__ = ["MARKER", "Interrupted", "OutputTransaction", "atomic_path", "check_output_folder",
-           "check_writable", "checkpoint", "folder_lock", "json_text", "jsonable",
-           "output_folder", "read_marker", "savefig", "write_bytes", "write_json",
-           "write_table", "write_text"]
+__all__ = [
+    "MARKER",
+    "Interrupted",
+    "OutputTransaction",
+    "atomic_path",
+    "check_output_file",
+    "check_output_folder",
+    "check_writable",
+    "checkpoint",
+    "folder_lock",
+    "json_text",
+    "jsonable",
+    "output_folder",
+    "read_marker",
+    "savefig",
+    "write_bytes",
+    "write_json",
+    "write_table",
+    "write_text",
+]
 
 
 @contextlib.contextmanager
@@ -195,8 +211,15 @@ def check_output_file(path, *, what: str = "the output file", inputs=(),
     if not p.parent.is_dir():
         raise _error(f"{what} {p} cannot be written: its folder {p.parent} does not exist")
     for i in inputs:
-        if i is not None and os.path.exists(i) and p.exists() and os.path.samefile(p, i):
-            raise _error(f"{what} {p} is an input; choose another name")
+        if i is None:
+            continue
+        try:  # the same file by any name (a link, another path)
+            same = os.path.exists(i) and p.exists() and os.path.samefile(p, i)
+        except OSError:
+            same = False
+        if same or os.path.realpath(p) == os.path.realpath(os.fspath(i)):
+            raise _error(f"{what} {p} is an input; choose another name (inputs are never "
+                         "overwritten)")
     check_writable(p.parent, expected_bytes=expected_bytes, what=what)
     if p.exists() and not os.access(p, os.W_OK):
         raise _error(f"cannot write {what} {p}: permission denied")
@@ -275,8 +298,8 @@ def folder_lock(out_dir, owner: str = "zenith-astrometry"):
     p = Path(os.path.abspath(os.fspath(out_dir)))
     p.parent.mkdir(parents=True, exist_ok=True)
     lp = _lock_path(p)
-    fd = os.open(lp, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
+    for _ in range(10):
+        fd = os.open(lp, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -284,11 +307,32 @@ def folder_lock(out_dir, owner: str = "zenith-astrometry"):
                 who = os.pread(fd, 200, 0).decode("utf-8", "replace").strip()
             except OSError:
                 who = ""
+            os.close(fd)
             raise _busy(p, who) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        # the file may have been removed by the run that held it just before we locked
+        # it: then the lock is on a name nobody else sees, and we take the new file
+        try:
+            same = os.stat(lp).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    else:  # pragma: no cover - ten races in a row
+        raise _busy(p, "")
+    try:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{owner}, pid {os.getpid()}".encode(), 0)
         yield lp
     finally:
+        # nothing left beside the folder: the lock file is removed while still held (a
+        # run waiting on the old file sees it gone and retries on a new one, above)
+        with contextlib.suppress(OSError):
+            if os.stat(lp).st_ino == os.fstat(fd).st_ino:
+                os.unlink(lp)
         with contextlib.suppress(OSError):
             os.ftruncate(fd, 0)
         os.close(fd)

@@ -144,6 +144,9 @@ def run(args) -> int:
 
     check_outputs(args)
     cfg = load_instrument(args.config)
+    if args.wcs_out and args.plot and os.path.abspath(args.wcs_out) == \
+            os.path.abspath(args.plot):
+        raise InputError("--wcs-out and --plot name the same file")
     over = {}
     if args.time:
         over["time"] = parse_time(args.time)
