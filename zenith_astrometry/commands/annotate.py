@@ -13,7 +13,14 @@ from __future__ import annotations
 import logging
 import sys
 
-from zenith_astrometry.commands import emit_json, number, parse_numbers, progress
+from zenith_astrometry.commands import (
+    add_prior_arguments,
+    emit_json,
+    number,
+    parse_numbers,
+    prior_options,
+    progress,
+)
 from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
@@ -29,6 +36,7 @@ def add_arguments(parser):
     parser.add_argument("--cycle", action="store_true",
                         help="solve all frames jointly as one turntable cycle (default: each "
                              "frame on its own)")
+    add_prior_arguments(parser)
     parser.add_argument("--radec", metavar="RA,DEC",
                         help="approximate field centre (ICRS deg) for identification")
     parser.add_argument("--scale", type=number(0, 3600, open_low=True, unit="arcsec/px"),
@@ -64,7 +72,8 @@ def run(args) -> int:
     opts = chain.ChainOptions.from_config(args.config, radec=_radec(args.radec),
                                           scale_arcsec=args.scale, sip_order=args.sip_order,
                                           tpv_order=args.tpv_order, progress=progress(args),
-                                          overwrite=args.overwrite, workers=args.workers)
+                                          overwrite=args.overwrite, workers=args.workers,
+                                          **prior_options(args))
     doc = chain.annotate_frames(args.frames, args.out, opts, sources=args.sources,
                                 cycle=args.cycle)
     frames_out, skipped = doc["frames"], doc["skipped"]
@@ -75,9 +84,10 @@ def run(args) -> int:
         emit_json(doc)
     else:
         for f in frames_out:
+            tpv = f.get("tpv_max_error_px")     # none without the sidecars
             print(f"{f['file']} -> {f['out']}: {f['n_stars']} stars, rms {f['rms_px']:.3f} px; "
-                  f"TAN-SIP err {f['sip_max_error_px']:.3g} px, TPV err "
-                  f"{f['tpv_max_error_px']:.3g} px")
+                  f"TAN-SIP err {f['sip_max_error_px']:.3g} px"
+                  + ("" if tpv is None else f", TPV err {tpv:.3g} px"))
         for s in skipped:
             print(f"{s['file']}: skipped: {s['reason']}")
     if not frames_out:
