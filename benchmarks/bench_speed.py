@@ -13,7 +13,10 @@
      sep's background (``sep.Background``, subtracted) and ``sep.extract`` (its default
      3×3 filter, 1.5 σ of the global rms) on each, serially;
    and their wall time, the peak RSS of the largest process of the tree and the peak of the
-   summed RSS of the tree (psutil, sampled every 20 ms), and the ratio reduce / floor.
+   summed RSS (and PSS) of the tree (psutil, sampled every 20 ms), the ratio reduce / floor,
+   and the CPU seconds (user + system) of each whole tree (getrusage of the waited-for
+   children): on a machine shared with other work the wall-time ratio tends to the CPU
+   ratio, as the second core is not ours.
 3. ``solve-field`` (astrometry.net, where installed) with position and scale hints (the
    header's zenith at mid-exposure, radius 2°, 2.9–3.3″/px; ``--downsample 2``: without
    it solve-field's own source list of these frames, with their hot pixels and 1-px stars,
@@ -78,9 +81,12 @@ def run_measured(cmd, env=None, cwd=None, stdout_path=None):
     RSS every 20 ms; every 5th sample also the PSS of each process (Linux smaps_rollup),
     whose summed peak is left in ``LAST_PSS["sum"]``: forked workers share the parent's
     pages, which the summed RSS counts once per process."""
+    import resource
+
     import psutil
 
     out = open(stdout_path, "w") if stdout_path else subprocess.DEVNULL
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=out, stderr=subprocess.DEVNULL)
     root = psutil.Process(p.pid)
@@ -111,6 +117,9 @@ def run_measured(cmd, env=None, cwd=None, stdout_path=None):
         out.close()
     mib = 1024.0 * 1024.0
     LAST_PSS["sum"] = peak_pss / mib if peak_pss else float("nan")
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # CPU seconds (user + system) of the process and the descendants it waited for
+    LAST_PSS["cpu"] = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
     return wall, peak_one / mib, peak_sum / mib, p.returncode
 
 
@@ -255,8 +264,9 @@ def main(argv=None):
                             "--out", out, "--no-progress", "--json",
                             *shlex.split(args.reduce_args)], env=env, cwd=args.workdir,
                            stdout_path=os.path.join(args.workdir, f"reduce_{n}.json"))
-        red_pss = LAST_PSS["sum"]
+        red_pss, red_cpu = LAST_PSS["sum"], LAST_PSS["cpu"]
         flo = run_measured([sys.executable, "-c", FLOOR, *sel], env=env, cwd=args.workdir)
+        flo_cpu = LAST_PSS["cpu"]
         rows[n] = (red, flo)
         print(f"\n{n} frames")
         print(f"  reduce : {red[0]:7.1f} s  {red[0] / n:6.2f} s/frame  peak RSS one process "
@@ -264,7 +274,9 @@ def main(argv=None):
               f"  (exit {red[3]})")
         print(f"  floor  : {flo[0]:7.1f} s  {flo[0] / n:6.2f} s/frame  peak RSS one process "
               f"{flo[1]:6.0f} MiB, summed {flo[2]:6.0f} MiB")
-        print(f"  reduce / floor = {red[0] / flo[0]:.2f} (goal ≤ 1.5)")
+        print(f"  reduce / floor = {red[0] / flo[0]:.2f} (goal ≤ 1.5); CPU s (user + system, "
+              f"whole tree): reduce {red_cpu:.1f}, floor {flo_cpu:.1f}, ratio "
+              f"{red_cpu / max(flo_cpu, 1e-9):.2f}")
     if len(rows) >= 2:
         (n1, (r1, _)), (n2, (r2, _)) = sorted(rows.items())[:2]
         print(f"\nlinearity: {(r2[0] - r1[0]) / (n2 - n1):.2f} s per added frame "
