@@ -382,7 +382,7 @@ def calibrate(cycles: list[CycleAxis], current: Tiltmeter | None = None, *,
 
 
 #: significance level of the test for an error common to a cycle (:func:`calibrate`): with
-#: it, a run without such an error keeps pull scatter ≥ 0.91 and one with 0.04″ ≤ 1.06
+#: it, a run without such an error keeps pull scatter 0.92–0.98 and one with 0.04″ 1.07–1.10
 #: (docs/tilt-calibration.md, "Honest σ")
 CYCLE_TEST_LEVEL = 0.16
 
@@ -393,18 +393,24 @@ def _calibrate_tested(cycles, current, **kw):
 
     held = _calibrate(cycles, current, cycle_sigma_arcsec=0.0, **kw)
     c2, dof = held.axis_chi2, held.redundancy["axes"]
+
+    def say(note):
+        i = next(i for i, n in enumerate(held.notes)
+                 if n.startswith("error common to a cycle held at"))
+        held.notes[i] = note
+
     if dof < 1.0:
-        held.notes[-1] = ("too little redundancy to test for an error common to a cycle: the "
-                          "axis directions carry their image fits' σ only")
+        say("too little redundancy to test for an error common to a cycle: the axis "
+            "directions carry their image fits' σ only")
         held.cycle_sigma_estimated = True
         held.cycle_test = {"chi2": c2, "dof": dof, "threshold": None, "significant": False}
         return held
     thr = float(chi2.ppf(1.0 - CYCLE_TEST_LEVEL, dof))
     test = {"chi2": c2, "dof": dof, "threshold": thr, "significant": bool(c2 > thr)}
     if c2 <= thr:
-        held.notes[-1] = (f"no error common to a cycle shown by the run (axis directions χ² "
-                          f"{c2:.3g} for {dof:.3g} degrees of freedom, ≤ {thr:.3g}, the "
-                          f"{100 * (1 - CYCLE_TEST_LEVEL):.0f} % quantile): none added")
+        say(f"no error common to a cycle shown by the run (axis directions χ² {c2:.3g} "
+            f"for {dof:.3g} degrees of freedom, ≤ {thr:.3g}, the "
+            f"{100 * (1 - CYCLE_TEST_LEVEL):.0f} % quantile): none added")
         held.cycle_sigma_estimated = True
         held.cycle_test = test
         return held
