@@ -48,50 +48,6 @@ import degrade  # noqa: E402
 import realcheck  # noqa: E402
 
 
-def _wcs(path):
-    from astropy.io import fits
-    from astropy.wcs import WCS
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return WCS(fits.getheader(path))
-
-
-def reference(path):
-    """The original frame, its reference WCS, rms, bound and the hull of its stars."""
-    from zenith_astrometry.frames import read_frame
-    from zenith_astrometry.interop import read_sources
-
-    fr = read_frame(path)
-    ref = _wcs(path[:-4] + ".wcs")
-    corr = read_sources(path[:-4] + ".corr")
-    px, py = ref.all_world2pix(corr["ra"], corr["dec"], 0)
-    rms = float(np.sqrt(np.mean((px - corr["x"]) ** 2 + (py - corr["y"]) ** 2)))
-    scale = math.sqrt(abs(np.linalg.det(ref.pixel_scale_matrix))) * 3600.0
-    return fr, ref, rms, scale, np.column_stack([np.asarray(corr["x"], float),
-                                                 np.asarray(corr["y"], float)])
-
-
-def frame_facts(fr):
-    """PSF σ, brightest flux and source positions of the original (for the planet)."""
-    from zenith_astrometry.extraction import extract
-
-    det = extract(fr)
-    good = np.asarray(det["snr"]) > 20
-    fwhm = float(np.median(np.asarray(det["fwhm"])[good])) if good.sum() >= 3 else 3.0
-    xy = np.column_stack([np.asarray(det["x"], float), np.asarray(det["y"], float)])
-    return fwhm / 2.3548, float(np.max(det["flux"])), xy
-
-
-def write_fits(arr, saturation, path):
-    from astropy.io import fits
-
-    hdr = fits.Header()
-    if saturation is not None:
-        hdr["SATURATE"] = float(saturation)
-    fits.PrimaryHDU(arr.astype(np.float32), header=hdr).writeto(path, overwrite=True)
-
-
 def run_solve_field(path, ra, dec, scale, radius, cpulimit, workdir):
     """solve-field with hints; (solved, wcs or None, n matched, rms px, wall s)."""
     base = os.path.join(workdir, "an")
@@ -114,7 +70,7 @@ def run_solve_field(path, ra, dec, scale, radius, cpulimit, workdir):
         return False, None, 0, None, dt
     from zenith_astrometry.interop import read_sources
 
-    w = _wcs(base + ".wcs")
+    w = degrade.read_wcs(base + ".wcs")
     try:
         corr = read_sources(base + ".corr")
         px, py = w.all_world2pix(corr["ra"], corr["dec"], 0)
@@ -125,50 +81,10 @@ def run_solve_field(path, ra, dec, scale, radius, cpulimit, workdir):
     return True, w, n, rms, dt
 
 
-def run_ours(path, ra, dec, scale):
-    """Our extraction + identification; (Identification or the SolveError, wall s)."""
-    from zenith_astrometry.exceptions import SolveError
-    from zenith_astrometry.extraction import extract
-    from zenith_astrometry.frames import read_frame
-    from zenith_astrometry.identify import identify_frame
-
-    t0 = time.perf_counter()
-    fr = read_frame(path)
-    det = extract(fr)
-    try:
-        res = identify_frame(det, fr.shape, radec=(ra, dec), scale_arcsec=scale)
-    except SolveError as exc:
-        return exc, time.perf_counter() - t0
-    return res, time.perf_counter() - t0
-
-
-def check_ours(res, name, ref, shape0, hull_xy, bound, extra, psf_sigma):
-    """How many identified stars are wrong (off the reference beyond the bound inside the
-    hull, or the planet / the saturated object paired)."""
-    from scipy.spatial import Delaunay
-
-    m = res.stars[np.asarray(res.stars["catalog_row"]) >= 0]
-    mx, my = np.asarray(m["x"], float), np.asarray(m["y"], float)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ox, oy = ref.all_world2pix(np.asarray(m["ra_deg"], float),
-                                   np.asarray(m["dec_deg"], float), 0, quiet=True)
-    qx, qy = degrade.to_variant(name, ox, oy, shape0)
-    dev = np.hypot(mx - qx, my - qy)
-    hx, hy = degrade.to_variant(name, hull_xy[:, 0], hull_xy[:, 1], shape0)
-    inside = Delaunay(np.column_stack([hx, hy])).find_simplex(np.column_stack([mx, my])) >= 0
-    wrong = int((dev[inside] > bound).sum())
-    for key, rad in (("planet_xy", 3 * psf_sigma), ("object_xy", 9 * psf_sigma)):
-        if key in extra:
-            px, py = extra[key]
-            wrong += int((np.hypot(mx - px, my - py) <= rad).sum())
-    return wrong, float(dev[inside].max()) if inside.any() else 0.0
-
-
 def study(path, variants, cpulimit, log=print):
-    fr, ref, rms_ref, scale0, hull = reference(path)
+    fr, ref, rms_ref, scale0, hull = degrade.reference(path)
     h0, w0 = fr.shape
-    psf_sigma, fmax, xy = frame_facts(fr)
+    psf_sigma, fmax, xy = degrade.frame_facts(fr)
     rows = []
     work = tempfile.mkdtemp(prefix="zenith-degrade-")
     try:
@@ -177,8 +93,6 @@ def study(path, variants, cpulimit, log=print):
                                                    psf_sigma=psf_sigma, star_flux_max=fmax,
                                                    stars_xy=xy)
             f = degrade.scale_factor(name)
-            if name in ("planet", "saturated"):
-                extra = {k: v for k, v in extra.items()}
             h, w = arr.shape
             fx, fy = degrade.from_variant(name, (w - 1) / 2, (h - 1) / 2, (h0, w0))
             ra, dec = (float(v) for v in ref.all_pix2world(fx, fy, 0))
@@ -187,7 +101,7 @@ def study(path, variants, cpulimit, log=print):
             vdir = os.path.join(work, name)
             os.makedirs(vdir)
             fits_path = os.path.join(vdir, "frame.fits")
-            write_fits(arr, sat, fits_path)
+            degrade.write_fits(arr, sat, fits_path)
             radius = math.hypot(w, h) * scale / 3600.0
             ok, wan, n_an, rms_an, t_an = run_solve_field(fits_path, ra, dec, scale, radius,
                                                           cpulimit, vdir)
@@ -198,7 +112,7 @@ def study(path, variants, cpulimit, log=print):
                 qx, qy = degrade.to_variant(name, ox, oy, (h0, w0))
                 an_right = bool(math.hypot(float(qx) - (w - 1) / 2,
                                            float(qy) - (h - 1) / 2) <= bound)
-            res, t_ours = run_ours(fits_path, ra, dec, scale)
+            res, t_ours = degrade.run_ours(fits_path, ra, dec, scale)
             row = {"frame": path, "variant": name, "an_solved": ok, "an_right": an_right,
                    "an_matched": n_an, "an_rms_px": rms_an, "t_an_s": t_an,
                    "t_ours_s": t_ours, "bound_px": bound}
@@ -206,7 +120,7 @@ def study(path, variants, cpulimit, log=print):
                 row.update(ours="refused", ours_matched=0, ours_rms_px=None, ours_wrong=0,
                            ours_reason=str(res), log_odds=None, threshold=None)
             else:
-                wrong, maxdev = check_ours(res, name, ref, (h0, w0), hull, bound, extra,
+                wrong, maxdev = degrade.check_ours(res, name, ref, (h0, w0), hull, bound, extra,
                                            psf_sigma)
                 row.update(ours="wrong" if wrong else "identified",
                            ours_matched=int(res.n_matched), ours_rms_px=float(res.rms_px),

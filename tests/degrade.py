@@ -26,6 +26,8 @@ the variant's.
 from __future__ import annotations
 
 import math
+import time
+import warnings
 
 import numpy as np
 
@@ -157,3 +159,87 @@ def from_variant(name, x, y, shape):
 
 def scale_factor(name):
     return 2.0 if name == "bin2" else 1.0
+
+
+def read_wcs(path):
+    from astropy.io import fits
+    from astropy.wcs import WCS
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return WCS(fits.getheader(path))
+
+
+def reference(path):
+    """The original frame, its reference WCS, rms, bound and the hull of its stars."""
+    from zenith_astrometry.frames import read_frame
+    from zenith_astrometry.interop import read_sources
+
+    fr = read_frame(path)
+    ref = read_wcs(path[:-4] + ".wcs")
+    corr = read_sources(path[:-4] + ".corr")
+    px, py = ref.all_world2pix(corr["ra"], corr["dec"], 0)
+    rms = float(np.sqrt(np.mean((px - corr["x"]) ** 2 + (py - corr["y"]) ** 2)))
+    scale = math.sqrt(abs(np.linalg.det(ref.pixel_scale_matrix))) * 3600.0
+    return fr, ref, rms, scale, np.column_stack([np.asarray(corr["x"], float),
+                                                 np.asarray(corr["y"], float)])
+
+
+def frame_facts(fr):
+    """PSF σ, brightest flux and source positions of the original (for the planet)."""
+    from zenith_astrometry.extraction import extract
+
+    det = extract(fr)
+    good = np.asarray(det["snr"]) > 20
+    fwhm = float(np.median(np.asarray(det["fwhm"])[good])) if good.sum() >= 3 else 3.0
+    xy = np.column_stack([np.asarray(det["x"], float), np.asarray(det["y"], float)])
+    return fwhm / 2.3548, float(np.max(det["flux"])), xy
+
+
+def check_ours(res, name, ref, shape0, hull_xy, bound, extra, psf_sigma):
+    """How many identified stars are wrong (off the reference beyond the bound inside the
+    hull, or the planet / the saturated object paired)."""
+    from scipy.spatial import Delaunay
+
+    m = res.stars[np.asarray(res.stars["catalog_row"]) >= 0]
+    mx, my = np.asarray(m["x"], float), np.asarray(m["y"], float)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ox, oy = ref.all_world2pix(np.asarray(m["ra_deg"], float),
+                                   np.asarray(m["dec_deg"], float), 0, quiet=True)
+    qx, qy = to_variant(name, ox, oy, shape0)
+    dev = np.hypot(mx - qx, my - qy)
+    hx, hy = to_variant(name, hull_xy[:, 0], hull_xy[:, 1], shape0)
+    inside = Delaunay(np.column_stack([hx, hy])).find_simplex(np.column_stack([mx, my])) >= 0
+    wrong = int((dev[inside] > bound).sum())
+    for key, rad in (("planet_xy", 3 * psf_sigma), ("object_xy", 9 * psf_sigma)):
+        if key in extra:
+            px, py = extra[key]
+            wrong += int((np.hypot(mx - px, my - py) <= rad).sum())
+    return wrong, float(dev[inside].max()) if inside.any() else 0.0
+
+
+def write_fits(arr, saturation, path):
+    from astropy.io import fits
+
+    hdr = fits.Header()
+    if saturation is not None:
+        hdr["SATURATE"] = float(saturation)
+    fits.PrimaryHDU(arr.astype(np.float32), header=hdr).writeto(path, overwrite=True)
+
+
+def run_ours(path, ra, dec, scale):
+    """Our extraction + identification; (Identification or the SolveError, wall s)."""
+    from zenith_astrometry.exceptions import SolveError
+    from zenith_astrometry.extraction import extract
+    from zenith_astrometry.frames import read_frame
+    from zenith_astrometry.identify import identify_frame
+
+    t0 = time.perf_counter()
+    fr = read_frame(path)
+    det = extract(fr)
+    try:
+        res = identify_frame(det, fr.shape, radec=(ra, dec), scale_arcsec=scale)
+    except SolveError as exc:
+        return exc, time.perf_counter() - t0
+    return res, time.perf_counter() - t0

@@ -1,0 +1,63 @@
+"""Identification on new frames made from a real one (issue 11, "unseen data decides"; the
+CI-sized part of benchmarks/degradation.py, which also runs astrometry.net on every
+variant): a mirrored copy (the other parity), a planet-like blob where no catalogue star
+is, a hot column and added noise at 2× the frame's own noise. Every variant is identified,
+no identified star inside the hull of astrometry.net's matched stars is off its reference
+solution (mapped onto the variant) by more than max(3 px, 4 × its rms), the planet is never
+paired, and the parity follows the mirror."""
+
+import math
+import os
+
+import degrade
+import numpy as np
+import pytest
+from conftest import SHARED_REAL
+
+FRAME = os.path.join(SHARED_REAL, "openstartracker", "img3.png") if SHARED_REAL else ""
+
+
+@pytest.fixture(scope="module")
+def original():
+    if not SHARED_REAL:
+        pytest.skip("real frames (../shared/data/real) are not available on this machine")
+    if not os.path.exists(FRAME[:-4] + ".wcs"):
+        pytest.skip(f"{FRAME} and its astrometry.net solution are not there")
+    from zenith_astrometry.exceptions import CatalogError
+
+    try:
+        from zenith_astrometry.catalog import cone
+
+        cone(0.0, 0.0, 0.1)
+    except (CatalogError, ImportError) as exc:
+        pytest.skip(f"catalogue store not available: {exc}")
+    fr, ref, rms, scale, hull = degrade.reference(FRAME)
+    return fr, ref, rms, scale, hull, degrade.frame_facts(fr)
+
+
+@pytest.mark.parametrize("name", ["mirror", "planet", "hot_column", "noise2"])
+def test_variant_identified_and_right(original, name, tmp_path):
+    from zenith_astrometry.exceptions import SolveError
+    from zenith_astrometry.identify import wcs_summary
+
+    fr, ref, rms, scale, hull, (psf_sigma, fmax, xy) = original
+    arr, sat, extra = degrade.make_variant(name, fr.data, saturation=fr.saturation,
+                                           psf_sigma=psf_sigma, star_flux_max=fmax,
+                                           stars_xy=xy, seed=3)
+    h, w = arr.shape
+    fx, fy = degrade.from_variant(name, (w - 1) / 2, (h - 1) / 2, fr.shape)
+    ra, dec = (float(v) for v in ref.all_pix2world(fx, fy, 0))
+    path = tmp_path / "variant.fits"
+    degrade.write_fits(arr, sat, path)
+    res, _t = degrade.run_ours(str(path), ra, dec, scale * degrade.scale_factor(name))
+    assert not isinstance(res, SolveError), str(res)
+    bound = max(3.0, 4.0 * rms) / degrade.scale_factor(name)
+    wrong, maxdev = degrade.check_ours(res, name, ref, fr.shape, hull, bound, extra,
+                                       psf_sigma)
+    assert wrong == 0, (wrong, maxdev, bound)
+    assert res.n_matched >= 6
+    # the parity of the solution is that of the reference, flipped by the mirror
+    ref_parity = 1 if np.linalg.det(ref.pixel_scale_matrix) < 0 else -1
+    want = -ref_parity if name == "mirror" else ref_parity
+    assert wcs_summary(res.wcs)["parity"] == want
+    assert math.isfinite(res.rms_px) and res.rms_px < bound
