@@ -2,6 +2,11 @@
 
   nice -n 10 python benchmarks/bench_false_alarms.py [--groups 100] [--per-group 30]
       [--images 1000] [--verify 20000] [--seed 1] [--json OUT]
+  nice -n 10 python benchmarks/bench_false_alarms.py --merge A.json B.json … [--json OUT]
+
+(Several runs with different seeds and a share of the trials each, e.g. 4 × ``--groups 25
+--images 250 --verify 5000``, can run in parallel and be pooled with ``--merge``: the
+elapsed time reported is then the sum of theirs.)
 
 Trials where the right answer is "not identified" (tests/falsealarm.py): full-pipeline
 source lists against a wrong field, at a wrong plate scale (10–40 % off) and against a
@@ -37,18 +42,9 @@ def upper95(k, n):
     return 1.0 if k >= n else float(beta.ppf(0.95, k + 1, n - k))
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--groups", type=int, default=100)
-    p.add_argument("--per-group", type=int, default=30)
-    p.add_argument("--images", type=int, default=1000)
-    p.add_argument("--verify", type=int, default=20000)
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--json", metavar="OUT")
-    args = p.parse_args()
-    import warnings
-
-    warnings.simplefilter("ignore")
+def run(args):
+    """The trials of one process: {kind: [(accepted, margin), ...]}, the chance-hypothesis
+    statistics, the elapsed time."""
     rng = np.random.default_rng(args.seed)
     rows = {}
     t0 = time.perf_counter()
@@ -58,7 +54,7 @@ def main():
             out += falsealarm.source_list_trials(kind, rng, args.per_group)
         rows[kind] = out
         print(f"{kind}: {len(out)} trials, {sum(a for a, _ in out)} accepted "
-              f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+              f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
     for kind in ("noise", "stars_wrong_field"):
         out = []
         n_groups = max(1, args.images // 2 // 10)
@@ -67,9 +63,13 @@ def main():
             out += [falsealarm.image_trial(kind, rng, field=field) for _ in range(10)]
         rows[kind] = out
         print(f"{kind}: {len(out)} trials, {sum(a for a, _ in out)} accepted "
-              f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
-    L = np.array([falsealarm.verify_trial(rng) for _ in range(args.verify)])
-    elapsed = time.perf_counter() - t0
+              f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+    L = [float(falsealarm.verify_trial(rng)) for _ in range(args.verify)]
+    return rows, L, time.perf_counter() - t0
+
+
+def report(rows, L, elapsed, out_json=None, raw=None):
+    L = np.asarray(L, float)
     n_all = sum(len(v) for v in rows.values())
     k_all = sum(a for v in rows.values() for a, _ in v)
     margins = [m for v in rows.values() for _, m in v if m is not None]
@@ -97,9 +97,45 @@ def main():
     doc.update(n=n_all, accepted=k_all, upper95=upper95(k_all, n_all), stated=1e-9,
                max_margin=max(margins), verify_tail=tails, verify_max=float(L.max()),
                n_verify=len(L))
-    if args.json:
-        with open(args.json, "w") as fh:
+    if raw is not None:
+        doc["raw"] = raw
+    if out_json:
+        with open(out_json, "w") as fh:
             json.dump(doc, fh, indent=1)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--groups", type=int, default=100)
+    p.add_argument("--per-group", type=int, default=30)
+    p.add_argument("--images", type=int, default=1000)
+    p.add_argument("--verify", type=int, default=20000)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--json", metavar="OUT")
+    p.add_argument("--merge", nargs="+", metavar="JSON",
+                   help="no trials: pool the --json outputs of runs with different seeds "
+                        "(run in parallel) and report them together")
+    args = p.parse_args()
+    import warnings
+
+    warnings.simplefilter("ignore")
+    if args.merge:
+        rows, L, elapsed = {}, [], 0.0
+        for fn in args.merge:
+            with open(fn) as fh:
+                d = json.load(fh)["raw"]
+            for kind, v in d["rows"].items():
+                rows.setdefault(kind, []).extend((bool(a), m) for a, m in v)
+            L += d["L"]
+            elapsed += d["elapsed_s"]
+        report(rows, L, elapsed, args.json)
+        return
+    rows, L, elapsed = run(args)
+    raw = {"seed": args.seed, "rows": {k: [[bool(a), None if m is None else float(m)]
+                                           for a, m in v]
+                                       for k, v in rows.items()},
+           "L": L, "elapsed_s": elapsed}
+    report(rows, L, elapsed, args.json, raw=raw)
 
 
 if __name__ == "__main__":
