@@ -4,7 +4,8 @@
   nice -n 10 python benchmarks/degradation.py [--data DIR] [--frames GLOB ...]
       [--variants noise2,rot90,...] [--cpulimit 60] [--markdown] [--json OUT]
 
-For every real frame with an astrometry.net reference (``.wcs`` + ``.corr`` beside it) and
+For every real frame with an astrometry.net reference (``.wcs`` + ``.corr`` beside it; with
+``--tetra3`` also the tetra3 frames, against solve-field's solution of the original) and
 every variant of tests/degrade.py (added noise at 2× and 4× the frame's own noise, 8-bit
 requantisation, the central half, 90° rotation, mirror, 2 × 2 binning, a saturated bright
 object, a planet-like blob, a hot column): the variant is written as a FITS file (with
@@ -81,8 +82,25 @@ def run_solve_field(path, ra, dec, scale, radius, cpulimit, workdir):
     return True, w, n, rms, dt
 
 
-def study(path, variants, cpulimit, log=print):
-    fr, ref, rms_ref, scale0, hull = degrade.reference(path)
+def tetra3_reference(path, r, cpulimit, workdir):
+    """solve-field's solution of an original tetra3 frame (whose own reference, cedar-solve,
+    gives centre, roll and field only), from cedar-solve's centre and field: the base path
+    of its .wcs/.corr, or None."""
+    from zenith_astrometry.frames import read_frame
+
+    fr = read_frame(path)
+    h, w = fr.shape
+    fits_path = os.path.join(workdir, "original.fits")
+    degrade.write_fits(fr.data, fr.saturation, fits_path)
+    scale = r["FOV"] * 3600.0 / w
+    ok, _w, _n, _rms, _t = run_solve_field(fits_path, r["RA"], r["Dec"], scale,
+                                           math.hypot(w, h) * scale / 3600.0, cpulimit,
+                                           workdir)
+    return os.path.join(workdir, "an") if ok else None
+
+
+def study(path, variants, cpulimit, log=print, solution=None):
+    fr, ref, rms_ref, scale0, hull = degrade.reference(path, solution)
     h0, w0 = fr.shape
     psf_sigma, fmax, xy = degrade.frame_facts(fr)
     rows = []
@@ -159,6 +177,9 @@ def main():
     p.add_argument("--frames", nargs="*", help="glob(s) below --data (default: all)")
     p.add_argument("--variants", default=",".join(degrade.VARIANTS))
     p.add_argument("--cpulimit", type=int, default=60)
+    p.add_argument("--tetra3", action="store_true",
+                   help="also the tetra3 frames (16-bit), against solve-field's solution of "
+                        "the original frame")
     p.add_argument("--markdown", action="store_true")
     p.add_argument("--json", metavar="OUT")
     args = p.parse_args()
@@ -166,16 +187,31 @@ def main():
     if shutil.which("solve-field") is None:
         sys.exit("solve-field (astrometry.net) is not installed")
     frames = realcheck.astrometry_net_frames(args.data)
+    want = set()
     if args.frames:
-        want = set()
         for g in args.frames:
             want |= set(glob.glob(os.path.join(args.data, g)))
         frames = [f for f in frames if f in want]
     variants = [v for v in args.variants.split(",") if v]
     rows = []
+    def log(s):
+        print(s, file=sys.stderr, flush=True)
+
     for path in frames:
-        rows += study(path, variants, args.cpulimit,
-                      log=lambda s: print(s, file=sys.stderr, flush=True))
+        rows += study(path, variants, args.cpulimit, log=log)
+    if args.tetra3:
+        for path, r in realcheck.tetra3_frames(args.data):
+            if args.frames and path not in want:
+                continue
+            ref_dir = tempfile.mkdtemp(prefix="zenith-degrade-ref-")
+            try:
+                sol = tetra3_reference(path, r, args.cpulimit, ref_dir)
+                if sol is None:
+                    log(f"{path}: solve-field does not solve the original; skipped")
+                    continue
+                rows += study(path, variants, args.cpulimit, log=log, solution=sol)
+            finally:
+                shutil.rmtree(ref_dir, ignore_errors=True)
     if args.markdown:
         print("| frame | variant | astrometry.net | an matched | an rms px | ours | matched "
               "| rms px | wrong | ln odds / threshold | verdict |")

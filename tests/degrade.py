@@ -170,14 +170,19 @@ def read_wcs(path):
         return WCS(fits.getheader(path))
 
 
-def reference(path):
-    """The original frame, its reference WCS, rms, bound and the hull of its stars."""
+def reference(path, solution=None):
+    """The original frame, its reference WCS, rms, scale and the positions of its matched
+    stars (astrometry.net's ``solution + ".wcs"`` and ``".corr"``; default beside the
+    frame)."""
+    import os
+
     from zenith_astrometry.frames import read_frame
     from zenith_astrometry.interop import read_sources
 
     fr = read_frame(path)
-    ref = read_wcs(path[:-4] + ".wcs")
-    corr = read_sources(path[:-4] + ".corr")
+    base = os.path.splitext(path)[0] if solution is None else solution
+    ref = read_wcs(base + ".wcs")
+    corr = read_sources(base + ".corr")
     px, py = ref.all_world2pix(corr["ra"], corr["dec"], 0)
     rms = float(np.sqrt(np.mean((px - corr["x"]) ** 2 + (py - corr["y"]) ** 2)))
     scale = math.sqrt(abs(np.linalg.det(ref.pixel_scale_matrix))) * 3600.0
