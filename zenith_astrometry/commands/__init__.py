@@ -45,6 +45,29 @@ def frame_inputs(args):
     return FrameInputs.from_options(args.stations, args.station, args.events, args.tilts)
 
 
+def add_prior_arguments(parser) -> None:
+    """``--priors FILE``, ``--prior-scale K``: the instrument's calibration from earlier
+    cycles as priors of the cycle fit (docs/solver.md, Priors), read by
+    :func:`prior_options`."""
+    parser.add_argument("--priors", metavar="FILE",
+                        help="the instrument's calibration from an earlier cycle as priors of "
+                        "the cycle fit: its fix.json or a TOML prior file (docs/solver.md, "
+                        "Priors); default: the --config file's [reduce] priors, else none")
+    parser.add_argument("--prior-scale", type=number(0, 1e6, open_low=True), default=None,
+                        metavar="K",
+                        help="multiply every prior σ by K (drift between cycles; default 1)")
+
+
+def prior_options(args) -> dict:
+    """The ``ChainOptions`` keywords of ``--priors``/``--prior-scale`` (only those given)."""
+    out = {}
+    if getattr(args, "priors", None):
+        out["priors"] = args.priors
+    if getattr(args, "prior_scale", None) is not None:
+        out["prior_scale"] = args.prior_scale
+    return out
+
+
 def read_catalog_table(path):
     """A ``--catalog`` star table (ECSV/FITS) or None; one-line error when unreadable."""
     if not path:
@@ -53,14 +76,31 @@ def read_catalog_table(path):
 
     from astropy.table import Table
 
+    from zenith_astrometry import validate
     from zenith_astrometry.exceptions import InputError
 
     if not os.path.isfile(path):
         raise InputError(f"no such catalogue table: {path}")
     try:
-        return Table.read(path)
+        t = Table.read(path)
     except Exception as exc:
-        raise InputError(f"cannot read the catalogue table {path}: {exc}") from exc
+        raise InputError(f"cannot read the catalogue table {path}: "
+                         f"{validate.first_line(exc)}") from None
+    # the one validation layer, before any frame is read: numbers, angles in degrees (a
+    # unit converted), no star twice, directions on the sky
+    t = validate.star_table(t, path, {"ra": ("deg", True), "dec": ("deg", True),
+                                      "mag": ("measure", False), "pmra": ("measure", False),
+                                      "pmdec": ("measure", False),
+                                      "parallax": ("measure", False),
+                                      "rv": ("measure", False), "id": ("label", False)},
+                            key=("ra", "dec"), what="catalogue table")
+    import numpy as np
+
+    bad = np.flatnonzero(np.abs(np.asarray(t["dec"])) > 90.0)
+    if bad.size:
+        raise InputError(f"{path}: column 'dec' row {bad[0] + 1} is {t['dec'][bad[0]]:g}°, "
+                         "outside [-90, 90]")
+    return t
 
 
 def number(low=None, high=None, *, integer: bool = False, open_low: bool = False,
