@@ -143,3 +143,46 @@ def test_star_table_units_converted_or_refused(units, values):
         expect = np.asarray(t[c]) if unit is None else (np.asarray(t[c]) * u.Unit(unit)).to_value(
             u.deg)
         assert np.allclose(np.asarray(out[c]), expect, rtol=1e-12, atol=0)
+
+
+SEX_HEAD = ("#   1 NUMBER                 Running object number\n"
+            "#   2 X_IMAGE                Object position along x                    [pixel]\n"
+            "#   3 Y_IMAGE                Object position along y                    [pixel]\n"
+            "#   4 FLUX_AUTO              Flux within a Kron-like elliptical aperture [count]\n")
+
+
+@FUZZ
+@given(rows=st.lists(st.lists(cells, min_size=3, max_size=3), min_size=1, max_size=6))
+def test_sextractor_source_list_reading_never_raises_anything_but_input_error(tmp_path, rows):
+    """Other tools' source lists through interop: a detections table with finite 0-based
+    positions, or one InputError line; never another exception."""
+    from zenith_astrometry.interop import read_sources
+
+    text = SEX_HEAD + "".join(f"{i + 1} " + " ".join(str(c) for c in r) + "\n"
+                              for i, r in enumerate(rows))
+    path = tmp_path / "s.cat"
+    path.write_text(text)
+    try:
+        det = read_sources(str(path))
+    except InputError as exc:
+        assert "\n" not in str(exc).strip()
+        return
+    assert len(det) == len(rows)
+    assert np.all(np.isfinite(det["x"])) and np.all(np.isfinite(det["y"]))
+
+
+@FUZZ
+@given(x=st.lists(cells, min_size=1, max_size=5), flags=st.lists(cells, min_size=5,
+                                                                  max_size=5))
+def test_in_memory_source_tables_never_raise_anything_but_input_error(x, flags):
+    from zenith_astrometry.interop import detections_from_table
+
+    n = len(x)
+    t = Table({"x": np.array(x, dtype=object), "y": np.arange(n, dtype=float),
+               "flux": np.ones(n), "flag": np.array(flags[:n], dtype=object)})
+    try:
+        det = detections_from_table(t, one_based=True)
+    except InputError as exc:
+        assert "\n" not in str(exc).strip()
+        return
+    assert np.all(np.isfinite(det["x"]))

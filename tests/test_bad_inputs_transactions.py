@@ -206,3 +206,14 @@ def test_unwritable_file_names_the_file_not_a_temporary(tmp_path):
     with pytest.raises(InputError, match=r"cannot write .*file/out\.png") as exc:
         atomic.write_bytes(f / "out.png", b"png")
     assert ".tmp" not in str(exc.value)
+
+
+def test_out_given_as_a_link_writes_the_linked_folder(tmp_path):
+    """--out LINK (a symbolic link to the output folder): the transaction replaces the
+    target's contents; the link stays a link, nothing is left beside either."""
+    real = _write_run(tmp_path / "real", "first")
+    (tmp_path / "link").symlink_to(real)
+    _write_run(tmp_path / "link", "second", overwrite=True)
+    assert (tmp_path / "link").is_symlink() and os.readlink(tmp_path / "link") == str(real)
+    assert (real / "f0.txt").read_text() == "second 0"
+    assert sorted(os.listdir(tmp_path)) == ["link", "real"]

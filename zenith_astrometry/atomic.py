@@ -241,10 +241,17 @@ def check_output_folder(out_dir, *, expected_bytes: int = 0, overwrite: bool = F
 
     Returns the absolute path.
     """
+    link = Path(os.path.abspath(os.fspath(out_dir)))
+    if link.is_symlink():
+        # a link to the output folder: the transaction is the target's (replacing the
+        # link by a folder would leave the target's old results and a stray link behind)
+        out_dir = os.path.realpath(link)
     p = check_writable(out_dir, expected_bytes=expected_bytes, beside=True)
+    real = Path(os.path.realpath(p))
     for f in inputs:
         fa = Path(os.path.abspath(os.fspath(f)))
-        if fa == p or p in fa.parents:
+        far = Path(os.path.realpath(fa))
+        if fa == p or p in fa.parents or far == real or real in far.parents:
             raise _error(f"the input {f} lies inside the output folder {p}; choose another "
                          "output folder")
     if not _holding_lock:
