@@ -545,6 +545,16 @@ def out_read_only_for(command):
     return build
 
 
+def watch_read_only(d):
+    argv = out_read_only(d)
+    return ["watch", str(d), "--out", argv[3], "--idle-timeout", "0"]
+
+
+def wcs_out_read_only(d):
+    argv = out_read_only(d)
+    return ["identify", argv[1], "--wcs-out", os.path.join(os.path.dirname(argv[3]), "w.fits")]
+
+
 def watch_case(kind):
     def build(d):
         p = frame(d)
@@ -834,6 +844,10 @@ CASES = [
     ("calibrate-out-is-its-input", calibrate_out_is_input, "is an input"),
     ("reduce-out-read-only", out_read_only_for("reduce"), "cannot write"),
     ("annotate-out-read-only", out_read_only_for("annotate"), "cannot write"),
+    ("watch-out-read-only", watch_read_only, "cannot write"),
+    ("wcs-out-in-a-read-only-folder", wcs_out_read_only, "cannot write"),
+    ("plot-is-a-folder", lambda d: ["identify", str(frame(d)), "--plot", str(d)],
+     "is a folder"),
     ("watch-folder-is-a-file", watch_case("file"), "is not a folder"),
     ("watch-out-is-the-watched-folder", watch_case("same"), "must not be the watched"),
     ("store-manifest-a-list", store_is_list, "not a version-1"),
