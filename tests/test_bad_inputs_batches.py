@@ -292,3 +292,25 @@ def test_a_campaign_solving_nothing_leaves_the_earlier_results(night, tmp_path, 
     assert doc["n_ok"] == 0 and doc["written"] is False and doc["table"] is None
     assert doc["cycles"][0]["status"] == "failed" and doc["cycles"][0]["reason"]
     assert _tree(tmp_path) == before  # the earlier run, the inputs: all as they were
+
+
+def test_annotate_per_frame_skips_a_frame_whose_solve_raises_anything(night, tmp_path,
+                                                                      monkeypatch, capsys):
+    from zenith_astrometry import chain
+
+    real = chain.solve_cycle
+
+    def solve_cycle(frames, *a, **kw):
+        if any(os.path.basename(f.path) == "c0_01.fits" for f in frames):
+            raise RuntimeError("a solver bug")
+        return real(frames, *a, **kw)
+
+    monkeypatch.setattr(chain, "solve_cycle", solve_cycle)
+    files = [str(night / n) for n in ("c0_00.fits", "c0_01.fits")]
+    rc = main(["annotate", *files, "--out", str(tmp_path / "a"), "--workers", "1",
+               "--no-progress", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and [os.path.basename(f["file"]) for f in doc["frames"]] == ["c0_00.fits"]
+    (skip,) = doc["skipped"]
+    assert skip["file"] == files[1] and skip["unexpected"] is True
+    assert skip["reason"].startswith("unexpected RuntimeError: a solver bug")

@@ -1155,9 +1155,10 @@ def _screen(frames, opts, solver_kw, skipped):
         try:
             fit_frame(fs.stars, model0, per_frame=False,
                       **{k: v for k, v in solver_kw.items() if k != "floor"})
-        except ZenithError as exc:
-            log.warning("%s skipped: cannot be fitted: %s", fs.path, exc)
-            skipped.append({"file": fs.path, "reason": f"cannot be fitted: {exc}"})
+        except Exception as exc:  # whatever one frame's fit raises, the others go on
+            rec = skip_record(fs.path, exc)
+            rec["reason"] = f"cannot be fitted: {rec['reason']}"
+            skipped.append(log_skip(rec))
             continue
         kept.append(fs)
     if not kept:
@@ -1447,10 +1448,9 @@ def annotate_frames(frames, out_dir, options=None, *, sources=None, one_based=No
                 result = solve_cycle(group, opts)
                 write_cycle(result, folder, opts.but(fix_json=cycle,
                                                      plots=opts.plots and cycle))
-            except ZenithError as exc:
-                for fs in group:
-                    log.warning("%s skipped: %s", fs.path, exc)
-                    skipped.append({"file": fs.path, "reason": str(exc)})
+            except Exception as exc:  # a frame (group) that fails is skipped, whatever it
+                for fs in group:      # raises (an unexpected error marked as such)
+                    skipped.append(log_skip(skip_record(fs.path, exc)))
                 continue
             skipped.extend(s for s in result.skipped if s not in skipped)
             results.append(result)
