@@ -545,6 +545,11 @@ def out_read_only_for(command):
     return build
 
 
+def annotate_out_holds_input(d):
+    (d / "out").mkdir()
+    return ["annotate", str(frame(d / "out")), "--out", str(d / "out")]
+
+
 def watch_read_only(d):
     argv = out_read_only(d)
     return ["watch", str(d), "--out", argv[3], "--idle-timeout", "0"]
@@ -844,6 +849,12 @@ CASES = [
     ("calibrate-out-is-its-input", calibrate_out_is_input, "is an input"),
     ("reduce-out-read-only", out_read_only_for("reduce"), "cannot write"),
     ("annotate-out-read-only", out_read_only_for("annotate"), "cannot write"),
+    ("reduce-out-is-the-input-folder",
+     lambda d: ["reduce", str(frame(d)), "--out", str(d)], "lies inside the output folder"),
+    ("annotate-out-holds-its-input", annotate_out_holds_input, "lies inside the output folder"),
+    ("stars-plot-is-a-folder",
+     lambda d: ["stars", "--site", "52,9,50", "--time", "2025-01-01T00:00:00", "--radius", "1",
+                "--plot", str(d)], "is a folder"),
     ("watch-out-read-only", watch_read_only, "cannot write"),
     ("wcs-out-in-a-read-only-folder", wcs_out_read_only, "cannot write"),
     ("plot-is-a-folder", lambda d: ["identify", str(frame(d)), "--plot", str(d)],
