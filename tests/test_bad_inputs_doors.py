@@ -225,3 +225,26 @@ def test_banzai_stage_refuses_a_bad_cat_and_hands_the_frame_on(tmp_path, caplog)
         out = zb.ZenithWCSSolver(offline.runtime_context(str(tmp_path / "o"), db)).run([frame])
     assert len(out) == 1 and out[0].meta["WCSERR"] == FAILED_WCS[0]
     assert any("column 'x' row 1 is nan" in r.getMessage() for r in caplog.records)
+
+
+def test_a_dask_cluster_that_cannot_start_is_one_line(tmp_path, monkeypatch, capsys):
+    """campaign --workers N when the LocalCluster cannot start (a worker failing, an
+    address in use): one line naming the cause and the serial way, exit 2, nothing
+    written."""
+    distributed = pytest.importorskip("dask.distributed")
+    from test_bad_inputs import frame
+
+    from zenith_astrometry.cli import main
+
+    def fail(*a, **kw):
+        raise RuntimeError("Nanny failed to start.")
+
+    monkeypatch.setattr(distributed, "LocalCluster", fail)
+    frame(tmp_path, "a.fits")
+    rc = main(["campaign", str(tmp_path / "a.fits"), "--out", str(tmp_path / "out"),
+               "--workers", "2", "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "Traceback" not in "\n".join(err)
+    assert err[-1].startswith("zenith-astrometry campaign: error: cannot start the local "
+                              "Dask cluster of 2 worker(s) (RuntimeError: Nanny failed")
+    assert "--workers 0" in err[-1] and not (tmp_path / "out").exists()

@@ -483,10 +483,16 @@ def _make_client(workers, scheduler, dashboard=None):
     # can use (the dashboard still shows tasks and progress)
     with dask.config.set({"distributed.worker.profile.enabled": False}):
         dash = DASHBOARD_DEFAULT if dashboard is None else str(dashboard)
-        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                               host="127.0.0.1",
-                               dashboard_address=None if dash.lower() == "none" else dash,
-                               env=dict(BLAS_ENV), silence_logs=logging.ERROR)
+        try:
+            cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1,
+                                   processes=True, host="127.0.0.1",
+                                   dashboard_address=None if dash.lower() == "none" else dash,
+                                   env=dict(BLAS_ENV), silence_logs=logging.ERROR)
+        except Exception as exc:  # a worker that cannot start, an address in use, …
+            log.debug("LocalCluster failed", exc_info=True)
+            raise ZenithError(f"cannot start the local Dask cluster of {int(workers)} "
+                              f"worker(s) ({_reason(exc)}); --workers 0 runs the campaign "
+                              "serially") from None
     return Client(cluster), cluster
 
 
