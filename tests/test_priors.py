@@ -145,7 +145,7 @@ def test_fit_stars_prior_option(two_cycles, tmp_path, capsys):
     assert main([*argv[:-1], str(tmp_path / "none.json")]) == 2
 
 
-def test_chain_priors_are_read_once_and_checked(tmp_path, capsys):
+def test_chain_priors_are_read_once_and_checked(two_cycles, tmp_path, capsys):
     """ChainOptions(priors=…): read at construction (a bad prior file fails before any
     frame is read: one line, exit 2, nothing written); the instrument file's [reduce]
     priors is relative to that file; a [tiltmeter] table in a prior file is refused."""
@@ -177,6 +177,12 @@ def test_chain_priors_are_read_once_and_checked(tmp_path, capsys):
     tilt.write_text("[tiltmeter]\nscale_x = 1.01\n")
     with pytest.raises(InputError, match="instrument file"):
         ChainOptions(priors=str(tilt))
+    assert load_priors(str(tilt))["tiltmeter"] == {"scale_x": 1.01}   # the reader returns it
+    two_cycles[3].write(tmp_path / "stars.ecsv", format="ascii.ecsv")
+    assert main(["fit-stars", str(tmp_path / "stars.ecsv"), "--width", "1024", "--height",
+                 "1024", "--priors", str(tilt)]) == 2
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln]
+    assert len(err) == 1 and "[tiltmeter]" in err[0]
     out = tmp_path / "out"
     assert main(["reduce", str(tmp_path / "frame.fits"), "--out", str(out), "--priors",
                  str(tmp_path / "nope.toml")]) == 2

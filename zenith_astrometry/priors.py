@@ -24,7 +24,8 @@ between cycles: a camera that was re-focused or re-mounted is not the same camer
 station (Φ, Λ) never gets a prior: it is what the cycle measures. The tiltmeter calibration
 is carried by the instrument file's ``[tiltmeter]`` table (``calibrate-tilt``), with its σ
 in the systematic budget; a prior file's ``[tiltmeter]`` table is returned as ``tiltmeter``
-for the caller to apply.
+by :func:`load_priors`, and the commands refuse it (:func:`refuse_tiltmeter`: the readings
+are corrected with the instrument file's table, which is where it belongs).
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ import tomllib
 
 from zenith_astrometry.exceptions import InputError
 
-__all__ = ["PRIOR_KEYS", "chain_priors", "load_priors", "prior_block", "solver_priors"]
+__all__ = ["PRIOR_KEYS", "chain_priors", "load_priors", "prior_block", "refuse_tiltmeter",
+           "solver_priors"]
 
 #: prior-file key -> (solver parameter, factor from the file's unit to the solver's)
 PRIOR_KEYS = {
@@ -199,12 +201,18 @@ def chain_priors(value, *, scale=None, base_dir=None) -> dict | None:
     path = os.fspath(value)
     if base_dir and not os.path.isabs(path):
         path = os.path.join(base_dir, path)
-    got = load_priors(path, scale=scale or 1.0, defer_focal=True)
-    if got["tiltmeter"] is not None:
-        raise InputError(f"{path}: a [tiltmeter] table in a prior file is not applied to the "
-                         "frames' readings: put it in the instrument file (calibrate-tilt "
-                         "writes it there, docs/tilt-calibration.md)")
-    return got
+    return refuse_tiltmeter(load_priors(path, scale=scale or 1.0, defer_focal=True))
+
+
+def refuse_tiltmeter(loaded: dict) -> dict:
+    """``loaded`` (:func:`load_priors`' result) unless its file has a ``[tiltmeter]`` table:
+    that table is not applied to any readings (the frames' readings are corrected with the
+    instrument file's, the star tables' already are), so it is refused rather than ignored."""
+    if loaded.get("tiltmeter") is not None:
+        raise InputError(f"{loaded['source']}: a [tiltmeter] table in a prior file is not "
+                         "applied to the readings: put it in the instrument file "
+                         "(calibrate-tilt writes it there, docs/tilt-calibration.md)")
+    return loaded
 
 
 def solver_priors(loaded: dict | None, pixel_um: float | None) -> dict:

@@ -138,9 +138,10 @@ def run(args) -> int:
             raise InputError(f"--floor takes a number (px) or 'estimate', not {floor!r}") from None
     parity, sense, priors = args.parity, args.sense, None
     if args.prior:
-        from zenith_astrometry.priors import load_priors
+        from zenith_astrometry.priors import load_priors, refuse_tiltmeter
 
-        pr = load_priors(args.prior, scale=args.prior_scale, pixel_um=args.pixel_um)
+        pr = refuse_tiltmeter(load_priors(args.prior, scale=args.prior_scale,
+                                          pixel_um=args.pixel_um))
         priors = pr["priors"]
         parity = parity if parity is not None else pr["parity"]
         sense = sense if sense is not None else pr["sense"]
