@@ -81,6 +81,7 @@ def _failing_argv(name, tmp_path):
                      "--workers", "0"],
         "calibrate-tilt": ["calibrate-tilt", str(bad_table)],
         "watch": ["watch", str(tmp_path / "no-such-folder"), "--out", out],
+        "resolve": ["resolve", str(tmp_path / "no-such-folder"), "--out", out],
     }[name]
 
 

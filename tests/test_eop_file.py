@@ -12,30 +12,13 @@ import pytest
 from astropy import units as u
 from astropy.coordinates import EarthLocation
 from astropy.time import Time
+from helpers import bumped_finals as _bumped_finals
 
 from zenith_astrometry import apparent
 from zenith_astrometry.exceptions import InputError
 
 T = Time("2024-03-01T20:00:00", scale="utc")
 SITE = EarthLocation.from_geodetic(108 * u.deg, 33 * u.deg, 400 * u.m)
-
-
-def _bumped_finals(path, dut=0.1, mjd=(60300, 60450)):
-    import astropy_iers_data
-
-    with open(astropy_iers_data.IERS_A_FILE) as fh:
-        lines = fh.read().splitlines()
-
-    def bump(ln):
-        if not (mjd[0] <= float(ln[7:15]) <= mjd[1]):
-            return ln
-        ln = ln[:58] + f"{float(ln[58:68]) + dut:10.7f}" + ln[68:]          # Bulletin A
-        if ln[154:165].strip():
-            ln = ln[:154] + f"{float(ln[154:165]) + dut:11.7f}" + ln[165:]  # Bulletin B
-        return ln
-
-    path.write_text("\n".join(bump(ln) for ln in lines) + "\n")
-    return path
 
 
 def test_user_file_moves_ut1_and_longitudes(tmp_path):

@@ -53,7 +53,9 @@ def test_reduce_cycle_end_to_end(sim, capsys, caplog):
     deliverables = ["dov.csv", "dov.geojson", "report.html"]    # docs/deliverables.md
     assert sorted(os.listdir(out)) == sorted([".zenith-run.json", "fix.json", "fix_per_frame.png",
                                               "residuals.png", *quality, *frames_out,
-                                              *deliverables])
+                                              *deliverables, "stars"])
+    # one stored star table per fitted frame (zenith_astrometry.starcache, `resolve`)
+    assert sorted(os.listdir(out / "stars")) == [f"frame_{k:02d}.ecsv" for k in (0, 2, 4, 6)]
     st, tr = doc["station"], sim["truth"]["station"]
     assert abs(st["lat_deg"] - tr["lat_deg"]) * 3600 < 4 * st["sigma_lat_arcsec"]
     cphi = math.cos(math.radians(tr["lat_deg"]))

@@ -79,11 +79,25 @@ def load_eop_file(path):
     """
     import os
 
-    from astropy.utils import iers
-
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise InputError(f"no such Earth-orientation file: {path}")
+    st = os.stat(path)
+    key = (os.path.abspath(path), st.st_mtime_ns, st.st_size)
+    if key not in _EOP_FILES:       # read once per process (and again when it changed)
+        if len(_EOP_FILES) > 4:
+            _EOP_FILES.clear()
+        _EOP_FILES[key] = _read_eop_file(path)
+    return _EOP_FILES[key]
+
+
+#: the user's IERS files read so far: (path, mtime, size) → table
+_EOP_FILES: dict = {}
+
+
+def _read_eop_file(path):
+    from astropy.utils import iers
+
     errors = []
     for cls in (iers.IERS_A, iers.IERS_B):
         try:

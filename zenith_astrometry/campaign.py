@@ -603,7 +603,7 @@ def expected_bytes(cycles: list[Cycle]) -> int:
 def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
                  scheduler: str | None = None, progress: bool = True,
                  options: dict | None = None, overwrite: bool = False,
-                 dashboard: str | None = None, skipped_files=None) -> dict:
+                 dashboard: str | None = None, skipped_files=None, extract=None) -> dict:
     """Reduce the cycles of a campaign and write the per-cycle table and plot.
 
     Parameters
@@ -625,6 +625,11 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         ``"none"``: no dashboard).
     skipped_files : frames left out before grouping (:func:`scan_frames`), reported in the
         summary.
+    extract : the per-frame task: called as ``extract(path, options)``, it returns the
+        triple (path, FrameStars or None, reason); default: the chain's
+        :func:`~zenith_astrometry.chain.reduce_frame`. The re-solve of stored star tables
+        (:func:`zenith_astrometry.starcache.resolve`) gives its own (picklable for Dask
+        workers).
 
     Returns
     -------
@@ -636,13 +641,14 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
     with atomic.output_folder(out_dir, overwrite=overwrite, owner="campaign",
                               expected_bytes=expected_bytes(cycles), inputs=files) as tx:
         summary = _run(cycles, files, str(tx.path), workers, scheduler, progress, options,
-                       dashboard, tx)
+                       dashboard, tx, extract or _extract_safely)
         summary["skipped_files"] = list(skipped_files or [])
         _write_json(os.path.join(tx.path, "campaign.json"), summary)
     return summary
 
 
-def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboard, tx):
+def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboard, tx,
+         extract):
     t0 = _time.perf_counter()
     records: list[dict] = []
     startup = 0.0
@@ -651,7 +657,7 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
         with _progress(len(files) + len(cycles), "campaign", progress) as bar:
             extracted = {}
             for f in files:
-                extracted[f] = _extract_safely(f, options)
+                extracted[f] = extract(f, options)
                 tx.checkpoint("extract")
                 bar.update(1)
             for c in cycles:
@@ -668,7 +674,7 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
         try:
             n_workers = len(client.scheduler_info().get("workers", {}))
             log.info("campaign on %s with %d workers", mode, n_workers)
-            ext = {f: client.submit(_extract_safely, f, options, key=f"extract-{i}-{f}",
+            ext = {f: client.submit(extract, f, options, key=f"extract-{i}-{f}",
                                     pure=False)
                    for i, f in enumerate(files)}
             solves = {client.submit(_solve_safely, c, [ext[f] for f in c.files], out_dir,

@@ -122,6 +122,12 @@ class ChainOptions:
     inputs : :class:`zenith_astrometry.ancillary.FrameInputs` — the station register, a GNSS
         event log, a tiltmeter series (docs/deliverables.md) — applied to every frame right
         after it is read (the register's coordinates win over the header's).
+    eop : a user's IERS Earth-orientation file (finals2000A or EOP C04; ``--eop FILE``,
+        offline): UT1−UTC and polar motion of every apparent place, WCS and provenance
+        (:class:`zenith_astrometry.apparent.use_eop_file`); None: astropy's bundled table.
+    star_tables : write each frame's star table (``stars/<stem>.ecsv``,
+        :mod:`zenith_astrometry.starcache`) with a cycle's outputs, for ``resolve``.
+    annotated : write the annotated copies of the frames (``<stem>.fits``).
     """
 
     instrument: dict = field(default_factory=dict)
@@ -150,11 +156,19 @@ class ChainOptions:
     overwrite: bool = False
     config_path: str | None = None
     inputs: object = None
+    eop: str | None = None
+    star_tables: bool = True
+    annotated: bool = True
 
     def __post_init__(self):
         from zenith_astrometry.frames import load_instrument
 
         self.instrument = load_instrument(self.instrument or None)
+        if self.eop is not None:
+            from zenith_astrometry.apparent import load_eop_file
+
+            self.eop = os.path.abspath(os.fspath(self.eop))
+            load_eop_file(self.eop)       # checked (and read) before any frame
         self.exclude_flags = tuple(self.exclude_flags or ())
         if self.exclude_flags:
             from zenith_astrometry.extraction import FLAGS
@@ -223,6 +237,14 @@ def _read_toml(config) -> dict:
         raise InputError(f"config file {config} is a folder") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"config file {config} is not valid TOML: {exc}") from None
+
+
+def eop_context(options):
+    """The context of a chain step: the options' IERS file (``eop``) in use inside it
+    (:class:`zenith_astrometry.apparent.use_eop_file`; nothing changes without one)."""
+    from zenith_astrometry.apparent import use_eop_file
+
+    return use_eop_file(getattr(options, "eop", None))
 
 
 def as_options(options) -> ChainOptions:
@@ -297,6 +319,10 @@ class FrameStars:
     instrument: dict = field(default_factory=dict)
     station: object = None     # the register's Station (zenith_astrometry.stations) or None
     excluded: dict = field(default_factory=dict)   # stars left out of the fit, by flag
+    #: the catalogue rows of ``identified`` (same order): what a stored star table keeps
+    catalog_rows: object = None
+    #: the notes of reading and identification (before the star and refraction policies)
+    frame_notes: list = field(default_factory=list)
 
     @property
     def name(self) -> str:
@@ -658,9 +684,15 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
     SolveError : too few stars detected or identified.
     CatalogError : no catalogue.
     """
-    from zenith_astrometry import apparent
-
     opts = as_options(options)
+    with eop_context(opts):
+        return _reduce_frame(frame, opts, key=key, sources=sources, one_based=one_based,
+                             header=header, name=name, radec=radec,
+                             scale_arcsec=scale_arcsec, keep_data=keep_data, **overrides)
+
+
+def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, scale_arcsec,
+                  keep_data, **overrides) -> FrameStars:
     fd = load_frame(frame, opts, header=header, name=name, **overrides)
     station = None
     if opts.inputs is not None:
@@ -682,41 +714,66 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
     start = _identification_start(fd, opts, radec, scale_arcsec)
     ident = _identify(fd, det, opts, start)
     notes += list(ident.notes)
-    identified, st, n_excluded, more, by_reason = _usable_stars(ident.stars,
-                                                                 opts.exclude_flags)
-    notes += more
-    n_matched = len(identified)
-    if len(st) < MIN_STARS:
-        raise SolveError(f"{path}: only {len(st)} usable star(s) identified "
-                         f"({n_matched} matched, {n_excluded} flagged)")
-    cat = ident.catalog
-    sub = cat[np.asarray(st["catalog_row"], int)]
-    refr, refr_source = refraction_for(fd, opts.refraction)
-    app = apparent.apparent_places(sub, fd.site, fd.time, frame=opts.apparent_frame,
-                                   refraction=refr)
-    key = key or frame_key(path)
-    sig, note = _star_sigma(st)
-    if note:
-        notes.append(note)
-    t = _star_table(st, sub, app, fd, key, sig)
-    shape = tuple(int(v) for v in fd.shape)
+    ident_doc = {"start": ident.start, "n_reference": int(ident.n_reference),
+                 "rms_px": float(ident.rms_px), "n_unmatched": int(ident.n_unmatched),
+                 "n_ambiguous": int(ident.n_ambiguous),
+                 "decision": dict(getattr(ident, "decision", {}) or {})}
+    fs = frame_places(fd, ident.stars, ident.catalog, opts, key=key or frame_key(path),
+                      shape=tuple(int(v) for v in fd.shape), notes=notes, detections=det,
+                      source=src, identification=ident_doc, station=station)
     if keep_data is None:
         keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
     if not keep_data:
         fd.data = np.empty((0, 0), dtype=np.float32)
         fd.saturated = None
-    ident_doc = {"start": ident.start, "n_reference": int(ident.n_reference),
-                 "rms_px": float(ident.rms_px), "n_unmatched": int(ident.n_unmatched),
-                 "n_ambiguous": int(ident.n_ambiguous),
-                 "decision": dict(getattr(ident, "decision", {}) or {})}
+    return fs
+
+
+def frame_places(fd, stars, catalog, options, *, key, shape, notes=(), detections=None,
+                 source="extraction", identification=None, station=None,
+                 n_detected=None) -> FrameStars:
+    """The per-frame part after identification: the flagged-star policy, the refraction
+    policy, the apparent places at mid-exposure and the solver's star table.
+
+    ``stars``: identified detections (``catalog_row`` into ``catalog``, ``flags``,
+    ``x``, ``y``, ``sigma_x``, ``sigma_y``, …; rows with ``catalog_row`` < 0 are not
+    identified). :func:`reduce_frame` calls it after identification; a stored star table
+    (:mod:`zenith_astrometry.starcache`) comes back through it without pixels.
+    """
+    from zenith_astrometry import apparent
+
+    opts = as_options(options)
+    path = str(fd.path)
+    notes = list(notes)
+    frame_notes = list(notes)
+    identified, st, n_excluded, more, by_reason = _usable_stars(stars, opts.exclude_flags)
+    notes += more
+    n_matched = len(identified)
+    if len(st) < MIN_STARS:
+        raise SolveError(f"{path}: only {len(st)} usable star(s) identified "
+                         f"({n_matched} matched, {n_excluded} flagged)")
+    cat = catalog
+    sub = cat[np.asarray(st["catalog_row"], int)]
+    refr, refr_source = refraction_for(fd, opts.refraction)
+    with eop_context(opts):
+        app = apparent.apparent_places(sub, fd.site, fd.time, frame=opts.apparent_frame,
+                                       refraction=refr)
+    sig, note = _star_sigma(st)
+    if note:
+        notes.append(note)
+    t = _star_table(st, sub, app, fd, key, sig)
+    det = detections if detections is not None else identified
     return FrameStars(path=path, key=key, stars=t, frame=fd, detections=det,
-                      identified=identified, shape=shape, refraction=refr,
-                      refraction_source=refr_source, n_detected=len(det),
+                      identified=identified, shape=tuple(shape), refraction=refr,
+                      refraction_source=refr_source,
+                      n_detected=len(det) if n_detected is None else int(n_detected),
                       n_matched=n_matched, n_excluded=n_excluded,
                       catalog_meta={k: cat.meta.get(k) for k in ("source", "release", "epoch")},
-                      apparent_meta=dict(app.meta), identification=ident_doc, notes=notes,
-                      source=src, instrument=opts.instrument, station=station,
-                      excluded=by_reason)
+                      apparent_meta=dict(app.meta), identification=dict(identification or {}),
+                      notes=notes, source=source, instrument=opts.instrument, station=station,
+                      excluded=by_reason,
+                      catalog_rows=cat[np.asarray(identified["catalog_row"], int)],
+                      frame_notes=frame_notes)
 
 
 def _reduce_job(job):
@@ -862,6 +919,9 @@ class FrameResult:
     def wcs(self):
         from zenith_astrometry.wcs import CameraWCS
 
+        # the WCS converts with the Earth orientation in use when it is evaluated: the
+        # options' IERS file while the chain uses it; an API user evaluating it later
+        # enters ``apparent.use_eop_file`` for the same values
         return CameraWCS(self.model, self.frame_state, site=self.site, time=self.time,
                          refraction=self.refraction)
 
@@ -871,8 +931,10 @@ class FrameResult:
         from zenith_astrometry.wcs import tan_sip_header
 
         order = self.cycle.options.sip_order if self.cycle is not None else 3
-        approx = tan_sip_header(self.model, self.frame_state, order=order, site=self.site,
-                                time=self.time, refraction=self.refraction)
+        with eop_context(self.cycle.options if self.cycle is not None else None):
+            approx = tan_sip_header(self.model, self.frame_state, order=order,
+                                    site=self.site, time=self.time,
+                                    refraction=self.refraction)
         observation_keywords(approx.header, self.prepared.frame)
         return approx
 
@@ -1056,12 +1118,17 @@ def solve_cycle(frames, options=None, *, skipped=()) -> CycleResult:
     Frames that cannot be fitted on their own (``options.screen``) are skipped with the
     reason. Raises SolveError when no frame remains.
     """
+    opts = as_options(options)
+    with eop_context(opts):
+        return _solve_cycle(frames, opts, skipped)
+
+
+def _solve_cycle(frames, opts, skipped) -> CycleResult:
     from astropy.table import vstack
 
     from zenith_astrometry.solver import fit_cycle
     from zenith_astrometry.tiltcal import budget_table
 
-    opts = as_options(options)
     skipped = list(skipped)
     frames = _unique_keys(list(frames))
     if not frames:
@@ -1134,10 +1201,17 @@ def _provenance(frames, opts) -> dict:
 
     c0, a0 = frames[0].catalog_meta, frames[0].apparent_meta
     iers = iers_version()
+    eop = []
+    for fs in frames:       # the Earth-orientation values each frame's places used
+        e = fs.apparent_meta.get("iers") or {}
+        eop.append({"frame": fs.key, "ut1_utc_s": e.get("ut1_utc"), "xp_arcsec": e.get("xp"),
+                    "yp_arcsec": e.get("yp"), "status": e.get("status"),
+                    "table": e.get("package")})
     return {
         "catalog_source": c0.get("source"), "catalog_release": c0.get("release"),
         "catalog_epoch": c0.get("epoch"),
         "iers_table_version": f"{iers.get('package')}; {iers.get('table')}", "iers": iers,
+        "eop_file": opts.eop, "eop": eop,
         "apparent_frame": a0.get("frame"), "config": opts.config_path,
         "refraction_sources": sorted({fs.refraction_source for fs in frames}),
     }
@@ -1239,14 +1313,21 @@ def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) ->
     Per frame ``<stem>.fits`` (a copy of the input with the TAN-SIP WCS of the model —
     refraction and aberration undone —, the ``ZA_`` keywords, ``ZA_STARS`` and ``ZA_TAN``;
     the input is never modified), and with ``sidecars`` ``<stem>.head`` (SCAMP-style TPV)
-    and ``<stem>.wcs`` (astrometry.net-style TAN-SIP); per cycle ``fix.json`` and, with
+    and ``<stem>.wcs`` (astrometry.net-style TAN-SIP), with ``star_tables``
+    ``stars/<stem>.ecsv`` (the frame's identified stars and everything a re-solve needs,
+    :mod:`zenith_astrometry.starcache`); per cycle ``fix.json`` and, with
     ``plots``, ``residuals.png`` and ``fix_per_frame.png``. Every file is written
     atomically; on an error the files of this call are removed again.
     """
+    opts = as_options(options) if options is not None else result.options
+    with eop_context(opts):
+        return _write_cycle(result, out_dir, opts, fix_json)
+
+
+def _write_cycle(result, out_dir, opts, fix_json) -> list[str]:
     from zenith_astrometry import annotate, atomic
     from zenith_astrometry import sidecars as sc
 
-    opts = as_options(options) if options is not None else result.options
     fix_json = opts.fix_json if fix_json is None else fix_json
     out_dir = os.path.abspath(out_dir)
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
@@ -1266,17 +1347,24 @@ def write_cycle(result: CycleResult, out_dir, options=None, *, fix_json=None) ->
             target = os.path.join(out_dir, stem + ".fits")
             src = fs.path if (os.path.exists(fs.path) and _is_fits_path(fs.path)) else None
             data = header = None
-            if src is None:
+            if opts.annotated and src is None:
                 if fd.data is None or fd.data.size == 0:
                     raise InputError(f"{fs.path}: the pixel data were dropped; cannot annotate")
                 data, header = fd.data, fd.header
-            annotate.annotate_frame(src, target, result.solution, fr.key, tan=result.tan,
-                                    site=fd.site, time=fd.time, sip_order=opts.sip_order,
-                                    provenance=result.provenance, data=data, header=header,
-                                    refraction=fr.refraction, approx=fr.sip, frame=fd,
-                                    refraction_source=fs.refraction_source)
-            written.append(target)
-            outputs[fr.key] = target
+            if opts.annotated:
+                annotate.annotate_frame(src, target, result.solution, fr.key, tan=result.tan,
+                                        site=fd.site, time=fd.time, sip_order=opts.sip_order,
+                                        provenance=result.provenance, data=data,
+                                        header=header, refraction=fr.refraction,
+                                        approx=fr.sip, frame=fd,
+                                        refraction_source=fs.refraction_source)
+                written.append(target)
+                outputs[fr.key] = target
+            if opts.star_tables:
+                from zenith_astrometry import starcache
+
+                written.append(starcache.write_frame_table(
+                    fs, out_dir, opts, position=result.frames.index(fr)))
             if opts.sidecars:
                 h, w = fr.model.height, fr.model.width
                 tpv = sc.tpv_header(fr.model, fr.frame_state, order=opts.tpv_order,
@@ -1410,7 +1498,8 @@ def annotate_frames(frames, out_dir, options=None, *, sources=None, one_based=No
             try:
                 result = solve_cycle(group, opts)
                 write_cycle(result, folder, opts.but(fix_json=cycle,
-                                                     plots=opts.plots and cycle))
+                                                     plots=opts.plots and cycle,
+                                                     star_tables=opts.star_tables and cycle))
             except ZenithError as exc:
                 for fs in group:
                     log.warning("%s skipped: %s", fs.path, exc)

@@ -60,7 +60,7 @@ def frame_stars(path, cfg=None, *, key=None, catalog=None, **kwargs):
 
 def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
                  write=True, workers=None, overwrite=False, options=None,
-                 inputs=None) -> ReduceResult:
+                 inputs=None, eop=None) -> ReduceResult:
     """Reduce a cycle of frames through the one chain.
 
     Parameters
@@ -75,6 +75,7 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
     options : ready :class:`~zenith_astrometry.chain.ChainOptions` (instead of ``config``).
     inputs : :class:`zenith_astrometry.ancillary.FrameInputs` (station register, GNSS event
         log, tilt series; docs/deliverables.md), applied to every frame as it is read.
+    eop : a user's IERS Earth-orientation file (``--eop``; ``ChainOptions.eop``).
 
     Raises
     ------
@@ -83,7 +84,8 @@ def reduce_cycle(paths, out_dir, config=None, *, catalog=None, progress=True,
     """
     opts = options or chain.ChainOptions.from_config(config, catalog=catalog,
                                                      progress=progress, workers=workers,
-                                                     overwrite=overwrite, inputs=inputs)
+                                                     overwrite=overwrite, inputs=inputs,
+                                                     eop=eop)
     paths = [os.fspath(p) for p in paths]
     res = chain.reduce_cycle(paths, out_dir if write else None, opts, write=write)
     doc = chain.outputs_document(res) if write else res.document()

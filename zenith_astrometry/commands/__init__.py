@@ -37,6 +37,15 @@ def add_frame_input_arguments(parser) -> None:
                         "interpolated to each frame's mid-exposure")
 
 
+def add_eop_argument(parser) -> None:
+    """``--eop FILE``: a user's IERS Earth-orientation file for every reducing command
+    (``ChainOptions.eop``; docs/apparent-places.md)."""
+    parser.add_argument("--eop", metavar="FILE",
+                        help="IERS Earth-orientation file (finals2000A / Bulletin A or EOP "
+                        "C04 / Bulletin B; offline) for UT1-UTC and polar motion instead of "
+                        "astropy's bundled table; named with its values in fix.json")
+
+
 def frame_inputs(args):
     """The :class:`zenith_astrometry.ancillary.FrameInputs` of the parsed arguments, or
     None when none is given."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import sys
 
-from zenith_astrometry.commands import emit_json, progress
+from zenith_astrometry.commands import add_eop_argument, emit_json, progress
 from zenith_astrometry.exceptions import InputError
 
 log = logging.getLogger(__name__)
@@ -37,6 +37,7 @@ def add_arguments(parser):
                         help="TAN-SIP order of the written WCS and .wcs sidecar (default 3)")
     parser.add_argument("--tpv-order", type=int, default=3, metavar="N",
                         help="TPV polynomial order of the .head sidecar (default 3)")
+    add_eop_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
@@ -65,7 +66,8 @@ def run(args) -> int:
     opts = chain.ChainOptions.from_config(args.config, radec=_radec(args.radec),
                                           scale_arcsec=args.scale, sip_order=args.sip_order,
                                           tpv_order=args.tpv_order, progress=progress(args),
-                                          overwrite=args.overwrite, workers=args.workers)
+                                          overwrite=args.overwrite, workers=args.workers,
+                                          eop=args.eop)
     doc = chain.annotate_frames(args.frames, args.out, opts, sources=args.sources,
                                 cycle=args.cycle)
     frames_out, skipped = doc["frames"], doc["skipped"]

@@ -14,6 +14,7 @@ import os
 import sys
 
 from zenith_astrometry.commands import (
+    add_eop_argument,
     add_frame_input_arguments,
     emit_json,
     frame_inputs,
@@ -43,6 +44,7 @@ def add_arguments(parser):
                              "(default: 5 x the median gap, at least 60 s)")
     parser.add_argument("--config", metavar="FILE", help="instrument TOML file")
     add_frame_input_arguments(parser)
+    add_eop_argument(parser)
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
                              "end)")
@@ -78,7 +80,8 @@ def run(args) -> int:
                  "; " + "; ".join(c.notes) if c.notes else "")
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     inputs = frame_inputs(args)
-    options = {"prepare": {"instrument": args.config, "keep_data": False, "inputs": inputs}}
+    options = {"prepare": {"instrument": args.config, "keep_data": False, "inputs": inputs,
+                           "eop": args.eop}}
     summary = campaign.run_campaign(cycles, args.out, workers=workers,
                                     scheduler=args.scheduler, progress=progress(args),
                                     options=options, overwrite=args.overwrite,

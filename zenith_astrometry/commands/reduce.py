@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 
-from zenith_astrometry.commands import add_frame_input_arguments
+from zenith_astrometry.commands import add_eop_argument, add_frame_input_arguments
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +26,7 @@ def add_arguments(parser) -> None:
                         help="catalogue-star table (ECSV/FITS, docs/architecture.md) to use "
                         "instead of the catalogue store")
     add_frame_input_arguments(parser)
+    add_eop_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
@@ -51,7 +52,7 @@ def run(args) -> int:
     inputs = frame_inputs(args)
     res = reduce_cycle(args.frames, args.out, args.config, catalog=cat,
                        progress=progress(args), workers=args.workers,
-                       overwrite=args.overwrite, inputs=inputs)
+                       overwrite=args.overwrite, inputs=inputs, eop=args.eop)
     doc = res.doc
     if args.json:
         emit_json(doc)

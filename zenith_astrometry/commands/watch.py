@@ -12,7 +12,7 @@ them. Progress and the running fix go to stderr; --json prints the final fix.jso
 
 from __future__ import annotations
 
-from zenith_astrometry.commands import add_frame_input_arguments
+from zenith_astrometry.commands import add_eop_argument, add_frame_input_arguments
 
 
 def add_arguments(parser) -> None:
@@ -38,6 +38,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--catalog", metavar="TABLE",
                         help="catalogue-star table (ECSV/FITS) instead of the catalogue store")
     add_frame_input_arguments(parser)
+    add_eop_argument(parser)
     parser.add_argument("--json", action="store_true",
                         help="print the final fix.json document on stdout")
 
@@ -60,7 +61,8 @@ def run(args) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be ≥ 0, not {v}")
     cat = read_catalog_table(args.catalog)
     inputs = frame_inputs(args)
-    opts = ChainOptions.from_config(args.config, catalog=cat, workers=1, inputs=inputs)
+    opts = ChainOptions.from_config(args.config, catalog=cat, workers=1, inputs=inputs,
+                                    eop=args.eop)
     res = watch(args.folder, args.out, opts, target_sigma_arcsec=args.target_sigma,
                 max_frames=args.max_frames, idle_timeout_s=args.idle_timeout,
                 poll_s=args.poll, stable_s=args.stable, stop_at_target=args.stop_at_target)

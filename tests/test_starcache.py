@@ -1,0 +1,158 @@
+"""Stored star tables and `resolve`: a cycle solved again without pixels.
+
+Same options: the very same fix (bit for bit). A user's IERS file with UT1−UTC raised by
+0.1 s: the Earth rotation angle at each frame's instant is larger by ΔERA (erfa.era00 at
+UT1 + 0.1 s minus at UT1 ≈ 0.1 s × 15.041″/s), every apparent Earth-fixed longitude smaller
+by ΔERA, so the fitted Λ moves by −ΔERA and Φ stays; and `reduce --eop` of the frames gives
+what `resolve --eop` of their tables gives.
+"""
+
+import glob
+import json
+import math
+import os
+import shutil
+
+import erfa
+import numpy as np
+import pytest
+from astropy.time import Time
+from helpers import bumped_finals
+
+from zenith_astrometry import starcache, validate
+from zenith_astrometry.cli import main
+from zenith_astrometry.simulate import scenario, simulate_cycle, synthetic_star_field
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """Four frames (0°, 90°, 180°, 270°) of a small paper-like cycle, reduced once."""
+    root = tmp_path_factory.mktemp("cache")
+    sc = scenario("paper", size=400, keep="scale", positions=8, direction="cw")
+    cat = synthetic_star_field(sc, seed=1, density_deg2=1500, mag_min=7)
+    simulate_cycle(sc, str(root / "frames"), seed=3, stars=cat, workers=1, progress=False)
+    frames = sorted(glob.glob(str(root / "frames" / "frame_*.fits")))[0:7:2]
+    cat_path = str(root / "cat.ecsv")
+    cat.write(cat_path)
+    out = root / "out"
+    assert main(["reduce", *frames, "--out", str(out), "--catalog", cat_path, "--workers", "1",
+                 "--no-progress", "-q"]) == 0
+    eop = bumped_finals(root / "finals2000A.all", dut=0.1, mjd=(60800, 60950))
+    return {"root": root, "frames": frames, "catalog": cat_path, "out": out, "eop": eop,
+            "fix": json.loads((out / "fix.json").read_text())}
+
+
+def _resolve(argv, capsys):
+    assert main(["resolve", *argv, "--no-progress", "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_the_tables_hold_what_a_solve_needs(run):
+    paths = starcache.table_paths(run["out"])
+    assert [os.path.basename(p) for p in paths] == [f"frame_{k:02d}.ecsv" for k in (0, 2, 4, 6)]
+    t = starcache.read_frame_table(paths[1])
+    fr = t.meta["frame"]
+    assert fr["file"] == os.path.abspath(run["frames"][1]) and fr["position"] == 1
+    assert fr["sha256"] == validate.content_digest(run["frames"][1])
+    assert fr["shape"] == [400, 400] and fr["rotation_deg"] == pytest.approx(90.0)
+    # the frame's mid-exposure instant exactly as the chain used it (fix.json, to the µs)
+    used = next(f for f in run["fix"]["frames"] if f["frame"] == "frame_02.fits")
+    t_used = Time(used["time_utc"], scale="utc")
+    t_stored = Time(fr["time"]["jd1"], fr["time"]["jd2"], format="jd", scale="utc")
+    assert abs((t_stored - t_used).to_value("s")) < 1e-3
+    assert t.meta["catalog"]["epoch"] is not None and t.meta["eop"]["ut1_utc"] is not None
+    assert t["catalog_id"].dtype.kind == "U" and t["x"].unit == "pix"
+    for c in ("x", "y", "sigma_x", "sigma_y", "flags", "ra", "dec", "pmra", "pmdec",
+              "parallax", "epoch", "mag"):
+        assert c in t.colnames, c
+    # 0-based pixels of the identified stars: the fit's stars of this frame are among them
+    with open(run["out"] / "fix.json") as fh:
+        n_used = next(f["n_used"] for f in json.load(fh)["frames"]
+                      if f["frame"] == "frame_02.fits")
+    assert len(t) >= n_used >= 6
+    assert np.all((t["x"] > -0.5) & (t["x"] < 399.5) & (t["y"] > -0.5) & (t["y"] < 399.5))
+    assert t.meta["options"]["exclude_flags"] == ["saturated", "edge", "centroid", "blended"]
+
+
+def test_same_settings_give_the_same_fix(run, tmp_path, capsys):
+    doc = _resolve([str(run["out"]), "--out", str(tmp_path / "re")], capsys)
+    a, b = run["fix"]["station"], doc["station"]
+    for k in ("lat_deg", "lon_deg", "sigma_lat_arcsec", "sigma_lon_arcsec"):
+        assert a[k] == b[k], k
+    assert doc["n_stars"] == run["fix"]["n_stars"]
+    assert doc["provenance"]["resolved_from"] == str(run["out"])
+    # the originals are there unchanged: the same outputs as reduce, star tables included
+    names = set(os.listdir(tmp_path / "re"))
+    assert {"fix.json", "frame_00.fits", "frame_00.head", "frame_00.wcs", "stars",
+            "report.html", "dov.csv"} <= names
+    assert sorted(os.listdir(tmp_path / "re" / "stars")) == sorted(
+        os.listdir(run["out"] / "stars"))
+
+
+def test_a_users_iers_file_moves_the_fix_by_the_rotation_angle(run, tmp_path, capsys):
+    doc = _resolve([str(run["out"]), "--out", str(tmp_path / "re"), "--eop", str(run["eop"]),
+                    "--no-annotate"], capsys)
+    # the expected shift from erfa's Earth rotation angle directly, per frame, meaned
+    dera = []
+    for e0, e1, f in zip(run["fix"]["provenance"]["eop"], doc["provenance"]["eop"],
+                         doc["frames"], strict=True):
+        assert e1["ut1_utc_s"] - e0["ut1_utc_s"] == pytest.approx(0.1, abs=1e-7)
+        utc = Time(f["time_utc"], scale="utc")
+        u0 = erfa.utcut1(utc.jd1, utc.jd2, e0["ut1_utc_s"])
+        u1 = erfa.utcut1(utc.jd1, utc.jd2, e1["ut1_utc_s"])
+        dera.append(math.degrees(erfa.era00(*u1) - erfa.era00(*u0)) * 3600)
+    dera = float(np.mean(dera))
+    assert dera == pytest.approx(0.1 * 15.0411, abs=1e-3)
+    a, b = run["fix"]["station"], doc["station"]
+    dlon = (b["lon_deg"] - a["lon_deg"]) * 3600
+    dlat = (b["lat_deg"] - a["lat_deg"]) * 3600
+    # a rigid turn of every direction about the pole: 1.5″ in Λ; what differs is the
+    # refraction of a field shifted by 1.5″ (≈ 58″·1.5″/206265″ ≈ 0.4 mas)
+    assert dlon == pytest.approx(-dera, abs=0.005)
+    assert abs(dlat) < 0.005
+    assert b["sigma_lat_arcsec"] == pytest.approx(a["sigma_lat_arcsec"], rel=0.01)
+    prov = doc["provenance"]
+    assert prov["eop_file"] == str(run["eop"])
+    assert "user file" in prov["iers_table_version"] and str(run["eop"]) in \
+        prov["iers_table_version"]
+    assert "frame_00.fits" not in os.listdir(tmp_path / "re")       # --no-annotate
+    # reduce --eop over the frames gives what resolve --eop over their tables gives
+    assert main(["reduce", *run["frames"], "--out", str(tmp_path / "red"), "--catalog",
+                 run["catalog"], "--eop", str(run["eop"]), "--workers", "1", "--no-progress",
+                 "-q"]) == 0
+    red = json.loads((tmp_path / "red" / "fix.json").read_text())
+    for k in ("lat_deg", "lon_deg", "sigma_lat_arcsec", "sigma_lon_arcsec"):
+        assert red["station"][k] == b[k], k
+    assert red["provenance"]["eop_file"] == str(run["eop"])
+
+
+def test_other_solver_options_and_bad_inputs(run, tmp_path, capsys):
+    doc = _resolve([str(run["out"]), "--out", str(tmp_path / "re"), "--solver",
+                    "fix_pivot=true", "--no-annotate"], capsys)
+    assert doc["n_frames"] == 4
+    # a solver key that does not exist, a folder without tables: one line, exit 2
+    assert main(["resolve", str(run["out"]), "--out", str(tmp_path / "x"), "--solver",
+                 "no_such_key=1"]) == 2
+    assert "no_such_key" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["resolve", str(empty), "--out", str(tmp_path / "y")]) == 2
+    assert "no stored star tables" in capsys.readouterr().err
+    # the stored run's folder is never the output
+    assert main(["resolve", str(run["out"]), "--out", str(run["out"] / "inner")]) == 2
+    assert "must not be" in capsys.readouterr().err
+    assert main(["resolve", str(run["out"]), "--out", str(tmp_path / "z"),
+                 "--eop", str(tmp_path / "missing.all")]) == 2
+    assert "no such Earth-orientation file" in capsys.readouterr().err
+    # a frame that changed since its stars were stored (its digest in a copy of the run):
+    # no annotated copies by default (noted), an error when they are required
+    copy = tmp_path / "copy"
+    shutil.copytree(run["out"], copy)
+    p = copy / "stars" / "frame_04.ecsv"
+    p.write_text(p.read_text().replace(validate.content_digest(run["frames"][2]), "ab" * 32))
+    doc = _resolve([str(copy), "--out", str(tmp_path / "w")], capsys)
+    assert any("frame_04.fits changed" in n for n in doc["notes"])
+    assert "frame_00.fits" not in os.listdir(tmp_path / "w")
+    assert doc["station"]["lat_deg"] == run["fix"]["station"]["lat_deg"]
+    assert main(["resolve", str(copy), "--out", str(tmp_path / "v"), "--annotate"]) == 2
+    assert "changed since" in capsys.readouterr().err
