@@ -82,6 +82,7 @@ def _failing_argv(name, tmp_path):
         "calibrate-tilt": ["calibrate-tilt", str(bad_table)],
         "watch": ["watch", str(tmp_path / "no-such-folder"), "--out", out],
         "resolve": ["resolve", str(tmp_path / "no-such-folder"), "--out", out],
+        "combine": ["combine", str(tmp_path / "no-such-folder")],
     }[name]
 
 

@@ -35,8 +35,11 @@ def run(tmp_path_factory):
     cat_path = str(root / "cat.ecsv")
     cat.write(cat_path)
     out = root / "out"
+    # no plots and no TAN comparison (the resolves take them from the stored options): fast
+    cfg = root / "instrument.toml"
+    cfg.write_text("[reduce]\nplots = false\ntan = false\n")
     assert main(["reduce", *frames, "--out", str(out), "--catalog", cat_path, "--workers", "1",
-                 "--no-progress", "-q"]) == 0
+                 "--config", str(cfg), "--no-progress", "-q"]) == 0
     eop = bumped_finals(root / "finals2000A.all", dut=0.1, mjd=(60800, 60950))
     return {"root": root, "frames": frames, "catalog": cat_path, "out": out, "eop": eop,
             "fix": json.loads((out / "fix.json").read_text())}
@@ -85,6 +88,7 @@ def test_same_settings_give_the_same_fix(run, tmp_path, capsys):
     names = set(os.listdir(tmp_path / "re"))
     assert {"fix.json", "frame_00.fits", "frame_00.head", "frame_00.wcs", "stars",
             "report.html", "dov.csv"} <= names
+    assert "residuals.png" not in names and doc["tan_fix"] is None   # the stored options
     assert sorted(os.listdir(tmp_path / "re" / "stars")) == sorted(
         os.listdir(run["out"] / "stars"))
 
@@ -119,7 +123,7 @@ def test_a_users_iers_file_moves_the_fix_by_the_rotation_angle(run, tmp_path, ca
     # reduce --eop over the frames gives what resolve --eop over their tables gives
     assert main(["reduce", *run["frames"], "--out", str(tmp_path / "red"), "--catalog",
                  run["catalog"], "--eop", str(run["eop"]), "--workers", "1", "--no-progress",
-                 "-q"]) == 0
+                 "--config", str(run["root"] / "instrument.toml"), "-q"]) == 0
     red = json.loads((tmp_path / "red" / "fix.json").read_text())
     for k in ("lat_deg", "lon_deg", "sigma_lat_arcsec", "sigma_lon_arcsec"):
         assert red["station"][k] == b[k], k
@@ -156,3 +160,53 @@ def test_other_solver_options_and_bad_inputs(run, tmp_path, capsys):
     assert doc["station"]["lat_deg"] == run["fix"]["station"]["lat_deg"]
     assert main(["resolve", str(copy), "--out", str(tmp_path / "v"), "--annotate"]) == 2
     assert "changed since" in capsys.readouterr().err
+
+
+def test_a_campaign_its_night_means_and_its_resolve(tmp_path, capsys):
+    """Two cycles of one night through `campaign` (serial): night means written beside the
+    cycles; `resolve` of the campaign folder with the bumped IERS file moves every cycle's
+    Λ by −ΔERA (the same settings giving the same fix: the cycle tests above)."""
+    pytest.importorskip("dask.distributed", reason="the `dask` extra is not installed")
+    from helpers import need_catalogue
+
+    from zenith_astrometry import campaign, simulate
+
+    need_catalogue()
+    folder = tmp_path / "frames"
+    for k, start in enumerate(["2025-07-15T20:00:00", "2025-07-15T20:10:00"]):
+        sc = simulate.scenario("two-position", size=256, mag_limit=9.0, start_utc=start)
+        simulate.simulate_cycle(sc, str(folder), seed=10 + k, workers=1, progress=False,
+                                prefix=f"c{k}")
+    files = campaign.find_frames([folder])
+    cycles = campaign.group_cycles([campaign.header_info(f) for f in files])
+    opts = {"prepare": {"keep_data": False, "identify_options": {"n_det": 15}},
+            "solve": {"compare_tan": False, "plots": False}}
+    out = tmp_path / "camp"
+    summ = campaign.run_campaign(cycles, str(out), workers=0, progress=False, options=opts)
+    assert summ["n_ok"] == 2
+    nights = summ["nights"]
+    assert os.path.isfile(nights["json"]) and os.path.isfile(nights["csv"])
+    (g,) = nights["means"]
+    assert g["n_cycles"] == 2 and g["night"] == "2025-07-15"
+    # the night mean is the weighted mean of the two cycles (by hand)
+    c0, c1 = summ["cycles"]
+    w = np.array([1 / c0["sigma_lat_arcsec"] ** 2, 1 / c1["sigma_lat_arcsec"] ** 2])
+    lat = (w[0] * c0["lat_deg"] + w[1] * c1["lat_deg"]) / w.sum()
+    assert g["lat_deg"] == pytest.approx(lat, abs=1e-10)
+    assert g["lat"]["sigma_internal"] == pytest.approx(1 / math.sqrt(w.sum()))
+    assert all(os.path.isfile(c["source"]) for c in g["cycles"])
+    assert json.loads((out / "campaign.json").read_text())["nights"]["csv"] == nights["csv"]
+    # solved again from the star tables with the bumped IERS file (the campaign's date is
+    # inside its range): every cycle's Λ moves by −ΔERA, Φ stays; new night means
+    eop = bumped_finals(tmp_path / "finals2000A.all", dut=0.1, mjd=(60800, 60950))
+    doc = _resolve([str(out), "--out", str(tmp_path / "re"), "--eop", str(eop)], capsys)
+    assert doc["n_ok"] == 2 and doc["resolved_from"] == str(out)
+    assert doc["nights"]["means"][0]["n_cycles"] == 2
+    for a, b in zip(summ["cycles"], doc["cycles"], strict=True):
+        utc = Time(a["time_utc"], scale="utc")
+        e0 = erfa.utcut1(utc.jd1, utc.jd2, 0.0)
+        e1 = erfa.utcut1(utc.jd1, utc.jd2, 0.1)
+        dera = math.degrees(erfa.era00(*e1) - erfa.era00(*e0)) * 3600
+        assert (b["lon_deg"] - a["lon_deg"]) * 3600 == pytest.approx(-dera, abs=0.005)
+        assert abs(b["lat_deg"] - a["lat_deg"]) * 3600 < 0.005
+        assert b["sigma_lon_arcsec"] == pytest.approx(a["sigma_lon_arcsec"], rel=0.01)

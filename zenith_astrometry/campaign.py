@@ -584,7 +584,7 @@ def prepare_cycles(cycles: list[Cycle]) -> None:
 
 #: top-level names of a campaign's output folder (no cycle folder may take them)
 RESERVED_NAMES = ("cycles.ecsv", "cycles.csv", "campaign.json", "fix_vs_time.png",
-                  atomic.MARKER)
+                  "nights.json", "nights.csv", atomic.MARKER)
 
 
 def expected_bytes(cycles: list[Cycle]) -> int:
@@ -701,6 +701,7 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
     deliverables = _deliverables(records, out_dir) if any(
         r["status"] == "ok" for r in records) else {"exchange": None, "geojson": None,
                                                     "reports": {}}
+    nights = _night_means(records, out_dir, tx)
     for r in records:
         if r.get("out_dir"):
             r["out_dir"] = tx.final_path(r["out_dir"])
@@ -727,8 +728,36 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
         "exchange": deliverables["exchange"] and tx.final_path(deliverables["exchange"]),
         "geojson": deliverables["geojson"] and tx.final_path(deliverables["geojson"]),
         "reports": {k: tx.final_path(v) for k, v in deliverables["reports"].items()},
+        "nights": nights,
         "cycles": [_cycle_json(r) for r in records],
     }
+
+
+def _night_means(records: list[dict], out_dir: str, tx) -> dict | None:
+    """The night means of the solved cycles (:func:`zenith_astrometry.combine.
+    combine_fixes` over their ``fix.json``: per station and local night Φ, Λ, ξ, η with
+    internal and external σ, and the register's reference DOV compared where the fixes
+    carry one), written as ``nights.json`` and ``nights.csv``; None without a solved
+    cycle."""
+    from zenith_astrometry import combine
+
+    fixes = [os.path.join(r["out_dir"], "fix.json") for r in records
+             if r["status"] == "ok" and r.get("out_dir")]
+    fixes = [f for f in fixes if os.path.isfile(f)]
+    if not fixes:
+        return None
+    try:
+        groups = combine.combine_fixes(fixes)
+    except ZenithError as exc:
+        log.warning("no night means: %s", exc)
+        return None
+    for g in groups:      # the cycles' fix.json where they will be
+        for c in g["cycles"]:
+            if c.get("source"):
+                c["source"] = tx.final_path(c["source"])
+    paths = combine.write_means(groups, out_dir)
+    return {"json": tx.final_path(paths["json"]), "csv": tx.final_path(paths["csv"]),
+            "means": groups}
 
 
 def _deliverables(records: list[dict], out_dir: str) -> dict:

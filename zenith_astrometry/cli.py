@@ -45,6 +45,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "campaign": ("campaign", "many cycles on dask.distributed: per-cycle fixes, table, plot"),
     "calibrate-tilt": ("calibrate_tilt", "tiltmeter scale factors and orientations from a run"),
     "watch": ("watch", "reduce frames as the camera completes them: the running fix and its σ"),
+    "combine": ("combine", "night (or station) means of cycle fixes: internal and external "
+                "σ, comparison with reference DOV"),
     "resolve": ("resolve", "solve a cycle or campaign again from its stored star tables "
                 "(other solver options, --eop final IERS values; no pixels read)"),
 }

@@ -29,7 +29,8 @@ import numpy as np
 from zenith_astrometry.camera import wrap_lon
 from zenith_astrometry.exceptions import InputError
 
-__all__ = ["combine_fixes", "load_fix", "night_of", "station_of", "weighted_mean"]
+__all__ = ["ROW_COLUMNS", "combine_fixes", "fix_files", "flat_rows", "load_fix", "night_of",
+           "register_references", "station_of", "weighted_mean", "write_means"]
 
 
 def load_fix(fix) -> dict:
@@ -77,7 +78,11 @@ def night_of(time_utc, lon_deg) -> str | None:
 
 
 def station_of(doc) -> str:
-    """A station key: geodetic coordinates to 0.001°, else the fix to 0.01°."""
+    """A station key: the station register's name (``register_station``), else the
+    geodetic coordinates to 0.001°, else the fix to 0.01°."""
+    reg = doc.get("register_station")
+    if isinstance(reg, dict) and reg.get("name"):
+        return str(reg["name"])
     dov = doc.get("dov")
     if isinstance(dov, dict) and dov.get("geodetic_lat_deg") is not None:
         return f"{dov['geodetic_lat_deg']:+.3f},{float(wrap_lon(dov['geodetic_lon_deg'])):+.3f}"
@@ -152,7 +157,10 @@ def combine_fixes(fixes, *, by: str = "night", reference=None, sigma: str = "sta
         of a station: a campaign mean of the cycles).
     reference : reference deflection of the vertical: a dict ``xi_arcsec``, ``eta_arcsec``
         (optional ``sigma_xi_arcsec``, ``sigma_eta_arcsec``, ``source``), or a dict station
-        key (:func:`station_of`) → such a dict. Needs the fixes' geodetic coordinates.
+        key (:func:`station_of`) → such a dict (:func:`register_references` makes one from
+        a station register). Needs the fixes' geodetic coordinates. Without it, a fix whose
+        ``register_station`` carries a ``reference_dov`` (``--stations`` of the reducing
+        commands) gives its station's reference.
     sigma : ``"stat"`` (each cycle's statistical σ, default) or ``"total"`` (statistical +
         systematic budget: ``sigma_*_total_arcsec``).
 
@@ -224,6 +232,8 @@ def combine_fixes(fixes, *, by: str = "night", reference=None, sigma: str = "sta
             ref = reference
             if isinstance(ref, dict) and "xi_arcsec" not in ref:
                 ref = ref.get(skey)
+            if ref is None:
+                ref = _register_reference(items)
             if ref is not None:
                 g["comparison"] = _compare(xi, eta, ref)
         elif reference is not None:
@@ -231,3 +241,186 @@ def combine_fixes(fixes, *, by: str = "night", reference=None, sigma: str = "sta
                              "coordinates (dov)")
         out.append(g)
     return out
+
+
+def _register_reference(items):
+    """The reference DOV the fixes' register station gives (``register_station``), or
+    None."""
+    for d in items:
+        reg = d.get("register_station")
+        ref = reg.get("reference_dov") if isinstance(reg, dict) else None
+        if isinstance(ref, dict) and ref.get("xi_arcsec") is not None and \
+                ref.get("eta_arcsec") is not None:
+            return {**ref, "source": f"station register ({reg.get('name')})"}
+    return None
+
+
+def register_references(register, fixes, radius_m: float = 100.0) -> dict:
+    """Station key (:func:`station_of`) → reference DOV, from a station register
+    (:func:`zenith_astrometry.stations.load_register`: a path or a Register): a fix takes the
+    register entry of its ``register_station`` name, else the one within ``radius_m``
+    (horizontal distance) of its geodetic coordinates. Entries without a reference DOV are
+    left out."""
+    from zenith_astrometry.stations import load_register
+
+    reg = load_register(register)
+    out = {}
+    for f in fixes:
+        d = load_fix(f)
+        key = station_of(d)
+        if key in out:
+            continue
+        st = None
+        named = d.get("register_station")
+        if isinstance(named, dict) and named.get("name") in reg:
+            st = reg[named["name"]]
+        else:
+            dov = d.get("dov")
+            if isinstance(dov, dict) and dov.get("geodetic_lat_deg") is not None:
+                st = _nearest(reg, float(dov["geodetic_lat_deg"]),
+                              float(dov["geodetic_lon_deg"]), radius_m)
+        if st is not None and st.has_reference:
+            out[key] = {**st.reference(), "source": f"station register {reg.path} "
+                        f"({st.name})"}
+    return out
+
+
+def _nearest(reg, lat, lon, radius_m):
+    best, dist = None, math.inf
+    for s in reg:
+        dlat = math.radians(s.lat_deg - lat)
+        dlon = math.radians(float(wrap_lon(s.lon_deg - lon))) * math.cos(math.radians(lat))
+        d = 6371000.0 * math.hypot(dlat, dlon)
+        if d < dist:
+            best, dist = s, d
+    return best if dist <= radius_m else None
+
+
+def fix_files(paths) -> list[str]:
+    """``fix.json`` files of the given files and folders: a cycle's output folder (its
+    ``fix.json``), a campaign's (the ``fix.json`` of every solved cycle in
+    ``campaign.json``), or a folder of cycle folders (``*/fix.json``)."""
+    import glob
+
+    out = []
+    for p in paths:
+        p = os.fspath(p)
+        if os.path.isfile(p):
+            out.append(p)
+            continue
+        if not os.path.isdir(p):
+            raise InputError(f"{p} is neither a fix.json file nor a folder")
+        if os.path.isfile(os.path.join(p, "fix.json")):
+            out.append(os.path.join(p, "fix.json"))
+            continue
+        found = []
+        camp = os.path.join(p, "campaign.json")
+        if os.path.isfile(camp):
+            try:
+                with open(camp, encoding="utf-8") as fh:
+                    cycles = json.load(fh).get("cycles") or []
+            except (OSError, ValueError, AttributeError) as exc:
+                raise InputError(f"{camp} is not a campaign summary: {exc}") from None
+            for c in cycles:
+                if isinstance(c, dict) and c.get("status") == "ok" and c.get("out_dir"):
+                    f = os.path.join(p, os.path.basename(os.path.normpath(c["out_dir"])),
+                                     "fix.json")
+                    if os.path.isfile(f):
+                        found.append(f)
+        else:
+            found = sorted(glob.glob(os.path.join(p, "*", "fix.json")))
+        if not found:
+            raise InputError(f"{p} holds no fix.json (neither a cycle's nor a campaign's "
+                             "output folder)")
+        out.extend(found)
+    return out
+
+
+#: columns of the flat table of group means (``nights.csv``), with units
+ROW_COLUMNS = [
+    ("station", None), ("night", None), ("n_cycles", None), ("sigma_kind", None),
+    ("time_first", None), ("time_last", None),
+    ("lat_deg", "deg"), ("sigma_lat_internal_arcsec", "arcsec"),
+    ("sigma_lat_external_arcsec", "arcsec"), ("sigma_lat_arcsec", "arcsec"),
+    ("chi2_lat", None), ("birge_ratio_lat", None),
+    ("lon_deg", "deg"), ("sigma_lon_internal_arcsec", "arcsec"),
+    ("sigma_lon_external_arcsec", "arcsec"), ("sigma_lon_arcsec", "arcsec"),
+    ("chi2_lon", None), ("birge_ratio_lon", None), ("dof", None),
+    ("xi_arcsec", "arcsec"), ("sigma_xi_internal_arcsec", "arcsec"),
+    ("sigma_xi_external_arcsec", "arcsec"),
+    ("eta_arcsec", "arcsec"), ("sigma_eta_internal_arcsec", "arcsec"),
+    ("sigma_eta_external_arcsec", "arcsec"),
+    ("ref_xi_arcsec", "arcsec"), ("ref_eta_arcsec", "arcsec"),
+    ("dxi_arcsec", "arcsec"), ("sigma_dxi_arcsec", "arcsec"), ("significance_xi", None),
+    ("deta_arcsec", "arcsec"), ("sigma_deta_arcsec", "arcsec"), ("significance_eta", None),
+    ("reference_source", None),
+]
+
+
+def flat_rows(groups) -> list[dict]:
+    """One flat dict per group (:data:`ROW_COLUMNS`; σ of Λ on the sky; None where a
+    value does not exist)."""
+    rows = []
+    for g in groups:
+        la, lo = g["lat"], g["lon_sky"]
+        dov = g.get("dov") or {}
+        cmp_ = g.get("comparison") or {}
+        r = {"station": g["station"], "night": g["night"], "n_cycles": g["n_cycles"],
+             "sigma_kind": g["sigma_kind"], "time_first": g["time_first"],
+             "time_last": g["time_last"], "lat_deg": g["lat_deg"],
+             "sigma_lat_internal_arcsec": la["sigma_internal"],
+             "sigma_lat_external_arcsec": la["sigma_external"], "sigma_lat_arcsec": la["sigma"],
+             "chi2_lat": la["chi2"], "birge_ratio_lat": la["birge_ratio"],
+             "lon_deg": g["lon_deg"], "sigma_lon_internal_arcsec": lo["sigma_internal"],
+             "sigma_lon_external_arcsec": lo["sigma_external"], "sigma_lon_arcsec": lo["sigma"],
+             "chi2_lon": lo["chi2"], "birge_ratio_lon": lo["birge_ratio"], "dof": la["dof"]}
+        for k in ("xi_arcsec", "sigma_xi_internal_arcsec", "sigma_xi_external_arcsec",
+                  "eta_arcsec", "sigma_eta_internal_arcsec", "sigma_eta_external_arcsec"):
+            r[k] = dov.get(k)
+        r["ref_xi_arcsec"] = cmp_.get("xi_arcsec")
+        r["ref_eta_arcsec"] = cmp_.get("eta_arcsec")
+        for c in ("xi", "eta"):
+            r[f"d{c}_arcsec"] = cmp_.get(f"d{c}_arcsec")
+            sig = [v for v in (cmp_.get(f"sigma_d{c}_internal_arcsec"),
+                               cmp_.get(f"sigma_d{c}_external_arcsec")) if v is not None]
+            r[f"sigma_d{c}_arcsec"] = max(sig) if sig else None
+            r[f"significance_{c}"] = cmp_.get(f"significance_{c}")
+        r["reference_source"] = cmp_.get("source")
+        rows.append(r)
+    return rows
+
+
+def write_means(groups, out_dir, *, name: str = "nights", by: str = "night",
+                sigma: str = "stat") -> dict:
+    """Write the group means: ``<name>.json`` (``by``, ``sigma_kind``, ``n_groups``,
+    ``groups``: :func:`combine_fixes`' dicts) and ``<name>.csv`` (:func:`flat_rows`, units
+    in the header comment), each atomically. Returns ``{"json": path, "csv": path}``."""
+    from astropy.table import Table
+
+    from zenith_astrometry import atomic
+
+    os.makedirs(out_dir, exist_ok=True)
+    jpath = os.path.join(out_dir, f"{name}.json")
+    cpath = os.path.join(out_dir, f"{name}.csv")
+    atomic.write_json(jpath, {"by": by, "sigma_kind": sigma, "n_groups": len(groups),
+                              "groups": list(groups)})
+    rows = flat_rows(groups)
+    cols = {}
+    for key, unit in ROW_COLUMNS:
+        vals = [r.get(key) for r in rows]
+        if unit is not None or key in ("chi2_lat", "chi2_lon", "birge_ratio_lat",
+                                       "birge_ratio_lon", "significance_xi",
+                                       "significance_eta"):
+            cols[key] = np.array([np.nan if v is None else float(v) for v in vals])
+        elif key in ("n_cycles", "dof"):
+            cols[key] = np.array([-1 if v is None else int(v) for v in vals], dtype=int)
+        else:
+            cols[key] = np.array(["" if v is None else str(v) for v in vals], dtype=str)
+    t = Table(cols)
+    t.meta["comments"] = [
+        f"zenith_astrometry {by} means of cycle fixes ({sigma} sigma of the cycles)",
+        "units: " + ", ".join(f"{k} [{u}]" for k, u in ROW_COLUMNS if u),
+        "sigma_lon_* on the sky (x cos(lat)); nan where a value does not exist "
+        "(external sigma of one cycle, no reference)"]
+    atomic.write_table(t, cpath, "ascii.csv")
+    return {"json": jpath, "csv": cpath}
