@@ -11,7 +11,7 @@ annotated frames when the original frame files are still there unchanged.
 
 from __future__ import annotations
 
-from zenith_astrometry.commands import add_eop_argument
+from zenith_astrometry.commands import add_eop_argument, number
 
 
 def add_arguments(parser) -> None:
@@ -33,7 +33,8 @@ def add_arguments(parser) -> None:
     ann.add_argument("--no-annotate", dest="annotate", action="store_const", const=False,
                      help="no annotated frames (default: written when the originals are "
                      "there unchanged)")
-    parser.add_argument("--workers", type=int, default=0, metavar="N",
+    parser.add_argument("--workers", type=number(0, 1024, integer=True), default=0,
+                        metavar="N",
                         help="campaign only: Dask workers (default 0: serial)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out")
@@ -65,11 +66,8 @@ def run(args) -> int:
     import os
 
     from zenith_astrometry.commands import emit_json, progress
-    from zenith_astrometry.exceptions import InputError
     from zenith_astrometry.starcache import resolve
 
-    if args.workers < 0:
-        raise InputError("--workers must be 0 (serial) or positive")
     res = resolve(args.source, args.out, config=args.config,
                   solver=parse_solver(args.solver), eop=args.eop, annotate=args.annotate,
                   overwrite=args.overwrite, progress=progress(args), workers=args.workers)
