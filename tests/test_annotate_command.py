@@ -56,6 +56,7 @@ def test_annotate_per_frame_writes_frames_and_sidecars(cycle, tmp_path, capsys, 
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["mode"] == "per-frame" and doc["skipped"] == []
+    assert not (out / "stars").exists()     # star tables belong to cycles (--cycle)
     assert [f["file"] for f in doc["frames"]] == cycle.files
     for f in doc["frames"]:
         for key in ("out", "head", "wcs", "n_detected", "n_matched", "n_stars", "rms_px",
@@ -158,6 +159,14 @@ def test_sources_from_sextractor_and_astrometry_net(cycle, tmp_path, capsys, fas
     assert abs(fix["axy"]["lon_deg"] - fix["ours"]["lon_deg"]) * 3600 * np.cos(
         np.radians(fix["ours"]["lat_deg"])) < 3 * max(fix["axy"]["sigma_lon_arcsec"],
                                                       fix["ours"]["sigma_lon_arcsec"])
+    # a cycle keeps its star tables (0-based, converted): solved again from them (without
+    # the source files) the fix is the same, equal weights included
+    from zenith_astrometry.starcache import resolve
+
+    for name in ("ours", "axy"):
+        again = resolve(tmp_path / name, tmp_path / f"{name}-again", annotate=False)
+        for k in ("lat_deg", "lon_deg", "sigma_lat_arcsec"):
+            assert again["document"]["station"][k] == fix[name][k], (name, k)
     # 1-based → 0-based: the stars of ZA_STARS sit on our extraction's pixels
     with fits.open(tmp_path / "axy" / "frame_00.fits") as hdul:
         st = Table(hdul["ZA_STARS"].data)

@@ -210,3 +210,18 @@ def test_a_campaign_its_night_means_and_its_resolve(tmp_path, capsys):
         assert (b["lon_deg"] - a["lon_deg"]) * 3600 == pytest.approx(-dera, abs=0.005)
         assert abs(b["lat_deg"] - a["lat_deg"]) * 3600 < 0.005
         assert b["sigma_lon_arcsec"] == pytest.approx(a["sigma_lon_arcsec"], rel=0.01)
+
+
+def test_the_eop_option_of_the_chain_and_the_stage(run, tmp_path):
+    from zenith_astrometry import chain, stage
+    from zenith_astrometry.exceptions import InputError
+
+    opts = stage.options(eop=str(run["eop"]))
+    assert isinstance(opts, chain.ChainOptions) and opts.eop == str(run["eop"])
+    # checked when the options are made, before any frame
+    with pytest.raises(InputError, match="no such Earth-orientation file"):
+        stage.options(eop=str(tmp_path / "missing.all"))
+    bad = tmp_path / "bad.all"
+    bad.write_text("not an IERS table\n")
+    with pytest.raises(InputError, match="finals2000A"):
+        chain.ChainOptions(eop=str(bad))

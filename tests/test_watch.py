@@ -91,6 +91,12 @@ def test_watch_fed_frame_by_frame_equals_reduce(cycle, tmp_path):
         assert (tmp_path / "out" / os.path.basename(f)).exists()
     # nothing half-written is left behind
     assert not [n for n in os.listdir(tmp_path / "out") if n.endswith(".tmp")]
+    # the star tables are kept: the cycle solved again from them gives watch's fix
+    from zenith_astrometry.starcache import resolve
+
+    again = resolve(tmp_path / "out", tmp_path / "again", annotate=False)["document"]
+    assert again["station"]["lat_deg"] == doc["station"]["lat_deg"]
+    assert again["station"]["lon_deg"] == doc["station"]["lon_deg"]
 
 
 def test_watch_bad_input(tmp_path):

@@ -80,7 +80,7 @@ SOLVER_KEYS = {"mode", "clip", "robust", "frame_sigma_arcsec", "fit_distortion",
 #: keys of the ``[reduce]`` table of the instrument file (fields of :class:`ChainOptions`)
 REDUCE_KEYS = {"method", "mag_limit", "store", "refraction", "apparent_frame", "tan",
                "sip_order", "tpv_order", "exclude_flags", "plots", "sidecars", "workers",
-               "floor", "screen"}
+               "floor", "screen", "star_tables"}
 FITS_SUFFIXES = (".fits.fz", ".fits.gz", ".fit.gz", ".fits", ".fit", ".fts", ".fz", ".new")
 RASTER_SUFFIXES = (".png", ".tiff", ".tif", ".jpg", ".jpeg")
 
