@@ -278,10 +278,16 @@ def frame_stars(table, options):
 
 def table_paths(folder) -> list[str]:
     """The star tables of a cycle's output folder, in the cycle's order."""
+    return [p for p, _ in _tables(folder)]
+
+
+def _tables(folder) -> list:
+    """(path, table) of every star table of a cycle's output folder, in the cycle's
+    order (each read once)."""
     paths = glob.glob(os.path.join(os.fspath(folder), FOLDER, "*.ecsv"))
     tables = [(p, read_frame_table(p)) for p in paths]
     tables.sort(key=lambda pt: (int(pt[1].meta["frame"].get("position", 0)), pt[0]))
-    return [p for p, _ in tables]
+    return tables
 
 
 def stored_options(table) -> dict:
@@ -350,7 +356,8 @@ def _original_skips(folder) -> list[dict]:
 
 
 def _cached_extract(path, options, tables=None):
-    """The campaign's per-frame task on a stored table: (path, FrameStars | None, reason)."""
+    """The campaign's per-frame task on a stored table (``tables``: frame file → table or
+    its path): (path, FrameStars | None, reason)."""
     from zenith_astrometry.exceptions import ZenithError
 
     try:
@@ -414,10 +421,11 @@ def _resolve_cycle(source, out, config, solver, eop, annotate, overwrite, progre
     from zenith_astrometry import chain
     from zenith_astrometry.exceptions import ZenithError
 
-    paths = table_paths(source)
-    if not paths:
+    pairs = _tables(source)
+    if not pairs:
         raise InputError(f"{os.path.join(source, FOLDER)} holds no star table")
-    tables = [read_frame_table(p) for p in paths]
+    paths = [p for p, _ in pairs]
+    tables = [t for _, t in pairs]
     notes = []
     opts = resolve_options(stored_options(tables[0]), config=config, solver=solver, eop=eop,
                            progress=progress, overwrite=overwrite, **fields)
@@ -466,16 +474,15 @@ def _resolve_campaign(source, out, config, solver, eop, annotate, overwrite, pro
             notes.append(f"cycle {name} failed in the stored run: not solved again")
             continue
         folder = os.path.join(source, os.path.basename(os.path.normpath(c["out_dir"])))
-        paths = table_paths(folder) if os.path.isdir(folder) else []
-        if not paths:
+        pairs = _tables(folder) if os.path.isdir(folder) else []
+        if not pairs:
             notes.append(f"cycle {name}: no star tables in {folder}: not solved again")
             continue
         files = []
-        for p in paths:
-            t = read_frame_table(p)
+        for _, t in pairs:
             f = t.meta["frame"]["file"]
             files.append(f)
-            tables[f] = p
+            tables[f] = t
             all_tables.append(t)
         cycles.append(campaign.Cycle(name=name, station=str(c.get("station") or ""),
                                      files=files, notes=list(c.get("notes") or []),
