@@ -134,6 +134,7 @@ def test_other_solver_options_and_bad_inputs(run, tmp_path, capsys):
     doc = _resolve([str(run["out"]), "--out", str(tmp_path / "re"), "--solver",
                     "fix_pivot=true", "--no-annotate"], capsys)
     assert doc["n_frames"] == 4
+    assert doc["pivot_fixed"] and not run["fix"]["pivot_fixed"]     # the option was used
     # a solver key that does not exist, a folder without tables: one line, exit 2
     assert main(["resolve", str(run["out"]), "--out", str(tmp_path / "x"), "--solver",
                  "no_such_key=1"]) == 2
