@@ -202,6 +202,8 @@ def test_a_campaign_its_night_means_and_its_resolve(tmp_path, capsys):
     eop = bumped_finals(tmp_path / "finals2000A.all", dut=0.1, mjd=(60800, 60950))
     doc = _resolve([str(out), "--out", str(tmp_path / "re"), "--eop", str(eop)], capsys)
     assert doc["n_ok"] == 2 and doc["resolved_from"] == str(out)
+    assert json.loads((tmp_path / "re" / "campaign.json").read_text())["resolved_from"] == \
+        str(out)
     assert doc["nights"]["means"][0]["n_cycles"] == 2
     for a, b in zip(summ["cycles"], doc["cycles"], strict=True):
         utc = Time(a["time_utc"], scale="utc")

@@ -603,7 +603,8 @@ def expected_bytes(cycles: list[Cycle]) -> int:
 def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
                  scheduler: str | None = None, progress: bool = True,
                  options: dict | None = None, overwrite: bool = False,
-                 dashboard: str | None = None, skipped_files=None, extract=None) -> dict:
+                 dashboard: str | None = None, skipped_files=None, extract=None,
+                 extra: dict | None = None) -> dict:
     """Reduce the cycles of a campaign and write the per-cycle table and plot.
 
     Parameters
@@ -630,6 +631,7 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         :func:`~zenith_astrometry.chain.reduce_frame`. The re-solve of stored star tables
         (:func:`zenith_astrometry.starcache.resolve`) gives its own (picklable for Dask
         workers).
+    extra : more keys of the summary (e.g. ``resolved_from``, ``notes`` of a re-solve).
 
     Returns
     -------
@@ -643,6 +645,7 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         summary = _run(cycles, files, str(tx.path), workers, scheduler, progress, options,
                        dashboard, tx, extract or _extract_safely)
         summary["skipped_files"] = list(skipped_files or [])
+        summary.update(extra or {})
         _write_json(os.path.join(tx.path, "campaign.json"), summary)
     return summary
 

@@ -494,8 +494,7 @@ def _resolve_campaign(source, out, config, solver, eop, annotate, overwrite, pro
     opts = opts.but(annotated=_decide_annotation(all_tables, annotate, notes))
     doc = campaign.run_campaign(cycles, out, workers=int(workers or 0), progress=progress,
                                 options=opts, overwrite=overwrite,
-                                extract=functools.partial(_cached_extract, tables=tables))
-    doc["resolved_from"] = source
-    doc["notes"] = list(doc.get("notes") or []) + notes
+                                extract=functools.partial(_cached_extract, tables=tables),
+                                extra={"resolved_from": source, "notes": notes})
     return {"kind": "campaign", "source": source, "out": doc["out_dir"],
             "annotated": bool(opts.annotated), "notes": notes, "document": doc}
