@@ -247,6 +247,8 @@ def _build_schema() -> dict[str, dict[str, Key]]:
             "workers": Key("integer", "", "one per core", "processes for per-frame work"),
             "floor": Key("floor", "px", "estimate", "the solver's centroid error floor"),
             "screen": Key("boolean", "", True, "fit each frame alone first, skip the unfit"),
+            "star_tables": Key("boolean", "", True,
+                               "write stars/<stem>.ecsv per frame (for resolve)"),
         },
     }
 
