@@ -249,6 +249,10 @@ def _build_schema() -> dict[str, dict[str, Key]]:
             "screen": Key("boolean", "", True, "fit each frame alone first, skip the unfit"),
             "star_tables": Key("boolean", "", True,
                                "write stars/<stem>.ecsv per frame (for resolve)"),
+            "priors": Key("string", "", "none",
+                          "prior file (earlier fix.json or TOML, relative to this file): the "
+                          "calibration carried as priors of the cycle fit"),
+            "prior_scale": Key("number", "", 1.0, "factor on every prior σ"),
         },
     }
 

@@ -16,9 +16,11 @@ import sys
 from zenith_astrometry.commands import (
     add_eop_argument,
     add_frame_input_arguments,
+    add_prior_arguments,
     emit_json,
     frame_inputs,
     number,
+    prior_options,
     progress,
 )
 from zenith_astrometry.exceptions import InputError
@@ -47,6 +49,7 @@ def add_arguments(parser):
     parser.add_argument("--config", metavar="FILE", help="instrument TOML file")
     add_frame_input_arguments(parser)
     add_eop_argument(parser)
+    add_prior_arguments(parser)
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
                              "end)")
@@ -81,7 +84,7 @@ def run(args) -> int:
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     inputs = frame_inputs(args)
     options = {"prepare": {"instrument": args.config, "keep_data": False, "inputs": inputs,
-                           "eop": args.eop}}
+                           "eop": args.eop, **prior_options(args)}}
     summary = campaign.run_campaign(cycles, args.out, workers=workers,
                                     scheduler=args.scheduler, progress=progress(args),
                                     options=options, overwrite=args.overwrite,
@@ -100,7 +103,9 @@ def run(args) -> int:
             else:
                 print(f"{c['cycle']}: FAILED: {c['reason']}")
         print(f"{summary['n_ok']} of {summary['n_cycles']} cycles solved in "
-              f"{summary['wall_s']:.1f} s ({summary['mode']}); table {summary['table']}")
+              f"{summary['wall_s']:.1f} s ({summary['mode']}); " +
+              (f"table {summary['table']}" if summary.get("written") else
+               f"nothing written ({summary['out_dir']} as it was)"))
         if summary.get("exchange"):
             print(f"exchange table {summary['exchange']}, GeoJSON {summary['geojson']}")
         for night, path in (summary.get("reports") or {}).items():

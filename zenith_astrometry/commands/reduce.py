@@ -10,7 +10,12 @@ from __future__ import annotations
 
 import logging
 
-from zenith_astrometry.commands import add_eop_argument, add_frame_input_arguments, number
+from zenith_astrometry.commands import (
+    add_eop_argument,
+    add_frame_input_arguments,
+    add_prior_arguments,
+    number,
+)
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +32,7 @@ def add_arguments(parser) -> None:
                         "instead of the catalogue store")
     add_frame_input_arguments(parser)
     add_eop_argument(parser)
+    add_prior_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
@@ -43,6 +49,7 @@ def run(args) -> int:
     from zenith_astrometry.commands import (
         emit_json,
         frame_inputs,
+        prior_options,
         progress,
         read_catalog_table,
     )
@@ -52,7 +59,8 @@ def run(args) -> int:
     inputs = frame_inputs(args)
     res = reduce_cycle(args.frames, args.out, args.config, catalog=cat,
                        progress=progress(args), workers=args.workers,
-                       overwrite=args.overwrite, inputs=inputs, eop=args.eop)
+                       overwrite=args.overwrite, inputs=inputs, eop=args.eop,
+                       **prior_options(args))
     doc = res.doc
     if args.json:
         emit_json(doc)
