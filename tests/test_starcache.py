@@ -228,3 +228,16 @@ def test_the_eop_option_of_the_chain_and_the_stage(run, tmp_path):
     bad.write_text("not an IERS table\n")
     with pytest.raises(InputError, match="finals2000A"):
         chain.ChainOptions(eop=str(bad))
+
+
+def test_a_run_with_priors_is_solved_again_with_them(run, tmp_path, capsys):
+    """The priors of a run (here: the fixture's own fix.json) are kept with its tables."""
+    out = tmp_path / "p"
+    assert main(["reduce", *run["frames"], "--out", str(out), "--catalog", run["catalog"],
+                 "--config", str(run["root"] / "instrument.toml"), "--workers", "1",
+                 "--priors", str(run["out"] / "fix.json"), "--no-progress", "-q"]) == 0
+    fix = json.loads((out / "fix.json").read_text())
+    doc = _resolve([str(out), "--out", str(tmp_path / "re"), "--no-annotate"], capsys)
+    assert fix["priors"] and doc["priors"] == fix["priors"]
+    for k in ("lat_deg", "lon_deg", "sigma_lat_arcsec", "sigma_lon_arcsec"):
+        assert doc["station"][k] == fix["station"][k], k

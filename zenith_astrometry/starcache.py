@@ -61,7 +61,7 @@ CATALOG_COLUMNS = ("ra", "dec", "pmra", "pmdec", "parallax", "rv", "mag", "b_v",
 #: ChainOptions fields stored with a table (the defaults of a re-solve)
 OPTION_FIELDS = ("instrument", "solver", "method", "refraction", "apparent_frame",
                  "exclude_flags", "floor", "screen", "tan", "sip_order", "tpv_order",
-                 "sidecars", "plots", "config_path", "eop")
+                 "sidecars", "plots", "config_path", "eop", "priors")
 UNITS = {"x": "pix", "y": "pix", "sigma_x": "pix", "sigma_y": "pix", "fwhm": "pix",
          "ra": "deg", "dec": "deg", "pmra": "mas / yr", "pmdec": "mas / yr",
          "parallax": "mas", "rv": "km / s", "epoch": "yr"}
