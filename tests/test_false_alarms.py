@@ -52,3 +52,36 @@ def test_no_false_identification_on_images(kind):
         field = falsealarm.wrong_field(rng)
         out += [falsealarm.image_trial(kind, rng, field=field) for _ in range(10)]
     assert sum(a for a, _m in out) == 0
+
+
+def test_wrong_scale_accepts_of_the_benchmark_are_refused(monkeypatch):
+    """The two false accepts of the 10,000-trial benchmark (seed 3, scale hint 13 % and
+    11 % off: the verification's refits freed the scale and drifted to a distorted, partly
+    wrong solution): replayed from the same random sequence, both are refused now (a
+    verified or refined model whose scale leaves the searched range is not accepted)."""
+    import falsealarm
+
+    from zenith_astrometry.exceptions import SolveError
+    from zenith_astrometry.identify import identify_frame
+
+    want = {(3, 20), (20, 15)}   # (group, trial) of the wrong-scale kind, 1-based trial
+    state = {"kind": None, "g": 0, "t": 0}
+    got = []
+
+    def capture(det, shape, radec, scale, cat):
+        state["t"] += 1
+        if state["kind"] == "wrong_scale" and (state["g"], state["t"]) in want:
+            got.append((det, shape, radec, scale, cat))
+        return False, None
+
+    monkeypatch.setattr(falsealarm, "_run", capture)
+    rng = np.random.default_rng(3)
+    for kind in ("wrong_field", "wrong_scale"):
+        state["kind"] = kind
+        for g in range(25 if kind == "wrong_field" else 21):
+            state["g"], state["t"] = g, 0
+            falsealarm.source_list_trials(kind, rng, 30)
+    assert len(got) == 2
+    for det, shape, radec, scale, cat in got:
+        with pytest.raises(SolveError):
+            identify_frame(det, shape, radec=radec, scale_arcsec=scale, catalog=cat)

@@ -104,6 +104,10 @@ def propagate(stars, epoch):
 
 # --- verification: the odds of a match against chance -----------------------------------
 
+#: slack on the searched scale range (as the triangle hypotheses have it): a verified or
+#: refined model whose scale leaves (lo / SCALE_SLACK, hi · SCALE_SLACK) is refused
+SCALE_SLACK = 1.01
+
 #: odds against chance a match must reach after the trials factor (astrometry.net's
 #: ``odds_to_solve`` default): accept iff ln Λ − ln(trials) ≥ ln 1e9
 ODDS_TO_ACCEPT = 1e9
@@ -664,20 +668,31 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
             scored.append((v.log_odds, hy, v, k))
     if not scored:
         raise errors[0]
-    scored.sort(key=lambda t: -t[0])
+    # a hypothesis whose verified model left the searched scale range is not one of the
+    # hypotheses the trials count (the sequential refits free the scale): refused
+    lo_s, hi_s = scale_range[0] / SCALE_SLACK, scale_range[1] * SCALE_SLACK
+    def in_range(v):
+        return v.mapping is None or not v.n_matched or \
+            lo_s <= _model_scale(v.mapping) <= hi_s
+
+    n_scored_all = len(scored)
+    eligible = [t for t in scored if in_range(t[2])]
+    off_scale = n_scored_all - len(eligible)
+    all_off = not eligible
+    scored = sorted(eligible if eligible else scored, key=lambda t: -t[0])
     best_L, best_h, best_v, best_k = scored[0]
     ref_xy = planes[best_k]
     second = next((s for s in scored[1:] if _distinct(s[2], best_v, shape)), None)
-    trials = max(n_cand, len(scored))
+    trials = max(n_cand, n_scored_all)
     threshold = math.log(odds_to_accept) + math.log(trials)
-    accepted = best_L >= threshold and best_v.n_matched >= MIN_VERIFIED
+    accepted = best_L >= threshold and best_v.n_matched >= MIN_VERIFIED and not all_off
     decision = {
         "accepted": bool(accepted),
         "log_odds": float(best_L),
         "threshold": float(threshold),
         "log_odds_to_accept": float(math.log(odds_to_accept)),
         "trials": int(trials),
-        "n_hypotheses_scored": len(scored),
+        "n_hypotheses_scored": n_scored_all,
         "second_log_odds": None if second is None else float(second[0]),
         "n_verified": int(best_v.n_matched),
         "n_scored": int(best_v.n_scored),
@@ -685,9 +700,12 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         "n_reference": int(best_v.n_reference),
         "votes": int(best_h.votes),
         "n_planes": len(planes),
+        "n_off_scale": off_scale,
     }
     if not accepted:
-        why = ("" if best_v.n_matched >= MIN_VERIFIED else
+        why = ("; every hypothesis's verified model left the searched scale range "
+               "(a wrong scale hint?)" if all_off else
+               "" if best_v.n_matched >= MIN_VERIFIED else
                f"; only {best_v.n_matched} star(s) beyond the hypothesis")
         err = SolveError(f"no identification: the best hypothesis has ln odds "
                          f"{best_L:.1f} against chance, {threshold:.1f} needed "
@@ -698,6 +716,14 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
                        det_sigma=det_sigma, parity=best_h.transform.parity,
                        max_order=max_order, q=max(best_v.q, 0.05),
                        transform=best_h.transform)
+    sc = _model_scale(res.mapping)
+    if not lo_s <= sc <= hi_s:
+        decision["accepted"] = False
+        err = SolveError(f"no identification: the refined match has a plate scale "
+                         f"{sc:.3f} × the nominal one, outside the searched "
+                         f"{scale_range[0]:.3f}–{scale_range[1]:.3f} (a wrong scale hint?)")
+        err.decision = decision
+        raise err
     res.votes = best_h.votes
     res.n_verify = best_v.n_scored
     res.verification = best_v
