@@ -590,7 +590,7 @@ def prepare_cycles(cycles: list[Cycle]) -> None:
 
 #: top-level names of a campaign's output folder (no cycle folder may take them)
 RESERVED_NAMES = ("cycles.ecsv", "cycles.csv", "campaign.json", "fix_vs_time.png",
-                  atomic.MARKER)
+                  "nights.json", "nights.csv", atomic.MARKER)
 
 
 def expected_bytes(cycles: list[Cycle]) -> int:
@@ -609,7 +609,8 @@ def expected_bytes(cycles: list[Cycle]) -> int:
 def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
                  scheduler: str | None = None, progress: bool = True,
                  options: dict | None = None, overwrite: bool = False,
-                 dashboard: str | None = None, skipped_files=None) -> dict:
+                 dashboard: str | None = None, skipped_files=None, extract=None,
+                 extra: dict | None = None) -> dict:
     """Reduce the cycles of a campaign and write the per-cycle table and plot.
 
     Parameters
@@ -631,6 +632,12 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         ``"none"``: no dashboard).
     skipped_files : frames left out before grouping (:func:`scan_frames`), reported in the
         summary.
+    extract : the per-frame task: called as ``extract(path, options)``, it returns the
+        triple (path, FrameStars or None, reason); default: the chain's
+        :func:`~zenith_astrometry.chain.reduce_frame`. The re-solve of stored star tables
+        (:func:`zenith_astrometry.starcache.resolve`) gives its own (picklable for Dask
+        workers).
+    extra : more keys of the summary (e.g. ``resolved_from``, ``notes`` of a re-solve).
 
     Returns
     -------
@@ -643,8 +650,9 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
         with atomic.output_folder(out_dir, overwrite=overwrite, owner="campaign",
                                   expected_bytes=expected_bytes(cycles), inputs=files) as tx:
             summary = _run(cycles, files, str(tx.path), workers, scheduler, progress,
-                           options, dashboard, tx)
+                           options, dashboard, tx, extract or _extract_safely)
             summary["skipped_files"] = list(skipped_files or [])
+            summary.update(extra or {})
             if summary["n_ok"] == 0:
                 # a failed run: the transaction is dropped, an earlier run's results in
                 # --out stay exactly as they were (the summary still names every failure)
@@ -653,7 +661,7 @@ def run_campaign(cycles: list[Cycle], out_dir: str, *, workers: int = 1,
     except _NothingSolved as exc:
         summary = exc.summary
         summary.update(table=None, plot=None, exchange=None, geojson=None, reports={},
-                       written=False)
+                       written=False, nights=None)
         for r in summary["cycles"]:
             if "out_dir" in r:
                 r["out_dir"] = None
@@ -668,7 +676,8 @@ class _NothingSolved(Exception):
         self.summary = summary
 
 
-def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboard, tx):
+def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboard, tx,
+         extract):
     t0 = _time.perf_counter()
     records: list[dict] = []
     startup = 0.0
@@ -677,7 +686,7 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
         with _progress(len(files) + len(cycles), "campaign", progress) as bar:
             extracted = {}
             for f in files:
-                extracted[f] = _extract_safely(f, options)
+                extracted[f] = extract(f, options)
                 tx.checkpoint("extract")
                 bar.update(1)
             for c in cycles:
@@ -694,7 +703,7 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
         try:
             n_workers = len(client.scheduler_info().get("workers", {}))
             log.info("campaign on %s with %d workers", mode, n_workers)
-            ext = {f: client.submit(_extract_safely, f, options, key=f"extract-{i}-{f}",
+            ext = {f: client.submit(extract, f, options, key=f"extract-{i}-{f}",
                                     pure=False)
                    for i, f in enumerate(files)}
             solves = {client.submit(_solve_safely, c, [ext[f] for f in c.files], out_dir,
@@ -721,6 +730,7 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
     deliverables = _deliverables(records, out_dir) if any(
         r["status"] == "ok" for r in records) else {"exchange": None, "geojson": None,
                                                     "reports": {}}
+    nights = _night_means(records, out_dir, tx)
     for r in records:
         if r.get("out_dir"):
             r["out_dir"] = tx.final_path(r["out_dir"])
@@ -747,8 +757,36 @@ def _run(cycles, files, out_dir, workers, scheduler, progress, options, dashboar
         "exchange": deliverables["exchange"] and tx.final_path(deliverables["exchange"]),
         "geojson": deliverables["geojson"] and tx.final_path(deliverables["geojson"]),
         "reports": {k: tx.final_path(v) for k, v in deliverables["reports"].items()},
+        "nights": nights,
         "cycles": [_cycle_json(r) for r in records],
     }
+
+
+def _night_means(records: list[dict], out_dir: str, tx) -> dict | None:
+    """The night means of the solved cycles (:func:`zenith_astrometry.combine.
+    combine_fixes` over their ``fix.json``: per station and local night Φ, Λ, ξ, η with
+    internal and external σ, and the register's reference DOV compared where the fixes
+    carry one), written as ``nights.json`` and ``nights.csv``; None without a solved
+    cycle."""
+    from zenith_astrometry import combine
+
+    fixes = [os.path.join(r["out_dir"], "fix.json") for r in records
+             if r["status"] == "ok" and r.get("out_dir")]
+    fixes = [f for f in fixes if os.path.isfile(f)]
+    if not fixes:
+        return None
+    try:
+        groups = combine.combine_fixes(fixes)
+    except ZenithError as exc:
+        log.warning("no night means: %s", exc)
+        return None
+    for g in groups:      # the cycles' fix.json where they will be
+        for c in g["cycles"]:
+            if c.get("source"):
+                c["source"] = tx.final_path(c["source"])
+    paths = combine.write_means(groups, out_dir)
+    return {"json": tx.final_path(paths["json"]), "csv": tx.final_path(paths["csv"]),
+            "means": groups}
 
 
 def _deliverables(records: list[dict], out_dir: str) -> dict:

@@ -14,6 +14,7 @@ import logging
 import sys
 
 from zenith_astrometry.commands import (
+    add_eop_argument,
     add_prior_arguments,
     emit_json,
     number,
@@ -46,6 +47,7 @@ def add_arguments(parser):
                         help="TAN-SIP order of the written WCS and .wcs sidecar (default 3)")
     parser.add_argument("--tpv-order", type=number(1, 7, integer=True), default=3, metavar="N",
                         help="TPV polynomial order of the .head sidecar (default 3)")
+    add_eop_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an earlier run's results in --out (as a whole, at the "
@@ -73,7 +75,7 @@ def run(args) -> int:
                                           scale_arcsec=args.scale, sip_order=args.sip_order,
                                           tpv_order=args.tpv_order, progress=progress(args),
                                           overwrite=args.overwrite, workers=args.workers,
-                                          **prior_options(args))
+                                          eop=args.eop, **prior_options(args))
     doc = chain.annotate_frames(args.frames, args.out, opts, sources=args.sources,
                                 cycle=args.cycle)
     frames_out, skipped = doc["frames"], doc["skipped"]

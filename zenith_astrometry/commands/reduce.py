@@ -10,7 +10,12 @@ from __future__ import annotations
 
 import logging
 
-from zenith_astrometry.commands import add_frame_input_arguments, add_prior_arguments, number
+from zenith_astrometry.commands import (
+    add_eop_argument,
+    add_frame_input_arguments,
+    add_prior_arguments,
+    number,
+)
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +31,7 @@ def add_arguments(parser) -> None:
                         help="catalogue-star table (ECSV/FITS, docs/architecture.md) to use "
                         "instead of the catalogue store")
     add_frame_input_arguments(parser)
+    add_eop_argument(parser)
     add_prior_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--overwrite", action="store_true",
@@ -54,7 +60,8 @@ def run(args) -> int:
     inputs = frame_inputs(args)
     res = reduce_cycle(args.frames, args.out, args.config, catalog=cat,
                        progress=progress(args), workers=args.workers,
-                       overwrite=args.overwrite, inputs=inputs, **prior_options(args))
+                       overwrite=args.overwrite, inputs=inputs, eop=args.eop,
+                       **prior_options(args))
     doc = res.doc
     if args.json:
         emit_json(doc)
