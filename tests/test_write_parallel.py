@@ -37,7 +37,7 @@ def _content(path):
     if path.endswith(".json"):
         with open(path) as fh:
             doc = json.load(fh)
-        return json.dumps(doc, sort_keys=True).replace(os.path.dirname(path), "OUT")
+        return json.dumps(doc, sort_keys=True).replace(str(path).rsplit(os.sep, 1)[0], "OUT")
     if path.endswith(".png"):
         return os.path.getsize(path) > 0
     with open(path, "rb") as fh:
@@ -48,8 +48,8 @@ def test_parallel_writer_writes_what_the_serial_one_does(solved, tmp_path):
     _root, result, opts = solved
     serial = chain.write_cycle(result, tmp_path / "serial", opts.but(workers=1))
     forked = chain.write_cycle(result, tmp_path / "forked", opts.but(workers=2))
-    names = sorted(os.path.basename(p) for p in serial)
-    assert names == sorted(os.path.basename(p) for p in forked)
+    names = sorted(os.path.relpath(p, tmp_path / "serial") for p in serial)
+    assert names == sorted(os.path.relpath(p, tmp_path / "forked") for p in forked)
     assert {"residuals.png", "fix_per_frame.png", "fix.json", "frame_02.fits",
             "frame_02.head", "frame_02.wcs"} <= set(names)
     assert result.written == forked
@@ -78,4 +78,4 @@ def test_a_failing_write_job_leaves_no_file(solved, tmp_path, monkeypatch):
     out = tmp_path / "out"
     with pytest.raises(OSError, match="disk full"):
         chain.write_cycle(result, out, opts.but(workers=2))
-    assert os.listdir(out) == []
+    assert [f for _d, _s, files in os.walk(out) for f in files] == []
