@@ -749,6 +749,81 @@ def _engine(model, dbeta, stars: _Stars, spec: _Spec, active, var_s, var_f, *,
                          converged=converged, floor2=floor2, frame_model=choice)
 
 
+#: fewest Satterthwaite degrees of freedom the small-sample factor ν/(ν − 2) is taken at
+#: (ν = 4: the station variance doubled); fewer would make the factor unbounded
+MIN_SATTERTHWAITE_DOF = 4.0
+
+
+def _small_sample(res: _EngineResult, st: _Stars, spec: _Spec, active, frame_how):
+    """The station variance's uncertainty from the estimated per-frame components.
+
+    With C = var_s·diag(σ²) + Σ_k U_k diag(var_east, var_north) U_kᵀ, P the REML projection
+    and W = Uᵀ P U (U all frames' shift columns), the REML (expected) information of the
+    per-frame components is I_ij = ½ Σ W[q, r]² over the columns q of component i and r of
+    component j (one shared component: all columns). A station coordinate's variance
+    V = cᵀ N⁻¹ c has ∂V/∂var_i = Σ_q (cᵀ N⁻¹ Jᵀ C⁻¹ u_q)², so Var(V̂) ≈ gᵀ I⁻¹ g and the
+    Satterthwaite degrees of freedom are ν = 2 V² / Var(V̂). A pull (fix − truth) / √V̂ is then
+    close to Student's t with ν degrees of freedom, whose variance is ν/(ν − 2): the station
+    variance is multiplied by that factor (ν taken at least :data:`MIN_SATTERTHWAITE_DOF`),
+    so that the stated σ is the scatter of the fix's error, not its large-sample limit. The
+    common scale var_s and the floor come from every star (hundreds of degrees of freedom)
+    and are taken as known. Returns ``{"dof_lat", "dof_lon", "factor_lat", "factor_lon"}`` or
+    None when the information is singular.
+    """
+    fs = st.frame_state(res.dbeta)
+    jmat, umat = _jacobian(res.model, fs, st, spec)
+    stf = _with_floor(st, res.floor2)
+    gls = _GLS(jmat, umat, res.r, stf.sigma, active, st.fidx, st.starts, res.var_s, res.var_f)
+    gls.add_prior(_prior_terms(spec, res.model))
+    k = st.n_frames
+    ufull = np.zeros((len(st.x), 2, 2 * k))
+    for d in range(2):
+        ufull[np.arange(len(st.x)), :, 2 * st.fidx + d] = umat[:, :, d]
+    ciu = gls.cinv(ufull)                                   # (N, 2, 2K)
+    a = np.einsum("nap,naq->pq", jmat, ciu)                 # Jᵀ C⁻¹ U  (P, 2K)
+    b = np.einsum("naq,nar->qr", ufull, ciu)                # Uᵀ C⁻¹ U  (2K, 2K)
+    try:
+        ninv = gls.covariance()
+    except SolveError:
+        return None
+    w = b - a.T @ ninv @ a
+    if frame_how == "directional":
+        groups = [np.arange(0, 2 * k, 2), np.arange(1, 2 * k, 2)]
+    else:
+        groups = [np.arange(2 * k)]
+    info = np.array([[0.5 * float(np.sum(w[np.ix_(gi, gj)] ** 2)) for gj in groups]
+                     for gi in groups])
+    try:
+        iinv = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(iinv)):
+        return None
+    out = {}
+    cphi = math.cos(math.radians(res.model.lat_deg))
+    for coord, name, scale in (("lat", "lat", 1.0), ("lon", "lon", cphi)):
+        c = np.zeros(a.shape[0])
+        c[spec.names.index(name)] = scale
+        nc = ninv @ c
+        v = float(c @ nc)
+        h = nc @ a                                           # (2K,)
+        g = np.array([float(np.sum(h[gi] ** 2)) for gi in groups])
+        var_v = float(g @ iinv @ g)
+        dof = 2.0 * v * v / var_v if var_v > 0 else math.inf
+        out[f"dof_{coord}"] = dof
+        nu = max(dof, MIN_SATTERTHWAITE_DOF)
+        out[f"factor_{coord}"] = 1.0 if math.isinf(nu) else nu / (nu - 2.0)
+    return out
+
+
+def _inflate_station(cov, spec: _Spec, small) -> np.ndarray:
+    """The covariance with the station's rows and columns scaled by √factor (stays PSD)."""
+    s = np.ones(cov.shape[0])
+    s[spec.names.index("lon")] = math.sqrt(small["factor_lon"])
+    s[spec.names.index("lat")] = math.sqrt(small["factor_lat"])
+    return cov * s[:, None] * s[None, :]
+
+
 def _with_floor(stars: _Stars, floor2: float) -> _Stars:
     if not floor2:
         return stars
@@ -845,6 +920,9 @@ class CycleSolution:
     frame_sigma_east_arcsec: float = 0.0
     frame_sigma_north_arcsec: float = 0.0
     frame_components: str = "isotropic"
+    #: the small-sample factor of the station σ (Satterthwaite ν and ν/(ν − 2) per
+    #: coordinate) when the per-frame components were estimated; {} otherwise
+    small_sample: dict = field(default_factory=dict)
     systematic: dict = field(default_factory=dict)
     excluded: dict = field(default_factory=dict)
     prior_report: list = field(default_factory=list)
@@ -986,6 +1064,7 @@ class CycleSolution:
             "frame_sigma_east_arcsec": self.frame_sigma_east_arcsec,
             "frame_sigma_north_arcsec": self.frame_sigma_north_arcsec,
             "frame_components": self.frame_components,
+            "small_sample": dict(self.small_sample),
             "frame_sigma_estimated": self.frame_sigma_estimated,
             "floor_px": self.floor_px,
             "chi2_reduced": self.chi2_reduced,
@@ -1114,9 +1193,10 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
         or an (east, north) pair); None estimates it (REML) in a cycle of ≥ 4 frames and
         uses the budget's ``frame_sigma_arcsec`` (default 0.3″) for fewer frames.
     frame_components : ``"auto"`` (default: from 6 frames on, one component per direction,
-        east–west and north–south, when the likelihood ratio against one shared component
-        exceeds χ²₁(95 %) = 3.84, else one shared; with 4–5 frames one shared),
-        ``"isotropic"`` or ``"directional"`` (always one per direction).
+        east–west and north–south; with 4–5 frames one shared), ``"isotropic"`` or
+        ``"directional"`` (always one per direction). The likelihood-ratio statistic of the
+        pair against one shared component is reported in ``notes``. The station σ carries
+        the uncertainty of the estimated components (``small_sample``).
     robust : iterative σ-clipping at ``clip`` × robust scale (2-D residual).
     mode : "lm" (default) or "paper" (see the module docstring).
     frame_info : optional dict frame label -> dict with ``time_utc`` and ``file``.
@@ -1246,7 +1326,12 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
     elif k >= 4:
         var_f = None
         if frame_components == "auto":
-            estimate_f = "auto" if k >= MIN_FRAMES_DIRECTIONAL else "isotropic"
+            # from 6 frames on, one component per direction: a likelihood-ratio choice has
+            # little power in a small cycle (8 frames, 0.145″ east–west against 0.07″
+            # north–south per frame: the pair chosen in 28 % of rendered cycles), and a shared
+            # component for anisotropic errors understates σ_Λ (pull scatter 1.20); the
+            # pair's larger uncertainty is carried by the small-sample factor (_small_sample)
+            estimate_f = "directional" if k >= MIN_FRAMES_DIRECTIONAL else "isotropic"
         else:
             estimate_f = frame_components
     else:
@@ -1357,6 +1442,17 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
                          f"{math.hypot(g[1, 0], g[1, 1]) * pivot_prior:.3g}″ to Φ and "
                          f"{math.hypot(g[0, 0], g[0, 1]) * pivot_prior * cphi:.3g}″ to Λ·cos Φ "
                          "(one frame cannot locate the pivot)")
+    small = None
+    if estimate_f and not paper:
+        small = _small_sample(res, st, spec, active, frame_how)
+        if small is not None:
+            res.cov = _inflate_station(res.cov, spec, small)
+            notes.append(
+                "the per-frame components are estimated from "
+                f"{k} frames: the station σ includes their uncertainty (Satterthwaite "
+                f"degrees of freedom {small['dof_lat']:.3g} for Φ, {small['dof_lon']:.3g} for "
+                f"Λ; variance × ν/(ν − 2) = {small['factor_lat']:.3g} / "
+                f"{small['factor_lon']:.3g})")
     systematic = _systematic_budget(res, st, spec, active, bcfg, frame_info, pivot_prior)
     sol = _assemble(res, st, spec, nominal, active, norm, notes, geodetic=geodetic,
                     mode=mode, dbeta_constraint=dbeta_constraint, pivot_fixed=fix_pivot,
@@ -1364,6 +1460,7 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
                     fit_distortion=fit_distortion, fit_axis=fit_axis)
     sol.systematic = systematic
     sol.frame_components = frame_how
+    sol.small_sample = small or {}
     if spec.priors:
         sol.prior_report = _prior_report(spec, res.model, res.cov)
         notes.append("priors (value ± σ → fitted ± σ): " + "; ".join(

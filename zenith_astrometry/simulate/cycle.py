@@ -99,8 +99,12 @@ def _frame_plan(sc: Scenario, rng):
         dbeta = rng.normal(0.0, sc.dbeta_rms_arcsec, n) if sc.dbeta_rms_arcsec > 0 else np.zeros(n)
     jitter = (rng.normal(0.0, sc.time_jitter_ms / 1000.0, n) if sc.time_jitter_ms > 0
               else np.zeros(n))
-    ar = (rng.normal(0.0, sc.anomalous_refraction_arcsec, (n, 2))
-          if sc.anomalous_refraction_arcsec > 0 else np.zeros((n, 2)))
+    ar_sig = np.array([sc.anomalous_refraction_arcsec if v is None else v for v in
+                       (sc.anomalous_refraction_east_arcsec,
+                        sc.anomalous_refraction_north_arcsec)], dtype=float)
+    ar = rng.normal(0.0, 1.0, (n, 2)) * ar_sig if np.any(ar_sig > 0) else np.zeros((n, 2))
+    # anomalous refraction common to the cycle (the same shift in every frame)
+    ar = ar + np.array([sc.common_refraction_east_arcsec, sc.common_refraction_north_arcsec])
     tilt_noise = (rng.normal(0.0, sc.tiltmeter_noise_arcsec, (n, 2))
                   if sc.tiltmeter_noise_arcsec > 0 else np.zeros((n, 2)))
     az = math.radians(sc.axis_tilt_azimuth_deg)
@@ -224,12 +228,16 @@ def simulate_cycle(sc: Scenario, out_dir, seed: int = 0, stars=None, workers: in
 
     enu = enu_matrix(cam.lon_deg, cam.lat_deg)
     east, north, zen = enu[0], enu[1], enu[2]
-    t_header = plan["t_true"] + plan["jitter"] * u.s
+    t_header = plan["t_true"] + (plan["jitter"] + sc.clock_offset_ms / 1000.0) * u.s
+    sky_rot = _sky_rotation(sc.sky_rotation_arcsec)
+    tilt_cal = _tiltmeter_error_matrix(sc)
 
     jobs, frames_truth, star_rows = [], [], []
     for k in range(n):
         t_k = plan["t_true"][k]
         v_mid = _apparent_vectors(stars, site, t_k)
+        if sky_rot is not None:
+            v_mid = v_mid @ sky_rot.T
         v = _earth_rotate(v_mid, tau)                               # (n_star, n_sub, 3)
         v = refract(v, zen, sc.pressure_hpa, sc.temperature_c, sc.humidity_pct, sc.wavelength_um)
         de, dn = plan["ar"][k] * ARCSEC
@@ -247,7 +255,8 @@ def simulate_cycle(sc: Scenario, out_dir, seed: int = 0, stars=None, workers: in
         margin = 3 * fwhm + trail_px
         inside = (np.isfinite(xm) & (xm > -margin) & (xm < sc.width - 1 + margin)
                   & (ym > -margin) & (ym < sc.height - 1 + margin))
-        reading = (tx + plan["tilt_noise"][k, 0], ty + plan["tilt_noise"][k, 1])
+        rx, ry = tilt_cal @ np.array([tx, ty])
+        reading = (rx + plan["tilt_noise"][k, 0], ry + plan["tilt_noise"][k, 1])
         path = os.path.join(out_dir, f"{prefix}_{k:02d}.fits")
         header = _make_header(sc, k, n, plan["rotation"][k], t_header[k], reading, seed)
         jobs.append({"scenario": sc, "seed": frame_seqs[k], "x": x[inside], "y": y[inside],
@@ -294,6 +303,23 @@ def simulate_cycle(sc: Scenario, out_dir, seed: int = 0, stars=None, workers: in
     _write_json(tpath, truth)
     return SimulatedCycle(files=[j["path"] for j in jobs], truth=truth, truth_path=tpath,
                           stars=star_tab)
+
+
+def _sky_rotation(rotvec_arcsec):
+    """The rotation matrix of a small rotation vector (arcsec), or None for none."""
+    r = np.asarray(rotvec_arcsec, dtype=float) * ARCSEC
+    if not np.any(r):
+        return None
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(r).as_matrix()
+
+
+def _tiltmeter_error_matrix(sc: Scenario) -> np.ndarray:
+    """(1 + scale error)·R(rotation error): true tilt (sensor x, y) → reading."""
+    a = math.radians(sc.tiltmeter_rotation_error_deg)
+    return (1.0 + sc.tiltmeter_scale_error) * np.array([[math.cos(a), -math.sin(a)],
+                                                        [math.sin(a), math.cos(a)]])
 
 
 def _write_table(path, tab):
@@ -372,6 +398,16 @@ def _truth_doc(sc, seed, cam, plan, frames_truth, stars, cone, fwhm, trail_px, n
             "anomalous_refraction_arcsec": sc.anomalous_refraction_arcsec,
             "time_jitter_s": sc.time_jitter_ms / 1000.0,
             "tiltmeter_noise_arcsec": sc.tiltmeter_noise_arcsec,
+            "anomalous_refraction_east_arcsec": sc.anomalous_refraction_east_arcsec,
+            "anomalous_refraction_north_arcsec": sc.anomalous_refraction_north_arcsec,
+        },
+        "common_errors": {
+            "clock_offset_ms": sc.clock_offset_ms,
+            "refraction_east_arcsec": sc.common_refraction_east_arcsec,
+            "refraction_north_arcsec": sc.common_refraction_north_arcsec,
+            "sky_rotation_arcsec": [float(v) for v in sc.sky_rotation_arcsec],
+            "tiltmeter_scale_error": sc.tiltmeter_scale_error,
+            "tiltmeter_rotation_error_deg": sc.tiltmeter_rotation_error_deg,
         },
         "axis_tilt": {"arcsec": sc.axis_tilt_arcsec, "azimuth_deg": sc.axis_tilt_azimuth_deg,
                       "east_arcsec": te, "north_arcsec": tn, "tiltmeters": sc.tiltmeters},

@@ -87,6 +87,22 @@ class Scenario:
     humidity_pct: float = 50.0
     wavelength_um: float = 0.55
     anomalous_refraction_arcsec: float = 0.08  #: σ per axis of the per-frame common shift
+    #: σ of the per-frame shift east–west / north–south when they differ (None: the one
+    #: ``anomalous_refraction_arcsec`` for both); with ``time_jitter_ms`` (east–west only)
+    #: this makes the anisotropic per-frame error of issue 13
+    anomalous_refraction_east_arcsec: float | None = None
+    anomalous_refraction_north_arcsec: float | None = None
+    # -- errors common to every frame of the cycle (the systematic budget; default none) --
+    clock_offset_ms: float = 0.0             #: header time − true time in every frame
+    common_refraction_east_arcsec: float = 0.0   #: a shift of every frame's zenith (east)
+    common_refraction_north_arcsec: float = 0.0  #: (north)
+    #: a rotation (x, y, z of the Earth-fixed frame, arcsec) of every star's true direction
+    #: against the one the reduction computes: what an error of the pole (x, y), of UT1 (z:
+    #: 15.041″ per second) or of the catalogue frame does
+    sky_rotation_arcsec: tuple = (0.0, 0.0, 0.0)
+    #: the tiltmeters' readings are (1 + scale error)·R(rotation error)·(true tilt) + noise
+    tiltmeter_scale_error: float = 0.0
+    tiltmeter_rotation_error_deg: float = 0.0
     # -- image ---------------------------------------------------------------------------
     mag_limit: float = 10.5
     seeing_arcsec: float = 2.5
@@ -148,6 +164,14 @@ class Scenario:
             raise InputError("exposure time must be positive and the sensor at least 16 px")
         if self.parity not in (1, -1) or self.sense not in (1, -1):
             raise InputError("parity and rotation sense must be +1 or -1")
+        if len(tuple(self.sky_rotation_arcsec)) != 3:
+            raise InputError("sky_rotation_arcsec needs three numbers (x, y, z; arcsec)")
+        for name in ("anomalous_refraction_east_arcsec", "anomalous_refraction_north_arcsec"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v >= 0):
+                raise InputError(f"{name} must be a non-negative number, not {v!r}")
+        if not self.tiltmeter_scale_error > -1:
+            raise InputError("tiltmeter_scale_error must be above −1 (a relative error)")
 
     def resized(self, size: int, keep: str = "field") -> Scenario:
         """The same set-up on a ``size`` × ``size`` sensor.
