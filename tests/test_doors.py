@@ -1,5 +1,6 @@
 """One chain, every door: the same simulated cycle through ``reduce``, ``annotate --cycle``,
-``campaign`` and the stage API gives the same station fix, and every sky WCS any door
+``campaign``, ``watch`` (the frames already in its folder), ``resolve`` (re-solved from
+``reduce``'s star tables) and the stage API gives the same station fix, and every sky WCS any door
 writes (annotated FITS, ``.wcs``, ``.head``, the API's WCS objects) puts the simulator's true
 star pixels where they are — the normal refraction of the header undone exactly. The
 per-frame doors (``annotate`` without ``--cycle``, ``stage.solve_frame``, the BANZAI stage)
@@ -132,6 +133,22 @@ def doors(cycle, tmp_path_factory):
     cdir = camp["cycles"][0]["out_dir"]
     with open(os.path.join(cdir, "fix.json")) as fh:
         got["campaign"] = (json.load(fh), cdir)
+    # watch: the frames already in the folder it watches, taken in order
+    import shutil
+
+    inbox = out / "inbox"
+    inbox.mkdir()
+    for f in files:
+        shutil.copy(f, inbox)
+    assert main(["watch", str(inbox), "--out", str(out / "watch"), "--max-frames",
+                 str(len(files)), "--stable", "0", "--poll", "0.05", "-q"]) == 0
+    with open(out / "watch" / "fix.json") as fh:
+        got["watch"] = (json.load(fh), str(out / "watch"))
+    # resolve: reduce's star tables solved again, annotated frames written again
+    assert main(["resolve", str(out / "reduce"), "--out", str(out / "resolve"), "--annotate",
+                 "--no-progress", "-q"]) == 0
+    with open(out / "resolve" / "fix.json") as fh:
+        got["resolve"] = (json.load(fh), str(out / "resolve"))
     # the stage API
     got["stage"] = (stage.solve_cycle(files), None)
     return got
@@ -139,13 +156,13 @@ def doors(cycle, tmp_path_factory):
 
 def test_every_cycle_door_gives_the_same_fix(doors):
     ref = _station(doors["reduce"][0])
-    for name in ("annotate", "campaign"):
+    for name in ("annotate", "campaign", "watch", "resolve"):
         assert _arcsec_apart(_station(doors[name][0]), ref) <= FIX_BOUND, name
     st = doors["stage"][0].solution.station()
     assert _arcsec_apart((st["lat_deg"], st["lon_deg"]), ref) <= FIX_BOUND
 
 
-@pytest.mark.parametrize("door", ["reduce", "annotate", "campaign"])
+@pytest.mark.parametrize("door", ["reduce", "annotate", "campaign", "watch", "resolve"])
 def test_every_written_wcs_undoes_refraction(doors, cycle, door):
     doc, folder = doors[door]
     errs = _written_errors(folder, cycle["files"], cycle["truth"])
