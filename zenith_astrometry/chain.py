@@ -1232,8 +1232,27 @@ def _solve_cycle(frames, opts, skipped) -> CycleResult:
     table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
     frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path,
                            "excluded": dict(fs.excluded)} for fs in frames}
-    sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info,
-                    budget=budget_table(opts.instrument), **solver_kw)
+    while True:
+        try:
+            sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info,
+                            budget=budget_table(opts.instrument), **solver_kw)
+            break
+        except SolveError as exc:
+            # rejection emptied some frames (wrong pairs on a sparse frame): those frames are
+            # skipped and named, the others solved again — one frame does not sink a cycle
+            bad = set(getattr(exc, "frames", ()) or ())
+            keep = [fs for fs in frames if fs.key not in bad]
+            if not bad or not keep or len(keep) == len(frames):
+                raise
+            for fs in frames:
+                if fs.key in bad:
+                    rec = skip_record(fs.path, exc)
+                    rec["reason"] = (f"left out of the cycle fit: its stars were rejected "
+                                     f"as outliers ({exc})")
+                    skipped.append(log_skip(rec))
+            frames = keep
+            table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
+            frame_info = {k: v for k, v in frame_info.items() if k in {fs.key for fs in frames}}
     if opts.priors:
         sol.prior_source = opts.priors
     tan = None

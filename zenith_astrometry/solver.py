@@ -1088,6 +1088,16 @@ def _prior_report(spec: _Spec, model: CameraModel, cov) -> list:
     return out
 
 
+def _too_few_left(st, counts, what) -> SolveError:
+    """The error when rejection leaves frames with too few stars; ``frames`` names them (the
+    chain drops those frames and solves the cycle again)."""
+    bad = [str(st.frame_keys[i]) for i in np.nonzero(counts < MIN_STARS_PER_FRAME)[0]]
+    err = SolveError(f"{what} left frame(s) {', '.join(bad)} with fewer than "
+                     f"{MIN_STARS_PER_FRAME} stars: the data are inconsistent")
+    err.frames = bad
+    return err
+
+
 def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
               width=None, height=None, parity=None, sense=None, fix_pivot=None,
               fit_distortion=False, fit_axis=False, dbeta_constraint="sum",
@@ -1151,8 +1161,10 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
     counts = np.bincount(st.fidx, minlength=k)
     if np.any(counts < MIN_STARS_PER_FRAME):
         bad = [str(st.frame_keys[i]) for i in np.nonzero(counts < MIN_STARS_PER_FRAME)[0]]
-        raise SolveError(f"frame(s) {', '.join(bad)} have fewer than {MIN_STARS_PER_FRAME} "
+        err = SolveError(f"frame(s) {', '.join(bad)} have fewer than {MIN_STARS_PER_FRAME} "
                          "stars")
+        err.frames = bad
+        raise err
     if model0 is None:
         if width is None or height is None:
             raise InputError("without a nominal camera model the sensor width and height are "
@@ -1300,8 +1312,7 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
             active = norm <= clip
             counts = np.bincount(st.fidx[active], minlength=k)
             if np.any(counts < MIN_STARS_PER_FRAME):
-                raise SolveError("outlier rejection left a frame with fewer than "
-                                 f"{MIN_STARS_PER_FRAME} stars: the data are inconsistent")
+                raise _too_few_left(st, counts, "outlier rejection")
             res = _engine(res.model, res.dbeta, st, spec, active, res.var_s, var_f,
                           estimate_s=True, estimate_f=estimate_f, mode=mode, max_iter=max_iter,
                           floor2=res.floor2, estimate_floor=estimate_floor)
@@ -1309,8 +1320,7 @@ def fit_cycle(stars, model0: CameraModel | None = None, *, geodetic=None,
             new_active, norm = _clip(res.r, _with_floor(st, res.floor2), active, clip)
             counts = np.bincount(st.fidx[new_active], minlength=k)
             if np.any(counts < MIN_STARS_PER_FRAME):
-                raise SolveError("σ-clipping left a frame with fewer than "
-                                 f"{MIN_STARS_PER_FRAME} stars: the data are inconsistent")
+                raise _too_few_left(st, counts, "σ-clipping")
             if np.array_equal(new_active, active):
                 break
             active = new_active
