@@ -234,7 +234,8 @@ def write_fits(arr, saturation, path):
 
 
 def run_ours(path, ra, dec, scale):
-    """Our extraction + identification; (Identification or the SolveError, wall s)."""
+    """Our extraction + identification (with the extraction-depth retry of the identify
+    command); (Identification or the SolveError, wall s)."""
     from zenith_astrometry.exceptions import SolveError
     from zenith_astrometry.extraction import extract
     from zenith_astrometry.frames import read_frame
@@ -244,7 +245,9 @@ def run_ours(path, ra, dec, scale):
     fr = read_frame(path)
     det = extract(fr)
     try:
-        res = identify_frame(det, fr.shape, radec=(ra, dec), scale_arcsec=scale)
+        # as the identify command: a refused frame re-extracted once, deeper
+        res = identify_frame(det, fr.shape, radec=(ra, dec), scale_arcsec=scale,
+                             reextract=lambda t: extract(fr, threshold=t))
     except SolveError as exc:
         return exc, time.perf_counter() - t0
     return res, time.perf_counter() - t0

@@ -104,10 +104,12 @@ def _field_image(cat, ra0, dec0, scale, shape, rng, n_real):
     return x[on], y[on], 10 ** (-0.4 * (np.asarray(cat["mag"][on]) - 12.0))
 
 
-def _run(det, shape, radec, scale, cat):
-    """(accepted, ln odds − threshold or None when refused before scoring)."""
+def _run(det, shape, radec, scale, cat, reextract=None):
+    """(accepted, ln odds − threshold or None when refused before scoring); with
+    ``reextract`` (images) the extraction-depth retry of a refused frame."""
     try:
-        res = identify_frame(det, shape, radec=radec, scale_arcsec=scale, catalog=cat)
+        res = identify_frame(det, shape, radec=radec, scale_arcsec=scale, catalog=cat,
+                             reextract=reextract)
     except SolveError as exc:
         d = getattr(exc, "decision", None)
         return False, None if d is None else d["log_odds"] - d["threshold"]
@@ -199,6 +201,7 @@ def image_trial(kind, rng, shape=(192, 256), scale=80.0, field=None):
         raise ValueError(kind)
     ra1, dec1, cat = field if field is not None else wrong_field(rng)
     det = extract(img)
-    if len(det) < 3:
-        return False, None
-    return _run(det, shape, (ra1, dec1), scale, cat)
+    # as the identify command: a refused frame (also one with too few detections) is
+    # re-extracted once, deeper, and decided again with the threshold raised by ln 2
+    return _run(det, shape, (ra1, dec1), scale, cat,
+                reextract=lambda t: extract(img, threshold=t))

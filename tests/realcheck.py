@@ -85,7 +85,8 @@ def check_astrometry_net(path, method="sep", store=None, **kw):
     det = extract(fr, method=method)
     t1 = time.perf_counter()
     res = identify_frame(det, fr.shape, radec=(cra, cdec), scale_arcsec=scale,
-                         store=store, **kw)
+                         store=store, reextract=lambda t: extract(fr, method=method,
+                                                                  threshold=t), **kw)
     t2 = time.perf_counter()
     m = res.stars[np.asarray(res.stars["catalog_row"]) >= 0]
     mx, my = np.asarray(m["x"], float), np.asarray(m["y"], float)
@@ -106,6 +107,7 @@ def check_astrometry_net(path, method="sep", store=None, **kw):
         "log_odds": res.log_odds, "threshold": res.log_odds_threshold,
         "trials": res.trials, "second_log_odds": res.second_log_odds,
         "accepted": bool(res.decision.get("accepted")),
+        "depth_attempt": int(res.decision.get("depth_attempt", 1)),
         "t_extract_s": t1 - t0, "t_identify_s": t2 - t1,
     }
 
@@ -123,7 +125,8 @@ def check_tetra3(path, r, method="sep", store=None, **kw):
     det = extract(fr, method=method)
     t1 = time.perf_counter()
     res = identify_frame(det, fr.shape, radec=(r["RA"], r["Dec"]), scale_arcsec=scale,
-                         epoch=2019.58, store=store, **kw)
+                         epoch=2019.58, store=store,
+                         reextract=lambda t: extract(fr, method=method, threshold=t), **kw)
     t2 = time.perf_counter()
     s = wcs_summary(res.wcs)
     xi, eta = gnomonic(s["center_ra"], s["center_dec"], r["RA"], r["Dec"])

@@ -88,3 +88,54 @@ def test_prediction_alone_refuses_a_wrong_field():
     with pytest.raises(SolveError) as exc:
         match_predicted(dxy, ref, SHAPE, det_sigma=np.full(len(dxy), 0.1))
     assert exc.value.decision["accepted"] is False
+
+
+def _predicted_plane(nominal, cat, site, time):
+    from zenith_astrometry.apparent import apparent_places
+
+    app = apparent_places(cat, site, time)
+    px, py = nominal.project(np.asarray(app["lon"]), np.asarray(app["lat"]))
+    o = np.argsort(np.asarray(cat["mag"]), kind="stable")
+    ref = np.column_stack([px, py])[o]
+    ok = np.all(np.isfinite(ref), axis=1)
+    return ref[ok], np.asarray(cat["mag"])[o][ok]
+
+
+@pytest.mark.parametrize("focal_factor", [1.08, 0.9])
+def test_prediction_refuses_a_scale_outside_the_searched_range(focal_factor):
+    """A nominal focal length 8 % / 10 % off (outside the searched ±3 %): the tolerances'
+    refits would follow the scale and accept it; a hypothesis whose verified model left
+    the range is not counted, as in pattern matching, so the prediction is refused — and
+    accepted, at the scale the data say, when the range is wide enough."""
+    from zenith_astrometry.identify import _model_scale
+    from zenith_astrometry.predict import match_predicted
+
+    det, site, time, cat, nominal = _frame({"focal_mm": 200.0 * focal_factor})
+    ref, mag = _predicted_plane(nominal, cat, site, time)
+    dxy = np.column_stack([det["x"], det["y"]])
+    kw = dict(det_sigma=np.full(len(dxy), 0.1), det_flux=np.asarray(det["flux"]),
+              ref_mag=mag)
+    with pytest.raises(SolveError) as exc:
+        match_predicted(dxy, ref, SHAPE, **kw)
+    d = exc.value.decision
+    assert d["accepted"] is False and d["n_off_scale"] >= 1
+    res = match_predicted(dxy, ref, SHAPE, scale_range=(0.85, 1.15), **kw)
+    assert res.decision["accepted"] and res.decision["n_off_scale"] == 0
+    # pixels → predicted plane: the nominal plate scale is off by 1/focal_factor
+    assert _model_scale(res.mapping) == pytest.approx(focal_factor, rel=0.01)
+
+
+def test_identify_frame_passes_its_scale_range_to_the_prediction():
+    """Through identify_frame (the site start): the searched range is ``scale_tolerance``;
+    at 3 % the 8 %-short camera is not identified by prediction, at 12 % it is."""
+    det, site, time, cat, nominal = _frame({"focal_mm": 184.0})
+    res = identify_frame(det, SHAPE, site=site, time=time, camera=nominal, catalog=cat,
+                         scale_tolerance=0.12)
+    assert res.decision["method"] == "prediction"
+    assert _check(res, det) >= 45
+    try:
+        res3 = identify_frame(det, SHAPE, site=site, time=time, camera=nominal, catalog=cat)
+    except SolveError:
+        return  # pattern matching refuses it too (its scale range is the same)
+    assert res3.decision.get("method") != "prediction"
+    assert any("scale range" in n for n in res3.notes)

@@ -531,10 +531,11 @@ def _identification_start(fd, opts: ChainOptions, radec=None, scale_arcsec=None)
                      "in the header, or a celestial WCS")
 
 
-def _identify(fd, det, opts: ChainOptions, start: dict):
+def _identify(fd, det, opts: ChainOptions, start: dict, reextract=None):
     from zenith_astrometry import identify
 
     kwargs = {**opts.instrument.get("identify", {}), **opts.identify, **start}
+    kwargs.setdefault("reextract", reextract)
     kwargs.pop("mag_limit", None)
     if fd.time is not None:
         kwargs.setdefault("time", fd.time)  # catalogue positions carried to the epoch
@@ -729,11 +730,24 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
     det, src = _detections(fd, opts, sources, one_based, keep_data)
     if not keep_data:      # the pixels are not needed past the extraction: freed here
         fd.drop_pixels()
-    if len(det) < MIN_STARS:
+    # a sparse extraction goes on to the identification, whose depth retry may find the
+    # fainter stars (the count is checked again on the identified stars)
+    if len(det) == 0 or (len(det) < MIN_STARS and sources is not None):
         raise SolveError(f"{path}: no star detected" if len(det) == 0 else
                          f"{path}: only {len(det)} star(s) detected, {MIN_STARS} needed")
     start = _identification_start(fd, opts, radec, scale_arcsec)
-    ident = _identify(fd, det, opts, start)
+    reextract = None
+    if sources is None:
+        def reextract(threshold):
+            # identify.identify_frame's extraction-depth retry of a refused frame: the same
+            # extraction options at a deeper threshold, on the pixels re-read if dropped
+            f = fd if fd.data.size else load_frame(frame, opts, header=header, name=name,
+                                                   **overrides)
+            deeper = opts.but(extract={**opts.extract, "threshold": float(threshold)})
+            return _detections(f, deeper, None, None, keep_data=f is fd)[0]
+    ident = _identify(fd, det, opts, start, reextract)
+    if "depth" in ident.stars.colnames:  # identified at the deeper depth: its detections
+        det = ident.stars[[c for c in det.colnames if c in ident.stars.colnames]]
     notes += list(ident.notes)
     ident_doc = {"start": ident.start, "n_reference": int(ident.n_reference),
                  "rms_px": float(ident.rms_px), "n_unmatched": int(ident.n_unmatched),

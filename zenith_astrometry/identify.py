@@ -42,6 +42,7 @@ from scipy.spatial import cKDTree
 
 from zenith_astrometry.exceptions import InputError, SolveError
 from zenith_astrometry.matching import (
+    Hypothesis,
     PolyMap,
     Transform,
     fit_poly,
@@ -60,15 +61,20 @@ __all__ = [
     "Identification",
     "MatchResult",
     "Verification",
+    "attempt_penalty",
     "choose_sip_order",
+    "expected_noise_peaks",
     "fit_sky",
     "gnomonic",
     "identify_frame",
     "match_reference",
+    "merge_depths",
     "noise_model",
     "plot_identification",
     "propagate",
     "refine_match",
+    "retry_threshold",
+    "scale_in_range",
     "verify_match",
 ]
 
@@ -602,11 +608,32 @@ def _distinct(v1, v2, shape):
     return len(a & b) < 0.5 * max(min(len(a), len(b)), 1)
 
 
+def scale_in_range(model, scale_range) -> bool:
+    """Whether a fitted model's plate scale (the square root of the determinant of its
+    linear part, nominal units) lies in the searched range ``(lo, hi)`` widened by
+    :data:`SCALE_SLACK`; True for no model. A hypothesis whose verified or refined
+    model leaves it is not one of the hypotheses the trials count (its refits freed
+    the scale): refused, whichever path (pattern matching or prediction) proposed it."""
+    if model is None:
+        return True
+    sc = _model_scale(model)
+    return scale_range[0] / SCALE_SLACK <= sc <= scale_range[1] * SCALE_SLACK
+
+
+def attempt_penalty(attempt: int) -> float:
+    """ln(attempt): what the ``attempt``-th extraction depth of a frame adds to the
+    acceptance threshold (docs/frames.md, "Extraction depth"). A frame may be decided on
+    at several depths; attempt k is accepted iff ln Λ ≥ ln 1e9 + ln trials + ln k, so the
+    chance of a false accept over K depths is ≤ Σ_k 1/(k · 1e9) (1.5e-9 for the two
+    depths :func:`identify_frame` tries)."""
+    return math.log(max(int(attempt), 1))
+
+
 def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=None,
                     max_offset=None, n_det=30, n_ref=None, det_weights=None,
                     det_sigma=None, max_hypotheses=12, odds_to_accept=ODDS_TO_ACCEPT,
                     max_order=4, min_matches=None, det_flux=None,
-                    ref_mag=None) -> MatchResult:
+                    ref_mag=None, attempt=1, hyp_rows=None) -> MatchResult:
     """Match detections (pixels) to reference stars (nominal pixels), robustly.
 
     Hypotheses from star triangles (:func:`zenith_astrometry.matching.hypotheses`), each
@@ -630,6 +657,12 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         older spelling.
     det_flux, ref_mag : detection fluxes and reference magnitudes (one array per plane)
         for the brightness term of :func:`verify_match`.
+    attempt : which extraction depth of the frame this is (1 the first): ln ``attempt``
+        is added to the threshold (:func:`attempt_penalty`).
+    hyp_rows : rows of ``det_xy`` (brightest first) that may make hypotheses (default
+        all): at a deeper extraction depth the detections of the first depth, so the
+        hypotheses (and their trials) are those of the first depth and the fainter
+        detections only add evidence to them.
 
     Raises
     ------
@@ -651,14 +684,19 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     scored = []
     n_cand = 0
     errors = []
+    hyp_rows = None if hyp_rows is None else np.asarray(hyp_rows, int)
+    det_hyp = det_xy if hyp_rows is None else det_xy[hyp_rows]
     for k, plane in enumerate(planes):
         try:
-            hyps, nc = hypotheses(det_xy, plane, shape, scale_range=scale_range,
+            hyps, nc = hypotheses(det_hyp, plane, shape, scale_range=scale_range,
                                   max_offset=max_offset, n_det=n_det, n_ref=n_ref,
                                   max_hypotheses=max_hypotheses)
         except SolveError as exc:
             errors.append(exc)
             continue
+        if hyp_rows is not None:
+            hyps = [Hypothesis(transform=hy.transform, det_index=hyp_rows[hy.det_index],
+                               ref_index=hy.ref_index, votes=hy.votes) for hy in hyps]
         n_cand += nc
         for hy in hyps:
             v = verify_match(det_xy, plane, shape, hy.transform, det_sigma=det_sigma,
@@ -670,10 +708,8 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         raise errors[0]
     # a hypothesis whose verified model left the searched scale range is not one of the
     # hypotheses the trials count (the sequential refits free the scale): refused
-    lo_s, hi_s = scale_range[0] / SCALE_SLACK, scale_range[1] * SCALE_SLACK
     def in_range(v):
-        return v.mapping is None or not v.n_matched or \
-            lo_s <= _model_scale(v.mapping) <= hi_s
+        return not v.n_matched or scale_in_range(v.mapping, scale_range)
 
     n_scored_all = len(scored)
     eligible = [t for t in scored if in_range(t[2])]
@@ -684,7 +720,7 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     ref_xy = planes[best_k]
     second = next((s for s in scored[1:] if _distinct(s[2], best_v, shape)), None)
     trials = max(n_cand, n_scored_all)
-    threshold = math.log(odds_to_accept) + math.log(trials)
+    threshold = math.log(odds_to_accept) + math.log(trials) + attempt_penalty(attempt)
     accepted = best_L >= threshold and best_v.n_matched >= MIN_VERIFIED and not all_off
     decision = {
         "accepted": bool(accepted),
@@ -701,15 +737,17 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         "votes": int(best_h.votes),
         "n_planes": len(planes),
         "n_off_scale": off_scale,
+        "depth_attempt": int(attempt),
     }
     if not accepted:
         why = ("; every hypothesis's verified model left the searched scale range "
                "(a wrong scale hint?)" if all_off else
                "" if best_v.n_matched >= MIN_VERIFIED else
                f"; only {best_v.n_matched} star(s) beyond the hypothesis")
+        extra = f" + ln {attempt} depths" if attempt > 1 else ""
         err = SolveError(f"no identification: the best hypothesis has ln odds "
                          f"{best_L:.1f} against chance, {threshold:.1f} needed "
-                         f"(ln {odds_to_accept:.0e} + ln {trials} trials){why}")
+                         f"(ln {odds_to_accept:.0e} + ln {trials} trials{extra}){why}")
         err.decision = decision
         raise err
     res = refine_match(det_xy, ref_xy, shape, best_v.det_index, best_v.ref_index,
@@ -717,7 +755,7 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
                        max_order=max_order, q=max(best_v.q, 0.05),
                        transform=best_h.transform)
     sc = _model_scale(res.mapping)
-    if not lo_s <= sc <= hi_s:
+    if not scale_in_range(res.mapping, scale_range):
         decision["accepted"] = False
         err = SolveError(f"no identification: the refined match has a plate scale "
                          f"{sc:.3f} × the nominal one, outside the searched "
@@ -1158,7 +1196,7 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
                    site=None, time=None, camera=None, rotation_deg=0.0, catalog=None,
                    store=None, mag_limit=None, epoch=None, sip_order=None,
                    scale_tolerance=0.03, n_det=30, search_radius_deg=None,
-                   scale_range=None, predict=True) -> Identification:
+                   scale_range=None, predict=True, reextract=None) -> Identification:
     """Identify the detections of one frame against the catalogue.
 
     Exactly one start: ``radec`` (ICRS deg) with ``scale_arcsec``; or ``wcs_hint`` (an
@@ -1184,11 +1222,182 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         candidates counted as trials).
     predict : with the site start, identify by prediction first
         (:func:`zenith_astrometry.predict.match_predicted`); False: pattern matching only.
+    reextract : ``reextract(threshold) -> Table``, the frame's extraction at another
+        detection threshold (σ of the matched-filtered frame), for the extraction-depth
+        retry: a frame refused at the depth of ``detections`` (``meta["threshold"]``) is
+        re-extracted once at :func:`retry_threshold` and decided again on the first
+        detections plus the new, fainter ones, its threshold raised by ln 2
+        (:func:`attempt_penalty`); ``decision["depth_attempt"]`` says which depth
+        decided. None (source lists): one depth.
 
     Returns
     -------
     Identification
     """
+    kw = dict(radec=radec, scale_arcsec=scale_arcsec, wcs_hint=wcs_hint, site=site,
+              time=time, camera=camera, rotation_deg=rotation_deg, catalog=catalog,
+              store=store, mag_limit=mag_limit, epoch=epoch, sip_order=sip_order,
+              scale_tolerance=scale_tolerance, n_det=n_det,
+              search_radius_deg=search_radius_deg, scale_range=scale_range,
+              predict=predict)
+    nu1 = detections.meta.get("threshold") if reextract is not None else None
+    try:
+        return _identify_once(detections, shape, attempt=1,
+                              extraction_threshold=nu1, **kw)
+    except SolveError as exc:
+        if reextract is None:
+            raise
+        nu2 = retry_threshold(detections.meta, shape, len(detections))
+        if nu2 is None:
+            raise
+        first = exc
+    deeper = reextract(nu2)
+    merged, n_new = merge_depths(detections, deeper)
+    log.info("refused at %.2f sigma (%s); re-extracted at %.2f sigma: %d new detection(s)",
+             float(nu1), first, nu2, n_new)
+    if n_new == 0:
+        raise first
+    try:
+        res = _identify_once(merged, shape, attempt=2, extraction_threshold=nu2, **kw)
+    except SolveError as exc:
+        err = SolveError(f"{first}; re-extracted at {nu2:.2f} sigma ({n_new} more "
+                         f"detection(s)): {exc}")
+        err.decision = getattr(exc, "decision", None)
+        raise err from None
+    res.notes.insert(0, f"refused at {float(nu1):.2f} sigma ({first}); identified at "
+                        f"{nu2:.2f} sigma with {n_new} more detection(s), the threshold "
+                        "raised by ln 2 for the second depth")
+    return res
+
+
+#: the shallowest depth (σ) the retry goes to: above it the excursion set of a Gaussian
+#: noise field is isolated peaks, so the Euler-characteristic count of
+#: :func:`expected_noise_peaks` is the number of noise detections
+RETRY_FLOOR_SIGMA = 3.0
+
+
+def expected_noise_peaks(threshold, shape, fwhm_filter, n_masked=0):
+    """Expected number of pure-noise detections above ``threshold`` σ in a frame whose
+    noise is white and Gaussian, after the matched filter (a Gaussian of FWHM
+    ``fwhm_filter`` px, σ_k = FWHM/2.3548): the expected Euler characteristic of the
+    excursion set of a unit-variance 2-D Gaussian field, A·λ₂·u·e^(−u²/2)/(2π)^(3/2),
+    with A the unmasked area (px²) and λ₂ = 1/(2σ_k²) the variance of the filtered field's
+    gradient (its covariance is exp(−r²/4σ_k²)). An upper bound of what the extraction
+    finds: it counts every excursion, also those smaller than the extraction's minimum
+    area (most of them just above the threshold: on white noise the extraction finds
+    about a fifth to a quarter of it at 3–3.5σ, ``tests/test_identify_depth.py``), and
+    correlated pixel noise lengthens the correlation and makes fewer peaks.
+    """
+    h, w = shape
+    area = max(float(h) * float(w) - float(n_masked), 0.0)
+    sk = max(float(fwhm_filter), 1.0) / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+    lam2 = 1.0 / (2.0 * sk * sk)
+    u = float(threshold)
+    return area * lam2 * u * math.exp(-0.5 * u * u) / (2.0 * math.pi) ** 1.5
+
+
+def retry_threshold(meta, shape, n_first):
+    """The depth (σ of the matched-filtered frame) of the retry of a refused frame, or None.
+
+    The deepest threshold at which the frame's own noise cannot be expected to add more
+    detections than the first depth found (``n_first``, at least 1; the upper bound
+    :func:`expected_noise_peaks` for the frame's area and filter width
+    ``meta["fwhm_filter"]``): the fainter stars enter the list while noise peaks stay at
+    most about half of it.
+    None when that is not deeper than the first depth ``meta["threshold"]`` (the first
+    depth already reached the noise), or the extraction's meta lacks the threshold or the
+    filter width (a source list). Never below :data:`RETRY_FLOOR_SIGMA`.
+    """
+    nu1, fwhm = meta.get("threshold"), meta.get("fwhm_filter")
+    if nu1 is None or fwhm is None or not np.isfinite(float(nu1)) or not float(fwhm) > 0:
+        return None
+    nu1 = float(nu1)
+    target = max(int(n_first), 1)
+
+    def excess(u):
+        return expected_noise_peaks(u, shape, fwhm) - target
+
+    if nu1 <= RETRY_FLOOR_SIGMA or excess(nu1) >= 0:
+        return None
+    if excess(RETRY_FLOOR_SIGMA) <= 0:
+        return RETRY_FLOOR_SIGMA
+    lo, hi = RETRY_FLOOR_SIGMA, nu1  # the count falls with u above 1: one root between
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if excess(mid) > 0:
+            lo = mid
+        else:
+            hi = mid
+    return round(hi, 3)
+
+
+def merge_depths(first, deeper):
+    """The detections of a deeper extraction merged into those of the first: the first
+    depth's measurements kept as they were (the frame's PSF estimate of a deeper list is
+    pulled by its noise peaks), the deeper list adding only the objects farther than the
+    first list's median FWHM (at least 2 px) from every first detection, their fluxes put on
+    the first list's scale by the median flux ratio of the objects both found (1 where
+    fewer than 3). A column ``depth`` says which depth a row comes from (1, 2): the
+    hypotheses of the retry are made from depth 1 only. Returns (merged Table, number of
+    objects added).
+    """
+    from astropy.table import vstack
+
+    if len(deeper) == 0:
+        return first, 0
+    if len(first) == 0:
+        return deeper, len(deeper)
+    fw = np.asarray(first["fwhm"], float) if "fwhm" in first.colnames else np.array([])
+    fw = fw[np.isfinite(fw)]
+    r = max(float(np.median(fw)) if len(fw) else 2.0, 2.0)
+    tree = cKDTree(np.column_stack([np.asarray(first["x"], float),
+                                    np.asarray(first["y"], float)]))
+    d, j = tree.query(np.column_stack([np.asarray(deeper["x"], float),
+                                       np.asarray(deeper["y"], float)]))
+    same = d <= r
+    new = deeper[~same]
+    if len(new) == 0:
+        return first, 0
+    f1 = np.asarray(first["flux"], float)[j[same]]
+    f2 = np.asarray(deeper["flux"], float)[same]
+    ok = np.isfinite(f1) & np.isfinite(f2) & (f1 > 0) & (f2 > 0)
+    ratio = float(np.median(f1[ok] / f2[ok])) if ok.sum() >= 3 else 1.0
+    new = new.copy()
+    new["flux"] = np.asarray(new["flux"], float) * ratio
+    for c in first.colnames:  # columns the caller added to the first list (source_index)
+        if c == "source_index":  # rows of the merged list: numbered on from the first's
+            new[c] = int(np.max(first[c])) + 1 + np.arange(len(new))
+        elif c in new.colnames:
+            continue
+        elif first[c].dtype.kind in "iub":
+            new[c] = np.zeros(len(new), dtype=first[c].dtype)
+        else:
+            new[c] = np.full(len(new), np.nan)
+    cols = [c for c in first.colnames if c in new.colnames]
+    first = first.copy(copy_data=False)
+    first["depth"] = np.ones(len(first), dtype=np.int16)
+    new["depth"] = np.full(len(new), 2, dtype=np.int16)
+    cols.append("depth")
+    import warnings
+
+    from astropy.utils.metadata import MergeConflictWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MergeConflictWarning)
+        merged = vstack([first[cols], new[cols]], metadata_conflicts="silent")
+    merged.meta = dict(first.meta)
+    merged.meta["threshold"] = deeper.meta.get("threshold")
+    merged.meta["depths"] = [first.meta.get("threshold"), deeper.meta.get("threshold")]
+    return merged, len(new)
+
+
+def _identify_once(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint=None,
+                   site=None, time=None, camera=None, rotation_deg=0.0, catalog=None,
+                   store=None, mag_limit=None, epoch=None, sip_order=None,
+                   scale_tolerance=0.03, n_det=30, search_radius_deg=None,
+                   scale_range=None, predict=True, attempt=1,
+                   extraction_threshold=None) -> Identification:
+    """One identification of one extraction depth (:func:`identify_frame`)."""
     from astropy.wcs import WCS  # noqa: F401  (type of wcs_hint)
 
     h, w = shape
@@ -1293,7 +1502,11 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     # to the detections used
     field_area = w * h
     search_area = math.pi * (0.5 * math.hypot(w, h) + max_offset) ** 2
-    nd = min(n_det, len(dxy))
+    # at a deeper extraction depth (identify_frame's retry) the hypotheses come from the
+    # first depth's detections (column ``depth`` = 1), the fainter ones only verify
+    first = (np.asarray(det["depth"], int) <= 1) if "depth" in det.colnames else \
+        np.ones(len(det), dtype=bool)
+    nd = min(n_det, int(first.sum()))
     n_ref = int(min(max(len(p) for p in planes),
                     max(3 * nd, 1.5 * nd * search_area / field_area), 150))
     dsig = None
@@ -1329,17 +1542,27 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
                                   det_flux=np.asarray(det["flux"], float)[use],
                                   ref_mag=mag_all[plane_rows[0]],
                                   transform=Transform(1.0 + 0j,
-                                                      -((w - 1) / 2 + 1j * (h - 1) / 2), 1))
+                                                      -((w - 1) / 2 + 1j * (h - 1) / 2), 1),
+                                  scale_range=scale_range, attempt=attempt)
         except SolveError as exc:
             notes.append(f"{exc}; pattern matching instead")
     if res is None:
-        res = match_reference(dxy[use], planes if len(planes) > 1 else planes[0], shape,
-                              scale_range=scale_range, max_offset=max_offset,
-                              n_det=n_det, n_ref=n_ref,
-                              det_sigma=None if dsig is None else dsig[use],
-                              det_flux=np.asarray(det["flux"], float)[use],
-                              ref_mag=[mag_all[r] for r in plane_rows] if len(planes) > 1
-                              else mag_all[plane_rows[0]])
+        try:
+            res = match_reference(dxy[use], planes if len(planes) > 1 else planes[0], shape,
+                                  scale_range=scale_range, max_offset=max_offset,
+                                  n_det=n_det, n_ref=n_ref,
+                                  det_sigma=None if dsig is None else dsig[use],
+                                  det_flux=np.asarray(det["flux"], float)[use],
+                                  ref_mag=[mag_all[r] for r in plane_rows]
+                                  if len(planes) > 1 else mag_all[plane_rows[0]],
+                                  attempt=attempt,
+                                  hyp_rows=None if first[use].all()
+                                  else np.flatnonzero(first[use]))
+        except SolveError as exc:
+            if isinstance(getattr(exc, "decision", None), dict):
+                exc.decision["extraction_threshold"] = (
+                    None if extraction_threshold is None else float(extraction_threshold))
+            raise
     ordr = plane_rows[res.plane]
     rxy = planes[res.plane]
     ra, dec, mag, ids = ra_all[ordr], dec_all[ordr], mag_all[ordr], ids_all[ordr]
@@ -1447,7 +1670,10 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
                           notes=notes + res.notes, catalog=cat,
                           tolerance_px=float(res.tolerance),
                           expected_false=expected_false, n_in_field=int(on.sum()),
-                          decision=dict(res.decision), sip_order=int(sip_order))
+                          decision={**res.decision, "extraction_threshold":
+                                    None if extraction_threshold is None
+                                    else float(extraction_threshold)},
+                          sip_order=int(sip_order))
 
 
 def plot_identification(ident, data, path, title=None, resid_scale=None):

@@ -119,7 +119,7 @@ def _decision_json(d):
     """The accept/reject decision for JSON (docs/cli.md, ``decision``)."""
     keys = ("accepted", "log_odds", "threshold", "log_odds_to_accept", "trials",
             "n_hypotheses_scored", "second_log_odds", "n_verified", "n_scored", "q",
-            "n_reference", "n_planes")
+            "n_reference", "n_planes", "depth_attempt", "extraction_threshold")
     return {k: d.get(k) for k in keys}
 
 
@@ -161,6 +161,7 @@ def run(args) -> int:
     frame = read_frame(args.frame, cfg, **over)
     if args.sources_hdu is not None and not args.sources:
         raise InputError("--sources-hdu needs --sources")
+    reextract = None
     if args.sources:
         det = read_sources(args.sources, hdu=args.sources_hdu, image_header=frame.header)
         method = det.meta.get("source", "file")
@@ -171,6 +172,9 @@ def run(args) -> int:
             opts.setdefault("mask", frame.bad_pixels)
         det = extract(frame, method=args.method, **opts)
         method = args.method
+
+        def reextract(threshold):  # the extraction-depth retry of a refused frame
+            return extract(frame, method=args.method, **{**opts, "threshold": threshold})
     log.info("%s: %d sources (%s)", args.frame, len(det), method)
     if not 0.0 < args.scale_tolerance < 0.5:
         raise InputError(f"--scale-tolerance {args.scale_tolerance} is not in (0, 0.5)")
@@ -179,7 +183,7 @@ def run(args) -> int:
     if args.radius is not None and not args.radec:
         raise InputError("--radius needs --radec (the centre it is measured from)")
     kw = dict(mag_limit=args.mag_limit, store=args.store, sip_order=args.sip_order,
-              epoch=args.epoch, scale_tolerance=args.scale_tolerance)
+              epoch=args.epoch, scale_tolerance=args.scale_tolerance, reextract=reextract)
     kw.update(cfg.get("identify", {}))
     scale = args.scale if args.scale is not None else frame.scale_arcsec
     if args.radec:
