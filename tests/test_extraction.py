@@ -200,3 +200,29 @@ def test_quantised_background_switches_to_measured_detection():
     assert t.meta["detection"] == "measured"
     assert (_match(t, x, y) >= 0).mean() >= 0.95
     assert len(t) < 2 * len(x)
+
+
+@pytest.mark.parametrize("mu, sigma", [(0.0, 3.0), (2.0, 3.0), (0.5, 1.2)])
+def test_clipped_sky_noise_from_its_lowest_levels(mu, sigma):
+    """An 8-bit sky clipped at 0 (Gaussian noise of mean μ and σ, rounded): its σ from the
+    two lowest levels, within 3 standard errors (delta method on the two fractions), while
+    the clipped values' own rms is far below it; an unclipped sky gives None."""
+    from scipy.stats import norm
+
+    from zenith_astrometry.extraction import clipped_sky_sigma
+
+    rng = np.random.default_rng(11)
+    n = 300_000
+    sky = np.clip(np.rint(rng.normal(mu, sigma, n)), 0, 255).reshape(500, 600)
+    est = clipped_sky_sigma(sky)
+    f0 = norm.cdf((0.5 - mu) / sigma)
+    f1 = norm.cdf((1.5 - mu) / sigma)
+    z0, z1 = norm.ppf(f0), norm.ppf(f1)
+    # var of ẑ = var(F̂)/φ(z)²; F̂0 and F̂1 are nested fractions (cov = F0(1 − F1)/n)
+    p0, p1 = norm.pdf(z0), norm.pdf(z1)
+    var_gap = (f0 * (1 - f0) / p0**2 + f1 * (1 - f1) / p1**2
+               - 2 * f0 * (1 - f1) / (p0 * p1)) / n
+    se = sigma**2 * math.sqrt(var_gap)   # σ = 1/gap: dσ = σ² d(gap)
+    assert abs(est - sigma) <= 3 * se + 1e-9, (est, sigma, se)
+    assert float(np.std(sky[sky > 0])) < sigma
+    assert clipped_sky_sigma(np.rint(rng.normal(40.0, sigma, (200, 300)))) is None

@@ -207,4 +207,27 @@ def test_real_frames_read(real_data):
     fr = read_frame(f"{real_data}/tetra3/2019-07-29T204726_Alt40_Azi45_Try1.tiff")
     assert fr.data.shape == (768, 1024) and fr.saturation == 65535.0
     fr = read_frame(f"{real_data}/openstartracker/img0.png")
-    assert fr.data.shape == (1040, 1392) and fr.saturation == 255.0
+    # an 8-bit RGB frame, its channels summed: the sum saturates at 3 × 255
+    assert fr.data.shape == (1040, 1392) and fr.saturation == 765.0
+    assert fr.data.max() <= fr.saturation and fr.quantisation_var == pytest.approx(3 / 12)
+
+
+@pytest.mark.parametrize("channel, level, quant", [
+    (None, 765.0, 3 / 12), ("sum", 765.0, 3 / 12), ("mean", 255.0, 1 / 36), (1, 255.0, 1 / 12)])
+def test_rgb_saturation_level_and_rounding(tmp_path, channel, level, quant):
+    """Colour channels combined: the saturation level is that of the combined values (a
+    sum reaches 3 × 255), every pixel with a channel at 255 is flagged, and the rounding
+    variance is 1/12 per channel, summed or averaged with them."""
+    from PIL import Image
+
+    rgb = np.zeros((20, 30, 3), dtype=np.uint8)
+    rgb[..., 0] = 100
+    rgb[5, 7] = (255, 10, 10)         # one channel saturated: the sum is only 275
+    rgb[9, 9] = (255, 255, 255)
+    path = tmp_path / "rgb.png"
+    Image.fromarray(rgb).save(path)
+    fr = read_frame(path, channel=channel)
+    assert fr.saturation == level
+    assert fr.quantisation_var == pytest.approx(quant)
+    assert fr.saturated[5, 7] and fr.saturated[9, 9] and fr.saturated.sum() == 2
+    assert fr.data.max() <= fr.saturation

@@ -72,6 +72,7 @@ __all__ = [
     "ELONGATED_RATIO",
     "FLAGS",
     "centroid_crb",
+    "clipped_sky_sigma",
     "extract",
     "flag_names",
     "optimal_window_factor",
@@ -158,8 +159,14 @@ def _noise_correlation(rms_raw, rms_filt, fwhm):
     return max(1.0, float(np.median(rms_filt[::8, ::8])) / pred)
 
 
-def _window_sigma_and_moments(sub, rms, x, y, sw, corr=1.0, gain=None):
+def _window_sigma_and_moments(sub, rms, x, y, sw, corr=1.0, gain=None, floor=None):
     """Error propagation of the windowed centroid and windowed second moments.
+
+    ``floor`` = (σ_sky, q): the per-pixel variance is max((c·rms)², σ_sky², q) (+ the
+    photon term), σ_sky the clipped sky's noise measured from its lowest levels
+    (:func:`clipped_sky_sigma`, 0 if none; a per-pixel σ itself: the correlation factor c
+    of a clipped frame is measured against the clipped rms and mostly undoes its bias) and
+    q the rounding variance of integer data (``FrameData.quantisation_var``, 0 if none).
 
     Returns sigma_x, sigma_y, and the PSF second moments (cxx, cyy, cxy) corrected for the
     window (Gaussian approximation), all per star.
@@ -177,7 +184,11 @@ def _window_sigma_and_moments(sub, rms, x, y, sw, corr=1.0, gain=None):
         if x1 <= x0 or y1 <= y0:
             continue
         img = sub[y0:y1, x0:x1].astype(np.float64)
-        v = (corr * rms[y0:y1, x0:x1].astype(np.float64)) ** 2
+        if floor is None:
+            v = (corr * rms[y0:y1, x0:x1].astype(np.float64)) ** 2
+        else:
+            v = np.maximum((corr * rms[y0:y1, x0:x1].astype(np.float64)) ** 2,
+                           max(floor[0] ** 2, floor[1]))
         if gain:
             v = v + np.maximum(img, 0.0) / gain
         dx = np.arange(x0, x1)[None, :] - x[i]
@@ -331,7 +342,8 @@ def _flags_common(n, x, y, sw, shape, seg, sat_mask, nlabels_idx, elong, blended
 
 def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=None,
             saturation=None, saturated=None, gain=None, background_box=64,
-            deblend=True, max_sources=None, detection="auto", overwrite=False) -> Table:
+            deblend=True, max_sources=None, detection="auto", overwrite=False,
+            quantisation_var=None) -> Table:
     """Detect stars and measure centroids, fluxes and centroid uncertainties.
 
     Parameters
@@ -365,6 +377,9 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
     detection : {'auto', 'sep', 'measured'}
         sep engine: how the matched-filtered frame is thresholded (module docstring,
         "Detection threshold"); ``meta["detection"]`` says which ran.
+    quantisation_var : float, optional
+        Rounding variance of integer pixels (data units² per pixel; a FrameData supplies
+        ``quantisation_var``): the floor of a pixel's variance in the centroid σ (sep).
     overwrite : bool
         The caller gives the pixels up (the chain drops them after extraction): a
         C-contiguous float32 array is background-subtracted in place, without a copy
@@ -385,6 +400,8 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
             saturation = frame.saturation
         if gain is None:
             gain = frame.gain
+        if quantisation_var is None:
+            quantisation_var = getattr(frame, "quantisation_var", None)
     data = np.asarray(data)
     if data.ndim != 2:
         raise InputError(f"extract needs a 2-D image, got shape {data.shape}")
@@ -408,7 +425,8 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
         else:
             work = np.array(data, dtype=np.float32, order="C", copy=True)
         table, fwhm_f = _extract_sep(work, threshold, fwhm_f, minarea, mask, saturated, gain,
-                                     background_box, deblend, est, detection)
+                                     background_box, deblend, est, detection,
+                                     quantisation_var)
         del work
     else:
         data = np.ascontiguousarray(data, dtype=np.float64)
@@ -430,6 +448,47 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
     if "fwhm_psf_fit" not in table.meta:
         table.meta["fwhm_psf_fit"] = None
     return table
+
+
+#: a sky is taken as clipped when at least this fraction of the frame sits at its minimum:
+#: Φ(−1), the clip at or above the sky's −1σ point, where the measured (clipped) rms of the
+#: background is biased low
+CLIPPED_FRACTION = 0.1587
+#: pixels sampled for :func:`clipped_sky_sigma`
+CLIP_SAMPLE = 1_000_000
+
+
+def clipped_sky_sigma(data, mask=None):
+    """σ of the sky noise before the clipping, for a frame whose sky is clipped at its
+    minimum (8-bit frames whose dark level is at 0), else None.
+
+    A sky of Gaussian noise (μ, σ) rounded to a step Δ and clipped at m₀ puts
+    F₀ = Φ((m₀ + Δ/2 − μ)/σ) of the pixels at m₀ and F₁ = Φ((m₀ + 3Δ/2 − μ)/σ) at or below
+    m₀ + Δ, so σ = Δ / (Φ⁻¹(F₁) − Φ⁻¹(F₀)) — from the two lowest levels, where star light
+    is negligible. Used where F₀ ≥ :data:`CLIPPED_FRACTION` (below, the clipped rms is
+    close to the sky's). Δ is the frame's own smallest step above its minimum.
+    """
+    from scipy.stats import norm
+
+    v = np.asarray(data).ravel()
+    if mask is not None:
+        v = v[~np.asarray(mask, bool).ravel()]
+    if v.size > CLIP_SAMPLE:
+        v = v[:: v.size // CLIP_SAMPLE + 1]
+    v = v[np.isfinite(v)]
+    if v.size < 100:
+        return None
+    m0 = float(v.min())
+    at0 = v == m0
+    f0 = float(at0.mean())
+    if f0 < CLIPPED_FRACTION or f0 >= 1.0:
+        return None
+    step = float(v[~at0].min()) - m0
+    f1 = float((v <= m0 + step * 1.5).mean())
+    if not f0 < f1 < 1.0:
+        return None
+    gap = float(norm.ppf(f1) - norm.ppf(f0))
+    return step / gap if gap > 0 else None
 
 
 def _finish(table, order_by="flux"):
@@ -528,7 +587,7 @@ def _sampled_noise_correlation(sub, rms, mask, kernel, tile=64, max_tiles=64):
 
 
 def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend,
-                 estimate_fwhm, detection="auto"):
+                 estimate_fwhm, detection="auto", quantisation_var=None):
     """sep engine: sep's background and matched filter; windowed centroids (see module).
 
     ``data`` (float32, owned by the caller of this function) becomes the
@@ -536,6 +595,10 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
     """
     import sep
 
+    # the floor of a pixel's noise in the centroid σ: a sky clipped at the frame's minimum
+    # (its measured rms is that of the clipped values) and the rounding of integer data
+    sky_sigma = clipped_sky_sigma(data, mask)
+    floor = (sky_sigma or 0.0, float(quantisation_var or 0.0))
     bkg = _background(data, mask, box)
     bkg.subfrom(data)  # in place: data is our own float32 copy
     sub = data
@@ -544,21 +607,22 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
         if not float(rms.max()) > 0:
             raise InputError("the frame has no measurable noise (constant or empty image)")
         rms = np.where(rms > 0, rms, np.float32(np.median(rms[rms > 0])))
-    meta = dict(background=float(bkg.globalback), background_rms=float(bkg.globalrms))
+    meta = dict(background=float(bkg.globalback), background_rms=float(bkg.globalrms),
+                clipped_sky_sigma=sky_sigma, quantisation_var=quantisation_var)
     del bkg
     sep.set_extract_pixstack(max(300000, data.size // 10))
     sep.set_sub_object_limit(4096)
     want_seg = saturated is not None and bool(np.any(saturated))
     if estimate_fwhm:
         fwhm, t = _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea,
-                              deblend, box, detection)
+                              deblend, box, detection, floor)
         if t is not None:  # the pilot ran on the whole frame with the final FWHM
             t.meta.update(meta)
             return t, fwhm
     obj, seg, det_meta = _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg,
                                  box, detection)
     t = _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain,
-                     det_meta["noise_correlation"])
+                     det_meta["noise_correlation"], floor)
     del seg
     t.meta.update(meta, **det_meta)
     return t, fwhm
@@ -671,7 +735,7 @@ def _measured_detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg
 
 
 def _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea, deblend, box,
-                detection):
+                detection, floor=None):
     """The frame's FWHM: detection with the guess ``fwhm`` (on a central band of full rows
     when the frame is large), re-estimated from the bright clean stars, once. Returns
     (fwhm, table): the table of a whole-frame pilot whose FWHM stands, else None."""
@@ -693,7 +757,7 @@ def _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea, deble
                                  saturated is not None and bool(np.any(saturated)), box,
                                  detection)
     t = _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain,
-                     det_meta["noise_correlation"])
+                     det_meta["noise_correlation"], floor)
     del seg
     t.meta.update(det_meta)
     width = _frame_fwhm(t)
@@ -714,7 +778,7 @@ def _frame_fwhm(table):
     return width if np.isfinite(width) else None
 
 
-def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr):
+def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=None):
     """Windowed centroids, their uncertainties, shapes, photometry and flags per object."""
     import sep
 
@@ -753,7 +817,7 @@ def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr):
     cflag[bad] = FLAGS["centroid"]
     xw = np.where(bad, x0, xw)
     yw = np.where(bad, y0, yw)
-    sx, sy, mom = _window_sigma_and_moments(sub, rms, xw, yw, sw, corr, gain)
+    sx, sy, mom = _window_sigma_and_moments(sub, rms, xw, yw, sw, corr, gain, floor)
     a, b, theta = _shape_from_moments(mom)
     # isophotal shape as a fall-back (of the unfiltered pixels of the isophote)
     a = np.where(np.isfinite(a), a, np.maximum(obj["a"], 0.5))

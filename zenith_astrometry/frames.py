@@ -116,8 +116,13 @@ class FrameData:
     pressure_hpa, temperature_c : meteorology; ``pressure_hpa == 0`` switches refraction off,
         ``None`` means unknown.
     humidity : relative humidity as a fraction 0–1 (``None`` unknown).
-    saturation : saturation level in data units, or ``None``.
+    saturation : saturation level in data units, or ``None``; for colour channels summed,
+        the channels' level × their number (the largest value of the sum), the mask
+        ``saturated`` flagging every pixel with any channel at its level.
     saturated : boolean mask of saturated pixels (any channel at its limit), or ``None``.
+    quantisation_var : variance (data units², per pixel) of the rounding of integer data:
+        Δ²/12 for the storage step Δ (1, or BSCALE), × the channels summed (÷ those averaged);
+        ``None`` for float data. Extraction takes it as the floor of a pixel's noise.
     gain : electrons per data unit, or ``None`` (unknown: noise from the background only).
     timesys : the time scale the header's times were written in.
     notes : human-readable remarks (e.g. "no tiltmeter keywords: zero tilt assumed").
@@ -142,6 +147,7 @@ class FrameData:
     saturation: float | None = None
     saturated: np.ndarray | None = field(default=None, repr=False)
     gain: float | None = None
+    quantisation_var: float | None = None
     timesys: str = "UTC"
     notes: list[str] = field(default_factory=list)
     meteo_source: str | None = None
@@ -378,10 +384,10 @@ def _calibration_image(path, shape, what):
         with open(path, "rb") as fh:
             is_fits = fh.read(9) == b"SIMPLE  ="
     if is_fits:
-        data, hdr, _level, _sat = _read_fits(path, None, "sum")
+        data, hdr, _level, _sat, _q = _read_fits(path, None, "sum")
         exptime = hdr.get("EXPTIME", hdr.get("EXPOSURE"))
     else:
-        data, _hdr, _level, _sat = _read_raster(path, "sum")
+        data, _hdr, _level, _sat, _q = _read_raster(path, "sum")
         exptime = None
     if data.shape != tuple(shape):
         raise InputError(f"{what} {path} is {data.shape[1]}×{data.shape[0]} px, the frame "
@@ -469,6 +475,37 @@ def _combine_channels(arr, channel, path):
     raise InputError(f"channel must be 'sum', 'mean' or a channel index, not {channel!r}")
 
 
+def _n_combined(arr, channel):
+    """How :func:`_combine_channels` combines ``arr``'s colour channels: (number of
+    channels, 'sum' | 'mean' | 'one')."""
+    if arr.ndim != 3:
+        return 1, "one"
+    nch = {2: 1, 4: 3}.get(arr.shape[2], arr.shape[2])
+    if isinstance(channel, int) and not isinstance(channel, bool):
+        return 1, "one"
+    return nch, ("mean" if channel == "mean" else "sum")
+
+
+def combined_level(level, arr, channel):
+    """The saturation level of the combined image of a channel ``level``: × the number
+    of channels summed (the largest value of the sum); the same for a mean or one channel."""
+    if level is None:
+        return None
+    n, how = _n_combined(arr, channel)
+    return float(level) * n if how == "sum" else float(level)
+
+
+def combined_quantisation(step, arr, channel):
+    """The rounding variance per pixel (data units²) of the combined image of integer data
+    stored in steps of ``step``: step²/12 per channel, × the channels summed, ÷ those
+    averaged (the channels' roundings are independent)."""
+    if step is None:
+        return None
+    n, how = _n_combined(arr, channel)
+    q = float(step) ** 2 / 12.0
+    return q * n if how == "sum" else (q / n if how == "mean" else q)
+
+
 def _saturated_mask(arr, level):
     """Pixels where any channel reaches ``level``."""
     if level is None:
@@ -507,9 +544,10 @@ def _read_raster(path, channel):
         level = None
     sat = _saturated_mask(arr if arr.ndim == 2 else arr[..., :3], level)
     data = _combine_channels(arr, channel, path)
+    quant = combined_quantisation(1.0 if arr.dtype.kind in "uib" else None, arr, channel)
     hdr = fits.Header()
     hdr["NAXIS1"], hdr["NAXIS2"] = data.shape[1], data.shape[0]
-    return data, hdr, level, sat
+    return data, hdr, combined_level(level, arr, channel), sat, quant
 
 
 def _find_image_hdu(hdul, hdu, path):
@@ -583,16 +621,19 @@ def _fits_image(path, channel, h, hdr, arr, bitpix):
         arr = np.moveaxis(arr, 0, -1)
     # Saturation of integer data: the largest value the stored type can hold (after BZERO).
     level = None
+    step = None
     if bitpix in (8, 16, 32, 64):
         bzero = h.header.get("BZERO", 0)
         bscale = h.header.get("BSCALE", 1)
+        step = abs(float(bscale))
         if bitpix == 8:
             level = 255.0 * bscale + bzero
         else:
             level = float(2 ** (bitpix - 1) - 1) * bscale + bzero
     data = _combine_channels(arr, channel, path)
     sat = _saturated_mask(arr, level) if level is not None else None
-    return data, hdr, level, sat
+    return (data, hdr, combined_level(level, arr, channel), sat,
+            combined_quantisation(step, arr, channel))
 
 
 # --- header conventions ----------------------------------------------------------------
@@ -794,15 +835,16 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
         with open(path, "rb") as fh:
             is_fits = fh.read(9) == b"SIMPLE  ="
     if is_fits:
-        data, hdr, level, sat = _read_fits(path, hdu, channel)
+        data, hdr, level, sat, quant = _read_fits(path, hdu, channel)
     else:
-        data, hdr, level, sat = _read_raster(path, channel)
+        data, hdr, level, sat, quant = _read_raster(path, channel)
     return frame_from_image(data, hdr, cfg, path=path, saturation_level=level, saturated=sat,
-                            **overrides)
+                            quantisation_var=quant, **overrides)
 
 
 def frame_from_image(data, header=None, instrument=None, *, path="frame",
-                     saturation_level=None, saturated=None, **overrides) -> FrameData:
+                     saturation_level=None, saturated=None, quantisation_var=None,
+                     **overrides) -> FrameData:
     """A 2-D image and its header → :class:`FrameData`, by the header conventions above.
 
     The one header reader: :func:`read_frame` calls it after reading the pixels, and
@@ -816,6 +858,8 @@ def frame_from_image(data, header=None, instrument=None, *, path="frame",
     instrument : instrument TOML file, dict or None (see :func:`load_instrument`).
     path : the name of the frame in messages and reports.
     saturation_level, saturated : the storage type's saturation level and mask, when known.
+    quantisation_var : the rounding variance of integer pixels (data units² per pixel);
+        None: 1/12 for an integer array, none for floats.
     **overrides : FrameData fields that win over header and instrument file.
     """
     cfg = load_instrument(instrument)
@@ -823,6 +867,8 @@ def frame_from_image(data, header=None, instrument=None, *, path="frame",
     hdr = header if header is not None else fits.Header()
     level, sat = saturation_level, saturated
     data = np.asarray(data)
+    if quantisation_var is None and data.dtype.kind in "uib":
+        quantisation_var = 1.0 / 12.0
     if data.ndim != 2:
         raise InputError(f"{path}: a frame must be a 2-D image, not {data.ndim}-D")
     if data.dtype.kind not in "fiub":
@@ -905,7 +951,8 @@ def frame_from_image(data, header=None, instrument=None, *, path="frame",
         rotation_deg=rot if rot is not None else 0.0, tilt_x_arcsec=tx, tilt_y_arcsec=ty,
         pressure_hpa=pres, temperature_c=temp,
         humidity=None if hum is None else hum / 100.0, saturation=level, saturated=sat,
-        gain=gain, timesys=timesys, notes=notes, bad_pixels=bad,
+        gain=gain, quantisation_var=quantisation_var, timesys=timesys, notes=notes,
+        bad_pixels=bad,
         meteo_source=None if pres_k is None else (
             "instrument file" if pres_k == "instrument file" else "header"),
     )

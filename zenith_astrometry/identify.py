@@ -908,10 +908,14 @@ def fit_sky(x, y, ra, dec, shape, sigma, order=None, max_order=4, clip=5.0):
     n = len(x)
     keep = np.ones(n, dtype=bool)
     e, k2 = 0.0, 1.0
-    for _ in range(8):
+    for it in range(9):
         k = np.flatnonzero(keep)
         var = e + k2 * s2[k]
-        o = order if order is not None else choose_sip_order(
+        # the first pass is a plain TAN: its residuals give the noise model (e, k²) the
+        # order is then chosen with, so that stars with a tiny stated σ (bright stars of
+        # unknown gain: no photon noise in their σ) do not pull a high order through
+        # themselves before the scatter beyond their σ is known
+        o = order if order is not None else 1 if it == 0 else choose_sip_order(
             x[k], y[k], ra[k], dec[k], shape, weights=1.0 / var, max_order=max_order)
         while (o + 1) * (o + 2) // 2 + 2 > len(k) and o > 1:
             o -= 1
@@ -924,6 +928,8 @@ def fit_sky(x, y, ra, dec, shape, sigma, order=None, max_order=4, clip=5.0):
         converged = np.all(np.abs(var_new - var) <= 0.05 * var)
         e, k2 = e_new, k2_new
         # never more than a fifth of the stars, never below 6
+        if it == 0 and order is None:
+            continue
         if bad.any() and keep.sum() - bad.sum() >= 6 and (~keep).sum() + bad.sum() <= n / 5:
             keep[k[bad]] = False
             continue
