@@ -14,8 +14,8 @@ import math
 
 import numpy as np
 import pytest
+from helpers import need_catalogue
 
-from tests.helpers import need_catalogue
 from zenith_astrometry import chain, simulate
 from zenith_astrometry.budget import EARTH_ROTATION_ARCSEC_S
 from zenith_astrometry.camera import ARCSEC, unit_vector, vector_to_lonlat

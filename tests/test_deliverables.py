@@ -213,12 +213,22 @@ def test_night_reports_of_two_stations(campaign, tmp_path):
             assert all(f">{t['term']}<" in page for t in terms)
 
 
+def _fix_doc(xi, eta, s, t="2025-07-15T20:00:00", sys_=None, glat=33.0, glon=108.0):
+    """A minimal fix.json of a cycle at a station (geodetic glat, glon) with DOV ξ, η."""
+    lat = glat + xi / 3600.0
+    lon = glon + eta / 3600.0 / math.cos(math.radians(glat))
+    k = math.cos(math.radians(glat)) / math.cos(math.radians(lat))
+    dov = {"xi_arcsec": xi, "eta_arcsec": (lon - glon) * 3600.0 * math.cos(math.radians(glat)),
+           "sigma_xi_arcsec": s, "sigma_eta_arcsec": s * k, "geodetic_lat_deg": glat,
+           "geodetic_lon_deg": glon}
+    if sys_ is not None:
+        dov["sigma_xi_sys_arcsec"] = dov["sigma_eta_sys_arcsec"] = sys_
+    return {"station": {"lat_deg": lat, "lon_deg": lon, "sigma_lat_arcsec": s,
+                        "sigma_lon_arcsec": s}, "time_utc": {"mean": t}, "dov": dov}
+
+
 def test_night_means_internal_and_external():
-    docs = []
-    for xi, s in ((1.0, 0.1), (1.4, 0.1), (0.9, 0.2)):
-        docs.append({"station": {"lat_deg": 0, "lon_deg": 0}, "time_utc": {"mean": None},
-                     "dov": {"xi_arcsec": xi, "eta_arcsec": -xi, "sigma_xi_arcsec": s,
-                             "sigma_eta_arcsec": s}})
+    docs = [_fix_doc(xi, -xi, s) for xi, s in ((1.0, 0.1), (1.4, 0.1), (0.9, 0.2))]
     docs[0]["dov"]["sigma_xi_sys_arcsec"] = 0.04          # not all carry a budget
     m = report.night_means([report.CycleEntry(i, "S", d) for i, d in enumerate(docs)])[0]
     assert m["sigma_xi_sys_arcsec"] is None
@@ -229,4 +239,36 @@ def test_night_means_internal_and_external():
     assert m["sigma_xi_internal_arcsec"] == pytest.approx(1 / math.sqrt(w.sum()))
     chi2r = np.sum(w * (v - mean) ** 2) / 2
     assert m["sigma_xi_external_arcsec"] == pytest.approx(math.sqrt(chi2r / w.sum()))
-    assert m["eta_arcsec"] == pytest.approx(-mean)
+    assert m["chi2r_xi"] == pytest.approx(chi2r)
+    assert m["eta_arcsec"] == pytest.approx(-mean, abs=1e-9)
+
+
+def test_report_and_combine_give_the_same_night_means():
+    """One convention: the report's night means are combine.combine_fixes' numbers (mean,
+    internal and external σ, the reference difference and its σ), the report adding the
+    systematic σ common to the night in quadrature to the difference's σ."""
+    from zenith_astrometry.combine import combine_fixes
+
+    rng = np.random.default_rng(7)
+    docs = [_fix_doc(4.0 + rng.normal(0, 0.05), -3.0 + rng.normal(0, 0.08), s,
+                     t=f"2025-07-15T{20 + i}:00:00", sys_=0.06)
+            for i, s in enumerate((0.04, 0.05, 0.06, 0.05))]
+    ref = {"xi_arcsec": 3.9, "eta_arcsec": -2.95, "sigma_xi_arcsec": 0.05,
+           "sigma_eta_arcsec": 0.05}
+    m = report.night_means([report.CycleEntry(i, "PILLAR", d, reference=ref)
+                            for i, d in enumerate(docs)])[0]
+    (g,) = combine_fixes(docs, reference=ref)
+    assert g["n_cycles"] == m["n_cycles"] == 4
+    for c in ("xi", "eta"):
+        assert m[f"{c}_arcsec"] == pytest.approx(g["dov"][f"{c}_arcsec"], abs=1e-12)
+        for kind in ("internal", "external"):
+            assert m[f"sigma_{c}_{kind}_arcsec"] == pytest.approx(
+                g["dov"][f"sigma_{c}_{kind}_arcsec"], rel=1e-12)
+        cmp_ = g["comparison"]
+        assert m[f"d{c}_arcsec"] == pytest.approx(cmp_[f"d{c}_arcsec"], abs=1e-12)
+        s_c = max(cmp_[f"sigma_d{c}_internal_arcsec"], cmp_[f"sigma_d{c}_external_arcsec"])
+        assert m[f"sigma_d{c}_arcsec"] == pytest.approx(math.hypot(s_c, 0.06), rel=1e-12)
+    # the ξ mean by hand: weights 1/σ²
+    w = 1 / np.array([0.04, 0.05, 0.06, 0.05]) ** 2
+    xi = np.array([d["dov"]["xi_arcsec"] for d in docs])
+    assert m["xi_arcsec"] == pytest.approx(np.sum(w * xi) / w.sum(), abs=1e-9)

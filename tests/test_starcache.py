@@ -241,3 +241,68 @@ def test_a_run_with_priors_is_solved_again_with_them(run, tmp_path, capsys):
     assert fix["priors"] and doc["priors"] == fix["priors"]
     for k in ("lat_deg", "lon_deg", "sigma_lat_arcsec", "sigma_lon_arcsec"):
         assert doc["station"][k] == fix["station"][k], k
+
+
+def test_a_frame_left_out_is_stored_and_reconsidered(run, tmp_path, capsys, monkeypatch):
+    """A frame the screening fit leaves out keeps its star table, marked with the reason;
+    resolve reconsiders it under its own options: the same cycle as a run that kept it."""
+    from zenith_astrometry import solver
+
+    real = solver.fit_frame
+    bad = os.path.basename(run["frames"][2])           # frame_04.fits
+
+    def failing(stars, *a, **kw):
+        if any(bad in str(f) for f in np.unique(np.asarray(stars["frame"]))):
+            raise RuntimeError("a screening fit that fails on this frame")
+        return real(stars, *a, **kw)
+
+    out = tmp_path / "left"
+    cfg = run["root"] / "instrument.toml"
+    monkeypatch.setattr(solver, "fit_frame", failing)
+    assert main(["reduce", *run["frames"], "--out", str(out), "--catalog", run["catalog"],
+                 "--workers", "1", "--config", str(cfg), "--no-progress", "-q"]) == 0
+    fix = json.loads((out / "fix.json").read_text())
+    assert fix["n_frames"] == 3
+    (skip,) = [s for s in fix["skipped"] if bad in s["file"]]
+    assert "cannot be fitted" in skip["reason"] and "RuntimeError" in skip["reason"]
+    t = starcache.read_frame_table(out / "stars" / "frame_04.ecsv")
+    assert t.meta["left_out"]["reason"] == skip["reason"]
+    assert starcache.read_frame_table(out / "stars" / "frame_00.ecsv").meta["left_out"] is None
+    # resolved while the screening still fails: left out again, its table written again
+    doc = _resolve([str(out), "--out", str(tmp_path / "again"), "--no-annotate"], capsys)
+    assert doc["n_frames"] == 3
+    assert next(s for s in doc["skipped"] if bad in s["file"])["reason"].startswith(
+        "cannot be fitted")
+    assert not any("(stored run)" in s["reason"] for s in doc["skipped"])
+    assert starcache.read_frame_table(tmp_path / "again" / "stars" / "frame_04.ecsv"
+                                      ).meta["left_out"]
+    # resolved under options where it fits: readmitted, the fix of the run that kept it
+    monkeypatch.setattr(solver, "fit_frame", real)
+    doc = _resolve([str(out), "--out", str(tmp_path / "re"), "--no-annotate"], capsys)
+    assert doc["n_frames"] == 4 and not doc["skipped"]
+    assert any("reconsidered" in n and "frame_04.fits" in n for n in doc["notes"])
+    for k in ("lat_deg", "lon_deg", "sigma_lat_arcsec", "sigma_lon_arcsec"):
+        assert doc["station"][k] == pytest.approx(run["fix"]["station"][k], rel=1e-9,
+                                                  abs=1e-12)
+
+
+def test_resolve_skips_a_frame_whatever_it_raises(run, tmp_path, capsys, monkeypatch):
+    """resolve names and skips a stored frame that raises anything (chain.skip_record), for
+    a cycle and for a campaign's per-frame task, and solves the others."""
+    real = starcache.frame_stars
+
+    def odd(table, options):
+        if "frame_02" in str(table.meta["frame"]["file"]):
+            raise ZeroDivisionError("a library failing on odd data")
+        return real(table, options)
+
+    monkeypatch.setattr(starcache, "frame_stars", odd)
+    doc = _resolve([str(run["out"]), "--out", str(tmp_path / "re"), "--no-annotate"], capsys)
+    assert doc["n_frames"] == 3
+    (skip,) = doc["skipped"]
+    assert "frame_02.fits" in skip["file"]
+    assert "unexpected ZeroDivisionError" in skip["reason"] and "traceback" not in skip
+    path = run["frames"][1]
+    t = starcache.read_frame_table(run["out"] / "stars" / "frame_02.ecsv")
+    got = starcache._cached_extract(path, None, tables={path: t})
+    assert got[1] is None and "unexpected ZeroDivisionError" in got[2]

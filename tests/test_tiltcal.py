@@ -397,3 +397,68 @@ def test_cycle_common_error_from_star_tables(camera):
                                                for i, t in enumerate(tabs[:2])]),
                   cycle_sigma_arcsec=-1.0)
     del cal_axes_stub
+
+
+def test_design_rule_predicts_the_run_and_says_whether_the_goal_is_met(run):
+    """tiltcal.design_sigma for the run's design, with the run's own axis σ, error common
+    to a cycle and tiltmeter noise, predicts the calibration's σ of every scale factor and
+    orientation (within 35 %: the rule ignores the anisotropic part and the levelled
+    cycle); the goal report says whether three σ are within 0.1 % and 0.05°."""
+    from zenith_astrometry.tiltcal import GOAL_ROTATION_DEG, GOAL_SCALE, design_sigma
+
+    _, _, cal = run
+    g = cal.goal()
+    d = g["design"]
+    assert d["n_tilted"] == 8 and d["tilt_arcsec"] == pytest.approx(60.0, rel=0.01)
+    assert d["frames_per_cycle"] == len(ROT)
+    for k in ("scale_x", "scale_y"):
+        assert cal.tiltmeter_sigma[k] == pytest.approx(d["sigma_scale"], rel=0.35)
+    for k in ("rotation_x_deg", "rotation_y_deg"):
+        assert cal.tiltmeter_sigma[k] == pytest.approx(d["sigma_rotation_deg"], rel=0.35)
+    three = max(g["three_sigma"][k] for k in ("scale_x", "scale_y"))
+    three_r = max(g["three_sigma"][k] for k in ("rotation_x_deg", "rotation_y_deg"))
+    assert g["met"] == (three <= GOAL_SCALE and three_r <= GOAL_ROTATION_DEG)
+    assert cal.to_dict()["goal"]["met"] == g["met"]
+    # the rule: σ ∝ 1/(T·√C); the smallest tilt for C cycles meets the goal exactly
+    a = design_sigma(6, 40.0, axis_sigma_arcsec=0.025, cycle_sigma_arcsec=0.04)
+    b = design_sigma(24, 80.0, axis_sigma_arcsec=0.025, cycle_sigma_arcsec=0.04)
+    assert b["sigma_scale"] == pytest.approx(a["sigma_scale"] / 4.0, rel=1e-9)
+    assert not a["meets_goal"] and b["meets_goal"]
+    edge = design_sigma(6, a["required_tilt_arcsec"], axis_sigma_arcsec=0.025,
+                        cycle_sigma_arcsec=0.04)
+    assert 3.0 * edge["sigma_rotation_deg"] == pytest.approx(GOAL_ROTATION_DEG, rel=1e-9)
+    assert design_sigma(a["required_cycles"], 40.0, axis_sigma_arcsec=0.025,
+                        cycle_sigma_arcsec=0.04)["meets_goal"]
+    assert not design_sigma(a["required_cycles"] - 1, 40.0, axis_sigma_arcsec=0.025,
+                            cycle_sigma_arcsec=0.04)["meets_goal"]
+    with pytest.raises(InputError):
+        design_sigma(1, 60.0)
+
+
+def test_default_calibration_design_meets_the_goal():
+    """The simulator's default run (calibration_tilts()) meets the goal by the design rule
+    under the budget's default error common to a cycle, for 16-frame cycles with an axis σ
+    up to 0.035″; 6 × 40″ (the default before) does not."""
+    from zenith_astrometry.tiltcal import design_sigma
+
+    tilts = calibration_tilts()
+    mags = np.hypot(tilts[:, 0], tilts[:, 1])
+    assert mags[0] == 0.0 and np.allclose(mags[1:], mags[1])
+    for sa in (0.025, 0.035):
+        assert design_sigma(len(mags) - 1, float(mags[1]), axis_sigma_arcsec=sa)["meets_goal"]
+    assert not design_sigma(6, 40.0, axis_sigma_arcsec=0.025)["meets_goal"]
+
+
+def test_command_plans_a_run(capsys):
+    assert main(["calibrate-tilt", "--plan", "10", "80", "--axis-sigma", "0.025",
+                 "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    p = doc["plan"]
+    assert p["meets_goal"] and p["n_tilted"] == 10 and p["frames_per_cycle"] == 16
+    assert p["cycle_sigma_arcsec"] == pytest.approx(0.04)        # the [budget] default
+    assert main(["calibrate-tilt", "--plan", "6", "40"]) == 0
+    out = capsys.readouterr().out
+    assert "does NOT reach the goal" in out and "the tilt must be ≥" in out
+    for bad in (["--plan", "1", "60"], ["--plan", "x", "60"], ["--plan", "6", "-4"], []):
+        assert main(["calibrate-tilt", *bad]) == 2
+        assert "Traceback" not in capsys.readouterr().err

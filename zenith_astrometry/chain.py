@@ -1068,6 +1068,10 @@ class CycleResult:
     notes: list = field(default_factory=list)
     written: list = field(default_factory=list)
     outputs: dict = field(default_factory=dict)
+    #: (FrameStars, reason) of the frames identified but left out of the cycle fit (by the
+    #: screening fit, or emptied by the outlier rejection): their star tables are written
+    #: too, marked, so that ``resolve`` can reconsider them
+    left_out: list = field(default_factory=list)
 
     @property
     def report(self) -> dict:
@@ -1235,8 +1239,9 @@ def _solve_cycle(frames, opts, skipped) -> CycleResult:
         raise InputError(f"the frames of one cycle belong to different stations of the "
                          f"register: {names}")
     solver_kw = {"floor": opts.floor, **opts.solver}
+    left_out = []
     if opts.screen and len(frames) > 1:
-        frames = _screen(frames, opts, solver_kw, skipped)
+        frames = _screen(frames, opts, solver_kw, skipped, left_out)
     model0, geodetic, notes = _nominal_model(frames, opts)
     if opts.priors:
         from zenith_astrometry.priors import solver_priors
@@ -1264,6 +1269,7 @@ def _solve_cycle(frames, opts, skipped) -> CycleResult:
                     rec["reason"] = (f"left out of the cycle fit: its stars were rejected "
                                      f"as outliers ({exc})")
                     skipped.append(log_skip(rec))
+                    left_out.append((fs, rec["reason"]))
             frames = keep
             table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
             frame_info = {k: v for k, v in frame_info.items() if k in {fs.key for fs in frames}}
@@ -1280,7 +1286,8 @@ def _solve_cycle(frames, opts, skipped) -> CycleResult:
             log.warning("TAN comparison not available: %s", exc)
             notes.append(f"TAN comparison not available: {exc}")
     result = CycleResult(solution=sol, frames=[], tan=tan, stars=table, skipped=skipped,
-                         provenance=_provenance(frames, opts), options=opts, notes=notes)
+                         provenance=_provenance(frames, opts), options=opts, notes=notes,
+                         left_out=left_out)
     result.frames = _frame_results(result, frames)
     return result
 
@@ -1296,9 +1303,10 @@ def _unique_keys(frames):
     return frames
 
 
-def _screen(frames, opts, solver_kw, skipped):
+def _screen(frames, opts, solver_kw, skipped, left_out=None):
     """Fit every frame on its own; those that cannot be fitted (a misidentification, too
-    few stars) are skipped with the reason (appended to ``skipped``)."""
+    few stars) are skipped with the reason (appended to ``skipped``; the frame and the
+    reason to ``left_out``)."""
     from zenith_astrometry.solver import fit_frame
 
     model0, _, _ = _nominal_model(frames, opts)
@@ -1311,6 +1319,8 @@ def _screen(frames, opts, solver_kw, skipped):
             rec = skip_record(fs.path, exc)
             rec["reason"] = f"cannot be fitted: {rec['reason']}"
             skipped.append(log_skip(rec))
+            if left_out is not None:
+                left_out.append((fs, rec["reason"]))
             continue
         kept.append(fs)
     if not kept:
@@ -1457,7 +1467,8 @@ def _write_cycle(result, out_dir, opts, fix_json) -> list[str]:
     out_dir = os.path.abspath(out_dir)
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise InputError(f"the output {out_dir} exists and is not a folder")
-    _check_stems([f.name for f in result.frames])
+    _check_stems([f.name for f in result.frames]
+                 + ([fs.path for fs, _ in result.left_out] if opts.star_tables else []))
     os.makedirs(out_dir, exist_ok=True)
     written = []
     outputs = {"sidecars": {}}
@@ -1474,6 +1485,13 @@ def _write_cycle(result, out_dir, opts, fix_json) -> list[str]:
                     outputs["sidecars"][fr.key] = got["sidecars"]
                 if got.get("sip") is not None:
                     fr.__dict__["sip"] = got["sip"]   # the cached TAN-SIP of the worker
+        if opts.star_tables and result.left_out:
+            from zenith_astrometry import starcache
+
+            for i, (fs, why) in enumerate(result.left_out):
+                # marked, with the reason: resolve reconsiders them under its own options
+                written.append(starcache.write_frame_table(
+                    fs, out_dir, opts, position=len(result.frames) + i, left_out=why))
         result.outputs = {fr.key: outputs[fr.key] for fr in result.frames if fr.key in outputs}
         result.outputs["sidecars"] = {fr.key: outputs["sidecars"][fr.key]
                                       for fr in result.frames if fr.key in outputs["sidecars"]}

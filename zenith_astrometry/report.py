@@ -69,40 +69,47 @@ def _lon_of(entry: CycleEntry) -> float:
 
 
 def night_means(entries: list[CycleEntry]) -> list[dict]:
-    """Per station: the weighted mean ξ, η of its cycles with the internal σ (from the
-    cycles' σ) and the external σ (internal × √χ²ᵣ, when more than one cycle;
-    :func:`zenith_astrometry.combine.weighted_mean`), the systematic σ, and the difference
-    from the register's reference DOV with its σ and significance."""
-    from zenith_astrometry.combine import weighted_mean
+    """Per station: the night mean of ξ, η of its cycles — computed by
+    :func:`zenith_astrometry.combine.combine_fixes` (one convention for the internal σ from
+    the cycles' σ and the external σ, internal × √χ²ᵣ, with ``combine`` and ``campaign``'s
+    ``nights.json``) —, the systematic σ, and the difference from the register's reference
+    DOV: its σ (combine's, the larger of internal and external with the reference's σ, and
+    the systematic σ in quadrature) and significance."""
+    from zenith_astrometry.combine import combine_fixes
 
     out = []
     for station in sorted({e.station for e in entries}):
         es = [e for e in entries if e.station == station and e.dov.get("xi_arcsec") is not None]
         if not es:
             continue
+        # the report's station is the caller's: every cycle of it in one group
+        docs = [{**e.doc, "register_station": {**(e.doc.get("register_station") or {}),
+                                               "name": station}} for e in es]
+        ref = es[0].reference
+        ref = ref if ref and ref.get("xi_arcsec") is not None and \
+            ref.get("eta_arcsec") is not None else None
+        (g,) = combine_fixes(docs, by="station", reference=ref)
+        dov, cmp_ = g["dov"], g["comparison"]
         row = {"station": station, "n_cycles": len(es)}
-        for comp in ("xi", "eta"):
-            m = weighted_mean([e.dov[f"{comp}_arcsec"] for e in es],
-                              [e.dov[f"sigma_{comp}_arcsec"] for e in es])
-            mean, internal, external = m["mean"], m["sigma_internal"], m["sigma_external"]
-            chi2r = m["birge_ratio"] ** 2 if m["birge_ratio"] is not None else None
-            row[f"{comp}_arcsec"] = mean
-            row[f"sigma_{comp}_internal_arcsec"] = internal
-            row[f"sigma_{comp}_external_arcsec"] = external
-            row[f"chi2r_{comp}"] = chi2r
+        for comp, part in (("xi", "lat"), ("eta", "lon_sky")):
+            m = g[part]
+            row[f"{comp}_arcsec"] = dov[f"{comp}_arcsec"]
+            row[f"sigma_{comp}_internal_arcsec"] = dov[f"sigma_{comp}_internal_arcsec"]
+            row[f"sigma_{comp}_external_arcsec"] = dov[f"sigma_{comp}_external_arcsec"]
+            row[f"chi2r_{comp}"] = (m["birge_ratio"] ** 2 if m["birge_ratio"] is not None
+                                    else None)
             # the systematic budget (terms common to a cycle): taken as common to the whole
             # night too, so it does not average down over cycles (conservative)
             sys_ = [e.dov.get(f"sigma_{comp}_sys_arcsec") for e in es]
             ssys = (float(np.mean([float(v) for v in sys_]))
                     if all(v is not None for v in sys_) else 0.0)
             row[f"sigma_{comp}_sys_arcsec"] = ssys if ssys else None
-            ref = es[0].reference
-            if ref and ref.get(f"{comp}_arcsec") is not None:
-                sref = ref.get(f"sigma_{comp}_arcsec") or 0.0
-                sig = max(internal, external or 0.0)
-                sd = math.sqrt(sig**2 + ssys**2 + sref**2)
-                d = mean - float(ref[f"{comp}_arcsec"])
-                row[f"ref_{comp}_arcsec"] = float(ref[f"{comp}_arcsec"])
+            if cmp_ is not None:
+                si = cmp_[f"sigma_d{comp}_internal_arcsec"]
+                se = cmp_[f"sigma_d{comp}_external_arcsec"]
+                sd = math.hypot(max(si, se or 0.0), ssys)
+                d = cmp_[f"d{comp}_arcsec"]
+                row[f"ref_{comp}_arcsec"] = cmp_[f"{comp}_arcsec"]
                 row[f"d{comp}_arcsec"] = d
                 row[f"sigma_d{comp}_arcsec"] = sd
                 row[f"z_{comp}"] = d / sd if sd > 0 else None

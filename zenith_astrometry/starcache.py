@@ -74,8 +74,10 @@ def _plain(v):
     return json.loads(json.dumps(jsonable(v), default=str))
 
 
-def frame_table(fs, options=None, *, position: int = 0):
-    """The stored table of one frame (:class:`zenith_astrometry.chain.FrameStars`)."""
+def frame_table(fs, options=None, *, position: int = 0, left_out: str | None = None):
+    """The stored table of one frame (:class:`zenith_astrometry.chain.FrameStars`);
+    ``left_out``: why the run left the frame out of its cycle fit (``meta["left_out"]``),
+    None for a fitted frame."""
     from astropy.table import Table
 
     from zenith_astrometry import __version__, validate
@@ -144,19 +146,23 @@ def frame_table(fs, options=None, *, position: int = 0):
                                                   "epoch_scale")},
         "eop": (fs.apparent_meta or {}).get("iers"),
         "options": stored,
+        "left_out": None if left_out is None else {"reason": str(left_out)},
     }))
     return t
 
 
-def write_frame_table(fs, out_dir, options=None, *, position: int = 0) -> str:
-    """Write ``<out_dir>/stars/<stem>.ecsv`` atomically; returns its path."""
+def write_frame_table(fs, out_dir, options=None, *, position: int = 0,
+                      left_out: str | None = None) -> str:
+    """Write ``<out_dir>/stars/<stem>.ecsv`` atomically; returns its path (``left_out``:
+    :func:`frame_table`)."""
     from zenith_astrometry import atomic
     from zenith_astrometry.chain import output_stem
 
     folder = os.path.join(out_dir, FOLDER)
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, output_stem(fs.path) + ".ecsv")
-    atomic.write_table(frame_table(fs, options, position=position), path, "ascii.ecsv")
+    atomic.write_table(frame_table(fs, options, position=position, left_out=left_out), path,
+                       "ascii.ecsv")
     return path
 
 
@@ -344,26 +350,40 @@ def _originals(tables) -> tuple[bool, str | None]:
     return True, None
 
 
-def _original_skips(folder) -> list[dict]:
-    """The frames the stored run skipped (its ``fix.json``): they have no star table."""
+def _original_skips(folder, tables=()) -> list[dict]:
+    """The frames the stored run skipped (its ``fix.json``) that have no star table (those
+    never identified); a frame left out of the fit has one (``tables``) and is solved
+    again."""
     try:
         with open(os.path.join(folder, "fix.json"), encoding="utf-8") as fh:
             doc = json.load(fh)
     except (OSError, ValueError):
         return []
+    have = {os.path.abspath(str(t.meta["frame"]["file"])) for t in tables}
     return [{"file": s.get("file"), "reason": f"(stored run) {s.get('reason')}"}
-            for s in doc.get("skipped") or [] if isinstance(s, dict)]
+            for s in doc.get("skipped") or [] if isinstance(s, dict)
+            and os.path.abspath(str(s.get("file"))) not in have]
+
+
+def _left_out_note(tables) -> list[str]:
+    """A note naming the frames the stored run left out of its fit (reconsidered now)."""
+    out = [(os.path.basename(str(t.meta["frame"]["file"])), t.meta["left_out"]["reason"])
+           for t in tables if t.meta.get("left_out")]
+    if not out:
+        return []
+    return [f"{len(out)} frame(s) left out of the stored run's cycle fit reconsidered under "
+            "this run's options: " + "; ".join(f"{n} ({why})" for n, why in out)]
 
 
 def _cached_extract(path, options, tables=None):
     """The campaign's per-frame task on a stored table (``tables``: frame file → table or
     its path): (path, FrameStars | None, reason)."""
-    from zenith_astrometry.exceptions import ZenithError
+    from zenith_astrometry import chain
 
     try:
         return path, frame_stars(tables[path], options), None
-    except (ZenithError, OSError, ValueError, KeyError) as exc:
-        return path, None, str(exc) or type(exc).__name__
+    except Exception as exc:  # whatever a stored frame raises, it is skipped and named
+        return path, None, chain.log_skip(chain.skip_record(path, exc), log)["reason"]
 
 
 def resolve(source, out_dir, *, config=None, solver=None, eop=None, annotate="auto",
@@ -419,7 +439,6 @@ def _decide_annotation(tables, annotate, notes) -> bool:
 
 def _resolve_cycle(source, out, config, solver, eop, annotate, overwrite, progress, fields):
     from zenith_astrometry import chain
-    from zenith_astrometry.exceptions import ZenithError
 
     pairs = _tables(source)
     if not pairs:
@@ -430,16 +449,17 @@ def _resolve_cycle(source, out, config, solver, eop, annotate, overwrite, progre
     opts = resolve_options(stored_options(tables[0]), config=config, solver=solver, eop=eop,
                            progress=progress, overwrite=overwrite, **fields)
     opts = opts.but(annotated=_decide_annotation(tables, annotate, notes))
-    skipped0 = _original_skips(source)
+    skipped0 = _original_skips(source, tables)
+    notes.extend(_left_out_note(tables))
 
     def work(folder):
         frames, skipped = [], list(skipped0)
-        for p, t in zip(paths, tables, strict=True):
+        for t in tables:
             try:
                 frames.append(frame_stars(t, opts))
-            except ZenithError as exc:
-                log.warning("%s skipped: %s", p, exc)
-                skipped.append({"file": t.meta["frame"]["file"], "reason": str(exc)})
+            except Exception as exc:  # whatever a stored frame raises: skipped and named
+                skipped.append(chain.log_skip(chain.skip_record(t.meta["frame"]["file"], exc),
+                                              log))
         result = chain.solve_cycle(frames, opts, skipped=skipped)
         result.notes.extend([f"solved again from the star tables of {source} (no pixels "
                              "read)", *notes])
@@ -484,9 +504,10 @@ def _resolve_campaign(source, out, config, solver, eop, annotate, overwrite, pro
             files.append(f)
             tables[f] = t
             all_tables.append(t)
+        notes.extend(f"cycle {name}: {n}" for n in _left_out_note([t for _, t in pairs]))
         cycles.append(campaign.Cycle(name=name, station=str(c.get("station") or ""),
                                      files=files, notes=list(c.get("notes") or []),
-                                     skipped=_original_skips(folder)))
+                                     skipped=_original_skips(folder, [t for _, t in pairs])))
     if not cycles:
         raise InputError(f"{source}: no solved cycle with star tables")
     opts = resolve_options(stored_options(all_tables[0]), config=config, solver=solver,

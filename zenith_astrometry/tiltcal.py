@@ -55,8 +55,9 @@ from zenith_astrometry.camera import (
 from zenith_astrometry.exceptions import InputError, SolveError
 from zenith_astrometry.frames import Tiltmeter
 
-__all__ = ["CycleAxis", "TiltCalibration", "budget_table", "calibrate", "compose",
-           "cycle_axes", "cycle_axis", "fragment_toml"]
+__all__ = ["GOAL_ROTATION_DEG", "GOAL_SCALE", "CycleAxis", "TiltCalibration", "budget_table",
+           "calibrate", "compose", "cycle_axes", "cycle_axis", "design_sigma", "fragment_toml",
+           "goal_report"]
 
 #: names of the calibration parameters, in the order of the covariance matrix
 PARAMETERS = ("g_x", "phi_x", "g_y", "phi_y", "zero_x", "zero_y", "station_e", "station_n")
@@ -282,8 +283,13 @@ class TiltCalibration:
             "covariance": {"names": list(PARAMETERS), "units": list(PARAMETER_UNITS),
                            "matrix": self.covariance.tolist()},
             "n_iter": self.n_iter,
+            "goal": self.goal(),
             "notes": list(self.notes),
         }
+
+    def goal(self) -> dict:
+        """Whether the calibration reached the goal (:func:`goal_report`)."""
+        return goal_report(self)
 
     def fragment(self) -> str:
         """The instrument-file fragment (TOML) with the new ``[tiltmeter]`` table."""
@@ -620,6 +626,7 @@ def _calibrate(cycles, current, *, reading_sigma_arcsec=None, cycle_sigma_arcsec
             "axis_residual_arcsec": [float(x) for x in ro[c]],
             "reading_rms_arcsec": float(np.sqrt(np.mean(r * r))),
             "cycle_rms_px": cy.rms_px, "cycle_frame_sigma_arcsec": cy.frame_sigma_arcsec,
+            "axis_sigma_arcsec": float(math.sqrt(max(np.trace(cy.cov_arcsec2), 0.0) / 2.0)),
         })
     tilts = p[8:].reshape(nc, 2)
     spread = np.linalg.svd(tilts - tilts.mean(axis=0), compute_uv=False)
@@ -680,6 +687,98 @@ def _satterthwaite(cov, wo, jo):
     nu = 2.0 * v * v / np.maximum(d * d * var_theta, 1e-300)
     f = np.sqrt(np.where(nu > 3.0, nu / np.maximum(nu - 2.0, 1e-300), 3.0))
     return cov * f[:, None] * f[None, :], nu
+
+
+# --------------------------------------------------------------------------------------------
+# designing a run: the σ a design will give, and the goal
+# --------------------------------------------------------------------------------------------
+
+#: the calibration goal of issue 13: each tiltmeter's scale factor to 0.1 % and its axis
+#: orientation to 0.05°, met when three times the σ is within it (a run misses by more in
+#: fewer than 0.3 % of runs)
+GOAL_SCALE = 0.001
+GOAL_ROTATION_DEG = 0.05
+GOAL_SIGMAS = 3.0
+
+
+def design_sigma(n_tilted: int, tilt_arcsec: float, *, frames_per_cycle: int = 16,
+                 axis_sigma_arcsec: float | None = None, cycle_sigma_arcsec: float | None = None,
+                 reading_sigma_arcsec: float = 0.05, budget=None) -> dict:
+    """The σ of each tiltmeter's scale factor and orientation a calibration run will give.
+
+    The design rule (docs/tilt-calibration.md, "Designing a run"): C tilted cycles of one
+    magnitude T at evenly spaced azimuths (and optionally a levelled cycle), K frames each,
+
+        σ_scale ≈ σ_orientation [rad] ≈ √( (σ_a² + s_c²) / (C·T²) + 2·σ_t² / (C·K·T²) ),
+
+    σ_a the σ (per axis) of a cycle's axis direction from its images, s_c an error common to
+    the frames of a cycle (anomalous refraction common to it), σ_t the tiltmeter noise per
+    reading. The first term is the regression of the axis directions on the tilts
+    (Σ|τ_c|² = C·T²), the second the readings (a tiltmeter sees the tilt's component along
+    its axis, Σ over a cycle of cos² = K/2).
+
+    Defaults: σ_a = the ``[budget]`` per-frame error ``frame_sigma_arcsec`` / √K (0.3″/√K:
+    conservative; give a typical cycle's σ, e.g. ``sigma_lat_arcsec`` of its fix.json),
+    s_c = the ``[budget]`` ``refraction_arcsec`` (0.04″), σ_t 0.05″.
+
+    Returns ``sigma_scale``, ``sigma_rotation_deg``, the goal (``goal_scale``,
+    ``goal_rotation_deg``, ``goal_sigmas``), ``meets_goal`` (three σ within both),
+    ``required_tilt_arcsec`` (the smallest T meeting it with C cycles) and
+    ``required_cycles`` (the fewest C meeting it at T), and the inputs used.
+    """
+    from zenith_astrometry.budget import budget_config
+
+    c, t, k = int(n_tilted), float(tilt_arcsec), int(frames_per_cycle)
+    if c < 2 or not (math.isfinite(t) and t > 0) or k < 2:
+        raise InputError("a calibration design needs at least 2 tilted cycles, a positive tilt "
+                         "and at least 2 frames per cycle")
+    cfg = budget_config(budget)
+    sa = (cfg["frame_sigma_arcsec"] / math.sqrt(k) if axis_sigma_arcsec is None
+          else float(axis_sigma_arcsec))
+    sc = cfg["refraction_arcsec"] if cycle_sigma_arcsec is None else float(cycle_sigma_arcsec)
+    st = float(reading_sigma_arcsec)
+    if min(sa, sc, st) < 0 or not all(math.isfinite(v) for v in (sa, sc, st)):
+        raise InputError("σ of a design must be non-negative numbers")
+    per = sa * sa + sc * sc + 2.0 * st * st / k          # arcsec², per tilted cycle
+    sig = math.sqrt(per / c) / t
+    need = min(GOAL_SCALE, math.radians(GOAL_ROTATION_DEG)) / GOAL_SIGMAS
+    return {"n_tilted": c, "tilt_arcsec": t, "frames_per_cycle": k,
+            "axis_sigma_arcsec": sa, "cycle_sigma_arcsec": sc, "reading_sigma_arcsec": st,
+            "sigma_scale": sig, "sigma_rotation_deg": math.degrees(sig),
+            "goal_scale": GOAL_SCALE, "goal_rotation_deg": GOAL_ROTATION_DEG,
+            "goal_sigmas": GOAL_SIGMAS,
+            "meets_goal": bool(GOAL_SIGMAS * sig <= GOAL_SCALE
+                               and GOAL_SIGMAS * math.degrees(sig) <= GOAL_ROTATION_DEG),
+            "required_tilt_arcsec": math.sqrt(per / c) / need,
+            "required_cycles": math.ceil(per / (need * t) ** 2 - 1e-9)}
+
+
+def goal_report(cal: TiltCalibration) -> dict:
+    """Whether a calibration reached the goal: the achieved σ of each scale factor and
+    orientation against :data:`GOAL_SCALE` / :data:`GOAL_ROTATION_DEG` (three σ within), and
+    what :func:`design_sigma` predicts for this run's design with the run's own σ_a, s_c, σ_t
+    (with the smallest tilt that would have met the goal)."""
+    s = cal.tiltmeter_sigma
+    three = {k: GOAL_SIGMAS * float(s[k]) for k in ("scale_x", "scale_y", "rotation_x_deg",
+                                                   "rotation_y_deg")}
+    met = (max(three["scale_x"], three["scale_y"]) <= GOAL_SCALE
+           and max(three["rotation_x_deg"], three["rotation_y_deg"]) <= GOAL_ROTATION_DEG)
+    tilts = np.array([math.hypot(c["tilt_east_arcsec"], c["tilt_north_arcsec"])
+                      for c in cal.cycles])
+    tilted = tilts[tilts > 0.1 * max(float(tilts.max()), 1e-9)]
+    design = None
+    if len(tilted) >= 2:
+        # the design's equivalent: C tilts of the RMS magnitude about the run's mean tilt
+        tl = np.array([[c["tilt_east_arcsec"], c["tilt_north_arcsec"]] for c in cal.cycles])
+        spread = float(np.sqrt(np.sum((tl - tl.mean(axis=0)) ** 2) / len(tilted)))
+        sa = float(np.median([c["axis_sigma_arcsec"] for c in cal.cycles]))
+        k = round(cal.n_frames / len(cal.cycles))
+        design = design_sigma(len(tilted), spread, frames_per_cycle=max(k, 2),
+                              axis_sigma_arcsec=sa, cycle_sigma_arcsec=cal.cycle_sigma_arcsec,
+                              reading_sigma_arcsec=cal.reading_sigma_arcsec)
+    return {"goal_scale": GOAL_SCALE, "goal_rotation_deg": GOAL_ROTATION_DEG,
+            "goal_sigmas": GOAL_SIGMAS, "three_sigma": three, "met": bool(met),
+            "design": design}
 
 
 def fragment_toml(cal: TiltCalibration) -> str:

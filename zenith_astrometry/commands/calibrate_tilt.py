@@ -29,9 +29,22 @@ TABLE_EXT = (".ecsv", ".csv")
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("inputs", nargs="+", metavar="FRAMES-or-STAR-TABLES",
+    parser.add_argument("inputs", nargs="*", metavar="FRAMES-or-STAR-TABLES",
                         help="star tables (.ecsv/.csv, one cycle each) or frames / folders "
-                        "of frames (FITS; grouped into cycles)")
+                        "of frames (FITS; grouped into cycles); none with --plan: the "
+                        "design's predicted σ only")
+    parser.add_argument("--plan", nargs=2, metavar=("CYCLES", "TILT"), default=None,
+                        help="a planned design: CYCLES tilted cycles of TILT arcsec at evenly "
+                        "spaced azimuths; prints the σ of scale and orientation it will give "
+                        "and whether it reaches the goal (0.1 %% and 0.05° at 3σ), with the "
+                        "smallest tilt that does (docs/tilt-calibration.md)")
+    parser.add_argument("--frames", type=number(2, 10000, integer=True), default=16,
+                        metavar="K", help="--plan: frames per cycle (16)")
+    parser.add_argument("--axis-sigma", type=number(0, 3600, unit="arcsec"), default=None,
+                        metavar="ARCSEC",
+                        help="--plan: σ per axis of one cycle's axis direction from its images "
+                        "(e.g. a typical cycle's sigma_lat_arcsec); default the [budget] "
+                        "frame_sigma_arcsec / √K (conservative)")
     parser.add_argument("--config", metavar="FILE",
                         help="instrument TOML file (docs/frames.md): the [tiltmeter] table the "
                         "readings were corrected with, and the reading of the frames")
@@ -153,6 +166,16 @@ def run(args) -> int:
         raise InputError("--reading-sigma must be positive (arcsec)")
     if args.cycle_sigma is not None and not args.cycle_sigma >= 0:
         raise InputError("--cycle-sigma must be 0 or positive (arcsec)")
+    plan = _plan(args, cfg) if args.plan is not None else None
+    if not args.inputs:
+        if plan is None:
+            raise InputError("give the frames or star tables of a calibration run (or --plan "
+                             "CYCLES TILT for a design's predicted σ)")
+        if args.json:
+            emit_json({"plan": plan})
+        else:
+            _print_plan(plan)
+        return 0
     tables = [p for p in args.inputs if _is_table(p)]
     frames = [p for p in args.inputs if not _is_table(p)]
     if tables and frames:
@@ -179,6 +202,7 @@ def run(args) -> int:
 
         atomic.write_text(args.out, fragment)
     doc = cal.to_dict()
+    doc["plan"] = plan
     doc["inputs"] = list(args.inputs)
     doc["config"] = args.config
     doc["fragment"] = fragment
@@ -186,8 +210,46 @@ def run(args) -> int:
     if args.json:
         emit_json(doc)
         return 0
+    if plan is not None:
+        _print_plan(plan)
     _print_text(cal, args.out)
     return 0
+
+
+def _plan(args, cfg) -> dict:
+    """The --plan design's predicted σ (tiltcal.design_sigma), the [budget] of --config."""
+    from zenith_astrometry.exceptions import InputError
+    from zenith_astrometry.tiltcal import design_sigma
+
+    try:
+        c, t = int(args.plan[0]), float(args.plan[1])
+    except ValueError:
+        raise InputError(f"--plan needs CYCLES (an integer) and TILT (arcsec), not "
+                         f"{' '.join(args.plan)!r}") from None
+    if c < 2 or not (math.isfinite(t) and t > 0):
+        raise InputError("--plan needs at least 2 tilted cycles and a positive tilt (arcsec)")
+    return design_sigma(c, t, frames_per_cycle=args.frames, axis_sigma_arcsec=args.axis_sigma,
+                        cycle_sigma_arcsec=args.cycle_sigma,
+                        reading_sigma_arcsec=(0.05 if args.reading_sigma is None
+                                              else args.reading_sigma),
+                        budget=cfg.get("budget"))
+
+
+def _verdict(d) -> str:
+    ok = "reaches" if d["meets_goal"] else "does NOT reach"
+    return (f"σ(scale) {100 * d['sigma_scale']:.3f} %, σ(orientation) "
+            f"{d['sigma_rotation_deg']:.4f}°: {ok} the goal ({100 * d['goal_scale']:.2g} % and "
+            f"{d['goal_rotation_deg']:.2g}° at {d['goal_sigmas']:.0f}σ); with "
+            f"{d['n_tilted']} cycles the tilt must be ≥ {d['required_tilt_arcsec']:.0f}″, at "
+            f"{d['tilt_arcsec']:.0f}″ at least {d['required_cycles']} cycles are needed")
+
+
+def _print_plan(plan) -> None:
+    print(f"planned run: {plan['n_tilted']} tilted cycles of {plan['tilt_arcsec']:g}″, "
+          f"{plan['frames_per_cycle']} frames each; axis direction σ "
+          f"{plan['axis_sigma_arcsec']:.3g}″ per cycle, error common to a cycle "
+          f"{plan['cycle_sigma_arcsec']:.3g}″, tiltmeter noise {plan['reading_sigma_arcsec']:.3g}″")
+    print("  predicted " + _verdict(plan))
 
 
 def _print_text(cal, out) -> None:
@@ -211,5 +273,13 @@ def _print_text(cal, out) -> None:
     print(cal.fragment().rstrip())
     if out:
         print(f"fragment written to {out}")
+    g = cal.goal()
+    t = g["three_sigma"]
+    print(f"goal ({100 * g['goal_scale']:.2g} % and {g['goal_rotation_deg']:.2g}° at "
+          f"{g['goal_sigmas']:.0f}σ): {'reached' if g['met'] else 'NOT reached'} — 3σ of "
+          f"scale_x {100 * t['scale_x']:.3f} %, scale_y {100 * t['scale_y']:.3f} %, "
+          f"rotation_x {t['rotation_x_deg']:.4f}°, rotation_y {t['rotation_y_deg']:.4f}°")
+    if g["design"] is not None:
+        print("  this run's design with its own σ: " + _verdict(g["design"]))
     for n in cal.notes:
         print(f"note: {n}")

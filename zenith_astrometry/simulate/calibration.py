@@ -43,11 +43,18 @@ def cycle_rotations_of(sc) -> np.ndarray:
 __all__ = ["calibration_star_tables", "calibration_tilts", "simulate_calibration_run"]
 
 
-def calibration_tilts(n_settings: int = 6, magnitude_arcsec: float = 40.0, *,
+def calibration_tilts(n_settings: int = 10, magnitude_arcsec: float = 80.0, *,
                       level: bool = True, start_azimuth_deg: float = 0.0) -> np.ndarray:
     """Deliberate axis tilts (east, north; arcsec) of a run: ``n_settings`` tilts of one
     magnitude at evenly spaced azimuths (from north through east), plus a levelled cycle
-    (zero tilt) first when ``level``."""
+    (zero tilt) first when ``level``.
+
+    The default, 10 tilts of 80″, follows the design rule (``tiltcal.design_sigma``,
+    docs/tilt-calibration.md) for 16-frame cycles whose axis direction is known to ≈ 0.025″
+    under the budget's default 0.04″ of anomalous refraction common to a cycle: σ 0.020 %
+    and 0.011°, three σ within the goal of 0.1 % and 0.05° with room for the widening of an
+    estimated σ and for axis σ up to ≈ 0.035″ (10 × 60″ gives 0.015°, three σ 0.046°:
+    at the edge; 6 × 40″, the default before, 0.030°: three σ miss the goal)."""
     az = np.radians(start_azimuth_deg + np.arange(n_settings) * 360.0 / n_settings)
     t = magnitude_arcsec * np.stack([np.sin(az), np.cos(az)], axis=1)
     return np.vstack([[[0.0, 0.0]], t]) if level else t
@@ -123,7 +130,8 @@ def calibration_star_tables(truth: CameraModel, tilts_en, true_tiltmeter: Tiltme
     return out
 
 
-def simulate_calibration_run(sc, out_dir, tilts_en, true_tiltmeter: Tiltmeter, *,
+def simulate_calibration_run(sc, out_dir, tilts_en=None, true_tiltmeter: Tiltmeter | None = None,
+                             *,
                              seed: int = 0, stars=None, workers=None, progress: bool = False,
                              relevel_s: float = 600.0) -> list:
     """FITS frames of a calibration run: ``out_dir/cycle_NN/`` per tilt setting.
@@ -134,12 +142,16 @@ def simulate_calibration_run(sc, out_dir, tilts_en, true_tiltmeter: Tiltmeter, *
     ``TILTY`` are replaced by what the true tiltmeters read (``true.readings(t) + noise``,
     the noise the simulator drew) and ``truth.json`` gains ``true_tiltmeter`` and the new
     readings. Files are rewritten atomically. Returns the list of ``SimulatedCycle``.
+    ``tilts_en`` default: :func:`calibration_tilts` (the design rule's 10 × 60″ and a
+    levelled cycle); ``true_tiltmeter`` default: perfect tiltmeters.
     """
     from astropy.io import fits
 
     from zenith_astrometry.simulate.cycle import simulate_cycle
 
-    tilts_en = np.atleast_2d(np.asarray(tilts_en, dtype=float))
+    true_tiltmeter = true_tiltmeter or Tiltmeter()
+    tilts_en = np.atleast_2d(np.asarray(calibration_tilts() if tilts_en is None else tilts_en,
+                                        dtype=float))
     if not sc.tiltmeters:
         raise ValueError("a calibration run needs tiltmeters (Scenario.tiltmeters)")
     out = []
