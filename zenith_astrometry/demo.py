@@ -100,31 +100,36 @@ def _report(summary, red, truth, plots, out_dir):
 
 
 def run_demo(out_dir, seed: int = DEFAULT_SEED, size: int | None = None, progress=True,
-             keep_frames=True, overrides=None) -> dict:
+             keep_frames=True, overrides=None, eop=None) -> dict:
     """Simulate the paper cycle, reduce it, compare with the truth; write report and plots.
 
     ``size`` runs the same field on smaller frames; ``overrides`` changes scenario settings
-    (e.g. ``{"positions": 8, "direction": "cw"}`` for a quicker test cycle).
+    (e.g. ``{"positions": 8, "direction": "cw"}`` for a quicker test cycle). ``eop``: a
+    user's IERS file (``--eop``, as every reducing command): the cycle is simulated and
+    reduced with its UT1−UTC and polar motion (checked before anything is simulated).
 
     Returns the summary dict printed by ``zenith-astrometry demo --json`` (docs/cli.md):
     ``truth``, ``fix``, ``tan_fix``, ``wall_s`` and the extra keys documented there.
     """
+    from zenith_astrometry import chain
+    from zenith_astrometry.apparent import use_eop_file
     from zenith_astrometry.simulate import scenario, simulate_cycle
 
     t0 = time.perf_counter()
+    options = chain.ChainOptions(progress=progress, eop=eop)   # the IERS file checked first
     os.makedirs(out_dir, exist_ok=True)
     sim_dir = os.path.join(out_dir, "frames")
     sc = scenario("paper", size=size, **(overrides or {}))
     log.info("simulating the paper cycle (%d frames, %d x %d px) into %s", sc.positions,
              sc.width, sc.height, sim_dir)
-    cyc = simulate_cycle(sc, sim_dir, seed=seed, progress=progress)
+    with use_eop_file(options.eop):
+        cyc = simulate_cycle(sc, sim_dir, seed=seed, progress=progress)
     t1 = time.perf_counter()
     log.info("reducing %d frames", len(cyc.files))
-    from zenith_astrometry import chain
     from zenith_astrometry.plots import plot_fix_per_frame, plot_residual_quiver
 
     reduced_dir = os.path.join(out_dir, "annotated")
-    red = chain.reduce_cycle(cyc.files, reduced_dir, chain.ChainOptions(progress=progress))
+    red = chain.reduce_cycle(cyc.files, reduced_dir, options)
     t2 = time.perf_counter()
     truth = cyc.truth
     sol = red.solution
@@ -154,6 +159,7 @@ def run_demo(out_dir, seed: int = DEFAULT_SEED, size: int | None = None, progres
     summary["annotated"] = [red.outputs[f.key] for f in red.frames if f.key in red.outputs]
     summary["reduced_dir"] = reduced_dir
     summary["refraction_sources"] = red.provenance["refraction_sources"]
+    summary["eop"] = options.eop
     plots = {"residuals_quiver": plot_residual_quiver(
                  sol, os.path.join(out_dir, "residuals_quiver.png")),
              "fix_per_frame": plot_fix_per_frame(

@@ -17,6 +17,10 @@ def add_arguments(parser):
                         help="simulation seed (default: the README's)")
     parser.add_argument("--size", type=number(64, 16384, integer=True, unit="px"), default=None,
                         help="sensor size N instead of 4096 (same field; for quick looks)")
+    parser.add_argument("--eop", metavar="FILE",
+                        help="UT1−UTC and polar motion from this IERS file (finals2000A / "
+                        "Bulletin A or EOP C04 / Bulletin B; offline): the cycle is simulated "
+                        "and reduced with it")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--json", action="store_true",
                         help="print the JSON summary on stdout (docs/cli.md)")
@@ -30,7 +34,7 @@ def run(args) -> int:
     from zenith_astrometry.demo import DEFAULT_SEED, run_demo
 
     s = run_demo(args.out, seed=DEFAULT_SEED if args.seed is None else args.seed,
-                 size=args.size, progress=progress(args))
+                 size=args.size, progress=progress(args), eop=args.eop)
     if args.json:
         emit_json(s)
         return 0
