@@ -17,7 +17,18 @@ every catalogue star must be on it:
   maximum) clipped at the saturation level;
 - ``planet``: a star-like blob 3 × as bright as the brightest star, where no catalogue star
   is (it must never be paired);
-- ``hot_column``: one column at the saturation level.
+- ``hot_column``: one column at the saturation level;
+- ``rot37``: turned by 37° about the frame centre (bilinear interpolation, edges filled with
+  the nearest pixel): a roll that is no multiple of 90°, pixels resampled;
+- ``corner``: the top-left quarter (an off-centre field: the lens's corner distortion, the
+  hint at the quarter's centre);
+- ``dim``: the signal above the frame's minimum × 0.4, requantised to integers (a shorter
+  exposure or a lower gain of the same camera);
+- ``blur``: Gaussian-smoothed with σ = 1.5 px (defocus);
+- ``cloud``: the signal above the median × a smooth transmission 0.35…1 across the frame, plus
+  a sky gradient of 8 × the frame's noise (thin patchy cloud, moonlight);
+- ``trail``: a satellite trail (Gaussian cross-section of the PSF's σ, peak half the
+  saturation level) across the frame.
 
 Pixels are 0-based, x the column. ``to_variant(name, x, y, shape)`` maps original pixels to
 the variant's.
@@ -32,7 +43,11 @@ import warnings
 import numpy as np
 
 VARIANTS = ("original", "noise2", "noise4", "8bit", "crop", "rot90", "mirror", "bin2",
-            "saturated", "planet", "hot_column")
+            "saturated", "planet", "hot_column", "rot37", "corner", "dim", "blur", "cloud",
+            "trail")
+
+#: the roll of the ``rot37`` variant (deg)
+ROT_DEG = 37.0
 
 
 def frame_noise(data):
@@ -124,6 +139,32 @@ def make_variant(name, data, *, saturation, psf_sigma, star_flux_max, stars_xy, 
         out = d.copy()
         out[:, int(0.55 * d.shape[1])] = level
         return out, level, extra
+    h, w = d.shape
+    if name == "rot37":
+        from scipy import ndimage
+
+        return ndimage.rotate(d, ROT_DEG, reshape=False, order=1, mode="nearest"), \
+            saturation, extra
+    if name == "corner":
+        return d[: h // 2, : w // 2].copy(), saturation, extra
+    if name == "dim":
+        lo = float(d.min())
+        return np.round(lo + (d - lo) * 0.4), saturation, extra
+    if name == "blur":
+        from scipy import ndimage
+
+        return ndimage.gaussian_filter(d, 1.5), saturation, extra
+    if name == "cloud":
+        yy, xx = np.mgrid[0:h, 0:w]
+        t = 0.35 + 0.65 * (0.5 + 0.5 * np.sin(2.5 * xx / w + 1.3 * yy / h))
+        sky = float(np.median(d))
+        out = (d - sky) * t + sky + 8.0 * frame_noise(d) * xx / w
+        return np.minimum(out, level), saturation, extra
+    if name == "trail":
+        yy, xx = np.mgrid[0:h, 0:w]
+        dist = np.abs((yy - 0.2 * h) - 0.6 * (xx - 0.1 * w)) / math.hypot(1.0, 0.6)
+        out = d + 0.5 * level * np.exp(-0.5 * (dist / psf_sigma) ** 2)
+        return np.minimum(out, level), level, extra
     raise ValueError(f"unknown variant {name!r}")
 
 
@@ -139,6 +180,10 @@ def to_variant(name, x, y, shape):
         return (w - 1) - x, y
     if name == "bin2":
         return (x - 0.5) / 2.0, (y - 0.5) / 2.0
+    if name == "rot37":   # scipy.ndimage.rotate: new[o] = old[c + R(o − c)]
+        c, si = math.cos(math.radians(ROT_DEG)), math.sin(math.radians(ROT_DEG))
+        cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+        return cx + c * (x - cx) + si * (y - cy), cy - si * (x - cx) + c * (y - cy)
     return x, y
 
 
@@ -154,6 +199,10 @@ def from_variant(name, x, y, shape):
         return (w - 1) - x, y
     if name == "bin2":
         return 2.0 * x + 0.5, 2.0 * y + 0.5
+    if name == "rot37":
+        c, si = math.cos(math.radians(ROT_DEG)), math.sin(math.radians(ROT_DEG))
+        cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+        return cx + c * (x - cx) - si * (y - cy), cy + si * (x - cx) + c * (y - cy)
     return x, y
 
 

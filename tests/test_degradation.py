@@ -4,7 +4,8 @@ variant): a mirrored copy (the other parity), a planet-like blob where no catalo
 is, a hot column and added noise at 2× the frame's own noise. Every variant is identified,
 no identified star inside the hull of astrometry.net's matched stars is off its reference
 solution (mapped onto the variant) by more than max(3 px, 4 × its rms), the planet is never
-paired, and the parity follows the mirror."""
+paired, and the parity follows the mirror; also a 37° roll (resampled pixels), thin patchy
+cloud with a sky gradient, and a satellite trail."""
 
 import math
 import os
@@ -35,7 +36,8 @@ def original():
     return fr, ref, rms, scale, hull, degrade.frame_facts(fr)
 
 
-@pytest.mark.parametrize("name", ["mirror", "planet", "hot_column", "noise2"])
+@pytest.mark.parametrize("name", ["mirror", "planet", "hot_column", "noise2", "rot37", "cloud",
+                                  "trail"])
 def test_variant_identified_and_right(original, name, tmp_path):
     from zenith_astrometry.exceptions import SolveError
     from zenith_astrometry.identify import wcs_summary
