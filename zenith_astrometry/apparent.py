@@ -26,6 +26,7 @@ docs/apparent-places.md.
 
 from __future__ import annotations
 
+import copy
 import warnings
 
 import erfa
@@ -439,21 +440,32 @@ class _Instant:
             v = None
         self.v = v
         self.bm1 = None if v is None else np.sqrt(1.0 - np.dot(v, v))
-        self.refraction = None
-        if refraction:
-            given = {} if refraction is True else dict(refraction)
-            bad = set(given) - set(REFRACTION_DEFAULTS)
-            if bad:
-                raise InputError(f"unknown refraction keys {sorted(bad)}; known: "
-                                 f"{', '.join(REFRACTION_DEFAULTS)}.")
-            r = {**REFRACTION_DEFAULTS, **{k: float(v) for k, v in given.items()}}
-            if not (0 <= r["humidity"] <= 1 and r["pressure"] >= 0 and r["wavelength"] > 0):
-                raise InputError("refraction needs pressure ≥ 0 hPa, humidity in [0, 1] and "
-                                 "a wavelength > 0 µm.")
-            refa, refb = erfa.refco(r["pressure"], r["temperature"], r["humidity"],
-                                    r["wavelength"])
-            self.refraction = {**r, "refa": float(refa), "refb": float(refb)}
+        self.refraction = _refraction_constants(refraction)
         self.normal = _unit(self.elong, self.phi)
+
+    def refracted(self, refraction):
+        """The same instant with another refraction (the star-independent quantities are
+        shared: refraction enters only :func:`_refract`)."""
+        other = copy.copy(self)
+        other.refraction = _refraction_constants(refraction)
+        return other
+
+
+def _refraction_constants(refraction):
+    """The refraction dict with erfa's ``refa``/``refb`` (None for no refraction)."""
+    if not refraction:
+        return None
+    given = {} if refraction is True else dict(refraction)
+    bad = set(given) - set(REFRACTION_DEFAULTS)
+    if bad:
+        raise InputError(f"unknown refraction keys {sorted(bad)}; known: "
+                         f"{', '.join(REFRACTION_DEFAULTS)}.")
+    r = {**REFRACTION_DEFAULTS, **{k: float(v) for k, v in given.items()}}
+    if not (0 <= r["humidity"] <= 1 and r["pressure"] >= 0 and r["wavelength"] > 0):
+        raise InputError("refraction needs pressure ≥ 0 hPa, humidity in [0, 1] and "
+                         "a wavelength > 0 µm.")
+    refa, refb = erfa.refco(r["pressure"], r["temperature"], r["humidity"], r["wavelength"])
+    return {**r, "refa": float(refa), "refb": float(refb)}
 
 
 def _space_motion(stars, inst, eff):
@@ -587,26 +599,73 @@ def apparent_places(stars, site, time, frame="itrs", refraction=None, effects=No
     IERSRangeWarning
         The instant is beyond the offline IERS tables (also listed in ``meta``).
     """
-    time = _check_time(time)
-    if frame not in ("itrs", "gast"):
-        raise InputError(f"frame must be 'itrs' or 'gast', not {frame!r}.")
-    eff = resolve_effects(effects)
-    if frame == "gast":
-        if refraction:
-            raise InputError("refraction is only available in the 'itrs' frame.")
-        eff["diurnal_aberration"] = False
-        eff["polar_motion"] = False
-    inst = _Instant(site, time, eff, refraction if frame == "itrs" else None, iers_table, eop)
-    ra2, dec2, px2 = _space_motion(stars, inst, eff)
-    if frame == "itrs":
-        u = _natural_to_itrs(ra2, dec2, px2, inst, eff, inst.astrom)
-        u = _refract(u, inst)
-        lon, lat = _lonlat(u)
-        frame_name = ("ITRS, topocentric (station as location), "
-                      + ("refracted" if inst.refraction else "unrefracted"))
-    else:
-        lon, lat = _gast_lonlat(ra2, dec2, px2, inst, eff)
-        frame_name = "GAST: L = α_app − GAST, B = δ_app (geocentric, true equator and equinox)"
+    return FieldPlaces(stars, site, time, frame=frame, effects=effects,
+                       iers_table=iers_table, eop=eop).table(refraction=refraction)
+
+
+class FieldPlaces:
+    """The apparent places of a frame's catalogue stars, computed once.
+
+    A frame needs the places of its catalogue cone twice: unrefracted for identification
+    (the predicted pixels), then for the identified stars with the frame's refraction
+    (the solver's table). Everything up to refraction — the instant's quantities (ERFA
+    ``apco13``, Earth orientation), space motion, parallax, light deflection, aberration,
+    the rotation to the ITRS — does not depend on the refraction, so it is computed once
+    here for all the stars and :meth:`table` gives any subset with any refraction, the
+    same numbers as :func:`apparent_places` on that subset (it is what
+    :func:`apparent_places` runs).
+
+    Parameters
+    ----------
+    stars, site, time, frame, effects, iers_table, eop : as :func:`apparent_places`.
+    """
+
+    def __init__(self, stars, site, time, frame="itrs", effects=None, iers_table=None,
+                 eop=None):
+        time = _check_time(time)
+        if frame not in ("itrs", "gast"):
+            raise InputError(f"frame must be 'itrs' or 'gast', not {frame!r}.")
+        eff = resolve_effects(effects)
+        if frame == "gast":
+            eff["diurnal_aberration"] = False
+            eff["polar_motion"] = False
+        self.stars, self.site, self.time, self.frame, self.effects = (stars, site, time,
+                                                                      frame, eff)
+        self.instant = _Instant(site, time, eff, None, iers_table, eop)
+        self.ra, self.dec, px = _space_motion(stars, self.instant, eff)
+        if frame == "itrs":
+            self.u = _natural_to_itrs(self.ra, self.dec, px, self.instant, eff,
+                                      self.instant.astrom)
+        else:
+            self.lon, self.lat = _gast_lonlat(self.ra, self.dec, px, self.instant, eff)
+
+    def __len__(self):
+        return len(self.ra)
+
+    def table(self, rows=None, refraction=None) -> Table:
+        """The places of ``stars[rows]`` (all stars without ``rows``) with ``refraction``
+        (as :func:`apparent_places`; its Table, columns and ``meta``)."""
+        stars = self.stars if rows is None else self.stars[rows]
+        sel = slice(None) if rows is None else rows
+        inst = self.instant
+        if self.frame == "itrs":
+            if refraction:
+                inst = inst.refracted(refraction)
+            u = _refract(self.u[sel], inst)
+            lon, lat = _lonlat(u)
+            frame_name = ("ITRS, topocentric (station as location), "
+                          + ("refracted" if inst.refraction else "unrefracted"))
+        else:
+            if refraction:
+                raise InputError("refraction is only available in the 'itrs' frame.")
+            lon, lat = self.lon[sel], self.lat[sel]
+            frame_name = ("GAST: L = α_app − GAST, B = δ_app (geocentric, true equator "
+                          "and equinox)")
+        return _places_table(stars, self.ra[sel], self.dec[sel], lon, lat, inst,
+                             self.time, self.frame, frame_name, self.effects)
+
+
+def _places_table(stars, ra2, dec2, lon, lat, inst, time, frame, frame_name, eff):
     zd = np.degrees(np.arccos(np.clip(_unit(lon, lat) @ inst.normal, -1.0, 1.0)))
     out = Table()
     if "id" in stars.colnames:

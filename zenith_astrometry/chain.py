@@ -553,8 +553,18 @@ def _identify(fd, det, opts: ChainOptions, start: dict):
             else:
                 det_id.remove_columns(["sigma_x", "sigma_y"])
     cat = _catalog_for(fd, opts, start)
-    return identify.identify_frame(det_id, fd.shape, catalog=cat,
-                                   mag_limit=opts.mag_limit, **kwargs)
+    field = None
+    if "camera" in start:
+        # the frame's apparent places, once: unrefracted for the prediction here, the
+        # identified stars' with the frame's refraction in frame_places
+        from zenith_astrometry.apparent import FieldPlaces
+
+        with eop_context(opts):
+            field = FieldPlaces(cat, fd.site, fd.time)
+        kwargs["apparent"] = field.table()
+    ident = identify.identify_frame(det_id, fd.shape, catalog=cat,
+                                    mag_limit=opts.mag_limit, **kwargs)
+    return ident, field
 
 
 def standard_atmosphere(height_m: float) -> dict:
@@ -733,7 +743,7 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
         raise SolveError(f"{path}: no star detected" if len(det) == 0 else
                          f"{path}: only {len(det)} star(s) detected, {MIN_STARS} needed")
     start = _identification_start(fd, opts, radec, scale_arcsec)
-    ident = _identify(fd, det, opts, start)
+    ident, field = _identify(fd, det, opts, start)
     notes += list(ident.notes)
     ident_doc = {"start": ident.start, "n_reference": int(ident.n_reference),
                  "rms_px": float(ident.rms_px), "n_unmatched": int(ident.n_unmatched),
@@ -741,7 +751,8 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                  "decision": dict(getattr(ident, "decision", {}) or {})}
     fs = frame_places(fd, ident.stars, ident.catalog, opts, key=key or frame_key(path),
                       shape=tuple(int(v) for v in fd.shape), notes=notes, detections=det,
-                      source=src, identification=ident_doc, station=station)
+                      source=src, identification=ident_doc, station=station,
+                      field=field)
     if keep_data is None:
         keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
     if not keep_data:
@@ -752,7 +763,7 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
 
 def frame_places(fd, stars, catalog, options, *, key, shape, notes=(), detections=None,
                  source="extraction", identification=None, station=None,
-                 n_detected=None) -> FrameStars:
+                 n_detected=None, field=None) -> FrameStars:
     """The per-frame part after identification: the flagged-star policy, the refraction
     policy, the apparent places at mid-exposure and the solver's star table.
 
@@ -760,6 +771,9 @@ def frame_places(fd, stars, catalog, options, *, key, shape, notes=(), detection
     ``x``, ``y``, ``sigma_x``, ``sigma_y``, …; rows with ``catalog_row`` < 0 are not
     identified). :func:`reduce_frame` calls it after identification; a stored star table
     (:mod:`zenith_astrometry.starcache`) comes back through it without pixels.
+    ``field``: the :class:`~zenith_astrometry.apparent.FieldPlaces` of ``catalog`` at the
+    frame's site and time that identification used; the identified stars' places are
+    taken from it (the same numbers as computing them anew, without computing twice).
     """
     from zenith_astrometry import apparent
 
@@ -776,9 +790,13 @@ def frame_places(fd, stars, catalog, options, *, key, shape, notes=(), detection
     cat = catalog
     sub = cat[np.asarray(st["catalog_row"], int)]
     refr, refr_source = refraction_for(fd, opts.refraction)
+    rows = np.asarray(st["catalog_row"], int)
     with eop_context(opts):
-        app = apparent.apparent_places(sub, fd.site, fd.time, frame=opts.apparent_frame,
-                                       refraction=refr)
+        if field is not None and field.stars is cat and field.frame == opts.apparent_frame:
+            app = field.table(rows, refraction=refr)
+        else:
+            app = apparent.apparent_places(sub, fd.site, fd.time, frame=opts.apparent_frame,
+                                           refraction=refr)
     sig, note = _star_sigma(st)
     if note:
         notes.append(note)

@@ -1158,7 +1158,7 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
                    site=None, time=None, camera=None, rotation_deg=0.0, catalog=None,
                    store=None, mag_limit=None, epoch=None, sip_order=None,
                    scale_tolerance=0.03, n_det=30, search_radius_deg=None,
-                   scale_range=None, predict=True) -> Identification:
+                   scale_range=None, predict=True, apparent=None) -> Identification:
     """Identify the detections of one frame against the catalogue.
 
     Exactly one start: ``radec`` (ICRS deg) with ``scale_arcsec``; or ``wcs_hint`` (an
@@ -1184,6 +1184,10 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         candidates counted as trials).
     predict : with the site start, identify by prediction first
         (:func:`zenith_astrometry.predict.match_predicted`); False: pattern matching only.
+    apparent : with the site start and ``catalog``, the unrefracted ITRS apparent places
+        of ``catalog`` at ``site``, ``time`` already computed (the Table of
+        :func:`zenith_astrometry.apparent.apparent_places`, row for row; the chain computes
+        a frame's places once, :class:`zenith_astrometry.apparent.FieldPlaces`).
 
     Returns
     -------
@@ -1266,7 +1270,8 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         radius = 0.5 * math.hypot(w, h) * camera.scale_arcsec / 3600.0 * 1.3 + 0.1
         cat = catalog if catalog is not None else _catalog_cone(zra, zdec, radius, mag_limit,
                                                                 store)
-        app = apparent_places(cat, site, time)
+        app = apparent if apparent is not None and catalog is not None else \
+            apparent_places(cat, site, time)
         px, py = camera.project(np.asarray(app["lon"]), np.asarray(app["lat"]),
                                 FrameState(rotation_deg=rotation_deg))
         rxy = np.column_stack([px - (w - 1) / 2, py - (h - 1) / 2])
