@@ -194,7 +194,7 @@ def bench_watch(frames, args, env, rows):
         doc = json.load(fh)
     fr = doc["watch"]["frames"]
     lat = sorted(r["frame_latency_s"] for r in fr)
-    upd = sorted(r["update_latency_s"] for r in fr)
+    upd = sorted(r["update_latency_s"] for r in fr if r.get("update_latency_s") is not None)
     print(f"\nwatch ({len(frames)} frames, one every {args.cadence:g} s; exit {rc}, peak RSS "
           f"{one:.0f} MiB): per-frame work median {lat[len(lat) // 2]:.2f} s, max "
           f"{lat[-1]:.2f} s; re-fit + outputs median {upd[len(upd) // 2]:.2f} s, max "

@@ -195,3 +195,49 @@ def test_watch_takes_priors_as_reduce_does(cycle, tmp_path, capsys):
         [q["moved_sigma"] for q in r["priors"]["parameters"]], abs=1e-6)
     for k in ("lat_deg", "lon_deg"):
         assert w["station"][k] == pytest.approx(r["station"][k], abs=1e-9)
+
+
+def test_refit_runs_off_the_frame_path(cycle, tmp_path, monkeypatch):
+    """The running re-fit is forked off: the next frame is reduced while it runs, and the
+    final fit (in the watching process) covers every frame."""
+    frames, cat = cycle
+    inbox = tmp_path / "inbox"
+    inbox.mkdir()
+    for f in frames[:3]:
+        shutil.copy(f, inbox)
+    events = tmp_path / "events.txt"
+    real_solve, real_reduce = chain.solve_cycle, chain.reduce_frame
+
+    def note(kind):
+        with open(events, "a") as fh:
+            fh.write(f"{kind} {os.getpid()} {time.monotonic_ns()}\n")
+
+    def slow_solve(good, *a, **k):
+        note("fit_start")
+        time.sleep(1.0)          # a re-fit long enough for the next frame to start inside it
+        out = real_solve(good, *a, **k)
+        note("fit_end")
+        return out
+
+    def reduce(path, *a, **k):
+        note("frame_start")
+        return real_reduce(path, *a, **k)
+
+    monkeypatch.setattr(chain, "solve_cycle", slow_solve)
+    monkeypatch.setattr(chain, "reduce_frame", reduce)
+    opts = chain.ChainOptions(catalog=cat, workers=1, sidecars=False, plots=False)
+    res = watch(inbox, tmp_path / "out", opts, max_frames=3, poll_s=0.05, stable_s=0.0)
+    rows = [ln.split() for ln in events.read_text().splitlines()]
+    me = str(os.getpid())
+    frame_t = [int(t) for k, pid, t in rows if k == "frame_start"]
+    assert len(frame_t) == 3 and all(pid == me for k, pid, _ in rows if k == "frame_start")
+    bg = [(pid, int(t)) for k, pid, t in rows if k == "fit_start" and pid != me]
+    assert bg, "no re-fit ran in a forked process"
+    pid, t0 = bg[0]
+    t1 = min(int(t) for k, p, t in rows if k == "fit_end" and p == pid and int(t) > t0)
+    assert any(t0 < t < t1 for t in frame_t), "no frame was reduced during the re-fit"
+    # the final fit is this process's, over all three frames; the running ones wrote fix.json
+    assert any(k == "fit_start" and p == me for k, p, _ in rows)
+    assert len(res.result.frames) == 3 and res.document["n_frames"] == 3
+    assert all(r["update_latency_s"] > 0 for r in res.frames)
+    assert not [n for n in os.listdir(tmp_path / "out") if n.endswith(".tmp")]

@@ -79,3 +79,33 @@ def test_a_failing_write_job_leaves_no_file(solved, tmp_path, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         chain.write_cycle(result, out, opts.but(workers=2))
     assert [f for _d, _s, files in os.walk(out) for f in files] == []
+
+
+def _blas_threads():
+    import threadpoolctl
+
+    return max(i["num_threads"] for i in threadpoolctl.threadpool_info())
+
+
+def _blas_job(job):
+    """A frame job that reports its process's BLAS threads (module level: picklable)."""
+    return job[0], _blas_threads(), None
+
+
+def test_chain_workers_run_one_blas_thread(tmp_path, monkeypatch):
+    """A library caller (BLAS pools of two threads) keeps its pools; the chain's worker
+    processes run one BLAS thread each."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    if not threadpoolctl.threadpool_info():
+        pytest.skip("numpy has no BLAS thread pool to pin")
+    blas_threads = _blas_threads
+    monkeypatch.setattr(chain, "_reduce_job", _blas_job)
+    paths = []
+    for k in range(2):
+        paths.append(str(tmp_path / f"f{k}.fits"))
+        fits.PrimaryHDU(np.full((8, 8), k, np.int16)).writeto(paths[-1])
+    with threadpoolctl.threadpool_limits(limits=2):
+        assert blas_threads() == 2
+        good, skipped = chain.reduce_frames(paths, chain.ChainOptions(workers=2))
+        assert not skipped and good == [1, 1]
+        assert blas_threads() == 2

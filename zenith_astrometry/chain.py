@@ -860,6 +860,20 @@ def _reduce_job(job):
         return i, None, skip_record(frame, exc)
 
 
+def worker_init() -> None:
+    """Initializer of every worker process the chain starts (frames, writing, the watch's
+    re-fit): one BLAS / OpenMP thread in it (``threadpoolctl``). The processes are the
+    parallelism — one per core —, BLAS threads on top oversubscribe the cores (a small
+    ``lstsq`` 40× slower on a busy machine). Commands pin their own process before numpy
+    loads (environment variables, ``cli``); a library caller (the stage API, the BANZAI
+    stage, a notebook) keeps its own thread pools: only the workers are pinned."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a dependency; without it nothing is pinned
+        return
+    threadpool_limits(limits=1)
+
+
 def _in_dask_worker() -> bool:
     if "distributed" not in sys.modules:
         return False
@@ -954,7 +968,8 @@ def reduce_frames(frames, options=None, *, sources=None, one_based=None):
 
         apparent.iers_version()   # read the Earth-orientation table once, before the fork
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                 initializer=worker_init) as ex:
             results = list(tqdm(ex.map(_reduce_job, jobs), **bar))
     else:
         results = [_reduce_job(j) for j in tqdm(jobs, **bar)]
@@ -1497,8 +1512,8 @@ def _run_write_jobs(result, out_dir, opts, jobs):
         if workers > 1 and "fork" in mp.get_all_start_methods() and not _in_dask_worker():
             from concurrent.futures import ProcessPoolExecutor
 
-            with ProcessPoolExecutor(max_workers=workers,
-                                     mp_context=mp.get_context("fork")) as ex:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
+                                     initializer=worker_init) as ex:
                 futures = [ex.submit(_write_job, job) for job in jobs]
                 done = []
                 try:

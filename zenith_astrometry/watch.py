@@ -8,7 +8,11 @@ through the one chain's per-frame work (:func:`zenith_astrometry.chain.reduce_fr
 read, extraction, identification, apparent places), then the running cycle is re-fitted
 (:func:`zenith_astrometry.chain.solve_cycle`) and ``fix.json`` (the cycle document with a
 ``watch`` section) and the per-frame plot ``fix_per_frame.png`` in the output folder are
-replaced, each atomically (:mod:`zenith_astrometry.atomic`). When the station σ reaches the
+replaced, each atomically (:mod:`zenith_astrometry.atomic`). The re-fit runs off the frame
+path, in a forked process (it shares the frames reduced so far without copying them), so
+the next frame is taken while it runs; a re-fit starts when the previous one is done, with
+every frame reduced by then (where processes cannot be forked, and with
+``background=False``, it runs in line after each frame). When the station σ reaches the
 target, it is said once (stderr, and ``target`` in the document) — the operator's signal to
 stop observing. At the end (``max_frames`` frames, ``idle_timeout_s`` without a new frame,
 or an interrupt) the cycle's full outputs are written (:func:`zenith_astrometry.chain.
@@ -16,7 +20,8 @@ write_cycle`: annotated frames, sidecars, ``fix.json``, plots), file by file ato
 
 The fix is the one ``reduce`` gives for the same frames and options: the same functions.
 Per-frame latencies (from the moment the frame is seen complete to its per-frame work done,
-and to the re-fit and outputs done) are recorded in the document; they are measured in
+and from then to the first re-fit with it and its outputs done) are recorded in the
+document; they are measured in
 ``benchmarks/bench_speed.py --watch``, never asserted in tests.
 """
 
@@ -92,7 +97,8 @@ def _sigma(station) -> tuple[float, str]:
 
 def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames=None,
           idle_timeout_s=None, poll_s=0.5, stable_s=1.0, patterns=FRAME_PATTERNS,
-          stop_at_target=False, clock=time.monotonic, sleep=time.sleep) -> WatchResult:
+          stop_at_target=False, clock=time.monotonic, sleep=time.sleep,
+          background=True) -> WatchResult:
     """Reduce frames as they arrive in ``in_dir``; the running fix in ``out_dir``.
 
     Parameters
@@ -105,6 +111,8 @@ def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames
     idle_timeout_s : stop when no new frame has completed for this long.
     poll_s, stable_s : polling interval; how long a file's size must stay unchanged.
     stop_at_target : stop as soon as the target σ is reached.
+    background : re-fit the cycle in a forked process, off the frame path (False: in line
+        after each frame).
 
     Stops at ``max_frames``, ``idle_timeout_s``, the target (with ``stop_at_target``) or
     KeyboardInterrupt; then writes the cycle's outputs. Raises SolveError when no frame
@@ -132,7 +140,7 @@ def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames
     try:
         return _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames,
                       idle_timeout_s, poll_s, stable_s, patterns, stop_at_target, clock,
-                      sleep)
+                      sleep, background)
     except BaseException:
         if created:
             with contextlib.suppress(OSError):
@@ -141,46 +149,37 @@ def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames
 
 
 def _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_s, poll_s,
-           stable_s, patterns, stop_at_target, clock, sleep) -> WatchResult:
+           stable_s, patterns, stop_at_target, clock, sleep, background) -> WatchResult:
     from zenith_astrometry import atomic, chain
 
     warm_up(opts)
     seen: dict[str, _Seen] = {}
     done: set[str] = set()
     good, skipped, records = [], [], []
-    result = None
     reached = None
     last_new = clock()
-    doc: dict = {}
+    refit = _Refit(in_dir, out_dir, opts, target_sigma_arcsec, background)
 
-    def update():
-        nonlocal result, reached, doc
-        try:
-            result = chain.solve_cycle(good, opts, skipped=skipped)
-        except ZenithError as exc:
-            log.warning("no cycle fit yet: %s", exc)
+    def collect(report):
+        """A finished re-fit: the target, and the update latency of its frames."""
+        nonlocal reached
+        if report is None:
             return
-        st = result.solution.station()
-        sig, kind = _sigma(st)
-        if reached is None and target_sigma_arcsec is not None and sig <= target_sigma_arcsec:
-            reached = len(good)
-            log.info("TARGET REACHED: σ %.4f″ ≤ %.4f″ after %d frame(s)", sig,
+        now = clock()
+        for rec in records[:report["n_records"]]:
+            if "update_latency_s" not in rec and "_t_done" in rec:
+                rec["update_latency_s"] = now - rec["_t_done"]
+        if report.get("sigma") is None:
+            return
+        if reached is None and target_sigma_arcsec is not None and \
+                report["sigma"] <= target_sigma_arcsec:
+            reached = report["n_good"]
+            log.info("TARGET REACHED: σ %.4f″ ≤ %.4f″ after %d frame(s)", report["sigma"],
                      target_sigma_arcsec, reached)
-        doc = chain.outputs_document(result)
-        doc["watch"] = _watch_doc(in_dir, records, target_sigma_arcsec, reached, sig, kind)
-        atomic.write_json(os.path.join(out_dir, "fix.json"), doc)
-        if opts.plots:
-            from zenith_astrometry.plots import plot_fix_per_frame
-
-            plot_fix_per_frame(result.solution, os.path.join(out_dir, "fix_per_frame.png"),
-                               tan=result.tan)
-        log.info("%d frame(s): Φ %.7f° ± %.4f″, Λ %.7f° ± %.4f″ (%s σ %.4f″%s)", len(good),
-                 st["lat_deg"], st["sigma_lat_arcsec"], st["lon_deg"],
-                 st["sigma_lon_arcsec"], kind, sig,
-                 "" if target_sigma_arcsec is None else f", target {target_sigma_arcsec}″")
 
     try:
         while True:
+            collect(refit.poll())
             now = clock()
             names = sorted(n for n in os.listdir(in_dir)
                            if any(fnmatch.fnmatch(n.lower(), p) for p in patterns))
@@ -216,13 +215,19 @@ def _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_
                     rec.update(status="skipped", reason=skip["reason"])
                 t1 = clock()
                 rec["frame_latency_s"] = t1 - t0
-                records.append(rec)
                 if rec["status"] == "reduced":
-                    update()
-                rec["update_latency_s"] = clock() - t1
+                    rec["_t_done"] = t1
+                else:
+                    rec["update_latency_s"] = None      # no re-fit for a skipped frame
+                records.append(rec)
                 last_new = clock()
+                # the re-fit with the frames so far, unless one is running (then the next
+                # one, started when it is done, takes this frame too)
+                collect(refit.start(good, skipped, records))
                 if stop_at_target and reached is not None:
                     break
+            if good and not refit.running and refit.n_good < len(good):
+                collect(refit.start(good, skipped, records))
             if max_frames is not None and len(done) >= max_frames:
                 break
             if stop_at_target and reached is not None:
@@ -233,24 +238,155 @@ def _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_
             sleep(poll_s)
     except KeyboardInterrupt:
         log.info("interrupted: writing the outputs of %d frame(s)", len(good))
+    finally:
+        collect(refit.wait())  # no running re-fit may replace the final fix.json
     if not good:
         raise SolveError("no frame could be reduced" + (
             ": " + "; ".join(f"{os.path.basename(s['file'])}: {s['reason']}"
                              for s in skipped[:3]) if skipped else ""))
-    if result is None:
-        update()
-    written = []
+    # the final fit of every frame taken, in this process (as reduce's)
+    try:
+        result = chain.solve_cycle(good, opts, skipped=skipped)
+    except ZenithError as exc:
+        log.warning("no cycle fit: %s", exc)
+        result = None
+    written, doc = [], {}
     if result is not None:
-        written = chain.write_cycle(result, out_dir, opts.but(fix_json=False))
         st = result.solution.station()
         sig, kind = _sigma(st)
+        if reached is None and target_sigma_arcsec is not None and sig <= target_sigma_arcsec:
+            reached = len(good)
+            log.info("TARGET REACHED: σ %.4f″ ≤ %.4f″ after %d frame(s)", sig,
+                     target_sigma_arcsec, reached)
+        t = clock()
+        written = chain.write_cycle(result, out_dir, opts.but(fix_json=False))
+        for rec in records:
+            if "update_latency_s" not in rec and "_t_done" in rec:
+                rec["update_latency_s"] = t - rec["_t_done"]
         doc = chain.outputs_document(result)
         doc["watch"] = _watch_doc(in_dir, records, target_sigma_arcsec, reached, sig, kind)
         path = os.path.join(out_dir, "fix.json")
         atomic.write_json(path, doc)
         written.append(path)
+    for rec in records:
+        rec.pop("_t_done", None)
     return WatchResult(result=result, document=doc, frames=records, skipped=skipped,
                        written=written, target_reached_at=reached)
+
+
+#: (frames, skipped, records, refit) of the re-fit a forked process runs (:class:`_Refit`)
+_REFIT_STATE: tuple | None = None
+
+
+class _Refit:
+    """The running cycle re-fit with its outputs (``fix.json``, ``fix_per_frame.png``), in a
+    forked process off the frame path, one at a time; in line where processes cannot be
+    forked (or ``background`` is False)."""
+
+    def __init__(self, in_dir, out_dir, opts, target, background):
+        import multiprocessing as mp
+
+        from zenith_astrometry import chain
+
+        self.in_dir, self.out_dir, self.opts, self.target = in_dir, out_dir, opts, target
+        self.ctx = (mp.get_context("fork") if background and
+                    "fork" in mp.get_all_start_methods() and not chain._in_dask_worker()
+                    else None)
+        self.proc = self.conn = None
+        self.n_good = 0          # frames of the last re-fit started
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None
+
+    def start(self, good, skipped, records):
+        """Start a re-fit with ``good`` unless one is running; returns the report of a
+        re-fit done in line (else None)."""
+        global _REFIT_STATE
+        if self.proc is not None:
+            return None
+        self.n_good = len(good)
+        state = (list(good), list(skipped), [dict(r) for r in records], self)
+        if self.ctx is None:
+            return _refit_report(*state)
+        _REFIT_STATE = state
+        try:
+            recv, send = self.ctx.Pipe(duplex=False)
+            self.proc = self.ctx.Process(target=_refit_child, args=(send,), daemon=True)
+            self.proc.start()
+            send.close()
+            self.conn = recv
+        finally:
+            _REFIT_STATE = None
+        return None
+
+    def poll(self):
+        """The report of a finished background re-fit, or None."""
+        if self.proc is None or (self.proc.is_alive() and not self.conn.poll()):
+            return None
+        return self._join()
+
+    def wait(self):
+        return None if self.proc is None else self._join()
+
+    def _join(self):
+        try:
+            report = self.conn.recv()
+        except (EOFError, OSError):
+            report = None
+        self.proc.join()
+        if report is None:
+            log.warning("the re-fit process ended without a report (exit code %s)",
+                        self.proc.exitcode)
+        self.conn.close()
+        self.proc = self.conn = None
+        return report
+
+
+def _refit_child(conn):
+    from zenith_astrometry.chain import worker_init
+
+    worker_init()
+    try:
+        report = _refit_report(*_REFIT_STATE)
+    except BaseException as exc:  # reported to the parent, which goes on watching
+        report = {"n_records": 0, "n_good": 0, "sigma": None,
+                  "error": f"{type(exc).__name__}: {exc}"}
+        log.warning("re-fit failed: %s", report["error"])
+    conn.send(report)
+    conn.close()
+
+
+def _refit_report(good, skipped, records, refit) -> dict:
+    """Re-fit ``good``, replace ``fix.json`` and ``fix_per_frame.png`` (atomically); the
+    report the watch loop needs (the σ, how many frames and records it covered)."""
+    from zenith_astrometry import atomic, chain
+
+    report = {"n_records": len(records), "n_good": len(good), "sigma": None}
+    opts = refit.opts
+    try:
+        result = chain.solve_cycle(good, opts, skipped=skipped)
+    except ZenithError as exc:
+        log.warning("no cycle fit yet: %s", exc)
+        return report
+    st = result.solution.station()
+    sig, kind = _sigma(st)
+    reached = len(good) if refit.target is not None and sig <= refit.target else None
+    for r in records:
+        r.pop("_t_done", None)
+    doc = chain.outputs_document(result)
+    doc["watch"] = _watch_doc(refit.in_dir, records, refit.target, reached, sig, kind)
+    atomic.write_json(os.path.join(refit.out_dir, "fix.json"), doc)
+    if opts.plots:
+        from zenith_astrometry.plots import plot_fix_per_frame
+
+        plot_fix_per_frame(result.solution, os.path.join(refit.out_dir, "fix_per_frame.png"),
+                           tan=result.tan)
+    log.info("%d frame(s): Φ %.7f° ± %.4f″, Λ %.7f° ± %.4f″ (%s σ %.4f″%s)", len(good),
+             st["lat_deg"], st["sigma_lat_arcsec"], st["lon_deg"], st["sigma_lon_arcsec"],
+             kind, sig, "" if refit.target is None else f", target {refit.target}″")
+    report["sigma"] = sig
+    return report
 
 
 def warm_up(options=None) -> None:
@@ -287,5 +423,6 @@ def _watch_doc(in_dir, records, target, reached, sig, kind) -> dict:
             "sigma_arcsec": sig if math.isfinite(sig) else None, "sigma_kind": kind,
             "target_sigma_arcsec": target,
             "target_reached": reached is not None, "target_reached_at_frame": reached,
-            "frames": [dict(r) for r in records],
+            "frames": [{k: v for k, v in r.items() if not k.startswith("_")}
+                       for r in records],
             "max_frame_latency_s": max(lat) if lat else None}
