@@ -109,3 +109,25 @@ def test_chain_workers_run_one_blas_thread(tmp_path, monkeypatch):
         good, skipped = chain.reduce_frames(paths, chain.ChainOptions(workers=2))
         assert not skipped and good == [1, 1]
         assert blas_threads() == 2
+
+
+def test_screening_fits_come_from_the_frame_work(solved, monkeypatch):
+    """Each frame's screening fit is done with its per-frame work (in the workers) from the
+    cycle's own nominal model; the cycle takes it instead of fitting again, and the fix is
+    the one of screening in the cycle."""
+    _root, result, opts = solved
+    frames = [fr.prepared for fr in result.frames]
+    model0, _, _ = chain._nominal_model(frames, opts)
+    assert all(fs.screen is not None and fs.screen["model"] == model0
+               and fs.screen["skip"] is None for fs in frames)
+    calls = []
+    real = chain._screen_frame
+    monkeypatch.setattr(chain, "_screen_frame", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again = chain.solve_cycle(frames, opts)
+    assert calls == []
+    for fs in frames:
+        fs.screen = None
+    fresh = chain.solve_cycle(frames, opts)
+    assert len(calls) == len(frames)
+    a, b = again.solution.station(), fresh.solution.station()
+    assert a["lat_deg"] == b["lat_deg"] and a["lon_deg"] == b["lon_deg"]

@@ -338,6 +338,10 @@ class FrameStars:
     catalog_rows: object = None
     #: the notes of reading and identification (before the star and refraction policies)
     frame_notes: list = field(default_factory=list)
+    #: the screening fit of this frame alone, done with its per-frame work (in the worker
+    #: process): ``{"model": nominal CameraModel, "skip": skip record or None}``; the cycle
+    #: takes it where its own nominal model is the same (:func:`_screen`)
+    screen: dict | None = None
 
     @property
     def name(self) -> str:
@@ -753,6 +757,8 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                       shape=tuple(int(v) for v in fd.shape), notes=notes, detections=det,
                       source=src, identification=ident_doc, station=station,
                       field=field)
+    if opts.screen:
+        fs.screen = _screen_frame(fs, opts)
     if keep_data is None:
         keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
     if not keep_data:
@@ -1296,21 +1302,37 @@ def _unique_keys(frames):
     return frames
 
 
-def _screen(frames, opts, solver_kw, skipped):
-    """Fit every frame on its own; those that cannot be fitted (a misidentification, too
-    few stars) are skipped with the reason (appended to ``skipped``)."""
+def _screen_frame(fs, opts, model0=None) -> dict:
+    """The screening fit of one frame on its own (see :func:`_screen`): the nominal model
+    it used and, where the frame cannot be fitted, its skip record."""
     from zenith_astrometry.solver import fit_frame
 
+    if model0 is None:
+        model0, _, _ = _nominal_model([fs], opts)
+    try:
+        fit_frame(fs.stars, model0, per_frame=False,
+                  **{k: v for k, v in opts.solver.items() if k != "floor"})
+    except Exception as exc:  # whatever one frame's fit raises, the others go on
+        rec = skip_record(fs.path, exc)
+        rec["reason"] = f"cannot be fitted: {rec['reason']}"
+        return {"model": model0, "skip": rec}
+    return {"model": model0, "skip": None}
+
+
+def _screen(frames, opts, solver_kw, skipped):
+    """Fit every frame on its own; those that cannot be fitted (a misidentification, too
+    few stars) are skipped with the reason (appended to ``skipped``). A frame's screening
+    fit done with its per-frame work (``FrameStars.screen``, in the worker processes) is
+    taken where it started from the cycle's nominal model — the same inputs, the same
+    outcome —; otherwise it is done here."""
     model0, _, _ = _nominal_model(frames, opts)
     kept = []
     for fs in frames:
-        try:
-            fit_frame(fs.stars, model0, per_frame=False,
-                      **{k: v for k, v in solver_kw.items() if k != "floor"})
-        except Exception as exc:  # whatever one frame's fit raises, the others go on
-            rec = skip_record(fs.path, exc)
-            rec["reason"] = f"cannot be fitted: {rec['reason']}"
-            skipped.append(log_skip(rec))
+        got = fs.screen
+        if got is None or got.get("model") != model0:
+            got = _screen_frame(fs, opts, model0)
+        if got["skip"] is not None:
+            skipped.append(log_skip(got["skip"]))
             continue
         kept.append(fs)
     if not kept:
