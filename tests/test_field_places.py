@@ -88,9 +88,10 @@ def test_chain_computes_places_once_and_gets_the_same_fix(cycle, monkeypatch):
     # identified stars' again
     from zenith_astrometry import identify
 
-    def twice(fd, det, opts, start):
+    def twice(fd, det, opts, start, reextract=None):
         cat = chain._catalog_for(fd, opts, start)
         kwargs = {**opts.instrument.get("identify", {}), **opts.identify, **start}
+        kwargs.setdefault("reextract", reextract)
         kwargs.pop("mag_limit", None)
         kwargs.setdefault("time", fd.time)
         return identify.identify_frame(det, fd.shape, catalog=cat, mag_limit=opts.mag_limit,
