@@ -503,8 +503,6 @@ def _gaussian_kernel(fwhm):
     g = np.arange(-r, r + 1, dtype=np.float64)
     k = np.exp(-0.5 * (g[:, None] ** 2 + g[None, :] ** 2) / sig**2)
     k *= (g[:, None] ** 2 + g[None, :] ** 2) <= (3.0 * sig) ** 2 + 0.5
-    if r > 1 and not k[0].any():  # an all-zero border ring (σ ≈ 0.5): sep need not sum it
-        k = k[1:-1, 1:-1]
     return (k / k.sum()).astype(np.float32)
 
 
