@@ -338,6 +338,10 @@ class FrameStars:
     catalog_rows: object = None
     #: the notes of reading and identification (before the star and refraction policies)
     frame_notes: list = field(default_factory=list)
+    #: the screening fit of this frame alone, done with its per-frame work (in the worker
+    #: process): ``{"model": nominal CameraModel, "skip": skip record or None}``; the cycle
+    #: takes it where its own nominal model is the same (:func:`_screen`)
+    screen: dict | None = None
 
     @property
     def name(self) -> str:
@@ -554,8 +558,18 @@ def _identify(fd, det, opts: ChainOptions, start: dict, reextract=None):
             else:
                 det_id.remove_columns(["sigma_x", "sigma_y"])
     cat = _catalog_for(fd, opts, start)
-    return identify.identify_frame(det_id, fd.shape, catalog=cat,
-                                   mag_limit=opts.mag_limit, **kwargs)
+    field = None
+    if "camera" in start:
+        # the frame's apparent places, once: unrefracted for the prediction here, the
+        # identified stars' with the frame's refraction in frame_places
+        from zenith_astrometry.apparent import FieldPlaces
+
+        with eop_context(opts):
+            field = FieldPlaces(cat, fd.site, fd.time)
+        kwargs["apparent"] = field.table()
+    ident = identify.identify_frame(det_id, fd.shape, catalog=cat,
+                                    mag_limit=opts.mag_limit, **kwargs)
+    return ident, field
 
 
 def standard_atmosphere(height_m: float) -> dict:
@@ -745,7 +759,7 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                                                    **overrides)
             deeper = opts.but(extract={**opts.extract, "threshold": float(threshold)})
             return _detections(f, deeper, None, None, keep_data=f is fd)[0]
-    ident = _identify(fd, det, opts, start, reextract)
+    ident, field = _identify(fd, det, opts, start, reextract)
     if "depth" in ident.stars.colnames:  # identified at the deeper depth: its detections
         det = ident.stars[[c for c in det.colnames if c in ident.stars.colnames]]
     notes += list(ident.notes)
@@ -755,7 +769,10 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                  "decision": dict(getattr(ident, "decision", {}) or {})}
     fs = frame_places(fd, ident.stars, ident.catalog, opts, key=key or frame_key(path),
                       shape=tuple(int(v) for v in fd.shape), notes=notes, detections=det,
-                      source=src, identification=ident_doc, station=station)
+                      source=src, identification=ident_doc, station=station,
+                      field=field)
+    if opts.screen:
+        fs.screen = _screen_frame(fs, opts)
     if keep_data is None:
         keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
     if not keep_data:
@@ -766,7 +783,7 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
 
 def frame_places(fd, stars, catalog, options, *, key, shape, notes=(), detections=None,
                  source="extraction", identification=None, station=None,
-                 n_detected=None) -> FrameStars:
+                 n_detected=None, field=None) -> FrameStars:
     """The per-frame part after identification: the flagged-star policy, the refraction
     policy, the apparent places at mid-exposure and the solver's star table.
 
@@ -774,6 +791,9 @@ def frame_places(fd, stars, catalog, options, *, key, shape, notes=(), detection
     ``x``, ``y``, ``sigma_x``, ``sigma_y``, …; rows with ``catalog_row`` < 0 are not
     identified). :func:`reduce_frame` calls it after identification; a stored star table
     (:mod:`zenith_astrometry.starcache`) comes back through it without pixels.
+    ``field``: the :class:`~zenith_astrometry.apparent.FieldPlaces` of ``catalog`` at the
+    frame's site and time that identification used; the identified stars' places are
+    taken from it (the same numbers as computing them anew, without computing twice).
     """
     from zenith_astrometry import apparent
 
@@ -790,9 +810,13 @@ def frame_places(fd, stars, catalog, options, *, key, shape, notes=(), detection
     cat = catalog
     sub = cat[np.asarray(st["catalog_row"], int)]
     refr, refr_source = refraction_for(fd, opts.refraction)
+    rows = np.asarray(st["catalog_row"], int)
     with eop_context(opts):
-        app = apparent.apparent_places(sub, fd.site, fd.time, frame=opts.apparent_frame,
-                                       refraction=refr)
+        if field is not None and field.stars is cat and field.frame == opts.apparent_frame:
+            app = field.table(rows, refraction=refr)
+        else:
+            app = apparent.apparent_places(sub, fd.site, fd.time, frame=opts.apparent_frame,
+                                           refraction=refr)
     sig, note = _star_sigma(st)
     if note:
         notes.append(note)
@@ -854,6 +878,20 @@ def _reduce_job(job):
         return i, reduce_frame(frame, opts, sources=sources, one_based=one_based), None
     except Exception as exc:  # a bad frame never stops the cycle
         return i, None, skip_record(frame, exc)
+
+
+def worker_init() -> None:
+    """Initializer of every worker process the chain starts (frames, writing, the watch's
+    re-fit): one BLAS / OpenMP thread in it (``threadpoolctl``). The processes are the
+    parallelism — one per core —, BLAS threads on top oversubscribe the cores (a small
+    ``lstsq`` 40× slower on a busy machine). Commands pin their own process before numpy
+    loads (environment variables, ``cli``); a library caller (the stage API, the BANZAI
+    stage, a notebook) keeps its own thread pools: only the workers are pinned."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a dependency; without it nothing is pinned
+        return
+    threadpool_limits(limits=1)
 
 
 def _in_dask_worker() -> bool:
@@ -950,7 +988,8 @@ def reduce_frames(frames, options=None, *, sources=None, one_based=None):
 
         apparent.iers_version()   # read the Earth-orientation table once, before the fork
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                 initializer=worker_init) as ex:
             results = list(tqdm(ex.map(_reduce_job, jobs), **bar))
     else:
         results = [_reduce_job(j) for j in tqdm(jobs, **bar)]
@@ -1296,21 +1335,37 @@ def _unique_keys(frames):
     return frames
 
 
-def _screen(frames, opts, solver_kw, skipped):
-    """Fit every frame on its own; those that cannot be fitted (a misidentification, too
-    few stars) are skipped with the reason (appended to ``skipped``)."""
+def _screen_frame(fs, opts, model0=None) -> dict:
+    """The screening fit of one frame on its own (see :func:`_screen`): the nominal model
+    it used and, where the frame cannot be fitted, its skip record."""
     from zenith_astrometry.solver import fit_frame
 
+    if model0 is None:
+        model0, _, _ = _nominal_model([fs], opts)
+    try:
+        fit_frame(fs.stars, model0, per_frame=False,
+                  **{k: v for k, v in opts.solver.items() if k != "floor"})
+    except Exception as exc:  # whatever one frame's fit raises, the others go on
+        rec = skip_record(fs.path, exc)
+        rec["reason"] = f"cannot be fitted: {rec['reason']}"
+        return {"model": model0, "skip": rec}
+    return {"model": model0, "skip": None}
+
+
+def _screen(frames, opts, solver_kw, skipped):
+    """Fit every frame on its own; those that cannot be fitted (a misidentification, too
+    few stars) are skipped with the reason (appended to ``skipped``). A frame's screening
+    fit done with its per-frame work (``FrameStars.screen``, in the worker processes) is
+    taken where it started from the cycle's nominal model — the same inputs, the same
+    outcome —; otherwise it is done here."""
     model0, _, _ = _nominal_model(frames, opts)
     kept = []
     for fs in frames:
-        try:
-            fit_frame(fs.stars, model0, per_frame=False,
-                      **{k: v for k, v in solver_kw.items() if k != "floor"})
-        except Exception as exc:  # whatever one frame's fit raises, the others go on
-            rec = skip_record(fs.path, exc)
-            rec["reason"] = f"cannot be fitted: {rec['reason']}"
-            skipped.append(log_skip(rec))
+        got = fs.screen
+        if got is None or got.get("model") != model0:
+            got = _screen_frame(fs, opts, model0)
+        if got["skip"] is not None:
+            skipped.append(log_skip(got["skip"]))
             continue
         kept.append(fs)
     if not kept:
@@ -1512,8 +1567,8 @@ def _run_write_jobs(result, out_dir, opts, jobs):
         if workers > 1 and "fork" in mp.get_all_start_methods() and not _in_dask_worker():
             from concurrent.futures import ProcessPoolExecutor
 
-            with ProcessPoolExecutor(max_workers=workers,
-                                     mp_context=mp.get_context("fork")) as ex:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
+                                     initializer=worker_init) as ex:
                 futures = [ex.submit(_write_job, job) for job in jobs]
                 done = []
                 try:
