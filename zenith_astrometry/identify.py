@@ -1202,7 +1202,8 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
                    site=None, time=None, camera=None, rotation_deg=0.0, catalog=None,
                    store=None, mag_limit=None, epoch=None, sip_order=None,
                    scale_tolerance=0.03, n_det=30, search_radius_deg=None,
-                   scale_range=None, predict=True, reextract=None) -> Identification:
+                   scale_range=None, predict=True, reextract=None,
+                   apparent=None) -> Identification:
     """Identify the detections of one frame against the catalogue.
 
     Exactly one start: ``radec`` (ICRS deg) with ``scale_arcsec``; or ``wcs_hint`` (an
@@ -1235,6 +1236,10 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         detections plus the new, fainter ones, its threshold raised by ln 2
         (:func:`attempt_penalty`); ``decision["depth_attempt"]`` says which depth
         decided. None (source lists): one depth.
+    apparent : with the site start and ``catalog``, the unrefracted ITRS apparent places
+        of ``catalog`` at ``site``, ``time`` already computed (the Table of
+        :func:`zenith_astrometry.apparent.apparent_places`, row for row; the chain computes
+        a frame's places once, :class:`zenith_astrometry.apparent.FieldPlaces`).
 
     Returns
     -------
@@ -1245,7 +1250,7 @@ def identify_frame(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
               store=store, mag_limit=mag_limit, epoch=epoch, sip_order=sip_order,
               scale_tolerance=scale_tolerance, n_det=n_det,
               search_radius_deg=search_radius_deg, scale_range=scale_range,
-              predict=predict)
+              predict=predict, apparent=apparent)
     nu1 = detections.meta.get("threshold") if reextract is not None else None
     try:
         return _identify_once(detections, shape, attempt=1,
@@ -1402,7 +1407,7 @@ def _identify_once(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
                    store=None, mag_limit=None, epoch=None, sip_order=None,
                    scale_tolerance=0.03, n_det=30, search_radius_deg=None,
                    scale_range=None, predict=True, attempt=1,
-                   extraction_threshold=None) -> Identification:
+                   extraction_threshold=None, apparent=None) -> Identification:
     """One identification of one extraction depth (:func:`identify_frame`)."""
     from astropy.wcs import WCS  # noqa: F401  (type of wcs_hint)
 
@@ -1481,7 +1486,8 @@ def _identify_once(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
         radius = 0.5 * math.hypot(w, h) * camera.scale_arcsec / 3600.0 * 1.3 + 0.1
         cat = catalog if catalog is not None else _catalog_cone(zra, zdec, radius, mag_limit,
                                                                 store)
-        app = apparent_places(cat, site, time)
+        app = apparent if apparent is not None and catalog is not None else \
+            apparent_places(cat, site, time)
         px, py = camera.project(np.asarray(app["lon"]), np.asarray(app["lat"]),
                                 FrameState(rotation_deg=rotation_deg))
         rxy = np.column_stack([px - (w - 1) / 2, py - (h - 1) / 2])
