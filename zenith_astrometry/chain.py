@@ -1287,10 +1287,10 @@ def _solve_cycle(frames, opts, skipped) -> CycleResult:
 
         for k, v in solver_priors(opts.priors, model0.pixel_um).items():
             solver_kw.setdefault(k, v)       # an explicit [solver] parity/sense wins
-    table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
-    frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path,
-                           "excluded": dict(fs.excluded)} for fs in frames}
     while True:
+        table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
+        frame_info = {fs.key: {"time_utc": fs.frame.time.utc.isot, "file": fs.path,
+                               "excluded": dict(fs.excluded)} for fs in frames}
         try:
             sol = fit_cycle(table, model0, geodetic=geodetic, frame_info=frame_info,
                             budget=budget_table(opts.instrument), **solver_kw)
@@ -1310,8 +1310,6 @@ def _solve_cycle(frames, opts, skipped) -> CycleResult:
                     skipped.append(log_skip(rec))
                     left_out.append((fs, rec["reason"]))
             frames = keep
-            table = vstack([fs.stars for fs in frames], metadata_conflicts="silent")
-            frame_info = {k: v for k, v in frame_info.items() if k in {fs.key for fs in frames}}
     if opts.priors:
         sol.prior_source = opts.priors
     tan = None
