@@ -18,10 +18,12 @@ How it works
    own (flux order, each predicted from the pairs before it, with its centroid σ and the
    fit's leverage). Accept iff ln odds − ln(trials) ≥ ln 1e9, trials = every candidate
    hypothesis; else :class:`SolveError`. Reported in :attr:`Identification.decision`.
-4. **Refinement** (:func:`refine_match`): the match grown from the verified pairs with a
-   polynomial map whose order the data choose (BIC), pairing a detection only when the
-   posterior of its nearest catalogue star is ≥ 0.95 (loose predictions far from the
-   matched stars, and two candidates, stay unmatched).
+4. **Refinement** (:func:`refine_match`): the match grown from the centre out — from the
+   verified pairs nearest the hypothesis's anchor that agree on one similarity — with a
+   polynomial map whose order the data choose (BIC), refitted before each growth of the
+   matched region; every pair (verified or new) re-decided at each step, a detection
+   paired only when the posterior of its nearest catalogue star is ≥ 0.95 (loose
+   predictions far from the matched stars, and two candidates, stay unmatched).
 5. **Sky solution** (:func:`fit_sky`): a robust weighted TAN-SIP fit
    (:func:`zenith_astrometry.wcsfit.fit_wcs`; order by held-out residuals, each star's
    variance from its stated σ and the fit's own residuals, :func:`noise_model`) of the matched
@@ -499,20 +501,65 @@ def _robust_fit(det_xy, ref_xy, di, ri, sig, parity, cx, cy, s, max_order, scale
     return model, di, ri, s_ex2, scale
 
 
-def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
-                 parity=1, max_order=4, q=0.5, min_posterior=0.95, n_iter=25,
-                 transform=None) -> MatchResult:
-    """Grow a verified match over the frame, the model following the optics.
+def _consistent_core(det_xy, ref_xy, di, ri, sig, parity, scale):
+    """The pairs of (di, ri) consistent with one similarity, by least median of squares:
+    every two pairs fix a similarity; the one with the least median squared residual over
+    all pairs wins (robust to just under half the pairs being wrong), and the pairs within
+    4σ of it are kept, σ² = the centroid variance plus the excess scatter of the median
+    residual (per-axis variance median(r²)/1.386, small-sample factor (1 + 5/(n − 2))²)."""
+    n = len(di)
+    if n < 4:
+        return di, ri
+    zp = det_xy[di, 0] + 1j * parity * det_xy[di, 1]
+    zr = ref_xy[ri, 0] + 1j * ref_xy[ri, 1]
+    i, j = np.triu_indices(n, 1)
+    dz = zp[j] - zp[i]
+    ok = np.abs(dz) > 0
+    i, j, dz = i[ok], j[ok], dz[ok]
+    a = (zr[j] - zr[i]) / dz
+    b = zr[i] - a * zp[i]
+    r2 = np.abs(a[:, None] * zp[None, :] + b[:, None] - zr[None, :]) ** 2
+    med = np.median(r2, axis=1)
+    k = int(np.argmin(med))
+    var_c = (sig[di] * scale) ** 2
+    s2 = float(med[k]) / 1.386 * (1.0 + 5.0 / (n - 2)) ** 2
+    tot = var_c + max(s2 - float(np.median(var_c)), 0.0)
+    keep = r2[k] <= 32.0 * tot
+    if keep.sum() < 3:
+        return di, ri
+    return di[keep], ri[keep]
 
-    From the pairs given (those of :func:`verify_match`), repeatedly: fit the map
-    pixels → reference plane (order 1…``max_order`` chosen by BIC; a similarity while
-    fewer than 6 pairs), predict every detection with its σ (centroid ⊕ leverage ×
-    max(1, reduced χ²)), and pair it with its nearest reference star when the posterior
-    of that pairing, q·r₁ / ((1 − q) + q·Σr), r = (A/N_R)·N₂(d; σ²) over the candidates
-    within 5σ, is at least ``min_posterior`` — so a star whose prediction is loose (far
-    from the matched region) or that has two candidates is left unmatched, and the
-    matched region grows from the verified stars outwards as the model tightens.
-    One-to-one: a reference star claimed twice goes to the more probable pairing.
+
+def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
+                 parity=1, max_order=4, q=0.5, min_posterior=0.95, n_iter=60,
+                 transform=None, anchor=None, growth=1.5) -> MatchResult:
+    """Grow a verified match over the frame from its centre out, the model following the
+    optics.
+
+    The verified pairs (those of :func:`verify_match`) are a start, not a result: a pair
+    claimed while the verification's model was still loose (a scale or rotation error of
+    the hypothesis grows with the distance from where it is pinned) can be a chance
+    neighbour, and a map fitted to it bends to keep it. So only the *core* — the half of
+    the verified pairs nearest the ``anchor`` (at least 6) — starts the fit, and the matched
+    region grows from there: repeatedly, fit the map pixels → reference plane robustly
+    (order 1…``max_order`` chosen by BIC; a similarity while fewer than 6 pairs; pairs
+    beyond 4σ of the fit's own residual scatter dropped), predict every detection within
+    ``growth`` × the matched region's radius about the anchor with its σ (centroid ⊕
+    leverage × max(1, reduced χ²) ⊕ the fit's excess scatter), and pair it with its
+    nearest reference star when the posterior of that pairing, q·r₁ / ((1 − q) + q·Σr),
+    r = (A/N_R)·N₂(d; σ²) over the candidates within 5σ, is at least ``min_posterior``.
+    Every pair, verified or new, is re-decided at each step by the model refitted on the
+    pairs inside the region so far, so a star beyond the region is never paired by a
+    model that has not seen its neighbourhood: edge stars are matched right or left
+    unmatched (loose predictions and two candidates stay unmatched). One-to-one: a
+    reference star claimed twice goes to the more probable pairing.
+
+    Parameters
+    ----------
+    anchor : (x, y) pixel where the hypothesis is pinned (default: the mean of the first
+        three verified detections, the hypothesis stars of pattern matching; the
+        prediction path gives the frame centre).
+    growth : factor by which the matched region's radius may grow per step.
 
     Returns
     -------
@@ -528,11 +575,24 @@ def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
     ri = np.asarray(ref_index, int)
     if len(di) < 3:
         raise SolveError(f"only {len(di)} verified pair(s): nothing to refine")
+    if anchor is None:
+        anchor = det_xy[di[:3]].mean(axis=0)
+    rd = np.hypot(det_xy[:, 0] - anchor[0], det_xy[:, 1] - anchor[1])
+    rd_max = float(rd.max())
+    # the core: the verified pairs nearest the anchor
+    n_core = min(len(di), max(6, math.ceil(0.5 * len(di))))
+    core = np.argsort(rd[di], kind="stable")[:n_core]
+    di, ri = _consistent_core(det_xy, ref_xy, di[core], ri[core], sig, parity,
+                              transform.scale if transform is not None else 1.0)
+    confirmed = False
     prev = None
+    history = []
+    reach = 0.0
     model = None
     n_all = len(ref_xy)
     scale = transform.scale if transform is not None else 1.0
     s_ex2 = 0.0
+    amb = np.zeros(len(det_xy), dtype=bool)
     for _it in range(n_iter):
         # reference stars as deep as the matched ones go (brightness order), 1.5 × the
         # deepest matched rank + 10, at least 2 per detection: a faint catalogue star
@@ -545,6 +605,10 @@ def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
                                                   s_ex2)
         if len(di) < 3:
             break
+        # the region predicted this step: growth × the matched pairs' extent, at least
+        # the last step's (widened by ``growth`` when the pairs inside stopped changing)
+        reach = max(reach, growth * float(rd[di].max()))
+        region = rd <= reach
         pred = model.apply(det_xy)
         var = model.leverage(det_xy) + _inflation(model) * ((sig * scale) ** 2 + s_ex2)
         sd = np.sqrt(var)
@@ -554,10 +618,10 @@ def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
         area = polygon_area(foot)
         n_on = max(int(inside_convex(foot, ref_xy[:n_cut]).sum()), 1)
         dn = area / n_on
-        d, j = tree.query(pred, k=k_max, distance_upper_bound=float(5.0 * sd.max()))
+        d, j = tree.query(pred, k=k_max, distance_upper_bound=float(5.0 * sd[region].max()))
         d = np.atleast_2d(d)
         j = np.atleast_2d(j)
-        inside = d <= 5.0 * sd[:, None]
+        inside = (d <= 5.0 * sd[:, None]) & region[:, None]
         with np.errstate(over="ignore", invalid="ignore"):
             r = np.where(inside, dn * np.exp(-0.5 * d**2 / var[:, None])
                          / (2 * math.pi * var[:, None]), 0.0)
@@ -578,16 +642,39 @@ def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
                 seen.add(int(cand[i]))
         new_di = np.flatnonzero(cand >= 0)
         new_ri = cand[new_di]
-        log.debug("refine: %d pairs in, %d out; model %s order %s, inflation %.2f, "
-                  "N_on %d", len(di), len(new_di), type(model).__name__,
-                  getattr(model, "order", "sim"), _inflation(model), n_on)
+        log.debug("refine: %d pairs in, %d out (reach %.0f of %.0f px); model %s order %s, "
+                  "inflation %.2f, N_on %d", len(di), len(new_di), reach, rd_max,
+                  type(model).__name__, getattr(model, "order", "sim"), _inflation(model),
+                  n_on)
         if len(new_di) < 3:
             break
+        confirmed = True
         key = (tuple(new_di), tuple(new_ri))
         di, ri = new_di, new_ri
-        if key == prev:
-            break
+        if key != prev and key in history:
+            # a cycle (a pair the posterior admits and the robust fit drops): keep the
+            # pairs every state of the cycle agrees on
+            cyc = history[history.index(key):]
+            common = set(zip(*key))
+            for k_ in cyc:
+                common &= set(zip(*k_))
+            keep = np.array([(a, b) in common for a, b in zip(di, ri)], dtype=bool)
+            if keep.sum() >= 3:
+                di, ri = di[keep], ri[keep]
+            key = (tuple(di), tuple(ri))
+            history = []
+            if reach >= rd_max:
+                break
+            reach *= growth
+        elif key == prev:  # stable in this region: grow it, or done
+            if reach >= rd_max:
+                break
+            reach *= growth
+        history.append(key)
         prev = key
+    if not confirmed:
+        raise SolveError(f"the verified match did not survive its refinement: no 3 pairs "
+                         f"unambiguous at the refitted model (of {len(det_index)} verified)")
     res_r = model.apply(det_xy[di]) - ref_xy[ri]
     rr = np.hypot(res_r[:, 0], res_r[:, 1])
     rms = float(1.4826 * np.median(rr) / 1.1774) if len(rr) else float("nan")
@@ -723,6 +810,7 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     threshold = math.log(odds_to_accept) + math.log(trials) + attempt_penalty(attempt)
     accepted = best_L >= threshold and best_v.n_matched >= MIN_VERIFIED and not all_off
     decision = {
+        "method": "pattern",
         "accepted": bool(accepted),
         "log_odds": float(best_L),
         "threshold": float(threshold),
