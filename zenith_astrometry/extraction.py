@@ -76,6 +76,7 @@ __all__ = [
     "extract",
     "flag_names",
     "optimal_window_factor",
+    "sharp_events",
 ]
 
 #: detection flag bits (the ``flags`` column)
@@ -85,6 +86,7 @@ FLAGS: dict[str, int] = {
     "blended": 4,      # deblended from, or overlapping with, a neighbour
     "elongated": 8,    # a/b > ELONGATED_RATIO: normal for a trailed zenith-camera star
     "centroid": 16,    # the windowed centroid failed or ran away; isophotal position kept
+    "sharp": 32,       # a single-pixel event (hot pixel, cosmic-ray hit): not the frame's PSF
 }
 
 #: a/b above which a star is flagged ``elongated`` (informative only)
@@ -326,6 +328,169 @@ def optimal_window_factor(flux, var_pix, sigma_psf, gain=None):
     return k[np.argmin(var, axis=0), 0]
 
 
+#: the expected number of real stars per frame that the sharpness test may flag
+#: (:func:`sharp_events`: the per-detection bound is k = max(3, Φ⁻¹(1 − α/n)) σ)
+SHARP_ALPHA = 0.01
+#: neighbourhood SNR above which a detection that is not single-pixel-consistent measures
+#: the frame's PSF for :func:`sharp_events` (its neighbour/peak ratio to ≈ 10 %)
+SHARP_REF_SNR = 10.0
+#: Gaussian σ (px) grid on which the neighbour/peak ratio is inverted
+_SHARP_S = np.geomspace(0.15, 10.0, 160)
+
+
+def _neighbour_ratio(s, dx, dy):
+    """Expected Σ(8 neighbours)/peak of a pixel-integrated Gaussian of σ ``s`` whose centre
+    is offset by (dx, dy) (|d| ≤ ½) from the centre of its peak pixel; broadcasts."""
+    from scipy.special import ndtr
+
+    def frac(d):  # fractions in the pixels −1, 0, +1 along one axis
+        lo = [ndtr((k - 0.5 - d) / s) for k in (-1, 0, 1)]
+        hi = [ndtr((k + 0.5 - d) / s) for k in (-1, 0, 1)]
+        return [b - a for a, b in zip(lo, hi)]
+
+    fx, fy = frac(dx), frac(dy)
+    return (fx[0] + fx[1] + fx[2]) * (fy[0] + fy[1] + fy[2]) / (fx[1] * fy[1]) - 1.0
+
+
+def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
+                 saturated=None, ring=3, alpha=SHARP_ALPHA):
+    """Detections that are single-pixel events (hot pixels, cosmic-ray hits), not stars.
+
+    Each detection's peak pixel (the brightest of the 3×3 pixels at its position) and its 8
+    neighbours are measured above the local sky m (the median of the square ring of pixels
+    at Chebyshev distance ``ring`` from the peak: ``sub`` is background-subtracted, but a
+    mesh background need not follow the sky at every pixel): P = peak − m, S = Σ neighbours
+    − 8m. They are compared with two hypotheses at the frame's own per-pixel noise
+    v = max((c·rms)², σ_sky², q) (+ the photon term signal/gain where the gain is known;
+    ``floor`` = (σ_sky, q) as in the centroid σ), the ring median's own variance
+    u = (π/2)·v/n_ring included:
+
+    * a single-pixel event: S = 0. *Consistent* when S < k·sqrt(8v + 64u) (k below).
+    * the frame's PSF: S = ρ·P, ρ the neighbour/peak ratio of a pixel-integrated Gaussian
+      of width s centred on the peak pixel (the sharpest sub-pixel phase: the ratio only
+      grows off-centre). s is measured on the frame: every detection that is not
+      single-pixel-consistent, unsaturated and unmasked, with S above
+      :data:`SHARP_REF_SNR` σ, gives its own s from its ratio at its own centroid phase;
+      the PSF's lower bound s_ref = median − 3 robust σ of those (the PSF's spread over the
+      frame and the ratios' noise; ≥ 5 such stars needed). *Inconsistent* when
+      S − ρ_ref·P < −k·σ, σ² = 8v + ρ_ref·P/g + ρ_ref²(v + P/g) + (8 − ρ_ref)²u,
+      k = max(3, Φ⁻¹(1 − α/n)) for n detections tested: at most α real stars per frame
+      flagged in expectation.
+
+    A detection both consistent with a single pixel and inconsistent with the PSF is
+    sharp. Where the PSF is so undersampled (ρ_ref small) that the two cannot be told apart
+    at a detection's SNR the second test fails and nothing is flagged; with fewer than 5
+    PSF stars nothing is flagged. A single saturated pixel is tested as any other (its
+    clipped P only weakens the test); detections whose ring leaves the frame or with a
+    masked pixel in the 3×3 are not tested (masked ring pixels are left out of m).
+
+    Parameters
+    ----------
+    sub : 2-D array
+        Background-subtracted frame, ``sub[y, x]``.
+    x, y : arrays
+        Detection positions (0-based px, x the column).
+    rms : 2-D array
+        The background rms map (same shape as ``sub``).
+    corr : float
+        Noise-correlation factor c (≥ 1) of the frame.
+    gain : float, optional
+        Electrons per data unit (photon term); unknown → sky noise only.
+    floor : (float, float), optional
+        (σ_sky of a clipped sky, rounding variance q of integer data).
+    mask, saturated : bool arrays, optional
+        Bad pixels (not tested) and saturated pixels (not used as PSF stars).
+    ring : int
+        Chebyshev radius (px, ≥ 2) of the local-sky ring: outside the PSF's core (the
+        caller gives ≈ 1.5 FWHM).
+    alpha : float
+        Expected number of real stars flagged per frame.
+
+    Returns
+    -------
+    sharp : bool array
+        True for the single-pixel events.
+    info : dict
+        ``psf_sigma_ref`` (s_ref, px, or None), ``psf_sigma_median``, ``n_psf_stars``,
+        ``k_sigma``, ``n_tested``, ``n_sharp``, ``ring``.
+    """
+    from scipy.stats import norm
+
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    n = len(x)
+    R = max(2, int(ring))
+    sharp = np.zeros(n, dtype=bool)
+    info = dict(psf_sigma_ref=None, psf_sigma_median=None, n_psf_stars=0, k_sigma=None,
+                n_tested=0, n_sharp=0, ring=R)
+    if n == 0:
+        return sharp, info
+    h, w = sub.shape
+    ix = np.rint(np.nan_to_num(x, nan=-1e6)).astype(int)
+    iy = np.rint(np.nan_to_num(y, nan=-1e6)).astype(int)
+    ok = (ix >= R + 1) & (ix < w - R - 1) & (iy >= R + 1) & (iy < h - R - 1)
+    ix, iy = np.where(ok, ix, R + 1), np.where(ok, iy, R + 1)
+    o = np.arange(-1, 2)
+    oy, ox = (a.ravel() for a in np.meshgrid(o, o, indexing="ij"))
+    # the peak pixel among the 3×3 at the position, then the 3×3 about the peak
+    j = np.argmax(sub[iy[:, None] + oy, ix[:, None] + ox], axis=1)
+    py, px = iy + oy[j], ix + ox[j]
+    n9 = sub[py[:, None] + oy, px[:, None] + ox].astype(np.float64)
+    g = np.arange(-R, R + 1)
+    gy, gx = (a.ravel() for a in np.meshgrid(g, g, indexing="ij"))
+    edge = np.maximum(np.abs(gy), np.abs(gx)) == R
+    ry, rx = py[:, None] + gy[edge], px[:, None] + gx[edge]
+    rv = sub[ry, rx].astype(np.float64)
+    if mask is not None:
+        ok &= ~mask[py[:, None] + oy, px[:, None] + ox].any(axis=1)
+        rv = np.where(mask[ry, rx], np.nan, rv)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-masked ring
+        m = np.nanmedian(rv, axis=1)
+    n_ring = np.maximum(np.isfinite(rv).sum(axis=1), 1)
+    ok &= np.isfinite(m)
+    m = np.nan_to_num(m)
+    peak = n9[:, 4] - m
+    nsum = n9.sum(axis=1) - n9[:, 4] - 8.0 * m
+    sat = np.zeros(n, dtype=bool)
+    if saturated is not None:
+        sat = saturated[py[:, None] + oy, px[:, None] + ox].any(axis=1)
+    v = (corr * rms[py, px].astype(np.float64)) ** 2
+    if floor is not None:
+        v = np.maximum(v, max(floor[0] ** 2, floor[1]))
+    u = 0.5 * math.pi * v / n_ring
+    ph = 1.0 / gain if gain else 0.0
+    k = max(3.0, float(norm.isf(alpha / max(int(ok.sum()), 1))))
+    single = nsum < k * np.sqrt(8.0 * v + 64.0 * u)
+    snr_n = nsum / np.sqrt(8.0 * v + 64.0 * u + ph * np.maximum(nsum, 0.0))
+    ref = ok & ~single & ~sat & (peak > 0) & (snr_n > SHARP_REF_SNR)
+    info["n_tested"] = int(ok.sum())
+    info["n_psf_stars"] = int(ref.sum())
+    if ref.sum() < 5:
+        return sharp, info
+    # each PSF star's Gaussian width from its ratio at its own centroid phase
+    dx = np.clip(x[ref] - px[ref], -0.5, 0.5)[:, None]
+    dy = np.clip(y[ref] - py[ref], -0.5, 0.5)[:, None]
+    grid = _neighbour_ratio(_SHARP_S[None, :], dx, dy)  # increasing in s
+    r = (nsum[ref] / peak[ref])[:, None]
+    si = _SHARP_S[np.clip((grid < r).sum(axis=1), 0, len(_SHARP_S) - 1)]
+    med = float(np.median(si))
+    spread = 1.4826 * float(np.median(np.abs(si - med)))
+    s_ref = med - 3.0 * spread
+    info["psf_sigma_median"] = med
+    if not s_ref > _SHARP_S[0]:
+        return sharp, info
+    info["psf_sigma_ref"] = s_ref
+    rho = float(_neighbour_ratio(s_ref, 0.0, 0.0))
+    info["k_sigma"] = k
+    pp = np.maximum(peak, 0.0)
+    var = 8.0 * v + ph * rho * pp + rho * rho * (v + ph * pp) + (8.0 - rho) ** 2 * u
+    z = (nsum - rho * peak) / np.sqrt(var)
+    sharp = ok & single & (z < -k)
+    info["n_sharp"] = int(sharp.sum())
+    return sharp, info
+
+
 def _flags_common(n, x, y, sw, shape, seg, sat_mask, nlabels_idx, elong, blended):
     h, w = shape
     flags = np.zeros(n, dtype=np.int32)
@@ -349,8 +514,10 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
     Parameters
     ----------
     data : 2-D array or :class:`~zenith_astrometry.frames.FrameData`
-        The frame, ``data[y, x]``. A FrameData supplies ``saturated``/``saturation`` and
-        ``gain`` unless they are given here.
+        The frame, ``data[y, x]``. A FrameData supplies ``saturated``/``saturation``,
+        ``gain``, ``quantisation_var`` and its bad pixels as ``mask`` (the instrument
+        file's mask, its dark already subtracted by :mod:`~zenith_astrometry.frames`)
+        unless they are given here.
     method : {'sep', 'photutils'}
         Extraction engine (see the module docstring).
     threshold : float
@@ -402,6 +569,8 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
             gain = frame.gain
         if quantisation_var is None:
             quantisation_var = getattr(frame, "quantisation_var", None)
+        if mask is None:  # the instrument file's bad pixels (filled by frames.py)
+            mask = getattr(frame, "bad_pixels", None)
     data = np.asarray(data)
     if data.ndim != 2:
         raise InputError(f"extract needs a 2-D image, got shape {data.shape}")
@@ -770,7 +939,8 @@ def _frame_fwhm(table):
     """The frame's FWHM (px) from its clean, bright stars, or None."""
     if len(table) < 5:
         return None
-    good = (table["flags"] & (FLAGS["saturated"] | FLAGS["edge"] | FLAGS["blended"]) == 0)
+    good = (table["flags"] & (FLAGS["saturated"] | FLAGS["edge"] | FLAGS["blended"]
+                              | FLAGS["sharp"]) == 0)
     good &= table["snr"] > 20
     if good.sum() < 5:
         return None
@@ -800,9 +970,13 @@ def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=No
     rap0 = np.clip(3.0 * np.where(ok, r50, fwhm / 2.0), 3.0, 50.0)
     f0, _fe0, _pf0 = sep.sum_circle(sub, x0, y0, rap0, subpix=1)
     snr0 = f0 / np.maximum(corr * rms0 * math.sqrt(math.pi) * rap0, 1e-30)
-    bright = ok & (snr0 > 20)
+    # single-pixel events (hot pixels, cosmic-ray hits) never set the frame's PSF radius
+    sharp, sharp_info = sharp_events(sub, x0, y0, rms, corr=corr, gain=gain, floor=floor,
+                                     mask=mask, saturated=saturated,
+                                     ring=math.ceil(1.5 * fwhm))
+    bright = ok & (snr0 > 20) & ~sharp
     ref = np.median(r50[bright]) if bright.sum() >= 3 else (
-        np.median(r50[ok]) if ok.any() else fwhm / 2.0)
+        np.median(r50[ok & ~sharp]) if (ok & ~sharp).any() else fwhm / 2.0)
     # one PSF for the frame: per-star radii only within [0.7, 1.5] × the frame's median
     # (a neighbour inside rmax must not inflate a window and drag the centroid)
     r50 = np.where(bright, np.clip(r50, 0.7 * ref, 1.5 * ref), ref)
@@ -841,7 +1015,9 @@ def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=No
     flags = _flags_common(len(obj), xw, yw, sw, shape, seg, saturated, labels, elong,
                           blended)
     flags[(obj["flag"] & sep.OBJ_TRUNC) != 0] |= FLAGS["edge"]
+    flags[sharp] |= FLAGS["sharp"]
     flags |= cflag
+    t.meta["sharp"] = sharp_info
     t = Table({"x": xw, "y": yw, "sigma_x": sx, "sigma_y": sy, "flux": flux, "snr": snr,
                "fwhm": 2.0 * r50, "flags": flags, "a": a, "b": b, "theta": theta,
                "elongation": elong, "peak": _peaks(sub, xw, yw),

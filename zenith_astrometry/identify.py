@@ -1035,21 +1035,29 @@ class Identification:
 def not_stars(det) -> np.ndarray:
     """Detections that are not star images, by their shape against the frame's own stars:
     'trail' (elongation above max(2 × the median, median + 6 robust σ): satellites, aircraft,
-    meteors; stars trailed by the exposure all share the median) and 'hot_pixel' (FWHM
-    below half the median FWHM at SNR > 10: narrower than the optics allow); '' otherwise.
-    Columns a source list lacks are not used."""
+    meteors; stars trailed by the exposure all share the median) and 'hot_pixel' (a
+    single-pixel event: the extraction's ``sharp`` flag where its sharpness test ran,
+    ``meta["sharp"]``, :func:`zenith_astrometry.extraction.sharp_events`; for other source
+    lists FWHM below half the median FWHM at SNR > 10: narrower than the optics allow);
+    '' otherwise. Columns a source list lacks are not used."""
     n = len(det)
     out = np.full(n, "", dtype=object)
+    tested = "flags" in det.colnames and isinstance(det.meta.get("sharp"), dict)
+    if tested:
+        from zenith_astrometry.extraction import FLAGS
+
+        out[(np.asarray(det["flags"], int) & FLAGS["sharp"]) != 0] = "hot_pixel"
     if n < 5:
         return out
+    star = out == ""  # the frame's own stars set the medians
     if "elongation" in det.colnames:
         el = np.asarray(det["elongation"], float)
         ok = np.isfinite(el)
-        if ok.sum() >= 5:
-            med = float(np.median(el[ok]))
-            mad = 1.4826 * float(np.median(np.abs(el[ok] - med)))
-            out[ok & (el > max(2.0 * med, med + 6.0 * mad))] = "trail"
-    if "fwhm" in det.colnames and "snr" in det.colnames:
+        if (ok & star).sum() >= 5:
+            med = float(np.median(el[ok & star]))
+            mad = 1.4826 * float(np.median(np.abs(el[ok & star] - med)))
+            out[star & ok & (el > max(2.0 * med, med + 6.0 * mad))] = "trail"
+    if not tested and "fwhm" in det.colnames and "snr" in det.colnames:
         fw = np.asarray(det["fwhm"], float)
         snr = np.asarray(det["snr"], float)
         ok = np.isfinite(fw) & np.isfinite(snr) & (snr > 10)

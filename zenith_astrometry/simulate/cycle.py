@@ -299,6 +299,10 @@ def simulate_cycle(sc: Scenario, out_dir, seed: int = 0, stars=None, workers: in
                                 "apparent refracted Earth-fixed directions (deg)")
     _write_table(os.path.join(out_dir, "truth_stars.ecsv"), star_tab)
     truth = _truth_doc(sc, seed, cam, plan, frames_truth, stars, cone, fwhm, trail_px, n_sub)
+    hy, hx = np.divmod(np.asarray(hot_idx if n_hot else [], dtype=np.int64), sc.width)
+    truth["image"]["hot_pixels"] = {"x": hx.tolist(), "y": hy.tolist(),
+                                    "dark_e_s": [] if not n_hot else
+                                    [float(v) for v in hot_e_s]}
     tpath = os.path.join(out_dir, "truth.json")
     _write_json(tpath, truth)
     return SimulatedCycle(files=[j["path"] for j in jobs], truth=truth, truth_path=tpath,
