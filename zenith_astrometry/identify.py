@@ -478,9 +478,12 @@ def _choose_order(P, R, W, cx, cy, s, max_order):
 def _robust_fit(det_xy, ref_xy, di, ri, sig, parity, cx, cy, s, max_order, scale, s_ex2):
     """Fit the map to the pairs with an excess variance s_ex² (unmodelled optics,
     catalogue errors: from the robust residual scatter beyond the centroid σ) and drop
-    pairs beyond 4σ of it; repeated until stable. Returns (model, di, ri, s_ex², scale)."""
+    pairs beyond 4σ of it; repeated until no pair is dropped and the excess the weights
+    used agrees with the one the residuals give (within a tenth of the total variance), so
+    the returned model's reduced χ² is that of its own weights. Returns (model, di, ri,
+    s_ex², scale)."""
     model = None
-    for _ in range(6):
+    for _ in range(8):
         W = 1.0 / ((sig[di] * scale) ** 2 + s_ex2)
         model = None
         if len(di) >= 6:
@@ -492,10 +495,13 @@ def _robust_fit(det_xy, ref_xy, di, ri, sig, parity, cx, cy, s, max_order, scale
         r2 = np.sum(r**2, axis=1)
         # per-axis robust variance from the median of the 2-D χ²₂ (median = 1.386 σ²)
         s_rob2 = float(np.median(r2)) / 1.386
-        s_ex2 = max(s_rob2 - float(np.median((sig[di] * scale) ** 2)), 0.0)
+        var_c = float(np.median((sig[di] * scale) ** 2))
+        s_new = max(s_rob2 - var_c, 0.0)
+        same = abs(s_new - s_ex2) <= 0.1 * (s_new + var_c)
+        s_ex2 = s_new
         tot = (sig[di] * scale) ** 2 + s_ex2
         keep = r2 <= 32.0 * tot  # |r| ≤ 4σ per axis, 2-D
-        if keep.all() or keep.sum() < 3:
+        if keep.sum() < 3 or (keep.all() and same):
             break
         di, ri = di[keep], ri[keep]
     return model, di, ri, s_ex2, scale
@@ -532,7 +538,8 @@ def _consistent_core(det_xy, ref_xy, di, ri, sig, parity, scale):
 
 def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
                  parity=1, max_order=4, q=0.5, min_posterior=0.95, n_iter=60,
-                 transform=None, anchor=None, growth=1.5) -> MatchResult:
+                 transform=None, anchor=None, growth=1.5, det_flux=None,
+                 ref_mag=None) -> MatchResult:
     """Grow a verified match over the frame from its centre out, the model following the
     optics.
 
@@ -560,6 +567,14 @@ def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
         three verified detections, the hypothesis stars of pattern matching; the
         prediction path gives the frame centre).
     growth : factor by which the matched region's radius may grow per step.
+    det_flux, ref_mag : the detections' fluxes and the reference stars' magnitudes: with
+        both, a reference star is a candidate for a detection only when its magnitude lies
+        within the frame's magnitude–flux relation (mag ≈ zp − 2.5 log₁₀ flux, zp the
+        median of the pairs so far) ± max(2 mag, 4 robust σ) — the rule the matches are
+        held to afterwards —, and the density of candidates in the posterior is that of
+        the footprint's reference stars in that window; verified pairs outside it are
+        dropped before the core is chosen. With fewer than 6 pairs with both, positions
+        alone.
 
     Returns
     -------
@@ -577,6 +592,31 @@ def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
         raise SolveError(f"only {len(di)} verified pair(s): nothing to refine")
     if anchor is None:
         anchor = det_xy[di[:3]].mean(axis=0)
+    use_mag = det_flux is not None and ref_mag is not None
+    if use_mag:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inst = -2.5 * np.log10(np.asarray(det_flux, float))
+        inst = np.where(np.isfinite(inst), inst, np.nan)
+        mags = np.asarray(ref_mag, float)
+
+    def photometry(di, ri):
+        """(zp, window) of the pairs' magnitude–flux relation; None with < 6 usable."""
+        if not use_mag:
+            return None
+        zp = mags[ri] - inst[di]
+        ok = np.isfinite(zp)
+        if ok.sum() < 6:
+            return None
+        z0 = float(np.median(zp[ok]))
+        spread = 1.4826 * float(np.median(np.abs(zp[ok] - z0)))
+        return z0, max(2.0, 4.0 * spread)
+
+    phot = photometry(di, ri)
+    if phot is not None:
+        zp = mags[ri] - inst[di]
+        plausible = ~np.isfinite(zp) | (np.abs(zp - phot[0]) <= phot[1])
+        if plausible.sum() >= 3:
+            di, ri = di[plausible], ri[plausible]
     rd = np.hypot(det_xy[:, 0] - anchor[0], det_xy[:, 1] - anchor[1])
     rd_max = float(rd.max())
     # the core: the verified pairs nearest the anchor
@@ -594,17 +634,20 @@ def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
     s_ex2 = 0.0
     amb = np.zeros(len(det_xy), dtype=bool)
     for _it in range(n_iter):
-        # reference stars as deep as the matched ones go (brightness order), 1.5 × the
-        # deepest matched rank + 10, at least 2 per detection: a faint catalogue star
-        # is not a candidate for a detection while nothing near its depth has matched
-        n_cut = int(min(n_all, max(1.5 * (int(ri.max()) + 1) + 10, 2 * len(det_xy))))
-        tree = cKDTree(ref_xy[:n_cut])
-        k_max = min(8, n_cut)
         model, di, ri, s_ex2, scale = _robust_fit(det_xy, ref_xy, di, ri, sig, parity,
                                                   cx, cy, s_norm, max_order, scale,
                                                   s_ex2)
         if len(di) < 3:
             break
+        # reference stars as deep as the matched ones go (brightness order), 1.5 × the
+        # deepest matched rank + 10: a faint catalogue star is not a candidate for a
+        # detection while nothing near its depth has matched; with the photometry, the
+        # magnitude window of each detection says it
+        phot = photometry(di, ri)
+        n_cut = n_all if phot is not None else int(min(n_all, 1.5 * (int(ri.max()) + 1)
+                                                       + 10))
+        tree = cKDTree(ref_xy[:n_cut])
+        k_max = min(16 if phot is not None else 8, n_cut)
         # the region predicted this step: growth × the matched pairs' extent, at least
         # the last step's (widened by ``growth`` when the pairs inside stopped changing)
         reach = max(reach, growth * float(rd[di].max()))
@@ -616,14 +659,52 @@ def refine_match(det_xy, ref_xy, shape, det_index, ref_index, *, det_sigma=None,
         foot = model.apply(np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5],
                                      [-0.5, h - 0.5]]))
         area = polygon_area(foot)
-        n_on = max(int(inside_convex(foot, ref_xy[:n_cut]).sum()), 1)
-        dn = area / n_on
+        on_ref = inside_convex(foot, ref_xy[:n_cut])
+        n_on = max(int(on_ref.sum()), 1)
         d, j = tree.query(pred, k=k_max, distance_upper_bound=float(5.0 * sd[region].max()))
         d = np.atleast_2d(d)
         j = np.atleast_2d(j)
         inside = (d <= 5.0 * sd[:, None]) & region[:, None]
+        dn = area / n_on
+        bright = np.ones(d.shape)
+        if phot is not None:
+            # the brightness ordering, as in verify_match: candidates within the magnitude
+            # window of the detection's predicted magnitude, each weighted by
+            # p(m | flux) / p(m) (the frame's magnitude–flux relation against the
+            # footprint's magnitude distribution)
+            z0, win = phot
+            pm = z0 + inst
+            jm = mags[np.minimum(j, n_cut - 1)]
+            fin = np.isfinite(pm)[:, None] & np.isfinite(jm)
+            inside &= ~fin | (np.abs(jm - pm[:, None]) <= win)
+            zp = mags[ri] - inst[di]
+            zp = zp[np.isfinite(zp)]
+            s_m = max(1.4826 * float(np.median(np.abs(zp - z0))), 0.3)
+            s_m = math.sqrt(s_m**2 * (1.0 + 1.0 / len(zp)) + 0.25 / len(zp))
+            m_on = mags[:n_cut][on_ref]
+            m_on = m_on[np.isfinite(m_on)]
+            if len(m_on):
+                bw = 0.25
+                grid = np.arange(m_on.min() - 4 * bw, m_on.max() + 4 * bw + 0.02, 0.02)
+                hist = np.bincount(np.clip(np.rint((m_on - grid[0]) / 0.02).astype(int), 0,
+                                           len(grid) - 1), minlength=len(grid))
+                kern = np.exp(-0.5 * (np.arange(-4 * bw, 4 * bw + 0.01, 0.02) / bw) ** 2)
+                p0g = np.convolve(hist, kern, mode="same") / (len(m_on) * bw
+                                                              * math.sqrt(2 * math.pi))
+                with np.errstate(invalid="ignore"):
+                    p0 = np.maximum(np.interp(jm, grid, p0g, left=0.0, right=0.0), 1e-12)
+                    p1 = np.exp(-0.5 * ((jm - pm[:, None]) / s_m) ** 2) / (
+                        s_m * math.sqrt(2 * math.pi))
+                    bright = np.where(fin, 0.8 * p1 / p0 + 0.2, 1.0)
+        # the nearest admissible candidate first
+        dd = np.where(inside, d, np.inf)
+        o = np.argsort(dd, axis=1, kind="stable")
+        d = np.take_along_axis(d, o, axis=1)
+        j = np.take_along_axis(j, o, axis=1)
+        inside = np.take_along_axis(inside, o, axis=1)
+        bright = np.take_along_axis(bright, o, axis=1)
         with np.errstate(over="ignore", invalid="ignore"):
-            r = np.where(inside, dn * np.exp(-0.5 * d**2 / var[:, None])
+            r = np.where(inside, dn * bright * np.exp(-0.5 * d**2 / var[:, None])
                          / (2 * math.pi * var[:, None]), 0.0)
         tot = r.sum(axis=1)
         post = q * r[:, 0] / ((1.0 - q) + q * tot)
@@ -841,7 +922,8 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     res = refine_match(det_xy, ref_xy, shape, best_v.det_index, best_v.ref_index,
                        det_sigma=det_sigma, parity=best_h.transform.parity,
                        max_order=max_order, q=max(best_v.q, 0.05),
-                       transform=best_h.transform)
+                       transform=best_h.transform, det_flux=det_flux,
+                       ref_mag=None if ref_mags is None else ref_mags[best_k])
     sc = _model_scale(res.mapping)
     if not scale_in_range(res.mapping, scale_range):
         decision["accepted"] = False

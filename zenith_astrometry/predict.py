@@ -145,7 +145,8 @@ def match_predicted(det_xy, ref_xy, shape, *, det_sigma=None, det_flux=None, ref
     res = refine_match(det_xy, ref_xy, shape, v.det_index, v.ref_index, det_sigma=det_sigma,
                        parity=transform.parity, max_order=max_order, q=max(v.q, 0.05),
                        transform=transform,
-                       anchor=(0.5 * (shape[1] - 1), 0.5 * (shape[0] - 1)))
+                       anchor=(0.5 * (shape[1] - 1), 0.5 * (shape[0] - 1)),
+                       det_flux=det_flux, ref_mag=ref_mag)
     if not scale_in_range(res.mapping, scale_range):
         decision["accepted"] = False
         err = SolveError(f"no identification by prediction: the refined match has a plate "
