@@ -63,3 +63,41 @@ def test_variant_identified_and_right(original, name, tmp_path):
     want = -ref_parity if name == "mirror" else ref_parity
     assert wcs_summary(res.wcs)["parity"] == want
     assert math.isfinite(res.rms_px) and res.rms_px < bound
+
+
+def test_dimmed_wide_lens_frame_identified_and_right(tmp_path):
+    """The wide-lens frame feb16/3 (32-px blobs) dimmed × 0.4: ~3,900 detections, mostly
+    noise, and verified pairs down to chance ones thousands of catalogue ranks deep. The
+    refinement's brightness ordering keeps the match right: identified, no star inside the
+    hull of astrometry.net's stars beyond its bound (one was, 15.0 px against 14.4, when the
+    verified pairs were kept as they were)."""
+    from zenith_astrometry.exceptions import SolveError
+
+    path = os.path.join(SHARED_REAL, "openstartracker-more", "feb16", "3.png") \
+        if SHARED_REAL else ""
+    if not path or not os.path.exists(path[:-4] + ".wcs"):
+        pytest.skip("feb16/3 and its astrometry.net solution are not there")
+    from zenith_astrometry.exceptions import CatalogError
+
+    try:
+        from zenith_astrometry.catalog import cone
+
+        cone(0.0, 0.0, 0.1)
+    except (CatalogError, ImportError) as exc:
+        pytest.skip(f"catalogue store not available: {exc}")
+    fr, ref, rms, scale, hull = degrade.reference(path)
+    psf_sigma, fmax, xy = degrade.frame_facts(fr)
+    arr, sat, extra = degrade.make_variant("dim", fr.data, saturation=fr.saturation,
+                                           psf_sigma=psf_sigma, star_flux_max=fmax,
+                                           stars_xy=xy)
+    h, w = arr.shape
+    ra, dec = (float(v) for v in ref.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
+    out = tmp_path / "dim.fits"
+    degrade.write_fits(arr, sat, out)
+    res, _t = degrade.run_ours(str(out), ra, dec, scale)
+    assert not isinstance(res, SolveError), str(res)
+    bound = max(3.0, 4.0 * rms)
+    wrong, maxdev = degrade.check_ours(res, "dim", ref, fr.shape, hull, bound, extra,
+                                       psf_sigma)
+    assert wrong == 0, (wrong, maxdev, bound)
+    assert res.n_matched >= 0.5 * len(hull)
