@@ -894,6 +894,40 @@ def worker_init() -> None:
     threadpool_limits(limits=1)
 
 
+#: the modules a frame's work imports that the parent's cycle solve and writing import too
+#: (or that every worker would import on its first frame): :func:`preload` imports them once
+#: before the frame workers are forked, which then share them (copy-on-write) instead of
+#: importing them once each (≈ 0.6 s a worker on the benchmark machine, docs/benchmarks.md)
+PRELOAD_MODULES = ("astropy.wcs", "scipy.optimize", "scipy.spatial", "sep",
+                   "zenith_astrometry.extraction", "zenith_astrometry.catalog",
+                   "zenith_astrometry.identify", "zenith_astrometry.predict",
+                   "zenith_astrometry.solver", "zenith_astrometry.wcsfit")
+
+
+def preload(options=None) -> None:
+    """Load once, before forking workers, what every frame's work needs: the modules of
+    :data:`PRELOAD_MODULES`, the Earth-orientation table and (when the options search the
+    catalogue store) the store's index. Nothing here is required: what fails to load is
+    loaded again (and its error reported) by the frame that needs it."""
+    import importlib
+
+    from zenith_astrometry import apparent
+
+    for name in PRELOAD_MODULES:
+        try:
+            importlib.import_module(name)
+        except ImportError:   # pragma: no cover - an optional alternative; the frame says
+            pass
+    apparent.iers_version()   # the Earth-orientation table, read once
+    if options is not None and options.catalog is None:
+        from zenith_astrometry import catalog
+
+        try:
+            catalog.open_store(options.store)
+        except Exception:
+            pass
+
+
 def _in_dask_worker() -> bool:
     if "distributed" not in sys.modules:
         return False
@@ -984,9 +1018,7 @@ def reduce_frames(frames, options=None, *, sources=None, one_based=None):
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        from zenith_astrometry import apparent
-
-        apparent.iers_version()   # read the Earth-orientation table once, before the fork
+        preload(opts)   # modules, Earth-orientation table, catalogue index: once, shared
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                  initializer=worker_init) as ex:
@@ -1525,11 +1557,15 @@ def _write_cycle(result, out_dir, opts, fix_json) -> list[str]:
     os.makedirs(out_dir, exist_ok=True)
     written = []
     outputs = {"sidecars": {}}
-    jobs = ([("plots", None)] if opts.plots else []) + \
+    # the plots and, after them, the deliverables (the report embeds the plots) are one job,
+    # written beside the frames' copies instead of after them
+    jobs = ([("plots", None)] if (opts.plots or fix_json) else []) + \
         [("frame", j) for j in range(len(result.frames))]
+    deliverables = []
     try:
-        for kind, j, got in _run_write_jobs(result, out_dir, opts, jobs):
+        for kind, j, got in _run_write_jobs(result, out_dir, opts, jobs, fix_json):
             written.extend(got["written"])
+            deliverables.extend(got.get("deliverables", ()))
             if kind == "frame":
                 fr = result.frames[j]
                 if got.get("out") is not None:
@@ -1553,9 +1589,9 @@ def _write_cycle(result, out_dir, opts, fix_json) -> list[str]:
             doc = outputs_document(result)
             atomic.write_json(path, doc)
             written.append(path)
-            written.extend(write_deliverables(result, out_dir, doc))
+        written.extend(deliverables)
     except BaseException:
-        for p in written:      # no half-written cycle
+        for p in written + deliverables:      # no half-written cycle
             if os.path.exists(p):
                 os.unlink(p)
         raise
@@ -1563,11 +1599,11 @@ def _write_cycle(result, out_dir, opts, fix_json) -> list[str]:
     return written
 
 
-#: (result, out_dir, options) of the write jobs, for forked workers (:func:`_write_job`)
+#: (result, out_dir, options, fix_json) of the write jobs, for forked workers (:func:`_write_job`)
 _WRITE_STATE: tuple | None = None
 
 
-def _run_write_jobs(result, out_dir, opts, jobs):
+def _run_write_jobs(result, out_dir, opts, jobs, fix_json=False):
     """Yield (kind, index, {"written", ...}) of every write job, in the jobs' order; in
     forked worker processes where that pays (see :func:`write_cycle`)."""
     global _WRITE_STATE
@@ -1578,7 +1614,7 @@ def _run_write_jobs(result, out_dir, opts, jobs):
     workers = max(1, min(int(opts.workers or (os.cpu_count() or 1)), len(jobs)))
     bar = dict(desc="write", unit="file", file=sys.stderr, disable=not opts.progress,
                total=len(jobs), leave=False)
-    _WRITE_STATE = (result, out_dir, opts)
+    _WRITE_STATE = (result, out_dir, opts, fix_json)
     try:
         if workers > 1 and "fork" in mp.get_all_start_methods() and not _in_dask_worker():
             from concurrent.futures import ProcessPoolExecutor
@@ -1597,7 +1633,8 @@ def _run_write_jobs(result, out_dir, opts, jobs):
                     # what the other workers finished is removed with the rest
                     for fut in futures:
                         if fut.done() and not fut.cancelled() and fut.exception() is None:
-                            for p in fut.result()["written"]:
+                            got = fut.result()
+                            for p in got["written"] + got.get("deliverables", []):
                                 if os.path.exists(p):
                                     os.unlink(p)
                     raise
@@ -1613,14 +1650,21 @@ def _write_job(job) -> dict:
     """One write job (the plots, or frame ``j``'s annotated copy and sidecars); the files
     it wrote are removed again when it fails."""
     kind, j = job
-    result, out_dir, opts = _WRITE_STATE
+    result, out_dir, opts, fix_json = _WRITE_STATE
     if kind == "plots":
-        from zenith_astrometry.plots import plot_cycle
-
-        names = ("residuals.png", "fix_per_frame.png")
+        names = ("residuals.png", "fix_per_frame.png", *DELIVERABLES)
         before = {n for n in os.listdir(out_dir) if n in names or n.startswith("quality_")}
         try:
-            return {"written": plot_cycle(result.solution, out_dir, result.tan)}
+            got = {"written": [], "deliverables": []}
+            if opts.plots:
+                from zenith_astrometry.plots import plot_cycle
+
+                got["written"] = plot_cycle(result.solution, out_dir, result.tan)
+            if fix_json:
+                # the deliverables read the cycle's document, not the list of its outputs
+                # (which the frames' jobs are still writing)
+                got["deliverables"] = write_deliverables(result, out_dir, result.document())
+            return got
         except BaseException:
             for n in os.listdir(out_dir):
                 if (n in names or (n.startswith("quality_") and n.endswith(".png"))) and \
@@ -1684,6 +1728,10 @@ def _write_frame(fr, result, out_dir, opts, written) -> dict:
         got["sip"] = fr.sip
     got["written"] = list(written)
     return got
+
+
+#: the per-cycle deliverables :func:`write_deliverables` writes
+DELIVERABLES = ("dov.csv", "dov.geojson", "report.html")
 
 
 def write_deliverables(result: CycleResult, out_dir, doc=None) -> list[str]:

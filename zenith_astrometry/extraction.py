@@ -468,7 +468,7 @@ def clipped_sky_sigma(data, mask=None):
     is negligible. Used where F₀ ≥ :data:`CLIPPED_FRACTION` (below, the clipped rms is
     close to the sky's). Δ is the frame's own smallest step above its minimum.
     """
-    from scipy.stats import norm
+    from scipy.special import ndtri  # Φ⁻¹ (scipy.stats' norm.ppf; 0.9 s lighter to import)
 
     v = np.asarray(data).ravel()
     if mask is not None:
@@ -487,7 +487,7 @@ def clipped_sky_sigma(data, mask=None):
     f1 = float((v <= m0 + step * 1.5).mean())
     if not f0 < f1 < 1.0:
         return None
-    gap = float(norm.ppf(f1) - norm.ppf(f0))
+    gap = float(ndtri(f1) - ndtri(f0))
     return step / gap if gap > 0 else None
 
 

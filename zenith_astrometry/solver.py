@@ -455,11 +455,17 @@ class _GLS:
     def set_var(self, var_s, var_f):
         self.var_s, self.var_f = var_s, var_f
         q = 1.0 / var_s
-        self.ainv = self._a1 * q
-        self.au = self._au1 * q
-        self.g = self._g1 * q
-        self.uaj = self._uaj1 * q
-        self.uar = self._uar1 * q
+        if q == 1.0:
+            # the REML search runs at var_s = 1 (thousands of calls): x·1 is x, bit for bit,
+            # so the pieces are taken as they are instead of copied (read-only from here)
+            self.ainv, self.au, self.g = self._a1, self._au1, self._g1
+            self.uaj, self.uar = self._uaj1, self._uar1
+        else:
+            self.ainv = self._a1 * q
+            self.au = self._au1 * q
+            self.g = self._g1 * q
+            self.uaj = self._uaj1 * q
+            self.uar = self._uar1 * q
         vf = _var_pair(var_f)
         self.var_f = vf
         g = self.g
@@ -548,7 +554,9 @@ class _GLS:
 
         Valid for ``var_s = 1``: C = V(λ) with λ = var_f; returns (l(λ), var_s*).
         """
-        n_obs = 2.0 * self.act.sum()
+        if not hasattr(self, "_n_obs"):
+            self._n_obs = 2.0 * self.act.sum()
+        n_obs = self._n_obs
         p = self.n.shape[0]
         rvr = self._rvr
         d = np.sqrt(np.diag(self.n))
