@@ -444,11 +444,16 @@ class _GLS:
         au = self.u * a1[:, None, None]
         ar = self.r * a1[:, None]
         self._aj1, self._au1, self._ar1 = aj, au, ar
-        self._g1 = _seg(np.einsum("nai,naj->nij", self.u, au), self.starts)      # (K,2,2)
-        self._uaj1 = _seg(np.einsum("nai,nap->nip", self.u, aj), self.starts)    # (K,2,P)
-        self._uar1 = _seg(np.einsum("nai,na->ni", self.u, ar), self.starts)      # (K,2)
-        self._n1 = np.einsum("nap,naq->pq", self.j, aj)
-        self._b1 = np.einsum("nap,na->p", self.j, ar)
+        # batched and flat matrix products (BLAS), not einsum: this runs at every step of
+        # the REML floor search
+        ut = self.u.transpose(0, 2, 1)
+        p = self.j.shape[2]
+        self._g1 = _seg(ut @ au, self.starts)                                     # (K,2,2)
+        self._uaj1 = _seg(ut @ aj, self.starts)                                   # (K,2,P)
+        self._uar1 = _seg((ut @ ar[:, :, None])[:, :, 0], self.starts)           # (K,2)
+        j2 = self.j.reshape(-1, p)
+        self._n1 = j2.T @ aj.reshape(-1, p)
+        self._b1 = j2.T @ ar.reshape(-1)
         self._rar1 = float(np.sum(self.r * ar))
         self.set_var(var_s, var_f)
 
@@ -499,6 +504,48 @@ class _GLS:
             idx, dv, w = prior
             self.n[idx, idx] += w
             self.b[idx] += w * dv
+
+    def reml_at(self, var_f):
+        """:meth:`restricted_loglik` at var_s = 1 and the per-frame components ``var_f``
+        (east, north; or one shared), the REML search's inner call (thousands a fit): the
+        numbers of ``set_var(1, var_f)`` then :meth:`restricted_loglik` (to rounding), with
+        the 2×2 blocks written out and without the state (``n``, ``b``, ``minv`` are left
+        as they were)."""
+        if np.ndim(var_f) == 0:
+            d0 = d1 = float(var_f)
+        else:
+            d0, d1 = float(var_f[0]), float(var_f[1])
+        if not hasattr(self, "_blocks"):
+            g, uaj, uar = self._g1, self._uaj1, self._uar1
+            self._blocks = (g[:, 0, 0].copy(), g[:, 0, 1].copy(), g[:, 1, 0].copy(),
+                            g[:, 1, 1].copy(), np.ascontiguousarray(uaj[:, 0, :]),
+                            np.ascontiguousarray(uaj[:, 1, :]), uar[:, 0].copy(),
+                            uar[:, 1].copy())
+        g00, g01, g10, g11, u0, u1, r0, r1 = self._blocks
+        if d0 > 0 or d1 > 0:
+            m00 = 1.0 + g00 * d0
+            m01 = g01 * d1
+            m10 = g10 * d0
+            m11 = 1.0 + g11 * d1
+            det = m00 * m11 - m01 * m10
+            # (Σ⁻¹ + G)⁻¹ = Σ (I + G Σ)⁻¹ row by row: [[a, b], [c, e]]
+            a, b, c, e = d0 * m11 / det, -d0 * m01 / det, -d1 * m10 / det, d1 * m00 / det
+            t0 = a[:, None] * u0 + b[:, None] * u1
+            t1 = c[:, None] * u0 + e[:, None] * u1
+            mu0 = a * r0 + b * r1
+            mu1 = c * r0 + e * r1
+            n = self._n1 - (u0.T @ t0 + u1.T @ t1)
+            bvec = self._b1 - (u0.T @ mu0 + u1.T @ mu1)
+            rvr = self._rar1 - float(r0 @ mu0 + r1 @ mu1)
+            logdet_m = float(np.sum(np.log(det)))
+        else:
+            n, bvec, rvr, logdet_m = self._n1.copy(), self._b1.copy(), self._rar1, 0.0
+        prior = getattr(self, "_prior", None)
+        if prior is not None:
+            idx, dv, w = prior
+            n[idx, idx] += w
+            bvec[idx] += w * dv
+        return self._loglik(n, bvec, rvr, logdet_m)
 
     def add_prior(self, terms) -> None:
         """Add prior constraints (index, prior − current, weight) to the normal equations
@@ -554,24 +601,27 @@ class _GLS:
 
         Valid for ``var_s = 1``: C = V(λ) with λ = var_f; returns (l(λ), var_s*).
         """
+        return self._loglik(self.n, self.b, self._rvr, self._logdet_m)
+
+    def _loglik(self, n, b, rvr, logdet_m):
+        from scipy.linalg import lapack  # LAPACK straight: numpy's wrappers cost more here
+
         if not hasattr(self, "_n_obs"):
             self._n_obs = 2.0 * self.act.sum()
         n_obs = self._n_obs
-        p = self.n.shape[0]
-        rvr = self._rvr
-        d = np.sqrt(np.diag(self.n))
-        ns = self.n / d[:, None] / d[None, :]
-        try:
-            lc = np.linalg.cholesky(ns)
-        except np.linalg.LinAlgError as exc:
-            raise SolveError("the fit is singular: the parameters are degenerate") from exc
-        z = np.linalg.solve(lc, self.b / d)
+        p = n.shape[0]
+        d = np.sqrt(n.diagonal())
+        ns = n / np.outer(d, d)
+        lc, info = lapack.dpotrf(ns, lower=1)
+        if info != 0:   # not positive definite (as numpy.linalg.cholesky raises)
+            raise SolveError("the fit is singular: the parameters are degenerate")
+        z, info = lapack.dtrtrs(lc, b / d, lower=1)
         ypy = rvr - float(z @ z)
-        logdet_n = 2.0 * float(np.sum(np.log(np.diag(lc)))) + 2.0 * float(np.sum(np.log(d)))
+        logdet_n = 2.0 * float(np.log(lc.diagonal()).sum() + np.log(d).sum())
         if not hasattr(self, "_logdet_a"):
             act = self.act > 0
             self._logdet_a = 2.0 * float(np.sum(np.log(self.sig2[act])))
-        logdet_v = self._logdet_a + self._logdet_m
+        logdet_v = self._logdet_a + logdet_m
         dof = n_obs - p
         ypy = max(ypy, 1e-300)
         return -0.5 * (dof * math.log(ypy) + logdet_v + logdet_n), ypy / dof
@@ -609,8 +659,7 @@ def _variance_components(jmat, umat, r, st, active, var_s, var_f, estimate_s, es
         gls = _GLS(jmat, umat, r, np.sqrt(sig2 + tau), active, st.fidx, st.starts, 1.0, 0.0)
 
         def at(lam):
-            gls.set_var(1.0, lam)
-            return gls.restricted_loglik()
+            return gls.reml_at(lam)
 
         def brent(make):
             res = minimize_scalar(lambda t: -at(make(math.exp(t)))[0], bounds=(lo, hi),
