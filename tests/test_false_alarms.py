@@ -3,9 +3,10 @@ is ever accepted. CI-sized; benchmarks/bench_false_alarms.py runs ≥ 10,000 tri
 
 The decision accepts iff ln Λ − ln(trials) ≥ ln 1e9 (docs/frames.md, "The decision"), so
 the stated false-accept rate is ≤ 1e-9 per frame: in a few thousand trials none may be
-accepted. The statistic itself is checked where its bound can be seen: on an exact chance
-hypothesis P(ln Λ ≥ t) ≤ e^(−t) (Ville's inequality), tested at t = 1, 2, 3 with 3
-standard errors of margin."""
+accepted: 2,250 full-pipeline source lists (2,070 of them cheap: sparse lists on a small
+frame, the full decision each) and 100 images. The statistic itself is checked where its
+bound can be seen: on an exact chance hypothesis P(ln Λ ≥ t) ≤ e^(−t) (Ville's
+inequality), tested at t = 1, 2, 3 with 3 standard errors of margin."""
 
 import math
 
@@ -40,6 +41,30 @@ def test_no_false_identification_on_source_lists(kind):
     margins = [m for _a, m in out if m is not None]
     # the best chance hypothesis stays far below the threshold (nats)
     assert not margins or max(margins) < 0.0
+
+
+#: the cheap source-list trials: sparse lists on a small frame (where a chance match is
+#: likeliest: few stars to verify), groups of 30 per catalogue
+SMALL_GROUPS = 23
+
+
+@pytest.mark.parametrize("kind", falsealarm.KINDS)
+def test_no_false_identification_on_many_sparse_source_lists(kind):
+    """The cheap trials (3 kinds × 23 groups × 30 = 2,070): lists of 5–10 stars (+ up to
+    as many spurious) on a 512 × 384 frame at 40″/px, each through the full decision
+    (``identify_frame``: triangle hypotheses, odds, trials factor, scale-range check,
+    refinement of an accepted one), none accepted."""
+    rng = np.random.default_rng({"wrong_field": 21, "wrong_scale": 22, "shuffled": 23}[kind])
+    out = []
+    for _ in range(SMALL_GROUPS):
+        out += falsealarm.source_list_trials(kind, rng, 30, shape=(384, 512), scale=40.0,
+                                             max_real=10)
+    assert len(out) == 30 * SMALL_GROUPS
+    assert sum(a for a, _m in out) == 0
+    margins = [m for _a, m in out if m is not None]
+    # most trials reach the decision (a few have too few triangles to hypothesise)
+    assert len(margins) >= 0.8 * len(out)
+    assert max(margins) < 0.0
 
 
 @pytest.mark.parametrize("kind", ["noise", "stars_wrong_field"])

@@ -226,14 +226,20 @@ def _det_sigma(det_sigma, n):
     return np.sqrt(s**2 + SIGMA_FLOOR_PX**2)
 
 
-def _brightness_ratio(m, flux, zp_list, kern_m, bw):
-    """p(m | flux) / p(m) for candidate magnitudes m: the numerator 0.8 N(m; zp − 2.5 log f,
-    s²) + 0.2 p(m), zp the median and s the robust scatter (≥ 0.3 mag, widened for few
-    pairs) of the pairs so far; p(m) the kernel density of the footprint's magnitudes."""
+def _zp_stats(zp_list):
+    """(zp, s) of the pairs' magnitude–flux relation: the median and the robust scatter
+    (≥ 0.3 mag, widened for few pairs)."""
     zp = np.asarray(zp_list, float)
     z0 = float(np.median(zp))
     s = max(1.4826 * float(np.median(np.abs(zp - z0))), 0.3)
-    s = math.sqrt(s**2 * (1.0 + 1.0 / len(zp)) + 0.25 / len(zp))
+    return z0, math.sqrt(s**2 * (1.0 + 1.0 / len(zp)) + 0.25 / len(zp))
+
+
+def _brightness_ratio(m, flux, zp_list, kern_m, bw, stats=None):
+    """p(m | flux) / p(m) for candidate magnitudes m: the numerator 0.8 N(m; zp − 2.5 log f,
+    s²) + 0.2 p(m), (zp, s) = :func:`_zp_stats` of the pairs so far (``stats`` if given);
+    p(m) the kernel density of the footprint's magnitudes."""
+    z0, s = _zp_stats(zp_list) if stats is None else stats
     m = np.asarray(m, float)
     pred = z0 - 2.5 * math.log10(flux)
     p1 = np.exp(-0.5 * ((m - pred) / s) ** 2) / (s * math.sqrt(2 * math.pi))
@@ -316,6 +322,9 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
         np.column_stack([np.full_like(t, x1), y0 + (y1 - y0) * t]),
         np.column_stack([x1 - (x1 - x0) * t, np.full_like(t, y1)]),
         np.column_stack([np.full_like(t, x0), y1 - (y1 - y0) * t])])
+    if isinstance(transform, Transform):
+        # a similarity maps the rectangle onto a parallelogram: its corners are the footprint
+        border = border[::8]
     foot = transform.apply(border)
     area = polygon_area(foot)
     on = np.flatnonzero(inside_convex(foot, ref_xy))
@@ -353,6 +362,7 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
             bw = 0.25
             zp_list = [mags[j] + 2.5 * math.log10(fl[i]) for i, j in zip(hyp_det, hyp_ref)
                        if np.isfinite(mags[j]) and np.isfinite(fl[i]) and fl[i] > 0]
+        zp_stats = None  # (len(zp_list), its _zp_stats), recomputed when a pair is added
         P = [det_xy[i] for i in hyp_det]
         R = [ref_xy[j] for j in hyp_ref]
         Wt = [1.0 / ((sig[i] * scale) ** 2 + var_ref) for i in hyp_det]
@@ -391,8 +401,10 @@ def verify_match(det_xy, ref_xy, shape, transform, *, det_sigma=None, hyp_det=()
                 claim = rj[k] > 0.5 * (1.0 + float(rj.sum()))
                 if use_mag and len(zp_list) >= 3 and np.isfinite(fl[idx[t]]) and \
                         fl[idx[t]] > 0 and len(kern_m):
+                    if zp_stats is None or zp_stats[0] != len(zp_list):
+                        zp_stats = (len(zp_list), _zp_stats(zp_list))
                     rj = rj * _brightness_ratio(mags[rows[cand]], fl[idx[t]], zp_list,
-                                                kern_m, bw)
+                                                kern_m, bw, stats=zp_stats[1])
                 ratio = float(rj.sum())
                 ratios[pos + t] = ratio
                 if claim:
