@@ -1,7 +1,7 @@
 """False-accept rate of the identification decision, measured (issue 11).
 
   nice -n 10 python benchmarks/bench_false_alarms.py [--groups 100] [--per-group 30]
-      [--images 1000] [--verify 20000] [--seed 1] [--json OUT]
+      [--sparse 0] [--images 1000] [--verify 20000] [--seed 1] [--json OUT]
   nice -n 10 python benchmarks/bench_false_alarms.py --merge A.json B.json … [--json OUT]
 
 (Several runs with different seeds and a share of the trials each, e.g. 4 × ``--groups 25
@@ -10,7 +10,9 @@ elapsed time reported is then the sum of theirs.)
 
 Trials where the right answer is "not identified" (tests/falsealarm.py): full-pipeline
 source lists against a wrong field, at a wrong plate scale (10–40 % off) and against a
-shuffled catalogue (groups × per-group each, 5–40 stars + up to as many spurious),
+shuffled catalogue (groups × per-group each, 5–40 stars + up to as many spurious; and
+``--sparse`` groups × per-group each of the cheap trials of the CI: 5–10 stars + up to as
+many spurious on 512 × 384 px at 40″/px, reported as ``sparse_<kind>``),
 small frames of pure noise (hot pixels, cosmic-ray streaks) or of a star field against a
 wrong field, and the decision statistic alone on exact chance hypotheses. Reports the
 accepted count, the measured false-accept rate with its one-sided 95 % upper bound
@@ -54,6 +56,14 @@ def run(args):
             out += falsealarm.source_list_trials(kind, rng, args.per_group)
         rows[kind] = out
         print(f"{kind}: {len(out)} trials, {sum(a for a, _ in out)} accepted "
+              f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+    for kind in falsealarm.KINDS if args.sparse else ():
+        out = []
+        for _ in range(args.sparse):
+            out += falsealarm.source_list_trials(kind, rng, args.per_group, shape=(384, 512),
+                                                 scale=40.0, max_real=10)
+        rows["sparse_" + kind] = out
+        print(f"sparse_{kind}: {len(out)} trials, {sum(a for a, _ in out)} accepted "
               f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
     for kind in ("noise", "stars_wrong_field"):
         out = []
@@ -108,6 +118,8 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--groups", type=int, default=100)
     p.add_argument("--per-group", type=int, default=30)
+    p.add_argument("--sparse", type=int, default=0,
+                   help="groups per kind of the cheap sparse source lists (as in CI)")
     p.add_argument("--images", type=int, default=1000)
     p.add_argument("--verify", type=int, default=20000)
     p.add_argument("--seed", type=int, default=1)
