@@ -803,7 +803,7 @@ PILOT_PIXELS = 4_000_000
 #: ``detection="auto"`` measures the filtered frame's background everywhere
 MAX_OFFSET = 0.1
 #: detection modes of the sep engine (``extract(detection=...)``)
-DETECTIONS = ("auto", "sep", "measured")
+DETECTIONS = ("auto", "sep", "sampled", "measured")
 
 
 def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, detection):
@@ -824,6 +824,9 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
         raise InputError(f"detection must be one of {', '.join(DETECTIONS)}, not "
                          f"{detection!r}")
     kernel = _gaussian_kernel(fwhm)
+    if detection == "sampled":
+        return _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend,
+                               want_seg, box)
     corr, offset, spread = _sampled_noise_correlation(sub, rms, mask, kernel)
     rel = offset / (corr * _kernel_norm(kernel))  # in σ of the filtered noise
     if abs(rel) < 0.1:
@@ -837,6 +840,130 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
                                       want_seg, box)
     return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
                           filtered_offset_spread=spread, detection="measured")
+
+
+#: spacing (px) of the filtered values sampled per background cell by the ``"sampled"``
+#: detection (:func:`_sampled_mesh`): 4 px ≈ the correlation length of the filtered noise
+#: for FWHM ≈ 3 px, so the samples are nearly independent
+MESH_STEP = 4
+
+
+def _sampled_mesh(sub, rms, mask, fwhm, box):
+    """The matched-filtered frame's background level and noise per background cell, from
+    filtered values computed only on a grid of every :data:`MESH_STEP`-th pixel.
+
+    The filter (the separable Gaussian of the FWHM, ±3σ) is applied on the sampled grid
+    (along x at the sampled columns of every row, then along y at the sampled rows: ≈ 1/4
+    and 1/16 of a full filter's work); the samples, in units of the background rms, get a
+    3σ-clipped mean and rms per ``box``² cell (iterated; cells with < 30 samples take the
+    frame's median), median-filtered over 3 × 3 cells as sep's mesh. Returns (offset, sigma)
+    per cell (ny, nx) in units of the background rms: offset is the level of the filtered
+    background (≠ 0 where sep's mode-based background is not the mean: a skewed, quantised
+    or low-count sky), sigma the filtered noise (its ratio to the white-noise value
+    sqrt(Σk²) is the local noise-correlation factor).
+    """
+    h, w = sub.shape
+    sig = max(fwhm / FWHM_SIGMA, 0.5)
+    r = math.ceil(3.0 * sig)
+    g = np.exp(-0.5 * (np.arange(-r, r + 1) / sig) ** 2)
+    g = (g / g.sum()).astype(np.float32)
+    st = MESH_STEP
+    nxs = max(1, (w - 2 * r - 1) // st + 1)
+    nys = max(1, (h - 2 * r - 1) // st + 1)
+    fx = np.zeros((h, nxs), dtype=np.float32)
+    for k in range(2 * r + 1):
+        fx += g[k] * sub[:, k:k + st * (nxs - 1) + 1:st]
+    f = np.zeros((nys, nxs), dtype=np.float32)
+    for k in range(2 * r + 1):
+        f += g[k] * fx[k:k + st * (nys - 1) + 1:st]
+    del fx
+    ys = r + st * np.arange(nys)
+    xs = r + st * np.arange(nxs)
+    z = (f / rms[np.ix_(ys, xs)]).astype(np.float64)
+    good = np.isfinite(z)
+    if mask is not None:
+        near = ndimage.binary_dilation(mask, np.ones((2 * r + 1, 2 * r + 1), bool))
+        good &= ~near[np.ix_(ys, xs)]
+    ny, nx = max(1, h // box), max(1, w // box)
+    cy = np.minimum(ys // box, ny - 1)
+    cx = np.minimum(xs // box, nx - 1)
+    cell = (cy[:, None] * nx + cx[None, :]).ravel()
+    z = z.ravel()
+    good = good.ravel()
+    ncell = ny * nx
+    zs = z[good][:: max(1, good.sum() // 200_000)]
+    c0 = float(np.median(zs)) if zs.size else 0.0
+    s0 = 1.4826 * float(np.median(np.abs(zs - c0))) if zs.size else 1.0
+    c = np.full(ncell, c0)
+    s = np.full(ncell, s0 if s0 > 0 else 1.0)
+    for _ in range(6):
+        sel = good & (np.abs(z - c[cell]) < 3.0 * s[cell])
+        n = np.bincount(cell[sel], minlength=ncell).astype(float)
+        s1 = np.bincount(cell[sel], z[sel], minlength=ncell)
+        s2 = np.bincount(cell[sel], z[sel] ** 2, minlength=ncell)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cn = s1 / n
+            sn = np.sqrt(np.maximum(s2 / n - cn**2, 0.0)) / 0.9848  # iterated 3σ clip
+        ok = n >= 30
+        if not ok.any():
+            raise InputError("the frame has no measurable noise (constant or empty image)")
+        c = np.where(ok, cn, np.median(cn[ok]))
+        s = np.where(ok & (sn > 0), sn, np.median(sn[ok]))
+    c = ndimage.median_filter(c.reshape(ny, nx), size=3, mode="nearest")
+    s = ndimage.median_filter(s.reshape(ny, nx), size=3, mode="nearest")
+    return c, s
+
+
+def _cells_to_pixels(cells, shape):
+    """A per-cell (ny, nx) map as a full-resolution float32 map, bilinear between cell
+    centres (constant beyond the outer centres)."""
+    h, w = shape
+    ny, nx = cells.shape
+
+    def weights(n, size):
+        centre = (np.arange(n) + 0.5) * (size / n) - 0.5
+        pos = np.clip(np.interp(np.arange(size), centre, np.arange(n)), 0, n - 1)
+        i0 = np.minimum(np.floor(pos).astype(int), max(n - 2, 0))
+        t = (pos - i0).astype(np.float32) if n > 1 else np.zeros(size, np.float32)
+        return i0, np.minimum(i0 + 1, n - 1), t
+
+    y0, y1, ty = weights(ny, h)
+    x0, x1, tx = weights(nx, w)
+    m = cells.astype(np.float32)
+    rows = m[y0] * (1 - ty)[:, None] + m[y1] * ty[:, None]      # (h, nx)
+    out = np.take(rows, x0, axis=1)
+    out *= (1 - tx)[None, :]
+    out += np.take(rows, x1, axis=1) * tx[None, :]
+    return np.ascontiguousarray(out)
+
+
+def _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend, want_seg,
+                    box):
+    """``detection="sampled"``: sep's matched filter (``filter_kernel``) on the
+    background-subtracted frame, thresholded per pixel at the filtered frame's own local
+    background level plus ``threshold`` × its local noise, both from :func:`_sampled_mesh`
+    (bilinear between cell centres)."""
+    import sep
+
+    h, w = sub.shape
+    box = int(min(box, max(16, min(h, w) // 4)))
+    off, sg = _sampled_mesh(sub, rms, mask, fwhm, box)
+    white = _kernel_norm(kernel)
+    corr = max(1.0, float(np.median(sg)) / white)
+    err = _cells_to_pixels(off + threshold * sg, sub.shape)
+    err *= rms
+    try:
+        res = sep.extract(sub, 1.0, err=err, mask=mask, minarea=minarea, filter_kernel=kernel,
+                          filter_type="conv", deblend_cont=0.005 if deblend else 1.0,
+                          segmentation_map=want_seg, clean=True)
+    except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
+        raise InputError(f"source extraction failed: {exc}") from None
+    del err
+    obj, seg = res if want_seg else (res, None)
+    level = float(np.median(off))
+    spread = 1.4826 * float(np.median(np.abs(off - level))) / float(np.median(sg))
+    return obj, seg, dict(noise_correlation=corr, filtered_offset=level,
+                          filtered_offset_spread=spread, detection="sampled")
 
 
 def _sep_detect(sub, rms, mask, kernel, threshold, corr, offset, minarea, deblend,
