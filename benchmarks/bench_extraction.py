@@ -1,7 +1,7 @@
 """Centroid accuracy against the Cramér–Rao bound, and extraction + identification speed.
 
   python benchmarks/bench_extraction.py [--method sep|photutils|both] [--seeds N]
-      [--size 4096] [--store PATH] [--detection auto|sep|measured|both]
+      [--size 4096] [--store PATH] [--detection auto|sep|sampled|measured|both]
 
 1. Accuracy. Isolated, pixel-integrated Gaussian stars (σ = 1.3 px, random sub-pixel
    positions) on a flat sky (B = 200 e⁻/px, read noise 5 e⁻, gain 1), Poisson noise; for
@@ -150,11 +150,12 @@ def main():
     p.add_argument("--size", type=int, default=4096, help="speed-test frame size (px)")
     p.add_argument("--store", help="catalogue store (default location otherwise)")
     p.add_argument("--skip-speed", action="store_true")
-    p.add_argument("--detection", choices=("auto", "sep", "measured", "both"),
-                   default="auto", help="sep engine's detection (both: sep and measured)")
+    p.add_argument("--detection", choices=("auto", "sep", "sampled", "measured", "both"),
+                   default="auto",
+                   help="sep engine's detection (both: sep, sampled and measured)")
     args = p.parse_args()
     methods = ("sep", "photutils") if args.method == "both" else (args.method,)
-    dets = ("sep", "measured") if args.detection == "both" else (args.detection,)
+    dets = ("sep", "sampled", "measured") if args.detection == "both" else (args.detection,)
     for m in methods:
         for d in (dets if m == "sep" else ("auto",)):
             accuracy(m, args.seeds, detection=d)

@@ -166,6 +166,14 @@ def test_sep_filter_and_measured_detection_agree():
     # white noise: both measure a filtered-noise ratio near 1 (sep's clipped rms is a few
     # per cent low)
     assert 0.98 < a.meta["noise_correlation"] / b.meta["noise_correlation"] < 1.06
+    # the sampled mesh of the filtered frame: the same stars and centroids
+    c = extract(img, gain=2.0, detection="sampled")
+    assert c.meta["detection"] == "sampled"
+    ic = _match(c, x, y)
+    assert (ic >= 0).all()
+    for k, s in (("x", "sigma_x"), ("y", "sigma_y")):
+        assert np.all(np.abs(c[k][ic] - b[k][ib]) < 0.1 * b[s][ib])
+    assert 0.95 < c.meta["noise_correlation"] / b.meta["noise_correlation"] < 1.05
     with pytest.raises(InputError, match="detection"):
         extract(img, detection="fancy")
 
@@ -187,6 +195,23 @@ def test_correlated_noise_sets_the_threshold():
     img = render(shape, x, y, f, sky=0.0, noise=False) + noise + 500.0
     s = extract(img, fwhm=3.0)
     assert (_match(s, x, y) >= 0).mean() == 1.0
+
+
+def test_offset_background_switches_to_sampled_detection():
+    """An integer sky whose mode-based background sits a fraction of the filtered noise off
+    the filtered frame's level (0.1 ≤ offset < 1 σ): ``auto`` thresholds at the sampled
+    mesh's local level; the same stars, and noise peaks as rare as the measured mesh's."""
+    rng = np.random.default_rng(43)
+    shape = (512, 512)
+    x, y, f = random_field(shape, 40, rng, flux_range=(800.0, 20000.0))
+    img = np.round(render(shape, x, y, f, sky=20.0, read_noise=3.0, gain=1.0, rng=rng)
+                   + 500.3)
+    t = extract(img, fwhm=3.0)
+    assert t.meta["detection"] == "sampled"
+    m = extract(img, fwhm=3.0, detection="measured")
+    it, im = _match(t, x, y), _match(m, x, y)
+    assert (it >= 0).mean() >= 0.95 and (im >= 0).mean() >= 0.95
+    assert len(t) <= len(x) + 3 and len(m) <= len(x) + 3
 
 
 def test_quantised_background_switches_to_measured_detection():

@@ -802,6 +802,12 @@ PILOT_PIXELS = 4_000_000
 #: offset of the filtered background (σ of the filtered noise) above which
 #: ``detection="auto"`` measures the filtered frame's background everywhere
 MAX_OFFSET = 0.1
+#: offset of the filtered background (σ of the filtered noise) from which
+#: ``detection="auto"`` filters the whole frame (``"measured"``) instead of sampling it: a
+#: sky whose mode-based background is off the filtered frame's by more than the filtered
+#: noise itself is far from Gaussian (8-bit skies clipped at their dark level, quantised
+#: low counts), where a mesh of ≈ 110 samples per cell no longer pins its level
+MAX_SAMPLED_OFFSET = 1.0
 #: detection modes of the sep engine (``extract(detection=...)``)
 DETECTIONS = ("auto", "sep", "sampled", "measured")
 
@@ -812,13 +818,19 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
     ``"sep"``: sep's own matched filter (``filter_kernel``, a Gaussian of the FWHM) on the
     background-subtracted frame, the threshold scaled by the noise-correlation ratio and
     placed above the filtered background level measured on sampled tiles
-    (:func:`_sampled_noise_correlation`). ``"measured"``: the frame is filtered in full,
+    (:func:`_sampled_noise_correlation`). ``"sampled"``: sep's matched filter too, the
+    threshold per pixel at the filtered frame's own local background level and noise per
+    mesh cell, measured on a grid of filtered values (:func:`_sampled_mesh`; ≈ +15 % of
+    the sep engine's cost on a 4096² frame). ``"measured"``: the frame is filtered in full,
     the filtered frame gets its own background mesh (level and rms per mesh) and sep
-    detects on it unfiltered — the filtered noise measured everywhere, at ≈ 3× the cost.
-    ``"auto"``: ``"sep"`` (the filtered background's offset applied to the threshold)
-    unless that offset exceeds :data:`MAX_OFFSET` σ of the filtered noise — a background
-    estimate that is not the mean: skewed, quantised, low-count frames, whose background the
-    sampled tiles do not follow well enough —, then ``"measured"``, whose local mesh does.
+    detects on it unfiltered — the filtered noise measured at every pixel, at ≈ 1.7× the
+    sep engine's cost. ``"auto"``: ``"sep"`` (the filtered background's offset applied to
+    the threshold) unless that offset exceeds :data:`MAX_OFFSET` σ of the filtered noise —
+    a background estimate that is not the mean: skewed, quantised, low-count frames, whose
+    offset varies over the frame —, then ``"sampled"``, whose per-cell levels follow it,
+    and ``"measured"`` where the offset exceeds :data:`MAX_SAMPLED_OFFSET` σ.
+    ``benchmarks/bench_extraction_detection.py``: the three on one completeness /
+    false-detection curve (``"measured"`` ≈ ``"sep"`` 0.1 σ lower).
     """
     if detection not in DETECTIONS:
         raise InputError(f"detection must be one of {', '.join(DETECTIONS)}, not "
@@ -836,32 +848,39 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
                                deblend, want_seg)
         return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
                               filtered_offset_spread=spread, detection="sep")
+    if detection == "auto" and abs(rel) < MAX_SAMPLED_OFFSET:
+        return _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend,
+                               want_seg, box)
     obj, seg, corr = _measured_detect(sub, rms, mask, fwhm, threshold, minarea, deblend,
                                       want_seg, box)
     return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
                           filtered_offset_spread=spread, detection="measured")
 
 
-#: spacing (px) of the filtered values sampled per background cell by the ``"sampled"``
-#: detection (:func:`_sampled_mesh`): 4 px ≈ the correlation length of the filtered noise
-#: for FWHM ≈ 3 px, so the samples are nearly independent
-MESH_STEP = 4
+#: spacing (px) of the filtered values sampled by the ``"sampled"`` detection
+#: (:func:`_sampled_mesh`): beyond the correlation length of the filtered noise for
+#: FWHM ≲ 4 px (its correlation at 6 px: exp(−36/(4σ²)) = 0.4 % for σ = 1.3 px), so the
+#: ≈ 110 samples of a 64² cell are nearly independent (the cell level to ≈ 0.1 σ)
+MESH_STEP = 6
 
 
 def _sampled_mesh(sub, rms, mask, fwhm, box):
-    """The matched-filtered frame's background level and noise per background cell, from
-    filtered values computed only on a grid of every :data:`MESH_STEP`-th pixel.
+    """The matched-filtered frame's background level and noise, measured as the
+    ``"measured"`` detection does (sep's background mesh of the filtered frame, in units of
+    the background rms) but on a grid of filtered values every :data:`MESH_STEP` px.
 
     The filter (the separable Gaussian of the FWHM, ±3σ) is applied on the sampled grid
-    (along x at the sampled columns of every row, then along y at the sampled rows: ≈ 1/4
-    and 1/16 of a full filter's work); the samples, in units of the background rms, get a
-    3σ-clipped mean and rms per ``box``² cell (iterated; cells with < 30 samples take the
-    frame's median), median-filtered over 3 × 3 cells as sep's mesh. Returns (offset, sigma)
-    per cell (ny, nx) in units of the background rms: offset is the level of the filtered
-    background (≠ 0 where sep's mode-based background is not the mean: a skewed, quantised
-    or low-count sky), sigma the filtered noise (its ratio to the white-noise value
-    sqrt(Σk²) is the local noise-correlation factor).
+    only (along x at the sampled columns of every row, then along y at the sampled rows:
+    ≈ 1/6 and 1/36 of a full filter's work); ``sep.Background`` of the grid with a mesh of
+    ≈ ``box`` px (its mode estimator, 3σ clipping, 3 × 3 median filter). Returns
+    (offset, sigma, yc, xc): per mesh cell the level of the filtered background (≠ 0 where
+    sep's mode-based background of the raw frame is not the filtered frame's: a skewed,
+    quantised or low-count sky) and the filtered noise (its ratio to the white-noise value
+    sqrt(Σk²) is the local noise-correlation factor), both in units of the background rms,
+    and the pixel rows / columns of the cell centres.
     """
+    import sep
+
     h, w = sub.shape
     sig = max(fwhm / FWHM_SIGMA, 0.5)
     r = math.ceil(3.0 * sig)
@@ -871,70 +890,61 @@ def _sampled_mesh(sub, rms, mask, fwhm, box):
     nxs = max(1, (w - 2 * r - 1) // st + 1)
     nys = max(1, (h - 2 * r - 1) // st + 1)
     fx = np.zeros((h, nxs), dtype=np.float32)
+    tmp = np.empty_like(fx)
     for k in range(2 * r + 1):
-        fx += g[k] * sub[:, k:k + st * (nxs - 1) + 1:st]
-    f = np.zeros((nys, nxs), dtype=np.float32)
+        np.multiply(sub[:, k:k + st * (nxs - 1) + 1:st], g[k], out=tmp)
+        fx += tmp
+    del tmp
+    z = np.zeros((nys, nxs), dtype=np.float32)
     for k in range(2 * r + 1):
-        f += g[k] * fx[k:k + st * (nys - 1) + 1:st]
+        z += g[k] * fx[k:k + st * (nys - 1) + 1:st]
     del fx
     ys = r + st * np.arange(nys)
     xs = r + st * np.arange(nxs)
-    z = (f / rms[np.ix_(ys, xs)]).astype(np.float64)
-    good = np.isfinite(z)
+    z /= rms[np.ix_(ys, xs)]
+    bad = ~np.isfinite(z)
     if mask is not None:
         near = ndimage.binary_dilation(mask, np.ones((2 * r + 1, 2 * r + 1), bool))
-        good &= ~near[np.ix_(ys, xs)]
-    ny, nx = max(1, h // box), max(1, w // box)
-    cy = np.minimum(ys // box, ny - 1)
-    cx = np.minimum(xs // box, nx - 1)
-    cell = (cy[:, None] * nx + cx[None, :]).ravel()
-    z = z.ravel()
-    good = good.ravel()
-    ncell = ny * nx
-    zs = z[good][:: max(1, good.sum() // 200_000)]
-    c0 = float(np.median(zs)) if zs.size else 0.0
-    s0 = 1.4826 * float(np.median(np.abs(zs - c0))) if zs.size else 1.0
-    c = np.full(ncell, c0)
-    s = np.full(ncell, s0 if s0 > 0 else 1.0)
-    for _ in range(6):
-        sel = good & (np.abs(z - c[cell]) < 3.0 * s[cell])
-        n = np.bincount(cell[sel], minlength=ncell).astype(float)
-        s1 = np.bincount(cell[sel], z[sel], minlength=ncell)
-        s2 = np.bincount(cell[sel], z[sel] ** 2, minlength=ncell)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cn = s1 / n
-            sn = np.sqrt(np.maximum(s2 / n - cn**2, 0.0)) / 0.9848  # iterated 3σ clip
-        ok = n >= 30
-        if not ok.any():
-            raise InputError("the frame has no measurable noise (constant or empty image)")
-        c = np.where(ok, cn, np.median(cn[ok]))
-        s = np.where(ok & (sn > 0), sn, np.median(sn[ok]))
-    c = ndimage.median_filter(c.reshape(ny, nx), size=3, mode="nearest")
-    s = ndimage.median_filter(s.reshape(ny, nx), size=3, mode="nearest")
-    return c, s
+        bad |= near[np.ix_(ys, xs)]
+    z[bad] = 0.0
+    bw = max(4, round(box / st))
+    bw = min(bw, max(2, min(nys, nxs) // 2))
+    b = sep.Background(np.ascontiguousarray(z), mask=bad if bad.any() else None,
+                       bw=bw, bh=bw, fw=3, fh=3)
+    iy = np.minimum(np.arange(bw // 2, nys, bw), nys - 1)
+    ix = np.minimum(np.arange(bw // 2, nxs, bw), nxs - 1)
+    off = b.back()[np.ix_(iy, ix)].astype(np.float64)
+    sg = b.rms()[np.ix_(iy, ix)].astype(np.float64)
+    good = sg > 0
+    if not good.any():
+        raise InputError("the frame has no measurable noise (constant or empty image)")
+    sg = np.where(good, sg, np.median(sg[good]))
+    return off, sg, ys[iy].astype(float), xs[ix].astype(float)
 
 
-def _cells_to_pixels(cells, shape):
-    """A per-cell (ny, nx) map as a full-resolution float32 map, bilinear between cell
-    centres (constant beyond the outer centres)."""
+def _cells_to_pixels(cells, shape, yc, xc):
+    """A map given at cell centres (rows ``yc``, columns ``xc``, px) as a full-resolution
+    float32 map, bilinear between the centres (constant beyond the outer ones):
+    Wy · cells · Wxᵀ with the interpolation weights as (size × n) matrices."""
     h, w = shape
-    ny, nx = cells.shape
 
-    def weights(n, size):
-        centre = (np.arange(n) + 0.5) * (size / n) - 0.5
-        pos = np.clip(np.interp(np.arange(size), centre, np.arange(n)), 0, n - 1)
+    def weights(centre, size):
+        n = len(centre)
+        pos = np.interp(np.arange(size), centre, np.arange(n))
         i0 = np.minimum(np.floor(pos).astype(int), max(n - 2, 0))
-        t = (pos - i0).astype(np.float32) if n > 1 else np.zeros(size, np.float32)
-        return i0, np.minimum(i0 + 1, n - 1), t
+        t = pos - i0
+        m = np.zeros((size, n), np.float32)
+        m[np.arange(size), i0] += 1.0 - t
+        m[np.arange(size), np.minimum(i0 + 1, n - 1)] += t
+        return m
 
-    y0, y1, ty = weights(ny, h)
-    x0, x1, tx = weights(nx, w)
-    m = cells.astype(np.float32)
-    rows = m[y0] * (1 - ty)[:, None] + m[y1] * ty[:, None]      # (h, nx)
-    out = np.take(rows, x0, axis=1)
-    out *= (1 - tx)[None, :]
-    out += np.take(rows, x1, axis=1) * tx[None, :]
-    return np.ascontiguousarray(out)
+    wy, wx = weights(yc, h), weights(xc, w)
+    try:  # one BLAS thread: a 2-core machine's other core is not ours
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl comes with scipy's stack
+        return np.ascontiguousarray((wy @ cells.astype(np.float32)) @ wx.T)
+    with threadpool_limits(1, user_api="blas"):
+        return np.ascontiguousarray((wy @ cells.astype(np.float32)) @ wx.T)
 
 
 def _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend, want_seg,
@@ -947,10 +957,10 @@ def _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend, w
 
     h, w = sub.shape
     box = int(min(box, max(16, min(h, w) // 4)))
-    off, sg = _sampled_mesh(sub, rms, mask, fwhm, box)
+    off, sg, yc, xc = _sampled_mesh(sub, rms, mask, fwhm, box)
     white = _kernel_norm(kernel)
     corr = max(1.0, float(np.median(sg)) / white)
-    err = _cells_to_pixels(off + threshold * sg, sub.shape)
+    err = _cells_to_pixels(off + threshold * sg, sub.shape, yc, xc)
     err *= rms
     try:
         res = sep.extract(sub, 1.0, err=err, mask=mask, minarea=minarea, filter_kernel=kernel,
@@ -1053,7 +1063,7 @@ def _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea, deble
                                  saturated is not None and bool(np.any(saturated)), box,
                                  detection)
     t = _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain,
-                     det_meta["noise_correlation"], floor)
+                     det_meta["noise_correlation"], floor, light=not whole)
     del seg
     t.meta.update(det_meta)
     width = _frame_fwhm(t)
@@ -1075,8 +1085,12 @@ def _frame_fwhm(table):
     return width if np.isfinite(width) else None
 
 
-def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=None):
-    """Windowed centroids, their uncertainties, shapes, photometry and flags per object."""
+def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=None,
+                 light=False):
+    """Windowed centroids, their uncertainties, shapes, photometry and flags per object.
+
+    ``light``: only what the FWHM pilot reads (isophotal positions, ``fwhm`` = 2·r50,
+    ``snr`` of the first aperture, the flags saturated/edge/blended/sharp)."""
     import sep
 
     t = _empty_table()
@@ -1108,6 +1122,15 @@ def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=No
     # (a neighbour inside rmax must not inflate a window and drag the centroid)
     r50 = np.where(bright, np.clip(r50, 0.7 * ref, 1.5 * ref), ref)
     spsf = np.clip(2.0 * r50 / FWHM_SIGMA, 2.0 / FWHM_SIGMA * 0.5, 20.0)
+    if light:
+        blended = (obj["flag"] & sep.OBJ_MERGED) != 0
+        flags = _flags_common(len(obj), x0, y0, spsf, shape, seg, saturated,
+                              np.arange(1, len(obj) + 1), np.ones(len(obj)), blended)
+        flags[(obj["flag"] & sep.OBJ_TRUNC) != 0] |= FLAGS["edge"]
+        flags[sharp] |= FLAGS["sharp"]
+        t = Table({"x": x0, "y": y0, "fwhm": 2.0 * r50, "snr": snr0, "flags": flags})
+        t.meta["sharp"] = sharp_info
+        return t
     # minimum-variance Gaussian window for each star's flux and the local noise
     v0 = (corr * rms0) ** 2
     sw = spsf * optimal_window_factor(np.maximum(f0, 0.0), v0, spsf, gain)

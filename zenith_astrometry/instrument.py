@@ -192,7 +192,7 @@ def _build_schema() -> dict[str, dict[str, Key]]:
             "deblend": Key("boolean", "", True, "deblend touching stars"),
             "max_sources": Key("integer", "", "all", "keep the brightest N detections"),
             "detection": Key("choice", "", "auto", "sep engine's detection (docs/frames.md)",
-                             ("auto", "sep", "measured")),
+                             ("auto", "sep", "sampled", "measured")),
         },
         "identify": {
             "mag_limit": Key("number", "mag", "the store's", "faintest catalogue magnitude"),
