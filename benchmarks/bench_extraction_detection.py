@@ -15,8 +15,8 @@ detection mode of :func:`zenith_astrometry.extraction.extract` (``detection=``) 
   within 1.5 px of a truth hot pixel (``truth.json`` ``image.hot_pixels``) and not flagged
   ``sharp`` — noise peaks and cosmic-ray tracks (the tracks are not in the truth: they are
   the same for every mode);
-* the centroid error against the truth (rms per axis) of the found stars by SNR bin, and
-  the mean stated σ over it;
+* the centroid error against the truth (rms per axis) of the found stars with no other
+  truth star within 8 px, by SNR bin, and the mean stated σ over it;
 * CPU seconds per frame of ``extract`` (``time.process_time``, after a warm-up).
 
 A mode ``NAME@T`` runs detection ``NAME`` at threshold T σ (default ``--threshold``): modes
@@ -85,6 +85,9 @@ def run(args):
         sxy = np.column_stack([st["x_mid"], st["y_mid"]])
         h, w = fr.shape
         on = (sxy[:, 0] > 3) & (sxy[:, 0] < w - 4) & (sxy[:, 1] > 3) & (sxy[:, 1] < h - 4)
+        # isolated: no other truth star within 8 px (for the centroid errors)
+        d2, _ = cKDTree(sxy).query(sxy, k=2)
+        alone = (d2[:, 1] > 8.0)[on]
         for m in modes:
             mode, _, thr = m.partition("@")
             thr = float(thr) if thr else args.threshold
@@ -109,8 +112,8 @@ def run(args):
             ey = np.asarray(t["y"])[jj] - sxy[on][found, 1]
             snr = np.asarray(t["snr"])[jj]
             sig = np.hypot(np.asarray(t["sigma_x"])[jj], np.asarray(t["sigma_y"])[jj]) / 2**0.5
-            clean = (np.asarray(t["flags"])[jj] & (FLAGS["blended"] | FLAGS["saturated"]
-                                                  | FLAGS["edge"])) == 0
+            clean = ((np.asarray(t["flags"])[jj] & (FLAGS["blended"] | FLAGS["saturated"]
+                                                   | FLAGS["edge"])) == 0) & alone[found]
             for b in range(len(snr_bins) - 1):
                 s = clean & (snr >= snr_bins[b]) & (snr < snr_bins[b + 1])
                 r["err"][b].extend(np.concatenate([ex[s], ey[s]]).tolist())

@@ -15,13 +15,25 @@ Detection threshold
     (the 3σ-clipped rms of the filtered, background-normalised frame on sampled tiles), so
     correlated noise of debayered or compressed images is included. Where the filtered
     background is off zero (a skewed or quantised frame whose mode-based background is not
-    its mean), ``detection="auto"`` switches to the measured detection: the whole frame is
-    filtered and gets its own background mesh (``detection="measured"``, ≈ 3× the cost; the
-    same centroid accuracy on clean frames, ``benchmarks/bench_extraction.py --detection
-    both``). Nothing is tuned to a particular camera: a frame's own noise sets the
-    threshold, and the PSF width is estimated from the frame when not given (on a central
-    band of rows of a large frame, then one detection with the estimated width). Pixels are
-    float32 (what sep computes in); the caller's array is never modified.
+    its mean: ≥ 0.1 σ of the filtered noise), ``detection="auto"`` thresholds each pixel at
+    the filtered frame's own local level and noise instead, from sep's background mesh of a
+    grid of filtered values every 6 px (``detection="sampled"``, ≈ +15 % of the engine's
+    cost on a 4096² frame); where that offset exceeds 1 σ (8-bit skies clipped at their
+    dark level) the whole frame is filtered and gets its own mesh (``detection="measured"``,
+    ≈ 1.5× the engine's cost). ``benchmarks/bench_extraction_detection.py`` (completeness
+    and false detections against the simulator's truth) puts the three on one curve, the
+    sampled mesh at its best point (docs/benchmarks.md); ``bench_extraction.py --detection
+    both``: the same centroid accuracy (within 1.03× the Cramér–Rao bound) for all three.
+    Nothing is tuned to a particular camera: a frame's own noise sets the threshold, and
+    the PSF width is estimated from the frame when not given (on a central band of rows of
+    a large frame, then one detection with the estimated width). Pixels are float32 (what
+    sep computes in); the caller's array is never modified.
+
+Single-pixel events
+    Hot pixels and cosmic-ray hits are flagged ``sharp`` (:func:`sharp_events`: the 8
+    neighbours' excess consistent with zero and inconsistent with the frame's own PSF at
+    the frame's noise); they never set the frame's PSF width, and identification never
+    pairs them.
 
 Centroids (sep)
     Windowed centroids (``sep.winpos``, SExtractor's XWIN/YWIN) with a Gaussian window of
