@@ -251,3 +251,28 @@ def test_clipped_sky_noise_from_its_lowest_levels(mu, sigma):
     assert abs(est - sigma) <= 3 * se + 1e-9, (est, sigma, se)
     assert float(np.std(sky[sky > 0])) < sigma
     assert clipped_sky_sigma(np.rint(rng.normal(40.0, sigma, (200, 300)))) is None
+
+
+def test_photutils_has_the_clipped_sky_and_rounding_floor():
+    """An 8-bit sky clipped at 0 (half the pixels at 0: their rms is far below the sky's
+    noise): both engines state their centroid σ from the same per-pixel noise model
+    (``pixel_variance`` with the clipped sky's σ from its lowest levels and the rounding):
+    the photutils PSF fit's σ agrees with the sep engine's (it was 0.59 × without the
+    floor)."""
+    ratios = []
+    for seed in range(2):
+        rng = np.random.default_rng(100 + seed)
+        shape = (300, 300)
+        x, y, f = random_field(shape, 50, rng, flux_range=(150.0, 3000.0))
+        img = np.clip(np.rint(render(shape, x, y, f, sigma=1.3, sky=0.3, read_noise=2.0,
+                                     gain=1.0, rng=rng)), 0, 255)
+        a = extract(img, fwhm=3.06, quantisation_var=1 / 12)
+        b = extract(img, method="photutils", fwhm=3.06, quantisation_var=1 / 12)
+        assert a.meta["clipped_sky_sigma"] > 1.5 * a.meta["background_rms"]
+        ia, ib = _match(a, x, y), _match(b, x, y)
+        ok = (ia >= 0) & (ib >= 0)
+        clean = ok & ((a["flags"][np.maximum(ia, 0)] & 7) == 0) & (
+            (b["flags"][np.maximum(ib, 0)] & 7) == 0)
+        ratios += list(b["sigma_x"][ib[clean]] / a["sigma_x"][ia[clean]])
+    assert len(ratios) >= 60
+    assert 0.85 < np.median(ratios) < 1.15

@@ -110,6 +110,23 @@ def test_sharp_events_needs_the_frames_psf_and_uses_the_local_sky():
     assert sharp[len(x):].all() and not sharp[:len(x)].any()
 
 
+def test_photutils_engine_flags_the_same_hot_pixels():
+    shape = (200, 200)
+    rng = np.random.default_rng(7)
+    x, y, f = random_field(shape, 30, rng, flux_range=(5000.0, 50000.0))
+    img = render(shape, x, y, f, sigma=1.2, sky=100.0, rng=rng)
+    hx = np.array([17, 150, 88, 40])
+    hy = np.array([181, 33, 120, 60])
+    keep = cKDTree(np.column_stack([x, y])).query(np.column_stack([hx, hy]))[0] > 8
+    hx, hy = hx[keep], hy[keep]
+    img[hy, hx] += 4000.0
+    for method in ("sep", "photutils"):
+        t = extract(img, method=method, gain=1.0)
+        d, _ = cKDTree(np.column_stack([hx, hy])).query(np.column_stack([t["x"], t["y"]]))
+        assert (_sharp(t) == (d < 0.6)).all(), method
+        assert _sharp(t).sum() == len(hx)
+
+
 def test_not_stars_uses_the_flag_and_falls_back_on_fwhm():
     from astropy.table import Table
 

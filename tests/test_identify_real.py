@@ -76,11 +76,9 @@ def test_real_frame_against_cedar_solve(item, real_data):
 
 
 #: frames where photutils' PSF-fit centroids do not meet the must-show either (strict)
-KNOWN_FAILING_PSF = {
-    "openstartracker-more/feb16/2.png":
-        "TAN-SIP rms of our 60 stars 2.52 px > astrometry.net's 2.42 px on its 20: the "
-        "centroids of the 32-px blobs scatter by 1-4.5 px (see KNOWN_FAILING)",
-}
+#: (feb16/2.png met it once the PSF fits' σ had the clipped sky's noise floor, as sep's:
+#: TAN-SIP rms of our 69 stars 2.15 px against astrometry.net's 2.42 px on its 20)
+KNOWN_FAILING_PSF: dict = {}
 
 
 @pytest.mark.parametrize("path", [

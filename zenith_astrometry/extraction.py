@@ -173,6 +173,25 @@ def _noise_correlation(rms_raw, rms_filt, fwhm):
     return max(1.0, float(np.median(rms_filt[::8, ::8])) / pred)
 
 
+def noise_floor(data, mask=None, quantisation_var=None):
+    """(σ_sky, q): the floor of a pixel's variance for the centroid σ of either engine —
+    σ_sky the noise of a sky clipped at the frame's minimum (:func:`clipped_sky_sigma`, 0 if
+    it is not clipped: the rms of clipped values is far too small) and q the rounding
+    variance of integer data (``FrameData.quantisation_var``, 0 if none)."""
+    return (clipped_sky_sigma(data, mask) or 0.0, float(quantisation_var or 0.0))
+
+
+def pixel_variance(rms, corr=1.0, floor=None):
+    """The sky part of a pixel's variance, max((c·rms)², σ_sky², q) (float64; ``floor`` =
+    (σ_sky, q) from :func:`noise_floor`, None for none), to which the star's photon term
+    signal/gain is added where the gain is known: the one noise model of the centroid σ
+    (both engines) and of :func:`sharp_events`."""
+    v = (corr * np.asarray(rms, dtype=np.float64)) ** 2
+    if floor is not None:
+        v = np.maximum(v, max(floor[0] ** 2, floor[1]))
+    return v
+
+
 def _window_sigma_and_moments(sub, rms, x, y, sw, corr=1.0, gain=None, floor=None):
     """Error propagation of the windowed centroid and windowed second moments.
 
@@ -198,11 +217,7 @@ def _window_sigma_and_moments(sub, rms, x, y, sw, corr=1.0, gain=None, floor=Non
         if x1 <= x0 or y1 <= y0:
             continue
         img = sub[y0:y1, x0:x1].astype(np.float64)
-        if floor is None:
-            v = (corr * rms[y0:y1, x0:x1].astype(np.float64)) ** 2
-        else:
-            v = np.maximum((corr * rms[y0:y1, x0:x1].astype(np.float64)) ** 2,
-                           max(floor[0] ** 2, floor[1]))
+        v = pixel_variance(rms[y0:y1, x0:x1], corr, floor)
         if gain:
             v = v + np.maximum(img, 0.0) / gain
         dx = np.arange(x0, x1)[None, :] - x[i]
@@ -426,7 +441,7 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
         ``psf_sigma_ref`` (s_ref, px, or None), ``psf_sigma_median``, ``n_psf_stars``,
         ``k_sigma``, ``n_tested``, ``n_sharp``, ``ring``.
     """
-    from scipy.stats import norm
+    from scipy.special import ndtri  # Φ⁻¹ (scipy.stats is 0.9 s to import)
 
     x = np.asarray(x, float)
     y = np.asarray(y, float)
@@ -467,12 +482,10 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
     sat = np.zeros(n, dtype=bool)
     if saturated is not None:
         sat = saturated[py[:, None] + oy, px[:, None] + ox].any(axis=1)
-    v = (corr * rms[py, px].astype(np.float64)) ** 2
-    if floor is not None:
-        v = np.maximum(v, max(floor[0] ** 2, floor[1]))
+    v = pixel_variance(rms[py, px], corr, floor)
     u = 0.5 * math.pi * v / n_ring
     ph = 1.0 / gain if gain else 0.0
-    k = max(3.0, float(norm.isf(alpha / max(int(ok.sum()), 1))))
+    k = max(3.0, -float(ndtri(alpha / max(int(ok.sum()), 1))))
     single = nsum < k * np.sqrt(8.0 * v + 64.0 * u)
     snr_n = nsum / np.sqrt(8.0 * v + 64.0 * u + ph * np.maximum(nsum, 0.0))
     ref = ok & ~single & ~sat & (peak > 0) & (snr_n > SHARP_REF_SNR)
@@ -597,6 +610,10 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
 
     est = fwhm is None
     fwhm_f = 3.0 if fwhm is None else float(fwhm)
+    # the floor of a pixel's noise in the centroid σ (both engines): a sky clipped at the
+    # frame's minimum (its measured rms is that of the clipped values) and the rounding of
+    # integer data
+    floor = noise_floor(data, mask, quantisation_var)
     if method == "sep":
         # float32 is what sep computes in; one copy, background-subtracted in place (the
         # caller's array is never modified)
@@ -606,14 +623,13 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
         else:
             work = np.array(data, dtype=np.float32, order="C", copy=True)
         table, fwhm_f = _extract_sep(work, threshold, fwhm_f, minarea, mask, saturated, gain,
-                                     background_box, deblend, est, detection,
-                                     quantisation_var)
+                                     background_box, deblend, est, detection, floor)
         del work
     else:
         data = np.ascontiguousarray(data, dtype=np.float64)
         for _attempt in range(2):
             table = _extract_photutils(data, threshold, fwhm_f, minarea, mask, saturated,
-                                       gain, background_box, deblend)
+                                       gain, background_box, deblend, floor)
             if not est:
                 break
             width = _frame_fwhm(table)
@@ -768,18 +784,16 @@ def _sampled_noise_correlation(sub, rms, mask, kernel, tile=64, max_tiles=64):
 
 
 def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend,
-                 estimate_fwhm, detection="auto", quantisation_var=None):
+                 estimate_fwhm, detection="auto", floor=(0.0, 0.0)):
     """sep engine: sep's background and matched filter; windowed centroids (see module).
 
     ``data`` (float32, owned by the caller of this function) becomes the
-    background-subtracted frame in place.
+    background-subtracted frame in place; ``floor`` = (σ_sky, q), :func:`noise_floor`.
     """
     import sep
 
-    # the floor of a pixel's noise in the centroid σ: a sky clipped at the frame's minimum
-    # (its measured rms is that of the clipped values) and the rounding of integer data
-    sky_sigma = clipped_sky_sigma(data, mask)
-    floor = (sky_sigma or 0.0, float(quantisation_var or 0.0))
+    sky_sigma = floor[0] or None
+    quantisation_var = floor[1] or None
     bkg = _background(data, mask, box)
     bkg.subfrom(data)  # in place: data is our own float32 copy
     sub = data
@@ -1200,11 +1214,14 @@ def _cat(obj, new, old):
     return getattr(obj, new) if hasattr(type(obj), new) else getattr(obj, old)
 
 
-def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend):
+def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend,
+                       floor=None):
     """photutils engine: Background2D, segmentation on the matched-filtered frame, then a
     weighted circular-Gaussian PSF fit per star (``photutils.psf.fit_2dgaussian``) whose
     width is fitted once for the frame on its bright stars (``fit_fwhm``); centroid errors
-    from the fit covariance."""
+    from the fit covariance, the per-pixel variance that of the sep engine
+    (:func:`pixel_variance`: the clipped-sky and rounding floor ``floor``, the photon
+    term); single-pixel events flagged by :func:`sharp_events`."""
     from astropy.stats import SigmaClip
     from photutils.background import Background2D, MedianBackground
     from photutils.psf import fit_2dgaussian, fit_fwhm
@@ -1248,14 +1265,20 @@ def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, bo
     n = len(xc)
     good = np.isfinite(xc) & np.isfinite(yc)
     xc, yc = np.where(good, xc, 0.0), np.where(good, yc, 0.0)
-    var = (corr * rms) ** 2 + (np.maximum(sub, 0.0) / gain if gain else 0.0)
+    var = pixel_variance(rms, corr, floor) + (np.maximum(sub, 0.0) / gain if gain else 0.0)
     err = np.sqrt(var)
     seg_snr = np.asarray(cat.segment_flux, float) / np.maximum(
         np.asarray(cat.segment_flux_err, float), 1e-30)
+    # single-pixel events (hot pixels, cosmic-ray hits) never set the frame's PSF width
+    sharp, sharp_info = sharp_events(sub, np.where(good, xc, np.nan),
+                                     np.where(good, yc, np.nan), rms, corr=corr, gain=gain,
+                                     floor=floor, mask=mask, saturated=saturated,
+                                     ring=math.ceil(1.5 * fwhm))
     # the frame's PSF width from its bright, isolated stars
     half = max(2, math.ceil(1.5 * fwhm))
     shape_fit = 2 * half + 1
     inner = (xc > half) & (xc < w - 1 - half) & (yc > half) & (yc < h - 1 - half) & good
+    inner &= ~sharp
     bright = np.flatnonzero(inner & (seg_snr > 20))
     bright = bright[np.argsort(-seg_snr[bright])][:50]
     fwhm_frame = float(fwhm)
@@ -1317,7 +1340,9 @@ def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, bo
     sw = np.full(n, fwhm_frame / FWHM_SIGMA)
     flags = _flags_common(n, xf, yf, sw, data.shape, segm_d.data, saturated, labels, elong,
                           blended)
+    flags[sharp] |= FLAGS["sharp"]
     flags |= cflag
+    t.meta["sharp"] = sharp_info
     tt = Table({"x": xf, "y": yf, "sigma_x": sxa, "sigma_y": sya, "flux": flux, "snr": snr,
                 "fwhm": fwhm_hl, "flags": flags, "a": a, "b": b,
                 "theta": theta, "elongation": elong, "peak": _peaks(sub, xf, yf),
