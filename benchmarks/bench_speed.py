@@ -195,10 +195,14 @@ def bench_watch(frames, args, env, rows):
     fr = doc["watch"]["frames"]
     lat = sorted(r["frame_latency_s"] for r in fr)
     upd = sorted(r["update_latency_s"] for r in fr if r.get("update_latency_s") is not None)
+    arr = sorted(r["arrival_latency_s"] for r in fr if r.get("arrival_latency_s") is not None)
     print(f"\nwatch ({len(frames)} frames, one every {args.cadence:g} s; exit {rc}, peak RSS "
           f"{one:.0f} MiB): per-frame work median {lat[len(lat) // 2]:.2f} s, max "
           f"{lat[-1]:.2f} s; re-fit + outputs median {upd[len(upd) // 2]:.2f} s, max "
           f"{upd[-1]:.2f} s")
+    if arr:
+        print(f"  from the last write of the file (completeness wait --stable 0.2 included): "
+              f"median {arr[len(arr) // 2]:.2f} s, max {arr[-1]:.2f} s")
     n = len(frames)
     ref = os.path.join(args.workdir, f"reduce_{n}.json")
     if os.path.exists(ref):

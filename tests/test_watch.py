@@ -76,6 +76,10 @@ def test_watch_fed_frame_by_frame_equals_reduce(cycle, tmp_path):
     assert [os.path.basename(r["file"]) for r in res.frames] == [os.path.basename(f)
                                                                  for f in frames]
     assert all(r["status"] == "reduced" for r in res.frames)
+    # from the camera's last write: at least the completeness wait (the size unchanged for
+    # stable_s) plus the frame's own work (10 ms for the two clocks, wall and monotonic)
+    for r in res.frames:
+        assert r["arrival_latency_s"] >= r["frame_latency_s"] + 0.15 - 0.01, r
     ref = chain.reduce_cycle(frames, None, opts, write=False)
     a, b = res.result.solution.station(), ref.solution.station()
     assert a["lat_deg"] == pytest.approx(b["lat_deg"], abs=1e-12)
