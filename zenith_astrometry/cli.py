@@ -228,6 +228,27 @@ def main(argv: list[str] | None = None) -> int:
             logging.captureWarnings(False)
 
 
+def process_main(argv: list[str] | None = None):
+    """The process entry of ``python -m zenith_astrometry``: :func:`main`, then the end of
+    the process without the interpreter's teardown of its modules (0.2–0.3 s after a
+    ``reduce``: astropy, scipy, matplotlib freed object by object, for a process that ends
+    anyway). The exit handlers run as at any exit (``atexit``: logging's flush, the
+    temporary files' clean-up, multiprocessing's children) and stdout/stderr are flushed
+    first; a library caller of :func:`main` is untouched."""
+    import atexit
+    import threading
+
+    rc = main(argv)
+    if any(t is not threading.main_thread() and not t.daemon and t.is_alive()
+           for t in threading.enumerate()):   # a thread the exit would wait for: as usual
+        return rc
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(int(rc or 0))
+
+
 #: BLAS / OpenMP thread variables set to 1 for a command's process (:func:`_one_blas_thread`)
 BLAS_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                     "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
