@@ -456,8 +456,8 @@ def pixel_dtype(dtype, n_summed=1):
 def _combine_channels(arr, channel, path):
     """(H, W, C) colour image → (H, W) float (:func:`pixel_dtype`); alpha dropped.
     channel: 'sum', 'mean' or int."""
-    if arr.ndim == 2:
-        return arr.astype(pixel_dtype(arr.dtype))
+    if arr.ndim == 2:   # no copy where the type is already the one (the reader's own array)
+        return arr.astype(pixel_dtype(arr.dtype), copy=False)
     if arr.ndim != 3:
         raise InputError(f"{path}: image has {arr.ndim} dimensions, expected 2 or 3")
     nch = arr.shape[2]
