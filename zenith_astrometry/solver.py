@@ -654,12 +654,30 @@ def _variance_components(jmat, umat, r, st, active, var_s, var_f, estimate_s, es
         estimate_f = "isotropic"
     lo, hi = math.log(lam_scale) - 18.0, math.log(lam_scale) + 10.0
 
+    profiled = {}
+
     def profile(tau, estimate_f=estimate_f):
-        """(loglik, var_s, var_f) maximised over λ at floor² = tau."""
+        """(loglik, var_s, var_f) maximised over λ at floor² = tau (each (tau, model) once:
+        the search's optimum is asked for again after the search)."""
+        key = (float(tau), estimate_f)
+        if key not in profiled:
+            out = _profile(tau, estimate_f)
+            profiled[key] = (out, dict(choice))
+        out, ch = profiled[key]
+        choice.update(ch)
+        return out
+
+    def _profile(tau, estimate_f):
         gls = _GLS(jmat, umat, r, np.sqrt(sig2 + tau), active, st.fidx, st.starts, 1.0, 0.0)
+        seen = {}
 
         def at(lam):
-            return gls.reml_at(lam)
+            # the optimisers' optimum is evaluated again for its var_s: each λ once
+            k = (float(lam), float(lam)) if np.ndim(lam) == 0 else (float(lam[0]),
+                                                                    float(lam[1]))
+            if k not in seen:
+                seen[k] = gls.reml_at(lam)
+            return seen[k]
 
         def brent(make):
             res = minimize_scalar(lambda t: -at(make(math.exp(t)))[0], bounds=(lo, hi),
