@@ -166,6 +166,14 @@ def test_sep_filter_and_measured_detection_agree():
     # white noise: both measure a filtered-noise ratio near 1 (sep's clipped rms is a few
     # per cent low)
     assert 0.98 < a.meta["noise_correlation"] / b.meta["noise_correlation"] < 1.06
+    # the sampled mesh of the filtered frame: the same stars and centroids
+    c = extract(img, gain=2.0, detection="sampled")
+    assert c.meta["detection"] == "sampled"
+    ic = _match(c, x, y)
+    assert (ic >= 0).all()
+    for k, s in (("x", "sigma_x"), ("y", "sigma_y")):
+        assert np.all(np.abs(c[k][ic] - b[k][ib]) < 0.1 * b[s][ib])
+    assert 0.95 < c.meta["noise_correlation"] / b.meta["noise_correlation"] < 1.05
     with pytest.raises(InputError, match="detection"):
         extract(img, detection="fancy")
 
@@ -187,6 +195,23 @@ def test_correlated_noise_sets_the_threshold():
     img = render(shape, x, y, f, sky=0.0, noise=False) + noise + 500.0
     s = extract(img, fwhm=3.0)
     assert (_match(s, x, y) >= 0).mean() == 1.0
+
+
+def test_offset_background_switches_to_sampled_detection():
+    """An integer sky whose mode-based background sits a fraction of the filtered noise off
+    the filtered frame's level (0.1 ≤ offset < 1 σ): ``auto`` thresholds at the sampled
+    mesh's local level; the same stars, and noise peaks as rare as the measured mesh's."""
+    rng = np.random.default_rng(43)
+    shape = (512, 512)
+    x, y, f = random_field(shape, 40, rng, flux_range=(800.0, 20000.0))
+    img = np.round(render(shape, x, y, f, sky=20.0, read_noise=3.0, gain=1.0, rng=rng)
+                   + 500.3)
+    t = extract(img, fwhm=3.0)
+    assert t.meta["detection"] == "sampled"
+    m = extract(img, fwhm=3.0, detection="measured")
+    it, im = _match(t, x, y), _match(m, x, y)
+    assert (it >= 0).mean() >= 0.95 and (im >= 0).mean() >= 0.95
+    assert len(t) <= len(x) + 3 and len(m) <= len(x) + 3
 
 
 def test_quantised_background_switches_to_measured_detection():
@@ -226,3 +251,28 @@ def test_clipped_sky_noise_from_its_lowest_levels(mu, sigma):
     assert abs(est - sigma) <= 3 * se + 1e-9, (est, sigma, se)
     assert float(np.std(sky[sky > 0])) < sigma
     assert clipped_sky_sigma(np.rint(rng.normal(40.0, sigma, (200, 300)))) is None
+
+
+def test_photutils_has_the_clipped_sky_and_rounding_floor():
+    """An 8-bit sky clipped at 0 (half the pixels at 0: their rms is far below the sky's
+    noise): both engines state their centroid σ from the same per-pixel noise model
+    (``pixel_variance`` with the clipped sky's σ from its lowest levels and the rounding):
+    the photutils PSF fit's σ agrees with the sep engine's (it was 0.59 × without the
+    floor)."""
+    ratios = []
+    for seed in range(2):
+        rng = np.random.default_rng(100 + seed)
+        shape = (300, 300)
+        x, y, f = random_field(shape, 50, rng, flux_range=(150.0, 3000.0))
+        img = np.clip(np.rint(render(shape, x, y, f, sigma=1.3, sky=0.3, read_noise=2.0,
+                                     gain=1.0, rng=rng)), 0, 255)
+        a = extract(img, fwhm=3.06, quantisation_var=1 / 12)
+        b = extract(img, method="photutils", fwhm=3.06, quantisation_var=1 / 12)
+        assert a.meta["clipped_sky_sigma"] > 1.5 * a.meta["background_rms"]
+        ia, ib = _match(a, x, y), _match(b, x, y)
+        ok = (ia >= 0) & (ib >= 0)
+        clean = ok & ((a["flags"][np.maximum(ia, 0)] & 7) == 0) & (
+            (b["flags"][np.maximum(ib, 0)] & 7) == 0)
+        ratios += list(b["sigma_x"][ib[clean]] / a["sigma_x"][ia[clean]])
+    assert len(ratios) >= 60
+    assert 0.85 < np.median(ratios) < 1.15

@@ -15,13 +15,25 @@ Detection threshold
     (the 3σ-clipped rms of the filtered, background-normalised frame on sampled tiles), so
     correlated noise of debayered or compressed images is included. Where the filtered
     background is off zero (a skewed or quantised frame whose mode-based background is not
-    its mean), ``detection="auto"`` switches to the measured detection: the whole frame is
-    filtered and gets its own background mesh (``detection="measured"``, ≈ 3× the cost; the
-    same centroid accuracy on clean frames, ``benchmarks/bench_extraction.py --detection
-    both``). Nothing is tuned to a particular camera: a frame's own noise sets the
-    threshold, and the PSF width is estimated from the frame when not given (on a central
-    band of rows of a large frame, then one detection with the estimated width). Pixels are
-    float32 (what sep computes in); the caller's array is never modified.
+    its mean: ≥ 0.1 σ of the filtered noise), ``detection="auto"`` thresholds each pixel at
+    the filtered frame's own local level and noise instead, from sep's background mesh of a
+    grid of filtered values every 6 px (``detection="sampled"``, ≈ +15 % of the engine's
+    cost on a 4096² frame); where that offset exceeds 1 σ (8-bit skies clipped at their
+    dark level) the whole frame is filtered and gets its own mesh (``detection="measured"``,
+    ≈ 1.5× the engine's cost). ``benchmarks/bench_extraction_detection.py`` (completeness
+    and false detections against the simulator's truth) puts the three on one curve, the
+    sampled mesh at its best point (docs/benchmarks.md); ``bench_extraction.py --detection
+    both``: the same centroid accuracy (within 1.03× the Cramér–Rao bound) for all three.
+    Nothing is tuned to a particular camera: a frame's own noise sets the threshold, and
+    the PSF width is estimated from the frame when not given (on a central band of rows of
+    a large frame, then one detection with the estimated width). Pixels are float32 (what
+    sep computes in); the caller's array is never modified.
+
+Single-pixel events
+    Hot pixels and cosmic-ray hits are flagged ``sharp`` (:func:`sharp_events`: the 8
+    neighbours' excess consistent with zero and inconsistent with the frame's own PSF at
+    the frame's noise); they never set the frame's PSF width, and identification never
+    pairs them.
 
 Centroids (sep)
     Windowed centroids (``sep.winpos``, SExtractor's XWIN/YWIN) with a Gaussian window of
@@ -161,6 +173,25 @@ def _noise_correlation(rms_raw, rms_filt, fwhm):
     return max(1.0, float(np.median(rms_filt[::8, ::8])) / pred)
 
 
+def noise_floor(data, mask=None, quantisation_var=None):
+    """(σ_sky, q): the floor of a pixel's variance for the centroid σ of either engine —
+    σ_sky the noise of a sky clipped at the frame's minimum (:func:`clipped_sky_sigma`, 0 if
+    it is not clipped: the rms of clipped values is far too small) and q the rounding
+    variance of integer data (``FrameData.quantisation_var``, 0 if none)."""
+    return (clipped_sky_sigma(data, mask) or 0.0, float(quantisation_var or 0.0))
+
+
+def pixel_variance(rms, corr=1.0, floor=None):
+    """The sky part of a pixel's variance, max((c·rms)², σ_sky², q) (float64; ``floor`` =
+    (σ_sky, q) from :func:`noise_floor`, None for none), to which the star's photon term
+    signal/gain is added where the gain is known: the one noise model of the centroid σ
+    (both engines) and of :func:`sharp_events`."""
+    v = (corr * np.asarray(rms, dtype=np.float64)) ** 2
+    if floor is not None:
+        v = np.maximum(v, max(floor[0] ** 2, floor[1]))
+    return v
+
+
 def _window_sigma_and_moments(sub, rms, x, y, sw, corr=1.0, gain=None, floor=None):
     """Error propagation of the windowed centroid and windowed second moments.
 
@@ -186,11 +217,7 @@ def _window_sigma_and_moments(sub, rms, x, y, sw, corr=1.0, gain=None, floor=Non
         if x1 <= x0 or y1 <= y0:
             continue
         img = sub[y0:y1, x0:x1].astype(np.float64)
-        if floor is None:
-            v = (corr * rms[y0:y1, x0:x1].astype(np.float64)) ** 2
-        else:
-            v = np.maximum((corr * rms[y0:y1, x0:x1].astype(np.float64)) ** 2,
-                           max(floor[0] ** 2, floor[1]))
+        v = pixel_variance(rms[y0:y1, x0:x1], corr, floor)
         if gain:
             v = v + np.maximum(img, 0.0) / gain
         dx = np.arange(x0, x1)[None, :] - x[i]
@@ -414,7 +441,7 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
         ``psf_sigma_ref`` (s_ref, px, or None), ``psf_sigma_median``, ``n_psf_stars``,
         ``k_sigma``, ``n_tested``, ``n_sharp``, ``ring``.
     """
-    from scipy.stats import norm
+    from scipy.special import ndtri  # Φ⁻¹ (scipy.stats is 0.9 s to import)
 
     x = np.asarray(x, float)
     y = np.asarray(y, float)
@@ -455,12 +482,10 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
     sat = np.zeros(n, dtype=bool)
     if saturated is not None:
         sat = saturated[py[:, None] + oy, px[:, None] + ox].any(axis=1)
-    v = (corr * rms[py, px].astype(np.float64)) ** 2
-    if floor is not None:
-        v = np.maximum(v, max(floor[0] ** 2, floor[1]))
+    v = pixel_variance(rms[py, px], corr, floor)
     u = 0.5 * math.pi * v / n_ring
     ph = 1.0 / gain if gain else 0.0
-    k = max(3.0, float(norm.isf(alpha / max(int(ok.sum()), 1))))
+    k = max(3.0, -float(ndtri(alpha / max(int(ok.sum()), 1))))
     single = nsum < k * np.sqrt(8.0 * v + 64.0 * u)
     snr_n = nsum / np.sqrt(8.0 * v + 64.0 * u + ph * np.maximum(nsum, 0.0))
     ref = ok & ~single & ~sat & (peak > 0) & (snr_n > SHARP_REF_SNR)
@@ -585,6 +610,10 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
 
     est = fwhm is None
     fwhm_f = 3.0 if fwhm is None else float(fwhm)
+    # the floor of a pixel's noise in the centroid σ (both engines): a sky clipped at the
+    # frame's minimum (its measured rms is that of the clipped values) and the rounding of
+    # integer data
+    floor = noise_floor(data, mask, quantisation_var)
     if method == "sep":
         # float32 is what sep computes in; one copy, background-subtracted in place (the
         # caller's array is never modified)
@@ -594,14 +623,13 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
         else:
             work = np.array(data, dtype=np.float32, order="C", copy=True)
         table, fwhm_f = _extract_sep(work, threshold, fwhm_f, minarea, mask, saturated, gain,
-                                     background_box, deblend, est, detection,
-                                     quantisation_var)
+                                     background_box, deblend, est, detection, floor)
         del work
     else:
         data = np.ascontiguousarray(data, dtype=np.float64)
         for _attempt in range(2):
             table = _extract_photutils(data, threshold, fwhm_f, minarea, mask, saturated,
-                                       gain, background_box, deblend)
+                                       gain, background_box, deblend, floor)
             if not est:
                 break
             width = _frame_fwhm(table)
@@ -756,18 +784,16 @@ def _sampled_noise_correlation(sub, rms, mask, kernel, tile=64, max_tiles=64):
 
 
 def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend,
-                 estimate_fwhm, detection="auto", quantisation_var=None):
+                 estimate_fwhm, detection="auto", floor=(0.0, 0.0)):
     """sep engine: sep's background and matched filter; windowed centroids (see module).
 
     ``data`` (float32, owned by the caller of this function) becomes the
-    background-subtracted frame in place.
+    background-subtracted frame in place; ``floor`` = (σ_sky, q), :func:`noise_floor`.
     """
     import sep
 
-    # the floor of a pixel's noise in the centroid σ: a sky clipped at the frame's minimum
-    # (its measured rms is that of the clipped values) and the rounding of integer data
-    sky_sigma = clipped_sky_sigma(data, mask)
-    floor = (sky_sigma or 0.0, float(quantisation_var or 0.0))
+    sky_sigma = floor[0] or None
+    quantisation_var = floor[1] or None
     bkg = _background(data, mask, box)
     bkg.subfrom(data)  # in place: data is our own float32 copy
     sub = data
@@ -802,8 +828,14 @@ PILOT_PIXELS = 4_000_000
 #: offset of the filtered background (σ of the filtered noise) above which
 #: ``detection="auto"`` measures the filtered frame's background everywhere
 MAX_OFFSET = 0.1
+#: offset of the filtered background (σ of the filtered noise) from which
+#: ``detection="auto"`` filters the whole frame (``"measured"``) instead of sampling it: a
+#: sky whose mode-based background is off the filtered frame's by more than the filtered
+#: noise itself is far from Gaussian (8-bit skies clipped at their dark level, quantised
+#: low counts), where a mesh of ≈ 110 samples per cell no longer pins its level
+MAX_SAMPLED_OFFSET = 1.0
 #: detection modes of the sep engine (``extract(detection=...)``)
-DETECTIONS = ("auto", "sep", "measured")
+DETECTIONS = ("auto", "sep", "sampled", "measured")
 
 
 def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, detection):
@@ -812,18 +844,27 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
     ``"sep"``: sep's own matched filter (``filter_kernel``, a Gaussian of the FWHM) on the
     background-subtracted frame, the threshold scaled by the noise-correlation ratio and
     placed above the filtered background level measured on sampled tiles
-    (:func:`_sampled_noise_correlation`). ``"measured"``: the frame is filtered in full,
+    (:func:`_sampled_noise_correlation`). ``"sampled"``: sep's matched filter too, the
+    threshold per pixel at the filtered frame's own local background level and noise per
+    mesh cell, measured on a grid of filtered values (:func:`_sampled_mesh`; ≈ +15 % of
+    the sep engine's cost on a 4096² frame). ``"measured"``: the frame is filtered in full,
     the filtered frame gets its own background mesh (level and rms per mesh) and sep
-    detects on it unfiltered — the filtered noise measured everywhere, at ≈ 3× the cost.
-    ``"auto"``: ``"sep"`` (the filtered background's offset applied to the threshold)
-    unless that offset exceeds :data:`MAX_OFFSET` σ of the filtered noise — a background
-    estimate that is not the mean: skewed, quantised, low-count frames, whose background the
-    sampled tiles do not follow well enough —, then ``"measured"``, whose local mesh does.
+    detects on it unfiltered — the filtered noise measured at every pixel, at ≈ 1.7× the
+    sep engine's cost. ``"auto"``: ``"sep"`` (the filtered background's offset applied to
+    the threshold) unless that offset exceeds :data:`MAX_OFFSET` σ of the filtered noise —
+    a background estimate that is not the mean: skewed, quantised, low-count frames, whose
+    offset varies over the frame —, then ``"sampled"``, whose per-cell levels follow it,
+    and ``"measured"`` where the offset exceeds :data:`MAX_SAMPLED_OFFSET` σ.
+    ``benchmarks/bench_extraction_detection.py``: the three on one completeness /
+    false-detection curve (``"measured"`` ≈ ``"sep"`` 0.1 σ lower).
     """
     if detection not in DETECTIONS:
         raise InputError(f"detection must be one of {', '.join(DETECTIONS)}, not "
                          f"{detection!r}")
     kernel = _gaussian_kernel(fwhm)
+    if detection == "sampled":
+        return _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend,
+                               want_seg, box)
     corr, offset, spread = _sampled_noise_correlation(sub, rms, mask, kernel)
     rel = offset / (corr * _kernel_norm(kernel))  # in σ of the filtered noise
     if abs(rel) < 0.1:
@@ -833,10 +874,132 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
                                deblend, want_seg)
         return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
                               filtered_offset_spread=spread, detection="sep")
+    if detection == "auto" and abs(rel) < MAX_SAMPLED_OFFSET:
+        return _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend,
+                               want_seg, box)
     obj, seg, corr = _measured_detect(sub, rms, mask, fwhm, threshold, minarea, deblend,
                                       want_seg, box)
     return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
                           filtered_offset_spread=spread, detection="measured")
+
+
+#: spacing (px) of the filtered values sampled by the ``"sampled"`` detection
+#: (:func:`_sampled_mesh`): beyond the correlation length of the filtered noise for
+#: FWHM ≲ 4 px (its correlation at 6 px: exp(−36/(4σ²)) = 0.4 % for σ = 1.3 px), so the
+#: ≈ 110 samples of a 64² cell are nearly independent (the cell level to ≈ 0.1 σ)
+MESH_STEP = 6
+
+
+def _sampled_mesh(sub, rms, mask, fwhm, box):
+    """The matched-filtered frame's background level and noise, measured as the
+    ``"measured"`` detection does (sep's background mesh of the filtered frame, in units of
+    the background rms) but on a grid of filtered values every :data:`MESH_STEP` px.
+
+    The filter (the separable Gaussian of the FWHM, ±3σ) is applied on the sampled grid
+    only (along x at the sampled columns of every row, then along y at the sampled rows:
+    ≈ 1/6 and 1/36 of a full filter's work); ``sep.Background`` of the grid with a mesh of
+    ≈ ``box`` px (its mode estimator, 3σ clipping, 3 × 3 median filter). Returns
+    (offset, sigma, yc, xc): per mesh cell the level of the filtered background (≠ 0 where
+    sep's mode-based background of the raw frame is not the filtered frame's: a skewed,
+    quantised or low-count sky) and the filtered noise (its ratio to the white-noise value
+    sqrt(Σk²) is the local noise-correlation factor), both in units of the background rms,
+    and the pixel rows / columns of the cell centres.
+    """
+    import sep
+
+    h, w = sub.shape
+    sig = max(fwhm / FWHM_SIGMA, 0.5)
+    r = math.ceil(3.0 * sig)
+    g = np.exp(-0.5 * (np.arange(-r, r + 1) / sig) ** 2)
+    g = (g / g.sum()).astype(np.float32)
+    st = MESH_STEP
+    nxs = max(1, (w - 2 * r - 1) // st + 1)
+    nys = max(1, (h - 2 * r - 1) // st + 1)
+    fx = np.zeros((h, nxs), dtype=np.float32)
+    tmp = np.empty_like(fx)
+    for k in range(2 * r + 1):
+        np.multiply(sub[:, k:k + st * (nxs - 1) + 1:st], g[k], out=tmp)
+        fx += tmp
+    del tmp
+    z = np.zeros((nys, nxs), dtype=np.float32)
+    for k in range(2 * r + 1):
+        z += g[k] * fx[k:k + st * (nys - 1) + 1:st]
+    del fx
+    ys = r + st * np.arange(nys)
+    xs = r + st * np.arange(nxs)
+    z /= rms[np.ix_(ys, xs)]
+    bad = ~np.isfinite(z)
+    if mask is not None:
+        near = ndimage.binary_dilation(mask, np.ones((2 * r + 1, 2 * r + 1), bool))
+        bad |= near[np.ix_(ys, xs)]
+    z[bad] = 0.0
+    bw = max(4, round(box / st))
+    bw = min(bw, max(2, min(nys, nxs) // 2))
+    b = sep.Background(np.ascontiguousarray(z), mask=bad if bad.any() else None,
+                       bw=bw, bh=bw, fw=3, fh=3)
+    iy = np.minimum(np.arange(bw // 2, nys, bw), nys - 1)
+    ix = np.minimum(np.arange(bw // 2, nxs, bw), nxs - 1)
+    off = b.back()[np.ix_(iy, ix)].astype(np.float64)
+    sg = b.rms()[np.ix_(iy, ix)].astype(np.float64)
+    good = sg > 0
+    if not good.any():
+        raise InputError("the frame has no measurable noise (constant or empty image)")
+    sg = np.where(good, sg, np.median(sg[good]))
+    return off, sg, ys[iy].astype(float), xs[ix].astype(float)
+
+
+def _cells_to_pixels(cells, shape, yc, xc):
+    """A map given at cell centres (rows ``yc``, columns ``xc``, px) as a full-resolution
+    float32 map, bilinear between the centres (constant beyond the outer ones):
+    Wy · cells · Wxᵀ with the interpolation weights as (size × n) matrices."""
+    h, w = shape
+
+    def weights(centre, size):
+        n = len(centre)
+        pos = np.interp(np.arange(size), centre, np.arange(n))
+        i0 = np.minimum(np.floor(pos).astype(int), max(n - 2, 0))
+        t = pos - i0
+        m = np.zeros((size, n), np.float32)
+        m[np.arange(size), i0] += 1.0 - t
+        m[np.arange(size), np.minimum(i0 + 1, n - 1)] += t
+        return m
+
+    wy, wx = weights(yc, h), weights(xc, w)
+    try:  # one BLAS thread: a 2-core machine's other core is not ours
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl comes with scipy's stack
+        return np.ascontiguousarray((wy @ cells.astype(np.float32)) @ wx.T)
+    with threadpool_limits(1, user_api="blas"):
+        return np.ascontiguousarray((wy @ cells.astype(np.float32)) @ wx.T)
+
+
+def _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend, want_seg,
+                    box):
+    """``detection="sampled"``: sep's matched filter (``filter_kernel``) on the
+    background-subtracted frame, thresholded per pixel at the filtered frame's own local
+    background level plus ``threshold`` × its local noise, both from :func:`_sampled_mesh`
+    (bilinear between cell centres)."""
+    import sep
+
+    h, w = sub.shape
+    box = int(min(box, max(16, min(h, w) // 4)))
+    off, sg, yc, xc = _sampled_mesh(sub, rms, mask, fwhm, box)
+    white = _kernel_norm(kernel)
+    corr = max(1.0, float(np.median(sg)) / white)
+    err = _cells_to_pixels(off + threshold * sg, sub.shape, yc, xc)
+    err *= rms
+    try:
+        res = sep.extract(sub, 1.0, err=err, mask=mask, minarea=minarea, filter_kernel=kernel,
+                          filter_type="conv", deblend_cont=0.005 if deblend else 1.0,
+                          segmentation_map=want_seg, clean=True)
+    except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
+        raise InputError(f"source extraction failed: {exc}") from None
+    del err
+    obj, seg = res if want_seg else (res, None)
+    level = float(np.median(off))
+    spread = 1.4826 * float(np.median(np.abs(off - level))) / float(np.median(sg))
+    return obj, seg, dict(noise_correlation=corr, filtered_offset=level,
+                          filtered_offset_spread=spread, detection="sampled")
 
 
 def _sep_detect(sub, rms, mask, kernel, threshold, corr, offset, minarea, deblend,
@@ -926,7 +1089,7 @@ def _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea, deble
                                  saturated is not None and bool(np.any(saturated)), box,
                                  detection)
     t = _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain,
-                     det_meta["noise_correlation"], floor)
+                     det_meta["noise_correlation"], floor, light=not whole)
     del seg
     t.meta.update(det_meta)
     width = _frame_fwhm(t)
@@ -948,8 +1111,12 @@ def _frame_fwhm(table):
     return width if np.isfinite(width) else None
 
 
-def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=None):
-    """Windowed centroids, their uncertainties, shapes, photometry and flags per object."""
+def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=None,
+                 light=False):
+    """Windowed centroids, their uncertainties, shapes, photometry and flags per object.
+
+    ``light``: only what the FWHM pilot reads (isophotal positions, ``fwhm`` = 2·r50,
+    ``snr`` of the first aperture, the flags saturated/edge/blended/sharp)."""
     import sep
 
     t = _empty_table()
@@ -981,6 +1148,15 @@ def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=No
     # (a neighbour inside rmax must not inflate a window and drag the centroid)
     r50 = np.where(bright, np.clip(r50, 0.7 * ref, 1.5 * ref), ref)
     spsf = np.clip(2.0 * r50 / FWHM_SIGMA, 2.0 / FWHM_SIGMA * 0.5, 20.0)
+    if light:
+        blended = (obj["flag"] & sep.OBJ_MERGED) != 0
+        flags = _flags_common(len(obj), x0, y0, spsf, shape, seg, saturated,
+                              np.arange(1, len(obj) + 1), np.ones(len(obj)), blended)
+        flags[(obj["flag"] & sep.OBJ_TRUNC) != 0] |= FLAGS["edge"]
+        flags[sharp] |= FLAGS["sharp"]
+        t = Table({"x": x0, "y": y0, "fwhm": 2.0 * r50, "snr": snr0, "flags": flags})
+        t.meta["sharp"] = sharp_info
+        return t
     # minimum-variance Gaussian window for each star's flux and the local noise
     v0 = (corr * rms0) ** 2
     sw = spsf * optimal_window_factor(np.maximum(f0, 0.0), v0, spsf, gain)
@@ -1038,11 +1214,14 @@ def _cat(obj, new, old):
     return getattr(obj, new) if hasattr(type(obj), new) else getattr(obj, old)
 
 
-def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend):
+def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend,
+                       floor=None):
     """photutils engine: Background2D, segmentation on the matched-filtered frame, then a
     weighted circular-Gaussian PSF fit per star (``photutils.psf.fit_2dgaussian``) whose
     width is fitted once for the frame on its bright stars (``fit_fwhm``); centroid errors
-    from the fit covariance."""
+    from the fit covariance, the per-pixel variance that of the sep engine
+    (:func:`pixel_variance`: the clipped-sky and rounding floor ``floor``, the photon
+    term); single-pixel events flagged by :func:`sharp_events`."""
     from astropy.stats import SigmaClip
     from photutils.background import Background2D, MedianBackground
     from photutils.psf import fit_2dgaussian, fit_fwhm
@@ -1086,14 +1265,20 @@ def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, bo
     n = len(xc)
     good = np.isfinite(xc) & np.isfinite(yc)
     xc, yc = np.where(good, xc, 0.0), np.where(good, yc, 0.0)
-    var = (corr * rms) ** 2 + (np.maximum(sub, 0.0) / gain if gain else 0.0)
+    var = pixel_variance(rms, corr, floor) + (np.maximum(sub, 0.0) / gain if gain else 0.0)
     err = np.sqrt(var)
     seg_snr = np.asarray(cat.segment_flux, float) / np.maximum(
         np.asarray(cat.segment_flux_err, float), 1e-30)
+    # single-pixel events (hot pixels, cosmic-ray hits) never set the frame's PSF width
+    sharp, sharp_info = sharp_events(sub, np.where(good, xc, np.nan),
+                                     np.where(good, yc, np.nan), rms, corr=corr, gain=gain,
+                                     floor=floor, mask=mask, saturated=saturated,
+                                     ring=math.ceil(1.5 * fwhm))
     # the frame's PSF width from its bright, isolated stars
     half = max(2, math.ceil(1.5 * fwhm))
     shape_fit = 2 * half + 1
     inner = (xc > half) & (xc < w - 1 - half) & (yc > half) & (yc < h - 1 - half) & good
+    inner &= ~sharp
     bright = np.flatnonzero(inner & (seg_snr > 20))
     bright = bright[np.argsort(-seg_snr[bright])][:50]
     fwhm_frame = float(fwhm)
@@ -1155,7 +1340,9 @@ def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, bo
     sw = np.full(n, fwhm_frame / FWHM_SIGMA)
     flags = _flags_common(n, xf, yf, sw, data.shape, segm_d.data, saturated, labels, elong,
                           blended)
+    flags[sharp] |= FLAGS["sharp"]
     flags |= cflag
+    t.meta["sharp"] = sharp_info
     tt = Table({"x": xf, "y": yf, "sigma_x": sxa, "sigma_y": sya, "flux": flux, "snr": snr,
                 "fwhm": fwhm_hl, "flags": flags, "a": a, "b": b,
                 "theta": theta, "elongation": elong, "peak": _peaks(sub, xf, yf),
