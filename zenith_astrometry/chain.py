@@ -898,7 +898,8 @@ def worker_init() -> None:
 #: (or that every worker would import on its first frame): :func:`preload` imports them once
 #: before the frame workers are forked, which then share them (copy-on-write) instead of
 #: importing them once each (≈ 0.6 s a worker on the benchmark machine, docs/benchmarks.md)
-PRELOAD_MODULES = ("astropy.wcs", "scipy.optimize", "scipy.spatial", "sep",
+PRELOAD_MODULES = ("astropy.wcs", "astropy_healpix", "scipy.optimize", "scipy.spatial", "sep",
+                   "threadpoolctl",
                    "zenith_astrometry.extraction", "zenith_astrometry.catalog",
                    "zenith_astrometry.identify", "zenith_astrometry.predict",
                    "zenith_astrometry.solver", "zenith_astrometry.wcsfit")

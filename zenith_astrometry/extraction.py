@@ -426,7 +426,7 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
         ``psf_sigma_ref`` (s_ref, px, or None), ``psf_sigma_median``, ``n_psf_stars``,
         ``k_sigma``, ``n_tested``, ``n_sharp``, ``ring``.
     """
-    from scipy.stats import norm
+    from scipy.special import ndtri  # norm.isf(q) = −Φ⁻¹(q): scipy.stats is 0.9 s to import
 
     x = np.asarray(x, float)
     y = np.asarray(y, float)
@@ -472,7 +472,7 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
         v = np.maximum(v, max(floor[0] ** 2, floor[1]))
     u = 0.5 * math.pi * v / n_ring
     ph = 1.0 / gain if gain else 0.0
-    k = max(3.0, float(norm.isf(alpha / max(int(ok.sum()), 1))))
+    k = max(3.0, float(-ndtri(alpha / max(int(ok.sum()), 1))))
     single = nsum < k * np.sqrt(8.0 * v + 64.0 * u)
     snr_n = nsum / np.sqrt(8.0 * v + 64.0 * u + ph * np.maximum(nsum, 0.0))
     ref = ok & ~single & ~sat & (peak > 0) & (snr_n > SHARP_REF_SNR)
