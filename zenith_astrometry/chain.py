@@ -219,6 +219,10 @@ class ChainOptions:
         kw = {"instrument": raw, "solver": solver, **red}
         if config is not None and not isinstance(config, dict):
             kw["config_path"] = os.fspath(config)
+            from zenith_astrometry.frames import resolve_calibration_paths
+
+            # the [image] dark and bad-pixel mask are relative to the instrument file
+            resolve_calibration_paths(raw, config)
             if isinstance(red.get("priors"), str) and not os.path.isabs(red["priors"]):
                 # the instrument file's prior file is relative to the instrument file
                 kw["priors"] = os.path.join(os.path.dirname(os.path.abspath(config)),

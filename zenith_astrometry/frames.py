@@ -365,11 +365,19 @@ def load_instrument(path) -> dict:
     except InputError as exc:
         raise InputError(f"instrument file {path}: {exc}") from None
     if not isinstance(path, dict):
-        # calibration files named in [image] are relative to the instrument file
-        img = cfg.get("image", {})
-        for key in ("bad_pixel_mask", "dark"):
-            if key in img and not os.path.isabs(str(img[key])):
-                img[key] = os.path.join(os.path.dirname(os.path.abspath(path)), str(img[key]))
+        resolve_calibration_paths(cfg, path)
+    return cfg
+
+
+def resolve_calibration_paths(cfg, config_path):
+    """The calibration files named in ``cfg``'s [image] table (``bad_pixel_mask``, ``dark``)
+    made absolute: relative names are relative to the instrument file ``config_path``
+    (whatever the working directory of the door that reads it). Modifies ``cfg``."""
+    img = cfg.get("image", {})
+    base = os.path.dirname(os.path.abspath(os.fspath(config_path)))
+    for key in ("bad_pixel_mask", "dark"):
+        if key in img and not os.path.isabs(str(img[key])):
+            img[key] = os.path.join(base, str(img[key]))
     return cfg
 
 
