@@ -219,6 +219,10 @@ class ChainOptions:
         kw = {"instrument": raw, "solver": solver, **red}
         if config is not None and not isinstance(config, dict):
             kw["config_path"] = os.fspath(config)
+            from zenith_astrometry.frames import resolve_calibration_paths
+
+            # the [image] dark and bad-pixel mask are relative to the instrument file
+            resolve_calibration_paths(raw, config)
             if isinstance(red.get("priors"), str) and not os.path.isabs(red["priors"]):
                 # the instrument file's prior file is relative to the instrument file
                 kw["priors"] = os.path.join(os.path.dirname(os.path.abspath(config)),
@@ -898,7 +902,8 @@ def worker_init() -> None:
 #: (or that every worker would import on its first frame): :func:`preload` imports them once
 #: before the frame workers are forked, which then share them (copy-on-write) instead of
 #: importing them once each (≈ 0.6 s a worker on the benchmark machine, docs/benchmarks.md)
-PRELOAD_MODULES = ("astropy.wcs", "scipy.optimize", "scipy.spatial", "sep",
+PRELOAD_MODULES = ("astropy.wcs", "astropy_healpix", "scipy.optimize", "scipy.spatial", "sep",
+                   "threadpoolctl",
                    "zenith_astrometry.extraction", "zenith_astrometry.catalog",
                    "zenith_astrometry.identify", "zenith_astrometry.predict",
                    "zenith_astrometry.solver", "zenith_astrometry.wcsfit")
