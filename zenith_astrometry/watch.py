@@ -405,19 +405,17 @@ def warm_up(options=None) -> None:
     the catalogue store — so that a frame's latency is its own work alone."""
     import importlib
 
-    from zenith_astrometry import apparent, chain
+    from zenith_astrometry import chain
 
     opts = chain.as_options(options)
-    for name in ("sep", "scipy.optimize", "zenith_astrometry.extraction",
-                 "zenith_astrometry.identify", "zenith_astrometry.predict",
-                 "zenith_astrometry.solver", "zenith_astrometry.tanfit",
-                 "zenith_astrometry.annotate", "zenith_astrometry.plots"):
+    chain.preload(opts)   # the frame work's modules, Earth-orientation table, store index
+    for name in ("zenith_astrometry.tanfit", "zenith_astrometry.annotate",
+                 "zenith_astrometry.plots"):   # the cycle re-fit's outputs
         importlib.import_module(name)
     if opts.plots:
         from zenith_astrometry.plots import _plt
 
         _plt()
-    apparent.iers_version()
     _warm_extraction(opts)
     if opts.catalog is None:
         from zenith_astrometry import catalog
