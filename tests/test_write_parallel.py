@@ -111,6 +111,52 @@ def test_chain_workers_run_one_blas_thread(tmp_path, monkeypatch):
         assert blas_threads() == 2
 
 
+def _advice_job(job):
+    """A frame job that reports its process's huge-page advice (module level: picklable)."""
+    set_advice = chain._huge_page_advice_setter()
+    state = set_advice(True)        # returns the state before
+    set_advice(state)
+    return job[0], state, None
+
+
+def test_chain_workers_give_no_huge_page_advice(tmp_path, monkeypatch):
+    """The chain's workers turn numpy's huge-page advice off (a caller's process keeps its
+    own), unless NUMPY_MADVISE_HUGEPAGE says otherwise; a command's process sets that
+    variable before numpy loads."""
+    set_advice = chain._huge_page_advice_setter()
+    if set_advice is None:
+        pytest.skip("this numpy has no huge-page advice switch")
+    monkeypatch.setattr(chain, "_reduce_job", _advice_job)
+    paths = []
+    for k in range(2):
+        paths.append(str(tmp_path / f"f{k}.fits"))
+        fits.PrimaryHDU(np.full((8, 8), k, np.int16)).writeto(paths[-1])
+    before = set_advice(True)
+    try:
+        monkeypatch.delenv("NUMPY_MADVISE_HUGEPAGE", raising=False)
+        good, skipped = chain.reduce_frames(paths, chain.ChainOptions(workers=2))
+        assert not skipped and good == [False, False]
+        assert set_advice(True) is True             # the caller's own setting is kept
+        monkeypatch.setenv("NUMPY_MADVISE_HUGEPAGE", "1")   # the environment wins
+        good, _ = chain.reduce_frames(paths, chain.ChainOptions(workers=2))
+        assert good == [True, True]
+    finally:
+        set_advice(before)
+    code = ("import os, sys\nfrom zenith_astrometry import cli\ncli._no_huge_page_advice()\n"
+            "from zenith_astrometry import chain\ns = chain._huge_page_advice_setter()\n"
+            "print(os.environ['NUMPY_MADVISE_HUGEPAGE'], s(True))\n")
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=env).stdout.split()
+    assert out == ["0", "False"]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={**env, "NUMPY_MADVISE_HUGEPAGE": "1"}).stdout.split()
+    assert out == ["1", "True"]
+
+
 def test_screening_fits_come_from_the_frame_work(solved, monkeypatch):
     """Each frame's screening fit is done with its per-frame work (in the workers) from the
     cycle's own nominal model; the cycle takes it instead of fitting again, and the fix is

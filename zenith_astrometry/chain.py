@@ -890,12 +890,34 @@ def worker_init() -> None:
     parallelism — one per core —, BLAS threads on top oversubscribe the cores (a small
     ``lstsq`` 40× slower on a busy machine). Commands pin their own process before numpy
     loads (environment variables, ``cli``); a library caller (the stage API, the BANZAI
-    stage, a notebook) keeps its own thread pools: only the workers are pinned."""
+    stage, a notebook) keeps its own thread pools: only the workers are pinned.
+
+    numpy's transparent-huge-page advice is turned off in the worker too (unless
+    ``NUMPY_MADVISE_HUGEPAGE`` is set): each frame allocates fresh 64 MiB arrays, and with
+    the kernel compacting memory on a fault in an advised region their first touch costs
+    up to seconds of system time (``cli._no_huge_page_advice``, docs/benchmarks.md)."""
+    if "NUMPY_MADVISE_HUGEPAGE" not in os.environ:
+        set_advice = _huge_page_advice_setter()
+        if set_advice is not None:
+            set_advice(False)
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # pragma: no cover - a dependency; without it nothing is pinned
         return
     threadpool_limits(limits=1)
+
+
+def _huge_page_advice_setter():
+    """numpy's switch of its huge-page advice for new arrays (``_set_madvise_hugepage``:
+    returns the previous state), or None where this numpy has none."""
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # pragma: no cover - numpy < 2
+        try:
+            from numpy.core.multiarray import _set_madvise_hugepage
+        except ImportError:
+            return None
+    return _set_madvise_hugepage
 
 
 #: the modules a frame's work imports that the parent's cycle solve and writing import too

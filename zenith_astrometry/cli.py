@@ -208,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     _one_blas_thread()
+    _no_huge_page_advice()
     _Parser.json_requested = "--json" in argv
     parser = build_parser(_command_in(argv))
     args = parser.parse_args(argv)
@@ -267,6 +268,22 @@ def _one_blas_thread() -> None:
         return
     for name in BLAS_THREAD_VARS:
         os.environ.setdefault(name, "1")
+
+
+def _no_huge_page_advice() -> None:
+    """numpy's advice to the kernel to back large arrays by transparent huge pages off
+    (``NUMPY_MADVISE_HUGEPAGE=0``) unless the environment says otherwise.
+
+    With the kernel's ``defrag`` set to ``madvise`` (a common default), a fault in an
+    advised region compacts memory on the spot: the first touch of a frame's 64 MiB arrays
+    then takes from 0.04 s to more than 2 s, in system time (docs/benchmarks.md: an 8-frame
+    ``reduce`` 9.0–10.2 s with the advice, 7.7 s without; system time 3.9–5.7 → 1.7 s).
+    Only in a fresh process (numpy reads the variable when it loads); worker processes
+    inherit it, and :func:`zenith_astrometry.chain.worker_init` turns the advice off in the
+    chain's workers of a library caller."""
+    if "numpy" in sys.modules:
+        return
+    os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
 
 
 def _one_line_warning(message, category, filename, lineno, line=None) -> str:
