@@ -218,3 +218,19 @@ def test_plot_cycle_writes_quality_plots(cycle_solution, tmp_path):
     names = sorted(os.path.basename(p) for p in paths)
     assert names == ["fix_per_frame.png", "quality_hist.png", "quality_map.png",
                      "quality_phase.png", "residuals.png"]
+
+
+def test_plot_cycle_parts_are_the_whole(cycle_solution, tmp_path):
+    """The two parts drawn apart (the writer's two jobs) are the files of the whole, with
+    the same pixels."""
+    from PIL import Image
+
+    whole = plots.plot_cycle(cycle_solution, str(tmp_path / "whole"))
+    parts = [p for part in plots.CYCLE_PLOT_PARTS
+             for p in plots.plot_cycle(cycle_solution, str(tmp_path / "parts"), part=part)]
+    assert [os.path.basename(p) for p in parts] == [os.path.basename(p) for p in whole]
+    for a, b in zip(whole, parts):
+        with Image.open(a) as ia, Image.open(b) as ib:
+            assert ia.size == ib.size and ia.tobytes() == ib.tobytes(), a
+    with pytest.raises(ValueError, match="part"):
+        plots.plot_cycle(cycle_solution, str(tmp_path), part="all")

@@ -177,3 +177,69 @@ def test_screening_fits_come_from_the_frame_work(solved, monkeypatch):
     assert len(calls) == len(frames)
     a, b = again.solution.station(), fresh.solution.station()
     assert a["lat_deg"] == b["lat_deg"] and a["lon_deg"] == b["lon_deg"]
+
+
+#: the log file and the real job of :func:`_logged_write_job` (set by the test; the forked
+#: workers inherit it)
+_JOB_LOG: dict = {}
+
+
+def _logged_write_job(job):
+    """A write job that logs its start and end (module level: picklable)."""
+    with open(_JOB_LOG["path"], "a") as fh:
+        fh.write(f"start {job[0]} {job[1]}\n")
+    got = _JOB_LOG["real"](job)
+    with open(_JOB_LOG["path"], "a") as fh:
+        fh.write(f"end {job[0]} {job[1]}\n")
+    return got
+
+
+def test_deliverables_start_when_the_plots_are_done(solved, tmp_path, monkeypatch):
+    """The writer's jobs: the two plot jobs first, the deliverables as soon as both are
+    done (before the frames' copies still waiting, never behind them), every job once."""
+    _root, result, opts = solved
+    log = tmp_path / "jobs.log"
+    monkeypatch.setitem(_JOB_LOG, "path", str(log))
+    monkeypatch.setitem(_JOB_LOG, "real", chain._write_job)
+    monkeypatch.setattr(chain, "_write_job", _logged_write_job)
+    chain.write_cycle(result, tmp_path / "out", opts.but(workers=2))
+    lines = log.read_text().splitlines()
+    starts = [ln.split(" ", 1)[1] for ln in lines if ln.startswith("start")]
+    n = len(result.frames)
+    assert n >= 2
+    assert sorted(starts) == sorted(["plots fit", "plots quality", "deliverables None",
+                                     *[f"frame {j}" for j in range(n)]])
+    assert starts[:2] == ["plots fit", "plots quality"]
+    # it starts after both plots ended, and the frames' copies waiting are not handed out
+    # before it: between the plots' end and its start at most the one frame job that the
+    # other worker may have taken while the plot job's result was on its way
+    last_plot = max(lines.index("end plots fit"), lines.index("end plots quality"))
+    between = lines[last_plot:lines.index("start deliverables None")]
+    assert sum(ln.startswith("start frame") for ln in between) <= 1
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert page.count("data:image/png;base64,") >= 5     # it embedded the cycle's plots
+
+
+def test_writing_is_warmed_while_the_last_frames_finish(tmp_path, monkeypatch):
+    """reduce_frames calls ``when_idle`` once, in this process, when fewer frames are left
+    than workers; warm_writing loads pyplot only where plots or the report will be drawn."""
+    monkeypatch.setattr(chain, "_reduce_job", _blas_job)
+    paths = []
+    for k in range(3):
+        paths.append(str(tmp_path / f"f{k}.fits"))
+        fits.PrimaryHDU(np.full((8, 8), k, np.int16)).writeto(paths[-1])
+    calls = []
+    good, _ = chain.reduce_frames(paths, chain.ChainOptions(workers=2),
+                                  when_idle=lambda: calls.append(os.getpid()))
+    assert calls == [os.getpid()] and len(good) == 3
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom zenith_astrometry import chain\n"
+            "chain.warm_writing(chain.ChainOptions(plots={p}, fix_json={p}))\n"
+            "print('matplotlib.pyplot' in sys.modules, 'zenith_astrometry.annotate' in "
+            "sys.modules)\n")
+    for p, want in ((True, "True True"), (False, "False True")):
+        out = subprocess.run([sys.executable, "-c", code.format(p=p)], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        assert out == want

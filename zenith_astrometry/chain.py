@@ -955,6 +955,34 @@ def preload(options=None) -> None:
             pass
 
 
+#: the modules the writing of a cycle imports (:func:`warm_writing`)
+WRITING_MODULES = ("zenith_astrometry.annotate", "zenith_astrometry.sidecars",
+                   "zenith_astrometry.starcache", "zenith_astrometry.tanfit",
+                   "zenith_astrometry.export", "zenith_astrometry.report",
+                   "zenith_astrometry.plots")
+
+
+def warm_writing(options=None) -> None:
+    """Load what :func:`write_cycle` needs — its modules and, for the plots or the report
+    (``plots``, ``fix_json``), pyplot with its fonts (:func:`zenith_astrometry.plots.
+    warm_up`, ≈ 0.4 s) — so that the writing workers forked afterwards share them instead
+    of loading them each. ``reduce_cycle`` and ``annotate_frames`` call it while the last
+    frames are reduced (:func:`reduce_frames` ``when_idle``). Nothing is required: what
+    fails to load is loaded again (and its error reported) by the job that needs it."""
+    import importlib
+
+    opts = as_options(options)
+    try:
+        for name in WRITING_MODULES:
+            importlib.import_module(name)
+        if opts.plots or opts.fix_json:
+            from zenith_astrometry.plots import warm_up
+
+            warm_up()
+    except Exception:   # pragma: no cover - reported by the write job itself
+        pass
+
+
 def _in_dask_worker() -> bool:
     if "distributed" not in sys.modules:
         return False
@@ -1013,12 +1041,15 @@ def _duplicate_paths(paths) -> dict[int, dict]:
     return dups
 
 
-def reduce_frames(frames, options=None, *, sources=None, one_based=None):
+def reduce_frames(frames, options=None, *, sources=None, one_based=None, when_idle=None):
     """:func:`reduce_frame` over many frames, in parallel processes where it pays.
 
     A frame that fails (unreadable, not identified) is skipped and named. Processes: the
     options' ``workers`` (default one per core, at most one per frame); serial for one
     frame, for in-memory frames and inside a Dask worker (no oversubscribed cores).
+    ``when_idle`` (a callable, or None) is called once in this process when fewer frames
+    are left than workers (a core is free while the last frames finish; e.g.
+    :func:`warm_writing`, whose imports the writing workers forked later then share).
 
     Returns
     -------
@@ -1047,9 +1078,17 @@ def reduce_frames(frames, options=None, *, sources=None, one_based=None):
 
         preload(opts)   # modules, Earth-orientation table, catalogue index: once, shared
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        from concurrent.futures import as_completed
+
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                  initializer=worker_init) as ex:
-            results = list(tqdm(ex.map(_reduce_job, jobs), **bar))
+            futures = [ex.submit(_reduce_job, job) for job in jobs]
+            results = []
+            for fut in tqdm(as_completed(futures), **bar):
+                results.append(fut.result())
+                if when_idle is not None and len(jobs) - len(results) < workers:
+                    when_idle()
+                    when_idle = None
     else:
         results = [_reduce_job(j) for j in tqdm(jobs, **bar)]
     results = list(results) + [(i, None, skip) for i, skip in dups.items()]
@@ -1584,13 +1623,16 @@ def _write_cycle(result, out_dir, opts, fix_json) -> list[str]:
     os.makedirs(out_dir, exist_ok=True)
     written = []
     outputs = {"sidecars": {}}
-    # the plots and, after them, the deliverables (the report embeds the plots) are one job,
-    # written beside the frames' copies instead of after them
-    jobs = ([("plots", None)] if (opts.plots or fix_json) else []) + \
+    # the plots (two jobs: the fit's, the check-plots) and, once they are done, the
+    # deliverables (the report embeds the plots), written beside the frames' copies
+    from zenith_astrometry.plots import CYCLE_PLOT_PARTS
+
+    jobs = ([("plots", part) for part in CYCLE_PLOT_PARTS] if opts.plots else []) + \
         [("frame", j) for j in range(len(result.frames))]
+    then = ("deliverables", None) if fix_json else None
     deliverables = []
     try:
-        for kind, j, got in _run_write_jobs(result, out_dir, opts, jobs, fix_json):
+        for kind, j, got in _run_write_jobs(result, out_dir, opts, jobs, fix_json, then):
             written.extend(got["written"])
             deliverables.extend(got.get("deliverables", ()))
             if kind == "frame":
@@ -1630,72 +1672,111 @@ def _write_cycle(result, out_dir, opts, fix_json) -> list[str]:
 _WRITE_STATE: tuple | None = None
 
 
-def _run_write_jobs(result, out_dir, opts, jobs, fix_json=False):
-    """Yield (kind, index, {"written", ...}) of every write job, in the jobs' order; in
-    forked worker processes where that pays (see :func:`write_cycle`)."""
+def _run_write_jobs(result, out_dir, opts, jobs, fix_json=False, then=None):
+    """Yield (kind, index, {"written", ...}) of every write job, in the jobs' order, then of
+    ``then``, a job started once every ``"plots"`` job is done (the deliverables); in forked
+    worker processes where that pays (see :func:`write_cycle`). Jobs are handed out one per
+    free worker, in order, ``then`` first as soon as it may start: it never waits behind the
+    frames' copies."""
     global _WRITE_STATE
     import multiprocessing as mp
 
     from tqdm.auto import tqdm
 
-    workers = max(1, min(int(opts.workers or (os.cpu_count() or 1)), len(jobs)))
+    everything = list(jobs) + ([then] if then is not None else [])
+    workers = max(1, min(int(opts.workers or (os.cpu_count() or 1)), len(everything)))
     bar = dict(desc="write", unit="file", file=sys.stderr, disable=not opts.progress,
-               total=len(jobs), leave=False)
+               total=len(everything), leave=False)
     _WRITE_STATE = (result, out_dir, opts, fix_json)
     try:
         if workers > 1 and "fork" in mp.get_all_start_methods() and not _in_dask_worker():
-            from concurrent.futures import ProcessPoolExecutor
-
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
-                                     initializer=worker_init) as ex:
-                futures = [ex.submit(_write_job, job) for job in jobs]
-                done = []
-                try:
-                    for (kind, j), fut in tqdm(zip(jobs, futures), **bar):
-                        done.append((kind, j, fut.result()))
-                except BaseException:
-                    for fut in futures:
-                        fut.cancel()
-                    ex.shutdown(wait=True)
-                    # what the other workers finished is removed with the rest
-                    for fut in futures:
-                        if fut.done() and not fut.cancelled() and fut.exception() is None:
-                            got = fut.result()
-                            for p in got["written"] + got.get("deliverables", []):
-                                if os.path.exists(p):
-                                    os.unlink(p)
-                    raise
-            yield from done
+            got = _write_in_workers(jobs, then, workers, bar)
+            yield from ((kind, j, got[(kind, j)]) for kind, j in everything)
         else:
-            for kind, j in tqdm(jobs, **bar):
-                yield kind, j, _write_job((kind, j))
+            first = [job for job in jobs if job[0] == "plots"]
+            rest = [job for job in jobs if job[0] != "plots"]
+            order = first + ([then] if then is not None else []) + rest
+            got = {job: _write_job(job) for job in tqdm(order, **bar)}
+            yield from ((kind, j, got[(kind, j)]) for kind, j in everything)
     finally:
         _WRITE_STATE = None
 
 
-def _write_job(job) -> dict:
-    """One write job (the plots, or frame ``j``'s annotated copy and sidecars); the files
-    it wrote are removed again when it fails."""
-    kind, j = job
-    result, out_dir, opts, fix_json = _WRITE_STATE
-    if kind == "plots":
-        names = ("residuals.png", "fix_per_frame.png", *DELIVERABLES)
-        before = {n for n in os.listdir(out_dir) if n in names or n.startswith("quality_")}
+def _write_in_workers(jobs, then, workers, bar) -> dict:
+    """The write jobs in ``workers`` forked processes: job -> its record. On a failure the
+    files of the jobs already done are removed and the error raised."""
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from tqdm.auto import tqdm
+
+    pending = list(jobs)
+    plots = {job for job in jobs if job[0] == "plots"}
+    running, got = {}, {}
+    with tqdm(**bar) as progress, ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("fork"),
+            initializer=worker_init) as ex:
         try:
-            got = {"written": [], "deliverables": []}
-            if opts.plots:
+            while pending or running or (then is not None and then not in got):
+                while len(running) < workers:
+                    if then is not None and then not in got and \
+                            then not in running.values() and plots <= got.keys():
+                        job = then
+                    elif pending:
+                        job = pending.pop(0)
+                    else:
+                        break
+                    running[ex.submit(_write_job, job)] = job
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    got[running.pop(fut)] = fut.result()
+                    progress.update(1)
+        except BaseException:
+            for fut in running:
+                fut.cancel()
+            ex.shutdown(wait=True)
+            # what the other workers finished is removed with the rest
+            for fut in running:
+                if fut.done() and not fut.cancelled() and fut.exception() is None:
+                    got[running[fut]] = fut.result()
+            for rec in got.values():
+                for p in rec["written"] + rec.get("deliverables", []):
+                    if os.path.exists(p):
+                        os.unlink(p)
+            raise
+    return got
+
+
+#: the files each plot job writes (its own clean-up on a failure)
+_PLOT_FILES = {"fit": ("residuals.png", "fix_per_frame.png"), "quality": ()}
+
+
+def _write_job(job) -> dict:
+    """One write job (a part of the plots, the deliverables, or frame ``j``'s annotated
+    copy and sidecars); the files it wrote are removed again when it fails."""
+    kind, j = job
+    result, out_dir, opts, _fix_json = _WRITE_STATE
+    if kind in ("plots", "deliverables"):
+        def mine(n):
+            if kind == "deliverables":
+                return n in DELIVERABLES
+            if j == "quality":
+                return n.startswith("quality_") and n.endswith(".png")
+            return n in _PLOT_FILES[j]
+
+        before = {n for n in os.listdir(out_dir) if mine(n)}
+        try:
+            if kind == "plots":
                 from zenith_astrometry.plots import plot_cycle
 
-                got["written"] = plot_cycle(result.solution, out_dir, result.tan)
-            if fix_json:
-                # the deliverables read the cycle's document, not the list of its outputs
-                # (which the frames' jobs are still writing)
-                got["deliverables"] = write_deliverables(result, out_dir, result.document())
-            return got
+                return {"written": plot_cycle(result.solution, out_dir, result.tan, part=j)}
+            # the deliverables read the cycle's document, not the list of its outputs
+            # (which the frames' jobs are still writing)
+            return {"written": [],
+                    "deliverables": write_deliverables(result, out_dir, result.document())}
         except BaseException:
             for n in os.listdir(out_dir):
-                if (n in names or (n.startswith("quality_") and n.endswith(".png"))) and \
-                        n not in before:
+                if mine(n) and n not in before:
                     os.unlink(os.path.join(out_dir, n))
             raise
     written = []
@@ -1805,7 +1886,9 @@ def reduce_cycle(frames, out_dir=None, options=None, *, sources=None, one_based=
         raise InputError("no frames given")
 
     def work(folder):
-        good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based)
+        idle = (lambda: warm_writing(opts)) if folder is not None else None
+        good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based,
+                                      when_idle=idle)
         result = solve_cycle(good, opts, skipped=skipped)
         if folder is not None:
             from zenith_astrometry import atomic
@@ -1850,7 +1933,9 @@ def annotate_frames(frames, out_dir, options=None, *, sources=None, one_based=No
         raise InputError("no frames given")
 
     def work(folder):
-        good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based)
+        good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based,
+                                      when_idle=lambda: warm_writing(opts.but(
+                                          plots=opts.plots and cycle, fix_json=cycle)))
         groups = [good] if cycle else [[g] for g in good]
         results = []
         for group in groups:

@@ -31,6 +31,7 @@ from zenith_astrometry import atomic
 
 __all__ = [
     "COLOUR_COLUMNS",
+    "CYCLE_PLOT_PARTS",
     "binned_map",
     "binned_profile",
     "colour_column",
@@ -45,6 +46,7 @@ __all__ = [
     "plot_residual_quiver",
     "plot_star_chart",
     "quality_statistics",
+    "warm_up",
 ]
 
 #: colour columns looked for in a residual table, first found wins: Johnson B−V (the
@@ -517,21 +519,43 @@ def plot_fix_per_frame(solution, path, tan=None, reference=None,
     return info
 
 
-def plot_cycle(solution, out_dir, tan=None, quality: bool = True) -> list:
+#: the parts of :func:`plot_cycle`, each drawn on its own (a writer process each): the fit's
+#: two plots, and the quality check-plots
+CYCLE_PLOT_PARTS = ("fit", "quality")
+
+
+def plot_cycle(solution, out_dir, tan=None, quality: bool = True, part: str | None = None) -> list:
     """All PNGs of one cycle fit in ``out_dir`` (written atomically; returns their paths).
 
     ``residuals.png`` (:func:`plot_residual_quiver`), ``fix_per_frame.png``
     (:func:`plot_fix_per_frame`) and, with ``quality``, the check-plots of
-    :func:`plot_quality` (``quality_*.png``).
+    :func:`plot_quality` (``quality_*.png``). ``part`` (one of :data:`CYCLE_PLOT_PARTS`)
+    draws only the fit's two plots (``"fit"``) or only the check-plots (``"quality"``): the
+    same files as the whole, so that the two can be drawn in parallel.
     """
+    if part is not None and part not in CYCLE_PLOT_PARTS:
+        raise ValueError(f"part must be one of {CYCLE_PLOT_PARTS}, not {part!r}")
     os.makedirs(out_dir, exist_ok=True)
-    paths = [plot_residual_quiver(solution, os.path.join(out_dir, "residuals.png")),
-             plot_fix_per_frame(solution, os.path.join(out_dir, "fix_per_frame.png"),
-                                tan)["path"]]
-    if quality:
+    paths = []
+    if part in (None, "fit"):
+        paths += [plot_residual_quiver(solution, os.path.join(out_dir, "residuals.png")),
+                  plot_fix_per_frame(solution, os.path.join(out_dir, "fix_per_frame.png"),
+                                     tan)["path"]]
+    if quality and part in (None, "quality"):
         m = solution.model
         paths += list(plot_quality(solution.residuals, out_dir, m.width, m.height).values())
     return paths
+
+
+def warm_up() -> None:
+    """Import pyplot (Agg) and draw one small figure with text (what the first plot of a
+    process loads: the backend, the font list and a font), so that processes forked
+    afterwards draw at once. Nothing is written."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(1, 1))
+    ax.set_title("0")
+    fig.canvas.draw()
+    plt.close(fig)
 
 
 def plot_dov_time_series(table, path: str, reference: dict | None = None) -> None:

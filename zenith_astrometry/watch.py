@@ -403,19 +403,11 @@ def warm_up(options=None) -> None:
     """Load what the per-frame work needs before the first frame arrives — the modules
     (extraction, identification, the solver, the plots), the Earth-orientation table and
     the catalogue store — so that a frame's latency is its own work alone."""
-    import importlib
-
     from zenith_astrometry import chain
 
     opts = chain.as_options(options)
     chain.preload(opts)   # the frame work's modules, Earth-orientation table, store index
-    for name in ("zenith_astrometry.tanfit", "zenith_astrometry.annotate",
-                 "zenith_astrometry.plots"):   # the cycle re-fit's outputs
-        importlib.import_module(name)
-    if opts.plots:
-        from zenith_astrometry.plots import _plt
-
-        _plt()
+    chain.warm_writing(opts)   # the re-fit's and the final outputs' modules, pyplot
     _warm_extraction(opts)
     if opts.catalog is None:
         from zenith_astrometry import catalog
