@@ -203,6 +203,7 @@ def bench_watch(frames, args, env, rows):
     if arr:
         print(f"  from the last write of the file (completeness wait --stable 0.2 included): "
               f"median {arr[len(arr) // 2]:.2f} s, max {arr[-1]:.2f} s")
+    print_watch_parts(fr)
     n = len(frames)
     ref = os.path.join(args.workdir, f"reduce_{n}.json")
     if os.path.exists(ref):
@@ -212,6 +213,41 @@ def bench_watch(frames, args, env, rows):
         dlat = (b["lat_deg"] - a["lat_deg"]) * 3600
         dlon = (b["lon_deg"] - a["lon_deg"]) * 3600
         print(f"  final fix − reduce's ({n} frames): ΔΦ {dlat:+.2e}″, ΔΛ {dlon:+.2e}″")
+
+
+def _median(v):
+    v = sorted(x for x in v if x is not None)
+    if not v:
+        return float("nan")
+    m = len(v) // 2
+    return v[m] if len(v) % 2 else 0.5 * (v[m - 1] + v[m])
+
+
+def print_watch_parts(records):
+    """The per-frame latency of `watch` in its parts (medians over the frames; wall and
+    CPU seconds of the watching process): the wait for a complete file, the frame's
+    steps (chain.FRAME_STEPS), what is left of the latency outside them, and how many
+    frames were taken while a re-fit process ran beside them."""
+    red = [r for r in records if r.get("status") == "reduced"]
+    if not red:
+        return
+    print(f"  per-frame latency in parts (median of {len(red)} frames, wall / CPU s):")
+    wait = _median(r.get("wait_s") for r in red)
+    check = _median(r.get("complete_check_s") for r in red)
+    print(f"    wait for a complete file (--stable, polling, check) {wait:.2f} "
+          f"(the structure check {check:.3f})")
+    for k in red[0].get("steps", {}):
+        w = _median(r["steps"].get(k, {}).get("wall_s") for r in red)
+        c = _median(r["steps"].get(k, {}).get("cpu_s") for r in red)
+        print(f"    {k:15s} {w:6.3f} / {c:6.3f}")
+    outside = _median(r["frame_latency_s"] - sum(v["wall_s"] for v in r.get("steps", {}).values())
+                      for r in red)
+    work = _median(r["frame_latency_s"] for r in red)
+    cpu = _median(r.get("frame_cpu_s") for r in red)
+    beside = sum(bool(r.get("refit_running")) for r in red)
+    print(f"    outside the steps {outside:.3f}; the frame's work {work:.2f} wall / {cpu:.2f} "
+          f"CPU s; taken while a re-fit ran: {beside} of {len(red)}")
+    print("    per frame (wall s): " + ", ".join(f"{r['frame_latency_s']:.2f}" for r in red))
 
 
 def machine():

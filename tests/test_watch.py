@@ -80,6 +80,16 @@ def test_watch_fed_frame_by_frame_equals_reduce(cycle, tmp_path):
     # stable_s) plus the frame's own work (10 ms for the two clocks, wall and monotonic)
     for r in res.frames:
         assert r["arrival_latency_s"] >= r["frame_latency_s"] + 0.15 - 0.01, r
+        assert r["wait_s"] >= 0.15 - 0.01 and r["arrival_latency_s"] == pytest.approx(
+            r["wait_s"] + r["frame_latency_s"])
+        # the frame's work step by step: every step of the watch's path, none nested, so
+        # their sum is within the frame's latency (the screening fit is after it)
+        steps = r["steps"]
+        assert set(steps) == set(chain.FRAME_STEPS) - {"screening"}, steps
+        assert all(v["wall_s"] >= 0 and v["cpu_s"] >= 0 for v in steps.values())
+        assert sum(v["wall_s"] for v in steps.values()) <= r["frame_latency_s"] + 1e-3
+        assert 0 <= r["complete_check_s"] and r["frame_cpu_s"] > 0
+        assert isinstance(r["refit_running"], bool)
     ref = chain.reduce_cycle(frames, None, opts, write=False)
     a, b = res.result.solution.station(), ref.solution.station()
     assert a["lat_deg"] == pytest.approx(b["lat_deg"], abs=1e-12)

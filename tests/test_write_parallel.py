@@ -243,3 +243,15 @@ def test_writing_is_warmed_while_the_last_frames_finish(tmp_path, monkeypatch):
         out = subprocess.run([sys.executable, "-c", code.format(p=p)], capture_output=True,
                              text=True, check=True).stdout.strip()
         assert out == want
+
+
+def test_a_frames_work_is_timed_step_by_step(solved):
+    """Every frame reduced carries the wall and CPU seconds of each step of its work
+    (chain.FRAME_STEPS, the screening fit with it), none of it in the outputs."""
+    _root, result, _opts = solved
+    for fr in result.frames:
+        t = fr.prepared.timings
+        assert set(t) == set(chain.FRAME_STEPS), t
+        assert all(v["wall_s"] >= 0 and v["cpu_s"] >= 0 for v in t.values())
+        assert t["extraction"]["wall_s"] > 0 and t["read"]["wall_s"] > 0
+    assert "timings" not in json.dumps(result.document())

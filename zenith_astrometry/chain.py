@@ -36,6 +36,7 @@ Pixel coordinates are 0-based, x the column; angles in degrees unless a name say
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -346,6 +347,9 @@ class FrameStars:
     #: process): ``{"model": nominal CameraModel, "skip": skip record or None}``; the cycle
     #: takes it where its own nominal model is the same (:func:`_screen`)
     screen: dict | None = None
+    #: wall and CPU seconds of the frame's steps in the process that did them
+    #: (:data:`FRAME_STEPS`: ``{step: {"wall_s", "cpu_s"}}``); not written into any output
+    timings: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def name(self) -> str:
@@ -366,6 +370,33 @@ class FrameStars:
                 "refraction": self.refraction, "refraction_source": self.refraction_source,
                 "identification": dict(self.identification), "notes": list(self.notes),
                 "station": None if self.station is None else self.station.name}
+
+
+#: the steps of a frame's work timed in :attr:`FrameStars.timings`: reading the frame, the
+#: extraction (or the source list), the catalogue cone, the apparent places of the field,
+#: the identification (with its extraction-depth retry, if any), the star table with the
+#: identified stars' places, the screening fit
+FRAME_STEPS = ("read", "extraction", "catalogue", "places", "identification", "star_table",
+               "screening")
+
+
+class _Timer:
+    """Wall and CPU seconds of named steps (:attr:`FrameStars.timings`)."""
+
+    def __init__(self):
+        self.timings = {}
+
+    @contextlib.contextmanager
+    def __call__(self, step):
+        import time
+
+        w, c = time.perf_counter(), time.process_time()
+        try:
+            yield
+        finally:
+            got = self.timings.setdefault(step, {"wall_s": 0.0, "cpu_s": 0.0})
+            got["wall_s"] += time.perf_counter() - w
+            got["cpu_s"] += time.process_time() - c
 
 
 def load_frame(frame, options=None, *, header=None, name=None, **overrides):
@@ -539,9 +570,10 @@ def _identification_start(fd, opts: ChainOptions, radec=None, scale_arcsec=None)
                      "in the header, or a celestial WCS")
 
 
-def _identify(fd, det, opts: ChainOptions, start: dict, reextract=None):
+def _identify(fd, det, opts: ChainOptions, start: dict, reextract=None, step=None):
     from zenith_astrometry import identify
 
+    step = step or _Timer()
     kwargs = {**opts.instrument.get("identify", {}), **opts.identify, **start}
     kwargs.setdefault("reextract", reextract)
     kwargs.pop("mag_limit", None)
@@ -561,18 +593,20 @@ def _identify(fd, det, opts: ChainOptions, start: dict, reextract=None):
                 det_id["sigma_y"] = np.where(ok, sy, np.median(sy[ok]))
             else:
                 det_id.remove_columns(["sigma_x", "sigma_y"])
-    cat = _catalog_for(fd, opts, start)
+    with step("catalogue"):
+        cat = _catalog_for(fd, opts, start)
     field = None
     if "camera" in start:
         # the frame's apparent places, once: unrefracted for the prediction here, the
         # identified stars' with the frame's refraction in frame_places
         from zenith_astrometry.apparent import FieldPlaces
 
-        with eop_context(opts):
+        with step("places"), eop_context(opts):
             field = FieldPlaces(cat, fd.site, fd.time)
-        kwargs["apparent"] = field.table()
-    ident = identify.identify_frame(det_id, fd.shape, catalog=cat,
-                                    mag_limit=opts.mag_limit, **kwargs)
+            kwargs["apparent"] = field.table()
+    with step("identification"):
+        ident = identify.identify_frame(det_id, fd.shape, catalog=cat,
+                                        mag_limit=opts.mag_limit, **kwargs)
     return ident, field
 
 
@@ -729,7 +763,9 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
 
 def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, scale_arcsec,
                   keep_data, **overrides) -> FrameStars:
-    fd = load_frame(frame, opts, header=header, name=name, **overrides)
+    step = _Timer()
+    with step("read"):
+        fd = load_frame(frame, opts, header=header, name=name, **overrides)
     station = None
     if opts.inputs is not None:
         from zenith_astrometry.frames import Tiltmeter
@@ -745,7 +781,8 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                          "SITELAT/SITELONG)")
     if keep_data is None:
         keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
-    det, src = _detections(fd, opts, sources, one_based, keep_data)
+    with step("extraction"):
+        det, src = _detections(fd, opts, sources, one_based, keep_data)
     if not keep_data:      # the pixels are not needed past the extraction: freed here
         fd.drop_pixels()
     # a sparse extraction goes on to the identification, whose depth retry may find the
@@ -763,7 +800,7 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                                                    **overrides)
             deeper = opts.but(extract={**opts.extract, "threshold": float(threshold)})
             return _detections(f, deeper, None, None, keep_data=f is fd)[0]
-    ident, field = _identify(fd, det, opts, start, reextract)
+    ident, field = _identify(fd, det, opts, start, reextract, step)
     if "depth" in ident.stars.colnames:  # identified at the deeper depth: its detections
         det = ident.stars[[c for c in det.colnames if c in ident.stars.colnames]]
     notes += list(ident.notes)
@@ -771,12 +808,15 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                  "rms_px": float(ident.rms_px), "n_unmatched": int(ident.n_unmatched),
                  "n_ambiguous": int(ident.n_ambiguous),
                  "decision": dict(getattr(ident, "decision", {}) or {})}
-    fs = frame_places(fd, ident.stars, ident.catalog, opts, key=key or frame_key(path),
-                      shape=tuple(int(v) for v in fd.shape), notes=notes, detections=det,
-                      source=src, identification=ident_doc, station=station,
-                      field=field)
+    with step("star_table"):
+        fs = frame_places(fd, ident.stars, ident.catalog, opts, key=key or frame_key(path),
+                          shape=tuple(int(v) for v in fd.shape), notes=notes,
+                          detections=det, source=src, identification=ident_doc,
+                          station=station, field=field)
     if opts.screen:
-        fs.screen = _screen_frame(fs, opts)
+        with step("screening"):
+            fs.screen = _screen_frame(fs, opts)
+    fs.timings = step.timings
     if keep_data is None:
         keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
     if not keep_data:

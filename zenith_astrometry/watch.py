@@ -197,30 +197,40 @@ def _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_
                 if s is None or s.size != size:
                     seen[n] = _Seen(size, now)
                     continue
-                if now - s.since >= stable_s and frame_is_complete(p):
-                    ready.append(n)
-            for n in ready:
+                if now - s.since >= stable_s:
+                    t_check = clock()
+                    if frame_is_complete(p):
+                        ready.append((n, clock() - t_check))
+            for n, check_s in ready:
                 if max_frames is not None and len(done) >= max_frames:
                     break
                 done.add(n)
                 p = os.path.join(in_dir, n)
-                t0 = clock()
-                rec = {"file": p, "status": "reduced"}
+                t0, c0 = clock(), time.process_time()
+                wait_s = None
+                with contextlib.suppress(OSError):
+                    # from the camera's last write (the file's modification time, the wall
+                    # clock) to the frame taken: the completeness wait (stable_s, the
+                    # polling, the check of its structure)
+                    wait_s = max(0.0, time.time() - os.stat(p).st_mtime)
+                rec = {"file": p, "status": "reduced", "complete_check_s": check_s,
+                       "refit_running": refit.running}
                 fs = None
                 try:
                     fs = chain.reduce_frame(p, frame_opts)
                     good.append(fs)
                     rec["n_used"] = len(fs.stars)
+                    rec["steps"] = {k: dict(v) for k, v in fs.timings.items()}
                 except Exception as exc:  # a bad frame never stops the watch
                     skip = chain.log_skip(chain.skip_record(p, exc), log)
                     skipped.append(skip)
                     rec.update(status="skipped", reason=skip["reason"])
                 t1 = clock()
                 rec["frame_latency_s"] = t1 - t0
-                with contextlib.suppress(OSError):
-                    # from the camera's last write (the file's modification time, the wall
-                    # clock) to the frame's work done: the completeness wait included
-                    rec["arrival_latency_s"] = max(0.0, time.time() - os.stat(p).st_mtime)
+                rec["frame_cpu_s"] = time.process_time() - c0
+                if wait_s is not None:
+                    rec["wait_s"] = wait_s
+                    rec["arrival_latency_s"] = wait_s + rec["frame_latency_s"]
                 if fs is not None and opts.screen:
                     # the frame's screening fit (what reduce's frame workers do with the
                     # frame's work) after its stars are in: it belongs to the cycle re-fit
