@@ -165,7 +165,8 @@ def test_identify_uses_the_frames_own_wcs_and_reports_the_decision(tmp_path, cap
         assert doc["start"] == "wcs"
         d = doc["decision"]
         assert d["accepted"] is True and d["log_odds"] >= d["threshold"]
-        assert d["threshold"] == pytest.approx(math.log(1e9) + math.log(d["trials"]))
+        assert d["threshold"] == pytest.approx(math.log(1e9) + math.log(d["trials"])
+                                               + math.log(d["n_stages"]))
         assert set(doc) <= _documented_keys()
         other = sky_catalog(250.0, 50.0, 8.0, 4000, rng)
         ident._catalog_cone = lambda *a, **k: other

@@ -101,3 +101,46 @@ def test_dimmed_wide_lens_frame_identified_and_right(tmp_path):
                                        psf_sigma)
     assert wrong == 0, (wrong, maxdev, bound)
     assert res.n_matched >= 0.5 * len(hull)
+
+
+def test_sparse_corner_of_noisy_8bit_frame_identified_and_right(tmp_path):
+    """The top-left quarter of science_cam img7 (0.1 s, 8-bit): 7 catalogue stars among
+    28 detections, the rest clumps of the heavy-tailed 8-bit noise; astrometry.net solves
+    it from 9 stars. Refused while the hypotheses came from every detection (46,687
+    candidates from the noise peaks' triangles: ln Λ 26.2 against 32.2); the nested
+    hypothesis sets decide it from the brightest 6 (2 candidates) and the deeper
+    extraction's objects scored after the first depth's: identified, no star inside the
+    hull of astrometry.net's stars beyond its bound."""
+    from zenith_astrometry.exceptions import SolveError
+
+    path = os.path.join(SHARED_REAL, "openstartracker-more", "science_cam_may8_0.1sec_gain40",
+                        "img7.png") if SHARED_REAL else ""
+    if not path or not os.path.exists(path[:-4] + ".wcs"):
+        pytest.skip("science_cam img7 and its astrometry.net solution are not there")
+    from zenith_astrometry.exceptions import CatalogError
+
+    try:
+        from zenith_astrometry.catalog import cone
+
+        cone(0.0, 0.0, 0.1)
+    except (CatalogError, ImportError) as exc:
+        pytest.skip(f"catalogue store not available: {exc}")
+    fr, ref, rms, scale, hull = degrade.reference(path)
+    psf_sigma, fmax, xy = degrade.frame_facts(fr)
+    arr, sat, extra = degrade.make_variant("corner", fr.data, saturation=fr.saturation,
+                                           psf_sigma=psf_sigma, star_flux_max=fmax,
+                                           stars_xy=xy)
+    h, w = arr.shape
+    fx, fy = degrade.from_variant("corner", (w - 1) / 2, (h - 1) / 2, fr.shape)
+    ra, dec = (float(v) for v in ref.all_pix2world(fx, fy, 0))
+    out = tmp_path / "corner.fits"
+    degrade.write_fits(arr, sat, out)
+    res, _t = degrade.run_ours(str(out), ra, dec, scale)
+    assert not isinstance(res, SolveError), str(res)
+    d = res.decision
+    assert d["accepted"] and d["log_odds"] >= d["threshold"]
+    bound = max(3.0, 4.0 * rms)
+    wrong, maxdev = degrade.check_ours(res, "corner", ref, fr.shape, hull, bound, extra,
+                                       psf_sigma)
+    assert wrong == 0, (wrong, maxdev, bound)
+    assert res.n_matched >= 6

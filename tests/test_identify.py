@@ -251,7 +251,7 @@ def test_wide_start_tiles_the_search_and_scale_range():
     _check(res, det, w)
     assert res.decision["n_planes"] > 1
     assert res.decision["threshold"] == pytest.approx(
-        math.log(1e9) + math.log(res.decision["trials"]))
+        math.log(1e9) + math.log(res.decision["trials"]) + math.log(res.decision["n_stages"]))
     # without the wider start the field is not found (and nothing false is accepted)
     with pytest.raises(SolveError):
         identify_frame(det, SHAPE, radec=(hra, hdec), scale_arcsec=20.0 * 1.08, catalog=cat)

@@ -104,9 +104,10 @@ def test_refused_sparse_frame_identified_at_the_deeper_depth(seed):
     d = res.decision
     assert d["accepted"] and d["depth_attempt"] == 2
     assert d["extraction_threshold"] < 5.0
-    # the threshold carries the second depth: ln 1e9 + ln trials + ln 2
+    # the threshold carries the hypothesis sets and the second depth:
+    # ln 1e9 + ln trials + ln K + ln 2
     assert d["threshold"] == pytest.approx(math.log(ODDS_TO_ACCEPT) + math.log(d["trials"])
-                                           + math.log(2.0))
+                                           + math.log(d["n_stages"]) + math.log(2.0))
     assert d["log_odds"] >= d["threshold"]
     assert res.n_detected > len(det)
     assert _all_right(res.stars, cat, w) >= 6

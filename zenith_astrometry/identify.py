@@ -16,8 +16,11 @@ How it works
 3. **Decision** (:func:`verify_match`, :func:`match_reference`): the odds of the match
    against chance, astrometry.net-style, from every detection other than the hypothesis's
    own (flux order, each predicted from the pairs before it, with its centroid σ and the
-   fit's leverage). Accept iff ln odds − ln(trials) ≥ ln 1e9, trials = every candidate
-   hypothesis; else :class:`SolveError`. Reported in :attr:`Identification.decision`.
+   fit's leverage). The hypotheses come from nested sets of the brightest detections
+   (:func:`hypothesis_stages`), smallest first; set k is accepted iff
+   ln odds − ln(trials_k) − ln K ≥ ln 1e9, trials_k = every candidate hypothesis of the
+   set, K the sets; else :class:`SolveError`. Reported in
+   :attr:`Identification.decision`.
 4. **Refinement** (:func:`refine_match`): the match grown from the centre out — from the
    verified pairs nearest the hypothesis's anchor that agree on one similarity — with a
    polynomial map whose order the data choose (BIC), refitted before each growth of the
@@ -44,6 +47,7 @@ from scipy.spatial import cKDTree
 
 from zenith_astrometry.exceptions import InputError, SolveError
 from zenith_astrometry.matching import (
+    REF_INDEX_STARS,
     Hypothesis,
     PolyMap,
     Transform,
@@ -68,6 +72,7 @@ __all__ = [
     "expected_noise_peaks",
     "fit_sky",
     "gnomonic",
+    "hypothesis_stages",
     "identify_frame",
     "match_reference",
     "merge_depths",
@@ -803,10 +808,41 @@ def scale_in_range(model, scale_range) -> bool:
 def attempt_penalty(attempt: int) -> float:
     """ln(attempt): what the ``attempt``-th extraction depth of a frame adds to the
     acceptance threshold (docs/frames.md, "Extraction depth"). A frame may be decided on
-    at several depths; attempt k is accepted iff ln Λ ≥ ln 1e9 + ln trials + ln k, so the
+    at several depths; attempt k is accepted iff ln Λ ≥ ln 1e9 + ln trials + ln K + ln k
+    (K the hypothesis sets, :func:`hypothesis_stages`), so the
     chance of a false accept over K depths is ≤ Σ_k 1/(k · 1e9) (1.5e-9 for the two
     depths :func:`identify_frame` tries)."""
     return math.log(max(int(attempt), 1))
+
+
+#: the fewest detections a hypothesis set is made from (:func:`hypothesis_stages`)
+FIRST_STAGE_DETECTIONS = 6
+
+
+def hypothesis_stages(n_det: int) -> list:
+    """The nested sets of brightest detections the hypotheses are made from, in turn.
+
+    The hypotheses of set k are the triangle pairs of the brightest ``n_k`` detections
+    (and the proportionally brightest reference stars); the sets grow geometrically by
+    about 2 from :data:`FIRST_STAGE_DETECTIONS` to ``n_det`` (6, 13, 30 for 30; 6, 15
+    for 15; one set below 9). Set k is accepted iff
+    ln Λ ≥ ln 1e9 + ln trials_k + ln K (+ ln depth), K the number of sets: a Bonferroni
+    split of the false-accept probability 1e-9 over the sets, so the bound holds over all
+    of them, while a frame whose brightest few detections carry the solution pays the
+    trials of those few rather than of every triangle its noise peaks make
+    (docs/frames.md, "The decision")."""
+    n_det = int(n_det)
+    n0 = FIRST_STAGE_DETECTIONS
+    k = round(math.log2(n_det / n0)) if n_det > n0 else 0
+    if k < 1:
+        return [max(n_det, 0)]
+    sizes = [round(n0 * (n_det / n0) ** (i / k)) for i in range(k + 1)]
+    out = []
+    for v in sizes:
+        if not out or v > out[-1]:
+            out.append(v)
+    out[-1] = n_det
+    return out
 
 
 def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=None,
@@ -816,12 +852,14 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
                     ref_mag=None, attempt=1, hyp_rows=None) -> MatchResult:
     """Match detections (pixels) to reference stars (nominal pixels), robustly.
 
-    Hypotheses from star triangles (:func:`zenith_astrometry.matching.hypotheses`), each
-    scored by :func:`verify_match`; the best is accepted iff
-    ln Λ − ln(trials) ≥ ln ``odds_to_accept`` (trials = every candidate hypothesis that
-    passed the search filters: both parities, the scale range, the search region) and
-    it matches at least ``MIN_VERIFIED`` (2) stars beyond its own; it is then grown by
-    :func:`refine_match`.
+    Hypotheses from star triangles (:func:`zenith_astrometry.matching.hypotheses`) of
+    nested sets of the brightest detections (:func:`hypothesis_stages`: 6, …, ``n_det``),
+    smallest first, each scored by :func:`verify_match`; the best of set k is accepted iff
+    ln Λ − ln(trials_k) − ln K ≥ ln ``odds_to_accept`` (trials_k = every candidate
+    hypothesis of the set that passed the search filters: both parities, the scale range,
+    the search region; K the number of sets, a Bonferroni split of the false-accept
+    probability) and it matches at least ``MIN_VERIFIED`` (2) stars beyond its own; the
+    first set that accepts decides, and its hypothesis is grown by :func:`refine_match`.
 
     Parameters
     ----------
@@ -861,47 +899,84 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
     if ref_mag is not None and det_flux is not None:
         ref_mags = ref_mag if isinstance(ref_mag, (list, tuple)) else [ref_mag]
         ref_mags = [np.asarray(m, float) for m in ref_mags]
-    scored = []
-    n_cand = 0
-    errors = []
     hyp_rows = None if hyp_rows is None else np.asarray(hyp_rows, int)
     det_hyp = det_xy if hyp_rows is None else det_xy[hyp_rows]
-    for k, plane in enumerate(planes):
-        try:
-            hyps, nc = hypotheses(det_hyp, plane, shape, scale_range=scale_range,
-                                  max_offset=max_offset, n_det=n_det, n_ref=n_ref,
-                                  max_hypotheses=max_hypotheses)
-        except SolveError as exc:
-            errors.append(exc)
-            continue
-        if hyp_rows is not None:
-            hyps = [Hypothesis(transform=hy.transform, det_index=hyp_rows[hy.det_index],
-                               ref_index=hy.ref_index, votes=hy.votes) for hy in hyps]
-        n_cand += nc
-        for hy in hyps:
-            v = verify_match(det_xy, plane, shape, hy.transform, det_sigma=det_sigma,
-                             hyp_det=hy.det_index, hyp_ref=hy.ref_index,
-                             det_flux=det_flux, ref_mag=None if ref_mags is None else
-                             ref_mags[k])
-            scored.append((v.log_odds, hy, v, k))
-    if not scored:
-        raise errors[0]
-    # a hypothesis whose verified model left the searched scale range is not one of the
-    # hypotheses the trials count (the sequential refits free the scale): refused
+    stages = hypothesis_stages(min(n_det, len(det_hyp)))
+    n_stages = len(stages)
+    cache = {}          # a hypothesis is a function of its triangle pair: verified once
+
     def in_range(v):
+        # a hypothesis whose verified model left the searched scale range is not one of
+        # the hypotheses the trials count (the sequential refits free the scale): refused
         return not v.n_matched or scale_in_range(v.mapping, scale_range)
 
-    n_scored_all = len(scored)
-    eligible = [t for t in scored if in_range(t[2])]
-    off_scale = n_scored_all - len(eligible)
-    all_off = not eligible
-    scored = sorted(eligible if eligible else scored, key=lambda t: -t[0])
+    seen = []           # every (log_odds, hypothesis, verification, plane) verified
+    results = []        # per stage: (margin, stage, scored, trials, threshold, off, all_off)
+    errors = []
+    def stage_refs(nd_s):
+        return 3 * nd_s if n_ref is None else int(min(n_ref, max(3 * nd_s, math.ceil(
+            n_ref * nd_s / stages[-1]))))
+
+    # one triangle index of the reference stars for every set (the largest set's)
+    n_index = min(30 * math.ceil(stage_refs(stages[-1]) / 30), REF_INDEX_STARS)
+    for stage, nd_s in enumerate(stages, start=1):
+        nr_s = stage_refs(nd_s)
+        scored = []
+        n_cand = 0
+        for k, plane in enumerate(planes):
+            try:
+                hyps, nc = hypotheses(det_hyp, plane, shape, scale_range=scale_range,
+                                      max_offset=max_offset, n_det=nd_s, n_ref=nr_s,
+                                      max_hypotheses=max_hypotheses if stage == n_stages
+                                      else max(1, max_hypotheses // 2),
+                                      n_ref_index=max(n_index, nr_s))
+            except SolveError as exc:
+                errors.append(exc)
+                continue
+            n_cand += nc
+            for hy in hyps:
+                if hyp_rows is not None:
+                    hy = Hypothesis(transform=hy.transform,
+                                    det_index=hyp_rows[hy.det_index],
+                                    ref_index=hy.ref_index, votes=hy.votes)
+                key = (k, hy.transform.parity, tuple(hy.det_index.tolist()),
+                       tuple(hy.ref_index.tolist()))
+                if key not in cache:
+                    v = verify_match(det_xy, plane, shape, hy.transform,
+                                     det_sigma=det_sigma, hyp_det=hy.det_index,
+                                     hyp_ref=hy.ref_index, det_flux=det_flux,
+                                     ref_mag=None if ref_mags is None else ref_mags[k])
+                    cache[key] = (v.log_odds, hy, v, k)
+                    seen.append(cache[key])
+                scored.append(cache[key])
+        if not scored:
+            continue
+        n_scored = len(scored)
+        eligible = [t for t in scored if in_range(t[2])]
+        all_off = not eligible
+        scored = sorted(eligible if eligible else scored, key=lambda t: -t[0])
+        trials = max(n_cand, n_scored)
+        threshold = (math.log(odds_to_accept) + math.log(trials) + math.log(n_stages)
+                     + attempt_penalty(attempt))
+        best = scored[0]
+        ok = best[0] >= threshold and best[2].n_matched >= MIN_VERIFIED and not all_off
+        results.append((best[0] - threshold if not all_off else -math.inf, stage, scored,
+                        trials, threshold, n_scored - len(eligible), all_off, ok, nd_s))
+        log.debug("hypothesis set %d (brightest %d): %d trials, best ln odds %.1f "
+                  "(%d verified) against %.1f", stage, nd_s, trials, best[0],
+                  best[2].n_matched, threshold)
+        if ok:
+            break
+    if not results:
+        raise errors[0]
+    # the stage that decided: the first that accepts, else the one closest to accepting
+    acc = [r for r in results if r[7]]
+    _m, stage, scored, trials, threshold, off_scale, all_off, accepted, nd_s = (
+        acc[0] if acc else max(results, key=lambda r: r[0]))
     best_L, best_h, best_v, best_k = scored[0]
     ref_xy = planes[best_k]
-    second = next((s for s in scored[1:] if _distinct(s[2], best_v, shape)), None)
-    trials = max(n_cand, n_scored_all)
-    threshold = math.log(odds_to_accept) + math.log(trials) + attempt_penalty(attempt)
-    accepted = best_L >= threshold and best_v.n_matched >= MIN_VERIFIED and not all_off
+    second = next((s for s in sorted(seen, key=lambda t: -t[0])
+                   if s[2] is not best_v and _distinct(s[2], best_v, shape)), None)
     decision = {
         "method": "pattern",
         "accepted": bool(accepted),
@@ -909,7 +984,10 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         "threshold": float(threshold),
         "log_odds_to_accept": float(math.log(odds_to_accept)),
         "trials": int(trials),
-        "n_hypotheses_scored": n_scored_all,
+        "hypothesis_stage": int(stage),
+        "n_stages": int(n_stages),
+        "n_det_hypotheses": int(nd_s),
+        "n_hypotheses_scored": len(seen),
         "second_log_odds": None if second is None else float(second[0]),
         "n_verified": int(best_v.n_matched),
         "n_scored": int(best_v.n_scored),
@@ -926,9 +1004,11 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
                "" if best_v.n_matched >= MIN_VERIFIED else
                f"; only {best_v.n_matched} star(s) beyond the hypothesis")
         extra = f" + ln {attempt} depths" if attempt > 1 else ""
+        sets = (f" + ln {n_stages} hypothesis sets; the best from the brightest {nd_s} "
+                "detections" if n_stages > 1 else "")
         err = SolveError(f"no identification: the best hypothesis has ln odds "
                          f"{best_L:.1f} against chance, {threshold:.1f} needed "
-                         f"(ln {odds_to_accept:.0e} + ln {trials} trials{extra}){why}")
+                         f"(ln {odds_to_accept:.0e} + ln {trials} trials{sets}{extra}){why}")
         err.decision = decision
         raise err
     res = refine_match(det_xy, ref_xy, shape, best_v.det_index, best_v.ref_index,
@@ -1187,7 +1267,8 @@ class Identification:
     expected_false: float = float("nan")  # chance coincidences expected at that radius
     n_in_field: int = 0                  # catalogue stars on the frame (final WCS)
     #: the accept/reject decision (:func:`match_reference`): ``accepted``, ``log_odds``
-    #: (ln of the odds against chance), ``threshold`` (ln 1e9 + ln trials), ``trials``,
+    #: (ln of the odds against chance), ``threshold`` (ln 1e9 + ln trials + ln n_stages
+    #: + ln depth), ``trials``, ``hypothesis_stage``, ``n_stages``,
     #: ``second_log_odds`` (the best distinct other hypothesis), ``n_verified``, …
     decision: dict = field(default_factory=dict)
     sip_order: int = 0                   # order of the final TAN-SIP fit
@@ -1605,8 +1686,15 @@ def _identify_once(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     det = detections.copy()
     if len(det) == 0:
         raise SolveError("no stars were detected in the frame")
-    order = np.argsort(-np.nan_to_num(np.asarray(det["flux"], float), nan=-np.inf),
-                       kind="stable")
+    # the order of significance: brightest first within each extraction depth, the
+    # first depth's detections before the deeper ones (a deeper extraction's objects were
+    # not significant at the first depth, whatever flux their wider isophotes collect; on
+    # a heavy-tailed noise they are mostly noise peaks)
+    flux_key = -np.nan_to_num(np.asarray(det["flux"], float), nan=-np.inf)
+    if "depth" in det.colnames:
+        order = np.lexsort((flux_key, np.asarray(det["depth"], int)))
+    else:
+        order = np.argsort(flux_key, kind="stable")
     det = det[order]
     dxy = np.column_stack([np.asarray(det["x"], float), np.asarray(det["y"], float)])
     notes = []

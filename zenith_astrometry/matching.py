@@ -318,7 +318,7 @@ class Hypothesis:
 
 
 def hypotheses(det_xy, ref_xy, shape, *, scale_range=(0.97, 1.03), max_offset=None,
-               n_det=30, n_ref=None, max_hypotheses=12):
+               n_det=30, n_ref=None, max_hypotheses=12, n_ref_index=None):
     """Candidate transforms from triangle pairs, best-voted first.
 
     Parameters
@@ -332,6 +332,10 @@ def hypotheses(det_xy, ref_xy, shape, *, scale_range=(0.97, 1.03), max_offset=No
         origin (default a third of the field diagonal).
     n_det, n_ref : numbers of bright stars used for the triangles.
     max_hypotheses : number of histogram bins turned into hypotheses.
+    n_ref_index : reference stars the (cached) triangle index is built on, at least
+        ``n_ref`` (default ``n_ref`` rounded up to a multiple of 30, at most
+        :data:`REF_INDEX_STARS`): nested hypothesis sets share one index, the triangles
+        with a vertex fainter than the ``n_ref``-th left out (the same candidates).
 
     Returns
     -------
@@ -364,7 +368,9 @@ def hypotheses(det_xy, ref_xy, shape, *, scale_range=(0.97, 1.03), max_offset=No
     # the triangle index is built (and cached) on the nr reference stars rounded up to a
     # multiple of 30 (at most REF_INDEX_STARS); triangles with a vertex fainter than the
     # nr-th are not used here
-    R = ref_xy[:max(nr, min(30 * math.ceil(nr / 30), REF_INDEX_STARS, len(ref_xy)))]
+    n_idx = min(30 * math.ceil(nr / 30), REF_INDEX_STARS) if n_ref_index is None else \
+        int(n_ref_index)
+    R = ref_xy[:max(nr, min(n_idx, len(ref_xy)))]
     lo, hi = float(scale_range[0]) / 1.01, float(scale_range[1]) * 1.01
     min_side = 0.04 * min(w, h)
     tol_inv = 0.012
