@@ -25,8 +25,9 @@ Detection threshold
     sampled mesh at its best point (docs/benchmarks.md); ``bench_extraction.py --detection
     both``: the same centroid accuracy (within 1.03× the Cramér–Rao bound) for all three.
     Nothing is tuned to a particular camera: a frame's own noise sets the threshold, and
-    the PSF width is estimated from the frame when not given (on a central band of rows of
-    a large frame, then one detection with the estimated width). Pixels are float32 (what
+    the PSF width is estimated from the frame when not given (the whole frame's detection
+    with a guess, kept where the guess stands, else one detection more with the measured
+    width). Pixels are float32 (what
     sep computes in); the caller's array is never modified.
 
 Single-pixel events
@@ -823,8 +824,6 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
     return t, fwhm
 
 
-#: frames larger than this (px) estimate their FWHM on a central band of rows first
-PILOT_PIXELS = 4_000_000
 #: offset of the filtered background (σ of the filtered noise) above which
 #: ``detection="auto"`` measures the filtered frame's background everywhere
 MAX_OFFSET = 0.1
@@ -948,29 +947,33 @@ def _sampled_mesh(sub, rms, mask, fwhm, box):
     return off, sg, ys[iy].astype(float), xs[ix].astype(float)
 
 
-def _cells_to_pixels(cells, shape, yc, xc):
-    """A map given at cell centres (rows ``yc``, columns ``xc``, px) as a full-resolution
-    float32 map, bilinear between the centres (constant beyond the outer ones):
-    Wy · cells · Wxᵀ with the interpolation weights as (size × n) matrices."""
-    h, w = shape
+def _scale_by_cells(rms, cells, yc, xc, inverse=False, block=256):
+    """``rms`` multiplied (``inverse``: divided) in place, pixel by pixel, by a map given at
+    cell centres (rows ``yc``, columns ``xc``, px), bilinear between the centres (constant
+    beyond the outer ones): the per-pixel threshold of the ``"sampled"`` detection made in
+    the rms map itself, block of rows by block of rows — no full-size array of its own
+    (a fresh 64 MiB array a frame costs more in page faults than its arithmetic). The
+    inverse restores the map to float32 rounding (relative 1e-7)."""
+    h, w = rms.shape
 
     def weights(centre, size):
         n = len(centre)
         pos = np.interp(np.arange(size), centre, np.arange(n))
         i0 = np.minimum(np.floor(pos).astype(int), max(n - 2, 0))
-        t = pos - i0
-        m = np.zeros((size, n), np.float32)
-        m[np.arange(size), i0] += 1.0 - t
-        m[np.arange(size), np.minimum(i0 + 1, n - 1)] += t
-        return m
+        return i0, np.minimum(i0 + 1, n - 1), (pos - i0).astype(np.float32)
 
-    wy, wx = weights(yc, h), weights(xc, w)
-    try:  # one BLAS thread: a 2-core machine's other core is not ours
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - threadpoolctl comes with scipy's stack
-        return np.ascontiguousarray((wy @ cells.astype(np.float32)) @ wx.T)
-    with threadpool_limits(1, user_api="blas"):
-        return np.ascontiguousarray((wy @ cells.astype(np.float32)) @ wx.T)
+    jx0, jx1, tx = weights(xc, w)
+    c = cells.astype(np.float32)
+    cols = c[:, jx0] * (1.0 - tx) + c[:, jx1] * tx  # (rows of cells, w): along x first
+    iy0, iy1, ty = weights(yc, h)
+    for y0 in range(0, h, block):
+        sl = slice(y0, min(y0 + block, h))
+        m = cols[iy0[sl]] * (1.0 - ty[sl])[:, None]
+        m += cols[iy1[sl]] * ty[sl][:, None]
+        if inverse:
+            rms[sl] /= m
+        else:
+            rms[sl] *= m
 
 
 def _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend, want_seg,
@@ -986,15 +989,17 @@ def _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend, w
     off, sg, yc, xc = _sampled_mesh(sub, rms, mask, fwhm, box)
     white = _kernel_norm(kernel)
     corr = max(1.0, float(np.median(sg)) / white)
-    err = _cells_to_pixels(off + threshold * sg, sub.shape, yc, xc)
-    err *= rms
+    # the threshold map thresh × err of sep made in the rms map itself, then undone
+    level = np.maximum(off + threshold * sg, 1e-6 * threshold * float(np.median(sg)))
+    _scale_by_cells(rms, level, yc, xc)
     try:
-        res = sep.extract(sub, 1.0, err=err, mask=mask, minarea=minarea, filter_kernel=kernel,
+        res = sep.extract(sub, 1.0, err=rms, mask=mask, minarea=minarea, filter_kernel=kernel,
                           filter_type="conv", deblend_cont=0.005 if deblend else 1.0,
                           segmentation_map=want_seg, clean=True)
     except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
         raise InputError(f"source extraction failed: {exc}") from None
-    del err
+    finally:
+        _scale_by_cells(rms, level, yc, xc, inverse=True)
     obj, seg = res if want_seg else (res, None)
     level = float(np.median(off))
     spread = 1.4826 * float(np.median(np.abs(off - level))) / float(np.median(sg))
@@ -1068,33 +1073,26 @@ def _measured_detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg
 
 def _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea, deblend, box,
                 detection, floor=None):
-    """The frame's FWHM: detection with the guess ``fwhm`` (on a central band of full rows
-    when the frame is large), re-estimated from the bright clean stars, once. Returns
-    (fwhm, table): the table of a whole-frame pilot whose FWHM stands, else None."""
-    h, w = sub.shape
-    whole = h * w <= PILOT_PIXELS
-    if not whole:
-        n = max(64, PILOT_PIXELS // w)
-        y0 = (h - n) // 2
-        rows = slice(y0, y0 + n)  # full rows: a C-contiguous view
-        sub, rms = sub[rows], rms[rows]
-        mask = None if mask is None else mask[rows]
-        saturated = None if saturated is None else saturated[rows]
-        # only the bright stars' FWHM is read from a band's pilot: sep's own matched
-        # filter finds them whatever the filtered background's offset at the guessed
-        # FWHM (the costlier measured detection is for the table that is kept)
-        if detection == "auto":
-            detection = "sep"
+    """The frame's FWHM: detection and measurement of the whole frame with the guess
+    ``fwhm``, the width re-estimated from the bright clean stars. Returns (fwhm, table):
+    the table when the guess stands (within [0.75, 1.33] of the width: it is the frame's
+    detection, nothing runs twice), else the width and None (the caller detects once
+    more with it).
+
+    (A pilot on a central band of rows of a large frame, then the whole frame, cost a
+    quarter of a detection more on every frame whose guess stands — the usual case — and
+    ran :func:`sharp_events` twice; it saved three quarters of one only where it does not.)
+    """
     obj, seg, det_meta = _detect(sub, rms, mask, fwhm, threshold, minarea, deblend,
                                  saturated is not None and bool(np.any(saturated)), box,
                                  detection)
     t = _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain,
-                     det_meta["noise_correlation"], floor, light=not whole)
+                     det_meta["noise_correlation"], floor)
     del seg
     t.meta.update(det_meta)
     width = _frame_fwhm(t)
     if width is None or 0.75 < width / fwhm < 1.33:
-        return fwhm, (t if whole else None)
+        return fwhm, t
     return float(np.clip(width, 1.0, 30.0)), None
 
 
@@ -1111,12 +1109,8 @@ def _frame_fwhm(table):
     return width if np.isfinite(width) else None
 
 
-def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=None,
-                 light=False):
-    """Windowed centroids, their uncertainties, shapes, photometry and flags per object.
-
-    ``light``: only what the FWHM pilot reads (isophotal positions, ``fwhm`` = 2·r50,
-    ``snr`` of the first aperture, the flags saturated/edge/blended/sharp)."""
+def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=None):
+    """Windowed centroids, their uncertainties, shapes, photometry and flags per object."""
     import sep
 
     t = _empty_table()
@@ -1148,15 +1142,6 @@ def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=No
     # (a neighbour inside rmax must not inflate a window and drag the centroid)
     r50 = np.where(bright, np.clip(r50, 0.7 * ref, 1.5 * ref), ref)
     spsf = np.clip(2.0 * r50 / FWHM_SIGMA, 2.0 / FWHM_SIGMA * 0.5, 20.0)
-    if light:
-        blended = (obj["flag"] & sep.OBJ_MERGED) != 0
-        flags = _flags_common(len(obj), x0, y0, spsf, shape, seg, saturated,
-                              np.arange(1, len(obj) + 1), np.ones(len(obj)), blended)
-        flags[(obj["flag"] & sep.OBJ_TRUNC) != 0] |= FLAGS["edge"]
-        flags[sharp] |= FLAGS["sharp"]
-        t = Table({"x": x0, "y": y0, "fwhm": 2.0 * r50, "snr": snr0, "flags": flags})
-        t.meta["sharp"] = sharp_info
-        return t
     # minimum-variance Gaussian window for each star's flux and the local noise
     v0 = (corr * rms0) ** 2
     sw = spsf * optimal_window_factor(np.maximum(f0, 0.0), v0, spsf, gain)
