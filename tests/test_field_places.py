@@ -88,7 +88,7 @@ def test_chain_computes_places_once_and_gets_the_same_fix(cycle, monkeypatch):
     # identified stars' again
     from zenith_astrometry import identify
 
-    def twice(fd, det, opts, start, reextract=None):
+    def twice(fd, det, opts, start, reextract=None, step=None):
         cat = chain._catalog_for(fd, opts, start)
         kwargs = {**opts.instrument.get("identify", {}), **opts.identify, **start}
         kwargs.setdefault("reextract", reextract)
