@@ -8,27 +8,28 @@ from +x toward +y), ``elongation`` (a/b), ``peak`` and ``npix``. Rows are sorted
 brightest first.
 
 Detection threshold
-    sep's background mesh (``sep.Background``) is subtracted and sep's matched filter
-    (``sep.extract`` with ``filter_kernel`` a Gaussian of the PSF's FWHM) detects pixels
-    ``threshold`` (default 5) σ above the background, σ being the noise of the *filtered*
-    frame: its white-noise value rms·sqrt(Σk²) times a ratio measured on the frame itself
-    (the 3σ-clipped rms of the filtered, background-normalised frame on sampled tiles), so
-    correlated noise of debayered or compressed images is included. Where the filtered
-    background is off zero (a skewed or quantised frame whose mode-based background is not
-    its mean: ≥ 0.1 σ of the filtered noise), ``detection="auto"`` thresholds each pixel at
-    the filtered frame's own local level and noise instead, from sep's background mesh of a
-    grid of filtered values every 6 px (``detection="sampled"``, ≈ +15 % of the engine's
-    cost on a 4096² frame); where that offset exceeds 1 σ (8-bit skies clipped at their
-    dark level) the whole frame is filtered and gets its own mesh (``detection="measured"``,
-    ≈ 1.5× the engine's cost). ``benchmarks/bench_extraction_detection.py`` (completeness
-    and false detections against the simulator's truth) puts the three on one curve, the
-    sampled mesh at its best point (docs/benchmarks.md); ``bench_extraction.py --detection
-    both``: the same centroid accuracy (within 1.03× the Cramér–Rao bound) for all three.
-    Nothing is tuned to a particular camera: a frame's own noise sets the threshold, and
-    the PSF width is estimated from the frame when not given (the whole frame's detection
-    with a guess, kept where the guess stands, else one detection more with the measured
-    width). Pixels are float32 (what
-    sep computes in); the caller's array is never modified.
+    sep's background mesh (``sep.Background``) is subtracted; the frame is matched-filtered
+    once (a Gaussian of the PSF's FWHM, separable: two 1-D passes in blocks of rows, into
+    an array reused from frame to frame) and ``sep.extract`` segments the filtered frame
+    (no filter of its own) where it is ``threshold`` (default 5) σ above the background,
+    σ being the noise of the *filtered* frame: its white-noise value rms·sqrt(Σk²) times a
+    ratio measured on the filtered frame itself (its 3σ-clipped rms in units of the
+    background rms on sampled tiles), so correlated noise of debayered or compressed
+    images is included. Where the filtered background is off zero (a skewed or quantised
+    frame whose mode-based background is not its mean: ≥ 0.1 σ of the filtered noise),
+    ``detection="auto"`` thresholds each pixel at the filtered frame's own local level and
+    noise instead, from sep's background mesh of its values every 6 px, bilinear between
+    the cells (``detection="sampled"``: the filtered frame divided by that level in
+    place, no threshold map); where that offset exceeds 1 σ (8-bit skies clipped at their
+    dark level) the filtered frame gets a full background mesh of its own
+    (``detection="measured"``). ``benchmarks/bench_extraction_detection.py`` (completeness
+    and false detections against the simulator's truth) puts the three on one curve
+    (docs/benchmarks.md); ``bench_extraction.py --detection both``: the same centroid
+    accuracy for all three. Nothing is tuned to a particular camera: a frame's own noise
+    sets the threshold, and the PSF width is estimated from the frame when not given (the
+    whole frame's detection with a guess, kept where the guess stands, else one detection
+    more with the measured width). Pixels are float32 (what sep computes in); the caller's
+    array is never modified.
 
 Single-pixel events
     Hot pixels and cosmic-ray hits are flagged ``sharp`` (:func:`sharp_events`: the 8
@@ -70,6 +71,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import warnings
 
 import numpy as np
@@ -89,6 +91,7 @@ __all__ = [
     "extract",
     "flag_names",
     "optimal_window_factor",
+    "release_workspace",
     "sharp_events",
 ]
 
@@ -694,14 +697,20 @@ def _finish(table, order_by="flux"):
     return table
 
 
-def _gaussian_kernel(fwhm):
-    """The matched filter for a PSF of this FWHM: a sampled Gaussian, ±3σ (σ ≥ 0.5 px)."""
+def _gaussian_profile(fwhm):
+    """The 1-D matched filter for a PSF of this FWHM: a sampled Gaussian, ±⌈3σ⌉ px
+    (σ ≥ 0.5 px), unit sum, float32."""
     sig = max(fwhm / FWHM_SIGMA, 0.5)
     r = math.ceil(3.0 * sig)
-    g = np.arange(-r, r + 1, dtype=np.float64)
-    k = np.exp(-0.5 * (g[:, None] ** 2 + g[None, :] ** 2) / sig**2)
-    k *= (g[:, None] ** 2 + g[None, :] ** 2) <= (3.0 * sig) ** 2 + 0.5
-    return (k / k.sum()).astype(np.float32)
+    g = np.exp(-0.5 * (np.arange(-r, r + 1, dtype=np.float64) / sig) ** 2)
+    return (g / g.sum()).astype(np.float32)
+
+
+def _gaussian_kernel(fwhm):
+    """The matched filter for a PSF of this FWHM: the separable sampled Gaussian
+    g gᵀ of :func:`_gaussian_profile` (unit sum)."""
+    g = _gaussian_profile(fwhm).astype(np.float64)
+    return np.outer(g, g).astype(np.float32)
 
 
 def _clipped_rms(v):
@@ -730,48 +739,97 @@ def _kernel_norm(kernel):
     return math.sqrt(float((k * k).sum())) / float(k.sum())
 
 
-def _sampled_noise_correlation(sub, rms, mask, kernel, tile=64, max_tiles=64):
-    """Noise of the matched-filtered frame, measured on sampled tiles: (ratio, offset,
-    spread).
+#: rows of a block of the separable matched filter (:func:`_matched_filter`): a block
+#: and its halo of rows stay in the processor's cache between the two passes
+FILTER_BLOCK = 64
 
-    The frame normalised by its background rms is filtered with ``kernel`` on up to
-    ``max_tiles`` tiles of ``tile``² px spread over the frame (all tiles of a small frame);
-    per tile the 3σ-clipped centre and rms of the filtered values (stars clipped away), the
-    medians over tiles (tiles crowded with stars outvoted, as in a background mesh).
+_WORKSPACE = threading.local()
 
-    ``ratio`` (≥ 1) is the measured rms against its white-noise value sqrt(Σ k²): spatially
-    correlated noise (debayering, compression, banding) or a background rms biased low. The
-    threshold and the centroid variances, which assume independent pixels of that rms, are
-    scaled by it. ``offset`` is the filtered frame's background level in units of the rms:
-    non-zero where the background estimate (sep's mode) is not the mean that filtering
-    averages to (skewed, quantised, low-count noise); detection is relative to it.
-    ``spread`` is the robust scatter of that level between tiles, in σ of the filtered
-    noise (reported). Costs ≈ 2 % of one full-frame filter on a
-    4096² frame.
-    """
+
+def _workspace(shape):
+    """The float32 array of this shape that holds the matched-filtered frame, kept per
+    thread from one frame to the next: a fresh 4096² array a frame costs more in page
+    faults than the filter's arithmetic on a virtual machine that returns freed memory to
+    its host. One array per thread (a frame of another shape replaces it);
+    :func:`release_workspace` frees it."""
+    shape = tuple(int(n) for n in shape)
+    buf = getattr(_WORKSPACE, "filtered", None)
+    if buf is None or buf.shape != shape:
+        _WORKSPACE.filtered = None  # the old one first: never two at a time
+        buf = _WORKSPACE.filtered = np.empty(shape, dtype=np.float32)
+    return buf
+
+
+def release_workspace():
+    """Free this thread's matched-filter array (:func:`extract` keeps it between frames)."""
+    _WORKSPACE.filtered = None
+
+
+def _matched_filter(sub, g, out, block=FILTER_BLOCK):
+    """``out`` ← ``sub`` correlated with the separable kernel g gᵀ (zero beyond the
+    frame), block of rows by block of rows: each block along x (``ndimage.correlate1d``
+    on contiguous rows, with a halo of ``r`` rows each side), then along y as the
+    symmetric sum Σ g_k (row_{−k} + row_{+k}) in the cache. 2·(2r + 1) operations a pixel
+    where the 2-D kernel takes (2r + 1)²: a 9 × 9 filter at ≈ 0.4× sep's own."""
     h, w = sub.shape
-    r = kernel.shape[0] // 2
+    r = len(g) // 2
+    halo = np.empty((block + 2 * r, w), dtype=np.float32)
+    tmp = np.empty((block, w), dtype=np.float32)
+    for y0 in range(0, h, block):
+        y1 = min(y0 + block, h)
+        n = y1 - y0
+        a, e = max(y0 - r, 0), min(y1 + r, h)
+        o = a - (y0 - r)  # rows of the halo beyond the frame stay zero
+        if o:
+            halo[:o] = 0.0
+        if e - a + o < n + 2 * r:
+            halo[e - a + o:n + 2 * r] = 0.0
+        ndimage.correlate1d(sub[a:e], g, axis=1, output=halo[o:o + e - a], mode="constant")
+        acc = out[y0:y1]
+        np.multiply(halo[r:r + n], g[r], out=acc)
+        for k in range(r):
+            np.add(halo[k:k + n], halo[2 * r - k:2 * r - k + n], out=tmp[:n])
+            tmp[:n] *= g[k]
+            acc += tmp[:n]
+    return out
+
+
+def _filtered_noise(filt, rms, mask, r, white, tile=64, max_tiles=64):
+    """Noise of the matched-filtered frame ``filt``, measured on sampled tiles: (ratio,
+    offset, spread).
+
+    On up to ``max_tiles`` tiles of ``tile``² px spread over the frame (all tiles of a
+    small frame; none within ``r`` px of the frame's edge or of a masked pixel) the
+    filtered values in units of the background rms, per tile their 3σ-clipped centre and
+    rms (stars clipped away), the medians over tiles (tiles crowded with stars outvoted,
+    as in a background mesh).
+
+    ``ratio`` (≥ 1) is the measured rms against its white-noise value ``white`` =
+    sqrt(Σ k²): spatially correlated noise (debayering, compression, banding) or a
+    background rms biased low. The threshold and the centroid variances, which assume
+    independent pixels of that rms, are scaled by it. ``offset`` is the filtered frame's
+    background level in units of the rms: non-zero where the background estimate (sep's
+    mode) is not the mean that filtering averages to (skewed, quantised, low-count noise);
+    detection is relative to it. ``spread`` is the robust scatter of that level between
+    tiles, in σ of the filtered noise (reported).
+    """
+    h, w = filt.shape
     size = tile + 2 * r
     ny, nx = max(1, (h - 2 * r) // tile), max(1, (w - 2 * r) // tile)
     if ny * nx > max_tiles:
         ny = nx = int(math.sqrt(max_tiles))
     ys = np.linspace(0, max(h - size, 0), ny).astype(int)
     xs = np.linspace(0, max(w - size, 0), nx).astype(int)
-    white = _kernel_norm(kernel)
-    foot = np.ones(kernel.shape, bool)
+    foot = np.ones((2 * r + 1, 2 * r + 1), bool)
     centres, sigmas = [], []
     for y0 in ys:
         for x0 in xs:
-            sl = (slice(y0, y0 + size), slice(x0, x0 + size))
-            z = sub[sl] / rms[sl]
-            if mask is None:
-                f = ndimage.correlate(z, kernel, mode="constant")
-                cs = _clipped_rms(f[r:-r or None, r:-r or None])
-            else:
-                good = ~mask[sl]
-                f = ndimage.correlate(np.where(good, z, np.float32(0.0)), kernel,
-                                      mode="constant")
-                cs = _clipped_rms(f[ndimage.binary_erosion(good, foot, border_value=0)])
+            inner = (slice(y0 + r, y0 + size - r), slice(x0 + r, x0 + size - r))
+            z = filt[inner] / rms[inner]
+            if mask is not None:
+                near = ndimage.binary_dilation(mask[y0:y0 + size, x0:x0 + size], foot)
+                z = z[~near[r:size - r, r:size - r]]
+            cs = _clipped_rms(z.ravel())
             if cs is not None:
                 centres.append(cs[0])
                 sigmas.append(cs[1])
@@ -786,7 +844,7 @@ def _sampled_noise_correlation(sub, rms, mask, kernel, tile=64, max_tiles=64):
 
 def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend,
                  estimate_fwhm, detection="auto", floor=(0.0, 0.0)):
-    """sep engine: sep's background and matched filter; windowed centroids (see module).
+    """sep engine: sep's background, the matched filter; windowed centroids (see module).
 
     ``data`` (float32, owned by the caller of this function) becomes the
     background-subtracted frame in place; ``floor`` = (σ_sky, q), :func:`noise_floor`.
@@ -812,7 +870,7 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
     if estimate_fwhm:
         fwhm, t = _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea,
                               deblend, box, detection, floor)
-        if t is not None:  # the pilot ran on the whole frame with the final FWHM
+        if t is not None:  # the pilot's detection with its FWHM stands
             t.meta.update(meta)
             return t, fwhm
     obj, seg, det_meta = _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg,
@@ -828,10 +886,11 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
 #: ``detection="auto"`` measures the filtered frame's background everywhere
 MAX_OFFSET = 0.1
 #: offset of the filtered background (σ of the filtered noise) from which
-#: ``detection="auto"`` filters the whole frame (``"measured"``) instead of sampling it: a
-#: sky whose mode-based background is off the filtered frame's by more than the filtered
-#: noise itself is far from Gaussian (8-bit skies clipped at their dark level, quantised
-#: low counts), where a mesh of ≈ 110 samples per cell no longer pins its level
+#: ``detection="auto"`` gives the filtered frame a background mesh of its own
+#: (``"measured"``) instead of sampling it: a sky whose mode-based background is off the
+#: filtered frame's by more than the filtered noise itself is far from Gaussian (8-bit
+#: skies clipped at their dark level, quantised low counts), where a mesh of ≈ 110
+#: samples per cell no longer pins its level
 MAX_SAMPLED_OFFSET = 1.0
 #: detection modes of the sep engine (``extract(detection=...)``)
 DETECTIONS = ("auto", "sep", "sampled", "measured")
@@ -840,46 +899,87 @@ DETECTIONS = ("auto", "sep", "sampled", "measured")
 def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, detection):
     """Detected objects (sep structured array), segmentation map or None, and the meta.
 
-    ``"sep"``: sep's own matched filter (``filter_kernel``, a Gaussian of the FWHM) on the
-    background-subtracted frame, the threshold scaled by the noise-correlation ratio and
-    placed above the filtered background level measured on sampled tiles
-    (:func:`_sampled_noise_correlation`). ``"sampled"``: sep's matched filter too, the
-    threshold per pixel at the filtered frame's own local background level and noise per
-    mesh cell, measured on a grid of filtered values (:func:`_sampled_mesh`; ≈ +15 % of
-    the sep engine's cost on a 4096² frame). ``"measured"``: the frame is filtered in full,
-    the filtered frame gets its own background mesh (level and rms per mesh) and sep
-    detects on it unfiltered — the filtered noise measured at every pixel, at ≈ 1.7× the
-    sep engine's cost. ``"auto"``: ``"sep"`` (the filtered background's offset applied to
-    the threshold) unless that offset exceeds :data:`MAX_OFFSET` σ of the filtered noise —
-    a background estimate that is not the mean: skewed, quantised, low-count frames, whose
-    offset varies over the frame —, then ``"sampled"``, whose per-cell levels follow it,
-    and ``"measured"`` where the offset exceeds :data:`MAX_SAMPLED_OFFSET` σ.
+    The background-subtracted frame is matched-filtered once (:func:`_matched_filter`,
+    the separable Gaussian of the FWHM, into the thread's reused array) and its noise
+    measured on sampled tiles (:func:`_filtered_noise`); ``sep.extract`` segments the
+    filtered frame (no filter of its own) against a threshold that depends on the mode:
+
+    ``"sep"``: one level for the frame, ``threshold`` σ of the filtered noise (its
+    white-noise value rms·sqrt(Σk²) times the measured noise-correlation ratio) above the
+    filtered background level measured on the tiles, times the rms map. ``"sampled"``:
+    the level per mesh cell, the filtered frame's own local background level and
+    ``threshold`` × its local noise, measured on a grid of its values every
+    :data:`MESH_STEP` px (:func:`_sampled_mesh`, bilinear between cell centres; the
+    filtered frame is divided by it in place, so no threshold map is made).
+    ``"measured"``: the filtered frame gets its own background mesh (level and rms per
+    mesh) — the filtered noise measured at every pixel. ``"auto"``: ``"sep"`` unless the
+    tiles' offset exceeds :data:`MAX_OFFSET` σ of the filtered noise — a background
+    estimate that is not the mean: skewed, quantised, low-count frames, whose offset
+    varies over the frame —, then ``"sampled"``, whose per-cell levels follow it, and
+    ``"measured"`` where the offset exceeds :data:`MAX_SAMPLED_OFFSET` σ.
     ``benchmarks/bench_extraction_detection.py``: the three on one completeness /
-    false-detection curve (``"measured"`` ≈ ``"sep"`` 0.1 σ lower).
+    false-detection curve.
+
+    sep's isophotal shapes of the objects are of the filtered frame; the filter's
+    variance is taken out of them (the windowed moments, used where they exist, are of
+    the unfiltered frame).
     """
     if detection not in DETECTIONS:
         raise InputError(f"detection must be one of {', '.join(DETECTIONS)}, not "
                          f"{detection!r}")
-    kernel = _gaussian_kernel(fwhm)
-    if detection == "sampled":
-        return _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend,
-                               want_seg, box)
-    corr, offset, spread = _sampled_noise_correlation(sub, rms, mask, kernel)
-    rel = offset / (corr * _kernel_norm(kernel))  # in σ of the filtered noise
+    import sep
+
+    g = _gaussian_profile(fwhm)
+    r = len(g) // 2
+    white = _kernel_norm(np.outer(g.astype(np.float64), g))
+    filt = _matched_filter(sub, g, _workspace(sub.shape))
+    corr, offset, spread = _filtered_noise(filt, rms, mask, r, white)
+    rel = offset / (corr * white)  # in σ of the filtered noise
     if abs(rel) < 0.1:
-        offset = 0.0  # a shift of the threshold by < 2 %: no extra pixel array
-    if detection == "sep" or (detection == "auto" and abs(rel) < MAX_OFFSET):
-        obj, seg = _sep_detect(sub, rms, mask, kernel, threshold, corr, offset, minarea,
-                               deblend, want_seg)
-        return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
-                              filtered_offset_spread=spread, detection="sep")
-    if detection == "auto" and abs(rel) < MAX_SAMPLED_OFFSET:
-        return _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend,
-                               want_seg, box)
-    obj, seg, corr = _measured_detect(sub, rms, mask, fwhm, threshold, minarea, deblend,
-                                      want_seg, box)
-    return obj, seg, dict(noise_correlation=corr, filtered_offset=offset,
-                          filtered_offset_spread=spread, detection="measured")
+        offset = 0.0  # a shift of the threshold by < 2 %
+    if detection == "auto":
+        detection = ("sep" if abs(rel) < MAX_OFFSET else
+                     "sampled" if abs(rel) < MAX_SAMPLED_OFFSET else "measured")
+    meta = dict(noise_correlation=corr, filtered_offset=offset,
+                filtered_offset_spread=spread, detection=detection)
+    if detection == "measured":
+        b = _background(filt, mask, box)
+        b.subfrom(filt)
+        rms_f = b.rms()
+        del b
+        good = rms_f > 0
+        if not good.any():
+            raise InputError("the frame has no measurable noise (constant or empty image)")
+        if not good.all():
+            rms_f = np.where(good, rms_f, np.float32(np.median(rms_f[good])))
+        meta["noise_correlation"] = max(1.0, float(np.median(rms_f[::8, ::8])) / (
+            float(np.median(rms[::8, ::8])) * white))
+        err, thresh = rms_f, float(threshold)
+    elif detection == "sampled":
+        off, sg, yc, xc = _sampled_mesh(filt, rms, mask, r, box)
+        meta["noise_correlation"] = max(1.0, float(np.median(sg)) / white)
+        level = np.maximum(off + threshold * sg, 1e-6 * threshold * float(np.median(sg)))
+        _scale_by_cells(filt, level, yc, xc, inverse=True)  # filt / level, in place
+        lv = float(np.median(off))
+        meta["filtered_offset"] = lv
+        meta["filtered_offset_spread"] = (1.4826 * float(np.median(np.abs(off - lv)))
+                                          / float(np.median(sg)))
+        err, thresh = rms, 1.0
+    else:
+        err, thresh = rms, threshold * corr * white + offset
+    try:
+        res = sep.extract(filt, thresh, err=err, mask=mask, minarea=minarea,
+                          filter_kernel=None, deblend_cont=0.005 if deblend else 1.0,
+                          segmentation_map=want_seg, clean=True)
+    except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
+        raise InputError(f"source extraction failed: {exc}") from None
+    obj, seg = res if want_seg else (res, None)
+    # the isophotal shapes are of the filtered frame: the filter's variance taken out
+    obj = obj.copy()
+    sk2 = float(max(fwhm / FWHM_SIGMA, 0.5)) ** 2
+    obj["a"] = np.sqrt(np.maximum(obj["a"] ** 2 - sk2, 0.25))
+    obj["b"] = np.sqrt(np.maximum(obj["b"] ** 2 - sk2, 0.25))
+    return obj, seg, meta
 
 
 #: spacing (px) of the filtered values sampled by the ``"sampled"`` detection
@@ -889,44 +989,28 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
 MESH_STEP = 6
 
 
-def _sampled_mesh(sub, rms, mask, fwhm, box):
-    """The matched-filtered frame's background level and noise, measured as the
-    ``"measured"`` detection does (sep's background mesh of the filtered frame, in units of
-    the background rms) but on a grid of filtered values every :data:`MESH_STEP` px.
-
-    The filter (the separable Gaussian of the FWHM, ±3σ) is applied on the sampled grid
-    only (along x at the sampled columns of every row, then along y at the sampled rows:
-    ≈ 1/6 and 1/36 of a full filter's work); ``sep.Background`` of the grid with a mesh of
-    ≈ ``box`` px (its mode estimator, 3σ clipping, 3 × 3 median filter). Returns
-    (offset, sigma, yc, xc): per mesh cell the level of the filtered background (≠ 0 where
-    sep's mode-based background of the raw frame is not the filtered frame's: a skewed,
-    quantised or low-count sky) and the filtered noise (its ratio to the white-noise value
-    sqrt(Σk²) is the local noise-correlation factor), both in units of the background rms,
-    and the pixel rows / columns of the cell centres.
+def _sampled_mesh(filt, rms, mask, r, box):
+    """The matched-filtered frame's background level and noise as the ``"measured"``
+    detection measures them (sep's background mesh of the filtered frame, in units of the
+    background rms) but on a grid of its values every :data:`MESH_STEP` px:
+    ``sep.Background`` of the grid with a mesh of ≈ ``box`` px (its mode estimator, 3σ
+    clipping, 3 × 3 median filter); grid points within ``r`` px (the filter's half-width)
+    of the frame's edge or of a masked pixel left out. Returns (offset, sigma, yc, xc):
+    per mesh cell the level of the filtered background (≠ 0 where sep's mode-based
+    background of the raw frame is not the filtered frame's: a skewed, quantised or
+    low-count sky) and the filtered noise (its ratio to the white-noise value sqrt(Σk²) is
+    the local noise-correlation factor), both in units of the background rms, and the pixel
+    rows / columns of the cell centres.
     """
     import sep
 
-    h, w = sub.shape
-    sig = max(fwhm / FWHM_SIGMA, 0.5)
-    r = math.ceil(3.0 * sig)
-    g = np.exp(-0.5 * (np.arange(-r, r + 1) / sig) ** 2)
-    g = (g / g.sum()).astype(np.float32)
+    h, w = filt.shape
     st = MESH_STEP
     nxs = max(1, (w - 2 * r - 1) // st + 1)
     nys = max(1, (h - 2 * r - 1) // st + 1)
-    fx = np.zeros((h, nxs), dtype=np.float32)
-    tmp = np.empty_like(fx)
-    for k in range(2 * r + 1):
-        np.multiply(sub[:, k:k + st * (nxs - 1) + 1:st], g[k], out=tmp)
-        fx += tmp
-    del tmp
-    z = np.zeros((nys, nxs), dtype=np.float32)
-    for k in range(2 * r + 1):
-        z += g[k] * fx[k:k + st * (nys - 1) + 1:st]
-    del fx
     ys = r + st * np.arange(nys)
     xs = r + st * np.arange(nxs)
-    z /= rms[np.ix_(ys, xs)]
+    z = filt[np.ix_(ys, xs)] / rms[np.ix_(ys, xs)]
     bad = ~np.isfinite(z)
     if mask is not None:
         near = ndimage.binary_dilation(mask, np.ones((2 * r + 1, 2 * r + 1), bool))
@@ -934,8 +1018,8 @@ def _sampled_mesh(sub, rms, mask, fwhm, box):
     z[bad] = 0.0
     bw = max(4, round(box / st))
     bw = min(bw, max(2, min(nys, nxs) // 2))
-    b = sep.Background(np.ascontiguousarray(z), mask=bad if bad.any() else None,
-                       bw=bw, bh=bw, fw=3, fh=3)
+    b = sep.Background(np.ascontiguousarray(z, dtype=np.float32),
+                       mask=bad if bad.any() else None, bw=bw, bh=bw, fw=3, fh=3)
     iy = np.minimum(np.arange(bw // 2, nys, bw), nys - 1)
     ix = np.minimum(np.arange(bw // 2, nxs, bw), nxs - 1)
     off = b.back()[np.ix_(iy, ix)].astype(np.float64)
@@ -947,14 +1031,11 @@ def _sampled_mesh(sub, rms, mask, fwhm, box):
     return off, sg, ys[iy].astype(float), xs[ix].astype(float)
 
 
-def _scale_by_cells(rms, cells, yc, xc, inverse=False, block=256):
-    """``rms`` multiplied (``inverse``: divided) in place, pixel by pixel, by a map given at
-    cell centres (rows ``yc``, columns ``xc``, px), bilinear between the centres (constant
-    beyond the outer ones): the per-pixel threshold of the ``"sampled"`` detection made in
-    the rms map itself, block of rows by block of rows — no full-size array of its own
-    (a fresh 64 MiB array a frame costs more in page faults than its arithmetic). The
-    inverse restores the map to float32 rounding (relative 1e-7)."""
-    h, w = rms.shape
+def _scale_by_cells(arr, cells, yc, xc, inverse=False, block=FILTER_BLOCK):
+    """``arr`` multiplied (``inverse``: divided) in place, pixel by pixel, by a map given
+    at cell centres (rows ``yc``, columns ``xc``, px), bilinear between the centres
+    (constant beyond the outer ones), block of rows by block of rows: no full-size map."""
+    h, w = arr.shape
 
     def weights(centre, size):
         n = len(centre)
@@ -966,109 +1047,16 @@ def _scale_by_cells(rms, cells, yc, xc, inverse=False, block=256):
     c = cells.astype(np.float32)
     cols = c[:, jx0] * (1.0 - tx) + c[:, jx1] * tx  # (rows of cells, w): along x first
     iy0, iy1, ty = weights(yc, h)
+    m = np.empty((block, w), dtype=np.float32)
     for y0 in range(0, h, block):
         sl = slice(y0, min(y0 + block, h))
-        m = cols[iy0[sl]] * (1.0 - ty[sl])[:, None]
-        m += cols[iy1[sl]] * ty[sl][:, None]
+        n = sl.stop - y0
+        np.multiply(cols[iy0[sl]], (1.0 - ty[sl])[:, None], out=m[:n])
+        m[:n] += cols[iy1[sl]] * ty[sl][:, None]
         if inverse:
-            rms[sl] /= m
+            arr[sl] /= m[:n]
         else:
-            rms[sl] *= m
-
-
-def _sampled_detect(sub, rms, mask, fwhm, kernel, threshold, minarea, deblend, want_seg,
-                    box):
-    """``detection="sampled"``: sep's matched filter (``filter_kernel``) on the
-    background-subtracted frame, thresholded per pixel at the filtered frame's own local
-    background level plus ``threshold`` × its local noise, both from :func:`_sampled_mesh`
-    (bilinear between cell centres)."""
-    import sep
-
-    h, w = sub.shape
-    box = int(min(box, max(16, min(h, w) // 4)))
-    off, sg, yc, xc = _sampled_mesh(sub, rms, mask, fwhm, box)
-    white = _kernel_norm(kernel)
-    corr = max(1.0, float(np.median(sg)) / white)
-    # the threshold map thresh × err of sep made in the rms map itself, then undone
-    level = np.maximum(off + threshold * sg, 1e-6 * threshold * float(np.median(sg)))
-    _scale_by_cells(rms, level, yc, xc)
-    try:
-        res = sep.extract(sub, 1.0, err=rms, mask=mask, minarea=minarea, filter_kernel=kernel,
-                          filter_type="conv", deblend_cont=0.005 if deblend else 1.0,
-                          segmentation_map=want_seg, clean=True)
-    except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
-        raise InputError(f"source extraction failed: {exc}") from None
-    finally:
-        _scale_by_cells(rms, level, yc, xc, inverse=True)
-    obj, seg = res if want_seg else (res, None)
-    level = float(np.median(off))
-    spread = 1.4826 * float(np.median(np.abs(off - level))) / float(np.median(sg))
-    return obj, seg, dict(noise_correlation=corr, filtered_offset=level,
-                          filtered_offset_spread=spread, detection="sampled")
-
-
-def _sep_detect(sub, rms, mask, kernel, threshold, corr, offset, minarea, deblend,
-                want_seg):
-    """sep.extract on the background-subtracted frame with the matched filter ``kernel``.
-
-    ``threshold`` is in σ of the filtered frame's own noise (its white-noise value
-    rms·sqrt(Σk²) times ``corr``) above the filtered frame's background level ``offset``·rms
-    (see :func:`_sampled_noise_correlation`).
-    """
-    import sep
-
-    # sep convolves with the normalised kernel and compares with thresh × err ('conv'
-    # equals sep's 'matched' where the noise is constant over the kernel, as the smooth rms
-    # mesh is, at a fraction of its cost)
-    level = threshold * corr * _kernel_norm(kernel)
-    if offset:
-        err, thresh = rms * np.float32(level + offset), 1.0
-    else:
-        err, thresh = rms, level
-    try:
-        res = sep.extract(sub, thresh, err=err, mask=mask, minarea=minarea,
-                          filter_kernel=kernel, filter_type="conv",
-                          deblend_cont=0.005 if deblend else 1.0,
-                          segmentation_map=want_seg, clean=True)
-    except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
-        raise InputError(f"source extraction failed: {exc}") from None
-    return res if want_seg else (res, None)
-
-
-def _measured_detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box):
-    """Detection on the filtered frame normalised by its own background mesh (see
-    :func:`_detect`); returns (objects, segmentation or None, noise-correlation ratio)."""
-    import sep
-
-    sig = max(fwhm / FWHM_SIGMA, 0.5)
-    z = np.empty(sub.shape, dtype=np.float32)
-    ndimage.gaussian_filter(sub, sig, truncate=3.0, mode="nearest", output=z)
-    b = _background(z, mask, box)
-    b.subfrom(z)
-    rms_f = b.rms()
-    del b
-    good = rms_f > 0
-    if not good.any():
-        raise InputError("the frame has no measurable noise (constant or empty image)")
-    if not good.all():
-        rms_f = np.where(good, rms_f, np.float32(np.median(rms_f[good])))
-    z /= rms_f
-    corr = _noise_correlation(rms, rms_f, fwhm)
-    del rms_f
-    try:
-        res = sep.extract(z, threshold, mask=mask, minarea=minarea, filter_kernel=None,
-                          deblend_cont=0.005 if deblend else 1.0,
-                          segmentation_map=want_seg, clean=True)
-    except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
-        raise InputError(f"source extraction failed: {exc}") from None
-    obj, seg = res if want_seg else (res, None)
-    # the objects' pixel statistics are of the filtered frame: the isophotal shape is
-    # deconvolved from the filter (the windowed moments, used when they exist, are not)
-    obj = obj.copy()
-    sk2 = sig * sig
-    obj["a"] = np.sqrt(np.maximum(obj["a"] ** 2 - sk2, 0.25))
-    obj["b"] = np.sqrt(np.maximum(obj["b"] ** 2 - sk2, 0.25))
-    return obj, seg, corr
+            arr[sl] *= m[:n]
 
 
 def _pilot_fwhm(sub, rms, mask, saturated, gain, fwhm, threshold, minarea, deblend, box,
@@ -1162,7 +1150,7 @@ def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=No
     rap = np.clip(3.0 * r50, 3.0, 50.0)
     flux, ferr, _pflag = sep.sum_circle(sub, xw, yw, rap, err=rms, gain=gain, mask=mask,
                                        subpix=5)
-    ferr = ferr * corr  # correlated noise (see _sampled_noise_correlation)
+    ferr = ferr * corr  # correlated noise (see _filtered_noise)
     with np.errstate(divide="ignore", invalid="ignore"):
         snr = np.where(ferr > 0, flux / ferr, 0.0)
     # fall-back where the propagation failed: the background-limited Gaussian bound
