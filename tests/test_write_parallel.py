@@ -255,3 +255,41 @@ def test_a_frames_work_is_timed_step_by_step(solved):
         assert all(v["wall_s"] >= 0 and v["cpu_s"] >= 0 for v in t.values())
         assert t["extraction"]["wall_s"] > 0 and t["read"]["wall_s"] > 0
     assert "timings" not in json.dumps(result.document())
+
+
+def test_star_tables_written_beside_the_solve_are_the_same(solved, tmp_path, monkeypatch):
+    """reduce_cycle writes the star tables in a forked process while it solves the cycle:
+    the same files as the serial run's, byte for byte (folder names aside); a frame left
+    out of the fit gets its table written again (its position and mark change)."""
+    root, _result, opts = solved
+    frames = sorted(glob.glob(str(root / "frames" / "frame_*.fits")))[0:7:2]
+    serial = chain.reduce_cycle(frames, tmp_path / "serial", opts.but(workers=1))
+    assert serial.prewritten == {}
+    forked = chain.reduce_cycle(frames, tmp_path / "forked", opts.but(workers=2))
+    assert sorted(forked.prewritten) == sorted(fr.key for fr in forked.frames)
+    for name in sorted(os.listdir(tmp_path / "serial" / "stars")):
+        a = (tmp_path / "serial" / "stars" / name).read_text()
+        b = (tmp_path / "forked" / "stars" / name).read_text()
+        assert a.replace(str(tmp_path / "serial"), "OUT") == \
+            b.replace(str(tmp_path / "forked"), "OUT"), name
+    # the first frame left out by its screening fit: written early at position 0, then
+    # again as a left-out frame
+    real = chain._screen_frame
+
+    def refuse_first(fs, o, model0=None):
+        got = real(fs, o, model0)
+        if fs.path == frames[0]:
+            got = {**got, "skip": {"file": fs.path, "reason": "cannot be fitted (test)"}}
+        return got
+
+    monkeypatch.setattr(chain, "_screen_frame", refuse_first)
+    left = chain.reduce_cycle(frames, tmp_path / "left", opts.but(workers=2))
+    assert [fs.path for fs, _ in left.left_out] == [frames[0]]
+    from zenith_astrometry import starcache
+
+    tables = starcache._tables(tmp_path / "left")
+    stems = [os.path.basename(p) for p, _ in tables]
+    assert stems[-1] == os.path.basename(frames[0]).replace(".fits", ".ecsv")
+    assert [int(t.meta["frame"]["position"]) for _, t in tables] == list(range(len(frames)))
+    assert tables[-1][1].meta["left_out"]["reason"].endswith("(test)")
+    assert all(t.meta.get("left_out") is None for _, t in tables[:-1])

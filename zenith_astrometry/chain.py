@@ -1249,6 +1249,9 @@ class CycleResult:
     #: screening fit, or emptied by the outlier rejection): their star tables are written
     #: too, marked, so that ``resolve`` can reconsider them
     left_out: list = field(default_factory=list)
+    #: frame key -> (path, position) of the star tables already written while the cycle was
+    #: solved (:class:`_EarlyTables`); :func:`write_cycle` keeps those still right
+    prewritten: dict = field(default_factory=dict, repr=False)
 
     @property
     def report(self) -> dict:
@@ -1857,8 +1860,13 @@ def _write_frame(fr, result, out_dir, opts, written) -> dict:
     if opts.star_tables:
         from zenith_astrometry import starcache
 
-        written.append(starcache.write_frame_table(fs, out_dir, opts,
-                                                   position=result.frames.index(fr)))
+        position = result.frames.index(fr)
+        path = os.path.join(out_dir, starcache.FOLDER, stem + ".ecsv")
+        if tuple(result.prewritten.get(fs.key, ())) == (path, position) and \
+                os.path.isfile(path):
+            written.append(path)       # written while the cycle was solved, still right
+        else:
+            written.append(starcache.write_frame_table(fs, out_dir, opts, position=position))
     if opts.sidecars:
         h, w = fr.model.height, fr.model.width
         tpv = sc.tpv_header(fr.model, fr.frame_state, order=opts.tpv_order,
@@ -1929,10 +1937,18 @@ def reduce_cycle(frames, out_dir=None, options=None, *, sources=None, one_based=
         idle = (lambda: warm_writing(opts)) if folder is not None else None
         good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based,
                                       when_idle=idle)
-        result = solve_cycle(good, opts, skipped=skipped)
+        # the star tables need no solution: written beside the cycle's solve
+        early = _EarlyTables(good, folder, opts) if folder is not None else None
+        try:
+            result = solve_cycle(good, opts, skipped=skipped)
+        except BaseException:
+            if early is not None:
+                early.abandon()
+            raise
         if folder is not None:
             from zenith_astrometry import atomic
 
+            result.prewritten = early.result()
             atomic.checkpoint("write")
             write_cycle(result, folder, opts)
         return result
@@ -1942,6 +1958,82 @@ def reduce_cycle(frames, out_dir=None, options=None, *, sources=None, one_based=
     result, tx = _in_transaction(out_dir, opts, "reduce", frames, work)
     _relocate(result, tx)
     return result
+
+
+#: (frames, folder, options) of the star tables an :class:`_EarlyTables` process writes
+_EARLY_STATE: tuple | None = None
+
+
+class _EarlyTables:
+    """The star tables (``stars/<stem>.ecsv``) of a cycle's frames, written in a forked
+    process while this one solves the cycle: the tables need no solution, and the solve
+    leaves the other core idle. Each frame's position is its place in ``frames``; a table
+    whose frame ends elsewhere (left out of the fit, renamed) is written again by
+    :func:`write_cycle`. Nothing is started for one frame, with ``star_tables`` off, one
+    worker, where processes cannot be forked and inside a Dask worker."""
+
+    def __init__(self, frames, folder, opts: ChainOptions):
+        global _EARLY_STATE
+        import multiprocessing as mp
+
+        self.proc = self.conn = None
+        workers = opts.workers or (os.cpu_count() or 1)
+        if not (opts.star_tables and len(frames) > 1 and workers > 1
+                and "fork" in mp.get_all_start_methods() and not _in_dask_worker()):
+            return
+        ctx = mp.get_context("fork")
+        recv, send = ctx.Pipe(duplex=False)
+        _EARLY_STATE = (list(frames), folder, opts)
+        try:
+            self.proc = ctx.Process(target=_early_tables_child, args=(send,), daemon=True)
+            self.proc.start()
+        finally:
+            _EARLY_STATE = None
+            send.close()
+        self.conn = recv
+
+    def result(self) -> dict:
+        """frame key -> (path, position) of the tables written (empty: none, or the process
+        failed — then :func:`write_cycle` writes them all)."""
+        if self.proc is None:
+            return {}
+        try:
+            got = self.conn.recv()
+        except (EOFError, OSError):
+            got = None
+        self._end()
+        if not got or "error" in got:
+            log.debug("the star tables beside the solve: %s", (got or {}).get(
+                "error", "no report"))
+            return {}
+        return got["tables"]
+
+    def abandon(self) -> None:
+        """Stop the process (the cycle failed): what it wrote goes with the transaction."""
+        if self.proc is not None:
+            self.proc.terminate()
+            self._end()
+
+    def _end(self):
+        self.proc.join()
+        self.conn.close()
+        self.proc = self.conn = None
+
+
+def _early_tables_child(conn):
+    worker_init()
+    frames, folder, opts = _EARLY_STATE
+    try:
+        from zenith_astrometry import starcache
+
+        tables = {}
+        for position, fs in enumerate(frames):
+            tables[fs.key] = (starcache.write_frame_table(fs, folder, opts, position=position),
+                              position)
+        conn.send({"tables": tables})
+    except BaseException as exc:   # reported; write_cycle writes the tables again
+        conn.send({"error": f"{type(exc).__name__}: {exc}"})
+    conn.close()
 
 
 def _frame_records(result: CycleResult) -> list[dict]:
