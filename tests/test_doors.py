@@ -89,6 +89,7 @@ def _written_errors(folder, files, truth, annotated_name=None):
             assert hdr["MJD-OBS"] == pytest.approx(Time(hdr["DATE-OBS"], scale="utc").mjd,
                                                    abs=1e-9)
             assert {"ra", "dec", "ra_cat", "dec_cat", "mag"} <= set(hdul["ZA_STARS"].columns.names)
+            _check_decision_keywords(hdr)
             errs["fits"].append(_fits_wcs_errors(hdr, truth[k]))
         with fits.open(os.path.join(folder, stem + ".wcs")) as hdul:
             h = hdul[0].header
@@ -98,6 +99,26 @@ def _written_errors(folder, files, truth, annotated_name=None):
                                                                           stem + ".head")),
                                              truth[k]))
     return errs
+
+
+def _check_decision_keywords(hdr):
+    """The identification's decision in a header (docs/fits-output.md, ``ZA_ID*``)."""
+    assert hdr["ZA_IDMET"] in ("pattern", "prediction")
+    assert hdr["ZA_IDLO"] >= hdr["ZA_IDTHR"] > 20.7
+    assert hdr["ZA_IDTRI"] >= 1 and hdr["ZA_IDDEP"] in (1, 2)
+
+
+def _check_decision(decision):
+    """A frame's decision as every JSON output reports it (docs/cli.md, ``decision``)."""
+    from zenith_astrometry.identify import DECISION_KEYS
+
+    assert set(decision) == set(DECISION_KEYS)
+    assert decision["accepted"] is True and decision["log_odds"] >= decision["threshold"]
+    assert decision["method"] in ("pattern", "prediction")
+    if decision["method"] == "prediction":
+        assert decision["tolerance_px"] > 0
+    else:
+        assert decision["n_stages"] >= 1 and decision["tolerance_px"] is None
 
 
 def _station(doc):
@@ -169,6 +190,8 @@ def test_every_written_wcs_undoes_refraction(doors, cycle, door):
     for kind, e in errs.items():
         assert _rms(e) <= RMS_BOUND, (door, kind, _rms(e))
     assert {f["refraction_source"] for f in doc["frames"]} == {"header"}
+    for f in doc["frames"]:   # the decision of every frame reaches fix.json
+        _check_decision(f["identification"]["decision"])
 
 
 def test_the_api_wcs_objects_undo_refraction(doors, cycle):
@@ -218,6 +241,11 @@ def test_per_frame_doors_give_the_same_wcs(cycle, tmp_path):
     got["annotate"] = w.all_world2pix(t["ra"], t["dec"], 0)
     fr = stage.solve_frame(f0)
     got["solve_frame"] = fr.wcs.world_to_pixel_values(t["ra"], t["dec"])
+    # the decision reaches the stage report and its header
+    _check_decision(fr.report["identification"]["decision"])
+    _check_decision_keywords(fr.header)
+    with fits.open(tmp_path / "ann" / os.path.basename(f0)) as hdul:
+        _check_decision_keywords(hdul[0].header)
     banzai = _banzai_wcs(f0, cycle["sc"], tmp_path)
     if banzai is not None:
         got["banzai"] = banzai.all_world2pix(t["ra"], t["dec"], 0)
@@ -267,6 +295,7 @@ def _banzai_wcs(path, sc, tmp_path):
     ctx = offline.runtime_context(str(tmp_path / "bz"), db)
     out = zb.ZenithWCSSolver(ctx).run([image])
     assert out[0].meta["WCSERR"] == 0
+    _check_decision_keywords(out[0].meta)   # the decision reaches the BANZAI frame
     return WCS(fits.Header(out[0].meta), relax=True)
 
 

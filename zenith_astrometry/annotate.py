@@ -38,8 +38,8 @@ from zenith_astrometry.camera import FrameState
 from zenith_astrometry.exceptions import InputError
 
 __all__ = ["ZA_EXTNAMES", "annotate_frame", "cycle_summary", "frame_keywords",
-           "observation_keywords", "primary_keywords", "refraction_keywords",
-           "strip_annotation", "write_fix_json", "write_json_atomic"]
+           "identification_keywords", "observation_keywords", "primary_keywords",
+           "refraction_keywords", "strip_annotation", "write_fix_json", "write_json_atomic"]
 
 ZA_EXTNAMES = ("ZA_STARS", "ZA_TAN")
 
@@ -295,8 +295,26 @@ def refraction_keywords(hdr, refraction, source=None) -> fits.Header:
     return hdr
 
 
+def identification_keywords(hdr, decision) -> fits.Header:
+    """The identification's accept/reject decision (docs/frames.md, "The decision") in
+    ``hdr`` (in place): ``ZA_IDMET`` (``pattern`` / ``prediction``), ``ZA_IDLO`` (ln odds
+    against chance), ``ZA_IDTHR`` (the threshold it passed), ``ZA_IDTRI`` (trials),
+    ``ZA_IDDEP`` (extraction depth); nothing for no decision (a stored run without one)."""
+    if not decision or decision.get("log_odds") is None:
+        return hdr
+    _set(hdr, "ZA_IDMET", str(decision.get("method") or ""), "identification method")
+    _set(hdr, "ZA_IDLO", float(decision["log_odds"]), "[nats] ln odds of the match vs chance")
+    if decision.get("threshold") is not None:
+        _set(hdr, "ZA_IDTHR", float(decision["threshold"]), "[nats] ln odds needed")
+    if decision.get("trials") is not None:
+        _set(hdr, "ZA_IDTRI", int(decision["trials"]), "hypotheses counted as trials")
+    if decision.get("depth_attempt") is not None:
+        _set(hdr, "ZA_IDDEP", int(decision["depth_attempt"]), "extraction depth that decided")
+    return hdr
+
+
 def frame_keywords(solution, i, sip, *, tan=None, provenance=None, refraction=None,
-                   refraction_source=None) -> fits.Header:
+                   refraction_source=None, decision=None) -> fits.Header:
     """The TAN-SIP WCS and the ``ZA_`` keywords (docs/fits-output.md) of frame ``i``, as
     written into an annotated frame: for pipelines that write their own files (BANZAI)."""
     hdr = sip.header.copy()
@@ -305,6 +323,7 @@ def frame_keywords(solution, i, sip, *, tan=None, provenance=None, refraction=No
         warnings.simplefilter("ignore", fits.verify.VerifyWarning)
         primary_keywords(hdr, solution, i, provenance, tan.fix if tan is not None else None)
         refraction_keywords(hdr, refraction, refraction_source)
+        identification_keywords(hdr, decision)
         hdr = fits.Header.fromstring(hdr.tostring())  # truncate once, not at every write
     hdr["ZA_WCS"] = ("TAN-SIP", "primary WCS: approximation of the camera model")
     hdr["ZA_SIPOR"] = (int(sip.order), "SIP order of the primary WCS")
@@ -387,7 +406,8 @@ def _tan_hdu(tan, frame_key) -> fits.BinTableHDU | None:
 
 def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, time=None,
                    sip_order=3, provenance=None, data=None, header=None,
-                   refraction=None, approx=None, frame=None, refraction_source=None) -> dict:
+                   refraction=None, approx=None, frame=None, refraction_source=None,
+                   decision=None) -> dict:
     """Write one annotated copy of a frame.
 
     Parameters
@@ -412,6 +432,8 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
     frame : the frame's FrameData: its site, time and header give the observation
         keywords (:func:`observation_keywords`).
     refraction_source : where the refraction's weather came from (``ZA_REFS``).
+    decision : the frame's identification decision (``ZA_ID*``,
+        :func:`identification_keywords`), or None.
 
     Returns
     -------
@@ -437,13 +459,13 @@ def annotate_frame(src, out_path, solution, frame_key, *, tan=None, site=None, t
         approx = _annotate_hdul(hdul, out_path, solution, i, tan=tan, site=site, time=time,
                                 sip_order=sip_order, provenance=provenance,
                                 refraction=refraction, approx=approx, frame=frame,
-                                refraction_source=refraction_source)
+                                refraction_source=refraction_source, decision=decision)
     return {"path": out_path, "sip_max_error_px": approx.max_error_px,
             "sip_max_error_inverse_px": approx.max_error_inverse_px}
 
 
 def _annotate_hdul(hdul, out_path, solution, i, *, tan, site, time, sip_order, provenance,
-                   refraction, approx, frame, refraction_source):
+                   refraction, approx, frame, refraction_source, decision=None):
     """Annotate the HDUs of one frame (in place) and write them to ``out_path``; returns
     the TAN-SIP approximation used."""
     from zenith_astrometry.wcs import tan_sip_header
@@ -476,6 +498,7 @@ def _annotate_hdul(hdul, out_path, solution, i, *, tan, site, time, sip_order, p
     img_hdr["ZA_SIPOR"] = (int(approx.order), "SIP order of the primary WCS")
     prim = hdul[0].header
     primary_keywords(prim, solution, i, provenance, tan.fix if tan is not None else None)
+    identification_keywords(prim, decision)
     if k_img != 0:
         prim["ZA_SIPER"] = (approx.max_error_px, "[px] max TAN-SIP error vs the camera model")
         prim["ZA_SIPIE"] = (approx.max_error_inverse_px, "[px] max error of the inverse")

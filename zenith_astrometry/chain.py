@@ -763,6 +763,8 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                                                    **overrides)
             deeper = opts.but(extract={**opts.extract, "threshold": float(threshold)})
             return _detections(f, deeper, None, None, keep_data=f is fd)[0]
+    from zenith_astrometry.identify import decision_summary
+
     ident, field = _identify(fd, det, opts, start, reextract)
     if "depth" in ident.stars.colnames:  # identified at the deeper depth: its detections
         det = ident.stars[[c for c in det.colnames if c in ident.stars.colnames]]
@@ -770,7 +772,7 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
     ident_doc = {"start": ident.start, "n_reference": int(ident.n_reference),
                  "rms_px": float(ident.rms_px), "n_unmatched": int(ident.n_unmatched),
                  "n_ambiguous": int(ident.n_ambiguous),
-                 "decision": dict(getattr(ident, "decision", {}) or {})}
+                 "decision": decision_summary(getattr(ident, "decision", None))}
     fs = frame_places(fd, ident.stars, ident.catalog, opts, key=key or frame_key(path),
                       shape=tuple(int(v) for v in fd.shape), notes=notes, detections=det,
                       source=src, identification=ident_doc, station=station,
@@ -1143,7 +1145,8 @@ class FrameResult:
         c = self.cycle
         return frame_keywords(c.solution, self.index, self.sip, tan=c.tan,
                               provenance=c.provenance, refraction=self.refraction,
-                              refraction_source=self.prepared.refraction_source)
+                              refraction_source=self.prepared.refraction_source,
+                              decision=(self.prepared.identification or {}).get("decision"))
 
     def pixel_to_world(self, x, y):
         """ICRS (ra, dec) in degrees of 0-based pixels (x = column), by the exact model."""
@@ -1730,7 +1733,8 @@ def _write_frame(fr, result, out_dir, opts, written) -> dict:
                                 site=fd.site, time=fd.time, sip_order=opts.sip_order,
                                 provenance=result.provenance, data=data, header=header,
                                 refraction=fr.refraction, approx=fr.sip, frame=fd,
-                                refraction_source=fs.refraction_source)
+                                refraction_source=fs.refraction_source,
+                                decision=(fs.identification or {}).get("decision"))
         written.append(target)
         got["out"] = target
     if opts.star_tables:

@@ -69,6 +69,7 @@ __all__ = [
     "Verification",
     "attempt_penalty",
     "choose_sip_order",
+    "decision_summary",
     "expected_noise_peaks",
     "fit_sky",
     "gnomonic",
@@ -803,6 +804,24 @@ def scale_in_range(model, scale_range) -> bool:
         return True
     sc = _model_scale(model)
     return scale_range[0] / SCALE_SLACK <= sc <= scale_range[1] * SCALE_SLACK
+
+
+#: the keys of a decision as every output reports it (``identify --json``, the chain's
+#: per-frame reports, fix.json, the star tables): docs/cli.md, ``decision``
+DECISION_KEYS = ("method", "accepted", "log_odds", "threshold", "log_odds_to_accept",
+                 "trials", "hypothesis_stage", "n_stages", "n_det_hypotheses",
+                 "n_hypotheses_scored", "second_log_odds", "n_verified", "n_scored", "q",
+                 "n_reference", "n_planes", "depth_attempt", "extraction_threshold",
+                 "tolerance_px")
+
+
+def decision_summary(decision) -> dict:
+    """The accept/reject decision (:attr:`Identification.decision`) as it is reported:
+    the :data:`DECISION_KEYS`, null where a start does not have one (``tolerance_px`` of
+    pattern matching, the hypothesis sets of the prediction); {} for none."""
+    if not decision:
+        return {}
+    return {k: decision.get(k) for k in DECISION_KEYS}
 
 
 def attempt_penalty(attempt: int) -> float:

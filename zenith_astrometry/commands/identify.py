@@ -117,12 +117,9 @@ def _write_wcs(wcs, path):
 
 def _decision_json(d):
     """The accept/reject decision for JSON (docs/cli.md, ``decision``)."""
-    keys = ("method", "accepted", "log_odds", "threshold", "log_odds_to_accept", "trials",
-            "hypothesis_stage", "n_stages", "n_det_hypotheses", "n_hypotheses_scored",
-            "second_log_odds", "n_verified", "n_scored", "q",
-            "n_reference", "n_planes", "depth_attempt", "extraction_threshold",
-            "tolerance_px")
-    return {k: d.get(k) for k in keys}
+    from zenith_astrometry.identify import DECISION_KEYS, decision_summary
+
+    return decision_summary(d) or {k: None for k in DECISION_KEYS}
 
 
 def check_outputs(args) -> None:
