@@ -48,9 +48,52 @@ sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 import degrade  # noqa: E402
 import realcheck  # noqa: E402
 
+#: folder of solve-field results by the content of the frame and the hints (``--an-cache``):
+#: astrometry.net's side of the study does not change with our code, so a re-run of ours
+#: need not re-solve it
+AN_CACHE = None
+
+
+def _an_key(path, args):
+    import hashlib
+
+    hsh = hashlib.sha256()
+    with open(path, "rb") as fh:
+        hsh.update(fh.read())
+    hsh.update(" ".join(args).encode())
+    return hsh.hexdigest()[:32]
+
 
 def run_solve_field(path, ra, dec, scale, radius, cpulimit, workdir):
-    """solve-field with hints; (solved, wcs or None, n matched, rms px, wall s)."""
+    """solve-field with hints; (solved, wcs or None, n matched, rms px, wall s); from the
+    cache folder :data:`AN_CACHE` when it holds this frame with these hints."""
+    hints = [f"{scale / 1.1:.4f}", f"{scale * 1.1:.4f}", f"{ra:.6f}", f"{dec:.6f}",
+             f"{radius:.3f}", str(cpulimit)]
+    key = _an_key(path, hints) if AN_CACHE else None
+    if key is not None and os.path.exists(os.path.join(AN_CACHE, key + ".json")):
+        with open(os.path.join(AN_CACHE, key + ".json")) as fh:
+            c = json.load(fh)
+        w = degrade.read_wcs(os.path.join(AN_CACHE, key + ".wcs")) if c["solved"] else None
+        if c["solved"]:  # the caller may read the .wcs/.corr from workdir (tetra3_reference)
+            for ext in (".wcs", ".corr"):
+                if os.path.exists(os.path.join(AN_CACHE, key + ext)):
+                    shutil.copy(os.path.join(AN_CACHE, key + ext),
+                                os.path.join(workdir, "an" + ext))
+        return c["solved"], w, c["n"], c["rms"], c["t"]
+    out = _run_solve_field(path, ra, dec, scale, radius, cpulimit, workdir)
+    if key is not None:
+        os.makedirs(AN_CACHE, exist_ok=True)
+        if out[0]:
+            for ext in (".wcs", ".corr"):
+                if os.path.exists(os.path.join(workdir, "an" + ext)):
+                    shutil.copy(os.path.join(workdir, "an" + ext),
+                                os.path.join(AN_CACHE, key + ext))
+        with open(os.path.join(AN_CACHE, key + ".json"), "w") as fh:
+            json.dump({"solved": out[0], "n": out[2], "rms": out[3], "t": out[4]}, fh)
+    return out
+
+
+def _run_solve_field(path, ra, dec, scale, radius, cpulimit, workdir):
     base = os.path.join(workdir, "an")
     cmd = ["solve-field", path, "--overwrite", "--no-plots", "--dir", workdir,
            "--temp-dir", workdir, "--out", "an",
@@ -182,7 +225,12 @@ def main():
                         "the original frame")
     p.add_argument("--markdown", action="store_true")
     p.add_argument("--json", metavar="OUT")
+    p.add_argument("--an-cache", metavar="DIR",
+                   help="keep solve-field's results here by frame content and hints, and "
+                        "reuse them (astrometry.net's side does not change with our code)")
     args = p.parse_args()
+    global AN_CACHE
+    AN_CACHE = args.an_cache
     warnings.simplefilter("ignore")
     if shutil.which("solve-field") is None:
         sys.exit("solve-field (astrometry.net) is not installed")
