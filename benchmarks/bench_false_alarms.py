@@ -87,6 +87,8 @@ def report(rows, L, elapsed, out_json=None, raw=None):
           f"{'stated':>8} {'max margin (nats)':>18}")
     doc = {"kinds": {}, "elapsed_s": elapsed}
     for kind, v in rows.items():
+        if not v:  # a kind this run did not try (e.g. --groups 0)
+            continue
         k = sum(a for a, _ in v)
         mm = [m for _, m in v if m is not None]
         print(f"{kind:22} {len(v):6d} {k:8d} {k / len(v):8.1e} {upper95(k, len(v)):10.1e} "
