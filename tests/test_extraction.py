@@ -276,3 +276,35 @@ def test_photutils_has_the_clipped_sky_and_rounding_floor():
         ratios += list(b["sigma_x"][ib[clean]] / a["sigma_x"][ia[clean]])
     assert len(ratios) >= 60
     assert 0.85 < np.median(ratios) < 1.15
+
+
+def test_matched_filter_is_the_2d_correlation_and_the_threshold_map_bilinear():
+    """The separable matched filter of the detection (blocks of rows, float32) equals
+    scipy's 2-D correlation with g gᵀ (zero beyond the frame) for any block size and frame
+    shape; the per-cell level applied in place is scipy's bilinear interpolation between
+    the cell centres (constant beyond them), and its inverse undoes it."""
+    from scipy import ndimage
+    from scipy.interpolate import RegularGridInterpolator
+
+    from zenith_astrometry import extraction as ex
+
+    rng = np.random.default_rng(3)
+    for shape, fwhm, block in (((100, 77), 3.0, 8), ((33, 130), 6.0, 32), ((5, 40), 2.0, 2)):
+        img = rng.normal(size=shape).astype(np.float32)
+        g = ex._gaussian_profile(fwhm)
+        assert abs(float(g.sum()) - 1.0) < 1e-6 and len(g) == 2 * math.ceil(
+            3 * fwhm / ex.FWHM_SIGMA) + 1
+        out = ex._matched_filter(img, g, np.empty_like(img), block=block)
+        ref = ndimage.correlate(img.astype(np.float64), np.outer(g, g).astype(np.float64),
+                                mode="constant")
+        assert np.abs(out - ref).max() < 1e-5
+    cells = rng.uniform(0.5, 2.0, size=(4, 5))
+    yc, xc = np.array([10.0, 30, 50, 70]), np.array([5.0, 20, 40, 60, 70])
+    a = np.ones((90, 80), np.float32)
+    ex._scale_by_cells(a, cells, yc, xc, block=7)
+    yy, xx = np.mgrid[0:90, 0:80]
+    ref = RegularGridInterpolator((yc, xc), cells)(
+        np.c_[np.clip(yy.ravel(), yc[0], yc[-1]), np.clip(xx.ravel(), xc[0], xc[-1])])
+    assert np.abs(a - ref.reshape(a.shape)).max() < 1e-6
+    ex._scale_by_cells(a, cells, yc, xc, inverse=True, block=7)
+    assert np.abs(a - 1.0).max() < 1e-6

@@ -741,7 +741,7 @@ def _kernel_norm(kernel):
 
 #: rows of a block of the separable matched filter (:func:`_matched_filter`): a block
 #: and its halo of rows stay in the processor's cache between the two passes
-FILTER_BLOCK = 64
+FILTER_BLOCK = 32
 
 _WORKSPACE = threading.local()
 
@@ -767,30 +767,38 @@ def release_workspace():
 
 def _matched_filter(sub, g, out, block=FILTER_BLOCK):
     """``out`` ← ``sub`` correlated with the separable kernel g gᵀ (zero beyond the
-    frame), block of rows by block of rows: each block along x (``ndimage.correlate1d``
-    on contiguous rows, with a halo of ``r`` rows each side), then along y as the
-    symmetric sum Σ g_k (row_{−k} + row_{+k}) in the cache. 2·(2r + 1) operations a pixel
-    where the 2-D kernel takes (2r + 1)²: a 9 × 9 filter at ≈ 0.4× sep's own."""
+    frame), block of rows by block of rows (the block with a halo of ``r`` rows each side
+    copied into a zero-bordered buffer): along x, then along y, each as the symmetric sum
+    g_r·p_0 + Σ g_k (p_{−k} + p_{+k}) of float32 rows in the cache. 2·(2r + 1) operations
+    a pixel where the 2-D kernel takes (2r + 1)²: a 9 × 9 filter at ≈ 0.35× sep's own."""
     h, w = sub.shape
     r = len(g) // 2
+    pad = np.zeros((block + 2 * r, w + 2 * r), dtype=np.float32)  # zero columns each side
     halo = np.empty((block + 2 * r, w), dtype=np.float32)
-    tmp = np.empty((block, w), dtype=np.float32)
+    tmp = np.empty((block + 2 * r, w), dtype=np.float32)
     for y0 in range(0, h, block):
         y1 = min(y0 + block, h)
         n = y1 - y0
+        m = n + 2 * r
         a, e = max(y0 - r, 0), min(y1 + r, h)
         o = a - (y0 - r)  # rows of the halo beyond the frame stay zero
         if o:
-            halo[:o] = 0.0
-        if e - a + o < n + 2 * r:
-            halo[e - a + o:n + 2 * r] = 0.0
-        ndimage.correlate1d(sub[a:e], g, axis=1, output=halo[o:o + e - a], mode="constant")
-        acc = out[y0:y1]
+            pad[:o, r:r + w] = 0.0
+        if e - a + o < m:
+            pad[e - a + o:m, r:r + w] = 0.0
+        pad[o:o + e - a, r:r + w] = sub[a:e]
+        hv, t = halo[:m], tmp[:m]
+        np.multiply(pad[:m, r:r + w], g[r], out=hv)
+        for k in range(r):
+            np.add(pad[:m, k:k + w], pad[:m, 2 * r - k:2 * r - k + w], out=t)
+            t *= g[k]
+            hv += t
+        acc, t = out[y0:y1], tmp[:n]
         np.multiply(halo[r:r + n], g[r], out=acc)
         for k in range(r):
-            np.add(halo[k:k + n], halo[2 * r - k:2 * r - k + n], out=tmp[:n])
-            tmp[:n] *= g[k]
-            acc += tmp[:n]
+            np.add(halo[k:k + n], halo[2 * r - k:2 * r - k + n], out=t)
+            t *= g[k]
+            acc += t
     return out
 
 
@@ -1046,13 +1054,20 @@ def _scale_by_cells(arr, cells, yc, xc, inverse=False, block=FILTER_BLOCK):
     jx0, jx1, tx = weights(xc, w)
     c = cells.astype(np.float32)
     cols = c[:, jx0] * (1.0 - tx) + c[:, jx1] * tx  # (rows of cells, w): along x first
-    iy0, iy1, ty = weights(yc, h)
+    # along y: the map's row is cols[i0] + t·(cols[i0 + 1] − cols[i0])
+    step = cols[1:] - cols[:-1] if len(cols) > 1 else np.zeros_like(cols)
+    iy0, _iy1, ty = weights(yc, h)
     m = np.empty((block, w), dtype=np.float32)
     for y0 in range(0, h, block):
         sl = slice(y0, min(y0 + block, h))
         n = sl.stop - y0
-        np.multiply(cols[iy0[sl]], (1.0 - ty[sl])[:, None], out=m[:n])
-        m[:n] += cols[iy1[sl]] * ty[sl][:, None]
+        i = iy0[sl]
+        if i[0] == i[-1]:  # the block between two rows of cell centres (broadcast)
+            np.multiply(ty[sl][:, None], step[i[0]], out=m[:n])
+            m[:n] += cols[i[0]]
+        else:
+            np.multiply(ty[sl][:, None], step[i], out=m[:n])
+            m[:n] += cols[i]
         if inverse:
             arr[sl] /= m[:n]
         else:
