@@ -36,6 +36,7 @@ Pixel coordinates are 0-based, x the column; angles in degrees unless a name say
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -346,6 +347,9 @@ class FrameStars:
     #: process): ``{"model": nominal CameraModel, "skip": skip record or None}``; the cycle
     #: takes it where its own nominal model is the same (:func:`_screen`)
     screen: dict | None = None
+    #: wall and CPU seconds of the frame's steps in the process that did them
+    #: (:data:`FRAME_STEPS`: ``{step: {"wall_s", "cpu_s"}}``); not written into any output
+    timings: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def name(self) -> str:
@@ -366,6 +370,33 @@ class FrameStars:
                 "refraction": self.refraction, "refraction_source": self.refraction_source,
                 "identification": dict(self.identification), "notes": list(self.notes),
                 "station": None if self.station is None else self.station.name}
+
+
+#: the steps of a frame's work timed in :attr:`FrameStars.timings`: reading the frame, the
+#: extraction (or the source list), the catalogue cone, the apparent places of the field,
+#: the identification (with its extraction-depth retry, if any), the star table with the
+#: identified stars' places, the screening fit
+FRAME_STEPS = ("read", "extraction", "catalogue", "places", "identification", "star_table",
+               "screening")
+
+
+class _Timer:
+    """Wall and CPU seconds of named steps (:attr:`FrameStars.timings`)."""
+
+    def __init__(self):
+        self.timings = {}
+
+    @contextlib.contextmanager
+    def __call__(self, step):
+        import time
+
+        w, c = time.perf_counter(), time.process_time()
+        try:
+            yield
+        finally:
+            got = self.timings.setdefault(step, {"wall_s": 0.0, "cpu_s": 0.0})
+            got["wall_s"] += time.perf_counter() - w
+            got["cpu_s"] += time.process_time() - c
 
 
 def load_frame(frame, options=None, *, header=None, name=None, **overrides):
@@ -539,9 +570,10 @@ def _identification_start(fd, opts: ChainOptions, radec=None, scale_arcsec=None)
                      "in the header, or a celestial WCS")
 
 
-def _identify(fd, det, opts: ChainOptions, start: dict, reextract=None):
+def _identify(fd, det, opts: ChainOptions, start: dict, reextract=None, step=None):
     from zenith_astrometry import identify
 
+    step = step or _Timer()
     kwargs = {**opts.instrument.get("identify", {}), **opts.identify, **start}
     kwargs.setdefault("reextract", reextract)
     kwargs.pop("mag_limit", None)
@@ -561,18 +593,20 @@ def _identify(fd, det, opts: ChainOptions, start: dict, reextract=None):
                 det_id["sigma_y"] = np.where(ok, sy, np.median(sy[ok]))
             else:
                 det_id.remove_columns(["sigma_x", "sigma_y"])
-    cat = _catalog_for(fd, opts, start)
+    with step("catalogue"):
+        cat = _catalog_for(fd, opts, start)
     field = None
     if "camera" in start:
         # the frame's apparent places, once: unrefracted for the prediction here, the
         # identified stars' with the frame's refraction in frame_places
         from zenith_astrometry.apparent import FieldPlaces
 
-        with eop_context(opts):
+        with step("places"), eop_context(opts):
             field = FieldPlaces(cat, fd.site, fd.time)
-        kwargs["apparent"] = field.table()
-    ident = identify.identify_frame(det_id, fd.shape, catalog=cat,
-                                    mag_limit=opts.mag_limit, **kwargs)
+            kwargs["apparent"] = field.table()
+    with step("identification"):
+        ident = identify.identify_frame(det_id, fd.shape, catalog=cat,
+                                        mag_limit=opts.mag_limit, **kwargs)
     return ident, field
 
 
@@ -729,7 +763,9 @@ def reduce_frame(frame, options=None, *, key=None, sources=None, one_based=None,
 
 def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, scale_arcsec,
                   keep_data, **overrides) -> FrameStars:
-    fd = load_frame(frame, opts, header=header, name=name, **overrides)
+    step = _Timer()
+    with step("read"):
+        fd = load_frame(frame, opts, header=header, name=name, **overrides)
     station = None
     if opts.inputs is not None:
         from zenith_astrometry.frames import Tiltmeter
@@ -745,7 +781,8 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                          "SITELAT/SITELONG)")
     if keep_data is None:
         keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
-    det, src = _detections(fd, opts, sources, one_based, keep_data)
+    with step("extraction"):
+        det, src = _detections(fd, opts, sources, one_based, keep_data)
     if not keep_data:      # the pixels are not needed past the extraction: freed here
         fd.drop_pixels()
     # a sparse extraction goes on to the identification, whose depth retry may find the
@@ -763,7 +800,7 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                                                    **overrides)
             deeper = opts.but(extract={**opts.extract, "threshold": float(threshold)})
             return _detections(f, deeper, None, None, keep_data=f is fd)[0]
-    ident, field = _identify(fd, det, opts, start, reextract)
+    ident, field = _identify(fd, det, opts, start, reextract, step)
     if "depth" in ident.stars.colnames:  # identified at the deeper depth: its detections
         det = ident.stars[[c for c in det.colnames if c in ident.stars.colnames]]
     notes += list(ident.notes)
@@ -771,12 +808,15 @@ def _reduce_frame(frame, opts, *, key, sources, one_based, header, name, radec, 
                  "rms_px": float(ident.rms_px), "n_unmatched": int(ident.n_unmatched),
                  "n_ambiguous": int(ident.n_ambiguous),
                  "decision": dict(getattr(ident, "decision", {}) or {})}
-    fs = frame_places(fd, ident.stars, ident.catalog, opts, key=key or frame_key(path),
-                      shape=tuple(int(v) for v in fd.shape), notes=notes, detections=det,
-                      source=src, identification=ident_doc, station=station,
-                      field=field)
+    with step("star_table"):
+        fs = frame_places(fd, ident.stars, ident.catalog, opts, key=key or frame_key(path),
+                          shape=tuple(int(v) for v in fd.shape), notes=notes,
+                          detections=det, source=src, identification=ident_doc,
+                          station=station, field=field)
     if opts.screen:
-        fs.screen = _screen_frame(fs, opts)
+        with step("screening"):
+            fs.screen = _screen_frame(fs, opts)
+    fs.timings = step.timings
     if keep_data is None:
         keep_data = not (isinstance(frame, str | os.PathLike) and _is_fits_path(frame))
     if not keep_data:
@@ -955,6 +995,34 @@ def preload(options=None) -> None:
             pass
 
 
+#: the modules the writing of a cycle imports (:func:`warm_writing`)
+WRITING_MODULES = ("zenith_astrometry.annotate", "zenith_astrometry.sidecars",
+                   "zenith_astrometry.starcache", "zenith_astrometry.tanfit",
+                   "zenith_astrometry.export", "zenith_astrometry.report",
+                   "zenith_astrometry.plots")
+
+
+def warm_writing(options=None) -> None:
+    """Load what :func:`write_cycle` needs — its modules and, for the plots or the report
+    (``plots``, ``fix_json``), pyplot with its fonts (:func:`zenith_astrometry.plots.
+    warm_up`, ≈ 0.4 s) — so that the writing workers forked afterwards share them instead
+    of loading them each. ``reduce_cycle`` and ``annotate_frames`` call it while the last
+    frames are reduced (:func:`reduce_frames` ``when_idle``). Nothing is required: what
+    fails to load is loaded again (and its error reported) by the job that needs it."""
+    import importlib
+
+    opts = as_options(options)
+    try:
+        for name in WRITING_MODULES:
+            importlib.import_module(name)
+        if opts.plots or opts.fix_json:
+            from zenith_astrometry.plots import warm_up
+
+            warm_up()
+    except Exception:   # pragma: no cover - reported by the write job itself
+        pass
+
+
 def _in_dask_worker() -> bool:
     if "distributed" not in sys.modules:
         return False
@@ -1013,12 +1081,15 @@ def _duplicate_paths(paths) -> dict[int, dict]:
     return dups
 
 
-def reduce_frames(frames, options=None, *, sources=None, one_based=None):
+def reduce_frames(frames, options=None, *, sources=None, one_based=None, when_idle=None):
     """:func:`reduce_frame` over many frames, in parallel processes where it pays.
 
     A frame that fails (unreadable, not identified) is skipped and named. Processes: the
     options' ``workers`` (default one per core, at most one per frame); serial for one
     frame, for in-memory frames and inside a Dask worker (no oversubscribed cores).
+    ``when_idle`` (a callable, or None) is called once in this process when fewer frames
+    are left than workers (a core is free while the last frames finish; e.g.
+    :func:`warm_writing`, whose imports the writing workers forked later then share).
 
     Returns
     -------
@@ -1047,9 +1118,17 @@ def reduce_frames(frames, options=None, *, sources=None, one_based=None):
 
         preload(opts)   # modules, Earth-orientation table, catalogue index: once, shared
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        from concurrent.futures import as_completed
+
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                  initializer=worker_init) as ex:
-            results = list(tqdm(ex.map(_reduce_job, jobs), **bar))
+            futures = [ex.submit(_reduce_job, job) for job in jobs]
+            results = []
+            for fut in tqdm(as_completed(futures), **bar):
+                results.append(fut.result())
+                if when_idle is not None and len(jobs) - len(results) < workers:
+                    when_idle()
+                    when_idle = None
     else:
         results = [_reduce_job(j) for j in tqdm(jobs, **bar)]
     results = list(results) + [(i, None, skip) for i, skip in dups.items()]
@@ -1584,13 +1663,16 @@ def _write_cycle(result, out_dir, opts, fix_json) -> list[str]:
     os.makedirs(out_dir, exist_ok=True)
     written = []
     outputs = {"sidecars": {}}
-    # the plots and, after them, the deliverables (the report embeds the plots) are one job,
-    # written beside the frames' copies instead of after them
-    jobs = ([("plots", None)] if (opts.plots or fix_json) else []) + \
+    # the plots (two jobs: the fit's, the check-plots) and, once they are done, the
+    # deliverables (the report embeds the plots), written beside the frames' copies
+    from zenith_astrometry.plots import CYCLE_PLOT_PARTS
+
+    jobs = ([("plots", part) for part in CYCLE_PLOT_PARTS] if opts.plots else []) + \
         [("frame", j) for j in range(len(result.frames))]
+    then = ("deliverables", None) if fix_json else None
     deliverables = []
     try:
-        for kind, j, got in _run_write_jobs(result, out_dir, opts, jobs, fix_json):
+        for kind, j, got in _run_write_jobs(result, out_dir, opts, jobs, fix_json, then):
             written.extend(got["written"])
             deliverables.extend(got.get("deliverables", ()))
             if kind == "frame":
@@ -1630,72 +1712,111 @@ def _write_cycle(result, out_dir, opts, fix_json) -> list[str]:
 _WRITE_STATE: tuple | None = None
 
 
-def _run_write_jobs(result, out_dir, opts, jobs, fix_json=False):
-    """Yield (kind, index, {"written", ...}) of every write job, in the jobs' order; in
-    forked worker processes where that pays (see :func:`write_cycle`)."""
+def _run_write_jobs(result, out_dir, opts, jobs, fix_json=False, then=None):
+    """Yield (kind, index, {"written", ...}) of every write job, in the jobs' order, then of
+    ``then``, a job started once every ``"plots"`` job is done (the deliverables); in forked
+    worker processes where that pays (see :func:`write_cycle`). Jobs are handed out one per
+    free worker, in order, ``then`` first as soon as it may start: it never waits behind the
+    frames' copies."""
     global _WRITE_STATE
     import multiprocessing as mp
 
     from tqdm.auto import tqdm
 
-    workers = max(1, min(int(opts.workers or (os.cpu_count() or 1)), len(jobs)))
+    everything = list(jobs) + ([then] if then is not None else [])
+    workers = max(1, min(int(opts.workers or (os.cpu_count() or 1)), len(everything)))
     bar = dict(desc="write", unit="file", file=sys.stderr, disable=not opts.progress,
-               total=len(jobs), leave=False)
+               total=len(everything), leave=False)
     _WRITE_STATE = (result, out_dir, opts, fix_json)
     try:
         if workers > 1 and "fork" in mp.get_all_start_methods() and not _in_dask_worker():
-            from concurrent.futures import ProcessPoolExecutor
-
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
-                                     initializer=worker_init) as ex:
-                futures = [ex.submit(_write_job, job) for job in jobs]
-                done = []
-                try:
-                    for (kind, j), fut in tqdm(zip(jobs, futures), **bar):
-                        done.append((kind, j, fut.result()))
-                except BaseException:
-                    for fut in futures:
-                        fut.cancel()
-                    ex.shutdown(wait=True)
-                    # what the other workers finished is removed with the rest
-                    for fut in futures:
-                        if fut.done() and not fut.cancelled() and fut.exception() is None:
-                            got = fut.result()
-                            for p in got["written"] + got.get("deliverables", []):
-                                if os.path.exists(p):
-                                    os.unlink(p)
-                    raise
-            yield from done
+            got = _write_in_workers(jobs, then, workers, bar)
+            yield from ((kind, j, got[(kind, j)]) for kind, j in everything)
         else:
-            for kind, j in tqdm(jobs, **bar):
-                yield kind, j, _write_job((kind, j))
+            first = [job for job in jobs if job[0] == "plots"]
+            rest = [job for job in jobs if job[0] != "plots"]
+            order = first + ([then] if then is not None else []) + rest
+            got = {job: _write_job(job) for job in tqdm(order, **bar)}
+            yield from ((kind, j, got[(kind, j)]) for kind, j in everything)
     finally:
         _WRITE_STATE = None
 
 
-def _write_job(job) -> dict:
-    """One write job (the plots, or frame ``j``'s annotated copy and sidecars); the files
-    it wrote are removed again when it fails."""
-    kind, j = job
-    result, out_dir, opts, fix_json = _WRITE_STATE
-    if kind == "plots":
-        names = ("residuals.png", "fix_per_frame.png", *DELIVERABLES)
-        before = {n for n in os.listdir(out_dir) if n in names or n.startswith("quality_")}
+def _write_in_workers(jobs, then, workers, bar) -> dict:
+    """The write jobs in ``workers`` forked processes: job -> its record. On a failure the
+    files of the jobs already done are removed and the error raised."""
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from tqdm.auto import tqdm
+
+    pending = list(jobs)
+    plots = {job for job in jobs if job[0] == "plots"}
+    running, got = {}, {}
+    with tqdm(**bar) as progress, ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("fork"),
+            initializer=worker_init) as ex:
         try:
-            got = {"written": [], "deliverables": []}
-            if opts.plots:
+            while pending or running or (then is not None and then not in got):
+                while len(running) < workers:
+                    if then is not None and then not in got and \
+                            then not in running.values() and plots <= got.keys():
+                        job = then
+                    elif pending:
+                        job = pending.pop(0)
+                    else:
+                        break
+                    running[ex.submit(_write_job, job)] = job
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    got[running.pop(fut)] = fut.result()
+                    progress.update(1)
+        except BaseException:
+            for fut in running:
+                fut.cancel()
+            ex.shutdown(wait=True)
+            # what the other workers finished is removed with the rest
+            for fut in running:
+                if fut.done() and not fut.cancelled() and fut.exception() is None:
+                    got[running[fut]] = fut.result()
+            for rec in got.values():
+                for p in rec["written"] + rec.get("deliverables", []):
+                    if os.path.exists(p):
+                        os.unlink(p)
+            raise
+    return got
+
+
+#: the files each plot job writes (its own clean-up on a failure)
+_PLOT_FILES = {"fit": ("residuals.png", "fix_per_frame.png"), "quality": ()}
+
+
+def _write_job(job) -> dict:
+    """One write job (a part of the plots, the deliverables, or frame ``j``'s annotated
+    copy and sidecars); the files it wrote are removed again when it fails."""
+    kind, j = job
+    result, out_dir, opts, _fix_json = _WRITE_STATE
+    if kind in ("plots", "deliverables"):
+        def mine(n):
+            if kind == "deliverables":
+                return n in DELIVERABLES
+            if j == "quality":
+                return n.startswith("quality_") and n.endswith(".png")
+            return n in _PLOT_FILES[j]
+
+        before = {n for n in os.listdir(out_dir) if mine(n)}
+        try:
+            if kind == "plots":
                 from zenith_astrometry.plots import plot_cycle
 
-                got["written"] = plot_cycle(result.solution, out_dir, result.tan)
-            if fix_json:
-                # the deliverables read the cycle's document, not the list of its outputs
-                # (which the frames' jobs are still writing)
-                got["deliverables"] = write_deliverables(result, out_dir, result.document())
-            return got
+                return {"written": plot_cycle(result.solution, out_dir, result.tan, part=j)}
+            # the deliverables read the cycle's document, not the list of its outputs
+            # (which the frames' jobs are still writing)
+            return {"written": [],
+                    "deliverables": write_deliverables(result, out_dir, result.document())}
         except BaseException:
             for n in os.listdir(out_dir):
-                if (n in names or (n.startswith("quality_") and n.endswith(".png"))) and \
-                        n not in before:
+                if mine(n) and n not in before:
                     os.unlink(os.path.join(out_dir, n))
             raise
     written = []
@@ -1805,7 +1926,9 @@ def reduce_cycle(frames, out_dir=None, options=None, *, sources=None, one_based=
         raise InputError("no frames given")
 
     def work(folder):
-        good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based)
+        idle = (lambda: warm_writing(opts)) if folder is not None else None
+        good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based,
+                                      when_idle=idle)
         result = solve_cycle(good, opts, skipped=skipped)
         if folder is not None:
             from zenith_astrometry import atomic
@@ -1850,7 +1973,9 @@ def annotate_frames(frames, out_dir, options=None, *, sources=None, one_based=No
         raise InputError("no frames given")
 
     def work(folder):
-        good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based)
+        good, skipped = reduce_frames(frames, opts, sources=sources, one_based=one_based,
+                                      when_idle=lambda: warm_writing(opts.but(
+                                          plots=opts.plots and cycle, fix_json=cycle)))
         groups = [good] if cycle else [[g] for g in good]
         results = []
         for group in groups:
