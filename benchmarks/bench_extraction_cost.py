@@ -18,8 +18,8 @@ extraction ≤ 1.5 × the floor), the first frame (the process's first touch of 
 apart from the median of the others. ``--steps`` adds the CPU of each step of ``extract``
 (background, matched filter, noise tiles, mesh, sep.extract, measurement, …) per frame.
 numpy's huge-page advice is off (``NUMPY_MADVISE_HUGEPAGE=0`` unless set), as in the
-chain's processes. The ratio of CPU seconds in one process is the figure least sensitive to the other work
-on a shared machine; the load average is printed.
+chain's processes. The ratio of CPU seconds in one process is the figure least sensitive
+to the other work on a shared machine; the load average is printed.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ import time
 # transparent-huge-page advice off, before numpy is imported
 os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
