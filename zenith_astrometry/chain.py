@@ -1007,10 +1007,11 @@ WRITING_MODULES = ("zenith_astrometry.annotate", "zenith_astrometry.sidecars",
 def warm_writing(options=None) -> None:
     """Load what :func:`write_cycle` needs — its modules and, for the plots or the report
     (``plots``, ``fix_json``), pyplot with its fonts
-    (:func:`zenith_astrometry.plots.warm_up`, ≈ 0.4 s) — so that the writing workers forked afterwards share them instead
-    of loading them each. ``reduce_cycle`` and ``annotate_frames`` call it while the last
-    frames are reduced (:func:`reduce_frames` ``when_idle``). Nothing is required: what
-    fails to load is loaded again (and its error reported) by the job that needs it."""
+    (:func:`zenith_astrometry.plots.warm_up`, ≈ 0.4 s) — so that the writing workers
+    forked afterwards share them instead of loading them each. ``reduce_cycle`` and
+    ``annotate_frames`` call it while the last frames are reduced (:func:`reduce_frames`
+    ``when_idle``). Nothing is required: what fails to load is loaded again (and its
+    error reported) by the job that needs it."""
     import importlib
 
     opts = as_options(options)
