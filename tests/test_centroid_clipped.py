@@ -11,7 +11,7 @@ P(k) = Φ((k + 0.5 − m)/σ) − Φ((k − 0.5 − m)/σ); its Fisher informati
 Σ_pixels J(m)·∇m ∇mᵀ (shape and flux known: a lower bound for any estimator that has to
 find them too). The windowed centroid of the sep engine must be near it, and its stated σ
 must describe its errors. (The photutils engine's PSF fit is no better: 1.22–1.27 against
-1.28–1.36 × the bound at 300–600 ADU, equal above, `benchmarks/bench_clipped_centroids.py`;
+1.28–1.37 × the bound at 300–600 ADU, equal above, `benchmarks/bench_clipped_centroids.py`;
 it is left out here for its cost, ≈ 50 s a frame on these blobs.)"""
 
 import math

@@ -33,9 +33,11 @@ ANET = realcheck.astrometry_net_frames(SHARED_REAL) if SHARED_REAL else []
 #: tries photutils' PSF-fit centroids there
 KNOWN_FAILING = {
     "openstartracker-more/feb16/2.png":
-        "wide lens, 32-px blobs on a sky clipped to 0: TAN-SIP rms of our 85 stars 2.58 px > "
-        "astrometry.net's 2.42 px on its 20 (2.50 px on the 85 of the refinement before the "
-        "brightness-weighted one; sep centroids; with the clipped sky's noise, "
+        "wide lens, 32-px blobs on a sky clipped to 0: TAN-SIP rms of our 82 stars 2.64 px > "
+        "astrometry.net's 2.42 px on its 20 (sep centroids; not the estimator: on the 58 "
+        "stars both engines identify sep's centroids fit 2.48 px, photutils' PSF fit's 2.39, "
+        "and both are within 1.1-1.4 x the Cramer-Rao bound on rendered clipped 8-bit blobs, "
+        "tests/test_centroid_clipped.py; with the clipped sky's noise, "
         "1.87 ADU from its lowest levels, and the rounding in the stated sigma, the noise "
         "model keeps the stated sigma (k = 1) and an excess of 2.4 px^2 explains the rest: "
         "the scatter is not pixel noise). Not a fit defect: the scatter is "
