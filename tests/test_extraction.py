@@ -308,3 +308,40 @@ def test_matched_filter_is_the_2d_correlation_and_the_threshold_map_bilinear():
     assert np.abs(a - ref.reshape(a.shape)).max() < 1e-6
     ex._scale_by_cells(a, cells, yc, xc, inverse=True, block=7)
     assert np.abs(a - 1.0).max() < 1e-6
+
+
+def test_filter_workspace_is_per_thread_and_never_stale():
+    """The matched-filtered frame lives in an array reused from frame to frame, one per
+    thread: frames of other shapes in between, or extracted at the same time in another
+    thread, leave a frame's detections exactly as they are alone."""
+    import threading
+
+    from zenith_astrometry.extraction import release_workspace
+
+    rng = np.random.default_rng(7)
+    shapes = ((160, 200), (128, 96))
+    imgs = []
+    for shape in shapes:
+        x, y, f = random_field(shape, 12, rng)
+        imgs.append(render(shape, x, y, f, rng=rng))
+    alone = []
+    for img in imgs:
+        release_workspace()
+        alone.append(extract(img, gain=1.0))
+    again = [extract(imgs[1], gain=1.0), extract(imgs[0], gain=1.0)][::-1]
+    out = [None, None]
+
+    def run(i):
+        out[i] = extract(imgs[i], gain=1.0)
+        release_workspace()
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for ref, a, b in zip(alone, again, out):
+        assert len(ref) >= 8
+        for t in (a, b):
+            assert len(t) == len(ref)
+            assert np.array_equal(t["x"], ref["x"]) and np.array_equal(t["flags"], ref["flags"])
