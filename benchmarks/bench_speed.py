@@ -11,7 +11,8 @@
      in a subprocess (all its outputs written);
    * the floor: a subprocess that only reads the same frames (astropy.io.fits) and runs
      sep's background (``sep.Background``, subtracted) and ``sep.extract`` (its default
-     3×3 filter, 1.5 σ of the global rms) on each, serially;
+     3×3 filter, 1.5 σ of the global rms) on each, serially, with numpy's huge-page
+     advice off as in our commands (``NUMPY_MADVISE_HUGEPAGE=0`` unless set);
    and their wall time, the peak RSS of the largest process of the tree and the peak of the
    summed RSS (and PSS) of the tree (psutil, sampled every 20 ms), the ratio reduce / floor,
    and the CPU seconds (user + system) of each whole tree (getrusage of the waited-for
@@ -305,7 +306,12 @@ def main(argv=None):
                             *shlex.split(args.reduce_args)], env=env, cwd=args.workdir,
                            stdout_path=os.path.join(args.workdir, f"reduce_{n}.json"))
         red_pss, red_cpu = LAST_PSS["sum"], LAST_PSS["cpu"]
-        flo = run_measured([sys.executable, "-c", FLOOR, *sel], env=env, cwd=args.workdir)
+        # the floor under the same memory setting as our commands (cli sets
+        # NUMPY_MADVISE_HUGEPAGE=0: docs/benchmarks.md); without it, its first touch of each
+        # frame's arrays pays the kernel's huge-page compaction, which would flatter the ratio
+        flo = run_measured([sys.executable, "-c", FLOOR, *sel], cwd=args.workdir,
+                           env=dict(env, NUMPY_MADVISE_HUGEPAGE=env.get(
+                               "NUMPY_MADVISE_HUGEPAGE", "0")))
         flo_cpu = LAST_PSS["cpu"]
         rows[n] = (red, flo)
         print(f"\n{n} frames")
