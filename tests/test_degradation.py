@@ -65,6 +65,24 @@ def test_variant_identified_and_right(original, name, tmp_path):
     assert math.isfinite(res.rms_px) and res.rms_px < bound
 
 
+def _real_reference(*parts):
+    """A real frame of ../shared/data/real/ with its astrometry.net solution
+    (:func:`degrade.reference`), or the test skipped where the frame, its solution or the
+    catalogue store is not there."""
+    from zenith_astrometry.exceptions import CatalogError
+
+    path = os.path.join(SHARED_REAL, *parts) if SHARED_REAL else ""
+    if not path or not os.path.exists(path[:-4] + ".wcs"):
+        pytest.skip(f"{'/'.join(parts)} and its astrometry.net solution are not there")
+    try:
+        from zenith_astrometry.catalog import cone
+
+        cone(0.0, 0.0, 0.1)
+    except (CatalogError, ImportError) as exc:
+        pytest.skip(f"catalogue store not available: {exc}")
+    return degrade.reference(path)
+
+
 def test_dimmed_wide_lens_frame_identified_and_right(tmp_path):
     """The wide-lens frame feb16/3 (32-px blobs) dimmed × 0.4: ~3,900 detections, mostly
     noise, and verified pairs down to chance ones thousands of catalogue ranks deep. The
@@ -73,19 +91,7 @@ def test_dimmed_wide_lens_frame_identified_and_right(tmp_path):
     verified pairs were kept as they were)."""
     from zenith_astrometry.exceptions import SolveError
 
-    path = os.path.join(SHARED_REAL, "openstartracker-more", "feb16", "3.png") \
-        if SHARED_REAL else ""
-    if not path or not os.path.exists(path[:-4] + ".wcs"):
-        pytest.skip("feb16/3 and its astrometry.net solution are not there")
-    from zenith_astrometry.exceptions import CatalogError
-
-    try:
-        from zenith_astrometry.catalog import cone
-
-        cone(0.0, 0.0, 0.1)
-    except (CatalogError, ImportError) as exc:
-        pytest.skip(f"catalogue store not available: {exc}")
-    fr, ref, rms, scale, hull = degrade.reference(path)
+    fr, ref, rms, scale, hull = _real_reference("openstartracker-more", "feb16", "3.png")
     psf_sigma, fmax, xy = degrade.frame_facts(fr)
     arr, sat, extra = degrade.make_variant("dim", fr.data, saturation=fr.saturation,
                                            psf_sigma=psf_sigma, star_flux_max=fmax,
@@ -113,19 +119,8 @@ def test_sparse_corner_of_noisy_8bit_frame_identified_and_right(tmp_path):
     hull of astrometry.net's stars beyond its bound."""
     from zenith_astrometry.exceptions import SolveError
 
-    path = os.path.join(SHARED_REAL, "openstartracker-more", "science_cam_may8_0.1sec_gain40",
-                        "img7.png") if SHARED_REAL else ""
-    if not path or not os.path.exists(path[:-4] + ".wcs"):
-        pytest.skip("science_cam img7 and its astrometry.net solution are not there")
-    from zenith_astrometry.exceptions import CatalogError
-
-    try:
-        from zenith_astrometry.catalog import cone
-
-        cone(0.0, 0.0, 0.1)
-    except (CatalogError, ImportError) as exc:
-        pytest.skip(f"catalogue store not available: {exc}")
-    fr, ref, rms, scale, hull = degrade.reference(path)
+    fr, ref, rms, scale, hull = _real_reference("openstartracker-more",
+                                                "science_cam_may8_0.1sec_gain40", "img7.png")
     psf_sigma, fmax, xy = degrade.frame_facts(fr)
     arr, sat, extra = degrade.make_variant("corner", fr.data, saturation=fr.saturation,
                                            psf_sigma=psf_sigma, star_flux_max=fmax,
