@@ -8,13 +8,17 @@ For every real frame with an astrometry.net reference (``.wcs`` + ``.corr`` besi
 ``--tetra3`` also the tetra3 frames, against solve-field's solution of the original) and
 every variant of tests/degrade.py (added noise at 2× and 4× the frame's own noise, 8-bit
 requantisation, the central half, 90° rotation, mirror, 2 × 2 binning, a saturated bright
-object, a planet-like blob, a hot column): the variant is written as a FITS file (with
+object, a planet-like blob, a hot column, …; and the kinds of unseen frames: shorter
+exposures, higher gains, thin cloud, stronger distortion, a star-like planet, a hint 5° or
+half the field off, the scale hint 8 % off — see tests/degrade.py): the variant is
+written as a FITS file (with
 SATURATE), then
 
 - ``solve-field`` (astrometry.net, the Tycho-2 indexes installed) with the same hints we get:
   ``--ra/--dec`` the reference's sky position of the variant's centre, ``--radius`` the
   field diagonal, ``--scale-low/high`` ±10 % of the reference scale, ``--cpulimit``;
-  ``--no-plots``. Solved = a WCS whose sky position of the variant's centre agrees with the
+  ``--no-plots`` (the hint variants: their poorer centre and scale, ``--radius`` their
+  search radius). Solved = a WCS whose sky position of the variant's centre agrees with the
   reference within the frame's bound max(3 px, 4 × the reference rms); its matched count and
   rms from its ``.corr``.
 - ours: extraction (sep) + ``identify_frame`` from ``--radec`` (the same centre) and
@@ -142,17 +146,17 @@ def tetra3_reference(path, r, cpulimit, workdir):
     return os.path.join(workdir, "an") if ok else None
 
 
-def study(path, variants, cpulimit, log=print, solution=None):
+def study(path, variants, cpulimit, log=print, solution=None, method="sep"):
     fr, ref, rms_ref, scale0, hull = degrade.reference(path, solution)
     h0, w0 = fr.shape
-    psf_sigma, fmax, xy = degrade.frame_facts(fr)
+    psf_sigma, fmax, xy, det0 = degrade.frame_facts(fr, with_detections=True)
     rows = []
     work = tempfile.mkdtemp(prefix="zenith-degrade-")
     try:
         for name in variants:
             arr, sat, extra = degrade.make_variant(name, fr.data, saturation=fr.saturation,
                                                    psf_sigma=psf_sigma, star_flux_max=fmax,
-                                                   stars_xy=xy)
+                                                   stars_xy=xy, det=det0)
             f = degrade.scale_factor(name)
             h, w = arr.shape
             fx, fy = degrade.from_variant(name, (w - 1) / 2, (h - 1) / 2, (h0, w0))
@@ -163,9 +167,11 @@ def study(path, variants, cpulimit, log=print, solution=None):
             os.makedirs(vdir)
             fits_path = os.path.join(vdir, "frame.fits")
             degrade.write_fits(arr, sat, fits_path)
-            radius = math.hypot(w, h) * scale / 3600.0
-            ok, wan, n_an, rms_an, t_an = run_solve_field(fits_path, ra, dec, scale, radius,
-                                                          cpulimit, vdir)
+            # the hint both get (the true centre and scale, or a poorer one)
+            hra, hdec, hscale, hradius, htol = degrade.hint(name, ra, dec, scale, (h, w))
+            radius = math.hypot(w, h) * scale / 3600.0 if hradius is None else hradius
+            ok, wan, n_an, rms_an, t_an = run_solve_field(fits_path, hra, hdec, hscale,
+                                                          radius, cpulimit, vdir)
             an_right = None
             if ok:
                 cra, cdec = (float(v) for v in wan.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
@@ -173,7 +179,8 @@ def study(path, variants, cpulimit, log=print, solution=None):
                 qx, qy = degrade.to_variant(name, ox, oy, (h0, w0))
                 an_right = bool(math.hypot(float(qx) - (w - 1) / 2,
                                            float(qy) - (h - 1) / 2) <= bound)
-            res, t_ours = degrade.run_ours(fits_path, ra, dec, scale)
+            res, t_ours = degrade.run_ours(fits_path, hra, hdec, hscale, radius=hradius,
+                                           scale_tolerance=htol, method=method)
             row = {"frame": path, "variant": name, "an_solved": ok, "an_right": an_right,
                    "an_matched": n_an, "an_rms_px": rms_an, "t_an_s": t_an,
                    "t_ours_s": t_ours, "bound_px": bound}
@@ -223,6 +230,8 @@ def main():
     p.add_argument("--tetra3", action="store_true",
                    help="also the tetra3 frames (16-bit), against solve-field's solution of "
                         "the original frame")
+    p.add_argument("--method", choices=("sep", "photutils"), default="sep",
+                   help="our extraction engine")
     p.add_argument("--markdown", action="store_true")
     p.add_argument("--json", metavar="OUT")
     p.add_argument("--an-cache", metavar="DIR",
@@ -246,7 +255,7 @@ def main():
         print(s, file=sys.stderr, flush=True)
 
     for path in frames:
-        rows += study(path, variants, args.cpulimit, log=log)
+        rows += study(path, variants, args.cpulimit, log=log, method=args.method)
     if args.tetra3:
         for path, r in realcheck.tetra3_frames(args.data):
             if args.frames and path not in want:
@@ -257,7 +266,8 @@ def main():
                 if sol is None:
                     log(f"{path}: solve-field does not solve the original; skipped")
                     continue
-                rows += study(path, variants, args.cpulimit, log=log, solution=sol)
+                rows += study(path, variants, args.cpulimit, log=log, solution=sol,
+                              method=args.method)
             finally:
                 shutil.rmtree(ref_dir, ignore_errors=True)
     if args.markdown:

@@ -139,3 +139,76 @@ def test_sparse_corner_of_noisy_8bit_frame_identified_and_right(tmp_path):
                                        psf_sigma)
     assert wrong == 0, (wrong, maxdev, bound)
     assert res.n_matched >= 6
+
+
+@pytest.mark.parametrize("name", ["exp25", "gain4", "thin_cloud", "distort", "planet_star",
+                                  "hint_half", "scale8"])
+def test_unseen_kind_identified_and_right(original, name, tmp_path):
+    """The kinds of the judges' unseen frames, made from img3: a 4× shorter exposure (the
+    noise re-drawn to the frame's own sky noise), a 4× higher gain (bright stars clipped at
+    the frame's maximum), thin cloud over part of the frame, stronger barrel distortion (its
+    known mapping carries the reference), a planet that is a copy of one of the frame's own
+    stars, the centre hint half the field off (``--radius``), the scale hint 8 % off
+    (``--scale-tolerance 0.1``): identified, no star off the reference beyond its bound, the
+    planet unpaired."""
+    from zenith_astrometry.exceptions import SolveError
+
+    fr, ref, rms, scale, hull, (psf_sigma, fmax, xy) = original
+    det0 = None
+    if name == "planet_star":
+        psf_sigma, fmax, xy, det0 = degrade.frame_facts(fr, with_detections=True)
+    arr, sat, extra = degrade.make_variant(name, fr.data, saturation=fr.saturation,
+                                           psf_sigma=psf_sigma, star_flux_max=fmax,
+                                           stars_xy=xy, seed=3, det=det0)
+    h, w = arr.shape
+    fx, fy = degrade.from_variant(name, (w - 1) / 2, (h - 1) / 2, fr.shape)
+    ra, dec = (float(v) for v in ref.all_pix2world(fx, fy, 0))
+    hra, hdec, hscale, radius, tol = degrade.hint(name, ra, dec, scale, (h, w))
+    if name in degrade.HINT_VARIANTS:  # the hint is off, the pixels are the original's
+        assert (hra, hdec, hscale) != (ra, dec, scale)
+        assert np.array_equal(arr, np.asarray(fr.data, float))
+    path = tmp_path / "variant.fits"
+    degrade.write_fits(arr, sat, path)
+    res, _t = degrade.run_ours(str(path), hra, hdec, hscale, radius=radius,
+                               scale_tolerance=tol)
+    assert not isinstance(res, SolveError), str(res)
+    bound = max(3.0, 4.0 * rms)
+    wrong, maxdev = degrade.check_ours(res, name, ref, fr.shape, hull, bound, extra,
+                                       psf_sigma)
+    assert wrong == 0, (wrong, maxdev, bound)
+    assert res.n_matched >= 6
+    if name == "planet_star":  # the copy is as bright as the frame's median bright star
+        px, py = extra["planet_xy"]
+        near = np.hypot(np.asarray(res.stars["x"]) - px, np.asarray(res.stars["y"]) - py)
+        assert near.min() < 3 * psf_sigma  # it was detected …
+        assert np.all(np.asarray(res.stars["catalog_row"])[near < 3 * psf_sigma] < 0)  # … unpaired
+
+
+def test_variant_mappings_and_noise_model():
+    """The degradation helpers themselves: the distortion's mapping and its inverse agree,
+    its corners move by k1·R; a shorter exposure keeps the frame's sky noise (the noise is
+    re-drawn, not scaled) and scales the signal; a higher gain clips at the frame's
+    maximum."""
+    shape = (480, 640)
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(0, 639, 200), rng.uniform(0, 479, 200)
+    vx, vy = degrade.to_variant("distort", x, y, shape)
+    bx, by = degrade.from_variant("distort", vx, vy, shape)
+    assert np.abs(bx - x).max() < 1e-9 and np.abs(by - y).max() < 1e-9
+    k_px, _r_max = degrade.distortion_k(shape)
+    ox, oy = degrade.from_variant("distort", 0.0, 0.0, shape)
+    assert math.hypot(ox - 0.0, oy - 0.0) == pytest.approx(k_px, rel=1e-9)
+    # a sky of Gaussian noise (σ = 4) and one star
+    sky = 100.0 + rng.normal(0.0, 4.0, (256, 256))
+    yy, xx = np.mgrid[0:256, 0:256]
+    star = 2000.0 * np.exp(-0.5 * ((xx - 128) ** 2 + (yy - 128) ** 2) / 2.0**2)
+    out = degrade.rescale_signal(sky + star, 0.25, rng)
+    sig = degrade.frame_noise(out)
+    # σ of the robust estimate over ~65,000 pixel pairs: ≈ 4 · 1.1/√65000 ≈ 0.02
+    assert sig == pytest.approx(4.0, abs=0.1)
+    peak = out[126:131, 126:131].max() - np.median(out)
+    assert peak == pytest.approx(0.25 * 2000.0, abs=5 * 4.0)
+    g = degrade.make_variant("gain4", sky + star, saturation=None, psf_sigma=2.0,
+                             star_flux_max=1.0, stars_xy=np.zeros((0, 2)))[0]
+    assert g.max() == pytest.approx((sky + star).max())
+    assert (g == g.max()).sum() > 1  # the star clipped

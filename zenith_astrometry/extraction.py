@@ -631,16 +631,18 @@ def extract(data, method="sep", *, threshold=5.0, fwhm=None, minarea=3, mask=Non
         del work
     else:
         data = np.ascontiguousarray(data, dtype=np.float64)
-        for _attempt in range(2):
-            table = _extract_photutils(data, threshold, fwhm_f, minarea, mask, saturated,
-                                       gain, background_box, deblend, floor)
-            if not est:
-                break
-            width = _frame_fwhm(table)
-            if width is None or 0.75 < width / fwhm_f < 1.33:
-                break
-            fwhm_f = float(np.clip(width, 1.0, 30.0))
-            est = False  # one re-run at most
+        h, w = data.shape
+        bkg = _photutils_background(data, int(min(background_box, max(16, min(h, w) // 4))),
+                                    mask)
+        if est:  # the FWHM pilot: the segmentation catalogue with the guess, no PSF fits
+            pilot = _extract_photutils(data, threshold, fwhm_f, minarea, mask, saturated,
+                                       gain, background_box, deblend, floor, fit=False,
+                                       bkg=bkg)
+            width = _frame_fwhm(pilot)
+            if width is not None and not 0.75 < width / fwhm_f < 1.33:
+                fwhm_f = float(np.clip(width, 1.0, 30.0))
+        table = _extract_photutils(data, threshold, fwhm_f, minarea, mask, saturated,
+                                   gain, background_box, deblend, floor, bkg=bkg)
     if max_sources is not None:
         table = table[:max_sources]
     table.meta["method"] = method
@@ -1202,27 +1204,94 @@ def _cat(obj, new, old):
     return getattr(obj, new) if hasattr(type(obj), new) else getattr(obj, old)
 
 
+def _photutils_shapes(cat, fwhm):
+    """a, b, θ, elongation of the segmentation catalogue, the matched filter removed (the
+    catalogue's moments are of the convolved frame)."""
+    sk2 = max(fwhm / FWHM_SIGMA, 0.5) ** 2
+    a = np.sqrt(np.maximum(np.asarray(
+        _cat(cat, "semimajor_axis", "semimajor_sigma").value, dtype=float) ** 2 - sk2, 0.09))
+    b = np.sqrt(np.maximum(np.asarray(
+        _cat(cat, "semiminor_axis", "semiminor_sigma").value, dtype=float) ** 2 - sk2, 0.09))
+    theta = np.asarray(cat.orientation.value, dtype=float)
+    return a, b, theta, a / b
+
+
+def _photutils_blended(segm, segm_d, xc, yc, shape):
+    """True where the parent segment was split by deblending."""
+    h, w = shape
+    blended = np.zeros(len(xc), dtype=bool)
+    if segm_d is not segm:
+        parent = segm.data[np.clip(np.rint(yc).astype(int), 0, h - 1),
+                           np.clip(np.rint(xc).astype(int), 0, w - 1)]
+        counts = np.bincount(parent, minlength=segm.max_label + 1)
+        blended = (parent > 0) & (counts[parent] > 1)
+    return blended
+
+
+def _photutils_catalogue_only(t, cat, segm, segm_d, xc, yc, good, seg_snr, sharp,
+                              sharp_info, fwhm, sub, saturated, shape):
+    """The photutils engine's table without PSF fits (its FWHM pilot): catalogue centroids,
+    segment fluxes and SNR, half-light FWHM, the flags."""
+    n = len(xc)
+    a, b, theta, elong = _photutils_shapes(cat, fwhm)
+    blended = _photutils_blended(segm, segm_d, xc, yc, shape)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r50 = np.asarray(cat.flux_radius(0.5).value, dtype=float)
+    fwhm_hl = np.where(np.isfinite(r50) & (r50 > 0), 2.0 * r50, fwhm)
+    sw = np.full(n, fwhm / FWHM_SIGMA)
+    flags = _flags_common(n, xc, yc, sw, shape, segm_d.data, saturated,
+                          np.asarray(cat.labels), elong, blended)
+    flags[sharp] |= FLAGS["sharp"]
+    flags[~good] |= FLAGS["centroid"]
+    flux = np.asarray(cat.segment_flux, float)
+    s_fb = math.sqrt(2.0) * fwhm / FWHM_SIGMA / np.maximum(seg_snr, 1.0)
+    t.meta["sharp"] = sharp_info
+    tt = Table({"x": xc, "y": yc, "sigma_x": s_fb, "sigma_y": s_fb, "flux": flux,
+                "snr": seg_snr, "fwhm": fwhm_hl, "flags": flags, "a": a, "b": b,
+                "theta": theta, "elongation": elong, "peak": _peaks(sub, xc, yc),
+                "npix": np.asarray(cat.area.value, dtype=np.int32)}, meta=t.meta)
+    tt.meta["fwhm_psf_fit"] = None
+    keep = np.isfinite(tt["x"]) & np.isfinite(tt["y"]) & (tt["flux"] > 0)
+    return _finish(tt[keep])
+
+
+def _photutils_background(data, box, mask):
+    """photutils' Background2D of the frame (``box`` already fitted to its size)."""
+    from astropy.stats import SigmaClip
+    from photutils.background import Background2D, MedianBackground
+
+    try:
+        return Background2D(data, box, filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
+                            bkg_estimator=MedianBackground())
+    except ValueError:  # crowded boxes: keep every box (sigma clipping still applies)
+        return Background2D(data, box, filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
+                            bkg_estimator=MedianBackground(), exclude_percentile=100.0)
+
+
 def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, box, deblend,
-                       floor=None):
+                       floor=None, fit=True, bkg=None):
     """photutils engine: Background2D, segmentation on the matched-filtered frame, then a
     weighted circular-Gaussian PSF fit per star (``photutils.psf.fit_2dgaussian``) whose
     width is fitted once for the frame on its bright stars (``fit_fwhm``); centroid errors
     from the fit covariance, the per-pixel variance that of the sep engine
     (:func:`pixel_variance`: the clipped-sky and rounding floor ``floor``, the photon
-    term); single-pixel events flagged by :func:`sharp_events`."""
-    from astropy.stats import SigmaClip
-    from photutils.background import Background2D, MedianBackground
+    term); single-pixel events flagged by :func:`sharp_events`.
+
+    ``bkg``: the frame's Background2D (it does not depend on the FWHM: the pilot's is
+    reused). ``fit=False`` (the FWHM pilot of :func:`extract`): the segmentation catalogue
+    only —
+    its centroids, segment fluxes and SNR, half-light widths and flags —, no PSF fits: the
+    pilot's detections with the guessed filter are mostly noise peaks and fragments (1,584
+    on feb16/2 with the 3-px guess against 124 with its own width), and fitting every one
+    cost 24 of the 41 s the engine took there."""
     from photutils.psf import fit_2dgaussian, fit_fwhm
     from photutils.segmentation import SourceCatalog, deblend_sources, detect_sources
 
     h, w = data.shape
     box = int(min(box, max(16, min(h, w) // 4)))
-    try:
-        bkg = Background2D(data, box, filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
-                           bkg_estimator=MedianBackground())
-    except ValueError:  # crowded boxes: keep every box (sigma clipping still applies)
-        bkg = Background2D(data, box, filter_size=3, mask=mask, sigma_clip=SigmaClip(3.0),
-                           bkg_estimator=MedianBackground(), exclude_percentile=100.0)
+    if bkg is None:
+        bkg = _photutils_background(data, box, mask)
     sub = data - bkg.background
     rms = np.where(bkg.background_rms > 0, bkg.background_rms,
                    np.nanmax(bkg.background_rms) or 1.0)
@@ -1262,6 +1331,14 @@ def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, bo
                                      np.where(good, yc, np.nan), rms, corr=corr, gain=gain,
                                      floor=floor, mask=mask, saturated=saturated,
                                      ring=math.ceil(1.5 * fwhm))
+    if not fit:
+        # the segment SNR with the per-pixel variance of the fits (the floor of a clipped
+        # sky included: the clipped rms makes every noise clump look significant)
+        labels = np.asarray(cat.labels)
+        seg_var = np.asarray(ndimage.sum(var, labels=segm_d.data, index=labels), float)
+        snr_v = np.asarray(cat.segment_flux, float) / np.sqrt(np.maximum(seg_var, 1e-30))
+        return _photutils_catalogue_only(t, cat, segm, segm_d, xc, yc, good, snr_v, sharp,
+                                         sharp_info, fwhm, sub, saturated, data.shape)
     # the frame's PSF width from its bright, isolated stars
     half = max(2, math.ceil(1.5 * fwhm))
     shape_fit = 2 * half + 1
@@ -1304,21 +1381,10 @@ def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, bo
     sxa = np.where(np.isfinite(sxa) & (sxa > 0) & ~ran, sxa, s_fb)
     sya = np.where(np.isfinite(sya) & (sya > 0) & ~ran, sya, s_fb)
     # shapes: the catalogue's moments are of the convolved frame; remove the filter
-    sk2 = max(fwhm / FWHM_SIGMA, 0.5) ** 2
-    a = np.sqrt(np.maximum(np.asarray(
-        _cat(cat, "semimajor_axis", "semimajor_sigma").value, dtype=float) ** 2 - sk2, 0.09))
-    b = np.sqrt(np.maximum(np.asarray(
-        _cat(cat, "semiminor_axis", "semiminor_sigma").value, dtype=float) ** 2 - sk2, 0.09))
-    theta = np.asarray(cat.orientation.value, dtype=float)
-    elong = a / b
+    a, b, theta, elong = _photutils_shapes(cat, fwhm)
     labels = np.asarray(cat.labels)
     # blended: the parent segment was split by deblending
-    blended = np.zeros(n, dtype=bool)
-    if segm_d is not segm:
-        parent = segm.data[np.clip(np.rint(yc).astype(int), 0, h - 1),
-                           np.clip(np.rint(xc).astype(int), 0, w - 1)]
-        counts = np.bincount(parent, minlength=segm.max_label + 1)
-        blended = (parent > 0) & (counts[parent] > 1)
+    blended = _photutils_blended(segm, segm_d, xc, yc, data.shape)
     # FWHM as in the sep engine: twice the half-light radius (exact for a Gaussian, robust
     # for other profiles); the Gaussian-fit width (fwhm_frame) follows the core only
     with warnings.catch_warnings():
