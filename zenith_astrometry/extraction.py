@@ -1204,15 +1204,21 @@ def _cat(obj, new, old):
     return getattr(obj, new) if hasattr(type(obj), new) else getattr(obj, old)
 
 
-def _photutils_shapes(cat, fwhm):
-    """a, b, θ, elongation of the segmentation catalogue, the matched filter removed (the
-    catalogue's moments are of the convolved frame)."""
-    sk2 = max(fwhm / FWHM_SIGMA, 0.5) ** 2
-    a = np.sqrt(np.maximum(np.asarray(
-        _cat(cat, "semimajor_axis", "semimajor_sigma").value, dtype=float) ** 2 - sk2, 0.09))
-    b = np.sqrt(np.maximum(np.asarray(
-        _cat(cat, "semiminor_axis", "semiminor_sigma").value, dtype=float) ** 2 - sk2, 0.09))
-    theta = np.asarray(cat.orientation.value, dtype=float)
+def _photutils_shapes(sub, segm_d, rms):
+    """a, b, θ, elongation of the sources: the second moments of the frame itself (not of
+    the matched-filtered frame) over each segment, floored at 0.3 px.
+
+    (The moments of the filtered frame less the filter's σ² collapse for the faint sources,
+    whose segments truncate the filtered profile: on feb16/2 the median a and b both sat at
+    the floor, the median elongation at 1, and a bright star's 2.2 read as a trail.)"""
+    from photutils.segmentation import SourceCatalog
+
+    raw = SourceCatalog(sub, segm_d, error=rms)
+    a = np.asarray(_cat(raw, "semimajor_axis", "semimajor_sigma").value, dtype=float)
+    b = np.asarray(_cat(raw, "semiminor_axis", "semiminor_sigma").value, dtype=float)
+    a = np.where(np.isfinite(a), np.maximum(a, 0.3), 0.3)
+    b = np.where(np.isfinite(b), np.maximum(b, 0.3), 0.3)
+    theta = np.asarray(raw.orientation.value, dtype=float)
     return a, b, theta, a / b
 
 
@@ -1229,11 +1235,11 @@ def _photutils_blended(segm, segm_d, xc, yc, shape):
 
 
 def _photutils_catalogue_only(t, cat, segm, segm_d, xc, yc, good, seg_snr, sharp,
-                              sharp_info, fwhm, sub, saturated, shape):
+                              sharp_info, fwhm, sub, saturated, shape, rms):
     """The photutils engine's table without PSF fits (its FWHM pilot): catalogue centroids,
     segment fluxes and SNR, half-light FWHM, the flags."""
     n = len(xc)
-    a, b, theta, elong = _photutils_shapes(cat, fwhm)
+    a, b, theta, elong = _photutils_shapes(sub, segm_d, rms)
     blended = _photutils_blended(segm, segm_d, xc, yc, shape)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -1338,7 +1344,7 @@ def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, bo
         seg_var = np.asarray(ndimage.sum(var, labels=segm_d.data, index=labels), float)
         snr_v = np.asarray(cat.segment_flux, float) / np.sqrt(np.maximum(seg_var, 1e-30))
         return _photutils_catalogue_only(t, cat, segm, segm_d, xc, yc, good, snr_v, sharp,
-                                         sharp_info, fwhm, sub, saturated, data.shape)
+                                         sharp_info, fwhm, sub, saturated, data.shape, rms)
     # the frame's PSF width from its bright, isolated stars
     half = max(2, math.ceil(1.5 * fwhm))
     shape_fit = 2 * half + 1
@@ -1380,8 +1386,7 @@ def _extract_photutils(data, threshold, fwhm, minarea, mask, saturated, gain, bo
     s_fb = math.sqrt(2.0) * fwhm_frame / FWHM_SIGMA / np.maximum(snr, 1.0)
     sxa = np.where(np.isfinite(sxa) & (sxa > 0) & ~ran, sxa, s_fb)
     sya = np.where(np.isfinite(sya) & (sya > 0) & ~ran, sya, s_fb)
-    # shapes: the catalogue's moments are of the convolved frame; remove the filter
-    a, b, theta, elong = _photutils_shapes(cat, fwhm)
+    a, b, theta, elong = _photutils_shapes(sub, segm_d, rms)
     labels = np.asarray(cat.labels)
     # blended: the parent segment was split by deblending
     blended = _photutils_blended(segm, segm_d, xc, yc, data.shape)
