@@ -49,7 +49,8 @@ def main():
         rows.append(realcheck.check_tetra3(path, ref, method=args.method, store=args.store))
     if args.markdown:
         print(f"| frame ({args.method}) | matched ours / ref | max dev. in hull (px) / bound "
-              "| rms ours / ref (px) | equal terms ours / ref (px) | Δcentre ″ / Δroll ° / max resid px | ln odds / "
+              "| rms ours / ref (px) | equal terms ours / ref (px) "
+              "| Δcentre ″ / Δroll ° / max resid px | ln odds / "
               "threshold (trials) | 2nd best | t identify s | must-show |")
         print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
