@@ -231,3 +231,71 @@ def test_rgb_saturation_level_and_rounding(tmp_path, channel, level, quant):
     assert fr.quantisation_var == pytest.approx(quant)
     assert fr.saturated[5, 7] and fr.saturated[9, 9] and fr.saturated.sum() == 2
     assert fr.data.max() <= fr.saturation
+
+
+def _int_hdu(kind, data, extension):
+    cls = fits.ImageHDU if extension else fits.PrimaryHDU
+    if kind == "int8":   # signed bytes: stored as uint8 with BZERO = -128
+        hdu = cls(data.astype(np.int8))
+    elif kind == "blank":   # BLANK with scaling: astropy makes those pixels NaN
+        hdu = cls((data - 32768).astype(np.int16))
+        hdu.header["BZERO"] = 100
+        hdu.header["BLANK"] = -32768
+    elif kind == "bscale":
+        hdu = cls(data.astype(np.int16))
+        hdu.header["BSCALE"] = 2.0
+    else:
+        hdu = cls(data.astype(kind))
+    return [fits.PrimaryHDU(), hdu] if extension else [hdu]
+
+
+@pytest.mark.parametrize("extension", [False, True])
+@pytest.mark.parametrize("kind", ["uint16", "int16", "uint8", "int8", "blank", "bscale"])
+def test_own_integer_conversion_equals_astropys_scaled_read(tmp_path, kind, extension):
+    """The reader converts plain 8/16-bit integer images itself (one pass from the stored
+    integers): the same float32 values, header, saturation level and mask as astropy's
+    scaled read (BZERO applied by astropy); images it does not convert (BLANK, BSCALE ≠ 1,
+    signed bytes, whose header astropy rewrites, tile-compressed) go through astropy's
+    scaling and read the same."""
+    from zenith_astrometry import frames
+
+    rng = np.random.default_rng(3)
+    lo, hi = {"uint16": (0, 65536), "int16": (-32768, 32768), "uint8": (0, 256),
+              "int8": (-128, 128), "blank": (0, 65536), "bscale": (-32768, 32768)}[kind]
+    data = rng.integers(lo, hi, size=(40, 50))
+    data[0, :3] = [lo, hi - 1, hi - 1]          # the extremes, saturated pixels
+    path = _write(tmp_path, f"{kind}.fits", _int_hdu(kind, data, extension))
+    own = frames._read_fits_checked(str(path), None, None)
+    ref = frames._open_fits(str(path), None, None, unscaled=False)
+    assert own[5] is (kind not in ("blank", "bscale", "int8"))   # which path read it
+    np.testing.assert_array_equal(own[0], ref[0])
+    assert own[0].dtype == ref[0].dtype == np.float32
+    assert list(own[1].items()) == list(ref[1].items())
+    assert own[2] == ref[2]                     # saturation level
+    np.testing.assert_array_equal(own[3], ref[3])
+    assert own[4] == ref[4]
+    # against the values astropy's own reader gives
+    phys = fits.getdata(path, ext=1 if extension else 0).astype(np.float64)
+    np.testing.assert_array_equal(own[0], phys)
+    if kind == "blank":
+        assert np.isnan(own[0]).sum() == (data == 0).sum() > 0
+    elif own[5]:    # (astropy's scaled reads rewrite the header: the level from it, as before)
+        assert own[3].sum() == (phys == own[2]).sum() >= 2
+    fr = read_frame(path)
+    if kind == "blank":         # the non-finite pixels are still found and replaced
+        assert np.all(np.isfinite(fr.data))
+    else:
+        np.testing.assert_array_equal(fr.data, phys)
+
+
+def test_compressed_frame_reads_as_astropy(tmp_path):
+    """A tile-compressed 16-bit frame (``.fz``) goes through astropy's reader."""
+    from zenith_astrometry import frames
+
+    data = np.random.default_rng(4).integers(0, 65536, size=(64, 64)).astype(np.uint16)
+    path = tmp_path / "c.fits.fz"
+    fits.HDUList([fits.PrimaryHDU(), fits.CompImageHDU(data)]).writeto(path)
+    own = frames._read_fits_checked(str(path), None, None)
+    assert own[5] is False
+    np.testing.assert_array_equal(own[0], data.astype(np.float32))
+    assert own[2] == 65535.0

@@ -558,33 +558,98 @@ def _read_raster(path, channel):
     return data, hdr, combined_level(level, arr, channel), sat, quant
 
 
-def _find_image_hdu(hdul, hdu, path):
+def _find_image_hdu(hdul, hdu, path, header_only=False):
+    """The HDU ``hdu`` (index or EXTNAME) or the first image HDU. ``header_only``: judged
+    by the header alone (``NAXIS`` ≥ 2), the data left unread (:func:`_open_fits` reads
+    them only where it keeps the HDU)."""
+    def has_image(h):
+        if header_only:
+            return h.header.get("NAXIS", 0) >= 2
+        return h.data is not None and h.data.ndim >= 2
+
     if hdu is not None:
         try:
             h = hdul[hdu]
         except (KeyError, IndexError):
             raise InputError(f"{path}: no HDU {hdu!r}") from None
-        if h.data is None or not getattr(h, "is_image", False) or h.data.ndim < 2:
+        if not getattr(h, "is_image", False) or not has_image(h):
             raise InputError(f"{path}: HDU {hdu!r} holds no image")
         return h
     for h in hdul:
-        if getattr(h, "is_image", False) and h.header.get("NAXIS", 0) >= 2 and \
-                h.data is not None:
+        if getattr(h, "is_image", False) and h.header.get("NAXIS", 0) >= 2 and has_image(h):
             return h
     raise InputError(f"{path}: no image HDU found")
 
 
 def _read_fits(path, hdu, channel):
+    """(pixels, header, saturation level, saturated mask, quantisation variance) of a FITS
+    frame. A plain 2-D integer image of at most 16 bits stored unscaled or by the unsigned
+    16-bit convention (:func:`_integer_plane`) is converted to ``float32`` by this
+    reader in one pass from the stored integers (the values, header and mask astropy's
+    scaled read gives, without its intermediate integer copy); any other image is read
+    through astropy's scaling."""
+    return _read_fits_checked(path, hdu, channel)[:5]
+
+
+def _read_fits_checked(path, hdu, channel):
+    """:func:`_read_fits` and whether the pixels are integers converted by this reader
+    (finite by construction: :func:`frame_from_image` ``integer_valued``)."""
+    got = _open_fits(path, hdu, channel, unscaled=True)
+    if got is not None:
+        return (*got, True)
+    return (*_open_fits(path, hdu, channel, unscaled=False), False)
+
+
+#: BZERO of the integer conventions astropy's scaled read leaves the header of as it is:
+#: none, and the unsigned 16-bit convention (32768); signed bytes (BZERO −128) are not
+#: among them (astropy rewrites that header)
+_PLAIN_BZERO = {8: (0,), 16: (0, 32768)}
+
+
+def _integer_plane(h) -> bool:
+    """Whether HDU ``h`` is a plain 2-D integer image of 8 or 16 bits, BSCALE 1, BZERO
+    of :data:`_PLAIN_BZERO`, no ``BLANK`` (astropy would make those pixels NaN), not
+    tile-compressed: its values are the stored integers plus BZERO, exact in float32."""
+    hd = h.header
+    if type(h) not in (fits.PrimaryHDU, fits.ImageHDU) or hd.get("NAXIS") != 2:
+        return False
+    bitpix = hd.get("BITPIX")
+    if bitpix not in _PLAIN_BZERO or "BLANK" in hd:
+        return False
+    try:
+        return float(hd.get("BSCALE", 1)) == 1.0 and \
+            float(hd.get("BZERO", 0)) in _PLAIN_BZERO[bitpix]
+    except (TypeError, ValueError):
+        return False
+
+
+def _plane_to_float32(h, hdr, raw):
+    """:func:`_read_fits`'s result of an :func:`_integer_plane` HDU from its stored
+    integers ``raw``: float32 pixels (stored value + BZERO, one conversion), the type's
+    saturation level and mask, the quantisation variance 1/12."""
+    bitpix = h.header["BITPIX"]
+    bzero = float(h.header.get("BZERO", 0))
+    data = np.empty(raw.shape, np.float32)
+    # stored (big-endian) integers + BZERO → float32 in one pass; exact (|values| < 2²⁴)
+    np.add(raw, np.float32(bzero), out=data, dtype=np.float32, casting="unsafe")
+    level = (255.0 if bitpix == 8 else float(2 ** (bitpix - 1) - 1)) + bzero
+    return data, hdr, level, data >= np.float32(level), 1.0 / 12.0
+
+
+def _open_fits(path, hdu, channel, unscaled):
+    """:func:`_read_fits` with astropy's scaling (``unscaled`` False) or from the stored
+    integers of an :func:`_integer_plane` (True: None for any other image)."""
     import warnings
 
     from zenith_astrometry import validate
 
+    fast = None
     with warnings.catch_warnings(record=True) as caught:
         # truncation is checked here (validate.fits_images; for gzip files astropy's
         # warning), one line instead of a warning and garbage pixels
         warnings.simplefilter("always")
         try:
-            hdul = fits.open(path, memmap=False)
+            hdul = fits.open(path, memmap=False, do_not_scale_image_data=unscaled)
         except FileNotFoundError:
             raise InputError(f"frame {path} does not exist") from None
         except (OSError, ValueError, TypeError, IndexError, KeyError) as exc:
@@ -593,17 +658,28 @@ def _read_fits(path, hdu, channel):
         with hdul:
             try:
                 validate.fits_images(hdul, path)
-                h = _find_image_hdu(hdul, hdu, path)
+                if unscaled:
+                    h = _find_image_hdu(hdul, hdu, path, header_only=True)
+                    if not _integer_plane(h):
+                        return None
+                else:
+                    h = _find_image_hdu(hdul, hdu, path)
                 raw = h.data
             except (OSError, ValueError, TypeError, IndexError, KeyError, MemoryError) as exc:
                 raise InputError(f"{path}: the image data cannot be read, the file is "
                                  f"truncated or corrupted ({validate.first_line(exc)})") from None
+            if unscaled and (raw is None or raw.ndim != 2):
+                return None
             hdr, arr, bitpix = _fits_parts(hdul, h, raw)
+            if unscaled:
+                fast = _plane_to_float32(h, hdr, arr)
     for w in caught:
         if "truncated" in str(w.message):
             raise InputError(f"{path}: truncated ({validate.first_line(w.message)})")
     for w in caught:  # anything else is passed on
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    if fast is not None:
+        return fast
     return _fits_image(path, channel, h, hdr, arr, bitpix)
 
 
@@ -843,16 +919,17 @@ def read_frame(path, instrument=None, *, hdu=None, channel=None, **overrides) ->
         with open(path, "rb") as fh:
             is_fits = fh.read(9) == b"SIMPLE  ="
     if is_fits:
-        data, hdr, level, sat, quant = _read_fits(path, hdu, channel)
+        data, hdr, level, sat, quant, ints = _read_fits_checked(path, hdu, channel)
     else:
         data, hdr, level, sat, quant = _read_raster(path, channel)
+        ints = False
     return frame_from_image(data, hdr, cfg, path=path, saturation_level=level, saturated=sat,
-                            quantisation_var=quant, **overrides)
+                            quantisation_var=quant, integer_valued=ints, **overrides)
 
 
 def frame_from_image(data, header=None, instrument=None, *, path="frame",
                      saturation_level=None, saturated=None, quantisation_var=None,
-                     **overrides) -> FrameData:
+                     integer_valued=False, **overrides) -> FrameData:
     """A 2-D image and its header → :class:`FrameData`, by the header conventions above.
 
     The one header reader: :func:`read_frame` calls it after reading the pixels, and
@@ -868,6 +945,8 @@ def frame_from_image(data, header=None, instrument=None, *, path="frame",
     saturation_level, saturated : the storage type's saturation level and mask, when known.
     quantisation_var : the rounding variance of integer pixels (data units² per pixel);
         None: 1/12 for an integer array, none for floats.
+    integer_valued : the pixels are integers already converted to float (the FITS
+        reader's own conversion): finite by construction, not checked again.
     **overrides : FrameData fields that win over header and instrument file.
     """
     cfg = load_instrument(instrument)
@@ -881,12 +960,13 @@ def frame_from_image(data, header=None, instrument=None, *, path="frame",
         raise InputError(f"{path}: a frame must be a 2-D image, not {data.ndim}-D")
     if data.dtype.kind not in "fiub":
         raise InputError(f"{path}: the image has a non-numeric type {data.dtype}")
+    integer_valued = integer_valued or data.dtype.kind in "uib"
     if data.dtype.kind != "f" or data.dtype.itemsize < 4:
         data = data.astype(pixel_dtype(data.dtype))
     if data.size == 0 or min(data.shape) < 2:
         raise InputError(f"{path}: the image is {' × '.join(map(str, data.shape[::-1]))} "
                          "pixels, too small to be a frame")
-    if not np.all(np.isfinite(data)):
+    if not integer_valued and not np.all(np.isfinite(data)):
         nbad = int((~np.isfinite(data)).sum())
         if nbad == data.size:
             raise InputError(f"{path}: no pixel has a finite value")
