@@ -345,3 +345,92 @@ def test_filter_workspace_is_per_thread_and_never_stale():
         for t in (a, b):
             assert len(t) == len(ref)
             assert np.array_equal(t["x"], ref["x"]) and np.array_equal(t["flags"], ref["flags"])
+
+
+def _window_reference(sub, rms, x, y, sw, corr, gain, floor):
+    """The windowed centroid's σ and moments star by star, each box of ±⌈4σ_w⌉ px cut
+    from the frame (clipped at its edges): the reference for the stacked computation."""
+    from zenith_astrometry.extraction import pixel_variance
+
+    h, w = sub.shape
+    out = np.full((len(x), 5), np.nan)
+    for i in range(len(x)):
+        r = math.ceil(4.0 * sw[i])
+        xi, yi = round(x[i]), round(y[i])
+        x0, x1, y0, y1 = max(xi - r, 0), min(xi + r + 1, w), max(yi - r, 0), min(yi + r + 1, h)
+        img = sub[y0:y1, x0:x1].astype(np.float64)
+        v = pixel_variance(rms[y0:y1, x0:x1], corr, floor) + np.maximum(img, 0) / gain
+        dx = np.arange(x0, x1)[None, :] - x[i]
+        dy = np.arange(y0, y1)[:, None] - y[i]
+        wgt = np.exp(-0.5 * (dx**2 + dy**2) / sw[i] ** 2) * (dx**2 + dy**2 <= (4 * sw[i]) ** 2)
+        s, s2 = (wgt * img).sum(), sw[i] ** 2
+        out[i, 0] = math.sqrt((wgt**2 * dx**2 * v).sum()) / (s - (wgt * img * dx**2).sum() / s2)
+        out[i, 1] = math.sqrt((wgt**2 * dy**2 * v).sum()) / (s - (wgt * img * dy**2).sum() / s2)
+        m = np.array([[(wgt * img * dx * dx).sum(), (wgt * img * dx * dy).sum()],
+                      [(wgt * img * dx * dy).sum(), (wgt * img * dy * dy).sum()]]) / s
+        c = m @ np.linalg.inv(s2 * np.eye(2) - m) * s2
+        out[i, 2:] = c[0, 0], c[1, 1], c[0, 1]
+    return out
+
+
+def test_window_sigma_and_moments_stacked_equals_star_by_star():
+    """The stacked (one numpy pass) windowed σ and moments equal the star-by-star
+    computation, also for stars at the frame's edges and corners and for windows of
+    several sizes (boxes of several sizes, chunks of the stack)."""
+    from zenith_astrometry import extraction as ex
+
+    rng = np.random.default_rng(3)
+    x = np.r_[rng.uniform(20, 236, 30), 0.3, 255.2, 2.0, 128.0, 254.6]
+    y = np.r_[rng.uniform(20, 236, 30), 128.0, 3.1, 0.4, 255.4, 254.9]
+    sw = np.r_[rng.uniform(1.0, 4.0, 30), 1.5, 2.5, 3.3, 1.1, 2.0]
+    img = render(SHAPE, x, y, np.full(len(x), 8000.0), sky=100.0, read_noise=5.0,
+                 gain=2.0, rng=rng) - 100.0
+    rms = np.full(SHAPE, 8.0, np.float32) + rng.uniform(0, 1, SHAPE).astype(np.float32)
+    ref = _window_reference(img, rms, x, y, sw, 1.2, 2.0, (3.0, 0.1))
+    old = ex.WINDOW_CHUNK
+    try:
+        for chunk in (old, 300):  # one pass, and a stack cut into chunks of ≈ 1 box
+            ex.WINDOW_CHUNK = chunk
+            sx, sy, mom = ex._window_sigma_and_moments(img, rms, x, y, sw, 1.2, 2.0,
+                                                       (3.0, 0.1))
+            got = np.column_stack([sx, sy, mom])
+            assert np.isfinite(got).all()
+            np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12)
+    finally:
+        ex.WINDOW_CHUNK = old
+
+
+def test_sharp_rows_do_not_change_the_stars_measurement():
+    """Single-pixel events are told before the measurement, and only the other rows are
+    measured: the stars of a frame with hot pixels far from them are measured exactly as
+    without them (the same detections, positions, σ, shapes); a hot pixel keeps its
+    pixel's position."""
+    from zenith_astrometry import extraction as ex
+
+    rng = np.random.default_rng(8)
+    x, y, f = random_field(SHAPE, 40, rng, flux_range=(3000.0, 30000.0))
+    img = render(SHAPE, x, y, f, sky=150.0, read_noise=6.0, gain=2.0,
+                 rng=rng).astype(np.float32)
+    sub = img - 150.0
+    rms = np.full(SHAPE, float(np.std(sub[sub < 30])), np.float32)
+    obj, _seg0, meta = ex._detect(sub, rms, None, 3.0, 5.0, 3, True, False, 64, "sep")
+    d_star = np.min(np.hypot(obj["x"][:, None] - x, obj["y"][:, None] - y), axis=1)
+    assert (d_star < 1.0).all()
+    hot = sub.copy()
+    far = [(hx, hy) for hx, hy in rng.uniform(8, 248, (400, 2)).round()
+           if np.min(np.hypot(x - hx, y - hy)) > 12][:8]
+    for hx, hy in far:
+        hot[int(hy), int(hx)] += 3000.0
+    obj_h, _seg, _m = ex._detect(hot, rms, None, 3.0, 5.0, 3, True, False, 64, "sep")
+    t0 = ex._measure_sep(sub, rms, obj, None, 3.0, None, None, 2.0, meta["noise_correlation"])
+    t1 = ex._measure_sep(hot, rms, obj_h, None, 3.0, None, None, 2.0,
+                         meta["noise_correlation"])
+    sharp = (np.asarray(t1["flags"]) & FLAGS["sharp"]) != 0
+    assert sharp.sum() == len(far) and not (np.asarray(t0["flags"]) & FLAGS["sharp"]).any()
+    stars = t1[~sharp]
+    assert len(stars) == len(t0)
+    for c in ("x", "y", "sigma_x", "sigma_y", "a", "b", "fwhm", "flux", "flags"):
+        np.testing.assert_allclose(np.asarray(stars[c], float), np.asarray(t0[c], float),
+                                   rtol=1e-12, err_msg=c)
+    hp = np.column_stack([t1["x"], t1["y"]])[sharp]
+    assert np.abs(np.sort(hp[:, 0]) - np.sort([p[0] for p in far])).max() < 0.05

@@ -42,7 +42,9 @@ Centroids (sep)
     σ_w = k·σ_PSF, σ_PSF = 2·r50/2.3548 (r50 the half-flux radius; the frame's median for
     faint stars) and k from :func:`optimal_window_factor` (the minimum-variance window for
     the star's flux and the local noise: k = 1, the matched filter and maximum-likelihood
-    estimate, for background-limited stars; wider for photon-limited ones).
+    estimate, for background-limited stars; wider for photon-limited ones). Only the
+    detections that are not ``sharp`` (told first, from their peak pixels) are measured
+    with the window; a ``sharp`` row keeps sep's isophotal barycentre and shape.
 
 Centroid uncertainty (sep)
     Linear error propagation of the windowed-centroid equation
@@ -196,6 +198,10 @@ def pixel_variance(rms, corr=1.0, floor=None):
     return v
 
 
+#: pixels of the stacked cutouts of one pass of :func:`_window_sigma_and_moments`
+WINDOW_CHUNK = 1 << 18
+
+
 def _window_sigma_and_moments(sub, rms, x, y, sw, corr=1.0, gain=None, floor=None):
     """Error propagation of the windowed centroid and windowed second moments.
 
@@ -205,49 +211,79 @@ def _window_sigma_and_moments(sub, rms, x, y, sw, corr=1.0, gain=None, floor=Non
     of a clipped frame is measured against the clipped rms and mostly undoes its bias) and
     q the rounding variance of integer data (``FrameData.quantisation_var``, 0 if none).
 
+    Each star's box of ±⌈4σ_w⌉ px about its rounded position (the pixels within 4σ_w of
+    it weighted, those beyond the frame left out). Stars of one box size are measured
+    together, their boxes stacked (at most :data:`WINDOW_CHUNK` pixels a pass): one numpy
+    pass for all, no loop over stars.
+
     Returns sigma_x, sigma_y, and the PSF second moments (cxx, cyy, cxy) corrected for the
     window (Gaussian approximation), all per star.
     """
     h, w = sub.shape
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    sw = np.asarray(sw, dtype=np.float64)
     n = len(x)
     sx = np.full(n, np.nan)
     sy = np.full(n, np.nan)
     mom = np.full((n, 3), np.nan)
-    for i in range(n):
-        r = math.ceil(4.0 * sw[i])
-        xi, yi = round(x[i]), round(y[i])
-        x0, x1 = max(xi - r, 0), min(xi + r + 1, w)
-        y0, y1 = max(yi - r, 0), min(yi + r + 1, h)
-        if x1 <= x0 or y1 <= y0:
-            continue
-        img = sub[y0:y1, x0:x1].astype(np.float64)
-        v = pixel_variance(rms[y0:y1, x0:x1], corr, floor)
-        if gain:
-            v = v + np.maximum(img, 0.0) / gain
-        dx = np.arange(x0, x1)[None, :] - x[i]
-        dy = np.arange(y0, y1)[:, None] - y[i]
-        r2 = dx * dx + dy * dy
-        wgt = np.exp(-0.5 * r2 / sw[i] ** 2) * (r2 <= (4.0 * sw[i]) ** 2)
-        wi = wgt * img
-        swi = wi.sum()
-        if not swi > 0:
-            continue
-        s2 = sw[i] ** 2
-        dxx = swi - (wi * dx * dx).sum() / s2
-        dyy = swi - (wi * dy * dy).sum() / s2
-        if dxx > 0:
-            sx[i] = math.sqrt((wgt * wgt * dx * dx * v).sum()) / dxx
-        if dyy > 0:
-            sy[i] = math.sqrt((wgt * wgt * dy * dy * v).sum()) / dyy
-        # windowed moments m of a Gaussian source of covariance C under a window s²·I:
-        # m = C s² (C + s² I)⁻¹  =>  C = m s² (s² I − m)⁻¹
-        m = np.array([[(wi * dx * dx).sum(), (wi * dx * dy).sum()],
-                      [(wi * dx * dy).sum(), (wi * dy * dy).sum()]]) / swi
-        try:
-            c = m @ np.linalg.inv(s2 * np.eye(2) - m) * s2
-        except np.linalg.LinAlgError:
-            continue
-        mom[i] = c[0, 0], c[1, 1], c[0, 1]
+    if n == 0:
+        return sx, sy, mom
+    rad = np.ceil(4.0 * sw).astype(int)
+    xi = np.rint(x).astype(int)  # halves to even, as round()
+    yi = np.rint(y).astype(int)
+    for r in np.unique(rad):
+        idx = np.flatnonzero(rad == r)
+        side = 2 * r + 1
+        o = np.arange(-r, r + 1)
+        for c0 in range(0, len(idx), max(1, WINDOW_CHUNK // (side * side))):
+            k = idx[c0:c0 + max(1, WINDOW_CHUNK // (side * side))]
+            px = xi[k][:, None] + o[None, :]          # (m, side) columns
+            py = yi[k][:, None] + o[None, :]          # (m, side) rows
+            inx = (px >= 0) & (px < w)
+            iny = (py >= 0) & (py < h)
+            pxc = np.clip(px, 0, w - 1)
+            pyc = np.clip(py, 0, h - 1)
+            img = sub[pyc[:, :, None], pxc[:, None, :]].astype(np.float64)
+            v = pixel_variance(rms[pyc[:, :, None], pxc[:, None, :]], corr, floor)
+            if gain:
+                v = v + np.maximum(img, 0.0) / gain
+            dx = (px - x[k][:, None])[:, None, :]     # (m, 1, side)
+            dy = (py - y[k][:, None])[:, :, None]     # (m, side, 1)
+            s2 = (sw[k] ** 2)[:, None, None]
+            r2 = dx * dx + dy * dy
+            inside = (r2 <= (4.0 * sw[k])[:, None, None] ** 2) & iny[:, :, None] & \
+                inx[:, None, :]
+            wgt = np.exp(-0.5 * r2 / s2) * inside
+            wi = wgt * img
+            swi = wi.sum(axis=(1, 2))
+            wxx = (wi * dx * dx).sum(axis=(1, 2))
+            wyy = (wi * dy * dy).sum(axis=(1, 2))
+            wxy = (wi * dx * dy).sum(axis=(1, 2))
+            s2 = s2[:, 0, 0]
+            good = swi > 0
+            ww = wgt * wgt * v
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dxx = swi - wxx / s2
+                dyy = swi - wyy / s2
+                ex = good & (dxx > 0)
+                ey = good & (dyy > 0)
+                sx[k[ex]] = np.sqrt((ww * dx * dx).sum(axis=(1, 2))[ex]) / dxx[ex]
+                sy[k[ey]] = np.sqrt((ww * dy * dy).sum(axis=(1, 2))[ey]) / dyy[ey]
+                # windowed moments m of a Gaussian source of covariance C under a window
+                # s²·I: m = C s² (C + s² I)⁻¹  =>  C = m s² (s² I − m)⁻¹
+                mxx, myy, mxy = wxx / swi, wyy / swi, wxy / swi
+                ax, ay = s2 - mxx, s2 - myy
+                det = ax * ay - mxy * mxy
+                ok = good & (det != 0) & np.isfinite(det)
+                f = s2 / det
+                # (s² I − m)⁻¹ = [[ay, mxy], [mxy, ax]] / det
+                cxx = (mxx * ay + mxy * mxy) * f
+                cyy = (mxy * mxy + myy * ax) * f
+                cxy = (mxx * mxy + mxy * ax) * f
+            mom[k[ok], 0] = cxx[ok]
+            mom[k[ok], 1] = cyy[ok]
+            mom[k[ok], 2] = cxy[ok]
     return sx, sy, mom
 
 
@@ -1113,31 +1149,48 @@ def _frame_fwhm(table):
 
 
 def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=None):
-    """Windowed centroids, their uncertainties, shapes, photometry and flags per object."""
+    """Windowed centroids, their uncertainties, shapes, photometry and flags per object.
+
+    Single-pixel events are told first, from the statistics of each detection's peak pixel
+    and its neighbours (:func:`sharp_events`); only the other detections — the ones
+    identification pairs — get the half-flux radius, the windowed centroid, its σ and the
+    windowed moments. A ``sharp`` row keeps sep's isophotal barycentre (of the filtered
+    frame: the event's pixel), the isophotal shape, the frame's PSF radius and window and
+    the Gaussian fall-back σ; its flux is that of the same aperture as a star's.
+    """
     import sep
 
     t = _empty_table()
     if len(obj) == 0:
         return t
     shape = sub.shape
+    n = len(obj)
     x0, y0 = obj["x"].astype(float), obj["y"].astype(float)
-    # half-flux radius on the unfiltered frame, for the window width
-    rmax = np.clip(6.0 * np.sqrt(obj["a"] * obj["b"]) + 2.0, 4.0, 60.0)
-    r50, _rflag = sep.flux_radius(sub, x0, y0, rmax, 0.5, normflux=None, subpix=5)
-    r50 = np.asarray(r50, dtype=float)
     iy = np.clip(np.rint(y0).astype(int), 0, shape[0] - 1)
     ix = np.clip(np.rint(x0).astype(int), 0, shape[1] - 1)
     rms0 = rms[iy, ix].astype(float)
-    ok = np.isfinite(r50) & (r50 > 0)
-    # a first aperture flux (3 half-flux radii) and its background-limited SNR: the bright
-    # stars that set the frame's PSF radius, and each star's window
-    rap0 = np.clip(3.0 * np.where(ok, r50, fwhm / 2.0), 3.0, 50.0)
-    f0, _fe0, _pf0 = sep.sum_circle(sub, x0, y0, rap0, subpix=1)
-    snr0 = f0 / np.maximum(corr * rms0 * math.sqrt(math.pi) * rap0, 1e-30)
-    # single-pixel events (hot pixels, cosmic-ray hits) never set the frame's PSF radius
+    # single-pixel events (hot pixels, cosmic-ray hits): never measured as stars, never
+    # the frame's PSF radius
     sharp, sharp_info = sharp_events(sub, x0, y0, rms, corr=corr, gain=gain, floor=floor,
                                      mask=mask, saturated=saturated,
                                      ring=math.ceil(1.5 * fwhm))
+    star = np.flatnonzero(~sharp)
+    xs, ys = x0[star], y0[star]
+    # half-flux radius on the unfiltered frame, for the window width
+    rmax = np.clip(6.0 * np.sqrt(obj["a"][star] * obj["b"][star]) + 2.0, 4.0, 60.0)
+    r50 = np.full(n, np.nan)
+    if len(star):
+        r50[star], _rflag = sep.flux_radius(sub, xs, ys, rmax, 0.5, normflux=None, subpix=5)
+    ok = np.isfinite(r50) & (r50 > 0)
+    # a first aperture flux (3 half-flux radii) and its background-limited SNR: the bright
+    # stars that set the frame's PSF radius, and each star's window
+    rap0 = np.clip(3.0 * np.where(ok[star], r50[star], fwhm / 2.0), 3.0, 50.0)
+    f0 = np.zeros(n)
+    snr0 = np.zeros(n)
+    if len(star):
+        f0[star], _fe0, _pf0 = sep.sum_circle(sub, xs, ys, rap0, subpix=1)
+        snr0[star] = f0[star] / np.maximum(corr * rms0[star] * math.sqrt(math.pi) * rap0,
+                                           1e-30)
     bright = ok & (snr0 > 20) & ~sharp
     ref = np.median(r50[bright]) if bright.sum() >= 3 else (
         np.median(r50[ok & ~sharp]) if (ok & ~sharp).any() else fwhm / 2.0)
@@ -1145,17 +1198,24 @@ def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=No
     # (a neighbour inside rmax must not inflate a window and drag the centroid)
     r50 = np.where(bright, np.clip(r50, 0.7 * ref, 1.5 * ref), ref)
     spsf = np.clip(2.0 * r50 / FWHM_SIGMA, 2.0 / FWHM_SIGMA * 0.5, 20.0)
-    # minimum-variance Gaussian window for each star's flux and the local noise
-    v0 = (corr * rms0) ** 2
-    sw = spsf * optimal_window_factor(np.maximum(f0, 0.0), v0, spsf, gain)
-    xw, yw, wflag = sep.winpos(sub, x0, y0, sw, mask=mask)
-    bad = (wflag != 0) | ~np.isfinite(xw) | ~np.isfinite(yw) | (
-        np.hypot(xw - x0, yw - y0) > np.maximum(sw, 1.0))
-    cflag = np.zeros(len(obj), dtype=np.int32)
-    cflag[bad] = FLAGS["centroid"]
-    xw = np.where(bad, x0, xw)
-    yw = np.where(bad, y0, yw)
-    sx, sy, mom = _window_sigma_and_moments(sub, rms, xw, yw, sw, corr, gain, floor)
+    # minimum-variance Gaussian window for each star's flux and the local noise (a sharp
+    # row: the frame's PSF window, for its edge flag)
+    v0 = (corr * rms0[star]) ** 2
+    sw = spsf.copy()
+    sw[star] = spsf[star] * optimal_window_factor(np.maximum(f0[star], 0.0), v0,
+                                                  spsf[star], gain)
+    xw, yw = x0.copy(), y0.copy()
+    cflag = np.zeros(n, dtype=np.int32)
+    sx, sy, mom = np.full(n, np.nan), np.full(n, np.nan), np.full((n, 3), np.nan)
+    if len(star):
+        xa, ya, wflag = sep.winpos(sub, xs, ys, sw[star], mask=mask)
+        bad = (wflag != 0) | ~np.isfinite(xa) | ~np.isfinite(ya) | (
+            np.hypot(xa - xs, ya - ys) > np.maximum(sw[star], 1.0))
+        cflag[star[bad]] = FLAGS["centroid"]
+        xw[star] = np.where(bad, xs, xa)
+        yw[star] = np.where(bad, ys, ya)
+        sx[star], sy[star], mom[star] = _window_sigma_and_moments(
+            sub, rms, xw[star], yw[star], sw[star], corr, gain, floor)
     a, b, theta = _shape_from_moments(mom)
     # isophotal shape as a fall-back (of the unfiltered pixels of the isophote)
     a = np.where(np.isfinite(a), a, np.maximum(obj["a"], 0.5))
@@ -1168,16 +1228,15 @@ def _measure_sep(sub, rms, obj, seg, fwhm, mask, saturated, gain, corr, floor=No
     ferr = ferr * corr  # correlated noise (see _filtered_noise)
     with np.errstate(divide="ignore", invalid="ignore"):
         snr = np.where(ferr > 0, flux / ferr, 0.0)
-    # fall-back where the propagation failed: the background-limited Gaussian bound
-    # σ = √2·σ_PSF / SNR (conservative with an aperture SNR)
+    # fall-back where the propagation failed (or did not run): the background-limited
+    # Gaussian bound σ = √2·σ_PSF / SNR (conservative with an aperture SNR)
     s_fallback = math.sqrt(2.0) * np.sqrt(a * b) / np.maximum(snr, 1.0)
     sx = np.where(np.isfinite(sx), sx, s_fallback)
     sy = np.where(np.isfinite(sy), sy, s_fallback)
     elong = a / b
     blended = (obj["flag"] & sep.OBJ_MERGED) != 0
-    labels = np.arange(1, len(obj) + 1)
-    flags = _flags_common(len(obj), xw, yw, sw, shape, seg, saturated, labels, elong,
-                          blended)
+    labels = np.arange(1, n + 1)
+    flags = _flags_common(n, xw, yw, sw, shape, seg, saturated, labels, elong, blended)
     flags[(obj["flag"] & sep.OBJ_TRUNC) != 0] |= FLAGS["edge"]
     flags[sharp] |= FLAGS["sharp"]
     flags |= cflag
