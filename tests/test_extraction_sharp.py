@@ -4,6 +4,7 @@ flagged) and on real frames (no reference star flagged; the flagged pixels are t
 sensor's fixed hot pixels)."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -176,3 +177,45 @@ def test_real_frames_no_reference_star_flagged(real_data):
             for x, y in f:
                 box = data[y - 2:y + 3, x - 2:x + 3]
                 assert data[y, x] - np.median(box) > 5.0 * rms, (i, j, x, y)
+
+
+def test_cosmic_ray_clusters_of_2_to_4_pixels_flagged():
+    """Cosmic-ray hits of 2, 3 and 4 pixels (a pair, an L, a 2 × 2 square) among
+    well-sampled stars (σ = 1.5 px) are flagged ``sharp`` through the extraction (both
+    engines), the stars never; on an undersampled frame (σ = 0.45 px) no star is flagged by
+    the cluster test either (its ring-2/core ratio is within the noise)."""
+    shape = (256, 256)
+    clusters = [[(0, 0), (1, 0)], [(0, 0), (1, 0), (0, 1)], [(0, 0), (1, 0), (0, 1), (1, 1)],
+                [(0, 0), (0, 1)], [(0, 0), (1, 1)], [(0, 0), (1, 0), (1, 1), (2, 1)]]
+    for seed in (1, 2):
+        rng = np.random.default_rng(seed)
+        x, y, f = random_field(shape, 40, rng, flux_range=(5000.0, 60000.0))
+        img = render(shape, x, y, f, sigma=1.5, sky=100.0, rng=rng)
+        tree = cKDTree(np.column_stack([x, y]))
+        cx, cy = [], []
+        while len(cx) < len(clusters):
+            px, py = (int(v) for v in rng.integers(12, 244, 2))
+            if tree.query([px, py])[0] > 10 and all(math.hypot(px - a, py - b) > 10
+                                                     for a, b in zip(cx, cy)):
+                cx.append(px)
+                cy.append(py)
+        for (px, py), pix in zip(zip(cx, cy), clusters):
+            for dx, dy in pix:
+                img[py + dy, px + dx] += rng.uniform(1500.0, 4000.0)
+        for method in ("sep", "photutils"):
+            t = extract(img, method=method, gain=1.0)
+            xy = np.column_stack([t["x"], t["y"]])
+            d_cr = cKDTree(np.column_stack([cx, cy])).query(xy)[0]
+            d_star = tree.query(xy)[0]
+            hit = d_cr < 2.0
+            assert hit.sum() >= len(clusters) - 1, (method, seed)
+            assert _sharp(t)[hit].all(), (method, seed, t[hit])
+            assert not _sharp(t)[(d_star < 1.5) & (d_cr > 8)].any(), (method, seed)
+            assert t.meta["sharp"]["n_cluster"] >= len(clusters) - 3
+    rng = np.random.default_rng(4)
+    x, y, f = random_field(shape, 150, rng, flux_range=(300.0, 200000.0))
+    img = render(shape, x, y, f, sigma=0.45, rng=rng)
+    t = extract(img, fwhm=1.06, gain=1.0)
+    d, _ = cKDTree(np.column_stack([x, y])).query(np.column_stack([t["x"], t["y"]]))
+    assert (d < 1.0).sum() >= 80
+    assert not _sharp(t)[d < 1.0].any()

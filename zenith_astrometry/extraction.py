@@ -419,6 +419,20 @@ def _neighbour_ratio(s, dx, dy):
     return (fx[0] + fx[1] + fx[2]) * (fy[0] + fy[1] + fy[2]) / (fx[1] * fy[1]) - 1.0
 
 
+def _ring2_ratio(s, dx, dy):
+    """Expected Σ(the 16 pixels at Chebyshev distance 2)/Σ(the 3×3) of a pixel-integrated
+    Gaussian of σ ``s`` offset by (dx, dy) (|d| ≤ ½) from the centre of its peak pixel."""
+    from scipy.special import ndtr
+
+    def frac(d):  # fractions in the pixels −2 … +2 along one axis
+        return [ndtr((k + 0.5 - d) / s) - ndtr((k - 0.5 - d) / s) for k in (-2, -1, 0, 1, 2)]
+
+    fx, fy = frac(dx), frac(dy)
+    c3 = (fx[1] + fx[2] + fx[3]) * (fy[1] + fy[2] + fy[3])
+    c5 = sum(fx) * sum(fy)
+    return (c5 - c3) / c3
+
+
 def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
                  saturated=None, ring=3, alpha=SHARP_ALPHA):
     """Detections that are single-pixel events (hot pixels, cosmic-ray hits), not stars.
@@ -445,8 +459,18 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
       flagged in expectation.
 
     A detection both consistent with a single pixel and inconsistent with the PSF is
-    sharp. Where the PSF is so undersampled (ρ_ref small) that the two cannot be told apart
-    at a detection's SNR the second test fails and nothing is flagged; with fewer than 5
+    sharp. **Clusters of 2–4 pixels** (a cosmic ray's short track, a hot pixel pair) are
+    not single-pixel events; the same two tests one ring out catch those that fit inside
+    a 3×3 (of the nine holding the peak, the one of largest sum: a star's is centred on its
+    peak pixel): C = Σ 3×3 − 9m, T = Σ(the 16 pixels at distance 2) − 16m;
+    *compact* when T < k·sqrt(16v + 256u), *inconsistent with the PSF* when
+    T − τ_ref·C < −k·σ_T, τ_ref the ring-2/core ratio of the pixel-integrated Gaussian of
+    width s_ref at its sharpest (centred) phase, σ_T² = 16v + T⁺/g + τ_ref²(9v + C⁺/g) +
+    (16 − 9τ_ref)²u; tested where the sky ring lies outside the 5×5 and the detection is
+    unsaturated. A star of width ≥ s_ref has T ≥ τ_ref·C on average, so the
+    same k bounds the real stars flagged; a PSF so sharp that τ_ref·C is within the noise
+    (undersampled) flags nothing. Where the PSF is so undersampled (ρ_ref small) that the
+    two cannot be told apart at a detection's SNR the second test fails and nothing is flagged; with fewer than 5
     PSF stars nothing is flagged. A single saturated pixel is tested as any other (its
     clipped P only weakens the test); detections whose ring leaves the frame or with a
     masked pixel in the 3×3 are not tested (masked ring pixels are left out of m).
@@ -479,7 +503,8 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
         True for the single-pixel events.
     info : dict
         ``psf_sigma_ref`` (s_ref, px, or None), ``psf_sigma_median``, ``n_psf_stars``,
-        ``k_sigma``, ``n_tested``, ``n_sharp``, ``ring``.
+        ``k_sigma``, ``n_tested``, ``n_sharp`` (all sharp detections), ``n_cluster``
+        (those of them that are 2–4-pixel clusters), ``ring``.
     """
     from scipy.special import ndtri  # Φ⁻¹ (scipy.stats is 0.9 s to import)
 
@@ -489,7 +514,7 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
     R = max(2, int(ring))
     sharp = np.zeros(n, dtype=bool)
     info = dict(psf_sigma_ref=None, psf_sigma_median=None, n_psf_stars=0, k_sigma=None,
-                n_tested=0, n_sharp=0, ring=R)
+                n_tested=0, n_sharp=0, n_cluster=0, ring=R)
     if n == 0:
         return sharp, info
     h, w = sub.shape
@@ -552,6 +577,30 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
     var = 8.0 * v + ph * rho * pp + rho * rho * (v + ph * pp) + (8.0 - rho) ** 2 * u
     z = (nsum - rho * peak) / np.sqrt(var)
     sharp = ok & single & (z < -k)
+    if R >= 3:  # clusters of 2–4 px inside a 3×3 (the sky ring beyond its 5×5)
+        # the 3×3 with the largest sum among those holding the peak: a star's is centred
+        # on its peak pixel (the sharpest phase), a 3-px-long track's on its middle
+        b9 = np.stack([sub[(py + dy)[:, None] + oy, (px + dx)[:, None] + ox].sum(axis=1)
+                       for dy, dx in zip(oy, ox)], axis=1)
+        jc = np.argmax(b9, axis=1)
+        cy_, cx_ = py + oy[jc], px + ox[jc]
+        g5 = np.arange(-2, 3)
+        qy, qx = (a.ravel() for a in np.meshgrid(g5, g5, indexing="ij"))
+        ring2 = np.maximum(np.abs(qy), np.abs(qx)) == 2
+        n25 = sub[cy_[:, None] + qy, cx_[:, None] + qx].astype(np.float64)
+        core = n25[:, ~ring2].sum(axis=1) - 9.0 * m
+        t2 = n25[:, ring2].sum(axis=1) - 16.0 * m
+        inside = np.maximum(np.abs(cy_ - py), np.abs(cx_ - px)) + 2 < R
+        tau = float(_ring2_ratio(s_ref, 0.0, 0.0))
+        compact = t2 < k * np.sqrt(16.0 * v + 256.0 * u)
+        cp, tp = np.maximum(core, 0.0), np.maximum(t2, 0.0)
+        var2 = 16.0 * v + ph * tp + tau * tau * (9.0 * v + ph * cp) + (16.0 - 9.0 * tau) ** 2 * u
+        z2 = (t2 - tau * core) / np.sqrt(var2)
+        cluster = ok & inside & ~single & ~sat & compact & (z2 < -k)
+        if mask is not None:
+            cluster &= ~mask[cy_[:, None] + qy, cx_[:, None] + qx].any(axis=1)
+        info["n_cluster"] = int(cluster.sum())
+        sharp |= cluster
     info["n_sharp"] = int(sharp.sum())
     return sharp, info
 
