@@ -459,21 +459,23 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
       flagged in expectation.
 
     A detection both consistent with a single pixel and inconsistent with the PSF is
-    sharp. **Clusters of 2–4 pixels** (a cosmic ray's short track, a hot pixel pair) are
-    not single-pixel events; the same two tests one ring out catch those that fit inside
-    a 3×3 (of the nine holding the peak, the one of largest sum: a star's is centred on its
-    peak pixel): C = Σ 3×3 − 9m, T = Σ(the 16 pixels at distance 2) − 16m;
-    *compact* when T < k·sqrt(16v + 256u), *inconsistent with the PSF* when
-    T − τ_ref·C < −k·σ_T, τ_ref the ring-2/core ratio of the pixel-integrated Gaussian of
-    width s_ref at its sharpest (centred) phase, σ_T² = 16v + T⁺/g + τ_ref²(9v + C⁺/g) +
-    (16 − 9τ_ref)²u; tested where the sky ring lies outside the 5×5 and the detection is
-    unsaturated. A star of width ≥ s_ref has T ≥ τ_ref·C on average, so the
-    same k bounds the real stars flagged; a PSF so sharp that τ_ref·C is within the noise
-    (undersampled) flags nothing. Where the PSF is so undersampled (ρ_ref small) that the
-    two cannot be told apart at a detection's SNR the second test fails and nothing is flagged; with fewer than 5
-    PSF stars nothing is flagged. A single saturated pixel is tested as any other (its
-    clipped P only weakens the test); detections whose ring leaves the frame or with a
+    sharp. Where the PSF is so undersampled (ρ_ref small) that the two cannot be told
+    apart at a detection's SNR the second test fails and nothing is flagged; with fewer
+    than 5 PSF stars nothing is flagged. A single saturated pixel is tested as any other
+    (its clipped P only weakens the test); detections whose ring leaves the frame or with a
     masked pixel in the 3×3 are not tested (masked ring pixels are left out of m).
+
+    **Clusters of 2–4 pixels** (a cosmic ray's short track, a hot pixel pair) are not
+    single-pixel events; the same two tests one ring out catch those that fit inside a
+    3×3 (of the nine holding the peak, the one of largest sum: a star's is centred on its
+    peak pixel): C = Σ 3×3 − 9m, T = Σ(the 16 pixels around it) − 16m; *compact* when
+    T < k·sqrt(16v + 256u), *inconsistent with the PSF* when T − τ_ref·C < −k·σ_T, τ_ref
+    the ring/core ratio of the pixel-integrated Gaussian of width s_ref at its sharpest
+    (centred) phase, σ_T² = 16v + T⁺/g + τ_ref²(9v + C⁺/g) + (16 − 9τ_ref)²u; tested where
+    the sky ring lies outside the 5×5 and the detection is unsaturated (no masked pixel in
+    the 5×5). A star of width ≥ s_ref has T ≥ τ_ref·C on average, so the same k bounds the
+    real stars flagged; a PSF so sharp that τ_ref·C is within the noise (undersampled)
+    flags nothing.
 
     Parameters
     ----------
