@@ -219,3 +219,39 @@ def test_cosmic_ray_clusters_of_2_to_4_pixels_flagged():
     d, _ = cKDTree(np.column_stack([x, y])).query(np.column_stack([t["x"], t["y"]]))
     assert (d < 1.0).sum() >= 80
     assert not _sharp(t)[d < 1.0].any()
+
+
+def test_sparse_frame_with_few_psf_stars_flags_hot_pixels():
+    """A sparse frame (1–4 stars, σ = 1.2 px) with hot pixels: fewer than 5 PSF stars, so
+    the PSF's lower bound is the smallest measured width less 3 × its own measurement error;
+    every hot pixel is flagged and no star, over 20 seeds (fainter stars included); with no
+    PSF star nothing is flagged."""
+    shape = (160, 160)
+    n_hot = n_flagged_hot = n_star_flagged = n_stars = 0
+    for seed in range(20):
+        rng = np.random.default_rng(100 + seed)
+        x, y, f = random_field(shape, 2 + seed % 3, rng, flux_range=(1500.0, 40000.0))
+        ns = len(x)  # the field keeps the stars clear of each other: 1–4 of them
+        img = render(shape, x, y, f, sigma=1.2, sky=0.0, rng=rng)
+        hx, hy = [], []
+        while len(hx) < 3:
+            px, py = (int(v) for v in rng.integers(12, 148, 2))
+            if np.min(np.hypot(x - px, y - py)) > 10:
+                hx.append(px)
+                hy.append(py)
+        img[hy, hx] += rng.uniform(800.0, 3000.0, 3)
+        rms = np.full(shape, 5.0)
+        sx, sy = np.concatenate([x, hx]), np.concatenate([y, hy])
+        sharp, info = sharp_events(img, sx, sy, rms, gain=1.0, ring=4)
+        assert 1 <= info["n_psf_stars"] <= 4
+        assert info["psf_sigma_ref"] is not None and info["psf_sigma_ref"] < 1.2
+        n_hot += 3
+        n_flagged_hot += int(sharp[ns:].sum())
+        n_star_flagged += int(sharp[:ns].sum())
+        n_stars += ns
+    assert n_star_flagged == 0, (n_star_flagged, n_stars)
+    assert n_flagged_hot >= 0.95 * n_hot, (n_flagged_hot, n_hot)
+    # no PSF star at all: nothing is tested
+    sharp, info = sharp_events(img, np.array(hx, float), np.array(hy, float), rms, gain=1.0,
+                               ring=4)
+    assert not sharp.any() and info["psf_sigma_ref"] is None

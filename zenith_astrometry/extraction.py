@@ -453,15 +453,19 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
       single-pixel-consistent, unsaturated and unmasked, with S above
       :data:`SHARP_REF_SNR` σ, gives its own s from its ratio at its own centroid phase;
       the PSF's lower bound s_ref = median − 3 robust σ of those (the PSF's spread over the
-      frame and the ratios' noise; ≥ 5 such stars needed). *Inconsistent* when
+      frame and the ratios' noise) with ≥ 5 such stars; with 1–4 (a sparse frame) the
+      smallest of their widths less 3 × its own measurement error (the ratio's noise at
+      the frame's per-pixel noise, through the ratio curve) — their spread over the frame
+      cannot be measured, so a star sharper than every PSF star by more than that could be
+      flagged; with none, nothing is tested. *Inconsistent* when
       S − ρ_ref·P < −k·σ, σ² = 8v + ρ_ref·P/g + ρ_ref²(v + P/g) + (8 − ρ_ref)²u,
       k = max(3, Φ⁻¹(1 − α/n)) for n detections tested: at most α real stars per frame
       flagged in expectation.
 
     A detection both consistent with a single pixel and inconsistent with the PSF is
     sharp. Where the PSF is so undersampled (ρ_ref small) that the two cannot be told
-    apart at a detection's SNR the second test fails and nothing is flagged; with fewer
-    than 5 PSF stars nothing is flagged. A single saturated pixel is tested as any other
+    apart at a detection's SNR the second test fails and nothing is flagged; with no PSF
+    star nothing is flagged. A single saturated pixel is tested as any other
     (its clipped P only weakens the test); detections whose ring leaves the frame or with a
     masked pixel in the 3×3 are not tested (masked ring pixels are left out of m).
 
@@ -558,17 +562,34 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
     ref = ok & ~single & ~sat & (peak > 0) & (snr_n > SHARP_REF_SNR)
     info["n_tested"] = int(ok.sum())
     info["n_psf_stars"] = int(ref.sum())
-    if ref.sum() < 5:
+    if ref.sum() < 1:
         return sharp, info
     # each PSF star's Gaussian width from its ratio at its own centroid phase
     dx = np.clip(x[ref] - px[ref], -0.5, 0.5)[:, None]
     dy = np.clip(y[ref] - py[ref], -0.5, 0.5)[:, None]
     grid = _neighbour_ratio(_SHARP_S[None, :], dx, dy)  # increasing in s
     r = (nsum[ref] / peak[ref])[:, None]
-    si = _SHARP_S[np.clip((grid < r).sum(axis=1), 0, len(_SHARP_S) - 1)]
+    j_s = np.clip((grid < r).sum(axis=1), 0, len(_SHARP_S) - 1)
+    si = _SHARP_S[j_s]
     med = float(np.median(si))
-    spread = 1.4826 * float(np.median(np.abs(si - med)))
-    s_ref = med - 3.0 * spread
+    if ref.sum() >= 5:
+        spread = 1.4826 * float(np.median(np.abs(si - med)))
+        s_ref = med - 3.0 * spread
+    else:
+        # 1–4 PSF stars: their spread cannot be measured; the bound is the smallest width
+        # less 3 × its own measurement error (the ratio's noise through the ratio curve)
+        vr, pr, sr = v[ref], peak[ref], nsum[ref]
+        ur = u[ref]
+        rr = sr / pr
+        var_s = 8.0 * vr + 64.0 * ur + ph * np.maximum(sr, 0.0)
+        var_p = vr + ur + ph * np.maximum(pr, 0.0)
+        var_r = (var_s - 2.0 * rr * 8.0 * ur + rr * rr * var_p) / (pr * pr)
+        lo_j, hi_j = np.maximum(j_s - 1, 0), np.minimum(j_s + 1, len(_SHARP_S) - 1)
+        rows = np.arange(len(j_s))
+        slope = (grid[rows, hi_j] - grid[rows, lo_j]) / np.maximum(
+            _SHARP_S[hi_j] - _SHARP_S[lo_j], 1e-12)
+        sig_s = np.sqrt(np.maximum(var_r, 0.0)) / np.maximum(slope, 1e-12)
+        s_ref = float(np.min(si - 3.0 * sig_s))
     info["psf_sigma_median"] = med
     if not s_ref > _SHARP_S[0]:
         return sharp, info
