@@ -169,3 +169,32 @@ def test_depth_retry_through_the_chain(tmp_path, monkeypatch):
     dec2 = fs2.report["identification"]["decision"]
     assert dec2["depth_attempt"] == 2
     assert dec2["log_odds"] == pytest.approx(dec["log_odds"], abs=1e-6)
+
+
+def test_first_depth_of_hot_pixels_only_is_refused_cleanly():
+    """A frame whose first-depth detections are all single-pixel events (hot pixels,
+    cosmic rays: never used for hypotheses) and whose deeper depth adds only fainter
+    objects: refused with a SolveError that says why (was a ZeroDivisionError in the
+    hypothesis sets: no first-depth detection to make triangles from)."""
+    from astropy.table import Table
+
+    from zenith_astrometry.exceptions import SolveError
+    from zenith_astrometry.extraction import FLAGS
+    from zenith_astrometry.identify import identify_frame
+
+    rng = np.random.default_rng(3)
+    _img, cat, radec, _w = _sparse_field(4)
+
+    def table(n, flux, flags, threshold):
+        t = Table({"x": rng.uniform(10, SHAPE[1] - 10, n), "y": rng.uniform(10, SHAPE[0] - 10, n),
+                   "sigma_x": np.full(n, 0.1), "sigma_y": np.full(n, 0.1),
+                   "flux": np.full(n, flux), "snr": np.full(n, 20.0), "fwhm": np.full(n, 3.0),
+                   "flags": np.full(n, flags, dtype=np.int32)})
+        t.meta.update(threshold=threshold, fwhm_filter=3.0, sharp={"n_sharp": n},
+                      background_rms=5.0, noise_correlation=1.0)
+        return t
+
+    first = table(8, 5000.0, FLAGS["sharp"], 5.0)
+    with pytest.raises(SolveError, match="triangles"):
+        identify_frame(first, SHAPE, radec=radec, scale_arcsec=SCALE, catalog=cat,
+                       reextract=lambda t: table(12, 500.0, 0, t))

@@ -920,6 +920,9 @@ def match_reference(det_xy, ref_xy, shape, *, scale_tolerance=0.03, scale_range=
         ref_mags = [np.asarray(m, float) for m in ref_mags]
     hyp_rows = None if hyp_rows is None else np.asarray(hyp_rows, int)
     det_hyp = det_xy if hyp_rows is None else det_xy[hyp_rows]
+    if len(det_hyp) < 3:  # e.g. every first-depth detection a hot pixel or cosmic ray
+        raise SolveError(f"no identification: {len(det_hyp)} detection(s) to make star "
+                         "triangles from (at least 3 needed)")
     stages = hypothesis_stages(min(n_det, len(det_hyp)))
     n_stages = len(stages)
     cache = {}          # a hypothesis is a function of its triangle pair: verified once
