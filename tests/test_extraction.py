@@ -308,6 +308,39 @@ def test_matched_filter_is_the_2d_correlation_and_the_threshold_map_bilinear():
     assert np.abs(a - ref.reshape(a.shape)).max() < 1e-6
     ex._scale_by_cells(a, cells, yc, xc, inverse=True, block=7)
     assert np.abs(a - 1.0).max() < 1e-6
+    times = rng.uniform(0.5, 2.0, size=a.shape).astype(np.float32)
+    ex._scale_by_cells(a, cells, yc, xc, block=7, times=times)
+    assert np.abs(a - ref.reshape(a.shape) * times).max() < 1e-5
+
+
+def test_filter_keeps_the_callers_blas_threads():
+    """The filter runs BLAS on one thread while it runs; threads extracting at once leave
+    the caller's thread pools as they were."""
+    import threading
+
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    img = render((128, 128), [40.0, 90.0], [30.0, 100.0], [20000.0, 9000.0],
+                 rng=np.random.default_rng(2))
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+        errors = []
+
+        def run():
+            try:
+                for _ in range(3):
+                    assert len(extract(img)) == 2
+            except Exception as exc:  # pragma: no cover - reported below
+                errors.append(exc)
+
+        threads = [threading.Thread(target=run) for _ in range(3)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        after = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+    assert not errors
+    assert after == before
 
 
 def test_filter_workspace_is_per_thread_and_never_stale():
