@@ -467,3 +467,27 @@ def test_sharp_rows_do_not_change_the_stars_measurement():
                                    rtol=1e-12, err_msg=c)
     hp = np.column_stack([t1["x"], t1["y"]])[sharp]
     assert np.abs(np.sort(hp[:, 0]) - np.sort([p[0] for p in far])).max() < 0.05
+
+
+def test_mask_near_grid_points_is_the_dilated_mask():
+    """The sampled mesh leaves out the grid points within the filter's half-width of a
+    masked pixel: read from the masked pixels' coordinates, they are exactly those of the
+    mask dilated by the (2r + 1)² box (scipy), for any frame size, radius and mask."""
+    from scipy import ndimage
+
+    from zenith_astrometry import extraction as ex
+
+    rng = np.random.default_rng(0)
+    for shape, r, k in (((300, 257), 4, 50), ((97, 130), 6, 5), ((64, 64), 2, 400),
+                        ((50, 61), 9, 3), ((40, 40), 4, 0)):
+        m = np.zeros(shape, bool)
+        m[rng.integers(0, shape[0], k), rng.integers(0, shape[1], k)] = True
+        m[:3, :5] |= k > 100  # a masked block in a corner
+        st = ex.MESH_STEP
+        nxs = max(1, (shape[1] - 2 * r - 1) // st + 1)
+        nys = max(1, (shape[0] - 2 * r - 1) // st + 1)
+        ys, xs = r + st * np.arange(nys), r + st * np.arange(nxs)
+        ref = ndimage.binary_dilation(m, np.ones((2 * r + 1, 2 * r + 1), bool))[
+            np.ix_(ys, xs)]
+        assert (ex._near_mask(m, r, st, nys, nxs) == ref).all()
+        assert ref.any() == (k > 0)

@@ -978,11 +978,13 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
 
     ``"sep"``: one level for the frame, ``threshold`` σ of the filtered noise (its
     white-noise value rms·sqrt(Σk²) times the measured noise-correlation ratio) above the
-    filtered background level measured on the tiles, times the rms map. ``"sampled"``:
-    the level per mesh cell, the filtered frame's own local background level and
-    ``threshold`` × its local noise, measured on a grid of its values every
-    :data:`MESH_STEP` px (:func:`_sampled_mesh`, bilinear between cell centres; the
-    filtered frame is divided by it in place, so no threshold map is made).
+    filtered background level measured on the tiles, times the rms map (the filtered
+    frame divided by the rms map in place: sep thresholds it at one level, without an
+    error map). ``"sampled"``: the level per mesh cell, the filtered frame's own local
+    background level and ``threshold`` × its local noise, measured on a grid of its values
+    every :data:`MESH_STEP` px (:func:`_sampled_mesh`, bilinear between cell centres; the
+    filtered frame is divided by it and by the rms map in place, block by block of rows,
+    so no threshold map is made and sep thresholds at 1).
     ``"measured"``: the filtered frame gets its own background mesh (level and rms per
     mesh) — the filtered noise measured at every pixel. ``"auto"``: ``"sep"`` unless the
     tiles' offset exceeds :data:`MAX_OFFSET` σ of the filtered noise — a background
@@ -1032,14 +1034,15 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
         meta["noise_correlation"] = max(1.0, float(np.median(sg)) / white)
         level = np.maximum(off + threshold * sg, 1e-6 * threshold * float(np.median(sg)))
         # filt / (level · rms), in place: the threshold is 1 everywhere (no err map)
-        _scale_by_cells(filt, level, yc, xc, inverse=True)
+        _scale_by_cells(filt, level, yc, xc, inverse=True, times=rms)
         lv = float(np.median(off))
         meta["filtered_offset"] = lv
         meta["filtered_offset_spread"] = (1.4826 * float(np.median(np.abs(off - lv)))
                                           / float(np.median(sg)))
-        err, thresh = rms, 1.0
+        err, thresh = None, 1.0
     else:
-        err, thresh = rms, threshold * corr * white + offset
+        np.divide(filt, rms, out=filt)  # in units of the rms: one threshold, no err map
+        err, thresh = None, threshold * corr * white + offset
     try:
         res = sep.extract(filt, thresh, err=err, mask=mask, minarea=minarea,
                           filter_kernel=None, deblend_cont=0.005 if deblend else 1.0,
@@ -1083,11 +1086,11 @@ def _sampled_mesh(filt, rms, mask, r, box):
     nys = max(1, (h - 2 * r - 1) // st + 1)
     ys = r + st * np.arange(nys)
     xs = r + st * np.arange(nxs)
-    z = filt[np.ix_(ys, xs)] / rms[np.ix_(ys, xs)]
+    grid = (slice(r, r + st * nys, st), slice(r, r + st * nxs, st))
+    z = filt[grid] / rms[grid]
     bad = ~np.isfinite(z)
     if mask is not None:
-        near = ndimage.binary_dilation(mask, np.ones((2 * r + 1, 2 * r + 1), bool))
-        bad |= near[np.ix_(ys, xs)]
+        bad |= _near_mask(mask, r, st, nys, nxs)
     z[bad] = 0.0
     bw = max(4, round(box / st))
     bw = min(bw, max(2, min(nys, nxs) // 2))
@@ -1102,6 +1105,29 @@ def _sampled_mesh(filt, rms, mask, r, box):
         raise InputError("the frame has no measurable noise (constant or empty image)")
     sg = np.where(good, sg, np.median(sg[good]))
     return off, sg, ys[iy].astype(float), xs[ix].astype(float)
+
+
+def _near_mask(mask, r, st, nys, nxs):
+    """Grid points (rows r + st·j, columns r + st·i, j < nys, i < nxs) within ``r`` px
+    (Chebyshev) of a masked pixel: the mask dilated by a (2r + 1)² box, read at the grid
+    points, from the masked pixels' coordinates (each marks the few grid points around
+    it) — no full-frame dilation."""
+    near = np.zeros((nys, nxs), dtype=bool)
+    py, px = np.nonzero(mask)
+    if len(py) == 0:
+        return near
+
+    def span(p, n):  # the grid indices j with |r + st·j − p| ≤ r: ⌈(p − 2r)/st⌉ … ⌊p/st⌋
+        return np.maximum(-((2 * r - p) // st), 0), np.minimum(p // st, n - 1)
+
+    jy0, jy1 = span(py, nys)
+    jx0, jx1 = span(px, nxs)
+    for dy in range(int((jy1 - jy0).max(initial=0)) + 1):
+        for dx in range(int((jx1 - jx0).max(initial=0)) + 1):
+            jy, jx = jy0 + dy, jx0 + dx
+            ok = (jy <= jy1) & (jx <= jx1)
+            near[jy[ok], jx[ok]] = True
+    return near
 
 
 def _scale_by_cells(arr, cells, yc, xc, inverse=False, block=FILTER_BLOCK, times=None):
