@@ -27,8 +27,9 @@
 5. ``--watch N``: ``zenith-astrometry watch`` on a folder fed with the first N frames, one
    every ``--cadence`` seconds (each file written in 4 pieces, 0.1 s apart): per frame
    the latency of the per-frame work (read, extraction, identification, apparent places;
-   from the frame seen complete) and of the cycle re-fit with the running outputs, and
-   the final fix against reduce's over the same frames.
+   from the frame seen complete), from the file's last write (the wait for a complete
+   file: its writer's close seen through inotify, else ``--stable 0.2``), and of the cycle
+   re-fit with the running outputs, and the final fix against reduce's over the same frames.
 6. ``--compare``: the station fix of the 16-frame reduce against another ``fix.json`` of the
    same frames (e.g. the chain before the speed work): differences in units of σ.
 
@@ -235,8 +236,10 @@ def print_watch_parts(records):
     print(f"  per-frame latency in parts (median of {len(red)} frames, wall / CPU s):")
     wait = _median(r.get("wait_s") for r in red)
     check = _median(r.get("complete_check_s") for r in red)
-    print(f"    wait for a complete file (--stable, polling, check) {wait:.2f} "
-          f"(the structure check {check:.3f})")
+    by_close = sum(r.get("complete_by") == "close" for r in red)
+    print(f"    wait for a complete file (the writer's close or --stable, polling, check) "
+          f"{wait:.3f} (the structure check {check:.3f}; taken at the writer's close: "
+          f"{by_close} of {len(red)})")
     for k in red[0].get("steps", {}):
         w = _median(r["steps"].get(k, {}).get("wall_s") for r in red)
         c = _median(r["steps"].get(k, {}).get("cpu_s") for r in red)

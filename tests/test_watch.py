@@ -68,8 +68,9 @@ def test_watch_fed_frame_by_frame_equals_reduce(cycle, tmp_path):
     feeder = threading.Thread(target=_feed, args=(frames, str(inbox)))
     feeder.start()
     try:
+        # the size-stable rule for every file (the writer's close is the next test's)
         res = watch(inbox, tmp_path / "out", opts, target_sigma_arcsec=1e3,
-                    max_frames=len(frames), poll_s=0.05, stable_s=0.15)
+                    max_frames=len(frames), poll_s=0.05, stable_s=0.15, close_events=False)
     finally:
         feeder.join()
     # every frame taken whole (a half-read frame would fail or differ), in order
@@ -79,6 +80,7 @@ def test_watch_fed_frame_by_frame_equals_reduce(cycle, tmp_path):
     # from the camera's last write: at least the completeness wait (the size unchanged for
     # stable_s) plus the frame's own work (10 ms for the two clocks, wall and monotonic)
     for r in res.frames:
+        assert r["complete_by"] == "stable"
         assert r["arrival_latency_s"] >= r["frame_latency_s"] + 0.15 - 0.01, r
         assert r["wait_s"] >= 0.15 - 0.01 and r["arrival_latency_s"] == pytest.approx(
             r["wait_s"] + r["frame_latency_s"])
@@ -113,6 +115,53 @@ def test_watch_fed_frame_by_frame_equals_reduce(cycle, tmp_path):
     assert again["station"]["lon_deg"] == doc["station"]["lon_deg"]
 
 
+def test_closed_frame_taken_without_the_stable_wait_never_half(cycle, tmp_path):
+    """With the writer's close seen (inotify), a frame is taken without waiting for a
+    stable size — but only whole: a writer that closes the file half-written and appends
+    the rest later leaves a file whose FITS structure is not whole, which is not read."""
+    from zenith_astrometry.watch import _CloseEvents
+
+    probe = _CloseEvents(tmp_path)
+    if not probe.active:
+        pytest.skip("no inotify on this system (the stable rule is the test above)")
+    probe.close()
+    frames, cat = cycle
+    frames = frames[:2]
+    inbox = tmp_path / "inbox"
+    inbox.mkdir()
+
+    def write_in_two_opens():
+        for f in frames:
+            data = open_bytes(f)
+            target = inbox / os.path.basename(f)
+            time.sleep(0.3)
+            with open(target, "wb") as fh:       # half, then closed: a close event
+                fh.write(data[: len(data) // 2])
+            time.sleep(0.6)                     # several looks at the half file
+            with open(target, "ab") as fh:
+                fh.write(data[len(data) // 2:])
+
+    feeder = threading.Thread(target=write_in_two_opens)
+    feeder.start()
+    opts = chain.ChainOptions(catalog=cat, workers=1, sidecars=False, plots=False)
+    t0 = time.monotonic()
+    try:
+        # stable_s far beyond the test's length: only the close can let a frame in
+        res = watch(inbox, tmp_path / "out", opts, max_frames=len(frames), poll_s=0.05,
+                    stable_s=600.0, idle_timeout_s=60.0)
+    finally:
+        feeder.join()
+    assert time.monotonic() - t0 < 60.0
+    assert [os.path.basename(r["file"]) for r in res.frames] == [os.path.basename(f)
+                                                                 for f in frames]
+    assert all(r["status"] == "reduced" and r["complete_by"] == "close" for r in res.frames)
+    ref = chain.reduce_cycle(frames, None, opts, write=False)
+    a, b = res.result.solution.station(), ref.solution.station()
+    assert a["lat_deg"] == pytest.approx(b["lat_deg"], abs=1e-12)
+    assert a["lon_deg"] == pytest.approx(b["lon_deg"], abs=1e-12)
+    assert [r["n_used"] for r in res.frames] == [len(f.prepared.stars) for f in ref.frames]
+
+
 def test_watch_bad_input(tmp_path):
     from zenith_astrometry.exceptions import InputError, SolveError
 
@@ -143,6 +192,25 @@ def test_watch_command_json(cycle, tmp_path, capsys):
     assert main(["watch", str(tmp_path / "nope"), "--out", str(tmp_path / "o2")]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_watch_command_no_inotify_reaches_watch(tmp_path, monkeypatch):
+    """``--no-inotify`` is the size-stable rule for every file (``close_events=False``)."""
+    from zenith_astrometry import watch as watch_mod
+    from zenith_astrometry.cli import main
+
+    got = []
+
+    def fake(*args, **kw):
+        got.append(kw["close_events"])
+        raise watch_mod.SolveError("no frame could be reduced")
+
+    monkeypatch.setattr(watch_mod, "watch", fake)
+    (tmp_path / "in").mkdir()
+    for extra in ([], ["--no-inotify"]):
+        assert main(["watch", str(tmp_path / "in"), "--out", str(tmp_path / "o"),
+                     *extra]) == 2
+    assert got == [True, False]
 
 
 def test_watch_takes_the_station_register(cycle, tmp_path, capsys):

@@ -1,9 +1,14 @@
 """A live fix in the field: reduce each frame as the camera completes it.
 
 :func:`watch` polls a folder for new frames. A frame is taken only when it is complete:
-its size has not changed for ``stable_s`` seconds *and* its FITS structure is whole (every
-HDU's header parses and its data end, ``fileinfo()`` ``datLoc + datSpan``, lies within the
-file) — a partly written file is waited for, never read half. Each complete frame goes
+its writer has closed it (or moved it into the folder) and it is unchanged since — seen
+through Linux's inotify (:class:`_CloseEvents`), without a wait — or, where those events
+are not seen (another system, a network file system, a file already there, a file written
+again after its close), its size has not changed for ``stable_s`` seconds; *and* its FITS
+structure is whole (every HDU's header parses and its data end, ``fileinfo()`` ``datLoc +
+datSpan``, lies within the file) — a partly written file is waited for, never read half.
+Between looks the loop sleeps ``poll_s`` at most: less when a file's ``stable_s`` ends
+sooner, and it wakes at once on a close event. Each complete frame goes
 through the one chain's per-frame work (:func:`zenith_astrometry.chain.reduce_frame`:
 read, extraction, identification, apparent places), then the running cycle is re-fitted
 (:func:`zenith_astrometry.chain.solve_cycle`) and ``fix.json`` (the cycle document with a
@@ -40,6 +45,77 @@ from zenith_astrometry.exceptions import InputError, SolveError, ZenithError
 log = logging.getLogger(__name__)
 
 __all__ = ["FRAME_PATTERNS", "WatchResult", "frame_is_complete", "warm_up", "watch"]
+
+#: inotify's event bits (linux/inotify.h): the writer closed a file it had open for
+#: writing; a file was moved into the folder; the event queue overflowed
+_IN_CLOSE_WRITE, _IN_MOVED_TO, _IN_Q_OVERFLOW = 0x8, 0x80, 0x4000
+
+
+class _CloseEvents:
+    """The names of files closed after writing in (or moved into) one folder, from Linux's
+    inotify (libc's ``inotify_init1`` / ``inotify_add_watch`` through ctypes). Where inotify
+    is not available (another system, no libc symbol, the watch refused) ``active`` is
+    False and nothing is ever reported: the caller falls back on the size-stable rule."""
+
+    def __init__(self, folder):
+        self.fd = None
+        if not os.uname().sysname == "Linux":
+            return
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            fd = libc.inotify_init1(os.O_NONBLOCK | os.O_CLOEXEC)
+            if fd < 0:
+                return
+            if libc.inotify_add_watch(fd, os.fsencode(folder),
+                                      _IN_CLOSE_WRITE | _IN_MOVED_TO) < 0:
+                os.close(fd)
+                return
+            self.fd = fd
+        except (OSError, AttributeError):  # no inotify here: the stable rule alone
+            self.fd = None
+
+    @property
+    def active(self) -> bool:
+        return self.fd is not None
+
+    def drain(self) -> list[str]:
+        """The names reported since the last call (in order; empty when inactive)."""
+        import struct
+
+        names = []
+        while self.fd is not None:
+            try:
+                buf = os.read(self.fd, 65536)
+            except BlockingIOError:
+                break
+            except OSError:
+                self.close()
+                break
+            off = 0
+            while off + 16 <= len(buf):
+                _wd, mask, _cookie, n = struct.unpack_from("iIII", buf, off)
+                name = buf[off + 16:off + 16 + n].rstrip(b"\0")
+                off += 16 + n
+                if name and mask & (_IN_CLOSE_WRITE | _IN_MOVED_TO):
+                    names.append(os.fsdecode(name))
+        return names
+
+    def wait(self, timeout: float) -> None:
+        """Sleep up to ``timeout`` seconds, less when an event comes."""
+        import select
+
+        try:
+            select.select([self.fd], [], [], max(0.0, timeout))
+        except (OSError, ValueError):
+            time.sleep(max(0.0, timeout))
+
+    def close(self) -> None:
+        if self.fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(self.fd)
+            self.fd = None
 
 #: file names taken as frames
 FRAME_PATTERNS = ("*.fits", "*.fit", "*.fts", "*.fits.fz", "*.fz")
@@ -98,7 +174,7 @@ def _sigma(station) -> tuple[float, str]:
 def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames=None,
           idle_timeout_s=None, poll_s=0.5, stable_s=1.0, patterns=FRAME_PATTERNS,
           stop_at_target=False, clock=time.monotonic, sleep=time.sleep,
-          background=True) -> WatchResult:
+          background=True, close_events=True) -> WatchResult:
     """Reduce frames as they arrive in ``in_dir``; the running fix in ``out_dir``.
 
     Parameters
@@ -109,7 +185,10 @@ def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames
     target_sigma_arcsec : the station σ (arcsec, the larger of Φ and Λ·cos Φ) to reach.
     max_frames : stop after this many frames (e.g. the cycle's length).
     idle_timeout_s : stop when no new frame has completed for this long.
-    poll_s, stable_s : polling interval; how long a file's size must stay unchanged.
+    poll_s, stable_s : the longest sleep between looks at the folder; how long a file's
+        size must stay unchanged when its writer's close is not seen.
+    close_events : take a file as soon as its writer has closed it (inotify, Linux), when
+        it is unchanged since and whole; False: the size-stable rule for every file.
     stop_at_target : stop as soon as the target σ is reached.
     background : re-fit the cycle in a forked process, off the frame path (False: in line
         after each frame).
@@ -140,7 +219,7 @@ def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames
     try:
         return _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames,
                       idle_timeout_s, poll_s, stable_s, patterns, stop_at_target, clock,
-                      sleep, background)
+                      sleep, background, close_events)
     except BaseException:
         if created:
             with contextlib.suppress(OSError):
@@ -149,12 +228,27 @@ def watch(in_dir, out_dir, options=None, *, target_sigma_arcsec=None, max_frames
 
 
 def _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_s, poll_s,
-           stable_s, patterns, stop_at_target, clock, sleep, background) -> WatchResult:
+           stable_s, patterns, stop_at_target, clock, sleep, background,
+           close_events) -> WatchResult:
+    events = _CloseEvents(in_dir) if close_events else None
+    try:
+        return _watch_loop(in_dir, out_dir, opts, target_sigma_arcsec, max_frames,
+                           idle_timeout_s, poll_s, stable_s, patterns, stop_at_target, clock,
+                           sleep, background, events)
+    finally:
+        if events is not None:
+            events.close()
+
+
+def _watch_loop(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_s,
+                poll_s, stable_s, patterns, stop_at_target, clock, sleep, background,
+                events) -> WatchResult:
     from zenith_astrometry import atomic, chain
 
     warm_up(opts)
     frame_opts = opts.but(screen=False)   # the screening fit is done after the latency
     seen: dict[str, _Seen] = {}
+    closed: dict[str, tuple] = {}   # name -> (size, mtime_ns) when its writer closed it
     done: set[str] = set()
     good, skipped, records = [], [], []
     reached = None
@@ -181,6 +275,11 @@ def _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_
     try:
         while True:
             collect(refit.poll())
+            if events is not None:
+                for n in events.drain():
+                    with contextlib.suppress(OSError):
+                        st = os.stat(os.path.join(in_dir, n))
+                        closed[n] = (st.st_size, st.st_mtime_ns)
             now = clock()
             names = sorted(n for n in os.listdir(in_dir)
                            if any(fnmatch.fnmatch(n.lower(), p) for p in patterns))
@@ -190,18 +289,22 @@ def _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_
                     continue
                 p = os.path.join(in_dir, n)
                 try:
-                    size = os.path.getsize(p)
+                    st = os.stat(p)
                 except OSError:
                     continue
+                size = st.st_size
+                # closed by its writer and not written since: no wait for a stable size
+                by_close = closed.get(n) == (size, st.st_mtime_ns)
                 s = seen.get(n)
                 if s is None or s.size != size:
-                    seen[n] = _Seen(size, now)
-                    continue
-                if now - s.since >= stable_s:
+                    seen[n] = s = _Seen(size, now)
+                    if not by_close:
+                        continue
+                if by_close or now - s.since >= stable_s:
                     t_check = clock()
                     if frame_is_complete(p):
-                        ready.append((n, clock() - t_check))
-            for n, check_s in ready:
+                        ready.append((n, clock() - t_check, "close" if by_close else "stable"))
+            for n, check_s, how in ready:
                 if max_frames is not None and len(done) >= max_frames:
                     break
                 done.add(n)
@@ -214,7 +317,7 @@ def _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_
                     # polling, the check of its structure)
                     wait_s = max(0.0, time.time() - os.stat(p).st_mtime)
                 rec = {"file": p, "status": "reduced", "complete_check_s": check_s,
-                       "refit_running": refit.running}
+                       "complete_by": how, "refit_running": refit.running}
                 fs = None
                 try:
                     fs = chain.reduce_frame(p, frame_opts)
@@ -255,7 +358,14 @@ def _watch(in_dir, out_dir, opts, target_sigma_arcsec, max_frames, idle_timeout_
             if idle_timeout_s is not None and clock() - last_new >= idle_timeout_s:
                 log.info("no new frame for %.0f s: stopping", idle_timeout_s)
                 break
-            sleep(poll_s)
+            # until the next look: poll_s, or less when a file's stable_s ends sooner
+            now = clock()
+            pause = min([poll_s] + [s.since + stable_s - now for n, s in seen.items()
+                                    if n not in done and s.since + stable_s > now])
+            if events is not None and events.active:
+                events.wait(pause)       # woken at once by a close event
+            else:
+                sleep(pause)
     except KeyboardInterrupt:
         log.info("interrupted: writing the outputs of %d frame(s)", len(good))
     finally:

@@ -1,8 +1,9 @@
 """Reduce each frame as the camera completes it: the running station fix, its σ and the
 per-frame plot in --out, and a message when --target-sigma is reached.
 
-A frame (FITS, in name order) is taken when its size has been stable for --stable seconds
-and its FITS structure is complete (a partly written file is waited for, never read half).
+A frame (FITS, in name order) is taken when its writer has closed it (Linux inotify; else,
+or with --no-inotify, when its size has been stable for --stable seconds) and its FITS
+structure is complete (a partly written file is waited for, never read half).
 fix.json and fix_per_frame.png in --out are replaced atomically after every frame; at the
 end (--max-frames frames, --idle-timeout seconds without a new frame, or Ctrl-C) the
 cycle's annotated frames, sidecars, plots and fix.json are written, as `reduce` writes
@@ -38,7 +39,12 @@ def add_arguments(parser) -> None:
                         default=0.5, metavar="S",
                         help="polling interval (default 0.5 s)")
     parser.add_argument("--stable", type=number(0, 3600, unit="s"), default=1.0, metavar="S",
-                        help="a file's size must stay unchanged this long (default 1 s)")
+                        help="a file's size must stay unchanged this long where its "
+                        "writer's close is not seen (default 1 s)")
+    parser.add_argument("--no-inotify", action="store_true",
+                        help="wait for a stable size (--stable) for every file, also for "
+                        "those whose writer's close inotify reports (e.g. a camera that "
+                        "closes and reopens a frame while writing it)")
     parser.add_argument("--config", metavar="FILE",
                         help="instrument TOML (docs/frames.md) with optional [solver] and "
                         "[reduce] tables (docs/cli.md)")
@@ -70,7 +76,8 @@ def run(args) -> int:
                                     eop=args.eop, **prior_options(args))
     res = watch(args.folder, args.out, opts, target_sigma_arcsec=args.target_sigma,
                 max_frames=args.max_frames, idle_timeout_s=args.idle_timeout,
-                poll_s=args.poll, stable_s=args.stable, stop_at_target=args.stop_at_target)
+                poll_s=args.poll, stable_s=args.stable, stop_at_target=args.stop_at_target,
+                close_events=not args.no_inotify)
     doc = res.document
     if args.json:
         emit_json(doc)
