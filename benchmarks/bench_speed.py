@@ -25,7 +25,8 @@
    ``--solve-field-frames`` frames: wall time per frame, against reduce's per frame.
 4. Linearity: the per-frame cost of reduce between N = 8 and N = 16.
 5. ``--watch N``: ``zenith-astrometry watch`` on a folder fed with the first N frames, one
-   every ``--cadence`` seconds (each file written in 4 pieces, 0.1 s apart): per frame
+   every ``--cadence`` seconds from one cadence after its start (each file written in 4
+   pieces, 0.1 s apart, and closed): per frame
    the latency of the per-frame work (read, extraction, identification, apparent places;
    from the frame seen complete), from the file's last write (the wait for a complete
    file: its writer's close seen through inotify, else ``--stable 0.2``), and of the cycle
@@ -173,16 +174,20 @@ def bench_watch(frames, args, env, rows):
     os.makedirs(inbox)
 
     def feed():
+        # the first frame one cadence after the start (the watch is warm and watching by
+        # then, as when an operator starts it before the cycle), then one every cadence;
+        # each file in 4 pieces 0.1 s apart, closed right after its last piece
         for f in frames:
+            time.sleep(args.cadence)
             with open(f, "rb") as fh:
                 data = fh.read()
             step = len(data) // 4 + 1
             with open(os.path.join(inbox, os.path.basename(f)), "wb") as fh:
                 for k in range(0, len(data), step):
+                    if k:
+                        time.sleep(0.1)
                     fh.write(data[k:k + step])
                     fh.flush()
-                    time.sleep(0.1)
-            time.sleep(args.cadence)
 
     th = threading.Thread(target=feed)
     th.start()
