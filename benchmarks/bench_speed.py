@@ -208,7 +208,7 @@ def bench_watch(frames, args, env, rows):
           f"{lat[-1]:.2f} s; re-fit + outputs median {upd[len(upd) // 2]:.2f} s, max "
           f"{upd[-1]:.2f} s")
     if arr:
-        print(f"  from the last write of the file (completeness wait --stable 0.2 included): "
+        print(f"  from the last write of the file (the wait for a complete file included): "
               f"median {arr[len(arr) // 2]:.2f} s, max {arr[-1]:.2f} s")
     print_watch_parts(fr)
     n = len(frames)
