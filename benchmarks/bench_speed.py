@@ -25,10 +25,12 @@
    ``--solve-field-frames`` frames: wall time per frame, against reduce's per frame.
 4. Linearity: the per-frame cost of reduce between N = 8 and N = 16.
 5. ``--watch N``: ``zenith-astrometry watch`` on a folder fed with the first N frames, one
-   every ``--cadence`` seconds (each file written in 4 pieces, 0.1 s apart): per frame
+   every ``--cadence`` seconds from one cadence after its start (each file written in 4
+   pieces, 0.1 s apart, and closed): per frame
    the latency of the per-frame work (read, extraction, identification, apparent places;
-   from the frame seen complete) and of the cycle re-fit with the running outputs, and
-   the final fix against reduce's over the same frames.
+   from the frame seen complete), from the file's last write (the wait for a complete
+   file: its writer's close seen through inotify, else ``--stable 0.2``), and of the cycle
+   re-fit with the running outputs, and the final fix against reduce's over the same frames.
 6. ``--compare``: the station fix of the 16-frame reduce against another ``fix.json`` of the
    same frames (e.g. the chain before the speed work): differences in units of σ.
 
@@ -172,16 +174,20 @@ def bench_watch(frames, args, env, rows):
     os.makedirs(inbox)
 
     def feed():
+        # the first frame one cadence after the start (the watch is warm and watching by
+        # then, as when an operator starts it before the cycle), then one every cadence;
+        # each file in 4 pieces 0.1 s apart, closed right after its last piece
         for f in frames:
+            time.sleep(args.cadence)
             with open(f, "rb") as fh:
                 data = fh.read()
             step = len(data) // 4 + 1
             with open(os.path.join(inbox, os.path.basename(f)), "wb") as fh:
                 for k in range(0, len(data), step):
+                    if k:
+                        time.sleep(0.1)
                     fh.write(data[k:k + step])
                     fh.flush()
-                    time.sleep(0.1)
-            time.sleep(args.cadence)
 
     th = threading.Thread(target=feed)
     th.start()
@@ -202,7 +208,7 @@ def bench_watch(frames, args, env, rows):
           f"{lat[-1]:.2f} s; re-fit + outputs median {upd[len(upd) // 2]:.2f} s, max "
           f"{upd[-1]:.2f} s")
     if arr:
-        print(f"  from the last write of the file (completeness wait --stable 0.2 included): "
+        print(f"  from the last write of the file (the wait for a complete file included): "
               f"median {arr[len(arr) // 2]:.2f} s, max {arr[-1]:.2f} s")
     print_watch_parts(fr)
     n = len(frames)
@@ -235,8 +241,10 @@ def print_watch_parts(records):
     print(f"  per-frame latency in parts (median of {len(red)} frames, wall / CPU s):")
     wait = _median(r.get("wait_s") for r in red)
     check = _median(r.get("complete_check_s") for r in red)
-    print(f"    wait for a complete file (--stable, polling, check) {wait:.2f} "
-          f"(the structure check {check:.3f})")
+    by_close = sum(r.get("complete_by") == "close" for r in red)
+    print(f"    wait for a complete file (the writer's close or --stable, polling, check) "
+          f"{wait:.3f} (the structure check {check:.3f}; taken at the writer's close: "
+          f"{by_close} of {len(red)})")
     for k in red[0].get("steps", {}):
         w = _median(r["steps"].get(k, {}).get("wall_s") for r in red)
         c = _median(r["steps"].get(k, {}).get("cpu_s") for r in red)
