@@ -491,3 +491,31 @@ def test_mask_near_grid_points_is_the_dilated_mask():
             np.ix_(ys, xs)]
         assert (ex._near_mask(m, r, st, nys, nxs) == ref).all()
         assert ref.any() == (k > 0)
+
+
+def test_pixel_stack_overflow_extracts_again_with_a_larger_stack(monkeypatch):
+    """sep's pixel stack starts at its default and grows to a tenth of the frame only
+    where it overflows: a frame whose isophotes overflow a small first stack gives the
+    same detections as with a stack large enough from the start."""
+    import sep
+
+    from zenith_astrometry import extraction as ex
+
+    rng = np.random.default_rng(4)
+    x, y, f = random_field(SHAPE, 30, rng, flux_range=(20000.0, 200000.0))
+    img = render(SHAPE, x, y, f, sky=100.0, read_noise=5.0, gain=2.0, rng=rng)
+    ref = extract(img, fwhm=3.0)
+    orig, calls = sep.extract, []
+
+    def spy(*a, **k):
+        calls.append(1)
+        return orig(*a, **k)
+
+    monkeypatch.setattr(sep, "extract", spy)
+    monkeypatch.setattr(ex, "PIXSTACK", 30)  # smaller than a bright star's isophote
+    t = extract(img, fwhm=3.0)
+    assert len(calls) == 2  # overflowed, then extracted with a tenth of the frame
+    assert len(t) == len(ref) >= 20
+    for c in ("x", "y", "sigma_x", "flux", "flags"):
+        np.testing.assert_allclose(np.asarray(t[c], float), np.asarray(ref[c], float),
+                                   rtol=1e-12, err_msg=c)

@@ -936,7 +936,6 @@ def _extract_sep(data, threshold, fwhm, minarea, mask, saturated, gain, box, deb
     meta = dict(background=float(bkg.globalback), background_rms=float(bkg.globalrms),
                 clipped_sky_sigma=sky_sigma, quantisation_var=quantisation_var)
     del bkg
-    sep.set_extract_pixstack(max(300000, data.size // 10))
     sep.set_sub_object_limit(4096)
     want_seg = saturated is not None and bool(np.any(saturated))
     if estimate_fwhm:
@@ -964,6 +963,10 @@ MAX_OFFSET = 0.1
 #: skies clipped at their dark level, quantised low counts), where a mesh of ≈ 110
 #: samples per cell no longer pins its level
 MAX_SAMPLED_OFFSET = 1.0
+#: sep's pixel stack (pixels above the threshold at once) of a first extraction: sep's
+#: default; :func:`_detect` extracts again with a tenth of the frame where it overflows
+PIXSTACK = 300_000
+
 #: detection modes of the sep engine (``extract(detection=...)``)
 DETECTIONS = ("auto", "sep", "sampled", "measured")
 
@@ -1043,12 +1046,21 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
     else:
         np.divide(filt, rms, out=filt)  # in units of the rms: one threshold, no err map
         err, thresh = None, threshold * corr * white + offset
-    try:
-        res = sep.extract(filt, thresh, err=err, mask=mask, minarea=minarea,
-                          filter_kernel=None, deblend_cont=0.005 if deblend else 1.0,
-                          segmentation_map=want_seg, clean=True)
-    except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
-        raise InputError(f"source extraction failed: {exc}") from None
+    res = None
+    for stack in (PIXSTACK, max(PIXSTACK, filt.size // 10)):
+        # sep's stack of the pixels above the threshold: the default first (sep allocates
+        # and touches all of it at every call: 1.7 M pixels of a 4096² frame were 53 MB
+        # of page faults a frame, up to 0.5 s of system time in a fresh process); a
+        # tenth of the frame only where the default overflows (the same objects)
+        sep.set_extract_pixstack(stack)
+        try:
+            res = sep.extract(filt, thresh, err=err, mask=mask, minarea=minarea,
+                              filter_kernel=None, deblend_cont=0.005 if deblend else 1.0,
+                              segmentation_map=want_seg, clean=True)
+            break
+        except Exception as exc:  # sep raises plain Exceptions on pixel-stack overflow
+            if "pixel buffer full" not in str(exc) or stack >= filt.size // 10:
+                raise InputError(f"source extraction failed: {exc}") from None
     obj, seg = res if want_seg else (res, None)
     # the isophotal shapes are of the filtered frame: the filter's variance taken out
     obj = obj.copy()
