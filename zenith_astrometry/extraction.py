@@ -420,6 +420,20 @@ def _neighbour_ratio(s, dx, dy):
     return (fx[0] + fx[1] + fx[2]) * (fy[0] + fy[1] + fy[2]) / (fx[1] * fy[1]) - 1.0
 
 
+def _ring2_ratio(s, dx, dy):
+    """Expected Σ(the 16 pixels at Chebyshev distance 2)/Σ(the 3×3) of a pixel-integrated
+    Gaussian of σ ``s`` offset by (dx, dy) (|d| ≤ ½) from the centre of its peak pixel."""
+    from scipy.special import ndtr
+
+    def frac(d):  # fractions in the pixels −2 … +2 along one axis
+        return [ndtr((k + 0.5 - d) / s) - ndtr((k - 0.5 - d) / s) for k in (-2, -1, 0, 1, 2)]
+
+    fx, fy = frac(dx), frac(dy)
+    c3 = (fx[1] + fx[2] + fx[3]) * (fy[1] + fy[2] + fy[3])
+    c5 = sum(fx) * sum(fy)
+    return (c5 - c3) / c3
+
+
 def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
                  saturated=None, ring=3, alpha=SHARP_ALPHA):
     """Detections that are single-pixel events (hot pixels, cosmic-ray hits), not stars.
@@ -440,17 +454,33 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
       single-pixel-consistent, unsaturated and unmasked, with S above
       :data:`SHARP_REF_SNR` σ, gives its own s from its ratio at its own centroid phase;
       the PSF's lower bound s_ref = median − 3 robust σ of those (the PSF's spread over the
-      frame and the ratios' noise; ≥ 5 such stars needed). *Inconsistent* when
+      frame and the ratios' noise) with ≥ 5 such stars; with 1–4 (a sparse frame) the
+      smallest of their widths less 3 × its own measurement error (the ratio's noise at
+      the frame's per-pixel noise, through the ratio curve) — their spread over the frame
+      cannot be measured, so a star sharper than every PSF star by more than that could be
+      flagged; with none, nothing is tested. *Inconsistent* when
       S − ρ_ref·P < −k·σ, σ² = 8v + ρ_ref·P/g + ρ_ref²(v + P/g) + (8 − ρ_ref)²u,
       k = max(3, Φ⁻¹(1 − α/n)) for n detections tested: at most α real stars per frame
       flagged in expectation.
 
     A detection both consistent with a single pixel and inconsistent with the PSF is
-    sharp. Where the PSF is so undersampled (ρ_ref small) that the two cannot be told apart
-    at a detection's SNR the second test fails and nothing is flagged; with fewer than 5
-    PSF stars nothing is flagged. A single saturated pixel is tested as any other (its
-    clipped P only weakens the test); detections whose ring leaves the frame or with a
+    sharp. Where the PSF is so undersampled (ρ_ref small) that the two cannot be told
+    apart at a detection's SNR the second test fails and nothing is flagged; with no PSF
+    star nothing is flagged. A single saturated pixel is tested as any other
+    (its clipped P only weakens the test); detections whose ring leaves the frame or with a
     masked pixel in the 3×3 are not tested (masked ring pixels are left out of m).
+
+    **Clusters of 2–4 pixels** (a cosmic ray's short track, a hot pixel pair) are not
+    single-pixel events; the same two tests one ring out catch those that fit inside a
+    3×3 (of the nine holding the peak, the one of largest sum: a star's is centred on its
+    peak pixel): C = Σ 3×3 − 9m, T = Σ(the 16 pixels around it) − 16m; *compact* when
+    T < k·sqrt(16v + 256u), *inconsistent with the PSF* when T − τ_ref·C < −k·σ_T, τ_ref
+    the ring/core ratio of the pixel-integrated Gaussian of width s_ref at its sharpest
+    (centred) phase, σ_T² = 16v + T⁺/g + τ_ref²(9v + C⁺/g) + (16 − 9τ_ref)²u; tested where
+    the sky ring lies outside the 5×5 and the detection is unsaturated (no masked pixel in
+    the 5×5). A star of width ≥ s_ref has T ≥ τ_ref·C on average, so the same k bounds the
+    real stars flagged; a PSF so sharp that τ_ref·C is within the noise (undersampled)
+    flags nothing.
 
     Parameters
     ----------
@@ -480,7 +510,8 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
         True for the single-pixel events.
     info : dict
         ``psf_sigma_ref`` (s_ref, px, or None), ``psf_sigma_median``, ``n_psf_stars``,
-        ``k_sigma``, ``n_tested``, ``n_sharp``, ``ring``.
+        ``k_sigma``, ``n_tested``, ``n_sharp`` (all sharp detections), ``n_cluster``
+        (those of them that are 2–4-pixel clusters), ``ring``.
     """
     from scipy.special import ndtri  # Φ⁻¹ (scipy.stats is 0.9 s to import)
 
@@ -490,7 +521,7 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
     R = max(2, int(ring))
     sharp = np.zeros(n, dtype=bool)
     info = dict(psf_sigma_ref=None, psf_sigma_median=None, n_psf_stars=0, k_sigma=None,
-                n_tested=0, n_sharp=0, ring=R)
+                n_tested=0, n_sharp=0, n_cluster=0, ring=R)
     if n == 0:
         return sharp, info
     h, w = sub.shape
@@ -532,17 +563,34 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
     ref = ok & ~single & ~sat & (peak > 0) & (snr_n > SHARP_REF_SNR)
     info["n_tested"] = int(ok.sum())
     info["n_psf_stars"] = int(ref.sum())
-    if ref.sum() < 5:
+    if ref.sum() < 1:
         return sharp, info
     # each PSF star's Gaussian width from its ratio at its own centroid phase
     dx = np.clip(x[ref] - px[ref], -0.5, 0.5)[:, None]
     dy = np.clip(y[ref] - py[ref], -0.5, 0.5)[:, None]
     grid = _neighbour_ratio(_SHARP_S[None, :], dx, dy)  # increasing in s
     r = (nsum[ref] / peak[ref])[:, None]
-    si = _SHARP_S[np.clip((grid < r).sum(axis=1), 0, len(_SHARP_S) - 1)]
+    j_s = np.clip((grid < r).sum(axis=1), 0, len(_SHARP_S) - 1)
+    si = _SHARP_S[j_s]
     med = float(np.median(si))
-    spread = 1.4826 * float(np.median(np.abs(si - med)))
-    s_ref = med - 3.0 * spread
+    if ref.sum() >= 5:
+        spread = 1.4826 * float(np.median(np.abs(si - med)))
+        s_ref = med - 3.0 * spread
+    else:
+        # 1–4 PSF stars: their spread cannot be measured; the bound is the smallest width
+        # less 3 × its own measurement error (the ratio's noise through the ratio curve)
+        vr, pr, sr = v[ref], peak[ref], nsum[ref]
+        ur = u[ref]
+        rr = sr / pr
+        var_s = 8.0 * vr + 64.0 * ur + ph * np.maximum(sr, 0.0)
+        var_p = vr + ur + ph * np.maximum(pr, 0.0)
+        var_r = (var_s - 2.0 * rr * 8.0 * ur + rr * rr * var_p) / (pr * pr)
+        lo_j, hi_j = np.maximum(j_s - 1, 0), np.minimum(j_s + 1, len(_SHARP_S) - 1)
+        rows = np.arange(len(j_s))
+        slope = (grid[rows, hi_j] - grid[rows, lo_j]) / np.maximum(
+            _SHARP_S[hi_j] - _SHARP_S[lo_j], 1e-12)
+        sig_s = np.sqrt(np.maximum(var_r, 0.0)) / np.maximum(slope, 1e-12)
+        s_ref = float(np.min(si - 3.0 * sig_s))
     info["psf_sigma_median"] = med
     if not s_ref > _SHARP_S[0]:
         return sharp, info
@@ -553,6 +601,30 @@ def sharp_events(sub, x, y, rms, *, corr=1.0, gain=None, floor=None, mask=None,
     var = 8.0 * v + ph * rho * pp + rho * rho * (v + ph * pp) + (8.0 - rho) ** 2 * u
     z = (nsum - rho * peak) / np.sqrt(var)
     sharp = ok & single & (z < -k)
+    if R >= 3:  # clusters of 2–4 px inside a 3×3 (the sky ring beyond its 5×5)
+        # the 3×3 with the largest sum among those holding the peak: a star's is centred
+        # on its peak pixel (the sharpest phase), a 3-px-long track's on its middle
+        b9 = np.stack([sub[(py + dy)[:, None] + oy, (px + dx)[:, None] + ox].sum(axis=1)
+                       for dy, dx in zip(oy, ox)], axis=1)
+        jc = np.argmax(b9, axis=1)
+        cy_, cx_ = py + oy[jc], px + ox[jc]
+        g5 = np.arange(-2, 3)
+        qy, qx = (a.ravel() for a in np.meshgrid(g5, g5, indexing="ij"))
+        ring2 = np.maximum(np.abs(qy), np.abs(qx)) == 2
+        n25 = sub[cy_[:, None] + qy, cx_[:, None] + qx].astype(np.float64)
+        core = n25[:, ~ring2].sum(axis=1) - 9.0 * m
+        t2 = n25[:, ring2].sum(axis=1) - 16.0 * m
+        inside = np.maximum(np.abs(cy_ - py), np.abs(cx_ - px)) + 2 < R
+        tau = float(_ring2_ratio(s_ref, 0.0, 0.0))
+        compact = t2 < k * np.sqrt(16.0 * v + 256.0 * u)
+        cp, tp = np.maximum(core, 0.0), np.maximum(t2, 0.0)
+        var2 = 16.0 * v + ph * tp + tau * tau * (9.0 * v + ph * cp) + (16.0 - 9.0 * tau) ** 2 * u
+        z2 = (t2 - tau * core) / np.sqrt(var2)
+        cluster = ok & inside & ~single & ~sat & compact & (z2 < -k)
+        if mask is not None:
+            cluster &= ~mask[cy_[:, None] + qy, cx_[:, None] + qx].any(axis=1)
+        info["n_cluster"] = int(cluster.sum())
+        sharp |= cluster
     info["n_sharp"] = int(sharp.sum())
     return sharp, info
 
@@ -978,11 +1050,13 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
 
     ``"sep"``: one level for the frame, ``threshold`` σ of the filtered noise (its
     white-noise value rms·sqrt(Σk²) times the measured noise-correlation ratio) above the
-    filtered background level measured on the tiles, times the rms map. ``"sampled"``:
-    the level per mesh cell, the filtered frame's own local background level and
-    ``threshold`` × its local noise, measured on a grid of its values every
-    :data:`MESH_STEP` px (:func:`_sampled_mesh`, bilinear between cell centres; the
-    filtered frame is divided by it in place, so no threshold map is made).
+    filtered background level measured on the tiles, times the rms map (the filtered
+    frame divided by the rms map in place: sep thresholds it at one level, without an
+    error map). ``"sampled"``: the level per mesh cell, the filtered frame's own local
+    background level and ``threshold`` × its local noise, measured on a grid of its values
+    every :data:`MESH_STEP` px (:func:`_sampled_mesh`, bilinear between cell centres; the
+    filtered frame is divided by it and by the rms map in place, block by block of rows,
+    so no threshold map is made and sep thresholds at 1).
     ``"measured"``: the filtered frame gets its own background mesh (level and rms per
     mesh) — the filtered noise measured at every pixel. ``"auto"``: ``"sep"`` unless the
     tiles' offset exceeds :data:`MAX_OFFSET` σ of the filtered noise — a background
@@ -1032,14 +1106,15 @@ def _detect(sub, rms, mask, fwhm, threshold, minarea, deblend, want_seg, box, de
         meta["noise_correlation"] = max(1.0, float(np.median(sg)) / white)
         level = np.maximum(off + threshold * sg, 1e-6 * threshold * float(np.median(sg)))
         # filt / (level · rms), in place: the threshold is 1 everywhere (no err map)
-        _scale_by_cells(filt, level, yc, xc, inverse=True)
+        _scale_by_cells(filt, level, yc, xc, inverse=True, times=rms)
         lv = float(np.median(off))
         meta["filtered_offset"] = lv
         meta["filtered_offset_spread"] = (1.4826 * float(np.median(np.abs(off - lv)))
                                           / float(np.median(sg)))
-        err, thresh = rms, 1.0
+        err, thresh = None, 1.0
     else:
-        err, thresh = rms, threshold * corr * white + offset
+        np.divide(filt, rms, out=filt)  # in units of the rms: one threshold, no err map
+        err, thresh = None, threshold * corr * white + offset
     try:
         res = sep.extract(filt, thresh, err=err, mask=mask, minarea=minarea,
                           filter_kernel=None, deblend_cont=0.005 if deblend else 1.0,
@@ -1083,11 +1158,11 @@ def _sampled_mesh(filt, rms, mask, r, box):
     nys = max(1, (h - 2 * r - 1) // st + 1)
     ys = r + st * np.arange(nys)
     xs = r + st * np.arange(nxs)
-    z = filt[np.ix_(ys, xs)] / rms[np.ix_(ys, xs)]
+    grid = (slice(r, r + st * nys, st), slice(r, r + st * nxs, st))
+    z = filt[grid] / rms[grid]
     bad = ~np.isfinite(z)
     if mask is not None:
-        near = ndimage.binary_dilation(mask, np.ones((2 * r + 1, 2 * r + 1), bool))
-        bad |= near[np.ix_(ys, xs)]
+        bad |= _near_mask(mask, r, st, nys, nxs)
     z[bad] = 0.0
     bw = max(4, round(box / st))
     bw = min(bw, max(2, min(nys, nxs) // 2))
@@ -1102,6 +1177,29 @@ def _sampled_mesh(filt, rms, mask, r, box):
         raise InputError("the frame has no measurable noise (constant or empty image)")
     sg = np.where(good, sg, np.median(sg[good]))
     return off, sg, ys[iy].astype(float), xs[ix].astype(float)
+
+
+def _near_mask(mask, r, st, nys, nxs):
+    """Grid points (rows r + st·j, columns r + st·i, j < nys, i < nxs) within ``r`` px
+    (Chebyshev) of a masked pixel: the mask dilated by a (2r + 1)² box, read at the grid
+    points, from the masked pixels' coordinates (each marks the few grid points around
+    it) — no full-frame dilation."""
+    near = np.zeros((nys, nxs), dtype=bool)
+    py, px = np.nonzero(mask)
+    if len(py) == 0:
+        return near
+
+    def span(p, n):  # the grid indices j with |r + st·j − p| ≤ r: ⌈(p − 2r)/st⌉ … ⌊p/st⌋
+        return np.maximum(-((2 * r - p) // st), 0), np.minimum(p // st, n - 1)
+
+    jy0, jy1 = span(py, nys)
+    jx0, jx1 = span(px, nxs)
+    for dy in range(int((jy1 - jy0).max(initial=0)) + 1):
+        for dx in range(int((jx1 - jx0).max(initial=0)) + 1):
+            jy, jx = jy0 + dy, jx0 + dx
+            ok = (jy <= jy1) & (jx <= jx1)
+            near[jy[ok], jx[ok]] = True
+    return near
 
 
 def _scale_by_cells(arr, cells, yc, xc, inverse=False, block=FILTER_BLOCK, times=None):
