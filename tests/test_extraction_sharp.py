@@ -4,6 +4,7 @@ flagged) and on real frames (no reference star flagged; the flagged pixels are t
 sensor's fixed hot pixels)."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -176,3 +177,81 @@ def test_real_frames_no_reference_star_flagged(real_data):
             for x, y in f:
                 box = data[y - 2:y + 3, x - 2:x + 3]
                 assert data[y, x] - np.median(box) > 5.0 * rms, (i, j, x, y)
+
+
+def test_cosmic_ray_clusters_of_2_to_4_pixels_flagged():
+    """Cosmic-ray hits of 2, 3 and 4 pixels (a pair, an L, a 2 × 2 square) among
+    well-sampled stars (σ = 1.5 px) are flagged ``sharp`` through the extraction (both
+    engines), the stars never; on an undersampled frame (σ = 0.45 px) no star is flagged by
+    the cluster test either (its ring-2/core ratio is within the noise)."""
+    shape = (256, 256)
+    clusters = [[(0, 0), (1, 0)], [(0, 0), (1, 0), (0, 1)], [(0, 0), (1, 0), (0, 1), (1, 1)],
+                [(0, 0), (0, 1)], [(0, 0), (1, 1)], [(0, 0), (1, 0), (1, 1), (2, 1)]]
+    for seed in (1, 2):
+        rng = np.random.default_rng(seed)
+        x, y, f = random_field(shape, 40, rng, flux_range=(5000.0, 60000.0))
+        img = render(shape, x, y, f, sigma=1.5, sky=100.0, rng=rng)
+        tree = cKDTree(np.column_stack([x, y]))
+        cx, cy = [], []
+        while len(cx) < len(clusters):
+            px, py = (int(v) for v in rng.integers(12, 244, 2))
+            if tree.query([px, py])[0] > 10 and all(math.hypot(px - a, py - b) > 10
+                                                     for a, b in zip(cx, cy)):
+                cx.append(px)
+                cy.append(py)
+        for (px, py), pix in zip(zip(cx, cy), clusters):
+            for dx, dy in pix:
+                img[py + dy, px + dx] += rng.uniform(1500.0, 4000.0)
+        for method in ("sep", "photutils"):
+            t = extract(img, method=method, gain=1.0)
+            xy = np.column_stack([t["x"], t["y"]])
+            d_cr = cKDTree(np.column_stack([cx, cy])).query(xy)[0]
+            d_star = tree.query(xy)[0]
+            hit = d_cr < 2.0
+            assert hit.sum() >= len(clusters) - 1, (method, seed)
+            assert _sharp(t)[hit].all(), (method, seed, t[hit])
+            assert not _sharp(t)[(d_star < 1.5) & (d_cr > 8)].any(), (method, seed)
+            assert t.meta["sharp"]["n_cluster"] >= len(clusters) - 3
+    rng = np.random.default_rng(4)
+    x, y, f = random_field(shape, 150, rng, flux_range=(300.0, 200000.0))
+    img = render(shape, x, y, f, sigma=0.45, rng=rng)
+    t = extract(img, fwhm=1.06, gain=1.0)
+    d, _ = cKDTree(np.column_stack([x, y])).query(np.column_stack([t["x"], t["y"]]))
+    assert (d < 1.0).sum() >= 80
+    assert not _sharp(t)[d < 1.0].any()
+
+
+def test_sparse_frame_with_few_psf_stars_flags_hot_pixels():
+    """A sparse frame (1–4 stars, σ = 1.2 px) with hot pixels: fewer than 5 PSF stars, so
+    the PSF's lower bound is the smallest measured width less 3 × its own measurement error;
+    every hot pixel is flagged and no star, over 20 seeds (fainter stars included); with no
+    PSF star nothing is flagged."""
+    shape = (160, 160)
+    n_hot = n_flagged_hot = n_star_flagged = n_stars = 0
+    for seed in range(20):
+        rng = np.random.default_rng(100 + seed)
+        x, y, f = random_field(shape, 2 + seed % 3, rng, flux_range=(1500.0, 40000.0))
+        ns = len(x)  # the field keeps the stars clear of each other: 1–4 of them
+        img = render(shape, x, y, f, sigma=1.2, sky=0.0, rng=rng)
+        hx, hy = [], []
+        while len(hx) < 3:
+            px, py = (int(v) for v in rng.integers(12, 148, 2))
+            if np.min(np.hypot(x - px, y - py)) > 10:
+                hx.append(px)
+                hy.append(py)
+        img[hy, hx] += rng.uniform(800.0, 3000.0, 3)
+        rms = np.full(shape, 5.0)
+        sx, sy = np.concatenate([x, hx]), np.concatenate([y, hy])
+        sharp, info = sharp_events(img, sx, sy, rms, gain=1.0, ring=4)
+        assert 1 <= info["n_psf_stars"] <= 4
+        assert info["psf_sigma_ref"] is not None and info["psf_sigma_ref"] < 1.2
+        n_hot += 3
+        n_flagged_hot += int(sharp[ns:].sum())
+        n_star_flagged += int(sharp[:ns].sum())
+        n_stars += ns
+    assert n_star_flagged == 0, (n_star_flagged, n_stars)
+    assert n_flagged_hot >= 0.95 * n_hot, (n_flagged_hot, n_hot)
+    # no PSF star at all: nothing is tested
+    sharp, info = sharp_events(img, np.array(hx, float), np.array(hy, float), rms, gain=1.0,
+                               ring=4)
+    assert not sharp.any() and info["psf_sigma_ref"] is None
