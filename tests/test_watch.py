@@ -162,6 +162,18 @@ def test_closed_frame_taken_without_the_stable_wait_never_half(cycle, tmp_path):
     assert [r["n_used"] for r in res.frames] == [len(f.prepared.stars) for f in ref.frames]
 
 
+def test_close_events_inactive_elsewhere(tmp_path, monkeypatch):
+    """Off Linux no close event is reported (the size-stable rule takes every file)."""
+    from zenith_astrometry import watch as watch_mod
+
+    monkeypatch.setattr(watch_mod.sys, "platform", "win32")
+    ev = watch_mod._CloseEvents(tmp_path)
+    (tmp_path / "a.fits").write_bytes(b"x")
+    assert not ev.active and ev.drain() == []
+    ev.wait(0.0)
+    ev.close()
+
+
 def test_watch_bad_input(tmp_path):
     from zenith_astrometry.exceptions import InputError, SolveError
 

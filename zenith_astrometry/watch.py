@@ -37,6 +37,7 @@ import fnmatch
 import logging
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -59,7 +60,7 @@ class _CloseEvents:
 
     def __init__(self, folder):
         self.fd = None
-        if not os.uname().sysname == "Linux":
+        if not sys.platform.startswith("linux"):
             return
         try:
             import ctypes
@@ -106,6 +107,9 @@ class _CloseEvents:
         """Sleep up to ``timeout`` seconds, less when an event comes."""
         import select
 
+        if self.fd is None:
+            time.sleep(max(0.0, timeout))
+            return
         try:
             select.select([self.fd], [], [], max(0.0, timeout))
         except (OSError, ValueError):
