@@ -109,6 +109,53 @@ def test_dimmed_wide_lens_frame_identified_and_right(tmp_path):
     assert res.n_matched >= 0.5 * len(hull)
 
 
+def test_clipped_8bit_sky_under_thin_cloud_identified_and_right(tmp_path):
+    """``openstartracker/img0.png`` (an 8-bit star tracker, its sky clipped at 0) under thin
+    cloud: every aperture collects the clipped sky's pedestal, so 3–9-px noise clumps get
+    the fluxes of the faint stars (astrometry.net's stars at flux ranks 0, 1, 12, 31) and the
+    flux-ordered hypothesis sets saw noise first (refused, ln odds 1.0 against 23.2). In the
+    order of significance (identify.significance_rank: the better of the flux and the peak
+    rank) identified, no star inside the hull of astrometry.net's beyond its bound."""
+    from zenith_astrometry.exceptions import SolveError
+
+    fr, ref, rms, scale, hull = _real_reference("openstartracker", "img0.png")
+    psf_sigma, fmax, xy = degrade.frame_facts(fr)
+    arr, sat, extra = degrade.make_variant("thin_cloud", fr.data, saturation=fr.saturation,
+                                           psf_sigma=psf_sigma, star_flux_max=fmax,
+                                           stars_xy=xy)
+    h, w = arr.shape
+    ra, dec = (float(v) for v in ref.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
+    out = tmp_path / "thin_cloud.fits"
+    degrade.write_fits(arr, sat, out)
+    res, _t = degrade.run_ours(str(out), ra, dec, scale)
+    assert not isinstance(res, SolveError), str(res)
+    bound = max(3.0, 4.0 * rms)
+    wrong, maxdev = degrade.check_ours(res, "thin_cloud", ref, fr.shape, hull, bound, extra,
+                                       psf_sigma)
+    assert wrong == 0, (wrong, maxdev, bound)
+    assert res.n_matched >= 0.5 * len(hull)
+
+
+def test_significance_rank_orders_by_the_better_of_flux_and_peak():
+    """A noise clump with a pedestal flux (large flux, low peak) no longer outranks a faint
+    star (a peak many times the clump's): each detection ranks by the better of its flux and
+    peak ranks; without a peak column the flux order; saturated ties (equal peaks) by flux."""
+    from astropy.table import Table
+
+    from zenith_astrometry.identify import significance_rank
+
+    # rows: bright star, clump, clump, clump, faint star (peak 2nd), saturated pair
+    flux = np.array([5000.0, 1300.0, 1250.0, 1200.0, 1100.0, 9000.0, 8000.0])
+    peak = np.array([300.0, 15.0, 12.0, 10.0, 60.0, 250.0, 250.0])
+    r = significance_rank(Table({"flux": flux, "peak": peak}))
+    assert sorted(r) == list(range(len(flux)))
+    # the faint star (peak rank 3) ahead of every clump but the brightest-flux one
+    assert r[4] < r[2] and r[4] < r[3]
+    assert r[5] < r[6]  # saturated: equal peaks, by flux
+    assert list(np.argsort(significance_rank(Table({"flux": flux})))) == \
+        list(np.argsort(-flux, kind="stable"))
+
+
 def test_sparse_corner_of_noisy_8bit_frame_identified_and_right(tmp_path):
     """The top-left quarter of science_cam img7 (0.1 s, 8-bit): 7 catalogue stars among
     28 detections, the rest clumps of the heavy-tailed 8-bit noise; astrometry.net solves

@@ -1695,6 +1695,38 @@ def merge_depths(first, deeper):
     return merged, len(new)
 
 
+def significance_rank(det) -> np.ndarray:
+    """Each detection's rank of significance (0 the most significant), the order in which
+    the hypothesis sets (:func:`hypothesis_stages`) and the odds see the detections.
+
+    Two measures of a detection's significance, each failing in its own way: the flux
+    (the aperture sum: the most precise, but it carries the aperture area times any bias
+    of the background under it — on a sky clipped at 0, an 8-bit star tracker's, the median
+    background is below the mean and every aperture, empty or not, collects the same
+    pedestal, so faint stars and noise clumps come out with equal fluxes ordered by the
+    noise) and the peak (the brightest background-subtracted pixel: one pixel's bias only,
+    but it ranks stars by their PSF's sharpness, and saturated stars tie; those are ordered
+    by flux). A detection ranks by the better of its two ranks (ties by flux): the brightest
+    n by this rank hold about the n/2 brightest by either measure, so the sets are right
+    whenever either measure is. Without a ``peak`` column (source lists from other tools)
+    the flux order. Measured on the real frames and their degradations (docs/frames.md,
+    "The order of significance")."""
+    n = len(det)
+    flux = np.nan_to_num(np.asarray(det["flux"], float), nan=-np.inf)
+
+    def ranks(order):
+        r = np.empty(n, int)
+        r[order] = np.arange(n)
+        return r
+
+    by_flux = ranks(np.argsort(-flux, kind="stable"))
+    if "peak" not in det.colnames:
+        return by_flux
+    peak = np.nan_to_num(np.asarray(det["peak"], float), nan=-np.inf)
+    by_peak = ranks(np.lexsort((-flux, -peak)))
+    return ranks(np.lexsort((-flux, np.minimum(by_flux, by_peak))))
+
+
 def _identify_once(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint=None,
                    site=None, time=None, camera=None, rotation_deg=0.0, catalog=None,
                    store=None, mag_limit=None, epoch=None, sip_order=None,
@@ -1708,15 +1740,15 @@ def _identify_once(detections, shape, *, radec=None, scale_arcsec=None, wcs_hint
     det = detections.copy()
     if len(det) == 0:
         raise SolveError("no stars were detected in the frame")
-    # the order of significance: brightest first within each extraction depth, the
+    # the order of significance (significance_rank) within each extraction depth, the
     # first depth's detections before the deeper ones (a deeper extraction's objects were
     # not significant at the first depth, whatever flux their wider isophotes collect; on
     # a heavy-tailed noise they are mostly noise peaks)
-    flux_key = -np.nan_to_num(np.asarray(det["flux"], float), nan=-np.inf)
+    sig_key = significance_rank(det)
     if "depth" in det.colnames:
-        order = np.lexsort((flux_key, np.asarray(det["depth"], int)))
+        order = np.lexsort((sig_key, np.asarray(det["depth"], int)))
     else:
-        order = np.argsort(flux_key, kind="stable")
+        order = np.argsort(sig_key, kind="stable")
     det = det[order]
     dxy = np.column_stack([np.asarray(det["x"], float), np.asarray(det["y"], float)])
     notes = []
