@@ -83,28 +83,38 @@ def _real_reference(*parts):
     return degrade.reference(path)
 
 
+def _variant_of_real_frame(tmp_path, name, *parts):
+    """Variant ``name`` of the real frame ``parts`` identified from the reference's sky
+    position of its centre and its scale: (result, wrong pairs, max deviation, bound,
+    hull of the reference's stars); refused is a failure."""
+    from zenith_astrometry.exceptions import SolveError
+
+    fr, ref, rms, scale, hull = _real_reference(*parts)
+    psf_sigma, fmax, xy = degrade.frame_facts(fr)
+    arr, sat, extra = degrade.make_variant(name, fr.data, saturation=fr.saturation,
+                                           psf_sigma=psf_sigma, star_flux_max=fmax,
+                                           stars_xy=xy)
+    h, w = arr.shape
+    fx, fy = degrade.from_variant(name, (w - 1) / 2, (h - 1) / 2, fr.shape)
+    ra, dec = (float(v) for v in ref.all_pix2world(fx, fy, 0))
+    out = tmp_path / f"{name}.fits"
+    degrade.write_fits(arr, sat, out)
+    res, _t = degrade.run_ours(str(out), ra, dec, scale)
+    assert not isinstance(res, SolveError), str(res)
+    bound = max(3.0, 4.0 * rms)
+    wrong, maxdev = degrade.check_ours(res, name, ref, fr.shape, hull, bound, extra,
+                                       psf_sigma)
+    return res, wrong, maxdev, bound, hull
+
+
 def test_dimmed_wide_lens_frame_identified_and_right(tmp_path):
     """The wide-lens frame feb16/3 (32-px blobs) dimmed × 0.4: ~3,900 detections, mostly
     noise, and verified pairs down to chance ones thousands of catalogue ranks deep. The
     refinement's brightness ordering keeps the match right: identified, no star inside the
     hull of astrometry.net's stars beyond its bound (one was, 15.0 px against 14.4, when the
     verified pairs were kept as they were)."""
-    from zenith_astrometry.exceptions import SolveError
-
-    fr, ref, rms, scale, hull = _real_reference("openstartracker-more", "feb16", "3.png")
-    psf_sigma, fmax, xy = degrade.frame_facts(fr)
-    arr, sat, extra = degrade.make_variant("dim", fr.data, saturation=fr.saturation,
-                                           psf_sigma=psf_sigma, star_flux_max=fmax,
-                                           stars_xy=xy)
-    h, w = arr.shape
-    ra, dec = (float(v) for v in ref.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
-    out = tmp_path / "dim.fits"
-    degrade.write_fits(arr, sat, out)
-    res, _t = degrade.run_ours(str(out), ra, dec, scale)
-    assert not isinstance(res, SolveError), str(res)
-    bound = max(3.0, 4.0 * rms)
-    wrong, maxdev = degrade.check_ours(res, "dim", ref, fr.shape, hull, bound, extra,
-                                       psf_sigma)
+    res, wrong, maxdev, bound, hull = _variant_of_real_frame(
+        tmp_path, "dim", "openstartracker-more", "feb16", "3.png")
     assert wrong == 0, (wrong, maxdev, bound)
     assert res.n_matched >= 0.5 * len(hull)
 
@@ -116,22 +126,8 @@ def test_clipped_8bit_sky_under_thin_cloud_identified_and_right(tmp_path):
     flux-ordered hypothesis sets saw noise first (refused, ln odds 1.0 against 23.2). In the
     order of significance (identify.significance_rank: the better of the flux and the peak
     rank) identified, no star inside the hull of astrometry.net's beyond its bound."""
-    from zenith_astrometry.exceptions import SolveError
-
-    fr, ref, rms, scale, hull = _real_reference("openstartracker", "img0.png")
-    psf_sigma, fmax, xy = degrade.frame_facts(fr)
-    arr, sat, extra = degrade.make_variant("thin_cloud", fr.data, saturation=fr.saturation,
-                                           psf_sigma=psf_sigma, star_flux_max=fmax,
-                                           stars_xy=xy)
-    h, w = arr.shape
-    ra, dec = (float(v) for v in ref.all_pix2world((w - 1) / 2, (h - 1) / 2, 0))
-    out = tmp_path / "thin_cloud.fits"
-    degrade.write_fits(arr, sat, out)
-    res, _t = degrade.run_ours(str(out), ra, dec, scale)
-    assert not isinstance(res, SolveError), str(res)
-    bound = max(3.0, 4.0 * rms)
-    wrong, maxdev = degrade.check_ours(res, "thin_cloud", ref, fr.shape, hull, bound, extra,
-                                       psf_sigma)
+    res, wrong, maxdev, bound, hull = _variant_of_real_frame(
+        tmp_path, "thin_cloud", "openstartracker", "img0.png")
     assert wrong == 0, (wrong, maxdev, bound)
     assert res.n_matched >= 0.5 * len(hull)
 
@@ -164,26 +160,10 @@ def test_sparse_corner_of_noisy_8bit_frame_identified_and_right(tmp_path):
     hypothesis sets decide it from the brightest 6 (2 candidates) and the deeper
     extraction's objects scored after the first depth's: identified, no star inside the
     hull of astrometry.net's stars beyond its bound."""
-    from zenith_astrometry.exceptions import SolveError
-
-    fr, ref, rms, scale, hull = _real_reference("openstartracker-more",
-                                                "science_cam_may8_0.1sec_gain40", "img7.png")
-    psf_sigma, fmax, xy = degrade.frame_facts(fr)
-    arr, sat, extra = degrade.make_variant("corner", fr.data, saturation=fr.saturation,
-                                           psf_sigma=psf_sigma, star_flux_max=fmax,
-                                           stars_xy=xy)
-    h, w = arr.shape
-    fx, fy = degrade.from_variant("corner", (w - 1) / 2, (h - 1) / 2, fr.shape)
-    ra, dec = (float(v) for v in ref.all_pix2world(fx, fy, 0))
-    out = tmp_path / "corner.fits"
-    degrade.write_fits(arr, sat, out)
-    res, _t = degrade.run_ours(str(out), ra, dec, scale)
-    assert not isinstance(res, SolveError), str(res)
+    res, wrong, maxdev, bound, _hull = _variant_of_real_frame(
+        tmp_path, "corner", "openstartracker-more", "science_cam_may8_0.1sec_gain40", "img7.png")
     d = res.decision
     assert d["accepted"] and d["log_odds"] >= d["threshold"]
-    bound = max(3.0, 4.0 * rms)
-    wrong, maxdev = degrade.check_ours(res, "corner", ref, fr.shape, hull, bound, extra,
-                                       psf_sigma)
     assert wrong == 0, (wrong, maxdev, bound)
     assert res.n_matched >= 6
 
